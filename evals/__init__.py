@@ -1,0 +1,1 @@
+"""Everything that judges: OPE, scorecards, gates, drift, reports."""

@@ -1,0 +1,279 @@
+"""Content-addressed artifact directories with atomic publish and manifests.
+
+Layout under the store root::
+
+    <stage>/<fingerprint>/   published artifacts, each with manifest.json
+    .staging/                temporary directories, named <stage>-<fp>-<pid>-<random>
+    runs/                    run records written by the runner
+
+A stage writes into a staging directory; ``manifest.json`` is written last and the directory is
+published with one ``os.rename``. A published directory is therefore always complete, and a
+process killed at any moment leaves only a staging directory that is cleaned up later.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import os
+import secrets
+import shutil
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path, PurePath
+from typing import Any
+
+from pipeline.version import code_version as current_code_version
+
+MANIFEST = "manifest.json"
+STAGING_DIR = ".staging"
+RUNS_DIR = "runs"
+FINGERPRINT_CHARS = 20
+
+
+def _json_default(obj: Any) -> Any:
+    if hasattr(obj, "model_dump"):
+        return obj.model_dump(mode="json")
+    if isinstance(obj, PurePath):
+        return obj.as_posix()
+    raise TypeError(f"cannot serialise {type(obj).__name__} to JSON: {obj!r}")
+
+
+def canonical_json(obj: Any) -> bytes:
+    """Sorted-key, whitespace-free UTF-8 JSON: equal values give equal bytes, so hashes agree.
+
+    Pydantic models are dumped in JSON mode, paths become POSIX strings, tuples become lists;
+    NaN and infinity are rejected because they have no JSON form.
+    """
+    return json.dumps(
+        obj,
+        sort_keys=True,
+        separators=(",", ":"),
+        ensure_ascii=False,
+        allow_nan=False,
+        default=_json_default,
+    ).encode()
+
+
+def fingerprint(stage: str, config: Any, inputs: Mapping[str, str], code_version: str) -> str:
+    """First 20 hex of sha256 over the canonical JSON of stage, config, input fingerprints and code.
+
+    ``config`` is a mapping or a pydantic model; key order does not matter.
+    """
+    payload = {
+        "stage": stage,
+        "config": config,
+        "inputs": dict(inputs),
+        "code_version": code_version,
+    }
+    return hashlib.sha256(canonical_json(payload)).hexdigest()[:FINGERPRINT_CHARS]
+
+
+def file_sha256(path: str | Path) -> str:
+    """Hex sha256 of a file, streamed so large checkpoints do not fill memory."""
+    with open(path, "rb") as handle:
+        return hashlib.file_digest(handle, "sha256").hexdigest()
+
+
+def _check_component(kind: str, name: str) -> None:
+    if not name or name.startswith(".") or "/" in name or "\\" in name or name == RUNS_DIR:
+        raise ValueError(f"invalid {kind} name for an artifact directory: {name!r}")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _staging_pid(name: str) -> int | None:
+    """The pid in ``<stage>-<fp>-<pid>-<random>``, or None for names the store did not make."""
+    parts = name.rsplit("-", 2)
+    if len(parts) != 3 or not parts[1].isdigit():
+        return None
+    return int(parts[1])
+
+
+def _fsync_path(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    text = json.dumps(
+        obj, indent=2, sort_keys=True, ensure_ascii=False, allow_nan=False, default=_json_default
+    )
+    with open(path, "wb") as handle:
+        handle.write(text.encode() + b"\n")
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+@dataclass
+class Staging:
+    """A staging directory being filled by a stage, and the manifest fields it adds."""
+
+    path: Path
+    manifest: dict[str, Any] = field(default_factory=dict)
+
+
+class ArtifactStore:
+    """Artifacts keyed by (stage, fingerprint) under one root directory."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        self.staging_root = self.root / STAGING_DIR
+        self.runs_dir = self.root / RUNS_DIR
+
+    def path(self, stage: str, fp: str) -> Path:
+        """Directory of the published artifact (which may not exist yet)."""
+        _check_component("stage", stage)
+        _check_component("fingerprint", fp)
+        return self.root / stage / fp
+
+    def exists(self, stage: str, fp: str) -> bool:
+        """True only for a published artifact: the directory exists and holds its manifest."""
+        return (self.path(stage, fp) / MANIFEST).is_file()
+
+    def read_manifest(self, stage: str, fp: str) -> dict[str, Any]:
+        """The artifact's manifest; FileNotFoundError names the path when it is not published."""
+        manifest_path = self.path(stage, fp) / MANIFEST
+        if not manifest_path.is_file():
+            raise FileNotFoundError(f"no published artifact: {manifest_path} does not exist")
+        return json.loads(manifest_path.read_text(encoding="utf-8"))
+
+    def list(self, stage: str | None = None) -> list[tuple[str, str]]:
+        """Sorted ``(stage, fingerprint)`` pairs of published artifacts, optionally of one stage."""
+        if not self.root.is_dir():
+            return []
+        if stage is None:
+            stages = [
+                entry.name
+                for entry in self.root.iterdir()
+                if entry.is_dir() and not entry.name.startswith(".") and entry.name != RUNS_DIR
+            ]
+        else:
+            _check_component("stage", stage)
+            stages = [stage]
+        found = []
+        for name in stages:
+            stage_dir = self.root / name
+            if not stage_dir.is_dir():
+                continue
+            found.extend(
+                (name, entry.name) for entry in stage_dir.iterdir() if (entry / MANIFEST).is_file()
+            )
+        return sorted(found)
+
+    def clean_staging(self, prefix: str = "") -> list[Path]:
+        """Remove staging directories (matching ``prefix``) whose owning process has died."""
+        if not self.staging_root.is_dir():
+            return []
+        removed = []
+        for entry in sorted(self.staging_root.iterdir()):
+            pid = _staging_pid(entry.name)
+            if not entry.name.startswith(prefix) or pid is None or _pid_alive(pid):
+                continue
+            shutil.rmtree(entry, ignore_errors=True)
+            removed.append(entry)
+        return removed
+
+    def _new_staging_dir(self, stage: str, fp: str) -> Path:
+        self.staging_root.mkdir(parents=True, exist_ok=True)
+        path = self.staging_root / f"{stage}-{fp}-{os.getpid()}-{secrets.token_hex(4)}"
+        path.mkdir()
+        return path
+
+    @contextmanager
+    def publish(
+        self,
+        stage: str,
+        fp: str,
+        *,
+        manifest: Mapping[str, Any] | None = None,
+        replace: bool = False,
+    ) -> Iterator[Staging]:
+        """Yield a staging dir; on normal exit write the manifest last, then rename it into place.
+
+        The manifest is ``manifest`` plus the fields the stage adds to ``Staging.manifest``, plus
+        ``stage``, ``fingerprint``, ``code_version`` (unless given) and ``files`` (sha256 and size
+        of every file). It holds no timestamps, so equal content gives byte-identical artifacts.
+        If another process published the same artifact first, its copy is kept and ours dropped;
+        with ``replace`` ours replaces it. On an exception the staging directory is removed.
+        """
+        final = self.path(stage, fp)
+        self.clean_staging(prefix=f"{stage}-{fp}-")
+        staging = Staging(self._new_staging_dir(stage, fp), dict(manifest or {}))
+        try:
+            yield staging
+            self._write_manifest(staging, stage, fp)
+            self._rename_into_place(staging.path, final, stage, fp, replace)
+        except BaseException:
+            shutil.rmtree(staging.path, ignore_errors=True)
+            raise
+
+    def _write_manifest(self, staging: Staging, stage: str, fp: str) -> None:
+        files: dict[str, dict[str, Any]] = {}
+        directories = []
+        for dirpath, dirnames, filenames in os.walk(staging.path):
+            directory = Path(dirpath)
+            directories.append(directory)
+            dirnames.sort()
+            for name in dirnames + filenames:
+                entry = directory / name
+                relative = entry.relative_to(staging.path).as_posix()
+                if entry.is_symlink() or not (entry.is_dir() or entry.is_file()):
+                    raise ValueError(f"artifact {stage}/{fp}: {relative} is not a regular file")
+                if entry.is_dir():
+                    continue
+                if relative == MANIFEST:
+                    raise ValueError(f"artifact {stage}/{fp}: {MANIFEST} is written by the store")
+                with open(entry, "rb") as handle:
+                    os.fsync(handle.fileno())
+                    sha256 = hashlib.file_digest(handle, "sha256").hexdigest()
+                files[relative] = {"sha256": sha256, "bytes": entry.stat().st_size}
+        record = {**staging.manifest}
+        record.setdefault("code_version", current_code_version())
+        record.update(stage=stage, fingerprint=fp, files=dict(sorted(files.items())))
+        _write_json(staging.path / MANIFEST, record)
+        for directory in reversed(directories):
+            _fsync_path(directory)
+
+    def _rename_into_place(
+        self, staging: Path, final: Path, stage: str, fp: str, replace: bool
+    ) -> None:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        if replace and final.exists():
+            displaced = self._new_staging_dir(stage, fp)
+            os.rename(final, displaced / "old")
+            shutil.rmtree(displaced, ignore_errors=True)
+        try:
+            os.rename(staging, final)
+        except OSError as error:
+            if error.errno not in (errno.EEXIST, errno.ENOTEMPTY):
+                raise
+            if not self.exists(stage, fp):
+                raise FileExistsError(
+                    f"{final} exists but has no {MANIFEST}; this store did not make it, remove it"
+                ) from error
+            shutil.rmtree(staging, ignore_errors=True)
+            return
+        _fsync_path(final.parent)
+
+    def write_run_record(self, run_id: str, record: Mapping[str, Any]) -> Path:
+        """Write ``runs/<run_id>.json`` atomically and return its path."""
+        self.runs_dir.mkdir(parents=True, exist_ok=True)
+        path = self.runs_dir / f"{run_id}.json"
+        temporary = self.runs_dir / f".{run_id}.json.{os.getpid()}.tmp"
+        _write_json(temporary, record)
+        os.replace(temporary, path)
+        return path

@@ -1,0 +1,306 @@
+"""The ``rlpipe`` command line: run stages, simulate logs, inspect artifacts."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import typing
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel
+
+from pipeline.artifacts import ArtifactStore
+from pipeline.config import (
+    ConfigError,
+    PipelineConfig,
+    SimulateConfig,
+    default_config_toml,
+    load_config,
+)
+from pipeline.runner import Runner
+
+EXIT_CONFIG = 2
+EXIT_FAILED = 1
+
+
+def _option_name(prefix: str, field: str) -> str:
+    return "--" + (prefix + field).replace("_", "-")
+
+
+def _add_model_options(
+    parser: argparse.ArgumentParser, model: type[BaseModel], dest_prefix: str, opt_prefix: str = ""
+) -> None:
+    """One option per field of ``model`` (nested sections get ``--<section>-<field>``)."""
+    for name, field in model.model_fields.items():
+        ann = field.annotation
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            _add_model_options(parser, ann, f"{dest_prefix}{name}.", f"{opt_prefix}{name}_")
+            continue
+        dest = f"{dest_prefix}{name}"
+        help_ = f"{field.description} (default: {field.default!r})"
+        flag = _option_name(opt_prefix, name)
+        if ann is bool:
+            parser.add_argument(
+                flag, dest=dest, action=argparse.BooleanOptionalAction, default=None, help=help_
+            )
+        elif typing.get_origin(ann) is Literal:
+            choices = typing.get_args(ann)
+            parser.add_argument(flag, dest=dest, choices=choices, default=None, help=help_)
+        else:
+            parser.add_argument(
+                flag, dest=dest, type=ann, default=None, metavar=name.upper(), help=help_
+            )
+
+
+def _overrides(args: argparse.Namespace, prefix: str) -> dict[str, Any]:
+    return {k: v for k, v in vars(args).items() if k.startswith(prefix) and v is not None}
+
+
+def _load(args: argparse.Namespace, overrides: dict[str, Any] | None = None) -> PipelineConfig:
+    return load_config(getattr(args, "config", None), overrides)
+
+
+def _write_atomically(out: Path, overwrite: bool, write) -> Any:
+    """Run ``write(tmp_dir)`` then rename the directory to ``out``; nothing partial is left."""
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise ConfigError(f"{out}: exists and is not empty (pass --overwrite to replace it)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        result = write(tmp)
+        if out.exists():
+            shutil.rmtree(out)
+        os.rename(tmp, out)
+        return result
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def print_simulation_summary(sim: dict[str, Any], log_dir: Path, file=sys.stdout) -> None:
+    """Human summary of a simulated log directory: files, counts, slices, true values."""
+    w = file.write
+    counts, truth = sim["counts"], sim["truth"]
+    total_bytes = sum(f["bytes"] for f in sim["files"])
+    w(f"logs: {log_dir}  ({len(sim['files'])} files, {total_bytes / 1e6:.1f} MB)\n")
+    for f in sim["files"]:
+        per = ", ".join(f"{k}={v}" for k, v in f["counts"].items())
+        w(f"  {f['path']:<40} {f['bytes'] / 1e6:8.2f} MB  {per}\n")
+    w("records per topic:\n")
+    for topic, n in counts["by_topic_written"].items():
+        w(f"  {topic:<22} {n:>10}\n")
+    ep = counts["episodes"]
+    w(
+        f"sessions: {ep['sessions']} ({ep['terminated']} terminated, {ep['truncated']} truncated), "
+        f"steps: {ep['steps']}, mean length {ep['mean_length']:.2f}\n"
+    )
+    w(f"per checkpoint (true value, discount {truth['gamma']}):\n")
+    for name, c in counts["by_checkpoint"].items():
+        w(
+            f"  {name:<12} sessions={c['sessions']:>8} steps={c['steps']:>9} "
+            f"shown={c['shown'] / max(c['steps'], 1):6.1%}  "
+            f"true value={truth['checkpoints'][name]:+.4f}\n"
+        )
+    w(f"  behaviour mixture true value {truth['behaviour_mixture']:+.4f}; ")
+    w(f"optimal {truth['optimal']:+.4f}; always silent {truth['always_silent']:+.4f}\n")
+    w("sessions per slice:\n")
+    for key, values in counts["sessions_by_slice"].items():
+        w(f"  {key:<10} " + ", ".join(f"{k}={v}" for k, v in values.items()) + "\n")
+    if sim["fault_counts"]:
+        w(
+            "injected faults: "
+            + ", ".join(f"{k}={v}" for k, v in sim["fault_counts"].items())
+            + "\n"
+        )
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from pipeline.simulate.generate import simulate_logs
+
+    overrides = {f"simulate.{k[4:]}": v for k, v in _overrides(args, "sim.").items()}
+    cfg = _load(args, overrides)
+    out = Path(args.out)
+
+    def write(tmp: Path) -> dict[str, Any]:
+        return simulate_logs(tmp, cfg.simulate, cfg.reward, progress=_progress(args))
+
+    sim = _write_atomically(out, args.overwrite, write)
+    print_simulation_summary(sim, out)
+    return 0
+
+
+def _progress(args: argparse.Namespace):
+    if getattr(args, "quiet", False):
+        return None
+    return lambda msg: print(f"[simulate] {msg}", file=sys.stderr, flush=True)
+
+
+def _runner(cfg: PipelineConfig, root: str | None) -> Runner:
+    from pipeline.stages import STAGES
+
+    store = ArtifactStore(root or cfg.run.root)
+    return Runner(store, STAGES, cfg, seed=cfg.run.seed)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    cfg = _load(args)
+    runner = _runner(cfg, args.root)
+    if args.dry_run:
+        for stage, fp, exists in runner.plan(args.stages or None):
+            state = "exists, would skip" if exists else "would run"
+            print(f"{stage.name:<12} {fp}  {state}")
+        return 0
+    record = runner.run(args.stages or None, force=args.force)
+    return 0 if record.ok else EXIT_FAILED
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    overrides = {"run.root": args.root}
+    if args.sessions is not None:
+        overrides["simulate.sessions"] = args.sessions
+    cfg = _load(args, overrides)
+    runner = _runner(cfg, None)
+    record = runner.run(["simulate"])
+    if not record.ok:
+        return EXIT_FAILED
+    sim_stage = next(s for s in record.stages if s.name == "simulate")
+    log_dir = Path(sim_stage.path) / "logs"
+    with open(log_dir / "simulation.json", encoding="utf-8") as fh:
+        print_simulation_summary(json.load(fh), log_dir)
+    print(f"run record: {runner.store.runs_dir / (record.run_id + '.json')}")
+    return 0
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    path = Path(args.path)
+    if (path / "simulation.json").exists():
+        with open(path / "simulation.json", encoding="utf-8") as fh:
+            print_simulation_summary(json.load(fh), path)
+        return 0
+    manifest = path / "manifest.json"
+    if not manifest.exists():
+        print(
+            f"{path}: neither an artifact (manifest.json) nor a log directory (simulation.json)",
+            file=sys.stderr,
+        )
+        return EXIT_CONFIG
+    with open(manifest, encoding="utf-8") as fh:
+        data = json.load(fh)
+    print(json.dumps(data, indent=2, sort_keys=True))
+    return 0
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    if args.config is None:
+        sys.stdout.write(default_config_toml())
+        return 0
+    cfg = _load(args)
+    print(f"{args.config}: valid")
+    if args.show:
+        print(json.dumps(cfg.model_dump(mode="json"), indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rlpipe",
+        description=(
+            "Offline-RL and LLM-alignment pipeline: logs -> datasets -> reward models and "
+            "policies -> off-policy estimates -> ship/block gates."
+        ),
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add(name: str, help_: str, description: str) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help_, description=description)
+        return p
+
+    def config_opt(p: argparse.ArgumentParser) -> None:
+        p.add_argument(
+            "--config",
+            "-c",
+            metavar="TOML",
+            default=None,
+            help="pipeline config file (TOML); `rlpipe config` prints every key with its default",
+        )
+
+    p = add(
+        "simulate",
+        "write simulated coding-assistant logs with hidden ground truth",
+        "Simulate user sessions of a coding assistant under several logging checkpoints and "
+        "write them as MCAP (zstd/lz4 chunks), JSONL or Parquet, plus simulation.json with "
+        "counts, injected faults and the exact value of every logged checkpoint. Options "
+        "override the [simulate] section of --config.",
+    )
+    p.add_argument("--out", "-o", required=True, metavar="DIR", help="output log directory")
+    p.add_argument("--overwrite", action="store_true", help="replace DIR if it is not empty")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress messages on stderr")
+    config_opt(p)
+    group = p.add_argument_group("simulation (the [simulate] config section)")
+    _add_model_options(group, SimulateConfig, "sim.")
+    p.set_defaults(func=cmd_simulate)
+
+    p = add(
+        "run",
+        "run pipeline stages, skipping those whose artifact exists",
+        "Run the stage DAG (or the named stages and what they depend on). Each stage's "
+        "artifact directory is named by its fingerprint; existing artifacts are reused. "
+        "A run record is written to <root>/runs/.",
+    )
+    config_opt(p)
+    p.add_argument("stages", nargs="*", metavar="STAGE", help="stages to run (default: all)")
+    p.add_argument("--root", default=None, help="artifact store root (default: [run].root)")
+    p.add_argument("--force", action="store_true", help="re-run stages even if artifacts exist")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and fingerprints only")
+    p.set_defaults(func=cmd_run)
+
+    p = add(
+        "demo",
+        "run the whole product on the simulated coding assistant and print a summary",
+        "Simulate a default log directory through the pipeline runner and print what was "
+        "written: files, records per topic, per checkpoint and slice, and true values.",
+    )
+    config_opt(p)
+    p.add_argument("--root", default="demo-out", help="artifact store root (default: demo-out)")
+    p.add_argument("--sessions", type=int, default=None, help="number of simulated sessions")
+    p.set_defaults(func=cmd_demo)
+
+    p = add(
+        "inspect",
+        "summarise an artifact or a log directory",
+        "Print the manifest of an artifact directory, or the summary of a simulated log "
+        "directory (one holding simulation.json).",
+    )
+    p.add_argument("path", metavar="PATH", help="artifact or log directory")
+    p.set_defaults(func=cmd_inspect)
+
+    p = add(
+        "config",
+        "print the default config, or validate a config file",
+        "Without --config: print every config key with its default and description as TOML. "
+        "With --config: validate the file (unknown keys, types, ranges) and exit 0 if valid.",
+    )
+    config_opt(p)
+    p.add_argument("--show", action="store_true", help="also print the effective config")
+    p.set_defaults(func=cmd_config)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except ConfigError as exc:
+        print(f"rlpipe: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,326 @@
+"""Typed pipeline configuration, one section per stage, loaded from TOML.
+
+Every field has a default and a description; unknown keys, wrong types and values out
+of range are rejected before any work starts, with the file, the key path and the
+allowed values in the message.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import tomllib
+import typing
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class ConfigError(ValueError):
+    """A configuration file or value that cannot be used; the message says where and why."""
+
+
+class Section(BaseModel):
+    """Base of every config section: strict keys, validated on assignment, immutable."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, strict=True)
+
+
+class RewardWeights(Section):
+    """Signed weights λ of the reward components (R = Σ λ_k·c_k − τ·shown)."""
+
+    accepted: float = Field(1.0, description="Weight of an accepted suggestion (count 0/1).")
+    persisted: float = Field(
+        0.3, description="Weight of an accepted edit that persisted within the window."
+    )
+    reverted: float = Field(
+        -0.5, description="Weight of an accepted edit that was reverted within the window."
+    )
+    dissatisfied_followup: float = Field(
+        -0.3, description="Weight of a dissatisfied follow-up within the window."
+    )
+    tool_error: float = Field(-0.2, description="Weight of a tool error within the window.")
+    latency_s: float = Field(
+        -0.1, description="Weight per second of end-to-end latency of a shown suggestion."
+    )
+
+
+class RewardSpec(Section):
+    """The versioned reward specification (monograph §18.2).
+
+    R = Σ_k λ_k·c_k − τ·shown, so with the default weights an accepted suggestion earns
+    1 − τ, a rejected one −τ and silence 0 (before persistence, follow-ups and latency).
+    Outcomes later than ``persistence_window_s`` after their step do not count.
+    """
+
+    version: str = Field("v1", min_length=1, description="Name of this reward spec version.")
+    tau: float = Field(
+        0.3, ge=0.0, le=1.0, description="Suggestion threshold τ: the cost of showing anything."
+    )
+    persistence_window_s: float = Field(
+        600.0,
+        ge=10.0,
+        le=30 * 86400.0,
+        description="Seconds after a step within which its outcomes count.",
+    )
+    weights: RewardWeights = Field(default_factory=RewardWeights)
+
+    def spec_hash(self) -> str:
+        """sha256 (first 16 hex) of the canonical spec; recorded in dataset manifests."""
+        payload = self.model_dump_json().encode()
+        return hashlib.sha256(payload).hexdigest()[:16]
+
+
+class FaultsConfig(Section):
+    """Malformed input injected into simulated logs, for testing ingest.
+
+    Fractions are relative to the number of ``interaction.step`` records written.
+    """
+
+    schema_violation: float = Field(
+        0.0, ge=0.0, le=0.5, description="Fraction of step records made to violate the schema."
+    )
+    nan: float = Field(
+        0.0, ge=0.0, le=0.5, description="Fraction of step records with a NaN number."
+    )
+    duplicate: float = Field(
+        0.0, ge=0.0, le=0.5, description="Fraction of step records written twice (exact copy)."
+    )
+    conflict: float = Field(
+        0.0,
+        ge=0.0,
+        le=0.5,
+        description="Fraction of step records re-emitted with the same event_id, other content.",
+    )
+    orphan_outcome: float = Field(
+        0.0,
+        ge=0.0,
+        le=0.5,
+        description="Orphan outcomes (unknown event_id) to add, as a fraction of step records.",
+    )
+    invalid_json: float = Field(
+        0.0,
+        ge=0.0,
+        le=0.5,
+        description="Fraction of step records replaced by undecodable bytes (JSON formats).",
+    )
+    truncated_files: int = Field(0, ge=0, description="Number of log files cut short.")
+    bad_crc_files: int = Field(
+        0, ge=0, description="Number of MCAP files with a corrupted chunk CRC."
+    )
+
+
+class SimulateConfig(Section):
+    """The simulated coding assistant that writes demo and test logs with hidden truth."""
+
+    seed: int = Field(
+        0, ge=0, description="Seed of the world and of the logs; same seed, same bytes."
+    )
+    sessions: int = Field(2000, ge=1, le=10_000_000, description="Number of user sessions.")
+    users: int = Field(300, ge=1, le=1_000_000, description="Size of the user population.")
+    checkpoints: int = Field(
+        3, ge=1, le=8, description="Logging checkpoints deployed one after another."
+    )
+    files: int = Field(
+        4, ge=1, le=10_000, description="Number of log files to split sessions into."
+    )
+    format: Literal["mcap", "jsonl", "parquet"] = Field("mcap", description="Log file format.")
+    compression: Literal["zstd", "lz4", "none"] = Field(
+        "zstd", description="MCAP chunk compression."
+    )
+    chunk_size: int = Field(1 << 20, ge=1024, le=1 << 30, description="MCAP chunk size in bytes.")
+    max_steps: int = Field(
+        20, ge=1, le=200, description="Decision points after which a session always ends."
+    )
+    truncation_prob: float = Field(
+        0.1,
+        ge=0.0,
+        le=1.0,
+        description="Probability that a session is cut off by the end of the log window.",
+    )
+    temperature: float = Field(
+        1.0,
+        gt=0.0,
+        le=100.0,
+        description="Exploration temperature multiplier of the logging policies.",
+    )
+    hidden_effect_scale: float = Field(
+        0.25,
+        ge=0.0,
+        le=3.0,
+        description="Std of per-user acceptance effects the policy cannot observe (logit scale).",
+    )
+    gamma: float = Field(
+        0.95,
+        gt=0.0,
+        le=1.0,
+        description="Discount of the ground-truth values the simulator reports.",
+    )
+    start: str = Field("2026-01-05T00:00:00Z", description="Start of the log window, ISO-8601 UTC.")
+    days: float = Field(14.0, gt=0.0, le=3650.0, description="Length of the log window in days.")
+    log_propensity: bool = Field(True, description="Write the propensity of the taken action.")
+    log_action_probs: bool = Field(True, description="Write the full behaviour distribution.")
+    prompts: int = Field(400, ge=0, le=1_000_000, description="task.prompt records to write.")
+    pairs: int = Field(2000, ge=0, le=10_000_000, description="preference.pair records to write.")
+    annotators: int = Field(20, ge=1, le=100_000, description="Size of the annotator pool.")
+    faults: FaultsConfig = Field(default_factory=FaultsConfig)
+
+    @model_validator(mode="after")
+    def _check(self) -> SimulateConfig:
+        from datetime import datetime
+
+        try:
+            datetime.fromisoformat(self.start.replace("Z", "+00:00"))
+        except ValueError as exc:
+            raise ValueError(f"start: not an ISO-8601 time: {self.start!r}") from exc
+        if self.faults.bad_crc_files and self.format != "mcap":
+            raise ValueError("faults.bad_crc_files needs format = 'mcap'")
+        if self.faults.truncated_files + self.faults.bad_crc_files > self.files:
+            raise ValueError(
+                f"faults: truncated_files + bad_crc_files = "
+                f"{self.faults.truncated_files + self.faults.bad_crc_files} exceeds files = "
+                f"{self.files}"
+            )
+        return self
+
+
+class RunConfig(Section):
+    """Where artifacts go and how stages run."""
+
+    root: str = Field("artifacts", description="Artifact store root (a directory).")
+    seed: int = Field(0, ge=0, description="Global seed passed to every stage.")
+    engine: Literal["local"] = Field("local", description="Execution engine.")
+
+
+class PipelineConfig(Section):
+    """The whole pipeline configuration: one section per stage."""
+
+    run: RunConfig = Field(default_factory=RunConfig)
+    reward: RewardSpec = Field(default_factory=RewardSpec)
+    simulate: SimulateConfig = Field(default_factory=SimulateConfig)
+
+
+def _model_at(model: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseModel] | None:
+    """The section model reached by following ``loc`` from ``model`` (None if not a model)."""
+    current: Any = model
+    for part in loc:
+        if not (isinstance(current, type) and issubclass(current, BaseModel)):
+            return None
+        field = current.model_fields.get(str(part))
+        if field is None:
+            return None
+        current = field.annotation
+    return current if isinstance(current, type) and issubclass(current, BaseModel) else None
+
+
+def _allowed(model: type[BaseModel], loc: tuple[Any, ...]) -> str:
+    """Describe the allowed values of the field at ``loc``: literals, bounds or type."""
+    parent = _model_at(model, loc[:-1])
+    if parent is None:
+        return ""
+    field = parent.model_fields.get(str(loc[-1]))
+    if field is None:
+        return ""
+    if typing.get_origin(field.annotation) is Literal:
+        return "allowed values: " + ", ".join(repr(v) for v in typing.get_args(field.annotation))
+    bounds = []
+    for meta in field.metadata:
+        for name, sym in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<")):
+            value = getattr(meta, name, None)
+            if value is not None:
+                bounds.append(f"{sym} {value}")
+    ann = getattr(field.annotation, "__name__", str(field.annotation))
+    return f"expected {ann}" + (f" {' and '.join(bounds)}" if bounds else "")
+
+
+def format_validation_error(exc: ValidationError, source: str, model: type[BaseModel]) -> str:
+    """One line per problem: ``source: key.path: message (allowed values)``."""
+    lines = []
+    for err in exc.errors():
+        loc = tuple(err["loc"])
+        key = ".".join(str(p) for p in loc) or "<root>"
+        if err["type"] == "extra_forbidden":
+            parent = _model_at(model, loc[:-1])
+            keys = ", ".join(parent.model_fields) if parent else ""
+            lines.append(f"{source}: {key}: unknown key; allowed keys here: {keys}")
+            continue
+        msg = err["msg"]
+        if err["type"] == "value_error":
+            msg = msg.removeprefix("Value error, ")
+        detail = _allowed(model, loc) if loc and _model_at(model, loc) is None else ""
+        got = err.get("input")
+        got_s = f" (got {got!r})" if loc and not isinstance(got, dict) else ""
+        lines.append(f"{source}: {key}: {msg}{got_s}" + (f"; {detail}" if detail else ""))
+    return "invalid configuration:\n  " + "\n  ".join(lines)
+
+
+def parse_config(data: dict[str, Any], source: str = "<config>") -> PipelineConfig:
+    """Validate a mapping (as read from TOML) into a :class:`PipelineConfig`."""
+    try:
+        return PipelineConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, source, PipelineConfig)) from None
+
+
+def load_config(
+    path: str | Path | None = None, overrides: dict[str, Any] | None = None
+) -> PipelineConfig:
+    """Load a TOML file (or the defaults when ``path`` is None) and apply dotted overrides.
+
+    ``overrides`` maps dotted keys to values, e.g. ``{"simulate.sessions": 100}``; they are
+    validated like the file itself.
+    """
+    data: dict[str, Any] = {}
+    source = "<defaults>"
+    if path is not None:
+        source = str(path)
+        try:
+            with open(path, "rb") as fh:
+                data = tomllib.load(fh)
+        except FileNotFoundError:
+            raise ConfigError(f"{source}: config file not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    for dotted, value in (overrides or {}).items():
+        node = data
+        *parents, leaf = dotted.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"{source}: {dotted}: {part} is not a section")
+        node[leaf] = value
+    return parse_config(data, source)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return repr(value)
+
+
+def default_config_toml(model: type[BaseModel] = PipelineConfig) -> str:
+    """The default configuration as commented TOML: every key with its description."""
+    lines: list[str] = []
+
+    def emit(section: type[BaseModel], instance: BaseModel, prefix: str) -> None:
+        nested = []
+        if prefix:
+            lines.append(f"\n[{prefix}]")
+            if section.__doc__:
+                lines.append(f"# {section.__doc__.strip().splitlines()[0]}")
+        for name, field in section.model_fields.items():
+            value = getattr(instance, name)
+            if isinstance(value, BaseModel):
+                nested.append((type(value), value, f"{prefix}.{name}" if prefix else name))
+                continue
+            extra = _allowed(section, (name,))
+            desc = field.description or ""
+            lines.append(f"# {desc}" + (f" ({extra})" if extra else ""))
+            lines.append(f"{name} = {_toml_value(value)}")
+        for sub in nested:
+            emit(*sub)
+
+    emit(model, model(), "")
+    return "\n".join(lines).lstrip("\n") + "\n"

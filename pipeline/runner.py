@@ -1,0 +1,299 @@
+"""Stage DAG runner: fingerprints, skip of published artifacts, resume after a kill, run records.
+
+A stage's fingerprint hashes its name, its config section, the run seed, its inputs'
+fingerprints and the code version, so a change anywhere upstream re-runs everything downstream
+and a re-run with nothing changed does no work. Stages run inside ``ArtifactStore.publish``,
+so a killed run leaves no partial artifact and the next run resumes at the first missing stage.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import secrets
+import sys
+import time
+import traceback
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
+
+from pipeline.artifacts import ArtifactStore, canonical_json, fingerprint
+from pipeline.version import code_version as current_code_version
+
+Status = Literal["completed", "skipped", "failed", "not_run"]
+
+
+@dataclass
+class StageContext:
+    """Everything a stage function sees: its config, its inputs' artifacts, and where to write."""
+
+    stage: str
+    config: Any
+    inputs: dict[str, Path]
+    input_manifests: dict[str, dict[str, Any]]
+    out: Path
+    manifest: dict[str, Any]
+    fingerprint: str
+    seed: int
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A node of the DAG: ``fn`` reads ``ctx.inputs`` and writes one artifact into ``ctx.out``."""
+
+    name: str
+    section: str | tuple[str, ...]  # several sections: ctx.config is {name: section}
+    inputs: tuple[str, ...]
+    fn: Callable[[StageContext], None]
+    description: str = ""
+
+
+@dataclass
+class StageResult:
+    """Outcome of one stage in a run; ``path`` is where its artifact is or would be."""
+
+    name: str
+    fingerprint: str
+    status: Status
+    duration_s: float
+    path: str
+    error: str | None = None
+
+
+@dataclass
+class RunRecord:
+    """What a run did, as written to ``runs/<run_id>.json``."""
+
+    run_id: str
+    started_at: str
+    finished_at: str
+    code_version: str
+    stages: list[StageResult]
+
+    @property
+    def ok(self) -> bool:
+        """True when every stage completed or was skipped."""
+        return all(result.status in ("completed", "skipped") for result in self.stages)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON form of the record."""
+        return asdict(self)
+
+
+class StageFailed(RuntimeError):
+    """A stage raised; ``record`` is the run record with the failure and the stages not run."""
+
+    def __init__(self, record: RunRecord) -> None:
+        failed = next(result for result in record.stages if result.status == "failed")
+        super().__init__(f"stage {failed.name!r} failed in run {record.run_id}: {failed.error}")
+        self.record = record
+
+
+def _print_to_stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _lookup(config: Any, key: str) -> Any:
+    if isinstance(config, Mapping):
+        return config[key]
+    try:
+        return getattr(config, key)
+    except AttributeError:
+        raise KeyError(key) from None
+
+
+def _utc_now() -> datetime:
+    return datetime.now(UTC)
+
+
+class Runner:
+    """Runs the stages needed for some targets, skipping those whose artifact already exists.
+
+    ``config`` holds one section per stage, looked up by ``Stage.section`` as an attribute or a
+    mapping key, and an optional ``seed`` (default 0) passed to every stage.
+    """
+
+    def __init__(
+        self,
+        store: ArtifactStore,
+        stages: Sequence[Stage],
+        config: Any,
+        *,
+        log: Callable[[str], None] = _print_to_stderr,
+        code_version: str | None = None,
+        seed: int | None = None,
+    ) -> None:
+        self.store = store
+        self.stages: dict[str, Stage] = {}
+        for stage in stages:
+            if stage.name in self.stages:
+                raise ValueError(f"duplicate stage name: {stage.name!r}")
+            self.stages[stage.name] = stage
+        for stage in stages:
+            unknown = [name for name in stage.inputs if name not in self.stages]
+            if unknown:
+                raise ValueError(f"stage {stage.name!r} has unknown input(s): {', '.join(unknown)}")
+        self.config = config
+        self.log = log
+        self.code_version = code_version or current_code_version()
+        if seed is not None:
+            self.seed = seed
+        else:
+            try:
+                self.seed = int(_lookup(config, "seed"))
+            except KeyError:
+                self.seed = 0
+        self._order(list(self.stages))
+
+    def _order(self, targets: Sequence[str]) -> list[Stage]:
+        """Targets plus dependencies, inputs first; ValueError naming unknown stages or a cycle."""
+        unknown = [name for name in targets if name not in self.stages]
+        if unknown:
+            raise ValueError(
+                f"unknown stage(s): {', '.join(unknown)}; known: {', '.join(self.stages)}"
+            )
+        ordered: list[Stage] = []
+        done: set[str] = set()
+        path: list[str] = []
+
+        def visit(name: str) -> None:
+            if name in done:
+                return
+            if name in path:
+                cycle = path[path.index(name) :] + [name]
+                raise ValueError(f"stage dependency cycle: {' -> '.join(cycle)}")
+            path.append(name)
+            for upstream in self.stages[name].inputs:
+                visit(upstream)
+            path.pop()
+            done.add(name)
+            ordered.append(self.stages[name])
+
+        for name in targets:
+            visit(name)
+        return ordered
+
+    def _section(self, stage: Stage) -> Any:
+        names = (stage.section,) if isinstance(stage.section, str) else stage.section
+        try:
+            sections = {name: _lookup(self.config, name) for name in names}
+        except KeyError as exc:
+            raise ValueError(
+                f"config has no section {exc.args[0]!r} for stage {stage.name!r}"
+            ) from None
+        return sections[stage.section] if isinstance(stage.section, str) else sections
+
+    def _fingerprints(self, order: Sequence[Stage]) -> dict[str, str]:
+        fingerprints: dict[str, str] = {}
+        for stage in order:
+            fingerprints[stage.name] = fingerprint(
+                stage.name,
+                {"section": self._section(stage), "seed": self.seed},
+                {name: fingerprints[name] for name in stage.inputs},
+                self.code_version,
+            )
+        return fingerprints
+
+    def plan(self, targets: Sequence[str] | None = None) -> list[tuple[Stage, str, bool]]:
+        """Dry run: ``(stage, fingerprint, artifact exists)`` in execution order."""
+        order = self._order(list(targets) if targets is not None else list(self.stages))
+        fingerprints = self._fingerprints(order)
+        return [
+            (
+                stage,
+                fingerprints[stage.name],
+                self.store.exists(stage.name, fingerprints[stage.name]),
+            )
+            for stage in order
+        ]
+
+    def run(
+        self,
+        targets: Sequence[str] | None = None,
+        force: bool = False,
+        *,
+        raise_on_failure: bool = False,
+    ) -> RunRecord:
+        """Run ``targets`` (default: all stages) and their dependencies; write and return a record.
+
+        Stops at the first failure; later stages are marked ``not_run``. ``force`` re-runs stages
+        whose artifact exists and replaces it. With ``raise_on_failure`` a failure raises
+        ``StageFailed`` (after the record is written) instead of only being recorded.
+        """
+        order = self._order(list(targets) if targets is not None else list(self.stages))
+        fingerprints = self._fingerprints(order)
+        started = _utc_now()
+        run_id = f"{started.strftime('%Y%m%dT%H%M%S')}-{secrets.token_hex(3)}"
+        results: list[StageResult] = []
+        failed = False
+        for stage in order:
+            fp = fingerprints[stage.name]
+            path = str(self.store.path(stage.name, fp))
+            if failed:
+                results.append(StageResult(stage.name, fp, "not_run", 0.0, path))
+                continue
+            if not force and self.store.exists(stage.name, fp):
+                results.append(StageResult(stage.name, fp, "skipped", 0.0, path))
+                self.log(f"[run] {stage.name} {fp[:8]}…  skipped (artifact exists)")
+                continue
+            result = self._run_stage(stage, fingerprints, replace=force)
+            results.append(result)
+            failed = result.status == "failed"
+        record = RunRecord(
+            run_id=run_id,
+            started_at=started.isoformat(timespec="milliseconds"),
+            finished_at=_utc_now().isoformat(timespec="milliseconds"),
+            code_version=self.code_version,
+            stages=results,
+        )
+        self.store.write_run_record(run_id, record.to_dict())
+        if raise_on_failure and failed:
+            raise StageFailed(record)
+        return record
+
+    def _run_stage(
+        self, stage: Stage, fingerprints: Mapping[str, str], replace: bool
+    ) -> StageResult:
+        fp = fingerprints[stage.name]
+        section = self._section(stage)
+        inputs = {name: self.store.path(name, fingerprints[name]) for name in stage.inputs}
+        manifest = {
+            "code_version": self.code_version,
+            "config": section,
+            "config_sha256": hashlib.sha256(canonical_json(section)).hexdigest(),
+            "inputs": {name: fingerprints[name] for name in stage.inputs},
+            "seed": self.seed,
+        }
+        start = time.perf_counter()
+        try:
+            input_manifests = {
+                name: self.store.read_manifest(name, fingerprints[name]) for name in stage.inputs
+            }
+            with self.store.publish(stage.name, fp, manifest=manifest, replace=replace) as staging:
+                stage.fn(
+                    StageContext(
+                        stage=stage.name,
+                        config=section,
+                        inputs=inputs,
+                        input_manifests=input_manifests,
+                        out=staging.path,
+                        manifest=staging.manifest,
+                        fingerprint=fp,
+                        seed=self.seed,
+                    )
+                )
+        except Exception as error:
+            duration_s = time.perf_counter() - start
+            message = f"{type(error).__name__}: {error}"
+            self.log(f"[run] {stage.name} {fp[:8]}…  failed in {duration_s:.1f}s: {message}")
+            self.log("".join(traceback.format_exception(error)).rstrip())
+            return StageResult(
+                stage.name, fp, "failed", duration_s, str(self.store.path(stage.name, fp)), message
+            )
+        duration_s = time.perf_counter() - start
+        self.log(f"[run] {stage.name} {fp[:8]}…  completed in {duration_s:.1f}s")
+        return StageResult(
+            stage.name, fp, "completed", duration_s, str(self.store.path(stage.name, fp))
+        )
