@@ -160,8 +160,7 @@ def orphan_outcome(
 
 
 def fault_counts(n_steps: int, faults: FaultsConfig, fmt: str) -> dict[str, int]:
-    """Faults of each record kind to inject: ``round(fraction * n_steps)``; no invalid JSON
-    in Parquet."""
+    """Records per fault kind: ``round(fraction * n_steps)``; Parquet gets no invalid JSON."""
     counts = {
         kind: round(getattr(faults, kind) * n_steps)
         for kind in (*REPLACING_FAULTS, *ADDING_FAULTS, "orphan_outcome")
@@ -171,8 +170,32 @@ def fault_counts(n_steps: int, faults: FaultsConfig, fmt: str) -> dict[str, int]
     return counts
 
 
-def _sort_part(messages: list[LogMessage]) -> list[LogMessage]:
-    return sorted(messages, key=lambda m: m.log_time_ns)
+def faulty_step(
+    kind: str, message: LogMessage, way: int, rng: np.random.Generator, fmt: str
+) -> tuple[LogMessage, str]:
+    """The faulty message for a step fault (replacing or added) and what it changed.
+
+    ``way`` cycles through a kind's variants; Parquet gets no raw bytes.
+    """
+    json_format = fmt != "parquet"
+    if kind == "schema_violation":
+        violations = JSON_VIOLATIONS if json_format else PARQUET_VIOLATIONS
+        record, detail = violations[way % len(violations)](message.record)
+        return replace(message, record=record, raw=None), detail
+    if kind == "nan":
+        record, detail = with_nan(message.record, rng)
+        return replace(
+            message, record=record, raw=nan_json(record) if json_format else None
+        ), detail
+    if kind == "invalid_json":
+        raw, detail = undecodable(message.record, way, rng)
+        return replace(message, raw=raw), detail
+    if kind == "duplicate":
+        return replace(message, record=copy.deepcopy(message.record)), "exact copy"
+    if kind == "conflict":
+        record, detail = conflicting(message.record, way, rng)
+        return replace(message, record=record), detail
+    raise ValueError(f"unknown step fault {kind!r}")
 
 
 def inject_record_faults(
@@ -181,11 +204,10 @@ def inject_record_faults(
     """Replace or add faulty records; returns new parts (sorted by log time) and fault entries.
 
     Replaced steps (schema_violation, nan, invalid_json) keep their outcomes in the log;
-    duplicates and conflicts are added at the original log time to a random part.
+    duplicates, conflicts and orphan outcomes are added to a random part.
     """
     if fmt not in LOG_FORMATS:
         raise ValueError(f"unknown log format {fmt!r}; allowed: {', '.join(LOG_FORMATS)}")
-    json_format = fmt != "parquet"
     steps = [(p, i) for p, part in enumerate(parts) for i, m in enumerate(part) if m.topic == STEP]
     counts = fault_counts(len(steps), faults, fmt)
     n_step_faults = sum(counts[kind] for kind in (*REPLACING_FAULTS, *ADDING_FAULTS))
@@ -206,31 +228,19 @@ def inject_record_faults(
         start += counts[kind]
         for way, s in enumerate(selected):
             p, i = steps[s]
-            message = parts[p][i]
-            event_id = message.record["event_id"]
+            event_id = parts[p][i].record["event_id"]
+            faulty, detail = faulty_step(kind, parts[p][i], way, rng, fmt)
             entry = {"fault": kind, "topic": STEP, "event_id": event_id, "part": p}
-            if kind == "schema_violation":
-                violations = JSON_VIOLATIONS if json_format else PARQUET_VIOLATIONS
-                record, detail = violations[way % len(violations)](message.record)
-                new_parts[p][i] = replace(message, record=record, raw=None)
-            elif kind == "nan":
-                record, detail = with_nan(message.record, rng)
-                raw = nan_json(record) if json_format else None
-                new_parts[p][i] = replace(message, record=record, raw=raw)
-            elif kind == "invalid_json":
-                raw, detail = undecodable(message.record, way, rng)
-                new_parts[p][i] = replace(message, raw=raw)
-            else:
-                if kind == "duplicate":
-                    record, detail = copy.deepcopy(message.record), "exact copy"
-                else:
-                    record, detail = conflicting(message.record, way, rng)
-                target = int(rng.integers(len(parts)))
-                new_parts[target].append(replace(message, record=record))
-                entry = {**entry, "part": target, "source_part": p}
-            entry["detail"] = detail
             if kind in REPLACING_FAULTS:
-                entry["outcomes_of_replaced_step"] = outcomes_per_event[event_id]
+                new_parts[p][i] = faulty
+                entry |= {
+                    "detail": detail,
+                    "outcomes_of_replaced_step": outcomes_per_event[event_id],
+                }
+            else:
+                target = int(rng.integers(len(parts)))
+                new_parts[target].append(faulty)
+                entry |= {"part": target, "source_part": p, "detail": detail}
             entries.append(entry)
     step_ids = {parts[p][i].record.get("event_id") for p, i in steps}
     for _ in range(counts["orphan_outcome"]):
@@ -248,7 +258,7 @@ def inject_record_faults(
                 "detail": detail,
             }
         )
-    return [_sort_part(part) for part in new_parts], entries
+    return [sorted(part, key=lambda m: m.log_time_ns) for part in new_parts], entries
 
 
 @dataclass(frozen=True, slots=True)

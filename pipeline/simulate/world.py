@@ -467,7 +467,7 @@ class CodingAssistantWorld:
             v0[sl] = self._backward_chunk(users_all[sl], tasks_all[sl], policy, gamma)
         return v0, weights
 
-    def _backward_chunk(self, users, tasks, policy, gamma) -> np.ndarray:
+    def _backward_chunk(self, users, tasks, policy, gamma, keep_q: bool = False) -> np.ndarray:
         p = self.params
         nz, nf, nm = len(users), p.fatigue_levels, self.n_contexts
         grid_z = np.repeat(np.arange(nz), nf * nm)
@@ -479,12 +479,15 @@ class CodingAssistantWorld:
         cont = pf * (1.0 - self.leave_prob(np.arange(nf)))[None, None, :]
         pc = self.context_probs(tasks)  # [nz, M]
         v_next = np.zeros((nz, nf, nm))
+        q_by_t = np.zeros((self.horizon, nz, nf, nm, N_ACTIONS)) if keep_q else None
         for t in range(self.horizon - 1, -1, -1):
             if t < self.horizon - 1:
                 ev = np.einsum("zfm,zm->zf", v_next, pc)  # E_c' V_{t+1}(f', c')
                 q = r + gamma * np.einsum("skf,sf->sk", cont, ev[grid_z])
             else:
                 q = r
+            if keep_q:
+                q_by_t[t] = q.reshape(nz, nf, nm, N_ACTIONS)
             if policy is None:
                 v = q.max(axis=1)
             else:
@@ -492,7 +495,47 @@ class CodingAssistantWorld:
                 probs = np.asarray(policy.action_probs(obs), dtype=np.float64)
                 v = (probs * q).sum(axis=1)
             v_next = v.reshape(nz, nf, nm)
+        if keep_q:
+            self._q_tables.append(q_by_t)
         return v_next
+
+    def decode_observation(self, obs: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Recover (user, task, step, fatigue, context) from observations of this world.
+
+        Users are identified by their (unique, continuous) observed features, which is why
+        the optimum over observation-based policies equals the per-session-type optimum.
+        """
+        obs = np.asarray(obs, dtype=np.float32)
+        if not hasattr(self, "_user_index"):
+            feats = self.population.features.astype(np.float32)
+            self._user_index = {row.tobytes(): i for i, row in enumerate(feats)}
+        try:
+            users = np.array([self._user_index[row.tobytes()] for row in obs[:, 0:4]])
+        except KeyError as exc:
+            raise ValueError("observation of a user not in this world's population") from exc
+        o = 4 + len(LANGUAGES) + len(WORKFLOWS)
+        tasks = obs[:, o : o + len(TASK_TYPES)].argmax(1)
+        o += len(TASK_TYPES)
+        kinds = obs[:, o : o + len(CONTEXT_KINDS)].argmax(1)
+        o += len(CONTEXT_KINDS)
+        levels = self.params.confidence_levels.astype(np.float32)
+        conf = np.abs(obs[:, o : o + 1] - levels[None, :]).argmin(1)
+        fatigue = np.rint(obs[:, o + 1] * (self.params.fatigue_levels - 1)).astype(np.int64)
+        steps = np.rint(obs[:, o + 2] * max(self.horizon - 1, 1)).astype(np.int64)
+        contexts = kinds * len(levels) + conf
+        return users, tasks, steps, fatigue, contexts
+
+    def optimal_policy(self, gamma: float | None = None) -> TabularPolicy:
+        """The optimal policy (greedy in Q*), usable on any observation of this world."""
+        g = self.config.gamma if gamma is None else gamma
+        users_all, tasks_all, _ = self.session_types()
+        self._q_tables: list[np.ndarray] = []
+        for start in range(0, len(users_all), 4096):
+            sl = slice(start, start + 4096)
+            self._backward_chunk(users_all[sl], tasks_all[sl], None, g, keep_q=True)
+        greedy = np.concatenate([q.argmax(-1) for q in self._q_tables], axis=1)  # [H, Z, F, M]
+        del self._q_tables
+        return TabularPolicy(self, greedy)
 
     def _initial_value(self, v0: np.ndarray, weights: np.ndarray) -> float:
         _, tasks, _ = self.session_types()
@@ -535,6 +578,22 @@ class CodingAssistantWorld:
             fatigue[idx] = draw.next_fatigue
             alive[idx] = ~draw.leaves
         return float(returns.mean()), float(returns.std(ddof=1) / np.sqrt(n_sessions))
+
+
+@dataclass(frozen=True)
+class TabularPolicy:
+    """A deterministic policy given as an action table over the world's latent states."""
+
+    world: CodingAssistantWorld
+    table: np.ndarray  # [H, Z, F, M] action index, Z = user * len(TASK_TYPES) + task
+
+    def action_probs(self, obs: np.ndarray) -> np.ndarray:
+        users, tasks, steps, fatigue, contexts = self.world.decode_observation(obs)
+        z = users * len(TASK_TYPES) + tasks
+        actions = self.table[steps, z, fatigue, contexts]
+        probs = np.zeros((len(obs), N_ACTIONS))
+        probs[np.arange(len(obs)), actions] = 1.0
+        return probs
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
