@@ -84,9 +84,9 @@ def _write_atomically(out: Path, overwrite: bool, write) -> Any:
         raise
 
 
-def print_simulation_summary(sim: dict[str, Any], log_dir: Path, file=sys.stdout) -> None:
+def print_simulation_summary(sim: dict[str, Any], log_dir: Path, file=None) -> None:
     """Human summary of a simulated log directory: files, counts, slices, true values."""
-    w = file.write
+    w = (file or sys.stdout).write
     counts, truth = sim["counts"], sim["truth"]
     total_bytes = sum(f["bytes"] for f in sim["files"])
     w(f"logs: {log_dir}  ({len(sim['files'])} files, {total_bytes / 1e6:.1f} MB)\n")

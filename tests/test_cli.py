@@ -1,0 +1,100 @@
+"""The command line: help for every command and option, simulate, run/skip, inspect."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tomllib
+
+import pytest
+
+from pipeline.cli import build_parser, main
+from pipeline.config import PipelineConfig, SimulateConfig
+
+COMMANDS = ("simulate", "run", "demo", "inspect", "config")
+
+
+def _help(*argv: str) -> str:
+    result = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", *argv, "--help"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return result.stdout
+
+
+def test_top_level_help_lists_every_command():
+    text = _help()
+    for command in COMMANDS:
+        assert command in text
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_option_of_every_command_has_help(command):
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command").choices[command]
+    assert sub.description
+    for action in sub._actions:
+        assert action.help, f"{command}: {action.option_strings or action.dest} has no help"
+
+
+def test_simulate_help_documents_every_config_field():
+    text = _help("simulate")
+    for name, field in SimulateConfig.model_fields.items():
+        if name == "faults":
+            for sub in field.annotation.model_fields:
+                assert f"--faults-{sub.replace('_', '-')}" in text
+        else:
+            assert f"--{name.replace('_', '-')}" in text, name
+
+
+def test_simulate_writes_logs_and_summary(tmp_path, capsys):
+    out = tmp_path / "logs"
+    argv = ["simulate", "--out", str(out), "--sessions", "50", "--seed", "4", "--files", "2",
+            "--format", "jsonl", "--prompts", "5", "--pairs", "10", "--quiet"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    manifest = json.loads((out / "simulation.json").read_text())
+    assert manifest["config"]["simulate"]["sessions"] == 50
+    assert manifest["config"]["simulate"]["seed"] == 4
+    assert "sessions: 50" in text and "assist-v1" in text and "true value=" in text
+    assert sorted(p.name for p in out.glob("*.jsonl")) == sorted(
+        f"part-000{i}.{t}.jsonl"
+        for i in range(2)
+        for t in ("interaction.step", "interaction.outcome", "preference.pair", "task.prompt")
+    )
+    assert main(argv) == 2, "refuses to overwrite without --overwrite"
+    assert main([*argv, "--overwrite"]) == 0
+    assert not list(tmp_path.glob(".logs.partial-*"))
+
+
+def test_run_then_rerun_skips(tmp_path, capsys):
+    config = tmp_path / "pipeline.toml"
+    config.write_text(
+        f'[run]\nroot = "{tmp_path / "store"}"\n[simulate]\nsessions = 30\nprompts = 3\npairs = 6\n'
+    )
+    assert main(["run", "--config", str(config)]) == 0
+    capsys.readouterr()
+    assert main(["run", "--config", str(config), "--dry-run"]) == 0
+    assert "exists, would skip" in capsys.readouterr().out
+    assert main(["run", "--config", str(config)]) == 0
+    records = sorted((tmp_path / "store" / "runs").glob("*.json"))
+    assert len(records) == 2
+    statuses = [json.loads(p.read_text())["stages"][0]["status"] for p in records]
+    assert sorted(statuses) == ["completed", "skipped"]
+    artifact = next((tmp_path / "store" / "simulate").iterdir())
+    assert main(["inspect", str(artifact)]) == 0
+    assert '"stage": "simulate"' in capsys.readouterr().out
+    assert main(["inspect", str(artifact / "logs")]) == 0
+    assert "records per topic" in capsys.readouterr().out
+
+
+def test_config_command_prints_valid_defaults(tmp_path, capsys):
+    assert main(["config"]) == 0
+    text = capsys.readouterr().out
+    assert PipelineConfig.model_validate(tomllib.loads(text)) == PipelineConfig()
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    assert main(["config", "--config", str(path)]) == 0
