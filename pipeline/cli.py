@@ -109,7 +109,8 @@ def print_simulation_summary(sim: dict[str, Any], log_dir: Path, file=None) -> N
             f"true value={truth['checkpoints'][name]:+.4f}\n"
         )
     w(f"  behaviour mixture true value {truth['behaviour_mixture']:+.4f}; ")
-    w(f"optimal {truth['optimal']:+.4f}; always silent {truth['always_silent']:+.4f}\n")
+    w(f"optimal {truth['optimal']:+.4f} ({truth['optimal_ignoring_hidden_effects']:+.4f} ")
+    w(f"without per-user hidden effects); always silent {truth['always_silent']:+.4f}\n")
     w("sessions per slice:\n")
     for key, values in counts["sessions_by_slice"].items():
         w(f"  {key:<10} " + ", ".join(f"{k}={v}" for k, v in values.items()) + "\n")

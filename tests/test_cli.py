@@ -52,8 +52,24 @@ def test_simulate_help_documents_every_config_field():
 
 def test_simulate_writes_logs_and_summary(tmp_path, capsys):
     out = tmp_path / "logs"
-    argv = ["simulate", "--out", str(out), "--sessions", "50", "--seed", "4", "--files", "2",
-            "--format", "jsonl", "--prompts", "5", "--pairs", "10", "--quiet"]
+    argv = [
+        "simulate",
+        "--out",
+        str(out),
+        "--sessions",
+        "50",
+        "--seed",
+        "4",
+        "--files",
+        "2",
+        "--format",
+        "jsonl",
+        "--prompts",
+        "5",
+        "--pairs",
+        "10",
+        "--quiet",
+    ]
     assert main(argv) == 0
     text = capsys.readouterr().out
     manifest = json.loads((out / "simulation.json").read_text())

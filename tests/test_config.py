@@ -10,8 +10,8 @@ from pipeline.cli import main
 from pipeline.config import (
     ConfigError,
     PipelineConfig,
-    SimulateConfig,
     RewardSpec,
+    SimulateConfig,
     default_config_toml,
     load_config,
 )
@@ -80,7 +80,9 @@ def test_every_problem_is_reported_at_once(tmp_path):
 
 
 def test_cross_field_check(tmp_path):
-    message = _error(tmp_path, '[simulate]\nformat = "jsonl"\n[simulate.faults]\nbad_crc_files = 1\n')
+    message = _error(
+        tmp_path, '[simulate]\nformat = "jsonl"\n[simulate.faults]\nbad_crc_files = 1\n'
+    )
     assert "bad_crc_files needs format = 'mcap'" in message
 
 

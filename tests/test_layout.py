@@ -13,7 +13,9 @@ from pipeline.schemas import RECORD_KINDS, schemas_dir
 
 def test_hf_datasets_importable_from_repo_root(repo_root):
     # datasets/ is a data folder; it must not shadow the Hugging Face package.
-    code = "import datasets, sys; print(datasets.__file__); assert hasattr(datasets, 'load_from_disk')"
+    code = (
+        "import datasets, sys; print(datasets.__file__); assert hasattr(datasets, 'load_from_disk')"
+    )
     result = subprocess.run(
         [sys.executable, "-c", code], cwd=repo_root, capture_output=True, text=True, check=True
     )

@@ -207,3 +207,12 @@ def test_gymnasium_env_passes_checker_and_matches_true_value(world):
     returns = np.array(returns)
     se = returns.std(ddof=1) / np.sqrt(len(returns))
     assert abs(returns.mean() - world.true_value(policy)) < 4 * se
+
+
+def test_hidden_blind_optimum_is_between_checkpoints_and_optimum(world):
+    blind = world.true_value(world.hidden_blind_optimal_policy())
+    assert max(world.true_value(c) for c in world.checkpoints) < blind <= world.optimal_value()
+    no_hidden = CodingAssistantWorld(world.config.model_copy(update={"hidden_effect_scale": 0.0}))
+    assert no_hidden.true_value(no_hidden.hidden_blind_optimal_policy()) == pytest.approx(
+        no_hidden.optimal_value(), abs=1e-9
+    )

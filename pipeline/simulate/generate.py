@@ -15,13 +15,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from pipeline.artifacts import canonical_json
 from pipeline.config import RewardSpec, SimulateConfig
 from pipeline.schemas import RECORD_KINDS, schema_version
 from pipeline.simulate.faults import apply_file_faults, inject_record_faults
 from pipeline.simulate.sessions import roll_out_sessions, step_records
-from pipeline.simulate.text import generate_text_world
+from pipeline.simulate.text import TextWorld, generate_text_world
 from pipeline.simulate.world import CodingAssistantWorld
 from pipeline.simulate.writers import FileInfo, LogMessage, write_part
 from pipeline.version import code_version
@@ -31,7 +32,9 @@ SIMULATION_MANIFEST = "simulation.json"
 
 def ground_truth(world: CodingAssistantWorld, sessions_per_checkpoint: dict[str, int]) -> dict:
     """Exact values (discount ``config.gamma``) of each checkpoint, their mixture, the optimum."""
-    values = {c.name: world.true_value(c) for c in world.checkpoints}
+    blind = world.hidden_blind_optimal_policy()
+    *ckpt_values, optimal, optimal_blind = world.true_values([*world.checkpoints, None, blind])
+    values = dict(zip(world.checkpoint_names, ckpt_values, strict=True))
     total = sum(sessions_per_checkpoint.values()) or 1
     mixture = sum(values[k] * n / total for k, n in sessions_per_checkpoint.items())
     return {
@@ -39,7 +42,8 @@ def ground_truth(world: CodingAssistantWorld, sessions_per_checkpoint: dict[str,
         "method": "exact backward induction over (session type, step, fatigue, context)",
         "checkpoints": values,
         "behaviour_mixture": mixture,
-        "optimal": world.optimal_value(),
+        "optimal": optimal,
+        "optimal_ignoring_hidden_effects": optimal_blind,
         "always_silent": 0.0,
     }
 
@@ -128,9 +132,11 @@ def simulate_logs(
     def parts() -> Iterator[tuple[int, list[LogMessage]]]:
         current: list[LogMessage] = []
         part = 0
-        for s, record, outcomes in step_records(
-            world, log, np.random.default_rng([config.seed, 4])
-        ):
+        records = step_records(world, log, np.random.default_rng([config.seed, 4]))
+        bar = tqdm(
+            records, total=len(log), unit="step", desc="writing logs", disable=progress is None
+        )
+        for s, record, outcomes in bar:
             while part_of_session[s] != part:
                 yield part, _finish(current, text_parts[part])
                 current, part = [], part + 1
@@ -169,7 +175,6 @@ def simulate_logs(
             files.extend(write(i, msgs))
     else:
         for i, msgs in parts():
-            say(f"writing part {i + 1}/{config.files}")
             files.extend(write(i, msgs))
     if faults.truncated_files or faults.bad_crc_files:
         file_entries, files = apply_file_faults(
@@ -223,6 +228,12 @@ def load_simulation_manifest(log_dir: str | Path) -> dict[str, Any]:
     """Read ``simulation.json`` of a simulated log directory."""
     with open(Path(log_dir) / SIMULATION_MANIFEST, encoding="utf-8") as fh:
         return json.load(fh)
+
+
+def text_world_from_manifest(manifest: dict[str, Any]) -> TextWorld:
+    """Rebuild the text world (prompts, completions, annotators) of a log directory."""
+    sim = SimulateConfig.model_validate(manifest["config"]["simulate"])
+    return generate_text_world(sim.seed, sim.prompts, sim.pairs, sim.annotators)
 
 
 def world_from_manifest(manifest: dict[str, Any]) -> CodingAssistantWorld:

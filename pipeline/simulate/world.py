@@ -18,6 +18,7 @@ rollout estimate with its standard error.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -453,21 +454,26 @@ class CodingAssistantWorld:
 
     # ---- ground truth -------------------------------------------------------------------
     def _backward(
-        self, policy: DiscretePolicy | None, gamma: float, chunk: int = 4096
+        self, policies: Sequence[DiscretePolicy | None], gamma: float, chunk: int = 4096
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Backward induction over t for every session type; returns (V_0 [Z, F, M], w_z).
+        """Backward induction over t for every session type and every policy at once.
 
-        With ``policy`` None the Bellman optimality backup is used (the optimum over policies
-        of the observation, which identifies the user and so implements any per-type rule).
+        Returns V_0 [P, Z, F, M] and the greedy actions of Q* [H, Z, F, M]. A policy of None
+        means the Bellman optimality backup: the optimum over observation-based policies,
+        since the observation identifies the user and so can implement any per-type rule.
         """
-        users_all, tasks_all, weights = self.session_types()
-        v0 = np.zeros((len(users_all), self.params.fatigue_levels, self.n_contexts))
-        for start in range(0, len(users_all), chunk):
+        users_all, tasks_all, _ = self.session_types()
+        nz, nf, nm = len(users_all), self.params.fatigue_levels, self.n_contexts
+        v0 = np.zeros((len(policies), nz, nf, nm))
+        greedy = np.zeros((self.horizon, nz, nf, nm), dtype=np.int8)
+        for start in range(0, nz, chunk):
             sl = slice(start, start + chunk)
-            v0[sl] = self._backward_chunk(users_all[sl], tasks_all[sl], policy, gamma)
-        return v0, weights
+            v0[:, sl], greedy[:, sl] = self._backward_chunk(
+                users_all[sl], tasks_all[sl], policies, gamma
+            )
+        return v0, greedy
 
-    def _backward_chunk(self, users, tasks, policy, gamma, keep_q: bool = False) -> np.ndarray:
+    def _backward_chunk(self, users, tasks, policies, gamma) -> tuple[np.ndarray, np.ndarray]:
         p = self.params
         nz, nf, nm = len(users), p.fatigue_levels, self.n_contexts
         grid_z = np.repeat(np.arange(nz), nf * nm)
@@ -478,26 +484,25 @@ class CodingAssistantWorld:
         pf = self.fatigue_transition(u, k, grid_f, grid_c)  # [S, K, F]
         cont = pf * (1.0 - self.leave_prob(np.arange(nf)))[None, None, :]
         pc = self.context_probs(tasks)  # [nz, M]
-        v_next = np.zeros((nz, nf, nm))
-        q_by_t = np.zeros((self.horizon, nz, nf, nm, N_ACTIONS)) if keep_q else None
+        v_next = np.zeros((len(policies), nz, nf, nm))
+        greedy = np.zeros((self.horizon, nz, nf, nm), dtype=np.int8)
         for t in range(self.horizon - 1, -1, -1):
-            if t < self.horizon - 1:
-                ev = np.einsum("zfm,zm->zf", v_next, pc)  # E_c' V_{t+1}(f', c')
-                q = r + gamma * np.einsum("skf,sf->sk", cont, ev[grid_z])
-            else:
+            obs = None
+            for i, policy in enumerate(policies):
                 q = r
-            if keep_q:
-                q_by_t[t] = q.reshape(nz, nf, nm, N_ACTIONS)
-            if policy is None:
-                v = q.max(axis=1)
-            else:
-                obs = self.observe(u, k, np.full(len(u), t), grid_f, grid_c)
-                probs = np.asarray(policy.action_probs(obs), dtype=np.float64)
-                v = (probs * q).sum(axis=1)
-            v_next = v.reshape(nz, nf, nm)
-        if keep_q:
-            self._q_tables.append(q_by_t)
-        return v_next
+                if t < self.horizon - 1:
+                    ev = np.einsum("zfm,zm->zf", v_next[i], pc)  # E_c' V_{t+1}(f', c')
+                    q = r + gamma * np.einsum("skf,sf->sk", cont, ev[grid_z])
+                if policy is None:
+                    greedy[t] = q.argmax(axis=1).reshape(nz, nf, nm)
+                    v = q.max(axis=1)
+                else:
+                    if obs is None:
+                        obs = self.observe(u, k, np.full(len(u), t), grid_f, grid_c)
+                    probs = np.asarray(policy.action_probs(obs), dtype=np.float64)
+                    v = (probs * q).sum(axis=1)
+                v_next[i] = v.reshape(nz, nf, nm)
+        return v_next, greedy
 
     def decode_observation(self, obs: np.ndarray) -> tuple[np.ndarray, ...]:
         """Recover (user, task, step, fatigue, context) from observations of this world.
@@ -528,29 +533,33 @@ class CodingAssistantWorld:
     def optimal_policy(self, gamma: float | None = None) -> TabularPolicy:
         """The optimal policy (greedy in Q*), usable on any observation of this world."""
         g = self.config.gamma if gamma is None else gamma
-        users_all, tasks_all, _ = self.session_types()
-        self._q_tables: list[np.ndarray] = []
-        for start in range(0, len(users_all), 4096):
-            sl = slice(start, start + 4096)
-            self._backward_chunk(users_all[sl], tasks_all[sl], None, g, keep_q=True)
-        greedy = np.concatenate([q.argmax(-1) for q in self._q_tables], axis=1)  # [H, Z, F, M]
-        del self._q_tables
-        return TabularPolicy(self, greedy)
+        return TabularPolicy(self, self._backward([None], g)[1])
 
-    def _initial_value(self, v0: np.ndarray, weights: np.ndarray) -> float:
-        _, tasks, _ = self.session_types()
-        start = (v0[:, 0, :] * self.context_probs(tasks)).sum(axis=1)
-        return float((weights * start).sum())
+    def hidden_blind_optimal_policy(self, gamma: float | None = None) -> TabularPolicy:
+        """The policy optimal for the population-mean acceptance model (per-user hidden effects
+        set to zero), acting in this world: the optimum a learner can reach without
+        identifying each user's unobserved taste."""
+        blind_cfg = self.config.model_copy(update={"hidden_effect_scale": 0.0})
+        blind = CodingAssistantWorld(blind_cfg, self.reward_spec, self.params)
+        return TabularPolicy(self, blind.optimal_policy(gamma).table)
+
+    def true_values(
+        self, policies: Sequence[DiscretePolicy | None], gamma: float | None = None
+    ) -> list[float]:
+        """Exact J(π) = E_z E_c V^π_0(z, f=0, c) of several policies in one pass (None: J*)."""
+        g = self.config.gamma if gamma is None else gamma
+        v0, _ = self._backward(list(policies), g)
+        _, tasks, weights = self.session_types()
+        start = (v0[:, :, 0, :] * self.context_probs(tasks)[None]).sum(axis=2)  # [P, Z]
+        return [float(x) for x in start @ weights]
 
     def true_value(self, policy: DiscretePolicy, gamma: float | None = None) -> float:
-        """Exact expected discounted return J(π) = E_z E_c V^π_0(z, f=0, c)."""
-        g = self.config.gamma if gamma is None else gamma
-        return self._initial_value(*self._backward(policy, g))
+        """Exact expected discounted return J(π) of an observation-based policy."""
+        return self.true_values([policy], gamma)[0]
 
     def optimal_value(self, gamma: float | None = None) -> float:
         """Exact optimal value J* by backward induction with the max backup."""
-        g = self.config.gamma if gamma is None else gamma
-        return self._initial_value(*self._backward(None, g))
+        return self.true_values([None], gamma)[0]
 
     def monte_carlo_value(
         self,
