@@ -16,7 +16,6 @@ from pipeline.simulate.world import (
     TASK_TYPES,
     WORKFLOWS,
     CodingAssistantWorld,
-    sample_actions,
 )
 
 NS = 1_000_000_000
@@ -61,48 +60,41 @@ def roll_out_sessions(world: CodingAssistantWorld, rng: np.random.Generator) -> 
         ((start_ns - window_start_ns(cfg)) * cfg.checkpoints) // window_ns, cfg.checkpoints - 1
     )
     users, tasks = world.sample_initial(n, rng)
-    fatigue = np.zeros(n, dtype=np.int64)
-    alive = np.ones(n, dtype=bool)
-    clock_ns = start_ns.copy()
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in StepLog.__dataclass_fields__}
-    cols["delays_s"] = []
-    for t in range(world.horizon):
-        idx = np.flatnonzero(alive)
-        if len(idx) == 0:
-            break
-        ctx = world.sample_contexts(tasks[idx], rng)
-        obs = world.observe(users[idx], tasks[idx], np.full(len(idx), t), fatigue[idx], ctx)
+    policies = world.checkpoints
+
+    def behaviour(idx: np.ndarray, obs: np.ndarray) -> np.ndarray:
         probs = np.empty((len(idx), len(ACTIONS)))
-        for c, policy in enumerate(world.checkpoints):
+        for c, policy in enumerate(policies):
             sel = checkpoint[idx] == c
             if sel.any():
                 probs[sel] = policy.action_probs(obs[sel])
-        actions = sample_actions(probs, rng)
-        draw = world.sample_step(users[idx], tasks[idx], fatigue[idx], ctx, actions, rng)
+        return probs
+
+    clock_ns = start_ns.copy()
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in StepLog.__dataclass_fields__}
+    for step in world.roll_out(users, tasks, behaviour, rng):
+        idx, t = step.sessions, step.t
         if t > 0:
             gap = (2.0 + world.params.step_gap_mean_s * rng.standard_exponential(len(idx))) * NS
             clock_ns[idx] += gap.astype(np.int64)
-        terminal = draw.leaves | (t == world.horizon - 1)
         for name, value in (
             ("session", idx),
             ("step", np.full(len(idx), t)),
             ("user", users[idx]),
             ("task", tasks[idx]),
             ("checkpoint", checkpoint[idx]),
-            ("fatigue", fatigue[idx].copy()),
-            ("context", ctx),
-            ("obs", obs),
-            ("action", actions),
-            ("probs", probs),
-            ("terminal", terminal),
+            ("fatigue", step.fatigue),
+            ("context", step.contexts),
+            ("obs", step.obs),
+            ("action", step.actions),
+            ("probs", step.probs),
+            ("terminal", step.terminal),
             ("timestamp_ns", clock_ns[idx].copy()),
-            ("latency_ms", draw.latency_ms),
-            ("reward", draw.reward),
+            ("latency_ms", step.draw.latency_ms),
+            ("reward", step.draw.reward),
+            ("delays_s", step.draw.delays_s),
         ):
             cols[name].append(value)
-        cols["delays_s"].append(draw.delays_s)
-        fatigue[idx] = draw.next_fatigue
-        alive[idx] = ~terminal
     flat = {k: np.concatenate(v) for k, v in cols.items() if k != "delays_s"}
     kinds = cols["delays_s"][0].keys()
     flat["delays_s"] = {k: np.concatenate([d[k] for d in cols["delays_s"]]) for k in kinds}

@@ -18,7 +18,7 @@ rollout estimate with its standard error.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -199,6 +199,21 @@ class StepDraw:
     reward: np.ndarray
     next_fatigue: np.ndarray
     leaves: np.ndarray  # the user ends the session after this step
+
+
+@dataclass(frozen=True)
+class RolloutStep:
+    """Step ``t`` of the sessions ``sessions`` that are still active."""
+
+    t: int
+    sessions: np.ndarray
+    fatigue: np.ndarray
+    contexts: np.ndarray
+    obs: np.ndarray
+    probs: np.ndarray
+    actions: np.ndarray
+    draw: StepDraw
+    terminal: np.ndarray
 
 
 class CodingAssistantWorld:
@@ -561,6 +576,35 @@ class CodingAssistantWorld:
         """Exact optimal value J* by backward induction with the max backup."""
         return self.true_values([None], gamma)[0]
 
+    def roll_out(
+        self,
+        users: np.ndarray,
+        tasks: np.ndarray,
+        action_probs: Callable[[np.ndarray, np.ndarray], np.ndarray],
+        rng: np.random.Generator,
+    ) -> Iterator[RolloutStep]:
+        """Run sessions in lock-step, yielding each step of the sessions still active.
+
+        ``action_probs(session_indices, obs)`` gives the behaviour distribution; a session
+        ends when the user leaves or at the horizon (then ``terminal`` is set).
+        """
+        n = len(users)
+        fatigue = np.zeros(n, dtype=np.int64)
+        alive = np.ones(n, dtype=bool)
+        for t in range(self.horizon):
+            idx = np.flatnonzero(alive)
+            if len(idx) == 0:
+                return
+            ctx = self.sample_contexts(tasks[idx], rng)
+            obs = self.observe(users[idx], tasks[idx], np.full(len(idx), t), fatigue[idx], ctx)
+            probs = np.asarray(action_probs(idx, obs), dtype=np.float64)
+            actions = sample_actions(probs, rng)
+            draw = self.sample_step(users[idx], tasks[idx], fatigue[idx], ctx, actions, rng)
+            terminal = draw.leaves | (t == self.horizon - 1)
+            yield RolloutStep(t, idx, fatigue[idx].copy(), ctx, obs, probs, actions, draw, terminal)
+            fatigue[idx] = draw.next_fatigue
+            alive[idx] = ~terminal
+
     def monte_carlo_value(
         self,
         policy: DiscretePolicy,
@@ -572,20 +616,9 @@ class CodingAssistantWorld:
         g = self.config.gamma if gamma is None else gamma
         rng = np.random.default_rng([seed, 7])
         users, tasks = self.sample_initial(n_sessions, rng)
-        fatigue = np.zeros(n_sessions, dtype=np.int64)
-        alive = np.ones(n_sessions, dtype=bool)
         returns = np.zeros(n_sessions)
-        for t in range(self.horizon):
-            idx = np.flatnonzero(alive)
-            if len(idx) == 0:
-                break
-            ctx = self.sample_contexts(tasks[idx], rng)
-            obs = self.observe(users[idx], tasks[idx], np.full(len(idx), t), fatigue[idx], ctx)
-            actions = sample_actions(policy.action_probs(obs), rng)
-            draw = self.sample_step(users[idx], tasks[idx], fatigue[idx], ctx, actions, rng)
-            returns[idx] += g**t * draw.reward
-            fatigue[idx] = draw.next_fatigue
-            alive[idx] = ~draw.leaves
+        for step in self.roll_out(users, tasks, lambda _idx, obs: policy.action_probs(obs), rng):
+            returns[step.sessions] += g**step.t * step.draw.reward
         return float(returns.mean()), float(returns.std(ddof=1) / np.sqrt(n_sessions))
 
 
