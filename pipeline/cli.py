@@ -24,6 +24,7 @@ from pipeline.config import (
     load_config,
 )
 from pipeline.runner import Runner
+from pipeline.schemas import RECORD_KINDS
 
 EXIT_CONFIG = 2
 EXIT_FAILED = 1
@@ -91,11 +92,11 @@ def print_simulation_summary(sim: dict[str, Any], log_dir: Path, file=None) -> N
     total_bytes = sum(f["bytes"] for f in sim["files"])
     w(f"logs: {log_dir}  ({len(sim['files'])} files, {total_bytes / 1e6:.1f} MB)\n")
     for f in sim["files"]:
-        per = ", ".join(f"{k}={v}" for k, v in f["counts"].items())
+        per = ", ".join(f"{k}={f['counts'][k]}" for k in RECORD_KINDS if k in f["counts"])
         w(f"  {f['path']:<40} {f['bytes'] / 1e6:8.2f} MB  {per}\n")
     w("records per topic:\n")
-    for topic, n in counts["by_topic_written"].items():
-        w(f"  {topic:<22} {n:>10}\n")
+    for topic in RECORD_KINDS:
+        w(f"  {topic:<22} {counts['by_topic_written'][topic]:>10}\n")
     ep = counts["episodes"]
     w(
         f"sessions: {ep['sessions']} ({ep['terminated']} terminated, {ep['truncated']} truncated), "
