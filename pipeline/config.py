@@ -54,6 +54,9 @@ class RewardSpec(Section):
     """
 
     version: str = Field("v1", min_length=1, description="Name of this reward spec version.")
+    silent_action: int = Field(
+        0, ge=0, description="Discrete action id meaning 'show nothing' (shown = 0 for it)."
+    )
     tau: float = Field(
         0.3, ge=0.0, le=1.0, description="Suggestion threshold τ: the cost of showing anything."
     )
@@ -184,6 +187,108 @@ class SimulateConfig(Section):
         return self
 
 
+DEFAULT_SCRUB_PATTERNS: dict[str, str] = {
+    "email": r"[A-Za-z0-9._%+-]+@[A-Za-z0-9.-]+\.[A-Za-z]{2,}",
+    "api_key": r"\b(?:sk|pk|rk)-(?:live|test)?-?[A-Za-z0-9]{16,}\b",
+    "github_token": r"\bgh[pousr]_[A-Za-z0-9]{20,}\b",
+    "aws_access_key": r"\bAKIA[0-9A-Z]{16}\b",
+    "bearer_token": r"(?i)\bbearer\s+[A-Za-z0-9._~+/-]{16,}=*",
+}
+
+
+class SplitFractions(Section):
+    """Fractions of episodes (pairs, prompts) per split; assigned by a hash of the id."""
+
+    train: float = Field(0.8, ge=0.0, le=1.0, description="Fraction in the train split.")
+    validation: float = Field(0.1, ge=0.0, le=1.0, description="Fraction in validation.")
+    test: float = Field(0.1, ge=0.0, le=1.0, description="Fraction in the test split.")
+
+    @model_validator(mode="after")
+    def _sum_to_one(self) -> SplitFractions:
+        total = self.train + self.validation + self.test
+        if abs(total - 1.0) > 1e-9:
+            raise ValueError(f"split fractions must sum to 1 (got {total:g})")
+        return self
+
+
+class IngestConfig(Section):
+    """Logs in, validated and anonymised datasets out (transitions, preferences, prompts)."""
+
+    sources: list[str] = Field(
+        default_factory=list,
+        description="Log files, directories or globs; empty in a run: the simulate stage's logs.",
+    )
+    topics: dict[str, str] = Field(
+        default_factory=lambda: {
+            "interaction.step": "interaction.step",
+            "interaction.outcome": "interaction.outcome",
+            "preference.pair": "preference.pair",
+            "task.prompt": "task.prompt",
+        },
+        description="MCAP topic (or JSONL/Parquet file stem) -> record kind.",
+    )
+    anonymise: bool = Field(
+        True, description="Replace user and annotator ids by a keyed hash (HMAC-SHA256)."
+    )
+    anonymise_key_env: str = Field(
+        "RLPIPE_ANON_KEY", min_length=1, description="Environment variable holding the key."
+    )
+    scrub: bool = Field(True, description="Scrub secrets and personal data from text fields.")
+    scrub_patterns: dict[str, str] = Field(
+        default_factory=lambda: dict(DEFAULT_SCRUB_PATTERNS),
+        description="Name -> regular expression of text to replace by [NAME].",
+    )
+    drop_fields: list[str] = Field(
+        default_factory=list,
+        description="Dotted step fields never to retain, e.g. observation.text, action.text.",
+    )
+    splits: SplitFractions = Field(default_factory=SplitFractions)
+    max_quarantine_fraction: float = Field(
+        0.05,
+        ge=0.0,
+        le=1.0,
+        description="Fail the run when more records than this are quarantined.",
+    )
+    timestamp_min: str = Field(
+        "2000-01-01T00:00:00Z", description="Earliest sane timestamp (ISO-8601 UTC)."
+    )
+    timestamp_max: str = Field(
+        "2100-01-01T00:00:00Z", description="Latest sane timestamp (ISO-8601 UTC)."
+    )
+    batch_size: int = Field(
+        20_000, ge=100, le=10_000_000, description="Records per in-memory batch."
+    )
+    workers: int = Field(
+        2, ge=1, le=256, description="Processes reading and validating files in parallel."
+    )
+    partition_bytes: int = Field(
+        64 << 20,
+        ge=1 << 20,
+        description="Target bytes of input per partition; bounds memory of the join phase.",
+    )
+    export_parquet: bool = Field(False, description="Also write each dataset split as Parquet.")
+
+    @model_validator(mode="after")
+    def _check(self) -> IngestConfig:
+        import re
+        from datetime import datetime
+
+        for key in ("timestamp_min", "timestamp_max"):
+            value = getattr(self, key)
+            try:
+                datetime.fromisoformat(value.replace("Z", "+00:00"))
+            except ValueError as exc:
+                raise ValueError(f"{key}: not an ISO-8601 time: {value!r}") from exc
+        for name, pattern in self.scrub_patterns.items():
+            try:
+                re.compile(pattern)
+            except re.error as exc:
+                raise ValueError(
+                    f"scrub_patterns.{name}: invalid regular expression: {exc}"
+                ) from exc
+        return self
+
+
 class RunConfig(Section):
     """Where artifacts go and how stages run."""
 
@@ -198,6 +303,7 @@ class PipelineConfig(Section):
     run: RunConfig = Field(default_factory=RunConfig)
     reward: RewardSpec = Field(default_factory=RewardSpec)
     simulate: SimulateConfig = Field(default_factory=SimulateConfig)
+    ingest: IngestConfig = Field(default_factory=IngestConfig)
 
 
 def _model_at(model: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseModel] | None:
@@ -297,6 +403,11 @@ def _toml_value(value: Any) -> str:
         return "true" if value else "false"
     if isinstance(value, str):
         return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        items = ", ".join(f"{_toml_value(str(k))} = {_toml_value(v)}" for k, v in value.items())
+        return "{ " + items + " }" if items else "{}"
     return repr(value)
 
 

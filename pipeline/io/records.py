@@ -1,0 +1,68 @@
+"""What readers hand to ingest: raw records with their provenance, and damaged regions."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+DEFAULT_TOPICS: dict[str, str] = {
+    "interaction.step": "interaction.step",
+    "interaction.outcome": "interaction.outcome",
+    "preference.pair": "preference.pair",
+    "task.prompt": "task.prompt",
+}
+
+
+@dataclass(frozen=True, slots=True)
+class RawRecord:
+    """One record as read, before parsing and validation.
+
+    ``payload`` is the exact bytes for JSON sources (MCAP json, JSONL) and an already decoded
+    mapping for typed sources (Parquet rows, protobuf messages). ``position`` locates the
+    record in its source: ``"log_time=<ns> sequence=<n> channel=<id>"`` for MCAP,
+    ``"line=<n>"`` (1-based) for JSONL, ``"row=<n>"`` (0-based) for Parquet.
+    ``kind`` is the record kind the topic maps to, or None for an unmapped topic.
+    """
+
+    kind: str | None
+    topic: str
+    payload: bytes | dict[str, Any]
+    source: str
+    position: str
+    log_time_ns: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class SourceIssue:
+    """A damaged region of a source file that yields no records (or records not trusted).
+
+    ``code`` is a stable reason code (``not_mcap``, ``truncated_file``, ``crc_mismatch``,
+    ``unknown_compression``, ``unreadable_file``, ``decode_error``); ``messages_lost`` is the
+    number of messages known to be in the region (None when unknown, e.g. after a cut).
+    ``raw`` holds bytes of the region when they are small enough to keep (≤ 1 MiB).
+    """
+
+    code: str
+    message: str
+    source: str
+    position: str
+    messages_lost: int | None = None
+    raw: bytes | None = None
+
+
+@dataclass
+class SourceReport:
+    """What a reader saw in one source file; completed once the file is exhausted."""
+
+    source: str
+    format: str
+    bytes: int
+    sha256: str
+    records: dict[str, int] = field(default_factory=dict)  # per topic, records yielded
+    issues: list[SourceIssue] = field(default_factory=list)
+
+    @property
+    def status(self) -> str:
+        if not self.issues:
+            return "ok"
+        return "damaged" if sum(self.records.values()) else "unreadable"
