@@ -145,10 +145,101 @@ def _progress(args: argparse.Namespace):
 
 
 def _runner(cfg: PipelineConfig, root: str | None) -> Runner:
-    from pipeline.stages import STAGES
+    from pipeline.stages import build_stages
 
     store = ArtifactStore(root or cfg.run.root)
-    return Runner(store, STAGES, cfg, seed=cfg.run.seed)
+    return Runner(store, build_stages(cfg), cfg, seed=cfg.run.seed)
+
+
+def print_ingest_summary(manifest: dict[str, Any], path: Path, file=None, rows: int = 0) -> None:
+    """Human summary of an ingest artifact: sources, accounting, quarantine, episodes, splits."""
+    w = (file or sys.stdout).write
+    w(f"ingest artifact: {path}\n")
+    w("sources:\n")
+    for src in manifest["sources"]:
+        w(f"  {src['source']:<44} {src['status']:<10} {src['bytes'] / 1e6:8.2f} MB\n")
+        for issue in src["issues"]:
+            w(f"      {issue['code']}: {issue['message']}\n")
+    w("records (read = written + quarantined + duplicates + late):\n")
+    for kind, t in manifest["totals"].items():
+        w(
+            f"  {kind:<22} read={t.get('read', 0):>9} written={t.get('written', 0):>9} "
+            f"quarantined={t.get('quarantined', 0):>7} duplicates={t.get('duplicates', 0):>6} "
+            f"late={t.get('late', 0):>6}\n"
+        )
+    q = manifest["quarantine"]
+    w(f"quarantine: {q['records']} records ({q['fraction']:.2%}), {q['rows']} rows\n")
+    for reason, n in q["by_reason"].items():
+        w(f"  {reason:<48} {n:>8}\n")
+    ep = manifest["episodes"]
+    w(
+        f"episodes: {ep.get('episodes', 0)} ({ep.get('terminated_episodes', 0)} terminated, "
+        f"{ep.get('truncated_episodes', 0)} truncated), gaps {ep.get('gaps', 0)}, "
+        f"repeated steps {ep.get('repeated_steps', 0)}\n"
+    )
+    w("splits: " + ", ".join(f"{k}={v}" for k, v in manifest["splits"].items()) + "\n")
+    w("reward by checkpoint:\n")
+    for name, st in manifest["reward_stats"].get("checkpoint", {}).items():
+        acc = st["accept_rate"]
+        w(
+            f"  {name:<12} steps={st['steps']:>9} mean reward={st['reward_mean']:+.4f} "
+            f"shown={st['shown_rate']:.1%} accepted={acc:.1%}\n"
+            if acc is not None
+            else f"  {name:<12} steps={st['steps']:>9} mean reward={st['reward_mean']:+.4f}\n"
+        )
+    priv = manifest["privacy"]
+    w(
+        f"privacy: anonymised={priv['anonymised']} scrubbed="
+        + (", ".join(f"{k}={v}" for k, v in priv["scrubbed"].items()) or "none")
+        + "\n"
+    )
+    if rows:
+        from datasets import load_from_disk
+
+        for name in ("transitions", "preferences", "prompts"):
+            ds = load_from_disk(str(path / name))["train"]
+            w(f"{name} (train, {ds.num_rows} rows), first {min(rows, ds.num_rows)}:\n")
+            for row in ds.select(range(min(rows, ds.num_rows))):
+                w("  " + _short(row) + "\n")
+
+
+def _short(row: dict[str, Any], width: int = 160) -> str:
+    parts = []
+    for key, value in row.items():
+        if isinstance(value, list) and len(value) > 4:
+            value = [round(v, 3) if isinstance(v, float) else v for v in value[:4]] + ["…"]
+        elif isinstance(value, float):
+            value = round(value, 4)
+        elif isinstance(value, str) and len(value) > 30:
+            value = value[:27] + "…"
+        parts.append(f"{key}={value}")
+    text = " ".join(parts)
+    return text if len(text) <= width else text[: width - 1] + "…"
+
+
+def cmd_ingest(args: argparse.Namespace) -> int:
+    overrides: dict[str, Any] = {}
+    if args.sources:
+        overrides["ingest.sources"] = list(args.sources)
+    for name in ("workers", "batch_size"):
+        value = getattr(args, name)
+        if value is not None:
+            overrides[f"ingest.{name}"] = value
+    cfg = _load(args, overrides)
+    if not cfg.ingest.sources:
+        raise ConfigError(
+            "ingest: no sources: give log files/directories/globs or [ingest].sources"
+        )
+    runner = _runner(cfg, args.root)
+    record = runner.run(["ingest"], force=args.force)
+    stage = next(s for s in record.stages if s.name == "ingest")
+    if not record.ok:
+        print(f"rlpipe ingest: {stage.error}", file=sys.stderr)
+        return EXIT_FAILED
+    path = Path(stage.path)
+    with open(path / "manifest.json", encoding="utf-8") as fh:
+        print_ingest_summary(json.load(fh), path)
+    return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -163,19 +254,31 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0 if record.ok else EXIT_FAILED
 
 
+DEMO_KEY = "rlpipe-demo-key-not-for-production"
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
-    overrides = {"run.root": args.root}
+    overrides: dict[str, Any] = {"run.root": args.root}
     if args.sessions is not None:
         overrides["simulate.sessions"] = args.sessions
     cfg = _load(args, overrides)
+    env = cfg.ingest.anonymise_key_env
+    if cfg.ingest.anonymise and not os.environ.get(env):
+        os.environ[env] = DEMO_KEY
+        print(f"[demo] {env} is not set: using a fixed demo anonymisation key", file=sys.stderr)
     runner = _runner(cfg, None)
-    record = runner.run(["simulate"])
+    record = runner.run(["simulate", "ingest"])
     if not record.ok:
+        failed = next(s for s in record.stages if s.status == "failed")
+        print(f"rlpipe demo: stage {failed.name} failed: {failed.error}", file=sys.stderr)
         return EXIT_FAILED
-    sim_stage = next(s for s in record.stages if s.name == "simulate")
-    log_dir = Path(sim_stage.path) / "logs"
+    paths = {s.name: Path(s.path) for s in record.stages}
+    log_dir = paths["simulate"] / "logs"
     with open(log_dir / "simulation.json", encoding="utf-8") as fh:
         print_simulation_summary(json.load(fh), log_dir)
+    print()
+    with open(paths["ingest"] / "manifest.json", encoding="utf-8") as fh:
+        print_ingest_summary(json.load(fh), paths["ingest"])
     print(f"run record: {runner.store.runs_dir / (record.run_id + '.json')}")
     return 0
 
@@ -195,7 +298,10 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         return EXIT_CONFIG
     with open(manifest, encoding="utf-8") as fh:
         data = json.load(fh)
-    print(json.dumps(data, indent=2, sort_keys=True))
+    if data.get("stage") == "ingest":
+        print_ingest_summary(data, path, rows=args.rows)
+    else:
+        print(json.dumps(data, indent=2, sort_keys=True))
     return 0
 
 
@@ -281,7 +387,35 @@ def build_parser() -> argparse.ArgumentParser:
         "directory (one holding simulation.json).",
     )
     p.add_argument("path", metavar="PATH", help="artifact or log directory")
+    p.add_argument("--rows", type=int, default=3, help="dataset rows to show (default: 3)")
     p.set_defaults(func=cmd_inspect)
+
+    p = add(
+        "ingest",
+        "validate and turn log files into datasets (transitions, preferences, prompts)",
+        "Read MCAP (json or protobuf), JSONL(.gz) and Parquet logs, validate every record "
+        "against datasets/schemas, anonymise user ids (key from $RLPIPE_ANON_KEY or the "
+        "variable named by [ingest].anonymise_key_env), scrub secrets, de-duplicate, join "
+        "outcomes into rewards and write HF datasets plus a quarantine of every rejected "
+        "record. Exits 1 when the input is unusable as a whole (no readable file, or more "
+        "than [ingest].max_quarantine_fraction quarantined).",
+    )
+    config_opt(p)
+    p.add_argument(
+        "sources",
+        nargs="*",
+        metavar="SOURCE",
+        help="log files, directories or globs (default: [ingest].sources)",
+    )
+    p.add_argument("--root", default=None, help="artifact store root (default: [run].root)")
+    p.add_argument(
+        "--workers", type=int, default=None, help="processes (default: [ingest].workers)"
+    )
+    p.add_argument(
+        "--batch-size", type=int, default=None, help="rows per batch (default: [ingest].batch_size)"
+    )
+    p.add_argument("--force", action="store_true", help="re-run even if the artifact exists")
+    p.set_defaults(func=cmd_ingest)
 
     p = add(
         "config",

@@ -48,6 +48,9 @@ class Stage:
     inputs: tuple[str, ...]
     fn: Callable[[StageContext], None]
     description: str = ""
+    # Checksums of files the stage reads from outside the store (name -> digest), given its
+    # config section; they enter the fingerprint so changed external input re-runs the stage.
+    external_inputs: Callable[[Any], dict[str, str]] | None = None
 
 
 @dataclass
@@ -188,11 +191,14 @@ class Runner:
     def _fingerprints(self, order: Sequence[Stage]) -> dict[str, str]:
         fingerprints: dict[str, str] = {}
         for stage in order:
+            section = self._section(stage)
+            inputs = {name: fingerprints[name] for name in stage.inputs}
+            if stage.external_inputs is not None:
+                inputs.update(
+                    {f"external:{k}": v for k, v in stage.external_inputs(section).items()}
+                )
             fingerprints[stage.name] = fingerprint(
-                stage.name,
-                {"section": self._section(stage), "seed": self.seed},
-                {name: fingerprints[name] for name in stage.inputs},
-                self.code_version,
+                stage.name, {"section": section, "seed": self.seed}, inputs, self.code_version
             )
         return fingerprints
 

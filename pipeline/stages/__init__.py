@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from pipeline.config import PipelineConfig
 from pipeline.runner import Stage
-from pipeline.stages import simulate
+from pipeline.stages import ingest, simulate
 
-STAGES: tuple[Stage, ...] = (simulate.STAGE,)
+
+def build_stages(config: PipelineConfig) -> list[Stage]:
+    """Every stage of the pipeline for this configuration."""
+    return [simulate.STAGE, ingest.stage(config)]

@@ -1,0 +1,607 @@
+"""Ingest phases 2 and 3: de-duplicate and join by event, then assemble episodes.
+
+Phase 2 works on one event-id partition: it resolves duplicates and conflicts, checks the
+dataset's action space, joins outcomes to their step within the persistence window and
+computes reward components. Phase 3 works on one episode partition: it orders each episode
+by step, reports gaps and repeats, and builds transitions with ``next_obs``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.ipc as ipc
+
+from pipeline.config import RewardSpec
+from pipeline.io.partitions import (
+    STEP_SCHEMA,
+    PartitionWriter,
+    partition_of,
+    read_partition,
+)
+from pipeline.reward import COMPONENTS, reward_from_components
+
+OUTCOME_COMPONENTS = ("accepted", "persisted", "reverted", "dissatisfied_followup", "tool_error")
+JOINED_SCHEMA = pa.schema(
+    list(STEP_SCHEMA)
+    + [(f"c_{name}", pa.float64()) for name in COMPONENTS]
+    + [("reward", pa.float64())]
+)
+SPLITS = ("train", "validation", "test")
+
+
+@dataclass(frozen=True)
+class ResolvedActionSpace:
+    """The action space the dataset agrees on (majority of valid steps)."""
+
+    action_type: str  # "discrete" | "continuous"
+    feature_dim: int | None
+    n_actions: int | None
+    vector_dim: int | None
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def resolve_action_space(dims: Counter) -> ResolvedActionSpace:
+    """Majority value per dimension; ties go to the smallest value (deterministic)."""
+
+    def majority(name: str) -> int | None:
+        values = [(n, v) for (d, v), n in dims.items() if d == name]
+        if not values:
+            return None
+        return min(values, key=lambda nv: (-nv[0], nv[1]))[1]
+
+    kind = majority("action_type")
+    return ResolvedActionSpace(
+        action_type="continuous" if kind == 1 else "discrete",
+        feature_dim=majority("feature_dim"),
+        n_actions=majority("n_actions"),
+        vector_dim=majority("vector_dim"),
+    )
+
+
+@dataclass
+class PhaseCounts:
+    """Counters a phase reports, keyed by (source index, record kind)."""
+
+    written: Counter = field(default_factory=Counter)
+    duplicates: Counter = field(default_factory=Counter)
+    late: Counter = field(default_factory=Counter)
+    quarantined: Counter = field(default_factory=Counter)  # (src, kind, reason)
+    episodes: Counter = field(default_factory=Counter)
+    reward_by: dict = field(default_factory=dict)  # (group, value) -> [n, reward sum, shown, acc]
+    splits: Counter = field(default_factory=Counter)  # (dataset, split) -> rows
+
+    def merge(self, other: PhaseCounts) -> None:
+        for name in ("written", "duplicates", "late", "quarantined", "episodes", "splits"):
+            getattr(self, name).update(getattr(other, name))
+        for key, vals in other.reward_by.items():
+            acc = self.reward_by.setdefault(key, [0, 0.0, 0, 0])
+            for i, v in enumerate(vals):
+                acc[i] += v
+
+
+def _quarantine(
+    writer: PartitionWriter,
+    counts: PhaseCounts,
+    table: pa.Table,
+    rows,
+    kind: str,
+    reason: str,
+    message,
+    id_column: str,
+    sources: list[str],
+) -> None:
+    """Send rows (indices into ``table``) to quarantine with their raw payloads."""
+    if len(rows) == 0:
+        return
+    sub = table.take(pa.array(rows, type=pa.int64()))
+    srcs = sub["src"].to_pylist()
+    for i, (src, seq, pos, rid, raw) in enumerate(
+        zip(
+            srcs,
+            sub["seq"].to_pylist(),
+            sub["position"].to_pylist(),
+            sub[id_column].to_pylist(),
+            sub["raw"].to_pylist(),
+            strict=True,
+        )
+    ):
+        counts.quarantined[(src, kind, reason)] += 1
+        writer.append(
+            "quarantine",
+            0,
+            {
+                "source": sources[src],
+                "position": pos,
+                "record_kind": kind,
+                "reason": reason,
+                "message": message(i) if callable(message) else message,
+                "record_id": rid,
+                "raw": raw,
+                "src": src,
+                "seq": seq,
+            },
+        )
+
+
+def dedupe(table: pa.Table, id_column: str) -> tuple[pa.Table, np.ndarray, np.ndarray, np.ndarray]:
+    """Sort by (id, src, seq) and classify rows: kept, exact duplicates, conflicts.
+
+    An id seen more than once with identical content keeps its first copy (by source order
+    and position); an id whose copies differ in content is a conflict: every copy goes.
+    """
+    table = table.sort_by([(id_column, "ascending"), ("src", "ascending"), ("seq", "ascending")])
+    n = table.num_rows
+    ids = np.asarray(table[id_column].to_pylist(), dtype=object)
+    hashes = np.asarray(table["content_hash"].to_pylist(), dtype=object)
+    if n == 0:
+        empty = np.zeros(0, dtype=bool)
+        return table, empty, empty, empty
+    starts = np.r_[True, ids[1:] != ids[:-1]]
+    group = np.cumsum(starts) - 1
+    first_hash = hashes[np.flatnonzero(starts)][group]
+    differs = hashes != first_hash
+    conflict_groups = np.unique(group[differs])
+    conflict = np.isin(group, conflict_groups)
+    duplicate = ~starts & ~conflict
+    kept = starts & ~conflict
+    return table, kept, duplicate, conflict
+
+
+def _action_space_problems(table: pa.Table, space: ResolvedActionSpace) -> list[str | None]:
+    """Per row: None if the step fits the resolved action space, else what disagrees."""
+    obs_len = pc.list_value_length(table["obs"]).to_numpy(zero_copy_only=False)
+    probs_len = pc.list_value_length(table["action_probs"]).to_numpy(zero_copy_only=False)
+    vec_len = pc.list_value_length(table["action_vector"]).to_numpy(zero_copy_only=False)
+    action = table["action"].to_numpy(zero_copy_only=False)
+    out: list[str | None] = []
+    for i in range(table.num_rows):
+        problem = None
+        if (
+            space.feature_dim is not None
+            and obs_len[i] == obs_len[i]
+            and obs_len[i] != space.feature_dim
+        ):
+            problem = (
+                f"observation.features has {int(obs_len[i])} values, the dataset "
+                f"{space.feature_dim}"
+            )
+        elif space.action_type == "discrete":
+            if action[i] != action[i]:  # NaN: no discrete id
+                problem = "action has a vector but the dataset's actions are discrete"
+            elif (
+                space.n_actions is not None
+                and probs_len[i] == probs_len[i]
+                and probs_len[i] != space.n_actions
+            ):
+                problem = (
+                    f"action_probs has {int(probs_len[i])} entries, the dataset {space.n_actions}"
+                )
+            elif space.n_actions is not None and action[i] >= space.n_actions:
+                problem = f"action id {int(action[i])} is outside 0..{space.n_actions - 1}"
+        else:
+            if vec_len[i] != vec_len[i]:
+                problem = "action has an id but the dataset's actions are continuous"
+            elif space.vector_dim is not None and vec_len[i] != space.vector_dim:
+                problem = (
+                    f"action.vector has {int(vec_len[i])} values, the dataset {space.vector_dim}"
+                )
+        out.append(problem)
+    return out
+
+
+def join_partition(
+    part: int,
+    work: Path,
+    n_partitions: int,
+    sources: list[str],
+    space: ResolvedActionSpace,
+    reward: RewardSpec,
+    batch_size: int,
+) -> PhaseCounts:
+    """Phase 2 for one event-id partition; writes joined steps by episode partition."""
+    counts = PhaseCounts()
+    scan = work / "scan"
+    out = PartitionWriter(work / "joined", n_partitions, f"{part:05d}", batch_size)
+    quarantine = PartitionWriter(work / "quarantine2", 1, f"{part:05d}", batch_size)
+    rejected = set(read_partition(scan, "rejected", part)["event_id"].to_pylist())
+
+    steps, kept, dup, conflict = dedupe(read_partition(scan, "steps", part), "event_id")
+    for src in steps["src"].filter(pa.array(dup)).to_pylist():
+        counts.duplicates[(src, "interaction.step")] += 1
+    conflict_rows = np.flatnonzero(conflict)
+    _quarantine(
+        quarantine,
+        counts,
+        steps,
+        conflict_rows,
+        "interaction.step",
+        "duplicate_conflict",
+        "event_id appears more than once with different content; every copy quarantined",
+        "event_id",
+        sources,
+    )
+    rejected.update(steps["event_id"].take(pa.array(conflict_rows, type=pa.int64())).to_pylist())
+    steps = steps.filter(pa.array(kept))
+    problems = _action_space_problems(steps, space)
+    bad = [i for i, p in enumerate(problems) if p is not None]
+    _quarantine(
+        quarantine,
+        counts,
+        steps,
+        bad,
+        "interaction.step",
+        "action_space_mismatch",
+        lambda i: problems[bad[i]],
+        "event_id",
+        sources,
+    )
+    rejected.update(steps["event_id"].take(pa.array(bad, type=pa.int64())).to_pylist())
+    if bad:
+        mask = np.ones(steps.num_rows, dtype=bool)
+        mask[bad] = False
+        steps = steps.filter(pa.array(mask))
+
+    comps = _join_outcomes(
+        steps, read_partition(scan, "outcomes", part), rejected, reward, counts, quarantine, sources
+    )
+    steps_out = steps
+    for name in COMPONENTS:
+        steps_out = steps_out.append_column(f"c_{name}", pa.array(comps[name], type=pa.float64()))
+    steps_out = steps_out.append_column(
+        "reward", pa.array(np.asarray(reward_from_components(reward, comps), dtype=np.float64))
+    )
+    episode_part = np.array(
+        [partition_of(e, n_partitions) for e in steps_out["episode_id"].to_pylist()], dtype=np.int64
+    )
+    for q in np.unique(episode_part):
+        sub = steps_out.filter(pa.array(episode_part == q))
+        for batch in sub.to_batches(max_chunksize=batch_size):
+            out.append_batch("joined", int(q), batch)
+
+    for table_name, kind, id_column in (
+        ("pairs", "preference.pair", "pair_id"),
+        ("prompts", "task.prompt", "prompt_id"),
+    ):
+        rows, kept, dup, conflict = dedupe(read_partition(scan, table_name, part), id_column)
+        for src in rows["src"].filter(pa.array(dup)).to_pylist():
+            counts.duplicates[(src, kind)] += 1
+        _quarantine(
+            quarantine,
+            counts,
+            rows,
+            np.flatnonzero(conflict),
+            kind,
+            "duplicate_conflict",
+            f"{id_column} appears more than once with different content; every copy quarantined",
+            id_column,
+            sources,
+        )
+        rows = rows.filter(pa.array(kept))
+        for src in rows["src"].to_pylist():
+            counts.written[(src, kind)] += 1
+        for batch in rows.to_batches(max_chunksize=batch_size):
+            out.append_batch(table_name, part, batch)
+    out.close()
+    quarantine.close()
+    return counts
+
+
+def _join_outcomes(
+    steps: pa.Table,
+    outcomes: pa.Table,
+    rejected: set[str],
+    reward: RewardSpec,
+    counts: PhaseCounts,
+    quarantine: PartitionWriter,
+    sources: list[str],
+) -> dict:
+    """Reward components per step from its outcomes within the persistence window."""
+    n = steps.num_rows
+    comps = {name: np.zeros(n) for name in COMPONENTS}
+    index = {eid: i for i, eid in enumerate(steps["event_id"].to_pylist())}
+    step_time = steps["timestamp_ns"].to_numpy()
+    window_ns = int(reward.persistence_window_s * 1e9)
+    outcomes, kept, dup = _dedupe_outcomes(outcomes)
+    for src in outcomes["src"].filter(pa.array(dup)).to_pylist():
+        counts.duplicates[(src, "interaction.outcome")] += 1
+    orphan, rejected_rows, before = [], [], []
+    for i, (ok, eid, kind, ts, src) in enumerate(
+        zip(
+            kept,
+            outcomes["event_id"].to_pylist(),
+            outcomes["kind"].to_pylist(),
+            outcomes["timestamp_ns"].to_pylist(),
+            outcomes["src"].to_pylist(),
+            strict=True,
+        )
+    ):
+        if not ok:
+            continue
+        j = index.get(eid)
+        if j is None:
+            (rejected_rows if eid in rejected else orphan).append(i)
+            continue
+        delay = ts - step_time[j]
+        if delay < 0:
+            before.append(i)
+        elif delay > window_ns:
+            counts.late[(src, "interaction.outcome")] += 1
+        else:
+            counts.written[(src, "interaction.outcome")] += 1
+            if kind in comps:
+                comps[kind][j] += 1.0
+    kind = "interaction.outcome"
+    _quarantine(
+        quarantine,
+        counts,
+        outcomes,
+        orphan,
+        kind,
+        "orphan_outcome",
+        "outcome for an event_id that no step has",
+        "event_id",
+        sources,
+    )
+    _quarantine(
+        quarantine,
+        counts,
+        outcomes,
+        rejected_rows,
+        kind,
+        "outcome_of_rejected_step",
+        "outcome of a step that was quarantined",
+        "event_id",
+        sources,
+    )
+    _quarantine(
+        quarantine,
+        counts,
+        outcomes,
+        before,
+        kind,
+        "outcome_before_step",
+        "outcome timestamp is earlier than its step",
+        "event_id",
+        sources,
+    )
+    action = steps["action"].to_numpy(zero_copy_only=False)
+    shown = np.where(
+        np.isnan(action.astype(np.float64)), 1.0, (action != reward.silent_action).astype(float)
+    )
+    latency = steps["latency_ms"].flatten()
+    total_ms = sum(
+        np.asarray(latency.column(i).to_numpy(zero_copy_only=False), dtype=np.float64)
+        for i in range(latency.num_columns)
+    )
+    comps["shown"] = shown
+    comps["latency_s"] = shown * total_ms / 1e3
+    return comps
+
+
+def _dedupe_outcomes(outcomes: pa.Table) -> tuple[pa.Table, np.ndarray, np.ndarray]:
+    """Outcomes have no id of their own: an exact repeat (same content) is a duplicate."""
+    outcomes = outcomes.sort_by(
+        [("event_id", "ascending"), ("src", "ascending"), ("seq", "ascending")]
+    )
+    hashes = outcomes["content_hash"].to_pylist()
+    seen: set[bytes] = set()
+    dup = np.zeros(outcomes.num_rows, dtype=bool)
+    for i, h in enumerate(hashes):
+        if h in seen:
+            dup[i] = True
+        seen.add(h)
+    return outcomes, ~dup, dup
+
+
+def split_of(key: str, fractions: tuple[float, float, float]) -> str:
+    """Split by a hash of the id: uniform u in [0, 1); stable when more data arrives."""
+    u = (
+        int.from_bytes(hashlib.sha256(key.encode("utf-8", "surrogatepass")).digest()[:8], "big")
+        / 2**64
+    )
+    if u < fractions[0]:
+        return SPLITS[0]
+    return SPLITS[1] if u < fractions[0] + fractions[1] else SPLITS[2]
+
+
+@dataclass(frozen=True)
+class OutputSchemas:
+    """Arrow schemas of the final datasets (from their HF Features)."""
+
+    transitions: pa.Schema
+    preferences: pa.Schema
+    prompts: pa.Schema
+
+
+def assemble_partition(
+    part: int,
+    work: Path,
+    sources: list[str],
+    schemas: OutputSchemas,
+    slice_keys: list[str],
+    fractions: tuple[float, float, float],
+    batch_size: int,
+) -> tuple[PhaseCounts, dict]:
+    """Phase 3 for one episode partition: ordered episodes → transitions per split."""
+    counts = PhaseCounts()
+    quarantine = PartitionWriter(work / "quarantine3", 1, f"{part:05d}", batch_size)
+    report: dict = defaultdict(int)
+    table = read_partition(work / "joined", "joined", part, JOINED_SCHEMA)
+    table = table.sort_by(
+        [
+            ("episode_id", "ascending"),
+            ("step", "ascending"),
+            ("timestamp_ns", "ascending"),
+            ("src", "ascending"),
+            ("seq", "ascending"),
+        ]
+    )
+    ep = np.asarray(table["episode_id"].to_pylist(), dtype=object)
+    step = table["step"].to_numpy()
+    terminal = table["terminal"].to_numpy(zero_copy_only=False)
+    n = table.num_rows
+    same_prev = np.r_[False, ep[1:] == ep[:-1]] if n else np.zeros(0, dtype=bool)
+    repeated = same_prev & np.r_[False, step[1:] == step[:-1]] if n else same_prev
+    # a row after a terminal row of the same episode cannot belong to it
+    after_terminal = np.zeros(n, dtype=bool)
+    ended = False
+    for i in range(n):
+        if not same_prev[i]:
+            ended = False
+        elif ended and not repeated[i]:
+            after_terminal[i] = True
+        if terminal[i] and not repeated[i]:
+            ended = True
+    _quarantine(
+        quarantine,
+        counts,
+        table,
+        np.flatnonzero(repeated),
+        "interaction.step",
+        "repeated_step",
+        "another event of this episode has the same step",
+        "event_id",
+        sources,
+    )
+    _quarantine(
+        quarantine,
+        counts,
+        table,
+        np.flatnonzero(after_terminal),
+        "interaction.step",
+        "step_after_terminal",
+        "step logged after the episode's terminal step",
+        "event_id",
+        sources,
+    )
+    table = table.filter(pa.array(~repeated & ~after_terminal))
+    report["repeated_steps"] += int(repeated.sum())
+    report["steps_after_terminal"] += int(after_terminal.sum())
+
+    n = table.num_rows
+    ep = np.asarray(table["episode_id"].to_pylist(), dtype=object)
+    step = table["step"].to_numpy()
+    terminal = table["terminal"].to_numpy(zero_copy_only=False)
+    same_next = np.r_[ep[:-1] == ep[1:], False] if n else np.zeros(0, dtype=bool)
+    step_next = np.r_[step[1:], -1] if n else step
+    has_next = same_next & (step_next == step + 1)
+    gap = same_next & (step_next > step + 1)
+    starts = np.r_[True, ep[1:] != ep[:-1]] if n else np.zeros(0, dtype=bool)
+    report["episodes"] += int(starts.sum())
+    report["gaps"] += int(gap.sum())
+    report["episodes_with_gaps"] += len({ep[i] for i in np.flatnonzero(gap)})
+    report["episodes_not_starting_at_0"] += int((starts & (step > 0)).sum())
+    truncated = ~terminal & ~has_next
+    report["terminated_episodes"] += int((terminal & ~same_next).sum())
+    report["truncated_episodes"] += int((~terminal & ~same_next).sum())
+
+    obs = table["obs"]
+    next_index = np.where(has_next, np.arange(n) + 1, np.arange(n))
+    next_obs = obs.take(pa.array(next_index, type=pa.int64()))
+    slices = table["slices"].to_pylist()
+    slice_struct = [{k: dict(s).get(k) for k in slice_keys} for s in slices]
+    components = {name: table[f"c_{name}"] for name in COMPONENTS}
+    columns = {
+        "episode_id": table["episode_id"],
+        "step": table["step"],
+        "event_id": table["event_id"],
+        "obs": obs,
+        "action": table["action"]
+        if schemas.transitions.field("action").type == pa.int64()
+        else table["action_vector"],
+        "reward": table["reward"],
+        "next_obs": next_obs,
+        "terminated": pa.array(terminal),
+        "truncated": pa.array(truncated),
+        "has_next_obs": pa.array(has_next),
+        "propensity": table["propensity"],
+        "action_probs": table["action_probs"],
+        "checkpoint": table["checkpoint"],
+        "user_id": table["user_id"],
+        "timestamp_ns": table["timestamp_ns"],
+        "slices": pa.array(slice_struct, type=schemas.transitions.field("slices").type),
+        "reward_components": pa.StructArray.from_arrays(
+            [pa.array(components[k].to_numpy(), type=pa.float64()) for k in COMPONENTS],
+            names=list(COMPONENTS),
+        ),
+        "latency_ms": table["latency_ms"],
+        "obs_text": table["obs_text"],
+        "action_text": table["action_text"],
+    }
+    out = pa.table(
+        {f.name: _cast(columns[f.name], f.type) for f in schemas.transitions},
+        schema=schemas.transitions,
+    )
+    split = np.array([split_of(e, fractions) for e in ep], dtype=object)
+    for name in SPLITS:
+        sub = out.filter(pa.array(split == name))
+        counts.splits[("transitions", name)] += sub.num_rows
+        _write_stream(work / "final" / "transitions" / name / f"q{part:05d}.arrow", sub)
+    for src in table["src"].to_pylist():
+        counts.written[(src, "interaction.step")] += 1
+    _reward_stats(counts, table, slice_struct)
+
+    for table_name, dataset, id_column, schema in (
+        ("pairs", "preferences", "pair_id", schemas.preferences),
+        ("prompts", "prompts", "prompt_id", schemas.prompts),
+    ):
+        rows = read_partition(work / "joined", table_name, part).sort_by(id_column)
+        rows = pa.table({f.name: _cast(rows[f.name], f.type) for f in schema}, schema=schema)
+        split = np.array(
+            [split_of(k, fractions) for k in rows[id_column].to_pylist()], dtype=object
+        )
+        for name in SPLITS:
+            sub = rows.filter(pa.array(split == name))
+            counts.splits[(dataset, name)] += sub.num_rows
+            _write_stream(work / "final" / dataset / name / f"q{part:05d}.arrow", sub)
+    quarantine.close()
+    return counts, dict(report)
+
+
+def _cast(column, type_: pa.DataType):
+    return column if column.type == type_ else column.cast(type_)
+
+
+def _write_stream(path: Path, table: pa.Table) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with pa.OSFile(str(path), "wb") as sink, ipc.new_stream(sink, table.schema) as writer:
+        writer.write_table(table)
+
+
+def _reward_stats(counts: PhaseCounts, table: pa.Table, slices: list[dict]) -> None:
+    """Accumulate [steps, Σ reward, shown, accepted] per checkpoint and per slice value."""
+    frame = pd.DataFrame(
+        {
+            "reward": table["reward"].to_numpy(),
+            "shown": table["c_shown"].to_numpy(),
+            "accepted": table["c_accepted"].to_numpy(),
+            "checkpoint": table["checkpoint"].to_pylist(),
+        }
+    )
+    keys = ["checkpoint"]
+    for key in slices[0] if slices else {}:
+        frame[f"slice.{key}"] = [s.get(key) for s in slices]
+        keys.append(f"slice.{key}")
+    for key in keys:
+        grouped = frame.groupby(key, dropna=False).agg(
+            n=("reward", "size"),
+            reward=("reward", "sum"),
+            shown=("shown", "sum"),
+            accepted=("accepted", "sum"),
+        )
+        for value, row in grouped.iterrows():
+            acc = counts.reward_by.setdefault((key, value), [0, 0.0, 0, 0])
+            acc[0] += int(row["n"])
+            acc[1] += float(row["reward"])
+            acc[2] += int(row["shown"])
+            acc[3] += int(row["accepted"])

@@ -1,0 +1,196 @@
+"""Columnar row buffers spilled to hash partitions as Arrow IPC files.
+
+Ingest never holds a whole input in memory: phase 1 appends validated rows to per-partition
+buffers that are flushed every ``batch_size`` rows; later phases load one partition at a time.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.ipc as ipc
+
+LATENCY_FIELDS = ("queue", "prefill", "decode", "network", "render")
+
+STEP_SCHEMA = pa.schema(
+    [
+        ("event_id", pa.string()),
+        ("episode_id", pa.string()),
+        ("step", pa.int64()),
+        ("user_id", pa.string()),
+        ("checkpoint", pa.string()),
+        ("timestamp_ns", pa.int64()),
+        ("obs", pa.list_(pa.float32())),
+        ("obs_text", pa.string()),
+        ("action", pa.int64()),
+        ("action_vector", pa.list_(pa.float32())),
+        ("action_text", pa.string()),
+        ("propensity", pa.float64()),
+        ("action_probs", pa.list_(pa.float64())),
+        ("latency_ms", pa.struct([(k, pa.float64()) for k in LATENCY_FIELDS])),
+        ("slices", pa.map_(pa.string(), pa.string())),
+        ("terminal", pa.bool_()),
+        ("src", pa.int32()),
+        ("seq", pa.int64()),
+        ("position", pa.string()),
+        ("content_hash", pa.binary()),
+        ("raw", pa.binary()),
+    ]
+)
+OUTCOME_SCHEMA = pa.schema(
+    [
+        ("event_id", pa.string()),
+        ("kind", pa.string()),
+        ("value", pa.float64()),
+        ("timestamp_ns", pa.int64()),
+        ("src", pa.int32()),
+        ("seq", pa.int64()),
+        ("position", pa.string()),
+        ("content_hash", pa.binary()),
+        ("raw", pa.binary()),
+    ]
+)
+PAIR_SCHEMA = pa.schema(
+    [
+        ("pair_id", pa.string()),
+        ("prompt", pa.string()),
+        ("chosen", pa.string()),
+        ("rejected", pa.string()),
+        ("annotator_id", pa.string()),
+        ("margin", pa.float64()),
+        ("prompt_id", pa.string()),
+        ("timestamp_ns", pa.int64()),
+        ("src", pa.int32()),
+        ("seq", pa.int64()),
+        ("position", pa.string()),
+        ("content_hash", pa.binary()),
+        ("raw", pa.binary()),
+    ]
+)
+PROMPT_SCHEMA = pa.schema(
+    [
+        ("prompt_id", pa.string()),
+        ("prompt", pa.string()),
+        ("answer", pa.string()),
+        ("task_type", pa.string()),
+        ("timestamp_ns", pa.int64()),
+        ("src", pa.int32()),
+        ("seq", pa.int64()),
+        ("position", pa.string()),
+        ("content_hash", pa.binary()),
+        ("raw", pa.binary()),
+    ]
+)
+QUARANTINE_SCHEMA = pa.schema(
+    [
+        ("source", pa.string()),
+        ("position", pa.string()),
+        ("record_kind", pa.string()),
+        ("reason", pa.string()),
+        ("message", pa.string()),
+        ("record_id", pa.string()),
+        ("raw", pa.binary()),
+        ("src", pa.int32()),
+        ("seq", pa.int64()),
+    ]
+)
+# Ids of steps rejected before the join, so their outcomes are told apart from orphans.
+REJECTED_SCHEMA = pa.schema([("event_id", pa.string())])
+
+SCHEMAS: dict[str, pa.Schema] = {
+    "steps": STEP_SCHEMA,
+    "outcomes": OUTCOME_SCHEMA,
+    "pairs": PAIR_SCHEMA,
+    "prompts": PROMPT_SCHEMA,
+    "quarantine": QUARANTINE_SCHEMA,
+    "rejected": REJECTED_SCHEMA,
+}
+
+
+def partition_of(key: str, n_partitions: int) -> int:
+    """Stable partition of a key (independent of Python's hash seed)."""
+    digest = hashlib.blake2b(key.encode("utf-8", "surrogatepass"), digest_size=8).digest()
+    return int.from_bytes(digest, "little") % n_partitions
+
+
+class ColumnBuffer:
+    """Rows of one table, column by column, for one partition."""
+
+    def __init__(self, schema: pa.Schema) -> None:
+        self.schema = schema
+        self.columns: dict[str, list] = {name: [] for name in schema.names}
+        self.rows = 0
+
+    def append(self, row: dict) -> None:
+        for name, column in self.columns.items():
+            column.append(row.get(name))
+        self.rows += 1
+
+    def take(self) -> pa.RecordBatch:
+        arrays = [pa.array(self.columns[f.name], type=f.type) for f in self.schema]
+        batch = pa.RecordBatch.from_arrays(arrays, schema=self.schema)
+        self.columns = {name: [] for name in self.schema.names}
+        self.rows = 0
+        return batch
+
+
+class PartitionWriter:
+    """Append-only Arrow IPC files ``<dir>/p<k>/<table>-<tag>.arrow``, flushed in batches."""
+
+    def __init__(self, root: Path, n_partitions: int, tag: str, batch_size: int) -> None:
+        self.root = root
+        self.n = n_partitions
+        self.tag = tag
+        self.batch_size = batch_size
+        self.buffers: dict[tuple[str, int], ColumnBuffer] = {}
+        self.writers: dict[tuple[str, int], ipc.RecordBatchFileWriter] = {}
+
+    def path(self, table: str, partition: int) -> Path:
+        return self.root / f"p{partition:05d}" / f"{table}-{self.tag}.arrow"
+
+    def append(self, table: str, partition: int, row: dict) -> None:
+        key = (table, partition)
+        buf = self.buffers.get(key)
+        if buf is None:
+            buf = self.buffers[key] = ColumnBuffer(SCHEMAS[table])
+        buf.append(row)
+        if buf.rows >= self.batch_size:
+            self._flush(key)
+
+    def append_batch(self, table: str, partition: int, batch: pa.RecordBatch) -> None:
+        """Write a ready batch (any schema, fixed per table) straight to the partition file."""
+        self._writer((table, partition), batch.schema).write_batch(batch)
+
+    def _writer(self, key: tuple[str, int], schema: pa.Schema) -> ipc.RecordBatchFileWriter:
+        writer = self.writers.get(key)
+        if writer is None:
+            path = self.path(*key)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            writer = self.writers[key] = ipc.new_file(str(path), schema)
+        return writer
+
+    def _flush(self, key: tuple[str, int]) -> None:
+        buf = self.buffers[key]
+        if not buf.rows:
+            return
+        self._writer(key, buf.schema).write_batch(buf.take())
+
+    def close(self) -> None:
+        for key in list(self.buffers):
+            self._flush(key)
+        for writer in self.writers.values():
+            writer.close()
+        self.writers.clear()
+
+
+def read_partition(
+    root: Path, table: str, partition: int, schema: pa.Schema | None = None
+) -> pa.Table:
+    """Every batch of ``table`` in one partition, from all writers, as one table."""
+    files = sorted((root / f"p{partition:05d}").glob(f"{table}-*.arrow"))
+    tables = [ipc.open_file(pa.memory_map(str(f))).read_all() for f in files]
+    if not tables:
+        return (schema or SCHEMAS[table]).empty_table()
+    return pa.concat_tables(tables)

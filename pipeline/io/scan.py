@@ -1,0 +1,265 @@
+"""Ingest phase 1: read one source file, validate every record, spill rows to partitions.
+
+Runs in a worker process per file. Everything it decides about a record depends on that
+record alone (parse, schema, ranges, privacy), so files can be scanned in any order and in
+parallel; cross-record rules (duplicates, joins, episodes) come in later phases.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import orjson
+
+from pipeline.io.partitions import LATENCY_FIELDS, PartitionWriter, partition_of
+from pipeline.io.privacy import Scrubber, anonymise, drop_fields, scrub_record
+from pipeline.io.readers import SourceReader
+from pipeline.io.records import RawRecord, SourceIssue, SourceReport
+from pipeline.io.validate import RecordValidator, Rejection, parse_payload
+
+KIND_TABLE = {
+    "interaction.step": "steps",
+    "interaction.outcome": "outcomes",
+    "preference.pair": "pairs",
+    "task.prompt": "prompts",
+}
+ID_FIELD = {
+    "interaction.step": "event_id",
+    "interaction.outcome": "event_id",
+    "preference.pair": "pair_id",
+    "task.prompt": "prompt_id",
+}
+
+
+@dataclass(frozen=True)
+class ScanSettings:
+    """What a worker needs to scan a file (picklable)."""
+
+    topics: dict[str, str]
+    timestamp_min_ns: int
+    timestamp_max_ns: int
+    anonymise_key: bytes | None
+    scrub_patterns: dict[str, str] | None
+    drop_fields: tuple[str, ...]
+    n_partitions: int
+    batch_size: int
+    work_dir: str
+
+
+@dataclass
+class ScanResult:
+    """What one file contributed: its report, per-kind counts and action-space tallies."""
+
+    src: int
+    report: SourceReport
+    read: Counter = field(default_factory=Counter)  # per kind
+    quarantined: Counter = field(default_factory=Counter)  # per (kind, reason)
+    scrubbed: Counter = field(default_factory=Counter)  # per pattern
+    dims: Counter = field(default_factory=Counter)  # (dimension, value) -> steps
+    slice_keys: set[str] = field(default_factory=set)
+
+
+def content_hash(record: dict[str, Any]) -> bytes:
+    """Digest of a parsed record, independent of key order and JSON formatting."""
+    return hashlib.blake2b(
+        orjson.dumps(record, option=orjson.OPT_SORT_KEYS), digest_size=16
+    ).digest()
+
+
+def _raw_bytes(payload: bytes | dict) -> bytes:
+    if isinstance(payload, bytes):
+        return payload
+    try:
+        return orjson.dumps(payload, option=orjson.OPT_SORT_KEYS | orjson.OPT_SERIALIZE_NUMPY)
+    except TypeError:
+        return repr(payload).encode()
+
+
+def step_row(record: dict[str, Any]) -> dict[str, Any]:
+    """The columns of one interaction.step (observation features are the only obs)."""
+    obs = record["observation"]
+    action = record["action"]
+    latency = record["latency_ms"]
+    return {
+        "event_id": record["event_id"],
+        "episode_id": record["episode_id"],
+        "step": record["step"],
+        "user_id": record["user_id"],
+        "checkpoint": record["checkpoint"],
+        "timestamp_ns": record["timestamp_ns"],
+        "obs": obs.get("features"),
+        "obs_text": obs.get("text"),
+        "action": action.get("id"),
+        "action_vector": action.get("vector"),
+        "action_text": action.get("text"),
+        "propensity": record.get("propensity"),
+        "action_probs": record.get("action_probs"),
+        "latency_ms": {k: latency[k] for k in LATENCY_FIELDS},
+        "slices": record["slices"],
+        "terminal": record["terminal"],
+    }
+
+
+def _dims(record: dict[str, Any]) -> list[tuple[str, int]]:
+    out = []
+    features = record["observation"].get("features")
+    if features is not None:
+        out.append(("feature_dim", len(features)))
+    action = record["action"]
+    if "vector" in action:
+        out.append(("vector_dim", len(action["vector"])))
+    probs = record.get("action_probs")
+    if probs is not None:
+        out.append(("n_actions", len(probs)))
+    out.append(("action_type", 0 if "id" in action else 1))
+    return out
+
+
+class _Scanner:
+    def __init__(self, src: int, settings: ScanSettings) -> None:
+        self.src = src
+        self.settings = settings
+        self.validators = {
+            kind: RecordValidator(
+                kind,
+                timestamp_min_ns=settings.timestamp_min_ns,
+                timestamp_max_ns=settings.timestamp_max_ns,
+            )
+            for kind in KIND_TABLE
+        }
+        self.scrubber = Scrubber(settings.scrub_patterns) if settings.scrub_patterns else None
+        self.out = PartitionWriter(
+            Path(settings.work_dir) / "scan",
+            settings.n_partitions,
+            f"{src:05d}",
+            settings.batch_size,
+        )
+        self.seq = 0
+
+    def quarantine(
+        self,
+        result: ScanResult,
+        *,
+        kind: str,
+        reason: str,
+        message: str,
+        source: str,
+        position: str,
+        raw: bytes | None,
+        record_id: str | None,
+    ) -> None:
+        result.quarantined[(kind, reason)] += 1
+        row = {
+            "source": source,
+            "position": position,
+            "record_kind": kind,
+            "reason": reason,
+            "message": message,
+            "record_id": record_id,
+            "raw": raw,
+            "src": self.src,
+            "seq": self.seq,
+        }
+        self.out.append("quarantine", 0, row)
+        if kind == "interaction.step" and record_id is not None:
+            part = partition_of(record_id, self.settings.n_partitions)
+            self.out.append("rejected", part, {"event_id": record_id})
+
+    def record(self, result: ScanResult, raw: RawRecord) -> None:
+        kind = raw.kind or "unknown"
+        result.read[kind] += 1
+        self.seq += 1
+        if raw.kind is None:
+            self.quarantine(
+                result,
+                kind="unknown",
+                reason="unknown_topic",
+                message=f"topic {raw.topic!r} maps to no record kind (see [ingest].topics)",
+                source=raw.source,
+                position=raw.position,
+                raw=_raw_bytes(raw.payload),
+                record_id=None,
+            )
+            return
+        parsed: dict | None = None
+        try:
+            parsed = parse_payload(raw.payload)
+            self.validators[raw.kind].validate(parsed)
+        except Rejection as rej:
+            rid = parsed.get(ID_FIELD[raw.kind]) if isinstance(parsed, dict) else None
+            self.quarantine(
+                result,
+                kind=raw.kind,
+                reason=rej.code,
+                message=rej.message,
+                source=raw.source,
+                position=raw.position,
+                raw=_raw_bytes(raw.payload),
+                record_id=rid if isinstance(rid, str) else None,
+            )
+            return
+        digest = content_hash(parsed)
+        row = self._row(raw.kind, parsed, result)
+        row.update(
+            src=self.src,
+            seq=self.seq,
+            position=raw.position,
+            content_hash=digest,
+            raw=_raw_bytes(raw.payload),
+        )
+        key = row[ID_FIELD[raw.kind]]
+        self.out.append(KIND_TABLE[raw.kind], partition_of(key, self.settings.n_partitions), row)
+
+    def _row(self, kind: str, record: dict, result: ScanResult) -> dict:
+        s = self.settings
+        if s.drop_fields and kind == "interaction.step":
+            record = drop_fields(record, s.drop_fields)
+        if self.scrubber is not None:
+            record = scrub_record(kind, record, self.scrubber)
+        if kind == "interaction.step":
+            result.dims.update(_dims(record))
+            result.slice_keys.update(record["slices"])
+            row = step_row(record)
+            if s.anonymise_key is not None:
+                row["user_id"] = anonymise(row["user_id"], s.anonymise_key)
+            return row
+        if kind == "preference.pair":
+            row = dict(record)
+            if s.anonymise_key is not None:
+                row["annotator_id"] = anonymise(row["annotator_id"], s.anonymise_key)
+            return row
+        return dict(record)
+
+    def issue(self, result: ScanResult, issue: SourceIssue) -> None:
+        self.seq += 1
+        self.quarantine(
+            result,
+            kind="file",
+            reason=issue.code,
+            message=issue.message,
+            source=issue.source,
+            position=issue.position,
+            raw=issue.raw,
+            record_id=None,
+        )
+
+
+def scan_source(src: int, path: str, source_name: str, settings: ScanSettings) -> ScanResult:
+    """Phase 1 for one file; never raises for damaged input (that becomes quarantine rows)."""
+    scanner = _Scanner(src, settings)
+    reader = SourceReader(Path(path), settings.topics, source_name=source_name)
+    result = ScanResult(src=src, report=reader.report)
+    for item in reader:
+        if isinstance(item, SourceIssue):
+            scanner.issue(result, item)
+        else:
+            scanner.record(result, item)
+    scanner.out.close()
+    result.report = reader.report
+    if scanner.scrubber is not None:
+        result.scrubbed = Counter(scanner.scrubber.counts)
+    return result

@@ -1,0 +1,56 @@
+"""Stage ``ingest``: logs (the simulate stage's, or configured sources) → datasets."""
+
+from __future__ import annotations
+
+import os
+
+from pipeline.artifacts import file_sha256
+from pipeline.config import PipelineConfig
+from pipeline.io.ingest import IngestInputs, check_usable, run_ingest
+from pipeline.io.privacy import anonymisation_key, key_fingerprint
+from pipeline.io.readers import discover_sources
+from pipeline.runner import Stage, StageContext
+from pipeline.stages.simulate import LOG_DIR
+
+
+def run(ctx: StageContext) -> None:
+    """Ingest into the staging dir; fail (publishing nothing) when the input is unusable."""
+    cfg, reward = ctx.config["ingest"], ctx.config["reward"]
+    if cfg.sources:
+        inputs = IngestInputs.from_specs(cfg.sources)
+    else:
+        logs = ctx.inputs["simulate"] / LOG_DIR
+        inputs = IngestInputs.from_specs([str(logs)], root=logs)
+    work = ctx.out.parent / f"{ctx.out.name}.work"
+    manifest = run_ingest(inputs, cfg, reward, ctx.out, work, progress=os.isatty(2))
+    check_usable(manifest)
+    ctx.manifest.update(manifest)
+
+
+def external_inputs(section: dict) -> dict[str, str]:
+    """Checksums of configured source files and the anonymisation key's id (never the key)."""
+    cfg = section["ingest"]
+    out = {"anonymisation_key": key_fingerprint(_key_or_none(cfg))}
+    if cfg.sources:
+        for path in discover_sources(list(cfg.sources)):
+            out[str(path)] = file_sha256(path)
+    return out
+
+
+def _key_or_none(cfg) -> bytes | None:
+    try:
+        return anonymisation_key(cfg.anonymise_key_env, cfg.anonymise)
+    except ValueError:
+        return None  # run() raises the clear error; planning must not
+
+
+def stage(config: PipelineConfig) -> Stage:
+    """The ingest stage; it depends on ``simulate`` only when no sources are configured."""
+    return Stage(
+        name="ingest",
+        section=("ingest", "reward"),
+        inputs=() if config.ingest.sources else ("simulate",),
+        fn=run,
+        description="Validated, anonymised transitions/preferences/prompts/quarantine datasets.",
+        external_inputs=external_inputs,
+    )
