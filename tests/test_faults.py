@@ -285,7 +285,9 @@ def test_conflicts_share_the_event_id_with_other_content():
         assert a.payload() != b.payload()
         assert is_valid(STEP, a.record) and is_valid(STEP, b.record)
         changed = {k for k in a.record if a.record[k] != b.record[k]}
-        assert changed == {entry["detail"].split(".")[0]}
+        target = entry["detail"].split(".")[0]
+        # a new action id keeps the copy consistent: its propensity is the new action's
+        assert changed == ({target, "propensity"} if target == "action" else {target})
     details = {e["detail"].split("[")[0].split(" ")[0] for e in conflicts}
     assert details == {"action.id", "observation.features"}
 

@@ -378,11 +378,10 @@ def _join_outcomes(
     shown = np.where(
         np.isnan(action.astype(np.float64)), 1.0, (action != reward.silent_action).astype(float)
     )
-    latency = steps["latency_ms"].flatten()
-    total_ms = sum(
-        np.asarray(latency.column(i).to_numpy(zero_copy_only=False), dtype=np.float64)
-        for i in range(latency.num_columns)
-    )
+    latency = steps["latency_ms"].combine_chunks()
+    total_ms = np.zeros(n)
+    for i in range(latency.type.num_fields):
+        total_ms += np.asarray(latency.field(i).to_numpy(zero_copy_only=False), dtype=np.float64)
     comps["shown"] = shown
     comps["latency_s"] = shown * total_ms / 1e3
     return comps

@@ -21,11 +21,11 @@ from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
+from datasets import Dataset, DatasetDict, Features, Value, disable_progress_bars
+from datasets import Sequence as HFSequence
 from datasets.table import MemoryMappedTable
 from tqdm import tqdm
 
-from datasets import Dataset, DatasetDict, Features, Value
-from datasets import Sequence as HFSequence
 from pipeline.config import IngestConfig, RewardSpec
 from pipeline.io.assemble import (
     SPLITS,
@@ -183,6 +183,7 @@ def run_ingest(
     progress: bool = False,
 ) -> dict[str, Any]:
     """Ingest ``inputs`` into ``out`` (datasets) using ``work`` for partitions; the manifest."""
+    disable_progress_bars()
     if not inputs.paths:
         raise IngestError(
             "no log files to ingest: the sources matched no .mcap/.jsonl/.parquet file"
@@ -272,13 +273,15 @@ def run_ingest(
             split: _dataset(sorted((work / "final" / name / split).glob("*.arrow")), features[name])
             for split in SPLITS
         }
-        DatasetDict(splits).save_to_disk(str(out / name))
+        DatasetDict(splits).save_to_disk(
+            str(out / name), num_shards={split: 1 for split, ds in splits.items() if not len(ds)}
+        )
         fingerprints[name] = {split: ds._fingerprint for split, ds in splits.items()}
         if config.export_parquet:
             for split, ds in splits.items():
                 ds.to_parquet(str(out / "parquet" / name / f"{split}.parquet"))
     quarantine = _quarantine_dataset(work, n_parts)
-    quarantine.save_to_disk(str(out / QUARANTINE))
+    quarantine.save_to_disk(str(out / QUARANTINE), num_shards=1 if not len(quarantine) else None)
     fingerprints[QUARANTINE] = {"all": quarantine._fingerprint}
     if config.export_parquet:
         quarantine.to_parquet(str(out / "parquet" / f"{QUARANTINE}.parquet"))

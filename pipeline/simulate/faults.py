@@ -137,6 +137,8 @@ def conflicting(record: Record, way: int, rng: np.random.Generator) -> tuple[Rec
         n_actions = len(out.get("action_probs") or [])
         others = [a for a in range(n_actions) if a != old] or [old + 1]
         action["id"] = int(others[int(rng.integers(len(others)))])
+        if "propensity" in out and out.get("action_probs"):
+            out["propensity"] = out["action_probs"][action["id"]]
         return out, f"action.id {old} -> {action['id']}"
     values = observation["features"] if target == "observation.features" else action["vector"]
     j = int(rng.integers(len(values)))

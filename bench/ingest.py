@@ -1,0 +1,333 @@
+"""Ingest throughput and peak memory against the cost of just reading the logs.
+
+For a small and a large simulated log directory (MCAP, zstd, 8 files) it measures, each in
+its own fresh subprocess so that peak RSS is that measurement's alone:
+
+- baseline: every message read with ``mcap``'s default reader and its JSON payload decoded
+  with ``orjson`` — the floor any MCAP/JSON ingest pays;
+- ingest: ``pipeline.io.ingest.run_ingest`` end to end (scan, join, assemble, datasets
+  written), events = every record it read.
+
+Why: ingest must stay within a small factor of reading the input (ratio ingest/baseline
+≥ 0.5) and its memory must be bounded by partition size, not input size (peak RSS
+≤ 1024 MiB and not growing from the small to the large size). Pool workers are separate
+processes, so the ingest RSS is max(own peak, peak of the waited-for worker processes).
+
+    .venv/bin/python bench/ingest.py [--steps 1000000] [--small-steps 250000]
+                                     [--files 8] [--workers 2] [--keep DIR]
+
+Always exits 0; a missed target prints a ``TARGET MISSED: ...`` line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+# Only the standard library is imported at module level: each measurement child imports
+# just what it measures, so its peak RSS is not inflated by the other side's imports.
+
+STEPS_PER_SESSION = 7.5  # mean session length of the simulator with max_steps = 20
+MIN_RATIO = 0.5
+MAX_RSS_MIB = 1024.0
+MAX_RSS_GROWTH = 1.25
+ANON_KEY = "bench-ingest-key"
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One child's result: events handled, seconds taken, peak RSS (MiB) of it and its kids."""
+
+    events: int
+    seconds: float
+    rss_self_mib: float
+    rss_children_mib: float
+
+    @property
+    def events_per_s(self) -> float:
+        return self.events / self.seconds if self.seconds > 0 else float("inf")
+
+    @property
+    def rss_mib(self) -> float:
+        return max(self.rss_self_mib, self.rss_children_mib)
+
+
+@dataclass(frozen=True)
+class SizeResult:
+    """Both measurements of one log directory."""
+
+    requested_steps: int
+    steps: int
+    baseline: Measurement | None
+    ingest: Measurement | None
+    ingest_error: str | None = None
+
+
+def _peak_rss_mib(who: int) -> float:
+    # Linux reports ru_maxrss in KiB.
+    return resource.getrusage(who).ru_maxrss / 1024.0
+
+
+def _report(events: int, seconds: float) -> None:
+    """Print the child's result as one JSON line on stdout (the parent reads the last line)."""
+    result = {
+        "events": events,
+        "seconds": seconds,
+        "rss_self_mib": _peak_rss_mib(resource.RUSAGE_SELF),
+        "rss_children_mib": _peak_rss_mib(resource.RUSAGE_CHILDREN),
+    }
+    print(json.dumps(result), flush=True)
+
+
+def measure_baseline(logdir: Path) -> None:
+    """Child: read every MCAP message with default options and decode its JSON payload."""
+    import orjson
+    from mcap.reader import make_reader
+
+    files = sorted(logdir.rglob("*.mcap"))
+    start = time.perf_counter()
+    events = 0
+    for path in files:
+        with open(path, "rb") as fh:
+            for _schema, _channel, message in make_reader(fh).iter_messages():
+                orjson.loads(message.data)
+                events += 1
+    _report(events, time.perf_counter() - start)
+
+
+def measure_ingest(logdir: Path, scratch: Path, workers: int) -> None:
+    """Child: the full ingest of ``logdir`` (datasets written under ``scratch``)."""
+    from pipeline.config import IngestConfig, RewardSpec
+    from pipeline.io.ingest import IngestInputs, run_ingest
+
+    inputs = IngestInputs.from_specs([str(logdir)], root=logdir)
+    start = time.perf_counter()
+    manifest = run_ingest(
+        inputs,
+        IngestConfig(workers=workers),
+        RewardSpec(),
+        out=scratch / "out",
+        work=scratch / "work",
+    )
+    seconds = time.perf_counter() - start
+    events = sum(t.get("read", 0) for t in manifest["totals"].values())
+    _report(events, seconds)
+
+
+def sessions_for(steps: int) -> int:
+    """Sessions that write about ``steps`` interaction.step records."""
+    return math.ceil(steps / STEPS_PER_SESSION)
+
+
+def ensure_logs(logdir: Path, steps: int, files: int) -> int:
+    """Simulate ``steps`` steps into ``logdir`` unless it holds a simulation; the steps written."""
+    manifest_path = logdir / "simulation.json"
+    if not manifest_path.exists():
+        from pipeline.config import RewardSpec, SimulateConfig
+        from pipeline.simulate.generate import simulate_logs
+
+        config = SimulateConfig(
+            sessions=sessions_for(steps),
+            users=2000,
+            files=files,
+            format="mcap",
+            compression="zstd",
+            prompts=200,
+            pairs=1000,
+        )
+        _say(f"simulating {config.sessions} sessions (~{steps} steps) into {logdir}")
+        simulate_logs(logdir, config, RewardSpec())
+    manifest = json.loads(manifest_path.read_text())
+    return int(manifest["counts"]["episodes"]["steps"])
+
+
+def _run_child(args: list[str]) -> Measurement:
+    """Run this script in a fresh interpreter with ``args``; its JSON line as a Measurement."""
+    env = {
+        **os.environ,
+        "RLPIPE_ANON_KEY": ANON_KEY,
+        "HF_HUB_OFFLINE": "1",
+        "HF_DATASETS_OFFLINE": "1",
+    }
+    proc = subprocess.run(
+        [sys.executable, str(Path(__file__).resolve()), *args],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    if proc.returncode != 0:
+        tail = "\n".join(proc.stderr.strip().splitlines()[-15:])
+        raise RuntimeError(f"child {' '.join(args)} exited {proc.returncode}:\n{tail}")
+    return Measurement(**json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def bench_size(root: Path, steps: int, args: argparse.Namespace) -> SizeResult:
+    """Simulate (or reuse) the logs of one size and measure baseline and ingest on them."""
+    logdir = root / str(steps)
+    actual = ensure_logs(logdir, steps, args.files)
+    _say(f"{steps}: baseline read of {actual} steps")
+    baseline = _run_child(["--measure", "baseline", "--logdir", str(logdir)])
+    _say(f"{steps}: full ingest, workers={args.workers}")
+    with tempfile.TemporaryDirectory(prefix="rlpipe-bench-ingest-") as scratch:
+        try:
+            ingest = _run_child(
+                [
+                    "--measure",
+                    "ingest",
+                    "--logdir",
+                    str(logdir),
+                    "--scratch",
+                    scratch,
+                    "--workers",
+                    str(args.workers),
+                ]
+            )
+        except RuntimeError as exc:
+            return SizeResult(steps, actual, baseline, None, str(exc))
+    return SizeResult(steps, actual, baseline, ingest)
+
+
+def _row(result: SizeResult) -> list[str]:
+    b, i = result.baseline, result.ingest
+    na = "-"
+    return [
+        f"{result.requested_steps:,}",
+        f"{result.steps:,}",
+        f"{b.events:,}",
+        f"{i.events:,}" if i else na,
+        f"{b.events_per_s:,.0f}",
+        f"{i.events_per_s:,.0f}" if i else na,
+        f"{i.events_per_s / b.events_per_s:.3f}" if i else na,
+        f"{b.rss_mib:.0f}",
+        f"{i.rss_self_mib:.0f}" if i else na,
+        f"{i.rss_children_mib:.0f}" if i else na,
+        f"{i.rss_mib:.0f}" if i else na,
+    ]
+
+
+HEADER = [
+    "size",
+    "steps",
+    "events(base)",
+    "events(ingest)",
+    "base ev/s",
+    "ingest ev/s",
+    "ratio",
+    "base RSS",
+    "ingest self",
+    "ingest workers",
+    "ingest RSS",
+]
+
+
+def print_table(results: list[SizeResult]) -> None:
+    """Aligned table; RSS columns in MiB (ingest RSS = max(self, workers))."""
+    rows = [HEADER, *(_row(r) for r in results)]
+    widths = [max(len(row[c]) for row in rows) for c in range(len(HEADER))]
+    for row in rows:
+        print("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)))
+    print("(RSS in MiB; ratio = ingest ev/s / baseline ev/s; ingest RSS = max(self, workers))")
+
+
+def check_targets(small: SizeResult, large: SizeResult) -> list[str]:
+    """Print the targets and their verdicts; return the missed ones."""
+    missed = []
+    print(
+        f"\ntargets: ratio >= {MIN_RATIO}, ingest RSS <= {MAX_RSS_MIB:.0f} MiB, "
+        f"RSS {large.requested_steps:,}/{small.requested_steps:,} <= {MAX_RSS_GROWTH}"
+    )
+    for r in (small, large):
+        if r.ingest is None:
+            missed.append(f"{r.requested_steps:,}: ingest failed: {r.ingest_error}")
+            continue
+        if r.ingest.events != r.baseline.events:
+            print(
+                f"note: {r.requested_steps:,}: ingest read {r.ingest.events:,} events, "
+                f"baseline {r.baseline.events:,}"
+            )
+        ratio = r.ingest.events_per_s / r.baseline.events_per_s
+        if ratio < MIN_RATIO:
+            missed.append(f"{r.requested_steps:,}: ratio {ratio:.3f} < {MIN_RATIO}")
+        if r.ingest.rss_mib > MAX_RSS_MIB:
+            missed.append(
+                f"{r.requested_steps:,}: ingest RSS {r.ingest.rss_mib:.0f} MiB > {MAX_RSS_MIB:.0f}"
+            )
+    if small.ingest and large.ingest:
+        growth = large.ingest.rss_mib / small.ingest.rss_mib
+        verdict = "bounded" if growth <= MAX_RSS_GROWTH else "GROWING"
+        print(
+            f"ingest RSS ratio {large.requested_steps:,}/{small.requested_steps:,}: "
+            f"{growth:.2f} ({verdict})"
+        )
+        if growth > MAX_RSS_GROWTH:
+            missed.append(f"ingest RSS grows {growth:.2f}x > {MAX_RSS_GROWTH} from small to large")
+    for line in missed:
+        print(f"TARGET MISSED: {line}")
+    if not missed:
+        print("all targets met")
+    return missed
+
+
+def _say(message: str) -> None:
+    print(f"[bench/ingest] {message}", file=sys.stderr, flush=True)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        description="Ingest events/s and peak RSS vs. a plain mcap+orjson read, at two sizes.",
+    )
+    parser.add_argument(
+        "--steps", type=int, default=1_000_000, help="interaction.step records, large size"
+    )
+    parser.add_argument(
+        "--small-steps", type=int, default=250_000, help="interaction.step records, small size"
+    )
+    parser.add_argument("--files", type=int, default=8, help="MCAP files per log directory")
+    parser.add_argument("--workers", type=int, default=2, help="IngestConfig.workers")
+    parser.add_argument(
+        "--keep",
+        type=Path,
+        help="keep the simulated logs in DIR/<steps> and reuse them on the next run",
+    )
+    # Internal: one measurement in this (child) process.
+    parser.add_argument("--measure", choices=("baseline", "ingest"), help=argparse.SUPPRESS)
+    parser.add_argument("--logdir", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--scratch", type=Path, help=argparse.SUPPRESS)
+    return parser.parse_args(argv)
+
+
+def run_bench(args: argparse.Namespace, root: Path) -> None:
+    results = [bench_size(root, n, args) for n in (args.small_steps, args.steps)]
+    print(f"\ningest benchmark: {args.files} MCAP files (zstd), workers={args.workers}")
+    print_table(results)
+    check_targets(*results)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.measure == "baseline":
+        measure_baseline(args.logdir)
+        return 0
+    if args.measure == "ingest":
+        measure_ingest(args.logdir, args.scratch, args.workers)
+        return 0
+    if args.keep is not None:
+        args.keep.mkdir(parents=True, exist_ok=True)
+        run_bench(args, args.keep)
+    else:
+        with tempfile.TemporaryDirectory(prefix="rlpipe-bench-logs-") as root:
+            run_bench(args, Path(root))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

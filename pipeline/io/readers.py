@@ -1,0 +1,648 @@
+"""Streaming readers for ingest: MCAP (json, protobuf), JSONL (optionally gzipped) and Parquet.
+
+A :class:`SourceReader` yields one :class:`RawRecord` per record and one :class:`SourceIssue`
+per damaged region, never raising for damaged input, and fills a :class:`SourceReport`
+(bytes, streaming sha256, records per topic, issues) once it is exhausted. Memory stays
+bounded: one MCAP chunk, one JSONL line or one Parquet batch at a time.
+
+MCAP chunks are checked here, not by ``mcap``: its readers treat an unknown compression
+string as uncompressed, check CRCs only when asked (and then raise), and a seeking or
+log-time-ordered reader yields nothing from a truncated file. So the data section is read
+with ``StreamReader(emit_chunks=True)`` and every chunk is decompressed, CRC-checked and
+split here; a damaged chunk becomes one issue and the rest of the file is still read.
+
+Damage and its codes:
+
+- MCAP: a file that does not start with the MCAP magic is ``not_mcap``. An empty file, a
+  part of the magic, or a file ending inside a record is ``truncated_file`` (every byte
+  present fits an MCAP file that was cut; what came before the cut is kept). A corrupt
+  record with bytes left after it (a wrong closing magic) is ``unreadable_file``. A chunk
+  with an unknown compression, a CRC mismatch, or bytes that do not decompress or parse is
+  one ``unknown_compression``/``crc_mismatch``/``decode_error`` with ``messages_lost``; a
+  message on an unknown channel, schema or encoding is one ``decode_error``.
+- JSONL: a last line without ``"\n"`` is ``truncated_file`` (writers end every line with
+  one), as is a gzip stream that ends early; a corrupt gzip stream is ``unreadable_file``.
+- Parquet: a file without a readable footer, or a row group that does not decode, is
+  ``unreadable_file``; the other row groups are still read.
+"""
+
+from __future__ import annotations
+
+import base64
+import glob
+import gzip
+import hashlib
+import os
+import zlib
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import lz4.frame
+import pyarrow as pa
+import pyarrow.parquet as pq
+import zstandard
+from google.protobuf.descriptor import FieldDescriptor
+from google.protobuf.message import Message as ProtoMessage
+from mcap.exceptions import InvalidMagic
+from mcap.reader import make_reader
+from mcap.records import Channel, Chunk, McapRecord, Message, MessageIndex, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap_protobuf.decoder import DecoderFactory
+
+from pipeline.io.records import DEFAULT_TOPICS, RawRecord, SourceIssue, SourceReport
+
+Item = RawRecord | SourceIssue
+
+SUFFIXES: dict[str, str] = {
+    ".jsonl.gz": "jsonl",
+    ".jsonl": "jsonl",
+    ".parquet": "parquet",
+    ".mcap": "mcap",
+}
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+MCAP_RECORD_LIMIT_BYTES = 1 << 30
+MAX_RAW_BYTES = 1 << 20
+READ_BLOCK_BYTES = 1 << 16
+PARQUET_BATCH_ROWS = 1024
+GLOB_CHARS = frozenset("*?[")
+
+
+def _suffix(path: Path) -> str | None:
+    return next((s for s in SUFFIXES if path.name.endswith(s)), None)
+
+
+def source_format(path: Path) -> str:
+    """``"mcap"``, ``"jsonl"`` or ``"parquet"`` by suffix (``.jsonl.gz`` is JSONL)."""
+    suffix = _suffix(Path(path))
+    if suffix is None:
+        raise ValueError(
+            f"{path}: unsupported log file suffix; expected one of {', '.join(SUFFIXES)}"
+        )
+    return SUFFIXES[suffix]
+
+
+def topic_of_file(path: Path, known: Mapping[str, str] | None = None) -> str | None:
+    """The topic of a JSONL or Parquet file, read from its name; None for MCAP.
+
+    With the format suffix removed, the rest of the name is the topic when it is a known
+    topic (a key of ``known``, by default :data:`DEFAULT_TOPICS`): ``interaction.step.jsonl``.
+    Otherwise the part before the first ``"."`` labels the file and the rest is the topic:
+    ``part-0000.interaction.step.jsonl`` -> ``interaction.step``. A name with no ``"."``
+    left is its own topic: ``events.parquet`` -> ``events``.
+    """
+    path = Path(path)
+    if source_format(path) == "mcap":
+        return None
+    stem = path.name[: -len(_suffix(path) or "")]
+    if stem in (DEFAULT_TOPICS if known is None else known):
+        return stem
+    _, dot, rest = stem.partition(".")
+    return rest if dot and rest else stem
+
+
+def _log_files(path: Path) -> list[Path]:
+    if path.is_dir():
+        return [p for p in path.rglob("*") if p.is_file() and _suffix(p)]
+    return [path] if path.is_file() and _suffix(path) else []
+
+
+def _expand(spec: str) -> list[Path]:
+    if GLOB_CHARS & set(spec):
+        return [f for match in glob.glob(spec, recursive=True) for f in _log_files(Path(match))]
+    path = Path(spec)
+    if path.is_file():
+        source_format(path)
+    return _log_files(path)
+
+
+def discover_sources(specs: Sequence[str]) -> list[Path]:
+    """Log files named by files, directories (searched recursively) or glob patterns.
+
+    Directories and globs contribute only files with a log suffix (``.mcap``, ``.jsonl``,
+    ``.jsonl.gz``, ``.parquet``); a file named explicitly must have one (``ValueError``).
+    Returns resolved paths, deduplicated and sorted. Raises ``FileNotFoundError`` naming
+    the first spec that matches no log file.
+    """
+    found: set[Path] = set()
+    for spec in specs:
+        paths = _expand(str(spec))
+        if not paths:
+            raise FileNotFoundError(f"log source {spec!r} matches no {', '.join(SUFFIXES)} file")
+        found.update(p.resolve() for p in paths)
+    return sorted(found, key=str)
+
+
+class _HashingFile:
+    """A binary file read front to back that hashes every byte it hands out.
+
+    Reads never go past the size the file had when opened, so a corrupt length field
+    cannot make a reader allocate more than the file holds.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self._fh = open(path, "rb")
+        self.size = os.fstat(self._fh.fileno()).st_size
+        self.count = 0
+        self.head = b""
+        self._sha256 = hashlib.sha256()
+
+    def read(self, n: int | None = -1) -> bytes:
+        left = self.size - self.count
+        data = self._fh.read(left if n is None or n < 0 else min(n, left))
+        self._sha256.update(data)
+        self.count += len(data)
+        if len(self.head) < len(MCAP_MAGIC):
+            self.head = (self.head + data)[: len(MCAP_MAGIC)]
+        return data
+
+    def drain(self) -> None:
+        """Read (and hash) whatever the consumer left unread."""
+        while self.read(READ_BLOCK_BYTES):
+            pass
+
+    def hexdigest(self) -> str:
+        return self._sha256.hexdigest()
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+class SourceReader:
+    """Iterate one log file as records and issues; ``report`` is complete after iteration.
+
+    ``topics`` maps topics to record kinds; a record on an unmapped topic has kind None.
+    ``source_name`` (default ``str(path)``) is the ``source`` of every record and issue.
+    ``bytes_read`` says how far into the file reading has got.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        topics: Mapping[str, str] = DEFAULT_TOPICS,
+        *,
+        source_name: str | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self.topics = topics
+        self.source = str(path) if source_name is None else source_name
+        self.format = source_format(self.path)
+        self.report = SourceReport(self.source, self.format, 0, "")
+        self._file: _HashingFile | None = None
+
+    @property
+    def bytes_read(self) -> int:
+        return 0 if self._file is None else self._file.count
+
+    def __iter__(self) -> Iterator[Item]:
+        self.report = SourceReport(self.source, self.format, 0, "")
+        self._file = _HashingFile(self.path)
+        try:
+            for item in self._items(self._file):
+                self._count(item)
+                yield item
+            self._file.drain()
+            self.report.bytes, self.report.sha256 = self._file.count, self._file.hexdigest()
+        finally:
+            self._file.close()
+
+    def _items(self, raw: _HashingFile) -> Iterator[Item]:
+        if self.format == "mcap":
+            return _McapSource(self.path, self.source, self.topics).items(raw)
+        topic = topic_of_file(self.path, self.topics) or ""
+        kind = self.topics.get(topic)
+        if self.format == "jsonl":
+            return _jsonl_items(raw, self.path, self.source, topic, kind)
+        raw.drain()  # pyarrow reads by random access: hash the file first
+        return _parquet_items(self.path, self.source, topic, kind)
+
+    def _count(self, item: Item) -> None:
+        if isinstance(item, SourceIssue):
+            self.report.issues.append(item)
+        else:
+            self.report.records[item.topic] = self.report.records.get(item.topic, 0) + 1
+
+
+def read_source(
+    path: Path, topics: Mapping[str, str] = DEFAULT_TOPICS, *, source_name: str | None = None
+) -> Iterator[Item]:
+    """Records and issues of one log file; use :class:`SourceReader` to get its report."""
+    return iter(SourceReader(path, topics, source_name=source_name))
+
+
+def _keepable(data: bytes) -> bytes | None:
+    return data if len(data) <= MAX_RAW_BYTES else None
+
+
+# --- JSONL lines ----------------------------------------------------------------------------------
+
+
+def _jsonl_items(
+    raw: _HashingFile, path: Path, source: str, topic: str, kind: str | None
+) -> Iterator[Item]:
+    """One record per non-blank line; a last line without ``"\\n"`` means the file was cut.
+
+    Blank lines (empty or whitespace only) are skipped but keep their line numbers. Line
+    contents are not checked here: ingest parses and validates them.
+    """
+    read = raw.read
+    if path.name.endswith(".gz"):
+        # read1: one decompression step per call, so a cut loses no data decompressed before it
+        read = gzip.GzipFile(fileobj=raw, mode="rb").read1  # type: ignore[arg-type]
+    buffer = bytearray()
+    line = 0
+    try:
+        while block := read(READ_BLOCK_BYTES):
+            searched = len(buffer)
+            buffer += block
+            start = 0
+            while (end := buffer.find(b"\n", max(start, searched))) >= 0:
+                line += 1
+                payload = bytes(buffer[start:end])
+                if payload.strip():
+                    yield RawRecord(kind, topic, payload, source, f"line={line}")
+                start = end + 1
+            del buffer[:start]
+    except EOFError as exc:
+        yield _jsonl_cut(bytes(buffer), line + 1, source, f"gzip stream ends early ({exc})")
+        return
+    except (gzip.BadGzipFile, zlib.error) as exc:
+        yield SourceIssue(
+            "unreadable_file",
+            f"corrupt gzip stream after line {line}, rest of the file not read: {exc}",
+            source,
+            f"line={line + 1}",
+            raw=_keepable(bytes(buffer)) if buffer else None,
+        )
+        return
+    if bytes(buffer).strip():
+        yield _jsonl_cut(bytes(buffer), line + 1, source, "last line has no trailing newline")
+
+
+def _jsonl_cut(tail: bytes, line: int, source: str, why: str) -> SourceIssue:
+    return SourceIssue(
+        "truncated_file",
+        f"file cut at line {line}: {why}; {len(tail)} bytes of a partial line dropped",
+        source,
+        f"line={line}",
+        raw=_keepable(tail) if tail else None,
+    )
+
+
+# --- Parquet rows ---------------------------------------------------------------------------------
+
+
+def drop_nulls(value: Any) -> Any:
+    """A Parquet row as a JSON record: mapping entries whose value is None are absent fields."""
+    if isinstance(value, dict):
+        return {k: drop_nulls(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list):
+        return [drop_nulls(v) for v in value]
+    return value
+
+
+def _parquet_items(path: Path, source: str, topic: str, kind: str | None) -> Iterator[Item]:
+    """One record per row, a batch at a time; an unreadable row group is one issue.
+
+    Row groups are independent, so reading goes on with the next one after a damaged one;
+    row numbers stay those of the file.
+    """
+    try:
+        parquet = pq.ParquetFile(path)
+    except (pa.ArrowException, OSError) as exc:
+        yield SourceIssue("unreadable_file", f"not a readable Parquet file: {exc}", source, "row=0")
+        return
+    with parquet:
+        first = 0
+        for group in range(parquet.num_row_groups):
+            yield from _row_group_items(parquet, group, first, source, topic, kind)
+            first += parquet.metadata.row_group(group).num_rows
+
+
+def _row_group_items(
+    parquet: pq.ParquetFile, group: int, first: int, source: str, topic: str, kind: str | None
+) -> Iterator[Item]:
+    rows = parquet.metadata.row_group(group).num_rows
+    row = first
+    try:
+        for batch in parquet.iter_batches(batch_size=PARQUET_BATCH_ROWS, row_groups=[group]):
+            for values in batch.to_pylist(maps_as_pydicts="strict"):
+                yield RawRecord(kind, topic, drop_nulls(values), source, f"row={row}")
+                row += 1
+    except (pa.ArrowException, OSError, KeyError) as exc:
+        yield SourceIssue(
+            "unreadable_file",
+            f"row group {group} (rows {first}..{first + rows - 1}) unreadable at row {row}: {exc}",
+            source,
+            f"row={row}",
+            messages_lost=first + rows - row,
+        )
+
+
+# --- protobuf messages as JSON records ------------------------------------------------------------
+
+
+def protobuf_to_dict(message: ProtoMessage) -> dict[str, Any]:
+    """A protobuf message as the JSON record it mirrors, keyed by proto field names.
+
+    Integers stay ints (``MessageToDict`` would make int64 strings), nested messages become
+    dicts, maps dicts, enums their names, bytes base64 (the proto3 JSON mapping). Fields with
+    presence (messages, ``optional``, oneofs) appear only when set; plain proto3 scalars
+    always appear. Empty repeated fields are left out (proto3 cannot tell them from absent
+    ones; the schemas never allow an empty list); maps always appear, empty or not.
+    """
+    record: dict[str, Any] = {}
+    for field in message.DESCRIPTOR.fields:
+        value = getattr(message, field.name)
+        if _is_map(field):
+            value_field = field.message_type.fields_by_name["value"]
+            record[field.name] = {k: _proto_value(value_field, v) for k, v in value.items()}
+        elif field.is_repeated:
+            if len(value):
+                record[field.name] = [_proto_value(field, v) for v in value]
+        elif not field.has_presence or message.HasField(field.name):
+            record[field.name] = _proto_value(field, value)
+    return record
+
+
+def _is_map(field: FieldDescriptor) -> bool:
+    return bool(field.message_type and field.message_type.GetOptions().map_entry)
+
+
+def _proto_value(field: FieldDescriptor, value: Any) -> Any:
+    if field.type in (FieldDescriptor.TYPE_MESSAGE, FieldDescriptor.TYPE_GROUP):
+        return protobuf_to_dict(value)
+    if field.type == FieldDescriptor.TYPE_ENUM:
+        named = field.enum_type.values_by_number.get(value)
+        return named.name if named else value
+    if field.type == FieldDescriptor.TYPE_BYTES:
+        return base64.b64encode(value).decode("ascii")
+    return value
+
+
+# --- MCAP chunks, channels and messages -----------------------------------------------------------
+
+
+@dataclass
+class _RejectedChunk:
+    """A chunk whose messages are not yielded; its issue waits for the message indexes after it.
+
+    ``counted`` is the number of messages parsed from the chunk when it could be parsed;
+    otherwise the Message Index records that follow the chunk give the count.
+    """
+
+    code: str
+    message: str
+    position: str
+    counted: int | None
+    indexed: int | None = None
+
+    def issue(self, source: str) -> SourceIssue:
+        lost = self.counted if self.counted is not None else self.indexed
+        return SourceIssue(self.code, self.message, source, self.position, messages_lost=lost)
+
+
+class _Damage(Exception):
+    """Why a chunk or a message yields no record; ``counted`` is a chunk's parsed messages."""
+
+    def __init__(self, code: str, message: str, counted: int | None = None) -> None:
+        super().__init__(message)
+        self.code = code
+        self.counted = counted
+
+
+def _decompress(chunk: Chunk) -> bytes:
+    if chunk.compression == "":
+        return chunk.data
+    if chunk.compression == "zstd":
+        return zstandard.ZstdDecompressor().decompress(
+            chunk.data, max_output_size=chunk.uncompressed_size
+        )
+    if chunk.compression == "lz4":
+        return lz4.frame.decompress(chunk.data)
+    raise _Damage(
+        "unknown_compression",
+        f"unknown chunk compression {chunk.compression!r} (known: '', 'zstd', 'lz4')",
+    )
+
+
+def _parse_chunk(payload: bytes, chunk: Chunk) -> list[McapRecord]:
+    return breakup_chunk(replace(chunk, compression="", data=payload))
+
+
+def _message_count(payload: bytes, chunk: Chunk) -> int | None:
+    try:
+        return sum(isinstance(r, Message) for r in _parse_chunk(payload, chunk))
+    # Parsing damaged bytes can fail in any step (struct, UTF-8, lengths).
+    except Exception:
+        return None
+
+
+def _chunk_records(chunk: Chunk) -> list[McapRecord]:
+    """The records of a chunk, decompressed and CRC-checked; raises :class:`_Damage`."""
+    try:
+        payload = _decompress(chunk)
+    except _Damage:
+        raise
+    # zstandard and lz4 raise library-specific errors for corrupt frames.
+    except Exception as exc:
+        raise _Damage("decode_error", f"chunk does not decompress: {exc}") from exc
+    if chunk.uncompressed_crc:
+        actual = zlib.crc32(payload)
+        if actual != chunk.uncompressed_crc:
+            raise _Damage(
+                "crc_mismatch",
+                f"chunk CRC {actual:#010x}, recorded {chunk.uncompressed_crc:#010x}",
+                _message_count(payload, chunk),
+            )
+    if len(payload) != chunk.uncompressed_size:
+        raise _Damage(
+            "decode_error",
+            f"chunk decompresses to {len(payload)} bytes, header says {chunk.uncompressed_size}",
+        )
+    try:
+        return _parse_chunk(payload, chunk)
+    except Exception as exc:
+        raise _Damage("decode_error", f"chunk records do not parse: {exc!r}") from exc
+
+
+def _message_position(message: Message) -> str:
+    return f"log_time={message.log_time} sequence={message.sequence} channel={message.channel_id}"
+
+
+class _McapSource:
+    """The channel and schema tables and decoders of one MCAP file, read front to back."""
+
+    def __init__(self, path: Path, source: str, topics: Mapping[str, str]) -> None:
+        self.path = path
+        self.source = source
+        self.topics = topics
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self._summary: tuple[dict[int, Schema], dict[int, Channel]] | None = None
+        self._protobuf = DecoderFactory()
+        self._decoders: dict[int, Callable[[bytes], Any] | str] = {}
+        self._rejected: _RejectedChunk | None = None
+        self._chunks = 0
+        self._messages = 0
+
+    def items(self, raw: _HashingFile) -> Iterator[Item]:
+        reader = StreamReader(
+            raw,  # type: ignore[arg-type]
+            skip_magic=False,
+            emit_chunks=True,
+            record_size_limit=MCAP_RECORD_LIMIT_BYTES,
+        )
+        records = iter(reader.records)
+        start = len(MCAP_MAGIC)
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                break
+            # A cut or a corrupt record can break any step of parsing, not just McapError.
+            except Exception as exc:
+                yield from self._flush()
+                yield self._stopped(exc, raw, start)
+                return
+            if not isinstance(record, MessageIndex):
+                yield from self._flush()
+            yield from self._record(record, start)
+            start = raw.count
+        yield from self._flush()
+
+    def _stopped(self, exc: Exception, raw: _HashingFile, start: int) -> SourceIssue:
+        """The issue for a parse failure: not MCAP, a cut (no bytes left) or corruption."""
+        reason = f"{type(exc).__name__}: {exc}"
+        if not MCAP_MAGIC.startswith(raw.head):
+            message = f"not an MCAP file: it does not start with the MCAP magic ({reason})"
+            return SourceIssue("not_mcap", message, self.source, "offset=0")
+        salvaged = f"{self._messages} messages salvaged from bytes 0..{start} of {raw.size}"
+        # InvalidMagic here is the closing magic: bytes are there, but wrong.
+        if raw.count >= raw.size and not isinstance(exc, InvalidMagic):
+            code, what = "truncated_file", "file cut inside a record"
+        else:
+            code, what = "unreadable_file", "corrupt record, rest of the file not read"
+        return SourceIssue(code, f"{what} ({reason}); {salvaged}", self.source, f"offset={start}")
+
+    def _record(self, record: McapRecord, start: int) -> Iterator[Item]:
+        if isinstance(record, Schema):
+            self.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            self.channels[record.id] = record
+        elif isinstance(record, Message):
+            yield self._message(record)
+        elif isinstance(record, Chunk):
+            yield from self._chunk(record, start)
+        elif isinstance(record, MessageIndex) and self._rejected is not None:
+            self._rejected.indexed = (self._rejected.indexed or 0) + len(record.records)
+
+    def _chunk(self, chunk: Chunk, start: int) -> Iterator[Item]:
+        index = self._chunks
+        self._chunks += 1
+        try:
+            records = _chunk_records(chunk)
+        except _Damage as exc:
+            message = f"chunk {index} at byte {start}: {exc}; its messages are dropped"
+            where = f"chunk={index} offset={start}"
+            self._rejected = _RejectedChunk(exc.code, message, where, exc.counted)
+            return
+        for record in records:
+            yield from self._record(record, start)
+
+    def _flush(self) -> Iterator[SourceIssue]:
+        if self._rejected is not None:
+            yield self._rejected.issue(self.source)
+            self._rejected = None
+
+    def _message(self, message: Message) -> Item:
+        position = _message_position(message)
+        try:
+            channel = self._channel(message.channel_id)
+            payload = self._decode(channel, message)
+        except _Damage as exc:
+            return SourceIssue(
+                "decode_error", str(exc), self.source, position, 1, _keepable(message.data)
+            )
+        self._messages += 1
+        return RawRecord(
+            self.topics.get(channel.topic),
+            channel.topic,
+            payload,
+            self.source,
+            position,
+            message.log_time,
+        )
+
+    def _summary_tables(self) -> tuple[dict[int, Schema], dict[int, Channel]]:
+        """Schemas and channels of the summary section, for definitions lost with a chunk."""
+        if self._summary is None:
+            try:
+                with open(self.path, "rb") as fh:
+                    summary = make_reader(fh).get_summary()
+            # A damaged file may have no usable summary; the data section is all there is.
+            except Exception:
+                summary = None
+            self._summary = (summary.schemas, summary.channels) if summary else ({}, {})
+        return self._summary
+
+    def _channel(self, channel_id: int) -> Channel:
+        channel = self.channels.get(channel_id) or self._summary_tables()[1].get(channel_id)
+        if channel is None:
+            raise _Damage("decode_error", f"no channel record with id {channel_id}")
+        return channel
+
+    def _schema(self, channel: Channel) -> Schema | None:
+        if channel.schema_id == 0:
+            return None
+        schema = self.schemas.get(channel.schema_id)
+        schema = schema or self._summary_tables()[0].get(channel.schema_id)
+        if schema is None:
+            raise _Damage(
+                "decode_error",
+                f"no schema record with id {channel.schema_id} for channel {channel.topic!r}",
+            )
+        return schema
+
+    def _decode(self, channel: Channel, message: Message) -> bytes | dict[str, Any]:
+        schema = self._schema(channel)
+        encoding = channel.message_encoding
+        if encoding == "json":
+            if schema is not None and schema.encoding != "jsonschema":
+                raise _Damage(
+                    "decode_error",
+                    f"json channel {channel.topic!r} has a {schema.encoding!r} schema, "
+                    "expected 'jsonschema' or none",
+                )
+            return bytes(message.data)
+        if encoding == "protobuf":
+            decode = self._protobuf_decoder(channel, schema)
+            try:
+                return protobuf_to_dict(decode(message.data))
+            except Exception as exc:
+                raise _Damage(
+                    "decode_error", f"protobuf message on {channel.topic!r} does not parse: {exc}"
+                ) from exc
+        raise _Damage(
+            "decode_error",
+            f"unsupported message encoding {encoding!r} on channel {channel.topic!r}",
+        )
+
+    def _protobuf_decoder(self, channel: Channel, schema: Schema | None) -> Callable[[bytes], Any]:
+        if schema is None or schema.encoding != "protobuf":
+            found = "no schema" if schema is None else f"a {schema.encoding!r} schema"
+            raise _Damage(
+                "decode_error",
+                f"protobuf channel {channel.topic!r} has {found}, expected 'protobuf'",
+            )
+        if schema.id not in self._decoders:
+            try:
+                decoder = self._protobuf.decoder_for("protobuf", schema)
+                self._decoders[schema.id] = decoder or f"no decoder for schema {schema.name!r}"
+            except Exception as exc:
+                self._decoders[schema.id] = f"schema {schema.name!r} is not a descriptor set: {exc}"
+        decoder = self._decoders[schema.id]
+        if isinstance(decoder, str):
+            raise _Damage("decode_error", decoder)
+        return decoder

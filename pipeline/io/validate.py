@@ -1,0 +1,525 @@
+"""Record validation for ingest: parse a payload, check it against its kind's schema and rules.
+
+A rejected record raises :class:`Rejection` with a stable reason code. Checks run in a fixed
+order so that a record with several problems always gets the same code: parsing
+(``invalid_utf8``, ``invalid_json``), then ``non_finite_number``, then ``schema_violation``,
+then the semantic rules of the kind (``missing_action``, ``propensity_out_of_range``,
+``action_probs_invalid``, ``timestamp_out_of_range``).
+
+The structural check is the kind's JSON Schema compiled by fastjsonschema, less the range
+rules that a more specific code owns (``propensity > 0`` and ``action_probs`` entries in
+[0, 1]), which the semantic rules enforce instead. Number arrays are checked for type and
+finiteness in one C-level pass rather than item by item; fastjsonschema still explains every
+structural failure.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from collections import Counter
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from functools import cache
+from typing import Any
+
+import fastjsonschema
+import orjson
+
+from pipeline.schemas import load_schema
+
+INVALID_UTF8 = "invalid_utf8"
+INVALID_JSON = "invalid_json"
+NON_FINITE_NUMBER = "non_finite_number"
+SCHEMA_VIOLATION = "schema_violation"
+MISSING_ACTION = "missing_action"
+PROPENSITY_OUT_OF_RANGE = "propensity_out_of_range"
+ACTION_PROBS_INVALID = "action_probs_invalid"
+TIMESTAMP_OUT_OF_RANGE = "timestamp_out_of_range"
+ACTION_SPACE_MISMATCH = "action_space_mismatch"
+UNKNOWN_TOPIC = "unknown_topic"
+REJECTION_CODES: tuple[str, ...] = (
+    INVALID_UTF8,
+    INVALID_JSON,
+    NON_FINITE_NUMBER,
+    SCHEMA_VIOLATION,
+    MISSING_ACTION,
+    PROPENSITY_OUT_OF_RANGE,
+    ACTION_PROBS_INVALID,
+    TIMESTAMP_OUT_OF_RANGE,
+    ACTION_SPACE_MISMATCH,
+    UNKNOWN_TOPIC,
+)
+
+PROBS_SUM_TOLERANCE = 1e-6
+PROPENSITY_TOLERANCE = 1e-9
+
+STEP = "interaction.step"
+OUTCOME = "interaction.outcome"
+PAIR = "preference.pair"
+PROMPT = "task.prompt"
+
+_OWNED_RULES: dict[str, tuple[tuple[str, ...], ...]] = {
+    STEP: (
+        ("properties", "propensity", "exclusiveMinimum"),
+        ("properties", "action_probs", "items", "minimum"),
+        ("properties", "action_probs", "items", "maximum"),
+    ),
+}
+_NUMBER_ARRAYS: dict[str, tuple[tuple[str, ...], ...]] = {
+    STEP: (
+        ("properties", "observation", "properties", "features", "items"),
+        ("properties", "action", "properties", "vector", "items"),
+        ("properties", "action_probs", "items"),
+    ),
+}
+_NUMBER_ITEMS = {"type": "number"}
+_NUMBER_TYPES = frozenset((int, float))
+_BRIEF_CHARS = 80
+
+
+class Rejection(Exception):
+    """Why a record was refused: a stable ``code`` and a ``message`` naming the field."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(code, message)
+        self.code = code
+        self.message = message
+
+    def __str__(self) -> str:
+        return f"{self.code}: {self.message}"
+
+
+def iso_to_ns(text: str) -> int:
+    """Nanoseconds since the Unix epoch of an ISO-8601 time; a time without zone is UTC."""
+    moment = datetime.fromisoformat(text.replace("Z", "+00:00"))
+    if moment.tzinfo is None:
+        moment = moment.replace(tzinfo=UTC)
+    delta = moment - datetime(1970, 1, 1, tzinfo=UTC)
+    return (delta.days * 86_400 + delta.seconds) * 1_000_000_000 + delta.microseconds * 1_000
+
+
+def parse_payload(payload: bytes | dict[str, Any]) -> dict[str, Any]:
+    """The record in a payload: JSON bytes (strict, UTF-8, an object) or a decoded mapping."""
+    if isinstance(payload, dict):
+        _reject_non_finite(payload)
+        return payload
+    try:
+        record = orjson.loads(payload)
+    except orjson.JSONDecodeError as exc:
+        raise _parse_failure(bytes(payload), exc) from None
+    if type(record) is not dict:
+        raise Rejection(INVALID_JSON, f"payload is a JSON {_json_type(record)}, not an object")
+    return record
+
+
+def _parse_failure(payload: bytes, exc: orjson.JSONDecodeError) -> Rejection:
+    try:
+        text = payload.decode("utf-8")
+    except UnicodeDecodeError as bad:
+        byte = payload[bad.start]
+        return Rejection(
+            INVALID_UTF8, f"payload is not UTF-8: byte 0x{byte:02x} at offset {bad.start}"
+        )
+    try:
+        lenient = json.loads(text)
+    except (ValueError, RecursionError):
+        return Rejection(INVALID_JSON, f"payload is not valid JSON: {exc}")
+    found = non_finite_path(lenient)
+    if found is not None:
+        path, value = found
+        return Rejection(NON_FINITE_NUMBER, _non_finite_message(path, value))
+    return Rejection(INVALID_JSON, f"payload is not valid JSON: {exc}")
+
+
+def _json_type(value: Any) -> str:
+    if isinstance(value, list):
+        return "array"
+    if isinstance(value, str):
+        return "string"
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "boolean"
+    return "number"
+
+
+def non_finite_path(value: Any, path: str = "") -> tuple[str, float] | None:
+    """``(dotted path, value)`` of the first NaN or infinity in a decoded value, else None."""
+    if isinstance(value, float):
+        return None if math.isfinite(value) else (path, value)
+    if isinstance(value, dict):
+        for key, item in value.items():
+            found = non_finite_path(item, f"{path}.{key}" if path else str(key))
+            if found is not None:
+                return found
+    elif isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            found = non_finite_path(item, f"{path}[{i}]")
+            if found is not None:
+                return found
+    return None
+
+
+def _non_finite_message(path: str, value: float) -> str:
+    if not path:
+        return "payload contains NaN/Infinity"
+    return f"{path}: {value!r} is not a finite number"
+
+
+def _reject_non_finite(record: Any) -> None:
+    found = non_finite_path(record)
+    if found is not None:
+        raise Rejection(NON_FINITE_NUMBER, _non_finite_message(*found))
+
+
+def _all_finite_numbers(values: list) -> bool:
+    """True when every value is an int or float and finite: one C-level pass for the lot."""
+    if not set(map(type, values)) <= _NUMBER_TYPES:
+        return False
+    try:
+        return math.isfinite(sum(values))
+    except OverflowError:
+        return False
+
+
+def _without(schema: dict[str, Any], paths: Iterable[tuple[str, ...]]) -> dict[str, Any]:
+    """A deep copy of ``schema`` with the keyword at each path (where present) removed."""
+    out = copy.deepcopy(schema)
+    for path in paths:
+        node: Any = out
+        for key in path[:-1]:
+            node = node.get(key) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(path[-1], None)
+    return out
+
+
+def _plain_number_items(
+    schema: dict[str, Any], paths: Iterable[tuple[str, ...]]
+) -> list[tuple[str, ...]]:
+    """The item-schema paths that say exactly ``{"type": "number"}`` (safe to check in bulk)."""
+    plain = []
+    for path in paths:
+        node: Any = schema
+        for key in path:
+            node = node.get(key) if isinstance(node, dict) else None
+        if node == _NUMBER_ITEMS:
+            plain.append(path)
+    return plain
+
+
+@cache
+def compiled_validators(kind: str) -> tuple[Callable[[Any], Any], Callable[[Any], Any]]:
+    """``(fast, explain)`` fastjsonschema validators of a kind's structural schema.
+
+    ``explain`` checks the schema less the owned range rules; ``fast`` also leaves out the
+    item rules of number arrays, which :class:`RecordValidator` checks in bulk.
+    """
+    structural = _without(load_schema(kind), _OWNED_RULES.get(kind, ()))
+    fast = _without(structural, _plain_number_items(structural, _NUMBER_ARRAYS.get(kind, ())))
+    return (
+        fastjsonschema.compile(fast, detailed_exceptions=False),
+        fastjsonschema.compile(structural),
+    )
+
+
+def _brief(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= _BRIEF_CHARS else text[: _BRIEF_CHARS - 3] + "..."
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def describe_schema_error(exc: fastjsonschema.JsonSchemaValueException) -> str:
+    """``"<field path>: <what is wrong>"`` for a fastjsonschema error."""
+    name = exc.name or "data"
+    path = name[len("data") :].lstrip(".") if name.startswith("data") else name
+    where = path or "record"
+    rule, value = exc.rule, exc.value
+    definition = exc.definition if isinstance(exc.definition, dict) else {}
+    if rule == "required" and isinstance(value, dict):
+        missing = [key for key in definition.get("required", ()) if key not in value]
+        if missing:
+            return f"{_join(path, missing[0])}: required property missing"
+    if rule == "additionalProperties" and isinstance(value, dict):
+        known = definition.get("properties", {})
+        extra = [key for key in value if key not in known]
+        if extra:
+            return f"{_join(path, str(extra[0]))}: additional property not allowed"
+    limit = definition.get(rule)
+    if rule == "type":
+        return f"{where}: {_brief(value)} is not of type {definition.get('type')!r}"
+    if rule == "minimum":
+        return f"{where}: {_brief(value)} is less than the minimum of {limit}"
+    if rule == "maximum":
+        return f"{where}: {_brief(value)} is greater than the maximum of {limit}"
+    if rule == "exclusiveMinimum":
+        return f"{where}: {_brief(value)} is less than or equal to the minimum of {limit}"
+    if rule == "exclusiveMaximum":
+        return f"{where}: {_brief(value)} is greater than or equal to the maximum of {limit}"
+    if rule == "enum":
+        return f"{where}: {_brief(value)} is not one of {definition.get('enum')}"
+    if rule in ("minLength", "maxLength") and isinstance(value, str):
+        bound = "at least" if rule == "minLength" else "at most"
+        return f"{where}: {len(value)} characters, expected {bound} {limit}"
+    if rule in ("minItems", "maxItems") and isinstance(value, list):
+        bound = "at least" if rule == "minItems" else "at most"
+        return f"{where}: {len(value)} items, expected {bound} {limit}"
+    if rule in ("minProperties", "maxProperties") and isinstance(value, dict):
+        bound = "at least" if rule == "minProperties" else "at most"
+        return f"{where}: {len(value)} properties, expected {bound} {limit}"
+    message = exc.message
+    if message.startswith(name):
+        message = message[len(name) :].strip()
+    return f"{where}: {message}"
+
+
+class RecordValidator:
+    """Checks decoded records of one kind: schema, finiteness and the kind's semantic rules.
+
+    Timestamps must lie in ``[timestamp_min_ns, timestamp_max_ns]`` (inclusive).
+    """
+
+    def __init__(self, kind: str, *, timestamp_min_ns: int, timestamp_max_ns: int) -> None:
+        if not 0 <= timestamp_min_ns <= timestamp_max_ns:
+            raise ValueError(
+                f"timestamp bounds: need 0 <= timestamp_min_ns <= timestamp_max_ns, got "
+                f"{timestamp_min_ns} and {timestamp_max_ns}"
+            )
+        self.kind = kind
+        self.timestamp_min_ns = timestamp_min_ns
+        self.timestamp_max_ns = timestamp_max_ns
+        self._fast, self._explain = compiled_validators(kind)
+        self._semantic = {
+            STEP: self._check_step,
+            OUTCOME: self._check_outcome,
+            PAIR: self._check_pair,
+            PROMPT: self._check_prompt,
+        }[kind]
+
+    def validate(self, record: dict[str, Any]) -> None:
+        """Raise :class:`Rejection` unless ``record`` is a valid record of this kind."""
+        try:
+            self._fast(record)
+        except fastjsonschema.JsonSchemaValueException:
+            self._reject_structure(record)
+        self._semantic(record)
+
+    def _reject_structure(self, record: Any) -> None:
+        """Raise ``non_finite_number`` or ``schema_violation``; return if neither applies.
+
+        Called when a fast check fails; it returns only where that check was stricter than
+        the schema (a float subclass, a sum overflowing for finite numbers).
+        """
+        _reject_non_finite(record)
+        try:
+            self._explain(record)
+        except fastjsonschema.JsonSchemaValueException as exc:
+            raise Rejection(SCHEMA_VIOLATION, describe_schema_error(exc)) from None
+
+    def _check_timestamp(self, record: dict[str, Any]) -> None:
+        ts = record.get("timestamp_ns")
+        if ts is not None and not self.timestamp_min_ns <= ts <= self.timestamp_max_ns:
+            raise Rejection(
+                TIMESTAMP_OUT_OF_RANGE,
+                f"timestamp_ns: {ts} is outside [{self.timestamp_min_ns}, "
+                f"{self.timestamp_max_ns}] ({_utc_text(ts)})",
+            )
+
+    def _check_step(self, record: dict[str, Any]) -> None:
+        observation, action = record["observation"], record["action"]
+        probs = record.get("action_probs")
+        propensity = record.get("propensity")
+        numbers = list(record["latency_ms"].values())
+        for values in (observation.get("features"), action.get("vector"), probs):
+            if values is not None:
+                numbers += values
+        if propensity is not None:
+            numbers.append(propensity)
+        if not _all_finite_numbers(numbers):
+            self._reject_structure(record)
+        if "id" not in action and "vector" not in action:
+            raise Rejection(MISSING_ACTION, "action: has neither id (discrete) nor vector")
+        if propensity is not None:
+            _check_propensity(propensity, discrete="id" in action)
+        if probs is not None:
+            _check_action_probs(probs, action.get("id"), propensity)
+        self._check_timestamp(record)
+
+    def _check_outcome(self, record: dict[str, Any]) -> None:
+        _check_finite("value", record["value"])
+        self._check_timestamp(record)
+
+    def _check_pair(self, record: dict[str, Any]) -> None:
+        if "margin" in record:
+            _check_finite("margin", record["margin"])
+        self._check_timestamp(record)
+
+    def _check_prompt(self, record: dict[str, Any]) -> None:
+        self._check_timestamp(record)
+
+
+def _check_finite(path: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise Rejection(NON_FINITE_NUMBER, _non_finite_message(path, value))
+
+
+def _utc_text(ts: float) -> str:
+    try:
+        moment = datetime.fromtimestamp(ts / 1e9, tz=UTC)
+    except (OverflowError, OSError, ValueError):
+        return "not a representable date"
+    return moment.strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def _check_propensity(propensity: float, discrete: bool) -> None:
+    if discrete and not 0 < propensity <= 1:
+        raise Rejection(
+            PROPENSITY_OUT_OF_RANGE,
+            f"propensity: {propensity!r} is outside (0, 1] (a discrete action's probability)",
+        )
+    if not discrete and not propensity > 0:
+        raise Rejection(
+            PROPENSITY_OUT_OF_RANGE,
+            f"propensity: {propensity!r} is not > 0 (a continuous action's density)",
+        )
+
+
+def _check_action_probs(
+    probs: Sequence[float], action_id: int | None, propensity: float | None
+) -> None:
+    if not (min(probs) >= 0 and max(probs) <= 1):
+        i, p = next((i, p) for i, p in enumerate(probs) if not 0 <= p <= 1)
+        raise Rejection(ACTION_PROBS_INVALID, f"action_probs[{i}]: {p!r} is outside [0, 1]")
+    total = sum(probs)
+    if abs(total - 1.0) > PROBS_SUM_TOLERANCE:
+        raise Rejection(
+            ACTION_PROBS_INVALID,
+            f"action_probs: sum is {total!r}, not within {PROBS_SUM_TOLERANCE:g} of 1",
+        )
+    if action_id is None:
+        return
+    if action_id >= len(probs):
+        raise Rejection(
+            ACTION_PROBS_INVALID,
+            f"action.id: {action_id} is out of range of action_probs ({len(probs)} entries)",
+        )
+    if propensity is not None:
+        expected = probs[int(action_id)]
+        if abs(propensity - expected) > PROPENSITY_TOLERANCE:
+            raise Rejection(
+                ACTION_PROBS_INVALID,
+                f"propensity: {propensity!r} differs from action_probs[{action_id}] = "
+                f"{expected!r} by more than {PROPENSITY_TOLERANCE:g}",
+            )
+
+
+def _action_kind(action: dict[str, Any]) -> str | None:
+    if "id" in action:
+        return "discrete"
+    if "vector" in action:
+        return "continuous"
+    return None
+
+
+def _majority(counts: Counter) -> Any:
+    """Most frequent value; ties go to the smallest, with None smallest of all."""
+    if not counts:
+        return None
+    return min(counts, key=lambda v: (-counts[v], v is not None, v if v is not None else 0))
+
+
+@dataclass
+class ActionSpace:
+    """Dimensions of one dataset's steps: action kind, number of actions, vector and features.
+
+    Accumulate with :meth:`observe` over validated ``interaction.step`` records, take the
+    majority with :meth:`resolve`, then :meth:`check` each record against the result. A
+    dimension that is None is unknown and not checked; a step without features fails a known
+    ``feature_dim``.
+    """
+
+    action_kind: str | None = None
+    n_actions: int | None = None
+    vector_dim: int | None = None
+    feature_dim: int | None = None
+    counts: dict[str, Counter] = field(
+        default_factory=lambda: {
+            "action_kind": Counter(),
+            "n_actions": Counter(),
+            "action_id": Counter(),
+            "vector_dim": Counter(),
+            "feature_dim": Counter(),
+        },
+        repr=False,
+        compare=False,
+    )
+
+    def observe(self, record: dict[str, Any]) -> None:
+        """Count the dimensions of one step record."""
+        action = record["action"]
+        features = record["observation"].get("features")
+        self.counts["action_kind"][_action_kind(action)] += 1
+        self.counts["feature_dim"][None if features is None else len(features)] += 1
+        if "action_probs" in record:
+            self.counts["n_actions"][len(record["action_probs"])] += 1
+        if "id" in action:
+            self.counts["action_id"][int(action["id"])] += 1
+        if "vector" in action:
+            self.counts["vector_dim"][len(action["vector"])] += 1
+
+    def resolve(self) -> ActionSpace:
+        """The majority value of each dimension (ties: smallest); deterministic."""
+        counts = self.counts
+        kind = _majority(counts["action_kind"])
+        n_actions = _majority(counts["n_actions"])
+        if n_actions is None and kind == "discrete" and counts["action_id"]:
+            n_actions = max(counts["action_id"]) + 1
+        return ActionSpace(
+            action_kind=kind,
+            n_actions=n_actions if kind == "discrete" else None,
+            vector_dim=_majority(counts["vector_dim"]) if kind == "continuous" else None,
+            feature_dim=_majority(counts["feature_dim"]),
+        )
+
+    def check(self, record: dict[str, Any]) -> None:
+        """Raise ``action_space_mismatch`` where a step disagrees with this (resolved) space."""
+        action = record["action"]
+        kind = _action_kind(action)
+        if self.action_kind is not None and kind != self.action_kind:
+            raise _mismatch("action", f"{kind} action in a dataset of {self.action_kind} actions")
+        features = record["observation"].get("features")
+        got = None if features is None else len(features)
+        if self.feature_dim is not None and got != self.feature_dim:
+            raise _mismatch(
+                "observation.features",
+                f"{_dim(got, 'features')}, expected {_dim(self.feature_dim, 'features')}",
+            )
+        vector = action.get("vector")
+        if self.vector_dim is not None and vector is not None and len(vector) != self.vector_dim:
+            raise _mismatch(
+                "action.vector", f"{len(vector)} dimensions, expected {self.vector_dim}"
+            )
+        probs = record.get("action_probs")
+        if self.n_actions is not None and probs is not None and len(probs) != self.n_actions:
+            raise _mismatch(
+                "action_probs", f"{len(probs)} entries, expected n_actions = {self.n_actions}"
+            )
+        action_id = action.get("id")
+        if self.n_actions is not None and action_id is not None and action_id >= self.n_actions:
+            raise _mismatch(
+                "action.id", f"{action_id} is out of range for n_actions = {self.n_actions}"
+            )
+
+
+def _dim(n: int | None, what: str) -> str:
+    return f"no {what}" if n is None else f"{n} {what}"
+
+
+def _mismatch(path: str, what: str) -> Rejection:
+    return Rejection(ACTION_SPACE_MISMATCH, f"{path}: {what}")

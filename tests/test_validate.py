@@ -1,0 +1,548 @@
+"""Record validation: each reason code on a minimal record, agreement with jsonschema, the
+action space of a dataset, and exact agreement with the faults the simulator injects."""
+
+from __future__ import annotations
+
+import copy
+import json
+import pickle
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from mcap.reader import make_reader
+
+from pipeline.config import FaultsConfig, RewardSpec, SimulateConfig
+from pipeline.io.validate import (
+    ACTION_PROBS_INVALID,
+    ACTION_SPACE_MISMATCH,
+    INVALID_JSON,
+    INVALID_UTF8,
+    MISSING_ACTION,
+    NON_FINITE_NUMBER,
+    PROPENSITY_OUT_OF_RANGE,
+    REJECTION_CODES,
+    SCHEMA_VIOLATION,
+    TIMESTAMP_OUT_OF_RANGE,
+    UNKNOWN_TOPIC,
+    ActionSpace,
+    RecordValidator,
+    Rejection,
+    iso_to_ns,
+    parse_payload,
+)
+from pipeline.schemas import RECORD_KINDS, validator
+from pipeline.simulate.generate import simulate_logs
+
+T0 = 1_767_571_200_000_000_000  # 2026-01-05T00:00:00Z
+SECOND = 1_000_000_000
+TS_MIN = iso_to_ns("2000-01-01T00:00:00Z")
+TS_MAX = iso_to_ns("2100-01-01T00:00:00Z")
+
+STEP: dict[str, Any] = {
+    "event_id": "ev-1",
+    "episode_id": "ep-1",
+    "step": 0,
+    "user_id": "u-7",
+    "checkpoint": "ckpt-a",
+    "timestamp_ns": T0,
+    "observation": {"features": [0.5, 1.0, 0.0], "text": "def f(x):"},
+    "action": {"id": 1, "text": "return x"},
+    "propensity": 0.6,
+    "action_probs": [0.4, 0.6],
+    "latency_ms": {"queue": 3.0, "prefill": 41.5, "decode": 120.25, "network": 18.0, "render": 2},
+    "slices": {"language": "python"},
+    "terminal": False,
+}
+CONTINUOUS_STEP = {
+    **{k: v for k, v in STEP.items() if k not in ("action", "propensity", "action_probs")},
+    "action": {"vector": [0.1, -0.3]},
+    "propensity": 2.0,
+}
+OUTCOME = {"event_id": "ev-1", "kind": "accepted", "value": 1.0, "timestamp_ns": T0 + SECOND}
+PAIR = {
+    "pair_id": "pair-1",
+    "prompt": "What does `10 // 3` return?",
+    "chosen": "3",
+    "rejected": "3.33",
+    "annotator_id": "ann-1",
+    "margin": 1.5,
+    "timestamp_ns": T0,
+}
+PROMPT = {"prompt_id": "p-1", "prompt": "2 + 2 =", "answer": "4", "task_type": "arithmetic"}
+VALID = {
+    "interaction.step": STEP,
+    "interaction.outcome": OUTCOME,
+    "preference.pair": PAIR,
+    "task.prompt": PROMPT,
+}
+
+
+def check(kind: str, payload: bytes | dict) -> None:
+    """What ingest does with one payload: parse, then validate."""
+    RecordValidator(kind, timestamp_min_ns=TS_MIN, timestamp_max_ns=TS_MAX).validate(
+        parse_payload(payload)
+    )
+
+
+def rejection(kind: str, payload: bytes | dict) -> Rejection:
+    with pytest.raises(Rejection) as caught:
+        check(kind, payload)
+    return caught.value
+
+
+def changed(record: dict, path: str, value: Any) -> dict:
+    """A deep copy with the dotted ``path`` set to ``value`` (or deleted for ``DELETE``)."""
+    out = copy.deepcopy(record)
+    *parents, leaf = path.split(".")
+    node = out
+    for key in parents:
+        node = node[key]
+    if value is DELETE:
+        del node[leaf]
+    else:
+        node[leaf] = value
+    return out
+
+
+DELETE = object()
+
+
+def as_bytes(record: dict) -> bytes:
+    return json.dumps(record, allow_nan=True).encode()
+
+
+def test_iso_to_ns_is_exact_integer_nanoseconds():
+    assert iso_to_ns("1970-01-01T00:00:00Z") == 0
+    assert iso_to_ns("2026-01-05T00:00:00Z") == T0
+    assert iso_to_ns("2026-01-05T01:00:00+01:00") == T0
+    assert iso_to_ns("2000-01-01T00:00:00.000001Z") == 946_684_800_000_001_000
+    assert iso_to_ns("2000-01-01T00:00:00") == 946_684_800 * SECOND
+
+
+@pytest.mark.parametrize("kind", RECORD_KINDS)
+def test_valid_record_of_each_kind_passes_and_jsonschema_agrees(kind):
+    record = VALID[kind]
+    assert validator(kind).is_valid(record)
+    check(kind, as_bytes(record))
+    check(kind, copy.deepcopy(record))
+
+
+def test_continuous_action_with_density_above_one_passes():
+    assert validator("interaction.step").is_valid(CONTINUOUS_STEP)
+    check("interaction.step", as_bytes(CONTINUOUS_STEP))
+
+
+def test_optional_fields_may_be_absent():
+    minimal = {k: v for k, v in STEP.items() if k not in ("propensity", "action_probs")}
+    check("interaction.step", changed(minimal, "observation", {"text": "only text"}))
+    check("preference.pair", {k: v for k, v in PAIR.items() if k not in ("margin", "timestamp_ns")})
+    check("task.prompt", PROMPT)
+
+
+SCHEMA_CASES = [
+    ("interaction.step", "checkpoint", DELETE, "checkpoint: required property missing"),
+    ("interaction.step", "step", "4", "step: '4' is not of type 'integer'"),
+    ("interaction.step", "step", -1, "step: -1 is less than the minimum of 0"),
+    ("interaction.step", "terminal", "yes", "terminal: 'yes' is not of type 'boolean'"),
+    ("interaction.step", "debug_trace", "t-0", "debug_trace: additional property not allowed"),
+    ("interaction.step", "action.score", 1, "action.score: additional property not allowed"),
+    ("interaction.step", "latency_ms.render", DELETE, "latency_ms.render: required property"),
+    ("interaction.step", "latency_ms.queue", -2.0, "latency_ms.queue: -2.0 is less than"),
+    ("interaction.step", "event_id", "", "event_id: 0 characters, expected at least 1"),
+    ("interaction.step", "observation", {}, "observation: 0 properties, expected at least 1"),
+    ("interaction.step", "observation.features", [], "observation.features: 0 items"),
+    (
+        "interaction.step",
+        "observation.features",
+        [0.5, "x", 1.0],
+        "observation.features[1]: 'x' is not of type 'number'",
+    ),
+    (
+        "interaction.step",
+        "observation.features",
+        [0.5, True],
+        "observation.features[1]: True is not of type 'number'",
+    ),
+    ("interaction.step", "action_probs", [0.4, None], "action_probs[1]: None is not of type"),
+    ("interaction.step", "slices.language", 3, "slices.language: 3 is not of type 'string'"),
+    ("interaction.outcome", "kind", "liked", "kind: 'liked' is not one of ['accepted'"),
+    ("preference.pair", "margin", -0.5, "margin: -0.5 is less than the minimum of 0"),
+    ("task.prompt", "answer", 4, "answer: 4 is not of type 'string'"),
+]
+
+
+@pytest.mark.parametrize(("kind", "path", "value", "message"), SCHEMA_CASES)
+def test_schema_violation_names_the_field(kind, path, value, message):
+    record = changed(VALID[kind], path, value)
+    assert not validator(kind).is_valid(record)
+    for payload in (as_bytes(record), record):
+        error = rejection(kind, payload)
+        assert error.code == SCHEMA_VIOLATION
+        assert error.message.startswith(message), error.message
+
+
+NON_FINITE_JSON = [
+    (b'"features": [0.5, NaN, 0.0]', "observation.features[1]: nan is not a finite number"),
+    (b'"features": [0.5, Infinity, 0.0]', "observation.features[1]: inf is not a finite number"),
+    (b'"features": [-Infinity, 1.0, 0.0]', "observation.features[0]: -inf is not a finite number"),
+    (b'"features": [0.5, 1e400, 0.0]', "observation.features[1]: inf is not a finite number"),
+]
+
+
+@pytest.mark.parametrize(("literal", "message"), NON_FINITE_JSON)
+def test_non_finite_json_literal_is_named(literal, message):
+    payload = json.dumps(STEP).encode().replace(b'"features": [0.5, 1.0, 0.0]', literal)
+    assert literal in payload
+    error = rejection("interaction.step", payload)
+    assert (error.code, error.message) == (NON_FINITE_NUMBER, message)
+
+
+@pytest.mark.parametrize(
+    ("kind", "path", "value", "where"),
+    [
+        (
+            "interaction.step",
+            "observation.features",
+            [0.5, float("nan")],
+            "observation.features[1]",
+        ),
+        ("interaction.step", "action_probs", [0.4, float("inf")], "action_probs[1]"),
+        ("interaction.step", "propensity", float("nan"), "propensity"),
+        ("interaction.step", "latency_ms.decode", float("-inf"), "latency_ms.decode"),
+        ("interaction.step", "step", float("nan"), "step"),
+        ("interaction.outcome", "value", float("nan"), "value"),
+        ("preference.pair", "margin", float("inf"), "margin"),
+    ],
+)
+def test_non_finite_in_dict_payload_is_caught_by_parse_and_by_validate_alone(
+    kind, path, value, where
+):
+    record = changed(VALID[kind], path, value)
+    error = rejection(kind, record)
+    assert error.code == NON_FINITE_NUMBER
+    assert error.message.startswith(f"{where}: ")
+    validator_only = RecordValidator(kind, timestamp_min_ns=TS_MIN, timestamp_max_ns=TS_MAX)
+    with pytest.raises(Rejection) as caught:
+        validator_only.validate(record)
+    assert (caught.value.code, caught.value.message) == (error.code, error.message)
+
+
+def test_float_subclasses_from_typed_sources_pass():
+    record = changed(STEP, "observation.features", [np.float64(0.5), np.float64(1.0)])
+    check("interaction.step", record)
+
+
+MUTATION_PATHS = [
+    "step",
+    "timestamp_ns",
+    "observation.features",
+    "action.id",
+    "action.vector",
+    "propensity",
+    "action_probs",
+    "latency_ms.queue",
+    "slices.language",
+    "terminal",
+]
+MUTATION_VALUES = [
+    None,
+    True,
+    0,
+    -1,
+    1.5,
+    2.0,
+    "x",
+    [],
+    [0.5],
+    [0.3, 0.7],
+    [1, "a"],
+    [True, 0.5],
+    [1.5, -0.5],
+    {},
+    {"a": 1},
+]
+
+
+def test_every_record_jsonschema_rejects_is_rejected_and_schema_codes_agree():
+    """Random single-field mutations: the fast structural path never accepts what the schema
+    refuses, and every ``schema_violation`` is one that jsonschema also finds."""
+    rng = random.Random(0)
+    schema = validator("interaction.step")
+    for _ in range(600):
+        record = STEP
+        for _ in range(rng.randint(1, 2)):
+            path = rng.choice(MUTATION_PATHS)
+            record = changed(record, path, copy.deepcopy(rng.choice(MUTATION_VALUES)))
+        try:
+            check("interaction.step", record)
+        except Rejection as error:
+            assert error.code != SCHEMA_VIOLATION or not schema.is_valid(record), record
+        else:
+            assert schema.is_valid(record), record
+
+
+def test_parse_problems_come_first():
+    payload = json.dumps(STEP).encode()
+    error = rejection("interaction.step", b"\xff" + payload[1:])
+    assert error.code == INVALID_UTF8
+    assert error.message == "payload is not UTF-8: byte 0xff at offset 0"
+    inner = payload.replace(b"def f", b"d\xc3f")
+    offset = inner.index(b"\xc3")
+    error = rejection("interaction.step", inner)
+    assert (error.code, error.message) == (
+        INVALID_UTF8,
+        f"payload is not UTF-8: byte 0xc3 at offset {offset}",
+    )
+    error = rejection("interaction.step", payload[:40])
+    assert error.code == INVALID_JSON
+    assert error.message.startswith("payload is not valid JSON: unexpected end of data")
+    error = rejection("interaction.step", b"[1, 2]")
+    assert (error.code, error.message) == (INVALID_JSON, "payload is a JSON array, not an object")
+    assert rejection("interaction.step", b"").code == INVALID_JSON
+    assert rejection("interaction.step", b'{"a": "\\ud800"}').code == INVALID_JSON
+
+
+def test_non_finite_comes_before_schema_and_schema_before_semantics():
+    broken = changed(changed(STEP, "checkpoint", DELETE), "observation.features", [float("nan")])
+    assert rejection("interaction.step", broken).code == NON_FINITE_NUMBER
+    assert rejection("interaction.step", as_bytes(broken)).code == NON_FINITE_NUMBER
+    zero_and_missing = changed(changed(STEP, "propensity", 0.0), "latency_ms", DELETE)
+    error = rejection("interaction.step", zero_and_missing)
+    assert (error.code, error.message) == (
+        SCHEMA_VIOLATION,
+        "latency_ms: required property missing",
+    )
+
+
+SEMANTIC_CASES = [
+    (changed(STEP, "action", {"text": "x"}), MISSING_ACTION, "action: has neither id"),
+    (
+        changed(STEP, "propensity", 0.0),
+        PROPENSITY_OUT_OF_RANGE,
+        "propensity: 0.0 is outside (0, 1]",
+    ),
+    (
+        changed(changed(STEP, "propensity", 1.5), "action_probs", DELETE),
+        PROPENSITY_OUT_OF_RANGE,
+        "propensity: 1.5 is outside (0, 1]",
+    ),
+    (
+        changed(CONTINUOUS_STEP, "propensity", -1.0),
+        PROPENSITY_OUT_OF_RANGE,
+        "propensity: -1.0 is not > 0",
+    ),
+    (
+        changed(STEP, "action_probs", [1.5, -0.5]),
+        ACTION_PROBS_INVALID,
+        "action_probs[0]: 1.5 is outside [0, 1]",
+    ),
+    (
+        changed(STEP, "action_probs", [0.5, 0.6]),
+        ACTION_PROBS_INVALID,
+        "action_probs: sum is 1.1, not within 1e-06 of 1",
+    ),
+    (
+        changed(STEP, "propensity", 0.5),
+        ACTION_PROBS_INVALID,
+        "propensity: 0.5 differs from action_probs[1] = 0.6",
+    ),
+    (
+        changed(STEP, "action.id", 2),
+        ACTION_PROBS_INVALID,
+        "action.id: 2 is out of range of action_probs (2 entries)",
+    ),
+    (changed(STEP, "timestamp_ns", 0), TIMESTAMP_OUT_OF_RANGE, "timestamp_ns: 0 is outside"),
+    (
+        changed(STEP, "timestamp_ns", iso_to_ns("2200-01-01T00:00:00Z")),
+        TIMESTAMP_OUT_OF_RANGE,
+        "timestamp_ns: 7258118400000000000 is outside",
+    ),
+]
+
+
+@pytest.mark.parametrize(("record", "code", "message"), SEMANTIC_CASES)
+def test_semantic_rule_has_its_own_code(record, code, message):
+    error = rejection("interaction.step", as_bytes(record))
+    assert error.code == code
+    assert error.message.startswith(message), error.message
+
+
+def test_propensity_matching_action_probs_within_tolerance_passes():
+    check("interaction.step", changed(STEP, "propensity", 0.6 + 5e-10))
+    check("interaction.step", changed(STEP, "action_probs", [0.4 + 5e-7, 0.6]))
+
+
+def test_timestamp_rule_applies_to_every_kind_that_has_one():
+    late = iso_to_ns("2200-01-01T00:00:00Z")
+    for kind in ("interaction.outcome", "preference.pair"):
+        assert rejection(kind, changed(VALID[kind], "timestamp_ns", late)).code == (
+            TIMESTAMP_OUT_OF_RANGE
+        )
+    assert rejection("task.prompt", {**PROMPT, "timestamp_ns": 5}).code == TIMESTAMP_OUT_OF_RANGE
+    boundary = RecordValidator("interaction.outcome", timestamp_min_ns=T0, timestamp_max_ns=T0)
+    boundary.validate(changed(OUTCOME, "timestamp_ns", T0))
+
+
+def test_rejection_carries_code_and_message_and_pickles():
+    error = Rejection(MISSING_ACTION, "action: has neither id (discrete) nor vector")
+    assert str(error) == "missing_action: action: has neither id (discrete) nor vector"
+    again = pickle.loads(pickle.dumps(error))
+    assert (again.code, again.message) == (error.code, error.message)
+    assert UNKNOWN_TOPIC == "unknown_topic" and UNKNOWN_TOPIC in REJECTION_CODES
+    assert len(set(REJECTION_CODES)) == 10
+
+
+def test_bad_timestamp_bounds_are_refused():
+    with pytest.raises(ValueError, match="timestamp_min_ns <= timestamp_max_ns"):
+        RecordValidator("task.prompt", timestamp_min_ns=TS_MAX, timestamp_max_ns=TS_MIN)
+
+
+def step_with(features: int = 3, n_probs: int | None = 2, action_id: int = 1) -> dict:
+    record = changed(STEP, "observation.features", [0.5] * features)
+    record = changed(record, "action.id", action_id)
+    if n_probs is None:
+        return changed(changed(record, "action_probs", DELETE), "propensity", DELETE)
+    return changed(record, "action_probs", [1.0 / n_probs] * n_probs)
+
+
+def resolved(records: list[dict]) -> ActionSpace:
+    space = ActionSpace()
+    for record in records:
+        space.observe(record)
+    return space.resolve()
+
+
+def mismatch(space: ActionSpace, record: dict) -> str:
+    with pytest.raises(Rejection) as caught:
+        space.check(record)
+    assert caught.value.code == ACTION_SPACE_MISMATCH
+    return caught.value.message
+
+
+def test_action_space_takes_the_majority_and_rejects_the_minority():
+    records = [step_with(), step_with(), step_with(action_id=0), step_with(features=4, n_probs=3)]
+    space = resolved(records)
+    assert (space.action_kind, space.n_actions, space.vector_dim, space.feature_dim) == (
+        "discrete",
+        2,
+        None,
+        3,
+    )
+    for record in records[:3]:
+        space.check(record)
+    assert mismatch(space, records[3]) == "observation.features: 4 features, expected 3 features"
+    assert (
+        mismatch(space, step_with(n_probs=3)) == "action_probs: 3 entries, expected n_actions = 2"
+    )
+    assert mismatch(space, step_with(n_probs=None, action_id=2)) == (
+        "action.id: 2 is out of range for n_actions = 2"
+    )
+    no_features = changed(step_with(), "observation", {"text": "x"})
+    assert mismatch(space, no_features) == "observation.features: no features, expected 3 features"
+
+
+def test_action_space_without_action_probs_counts_actions_from_the_largest_id():
+    space = resolved([step_with(n_probs=None, action_id=a) for a in (0, 3, 1)])
+    assert space.n_actions == 4
+    space.check(step_with(n_probs=None, action_id=3))
+
+
+def test_mixed_action_kinds_and_vector_dims():
+    continuous = [changed(CONTINUOUS_STEP, "action.vector", [0.0, 1.0]) for _ in range(3)]
+    wide = changed(CONTINUOUS_STEP, "action.vector", [0.0, 1.0, 2.0])
+    space = resolved([*continuous, wide, step_with()])
+    assert (space.action_kind, space.vector_dim, space.n_actions) == ("continuous", 2, None)
+    assert mismatch(space, wide) == "action.vector: 3 dimensions, expected 2"
+    assert mismatch(space, step_with()) == (
+        "action: discrete action in a dataset of continuous actions"
+    )
+
+
+def test_action_space_ties_go_to_the_smallest_whatever_the_order():
+    records = [step_with(features=3), step_with(features=2), step_with(features=3)]
+    records.append(step_with(features=2))
+    assert resolved(records).feature_dim == 2
+    assert resolved(records[::-1]).feature_dim == 2
+    kinds = [step_with(), CONTINUOUS_STEP]
+    assert resolved(kinds).action_kind == resolved(kinds[::-1]).action_kind == "continuous"
+
+
+SIM = dict(sessions=50, users=10, files=1, prompts=5, pairs=10)
+FAULTS = FaultsConfig(schema_violation=0.05, nan=0.05, invalid_json=0.05)
+EXPECTED_CODES = {
+    "schema_violation": {SCHEMA_VIOLATION, PROPENSITY_OUT_OF_RANGE},
+    "nan": {NON_FINITE_NUMBER},
+    "invalid_json": {INVALID_JSON, INVALID_UTF8},
+}
+
+
+def without_nulls(value: Any) -> Any:
+    """A Parquet row as the record it was: absent optional fields are nulls in the columns."""
+    if isinstance(value, dict):
+        return {k: without_nulls(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list):
+        return [without_nulls(v) for v in value]
+    return value
+
+
+def read_payloads(log_dir: Path, manifest: dict) -> list[tuple[str, bytes | dict]]:
+    """``(topic, payload)`` of every record in file order, as a reader hands them to ingest."""
+    out: list[tuple[str, bytes | dict]] = []
+    for info in manifest["files"]:
+        path = log_dir / info["path"]
+        if info["format"] == "mcap":
+            with open(path, "rb") as fh:
+                reader = make_reader(fh)
+                out.extend((ch.topic, m.data) for _, ch, m in reader.iter_messages())
+        else:
+            topic = path.name.split(".", 1)[1].removesuffix(".parquet")
+            rows = pq.read_table(path).to_pylist(maps_as_pydicts="strict")
+            out.extend((topic, without_nulls(row)) for row in rows)
+    return out
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "parquet"])
+def test_rejected_records_are_exactly_the_injected_faults(tmp_path, fmt):
+    """Replacing faults keep every record in place, so the clean run names each position."""
+    clean_dir, faulty_dir = tmp_path / "clean", tmp_path / "faulty"
+    clean = simulate_logs(clean_dir, SimulateConfig(**SIM, format=fmt), RewardSpec())
+    faulty = simulate_logs(
+        faulty_dir, SimulateConfig(**SIM, format=fmt, faults=FAULTS), RewardSpec()
+    )
+    clean_payloads = read_payloads(clean_dir, clean)
+    faulty_payloads = read_payloads(faulty_dir, faulty)
+    assert len(clean_payloads) == len(faulty_payloads) > 300
+    validators = {
+        kind: RecordValidator(kind, timestamp_min_ns=TS_MIN, timestamp_max_ns=TS_MAX)
+        for kind in RECORD_KINDS
+    }
+    rejected: dict[tuple[str, str], str] = {}
+    accepted_steps = []
+    for (topic, original), (faulty_topic, payload) in zip(
+        clean_payloads, faulty_payloads, strict=True
+    ):
+        assert topic == faulty_topic
+        record = parse_payload(original)
+        key = (topic, record.get("event_id") or record.get("pair_id") or record["prompt_id"])
+        try:
+            faulty_record = parse_payload(payload)
+            validators[topic].validate(faulty_record)
+        except Rejection as error:
+            rejected[key] = error.code
+        else:
+            if topic == "interaction.step":
+                accepted_steps.append(faulty_record)
+    faults = {(e["topic"], e["event_id"]): e["fault"] for e in faulty["faults"]}
+    kinds = {"schema_violation", "nan"} | ({"invalid_json"} if fmt != "parquet" else set())
+    assert set(faults.values()) == kinds
+    assert set(rejected) == set(faults)
+    for key, code in rejected.items():
+        assert code in EXPECTED_CODES[faults[key]], (key, code)
+    space = resolved(accepted_steps)
+    assert (space.action_kind, space.n_actions) == ("discrete", 4)
+    for record in accepted_steps:
+        space.check(record)
