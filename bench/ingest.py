@@ -29,6 +29,7 @@ import resource
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +52,7 @@ class Measurement:
     seconds: float
     rss_self_mib: float
     rss_children_mib: float
+    rss_children_hwm_mib: float = 0.0
 
     @property
     def events_per_s(self) -> float:
@@ -77,13 +79,61 @@ def _peak_rss_mib(who: int) -> float:
     return resource.getrusage(who).ru_maxrss / 1024.0
 
 
-def _report(events: int, seconds: float) -> None:
+class ChildPeakSampler(threading.Thread):
+    """Samples the VmHWM (own peak RSS) of this process's child processes until stopped.
+
+    ru_maxrss of a child starts from its parent's peak at the time it was spawned (exec
+    keeps it), so RUSAGE_CHILDREN only bounds the workers' peak from above; VmHWM is the
+    peak of the worker's own address space. Sampling misses at most the last interval.
+    """
+
+    def __init__(self, interval_s: float = 0.05) -> None:
+        super().__init__(daemon=True)
+        self.interval_s = interval_s
+        self.peak_kib = 0
+        self._done = threading.Event()
+
+    def run(self) -> None:
+        while not self._done.wait(self.interval_s):
+            for pid in _child_pids():
+                self.peak_kib = max(self.peak_kib, _vm_hwm_kib(pid))
+
+    def stop(self) -> float:
+        """Stop sampling; the peak seen, in MiB."""
+        self._done.set()
+        self.join()
+        return self.peak_kib / 1024.0
+
+
+def _child_pids() -> list[int]:
+    pids = []
+    for children in Path("/proc/self/task").glob("*/children"):
+        try:
+            pids.extend(int(p) for p in children.read_text().split())
+        except OSError:
+            continue
+    return pids
+
+
+def _vm_hwm_kib(pid: int) -> int:
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return 0  # exited between listing and reading
+    for line in status.splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1])
+    return 0
+
+
+def _report(events: int, seconds: float, children_hwm_mib: float = 0.0) -> None:
     """Print the child's result as one JSON line on stdout (the parent reads the last line)."""
     result = {
         "events": events,
         "seconds": seconds,
         "rss_self_mib": _peak_rss_mib(resource.RUSAGE_SELF),
         "rss_children_mib": _peak_rss_mib(resource.RUSAGE_CHILDREN),
+        "rss_children_hwm_mib": children_hwm_mib,
     }
     print(json.dumps(result), flush=True)
 
@@ -110,6 +160,8 @@ def measure_ingest(logdir: Path, scratch: Path, workers: int) -> None:
     from pipeline.io.ingest import IngestInputs, run_ingest
 
     inputs = IngestInputs.from_specs([str(logdir)], root=logdir)
+    sampler = ChildPeakSampler()
+    sampler.start()
     start = time.perf_counter()
     manifest = run_ingest(
         inputs,
@@ -119,8 +171,9 @@ def measure_ingest(logdir: Path, scratch: Path, workers: int) -> None:
         work=scratch / "work",
     )
     seconds = time.perf_counter() - start
+    workers_hwm_mib = sampler.stop()
     events = sum(t.get("read", 0) for t in manifest["totals"].values())
-    _report(events, seconds)
+    _report(events, seconds, workers_hwm_mib)
 
 
 def sessions_for(steps: int) -> int:
@@ -128,30 +181,50 @@ def sessions_for(steps: int) -> int:
     return math.ceil(steps / STEPS_PER_SESSION)
 
 
+def simulate(logdir: Path, steps: int, files: int) -> None:
+    """Child: simulate about ``steps`` interaction.step records into ``logdir``."""
+    from pipeline.config import RewardSpec, SimulateConfig
+    from pipeline.simulate.generate import simulate_logs
+
+    config = SimulateConfig(
+        sessions=sessions_for(steps),
+        users=2000,
+        files=files,
+        format="mcap",
+        compression="zstd",
+        prompts=200,
+        pairs=1000,
+    )
+    simulate_logs(logdir, config, RewardSpec())
+
+
 def ensure_logs(logdir: Path, steps: int, files: int) -> int:
     """Simulate ``steps`` steps into ``logdir`` unless it holds a simulation; the steps written."""
     manifest_path = logdir / "simulation.json"
     if not manifest_path.exists():
-        from pipeline.config import RewardSpec, SimulateConfig
-        from pipeline.simulate.generate import simulate_logs
-
-        config = SimulateConfig(
-            sessions=sessions_for(steps),
-            users=2000,
-            files=files,
-            format="mcap",
-            compression="zstd",
-            prompts=200,
-            pairs=1000,
+        _say(f"simulating {sessions_for(steps)} sessions (~{steps:,} steps) into {logdir}")
+        _run_child(
+            [
+                "--child",
+                "simulate",
+                "--logdir",
+                str(logdir),
+                "--steps",
+                str(steps),
+                "--files",
+                str(files),
+            ]
         )
-        _say(f"simulating {config.sessions} sessions (~{steps} steps) into {logdir}")
-        simulate_logs(logdir, config, RewardSpec())
     manifest = json.loads(manifest_path.read_text())
     return int(manifest["counts"]["episodes"]["steps"])
 
 
-def _run_child(args: list[str]) -> Measurement:
-    """Run this script in a fresh interpreter with ``args``; its JSON line as a Measurement."""
+def _run_child(args: list[str]) -> str:
+    """Run this script in a fresh interpreter with ``args``; the last line of its stdout.
+
+    On Linux a child's ru_maxrss starts from its parent's peak (exec keeps it), so this
+    parent stays small: it imports only the standard library and simulates in a child too.
+    """
     env = {
         **os.environ,
         "RLPIPE_ANON_KEY": ANON_KEY,
@@ -167,7 +240,12 @@ def _run_child(args: list[str]) -> Measurement:
     if proc.returncode != 0:
         tail = "\n".join(proc.stderr.strip().splitlines()[-15:])
         raise RuntimeError(f"child {' '.join(args)} exited {proc.returncode}:\n{tail}")
-    return Measurement(**json.loads(proc.stdout.strip().splitlines()[-1]))
+    lines = proc.stdout.strip().splitlines()
+    return lines[-1] if lines else ""
+
+
+def _measure(args: list[str]) -> Measurement:
+    return Measurement(**json.loads(_run_child(args)))
 
 
 def bench_size(root: Path, steps: int, args: argparse.Namespace) -> SizeResult:
@@ -175,13 +253,13 @@ def bench_size(root: Path, steps: int, args: argparse.Namespace) -> SizeResult:
     logdir = root / str(steps)
     actual = ensure_logs(logdir, steps, args.files)
     _say(f"{steps}: baseline read of {actual} steps")
-    baseline = _run_child(["--measure", "baseline", "--logdir", str(logdir)])
+    baseline = _measure(["--child", "baseline", "--logdir", str(logdir)])
     _say(f"{steps}: full ingest, workers={args.workers}")
     with tempfile.TemporaryDirectory(prefix="rlpipe-bench-ingest-") as scratch:
         try:
-            ingest = _run_child(
+            ingest = _measure(
                 [
-                    "--measure",
+                    "--child",
                     "ingest",
                     "--logdir",
                     str(logdir),
@@ -210,6 +288,7 @@ def _row(result: SizeResult) -> list[str]:
         f"{b.rss_mib:.0f}",
         f"{i.rss_self_mib:.0f}" if i else na,
         f"{i.rss_children_mib:.0f}" if i else na,
+        f"{i.rss_children_hwm_mib:.0f}" if i else na,
         f"{i.rss_mib:.0f}" if i else na,
     ]
 
@@ -224,7 +303,8 @@ HEADER = [
     "ratio",
     "base RSS",
     "ingest self",
-    "ingest workers",
+    "workers rusage",
+    "workers hwm",
     "ingest RSS",
 ]
 
@@ -235,7 +315,12 @@ def print_table(results: list[SizeResult]) -> None:
     widths = [max(len(row[c]) for row in rows) for c in range(len(HEADER))]
     for row in rows:
         print("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)))
-    print("(RSS in MiB; ratio = ingest ev/s / baseline ev/s; ingest RSS = max(self, workers))")
+    print(
+        "(RSS in MiB. ratio = ingest ev/s / base ev/s. ingest self = ru_maxrss of the ingest\n"
+        " process; workers rusage = RUSAGE_CHILDREN ru_maxrss of its pool workers, which starts\n"
+        " from the ingest process's RSS when they were spawned; workers hwm = sampled VmHWM, the\n"
+        " workers' own peak; ingest RSS = max(self, workers rusage).)"
+    )
 
 
 def check_targets(small: SizeResult, large: SizeResult) -> list[str]:
@@ -298,8 +383,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         type=Path,
         help="keep the simulated logs in DIR/<steps> and reuse them on the next run",
     )
-    # Internal: one measurement in this (child) process.
-    parser.add_argument("--measure", choices=("baseline", "ingest"), help=argparse.SUPPRESS)
+    # Internal: what a child process of this script does.
+    parser.add_argument(
+        "--child", choices=("simulate", "baseline", "ingest"), help=argparse.SUPPRESS
+    )
     parser.add_argument("--logdir", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--scratch", type=Path, help=argparse.SUPPRESS)
     return parser.parse_args(argv)
@@ -314,10 +401,13 @@ def run_bench(args: argparse.Namespace, root: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    if args.measure == "baseline":
+    if args.child == "simulate":
+        simulate(args.logdir, args.steps, args.files)
+        return 0
+    if args.child == "baseline":
         measure_baseline(args.logdir)
         return 0
-    if args.measure == "ingest":
+    if args.child == "ingest":
         measure_ingest(args.logdir, args.scratch, args.workers)
         return 0
     if args.keep is not None:

@@ -8,6 +8,7 @@ parallel; cross-record rules (duplicates, joins, episodes) come in later phases.
 from __future__ import annotations
 
 import hashlib
+import json
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -77,6 +78,17 @@ def _raw_bytes(payload: bytes | dict) -> bytes:
         return orjson.dumps(payload, option=orjson.OPT_SORT_KEYS | orjson.OPT_SERIALIZE_NUMPY)
     except TypeError:
         return repr(payload).encode()
+
+
+def _record_id(kind: str, parsed: dict | None, payload: bytes | dict) -> str | None:
+    """The id of a rejected record when it can still be read (NaN literals included)."""
+    if parsed is None:
+        try:
+            parsed = payload if isinstance(payload, dict) else json.loads(payload)
+        except (ValueError, UnicodeDecodeError):
+            return None
+    rid = parsed.get(ID_FIELD[kind]) if isinstance(parsed, dict) else None
+    return rid if isinstance(rid, str) else None
 
 
 def step_row(record: dict[str, Any]) -> dict[str, Any]:
@@ -190,7 +202,6 @@ class _Scanner:
             parsed = parse_payload(raw.payload)
             self.validators[raw.kind].validate(parsed)
         except Rejection as rej:
-            rid = parsed.get(ID_FIELD[raw.kind]) if isinstance(parsed, dict) else None
             self.quarantine(
                 result,
                 kind=raw.kind,
@@ -199,7 +210,7 @@ class _Scanner:
                 source=raw.source,
                 position=raw.position,
                 raw=_raw_bytes(raw.payload),
-                record_id=rid if isinstance(rid, str) else None,
+                record_id=_record_id(raw.kind, parsed, raw.payload),
             )
             return
         digest = content_hash(parsed)
