@@ -130,6 +130,7 @@ class IngestInputs:
     @staticmethod
     def from_specs(specs: Sequence[str], root: Path | None = None) -> IngestInputs:
         paths = discover_sources(list(specs))
+        root = root.resolve() if root is not None else None
         names = [
             str(p.relative_to(root)) if root and p.is_relative_to(root) else str(p) for p in paths
         ]
