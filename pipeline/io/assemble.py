@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 from collections import Counter, defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -157,46 +158,71 @@ def dedupe(table: pa.Table, id_column: str) -> tuple[pa.Table, np.ndarray, np.nd
     return table, kept, duplicate, conflict
 
 
-def _action_space_problems(table: pa.Table, space: ResolvedActionSpace) -> list[str | None]:
-    """Per row: None if the step fits the resolved action space, else what disagrees."""
-    obs_len = pc.list_value_length(table["obs"]).to_numpy(zero_copy_only=False)
-    probs_len = pc.list_value_length(table["action_probs"]).to_numpy(zero_copy_only=False)
-    vec_len = pc.list_value_length(table["action_vector"]).to_numpy(zero_copy_only=False)
-    action = table["action"].to_numpy(zero_copy_only=False)
-    out: list[str | None] = []
-    for i in range(table.num_rows):
-        problem = None
-        if (
-            space.feature_dim is not None
-            and obs_len[i] == obs_len[i]
-            and obs_len[i] != space.feature_dim
-        ):
-            problem = (
-                f"observation.features has {int(obs_len[i])} values, the dataset "
-                f"{space.feature_dim}"
+def _action_space_problems(table: pa.Table, space: ResolvedActionSpace) -> dict[int, str]:
+    """Row index → what disagrees with the resolved action space (rows that fit are absent)."""
+
+    def lengths(column: str) -> np.ndarray:
+        values = pc.list_value_length(table[column]).to_numpy(zero_copy_only=False)
+        return np.asarray(values, dtype=np.float64)  # NaN where the list is absent
+
+    obs_len, probs_len, vec_len = lengths("obs"), lengths("action_probs"), lengths("action_vector")
+    action = np.asarray(table["action"].to_numpy(zero_copy_only=False), dtype=np.float64)
+    checks: list[tuple[np.ndarray, Callable[[int], str]]] = []
+    if space.feature_dim is not None:
+        checks.append(
+            (
+                ~np.isnan(obs_len) & (obs_len != space.feature_dim),
+                lambda i: (
+                    f"observation.features has {int(obs_len[i])} values, "
+                    f"the dataset {space.feature_dim}"
+                ),
             )
-        elif space.action_type == "discrete":
-            if action[i] != action[i]:  # NaN: no discrete id
-                problem = "action has a vector but the dataset's actions are discrete"
-            elif (
-                space.n_actions is not None
-                and probs_len[i] == probs_len[i]
-                and probs_len[i] != space.n_actions
-            ):
-                problem = (
-                    f"action_probs has {int(probs_len[i])} entries, the dataset {space.n_actions}"
+        )
+    if space.action_type == "discrete":
+        checks.append(
+            (
+                np.isnan(action),
+                lambda i: "action has a vector but the dataset's actions are discrete",
+            )
+        )
+        if space.n_actions is not None:
+            checks.append(
+                (
+                    ~np.isnan(probs_len) & (probs_len != space.n_actions),
+                    lambda i: (
+                        f"action_probs has {int(probs_len[i])} entries, "
+                        f"the dataset {space.n_actions}"
+                    ),
                 )
-            elif space.n_actions is not None and action[i] >= space.n_actions:
-                problem = f"action id {int(action[i])} is outside 0..{space.n_actions - 1}"
-        else:
-            if vec_len[i] != vec_len[i]:
-                problem = "action has an id but the dataset's actions are continuous"
-            elif space.vector_dim is not None and vec_len[i] != space.vector_dim:
-                problem = (
-                    f"action.vector has {int(vec_len[i])} values, the dataset {space.vector_dim}"
+            )
+            checks.append(
+                (
+                    ~np.isnan(action) & (action >= space.n_actions),
+                    lambda i: f"action id {int(action[i])} is outside 0..{space.n_actions - 1}",
                 )
-        out.append(problem)
-    return out
+            )
+    else:
+        checks.append(
+            (
+                np.isnan(vec_len),
+                lambda i: "action has an id but the dataset's actions are continuous",
+            )
+        )
+        if space.vector_dim is not None:
+            checks.append(
+                (
+                    ~np.isnan(vec_len) & (vec_len != space.vector_dim),
+                    lambda i: (
+                        f"action.vector has {int(vec_len[i])} values, "
+                        f"the dataset {space.vector_dim}"
+                    ),
+                )
+            )
+    problems: dict[int, str] = {}
+    for mask, describe in checks:
+        for i in np.flatnonzero(mask):
+            problems.setdefault(int(i), describe(int(i)))
+    return problems
 
 
 def join_partition(
@@ -233,7 +259,7 @@ def join_partition(
     rejected.update(steps["event_id"].take(pa.array(conflict_rows, type=pa.int64())).to_pylist())
     steps = steps.filter(pa.array(kept))
     problems = _action_space_problems(steps, space)
-    bad = [i for i, p in enumerate(problems) if p is not None]
+    bad = sorted(problems)
     _quarantine(
         quarantine,
         counts,
