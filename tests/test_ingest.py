@@ -594,3 +594,57 @@ def test_rewards_rederive_from_stored_components(clean):
     assert not np.allclose(rederived, ds["reward"])
     shown = comps["shown"]
     assert np.allclose(rederived - np.array(ds["reward"]), 0.2 * shown)
+
+
+def test_action_space_is_the_majority_with_deterministic_ties():
+    from pipeline.io.assemble import resolve_action_space
+
+    dims = Counter(
+        {
+            ("action_type", 0): 5,
+            ("feature_dim", 3): 3,
+            ("feature_dim", 2): 3,
+            ("n_actions", 4): 4,
+            ("n_actions", 3): 1,
+        }
+    )
+    space = resolve_action_space(dims)
+    assert (space.action_type, space.feature_dim, space.n_actions) == ("discrete", 2, 4)
+    no_probs = Counter(
+        {
+            ("action_type", 0): 3,
+            ("feature_dim", 3): 3,
+            ("max_action_id", 0): 1,
+            ("max_action_id", 5): 1,
+        }
+    )
+    assert resolve_action_space(no_probs).n_actions == 6
+    continuous = Counter(
+        {
+            ("action_type", 1): 2,
+            ("action_type", 0): 1,
+            ("vector_dim", 2): 2,
+            ("n_actions", 2): 1,
+            ("feature_dim", 3): 3,
+        }
+    )
+    space = resolve_action_space(continuous)
+    assert (space.action_type, space.vector_dim, space.n_actions) == ("continuous", 2, None)
+
+
+def test_continuous_actions_and_a_wrong_vector_dimension(tmp_path):
+    def cont(i: int, dim: int = 2) -> dict:
+        rec = _step(f"c{i}", "cont", i, action={"vector": [0.1] * dim}, propensity=1.7)
+        rec.pop("action_probs")
+        return rec
+
+    records = [cont(i) for i in range(4)] + [cont(4, dim=3)]
+    records[3]["terminal"] = True
+    manifest, out = ingest(
+        _write_jsonl(tmp_path / "logs", records), tmp_path, max_quarantine_fraction=1.0
+    )
+    assert manifest["action_space"]["action_type"] == "continuous"
+    assert reasons(manifest) == {"interaction.step:action_space_mismatch": 1}
+    rows = all_rows(out, "transitions")
+    assert len(rows) == 4 and all(len(r["action"]) == 2 for r in rows)
+    assert load(out, "transitions", "train").features["action"].length == 2

@@ -18,7 +18,6 @@ from mcap.reader import make_reader
 from pipeline.config import FaultsConfig, RewardSpec, SimulateConfig
 from pipeline.io.validate import (
     ACTION_PROBS_INVALID,
-    ACTION_SPACE_MISMATCH,
     INVALID_JSON,
     INVALID_UTF8,
     MISSING_ACTION,
@@ -28,7 +27,6 @@ from pipeline.io.validate import (
     SCHEMA_VIOLATION,
     TIMESTAMP_OUT_OF_RANGE,
     UNKNOWN_TOPIC,
-    ActionSpace,
     RecordValidator,
     Rejection,
     iso_to_ns,
@@ -401,76 +399,6 @@ def test_bad_timestamp_bounds_are_refused():
         RecordValidator("task.prompt", timestamp_min_ns=TS_MAX, timestamp_max_ns=TS_MIN)
 
 
-def step_with(features: int = 3, n_probs: int | None = 2, action_id: int = 1) -> dict:
-    record = changed(STEP, "observation.features", [0.5] * features)
-    record = changed(record, "action.id", action_id)
-    if n_probs is None:
-        return changed(changed(record, "action_probs", DELETE), "propensity", DELETE)
-    return changed(record, "action_probs", [1.0 / n_probs] * n_probs)
-
-
-def resolved(records: list[dict]) -> ActionSpace:
-    space = ActionSpace()
-    for record in records:
-        space.observe(record)
-    return space.resolve()
-
-
-def mismatch(space: ActionSpace, record: dict) -> str:
-    with pytest.raises(Rejection) as caught:
-        space.check(record)
-    assert caught.value.code == ACTION_SPACE_MISMATCH
-    return caught.value.message
-
-
-def test_action_space_takes_the_majority_and_rejects_the_minority():
-    records = [step_with(), step_with(), step_with(action_id=0), step_with(features=4, n_probs=3)]
-    space = resolved(records)
-    assert (space.action_kind, space.n_actions, space.vector_dim, space.feature_dim) == (
-        "discrete",
-        2,
-        None,
-        3,
-    )
-    for record in records[:3]:
-        space.check(record)
-    assert mismatch(space, records[3]) == "observation.features: 4 features, expected 3 features"
-    assert (
-        mismatch(space, step_with(n_probs=3)) == "action_probs: 3 entries, expected n_actions = 2"
-    )
-    assert mismatch(space, step_with(n_probs=None, action_id=2)) == (
-        "action.id: 2 is out of range for n_actions = 2"
-    )
-    no_features = changed(step_with(), "observation", {"text": "x"})
-    assert mismatch(space, no_features) == "observation.features: no features, expected 3 features"
-
-
-def test_action_space_without_action_probs_counts_actions_from_the_largest_id():
-    space = resolved([step_with(n_probs=None, action_id=a) for a in (0, 3, 1)])
-    assert space.n_actions == 4
-    space.check(step_with(n_probs=None, action_id=3))
-
-
-def test_mixed_action_kinds_and_vector_dims():
-    continuous = [changed(CONTINUOUS_STEP, "action.vector", [0.0, 1.0]) for _ in range(3)]
-    wide = changed(CONTINUOUS_STEP, "action.vector", [0.0, 1.0, 2.0])
-    space = resolved([*continuous, wide, step_with()])
-    assert (space.action_kind, space.vector_dim, space.n_actions) == ("continuous", 2, None)
-    assert mismatch(space, wide) == "action.vector: 3 dimensions, expected 2"
-    assert mismatch(space, step_with()) == (
-        "action: discrete action in a dataset of continuous actions"
-    )
-
-
-def test_action_space_ties_go_to_the_smallest_whatever_the_order():
-    records = [step_with(features=3), step_with(features=2), step_with(features=3)]
-    records.append(step_with(features=2))
-    assert resolved(records).feature_dim == 2
-    assert resolved(records[::-1]).feature_dim == 2
-    kinds = [step_with(), CONTINUOUS_STEP]
-    assert resolved(kinds).action_kind == resolved(kinds[::-1]).action_kind == "continuous"
-
-
 SIM = dict(sessions=50, users=10, files=1, prompts=5, pairs=10)
 FAULTS = FaultsConfig(schema_violation=0.05, nan=0.05, invalid_json=0.05)
 EXPECTED_CODES = {
@@ -542,7 +470,4 @@ def test_rejected_records_are_exactly_the_injected_faults(tmp_path, fmt):
     assert set(rejected) == set(faults)
     for key, code in rejected.items():
         assert code in EXPECTED_CODES[faults[key]], (key, code)
-    space = resolved(accepted_steps)
-    assert (space.action_kind, space.n_actions) == ("discrete", 4)
-    for record in accepted_steps:
-        space.check(record)
+    assert accepted_steps

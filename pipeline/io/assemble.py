@@ -52,7 +52,11 @@ class ResolvedActionSpace:
 
 
 def resolve_action_space(dims: Counter) -> ResolvedActionSpace:
-    """Majority value per dimension; ties go to the smallest value (deterministic)."""
+    """Majority value per dimension; ties go to the smallest value (deterministic).
+
+    Without any ``action_probs`` the number of discrete actions is the largest id seen + 1;
+    a feature dimension of -1 stands for steps without features.
+    """
 
     def majority(name: str) -> int | None:
         values = [(n, v) for (d, v), n in dims.items() if d == name]
@@ -61,11 +65,16 @@ def resolve_action_space(dims: Counter) -> ResolvedActionSpace:
         return min(values, key=lambda nv: (-nv[0], nv[1]))[1]
 
     kind = majority("action_type")
+    feature_dim = majority("feature_dim")
+    n_actions = majority("n_actions")
+    if n_actions is None and kind == 0:
+        ids = [v for (d, v) in dims if d == "max_action_id"]
+        n_actions = max(ids) + 1 if ids else None
     return ResolvedActionSpace(
         action_type="continuous" if kind == 1 else "discrete",
-        feature_dim=majority("feature_dim"),
-        n_actions=majority("n_actions"),
-        vector_dim=majority("vector_dim"),
+        feature_dim=None if feature_dim == -1 else feature_dim,
+        n_actions=n_actions if kind == 0 else None,
+        vector_dim=majority("vector_dim") if kind == 1 else None,
     )
 
 
@@ -171,9 +180,9 @@ def _action_space_problems(table: pa.Table, space: ResolvedActionSpace) -> dict[
     if space.feature_dim is not None:
         checks.append(
             (
-                ~np.isnan(obs_len) & (obs_len != space.feature_dim),
+                np.isnan(obs_len) | (obs_len != space.feature_dim),
                 lambda i: (
-                    f"observation.features has {int(obs_len[i])} values, "
+                    f"observation.features has {int(np.nan_to_num(obs_len[i]))} values, "
                     f"the dataset {space.feature_dim}"
                 ),
             )

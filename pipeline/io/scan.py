@@ -119,14 +119,15 @@ def step_row(record: dict[str, Any]) -> dict[str, Any]:
 def _dims(record: dict[str, Any]) -> list[tuple[str, int]]:
     out = []
     features = record["observation"].get("features")
-    if features is not None:
-        out.append(("feature_dim", len(features)))
+    out.append(("feature_dim", -1 if features is None else len(features)))
     action = record["action"]
     if "vector" in action:
         out.append(("vector_dim", len(action["vector"])))
     probs = record.get("action_probs")
     if probs is not None:
         out.append(("n_actions", len(probs)))
+    if "id" in action:
+        out.append(("max_action_id", action["id"]))
     out.append(("action_type", 0 if "id" in action else 1))
     return out
 

@@ -18,9 +18,7 @@ from __future__ import annotations
 import copy
 import json
 import math
-from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from functools import cache
 from typing import Any
@@ -417,109 +415,3 @@ def _check_action_probs(
                 f"propensity: {propensity!r} differs from action_probs[{action_id}] = "
                 f"{expected!r} by more than {PROPENSITY_TOLERANCE:g}",
             )
-
-
-def _action_kind(action: dict[str, Any]) -> str | None:
-    if "id" in action:
-        return "discrete"
-    if "vector" in action:
-        return "continuous"
-    return None
-
-
-def _majority(counts: Counter) -> Any:
-    """Most frequent value; ties go to the smallest, with None smallest of all."""
-    if not counts:
-        return None
-    return min(counts, key=lambda v: (-counts[v], v is not None, v if v is not None else 0))
-
-
-@dataclass
-class ActionSpace:
-    """Dimensions of one dataset's steps: action kind, number of actions, vector and features.
-
-    Accumulate with :meth:`observe` over validated ``interaction.step`` records, take the
-    majority with :meth:`resolve`, then :meth:`check` each record against the result. A
-    dimension that is None is unknown and not checked; a step without features fails a known
-    ``feature_dim``.
-    """
-
-    action_kind: str | None = None
-    n_actions: int | None = None
-    vector_dim: int | None = None
-    feature_dim: int | None = None
-    counts: dict[str, Counter] = field(
-        default_factory=lambda: {
-            "action_kind": Counter(),
-            "n_actions": Counter(),
-            "action_id": Counter(),
-            "vector_dim": Counter(),
-            "feature_dim": Counter(),
-        },
-        repr=False,
-        compare=False,
-    )
-
-    def observe(self, record: dict[str, Any]) -> None:
-        """Count the dimensions of one step record."""
-        action = record["action"]
-        features = record["observation"].get("features")
-        self.counts["action_kind"][_action_kind(action)] += 1
-        self.counts["feature_dim"][None if features is None else len(features)] += 1
-        if "action_probs" in record:
-            self.counts["n_actions"][len(record["action_probs"])] += 1
-        if "id" in action:
-            self.counts["action_id"][int(action["id"])] += 1
-        if "vector" in action:
-            self.counts["vector_dim"][len(action["vector"])] += 1
-
-    def resolve(self) -> ActionSpace:
-        """The majority value of each dimension (ties: smallest); deterministic."""
-        counts = self.counts
-        kind = _majority(counts["action_kind"])
-        n_actions = _majority(counts["n_actions"])
-        if n_actions is None and kind == "discrete" and counts["action_id"]:
-            n_actions = max(counts["action_id"]) + 1
-        return ActionSpace(
-            action_kind=kind,
-            n_actions=n_actions if kind == "discrete" else None,
-            vector_dim=_majority(counts["vector_dim"]) if kind == "continuous" else None,
-            feature_dim=_majority(counts["feature_dim"]),
-        )
-
-    def check(self, record: dict[str, Any]) -> None:
-        """Raise ``action_space_mismatch`` where a step disagrees with this (resolved) space."""
-        action = record["action"]
-        kind = _action_kind(action)
-        if self.action_kind is not None and kind != self.action_kind:
-            raise _mismatch("action", f"{kind} action in a dataset of {self.action_kind} actions")
-        features = record["observation"].get("features")
-        got = None if features is None else len(features)
-        if self.feature_dim is not None and got != self.feature_dim:
-            raise _mismatch(
-                "observation.features",
-                f"{_dim(got, 'features')}, expected {_dim(self.feature_dim, 'features')}",
-            )
-        vector = action.get("vector")
-        if self.vector_dim is not None and vector is not None and len(vector) != self.vector_dim:
-            raise _mismatch(
-                "action.vector", f"{len(vector)} dimensions, expected {self.vector_dim}"
-            )
-        probs = record.get("action_probs")
-        if self.n_actions is not None and probs is not None and len(probs) != self.n_actions:
-            raise _mismatch(
-                "action_probs", f"{len(probs)} entries, expected n_actions = {self.n_actions}"
-            )
-        action_id = action.get("id")
-        if self.n_actions is not None and action_id is not None and action_id >= self.n_actions:
-            raise _mismatch(
-                "action.id", f"{action_id} is out of range for n_actions = {self.n_actions}"
-            )
-
-
-def _dim(n: int | None, what: str) -> str:
-    return f"no {what}" if n is None else f"{n} {what}"
-
-
-def _mismatch(path: str, what: str) -> Rejection:
-    return Rejection(ACTION_SPACE_MISMATCH, f"{path}: {what}")
