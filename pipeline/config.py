@@ -262,7 +262,7 @@ class IngestConfig(Section):
         2, ge=1, le=256, description="Processes reading and validating files in parallel."
     )
     partition_bytes: int = Field(
-        64 << 20,
+        16 << 20,
         ge=1 << 20,
         description="Target bytes of input per partition; bounds memory of the join phase.",
     )

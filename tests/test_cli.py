@@ -12,7 +12,7 @@ import pytest
 from pipeline.cli import build_parser, main
 from pipeline.config import PipelineConfig, SimulateConfig
 
-COMMANDS = ("simulate", "run", "demo", "inspect", "config")
+COMMANDS = ("simulate", "run", "demo", "inspect", "config", "ingest")
 
 
 def _help(*argv: str) -> str:
@@ -103,6 +103,10 @@ def test_run_then_rerun_skips(tmp_path, capsys):
     artifact = next((tmp_path / "store" / "simulate").iterdir())
     assert main(["inspect", str(artifact)]) == 0
     assert '"stage": "simulate"' in capsys.readouterr().out
+    ingested = next((tmp_path / "store" / "ingest").iterdir())
+    assert main(["inspect", str(ingested), "--rows", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "records (read = written" in text and "transitions (train," in text
     assert main(["inspect", str(artifact / "logs")]) == 0
     assert "records per topic" in capsys.readouterr().out
 

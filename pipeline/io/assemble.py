@@ -109,11 +109,18 @@ def _quarantine(
     message,
     id_column: str,
     sources: list[str],
+    raw_from: pa.Table | None = None,
 ) -> None:
-    """Send rows (indices into ``table``) to quarantine with their raw payloads."""
+    """Send rows (indices into ``table``) to quarantine with their raw payloads.
+
+    A table sorted by :func:`sort_light` has no ``raw`` column: the payloads are taken
+    from ``raw_from`` (the unsorted table) through the ``row`` column.
+    """
     if len(rows) == 0:
         return
     sub = table.take(pa.array(rows, type=pa.int64()))
+    if "raw" not in sub.column_names:
+        sub = sub.append_column("raw", raw_from["raw"].take(sub["row"]))
     srcs = sub["src"].to_pylist()
     for i, (src, seq, pos, rid, raw) in enumerate(
         zip(
@@ -143,13 +150,22 @@ def _quarantine(
         )
 
 
+def sort_light(table: pa.Table, keys: list[str]) -> pa.Table:
+    """``table`` sorted by ``keys`` without its ``raw`` column (payloads are large and rarely
+    needed), plus a ``row`` column giving each row's index in ``table``."""
+    order = pc.sort_indices(table.select(keys), sort_keys=[(k, "ascending") for k in keys])
+    light = table.drop_columns(["raw"]) if "raw" in table.column_names else table
+    return light.take(order).append_column("row", order)
+
+
 def dedupe(table: pa.Table, id_column: str) -> tuple[pa.Table, np.ndarray, np.ndarray, np.ndarray]:
     """Sort by (id, src, seq) and classify rows: kept, exact duplicates, conflicts.
 
     An id seen more than once with identical content keeps its first copy (by source order
     and position); an id whose copies differ in content is a conflict: every copy goes.
+    The returned table is :func:`sort_light`'s (no ``raw``; ``row`` indexes ``table``).
     """
-    table = table.sort_by([(id_column, "ascending"), ("src", "ascending"), ("seq", "ascending")])
+    table = sort_light(table, [id_column, "src", "seq"])
     n = table.num_rows
     ids = np.asarray(table[id_column].to_pylist(), dtype=object)
     hashes = np.asarray(table["content_hash"].to_pylist(), dtype=object)
@@ -250,7 +266,8 @@ def join_partition(
     quarantine = PartitionWriter(work / "quarantine2", 1, f"{part:05d}", batch_size)
     rejected = set(read_partition(scan, "rejected", part)["event_id"].to_pylist())
 
-    steps, kept, dup, conflict = dedupe(read_partition(scan, "steps", part), "event_id")
+    steps_raw = read_partition(scan, "steps", part)
+    steps, kept, dup, conflict = dedupe(steps_raw, "event_id")
     for src in steps["src"].filter(pa.array(dup)).to_pylist():
         counts.duplicates[(src, "interaction.step")] += 1
     conflict_rows = np.flatnonzero(conflict)
@@ -264,6 +281,7 @@ def join_partition(
         "event_id appears more than once with different content; every copy quarantined",
         "event_id",
         sources,
+        steps_raw,
     )
     rejected.update(steps["event_id"].take(pa.array(conflict_rows, type=pa.int64())).to_pylist())
     steps = steps.filter(pa.array(kept))
@@ -279,6 +297,7 @@ def join_partition(
         lambda i: problems[bad[i]],
         "event_id",
         sources,
+        steps_raw,
     )
     rejected.update(steps["event_id"].take(pa.array(bad, type=pa.int64())).to_pylist())
     if bad:
@@ -295,6 +314,8 @@ def join_partition(
     steps_out = steps_out.append_column(
         "reward", pa.array(np.asarray(reward_from_components(reward, comps), dtype=np.float64))
     )
+    steps_out = steps_out.append_column("raw", steps_raw["raw"].take(steps_out["row"]))
+    steps_out = steps_out.select(JOINED_SCHEMA.names)
     episode_part = np.array(
         [partition_of(e, n_partitions) for e in steps_out["episode_id"].to_pylist()], dtype=np.int64
     )
@@ -307,7 +328,8 @@ def join_partition(
         ("pairs", "preference.pair", "pair_id"),
         ("prompts", "task.prompt", "prompt_id"),
     ):
-        rows, kept, dup, conflict = dedupe(read_partition(scan, table_name, part), id_column)
+        rows_raw = read_partition(scan, table_name, part)
+        rows, kept, dup, conflict = dedupe(rows_raw, id_column)
         for src in rows["src"].filter(pa.array(dup)).to_pylist():
             counts.duplicates[(src, kind)] += 1
         _quarantine(
@@ -320,6 +342,7 @@ def join_partition(
             f"{id_column} appears more than once with different content; every copy quarantined",
             id_column,
             sources,
+            rows_raw,
         )
         rows = rows.filter(pa.array(kept))
         for src in rows["src"].to_pylist():
@@ -346,6 +369,7 @@ def _join_outcomes(
     index = {eid: i for i, eid in enumerate(steps["event_id"].to_pylist())}
     step_time = steps["timestamp_ns"].to_numpy()
     window_ns = int(reward.persistence_window_s * 1e9)
+    outcomes_raw = outcomes
     outcomes, kept, dup = _dedupe_outcomes(outcomes)
     for src in outcomes["src"].filter(pa.array(dup)).to_pylist():
         counts.duplicates[(src, "interaction.outcome")] += 1
@@ -386,6 +410,7 @@ def _join_outcomes(
         "outcome for an event_id that no step has",
         "event_id",
         sources,
+        outcomes_raw,
     )
     _quarantine(
         quarantine,
@@ -397,6 +422,7 @@ def _join_outcomes(
         "outcome of a step that was quarantined",
         "event_id",
         sources,
+        outcomes_raw,
     )
     _quarantine(
         quarantine,
@@ -408,6 +434,7 @@ def _join_outcomes(
         "outcome timestamp is earlier than its step",
         "event_id",
         sources,
+        outcomes_raw,
     )
     action = steps["action"].to_numpy(zero_copy_only=False)
     shown = np.where(
@@ -424,9 +451,7 @@ def _join_outcomes(
 
 def _dedupe_outcomes(outcomes: pa.Table) -> tuple[pa.Table, np.ndarray, np.ndarray]:
     """Outcomes have no id of their own: an exact repeat (same content) is a duplicate."""
-    outcomes = outcomes.sort_by(
-        [("event_id", "ascending"), ("src", "ascending"), ("seq", "ascending")]
-    )
+    outcomes = sort_light(outcomes, ["event_id", "src", "seq"])
     hashes = outcomes["content_hash"].to_pylist()
     seen: set[bytes] = set()
     dup = np.zeros(outcomes.num_rows, dtype=bool)
@@ -470,16 +495,8 @@ def assemble_partition(
     counts = PhaseCounts()
     quarantine = PartitionWriter(work / "quarantine3", 1, f"{part:05d}", batch_size)
     report: dict = defaultdict(int)
-    table = read_partition(work / "joined", "joined", part, JOINED_SCHEMA)
-    table = table.sort_by(
-        [
-            ("episode_id", "ascending"),
-            ("step", "ascending"),
-            ("timestamp_ns", "ascending"),
-            ("src", "ascending"),
-            ("seq", "ascending"),
-        ]
-    )
+    joined = read_partition(work / "joined", "joined", part, JOINED_SCHEMA)
+    table = sort_light(joined, ["episode_id", "step", "timestamp_ns", "src", "seq"])
     ep = np.asarray(table["episode_id"].to_pylist(), dtype=object)
     step = table["step"].to_numpy()
     terminal = table["terminal"].to_numpy(zero_copy_only=False)
@@ -506,6 +523,7 @@ def assemble_partition(
         "another event of this episode has the same step",
         "event_id",
         sources,
+        joined,
     )
     _quarantine(
         quarantine,
@@ -517,6 +535,7 @@ def assemble_partition(
         "step logged after the episode's terminal step",
         "event_id",
         sources,
+        joined,
     )
     table = table.filter(pa.array(~repeated & ~after_terminal))
     report["repeated_steps"] += int(repeated.sum())

@@ -26,6 +26,7 @@ from datasets import Sequence as HFSequence
 from datasets.table import MemoryMappedTable
 from tqdm import tqdm
 
+from pipeline.artifacts import file_sha256
 from pipeline.config import IngestConfig, RewardSpec
 from pipeline.io.assemble import (
     SPLITS,
@@ -157,7 +158,7 @@ def _dataset(files: list[Path], features: Features) -> Dataset:
     digest = hashlib.sha256()
     tables = []
     for path in files:
-        digest.update(hashlib.sha256(path.read_bytes()).digest())
+        digest.update(bytes.fromhex(file_sha256(path)))
         tables.append(MemoryMappedTable.from_file(str(path)))
     if tables:
         table = tables[0] if len(tables) == 1 else pa.concat_tables([t.table for t in tables])
