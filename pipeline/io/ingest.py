@@ -138,18 +138,19 @@ class IngestInputs:
         return IngestInputs(paths, names)
 
 
-def _map(fn: Callable, items: Iterable[tuple], workers: int, total: int, desc: str, show: bool):
-    """Ordered map over argument tuples, in worker processes when ``workers`` > 1."""
-    bar = tqdm(total=total, desc=desc, unit="part", disable=not show, leave=False)
-    if workers <= 1:
-        for args in items:
-            yield fn(*args)
-            bar.update()
-    else:
-        with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            for result in pool.starmap(fn, list(items)):
-                bar.update()
-                yield result
+def _call(job: tuple[Callable, tuple]) -> Any:
+    fn, args = job
+    return fn(*args)
+
+
+def _map(fn: Callable, items: Iterable[tuple], pool, desc: str, show: bool):
+    """Ordered map over argument tuples: in ``pool`` when there is one and more than one job."""
+    jobs = [(fn, args) for args in items]
+    bar = tqdm(total=len(jobs), desc=desc, unit="part", disable=not show, leave=False)
+    results = map(_call, jobs) if pool is None or len(jobs) <= 1 else pool.imap(_call, jobs)
+    for result in results:
+        bar.update()
+        yield result
     bar.close()
 
 
@@ -205,13 +206,26 @@ def run_ingest(
         batch_size=config.batch_size,
         work_dir=str(work),
     )
-    workers = min(config.workers, len(inputs.paths)) if len(inputs.paths) > 1 else 1
+    jobs = max(len(inputs.paths), n_parts)
+    workers = min(config.workers, jobs)
+    pool = multiprocessing.get_context("spawn").Pool(workers) if workers > 1 else None
+    try:
+        return _run_phases(
+            inputs, config, reward, out, work, settings, key, n_parts, pool, progress
+        )
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+
+
+def _run_phases(inputs, config, reward, out, work, settings, key, n_parts, pool, progress):
+    """Scan, join and assemble (in ``pool`` if given), then write the datasets."""
     scans: list[ScanResult] = list(
         _map(
             scan_source,
             ((i, str(p), inputs.names[i], settings) for i, p in enumerate(inputs.paths)),
-            workers,
-            len(inputs.paths),
+            pool,
             "scan",
             progress,
         )
@@ -230,15 +244,13 @@ def run_ingest(
     keys = sorted(slice_keys)
 
     counts = PhaseCounts()
-    workers = min(config.workers, n_parts)
     for c in _map(
         join_partition,
         (
             (p, work, n_parts, inputs.names, space, reward, config.batch_size)
             for p in range(n_parts)
         ),
-        workers,
-        n_parts,
+        pool,
         "join",
         progress,
     ):
@@ -256,8 +268,7 @@ def run_ingest(
             (p, work, inputs.names, schemas, keys, fractions, config.batch_size)
             for p in range(n_parts)
         ),
-        workers,
-        n_parts,
+        pool,
         "assemble",
         progress,
     ):
