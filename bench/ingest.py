@@ -69,7 +69,7 @@ class SizeResult:
 
     requested_steps: int
     steps: int
-    baseline: Measurement | None
+    baseline: Measurement
     ingest: Measurement | None
     ingest_error: str | None = None
 
@@ -216,6 +216,9 @@ def ensure_logs(logdir: Path, steps: int, files: int) -> int:
             ]
         )
     manifest = json.loads(manifest_path.read_text())
+    written_files = len(manifest["files"])
+    if written_files != files:
+        _say(f"note: reusing {logdir} with {written_files} files, not --files {files}")
     return int(manifest["counts"]["episodes"]["steps"])
 
 
@@ -369,6 +372,7 @@ def _say(message: str) -> None:
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         description="Ingest events/s and peak RSS vs. a plain mcap+orjson read, at two sizes.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument(
         "--steps", type=int, default=1_000_000, help="interaction.step records, large size"
@@ -381,6 +385,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--keep",
         type=Path,
+        metavar="DIR",
         help="keep the simulated logs in DIR/<steps> and reuse them on the next run",
     )
     # Internal: what a child process of this script does.

@@ -9,6 +9,7 @@ by step, reports gaps and repeats, and builds transitions with ``next_obs``.
 from __future__ import annotations
 
 import hashlib
+import io
 from collections import Counter, defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -19,6 +20,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.ipc as ipc
+import pyarrow.json as pa_json
 
 from pipeline.config import RewardSpec
 from pipeline.io.partitions import (
@@ -187,10 +189,10 @@ def _action_space_problems(table: pa.Table, space: ResolvedActionSpace) -> dict[
     """Row index → what disagrees with the resolved action space (rows that fit are absent)."""
 
     def lengths(column: str) -> np.ndarray:
-        values = pc.list_value_length(table[column]).to_numpy(zero_copy_only=False)
+        values = table[column].to_numpy(zero_copy_only=False)
         return np.asarray(values, dtype=np.float64)  # NaN where the list is absent
 
-    obs_len, probs_len, vec_len = lengths("obs"), lengths("action_probs"), lengths("action_vector")
+    obs_len, probs_len, vec_len = lengths("obs_len"), lengths("probs_len"), lengths("vector_len")
     action = np.asarray(table["action"].to_numpy(zero_copy_only=False), dtype=np.float64)
     checks: list[tuple[np.ndarray, Callable[[int], str]]] = []
     if space.feature_dim is not None:
@@ -440,10 +442,9 @@ def _join_outcomes(
     shown = np.where(
         np.isnan(action.astype(np.float64)), 1.0, (action != reward.silent_action).astype(float)
     )
-    latency = steps["latency_ms"].combine_chunks()
-    total_ms = np.zeros(n)
-    for i in range(latency.type.num_fields):
-        total_ms += np.asarray(latency.field(i).to_numpy(zero_copy_only=False), dtype=np.float64)
+    total_ms = np.asarray(
+        steps["latency_total_ms"].to_numpy(zero_copy_only=False), dtype=np.float64
+    )
     comps["shown"] = shown
     comps["latency_s"] = shown * total_ms / 1e3
     return comps
@@ -558,11 +559,10 @@ def assemble_partition(
     report["terminated_episodes"] += int((terminal & ~same_next).sum())
     report["truncated_episodes"] += int((~terminal & ~same_next).sum())
 
-    obs = table["obs"]
+    detail = decode_details(table["detail"], schemas.transitions)
+    obs = detail["obs"]
     next_index = np.where(has_next, np.arange(n) + 1, np.arange(n))
     next_obs = obs.take(pa.array(next_index, type=pa.int64()))
-    slices = table["slices"].to_pylist()
-    slice_struct = [{k: dict(s).get(k) for k in slice_keys} for s in slices]
     components = {name: table[f"c_{name}"] for name in COMPONENTS}
     columns = {
         "episode_id": table["episode_id"],
@@ -571,25 +571,25 @@ def assemble_partition(
         "obs": obs,
         "action": table["action"]
         if schemas.transitions.field("action").type == pa.int64()
-        else table["action_vector"],
+        else detail["action_vector"],
         "reward": table["reward"],
         "next_obs": next_obs,
         "terminated": pa.array(terminal),
         "truncated": pa.array(truncated),
         "has_next_obs": pa.array(has_next),
-        "propensity": table["propensity"],
-        "action_probs": table["action_probs"],
+        "propensity": detail["propensity"],
+        "action_probs": detail["action_probs"],
         "checkpoint": table["checkpoint"],
         "user_id": table["user_id"],
         "timestamp_ns": table["timestamp_ns"],
-        "slices": pa.array(slice_struct, type=schemas.transitions.field("slices").type),
+        "slices": detail["slices"],
         "reward_components": pa.StructArray.from_arrays(
             [pa.array(components[k].to_numpy(), type=pa.float64()) for k in COMPONENTS],
             names=list(COMPONENTS),
         ),
-        "latency_ms": table["latency_ms"],
-        "obs_text": table["obs_text"],
-        "action_text": table["action_text"],
+        "latency_ms": detail["latency_ms"],
+        "obs_text": detail["obs_text"],
+        "action_text": detail["action_text"],
     }
     out = pa.table(
         {f.name: _cast(columns[f.name], f.type) for f in schemas.transitions},
@@ -602,7 +602,7 @@ def assemble_partition(
         _write_stream(work / "final" / "transitions" / name / f"q{part:05d}.arrow", sub)
     for src in table["src"].to_pylist():
         counts.written[(src, "interaction.step")] += 1
-    _reward_stats(counts, table, slice_struct)
+    _reward_stats(counts, table, detail["slices"])
 
     for table_name, dataset, id_column, schema in (
         ("pairs", "preferences", "pair_id", schemas.preferences),
@@ -631,7 +631,30 @@ def _write_stream(path: Path, table: pa.Table) -> None:
         writer.write_table(table)
 
 
-def _reward_stats(counts: PhaseCounts, table: pa.Table, slices: list[dict]) -> None:
+def decode_details(details: pa.ChunkedArray, transitions: pa.Schema) -> pa.Table:
+    """The nested step fields, decoded from their JSON in bulk by Arrow's JSON reader."""
+    schema = pa.schema(
+        [
+            ("obs", pa.list_(pa.float32())),
+            ("obs_text", pa.string()),
+            ("action_vector", pa.list_(pa.float32())),
+            ("action_text", pa.string()),
+            ("propensity", pa.float64()),
+            ("action_probs", transitions.field("action_probs").type),
+            ("latency_ms", transitions.field("latency_ms").type),
+            ("slices", transitions.field("slices").type),
+        ]
+    )
+    if len(details) == 0:
+        return schema.empty_table()
+    data = b"\n".join(details.to_pylist()) + b"\n"
+    options = pa_json.ParseOptions(explicit_schema=schema, unexpected_field_behavior="ignore")
+    read = pa_json.ReadOptions(block_size=max(1 << 20, len(data) + 1))
+    table = pa_json.read_json(io.BytesIO(data), read_options=read, parse_options=options)
+    return table.select(schema.names)
+
+
+def _reward_stats(counts: PhaseCounts, table: pa.Table, slices: pa.ChunkedArray) -> None:
     """Accumulate [steps, Σ reward, shown, accepted] per checkpoint and per slice value."""
     frame = pd.DataFrame(
         {
@@ -642,9 +665,11 @@ def _reward_stats(counts: PhaseCounts, table: pa.Table, slices: list[dict]) -> N
         }
     )
     keys = ["checkpoint"]
-    for key in slices[0] if slices else {}:
-        frame[f"slice.{key}"] = [s.get(key) for s in slices]
-        keys.append(f"slice.{key}")
+    flat = slices.combine_chunks() if len(slices) else None
+    for i, slice_field in enumerate(slices.type):
+        name = f"slice.{slice_field.name}"
+        frame[name] = flat.field(i).to_pylist() if flat is not None else []
+        keys.append(name)
     for key in keys:
         grouped = frame.groupby(key, dropna=False).agg(
             n=("reward", "size"),

@@ -6,7 +6,7 @@ buffers that are flushed every ``batch_size`` rows; later phases load one partit
 
 from __future__ import annotations
 
-import hashlib
+import zlib
 from pathlib import Path
 
 import pyarrow as pa
@@ -22,16 +22,15 @@ STEP_SCHEMA = pa.schema(
         ("user_id", pa.string()),
         ("checkpoint", pa.string()),
         ("timestamp_ns", pa.int64()),
-        ("obs", pa.list_(pa.float32())),
-        ("obs_text", pa.string()),
         ("action", pa.int64()),
-        ("action_vector", pa.list_(pa.float32())),
-        ("action_text", pa.string()),
-        ("propensity", pa.float64()),
-        ("action_probs", pa.list_(pa.float64())),
-        ("latency_ms", pa.struct([(k, pa.float64()) for k in LATENCY_FIELDS])),
-        ("slices", pa.map_(pa.string(), pa.string())),
+        ("obs_len", pa.int64()),
+        ("probs_len", pa.int64()),
+        ("vector_len", pa.int64()),
+        ("latency_total_ms", pa.float64()),
         ("terminal", pa.bool_()),
+        # the nested fields (features, texts, probabilities, latency parts, slices) after
+        # privacy rules, as one JSON object: Arrow's JSON reader decodes them in bulk later
+        ("detail", pa.binary()),
         ("src", pa.int32()),
         ("seq", pa.int64()),
         ("position", pa.string()),
@@ -111,8 +110,7 @@ SCHEMAS: dict[str, pa.Schema] = {
 
 def partition_of(key: str, n_partitions: int) -> int:
     """Stable partition of a key (independent of Python's hash seed)."""
-    digest = hashlib.blake2b(key.encode("utf-8", "surrogatepass"), digest_size=8).digest()
-    return int.from_bytes(digest, "little") % n_partitions
+    return zlib.crc32(key.encode("utf-8", "surrogatepass")) % n_partitions
 
 
 class ColumnBuffer:
@@ -121,17 +119,20 @@ class ColumnBuffer:
     def __init__(self, schema: pa.Schema) -> None:
         self.schema = schema
         self.columns: dict[str, list] = {name: [] for name in schema.names}
+        self._items = list(self.columns.items())
         self.rows = 0
 
     def append(self, row: dict) -> None:
-        for name, column in self.columns.items():
-            column.append(row.get(name))
+        get = row.get
+        for name, column in self._items:
+            column.append(get(name))
         self.rows += 1
 
     def take(self) -> pa.RecordBatch:
         arrays = [pa.array(self.columns[f.name], type=f.type) for f in self.schema]
         batch = pa.RecordBatch.from_arrays(arrays, schema=self.schema)
         self.columns = {name: [] for name in self.schema.names}
+        self._items = list(self.columns.items())
         self.rows = 0
         return batch
 

@@ -64,10 +64,13 @@ class ScanResult:
     slice_keys: set[str] = field(default_factory=set)
 
 
-def content_hash(record: dict[str, Any]) -> bytes:
-    """Digest of a parsed record, independent of key order and JSON formatting."""
+def content_hash(payload: bytes | dict[str, Any]) -> bytes:
+    """Digest of a record as logged: its bytes (JSON sources), or its canonical JSON (decoded
+    Parquet/protobuf rows). Two copies are exact duplicates when their digests agree."""
+    if isinstance(payload, bytes):
+        return hashlib.blake2b(payload, digest_size=16).digest()
     return hashlib.blake2b(
-        orjson.dumps(record, option=orjson.OPT_SORT_KEYS), digest_size=16
+        orjson.dumps(payload, option=orjson.OPT_SORT_KEYS), digest_size=16
     ).digest()
 
 
@@ -92,10 +95,26 @@ def _record_id(kind: str, parsed: dict | None, payload: bytes | dict) -> str | N
 
 
 def step_row(record: dict[str, Any]) -> dict[str, Any]:
-    """The columns of one interaction.step (observation features are the only obs)."""
+    """Scalar columns of one interaction.step plus its nested fields as JSON (``detail``).
+
+    ``detail.obs`` is the observation's feature vector: the only input a policy may use.
+    """
     obs = record["observation"]
     action = record["action"]
     latency = record["latency_ms"]
+    features = obs.get("features")
+    probs = record.get("action_probs")
+    vector = action.get("vector")
+    detail = {
+        "obs": features,
+        "obs_text": obs.get("text"),
+        "action_vector": vector,
+        "action_text": action.get("text"),
+        "propensity": record.get("propensity"),
+        "action_probs": probs,
+        "latency_ms": {k: latency[k] for k in LATENCY_FIELDS},
+        "slices": record["slices"],
+    }
     return {
         "event_id": record["event_id"],
         "episode_id": record["episode_id"],
@@ -103,16 +122,13 @@ def step_row(record: dict[str, Any]) -> dict[str, Any]:
         "user_id": record["user_id"],
         "checkpoint": record["checkpoint"],
         "timestamp_ns": record["timestamp_ns"],
-        "obs": obs.get("features"),
-        "obs_text": obs.get("text"),
         "action": action.get("id"),
-        "action_vector": action.get("vector"),
-        "action_text": action.get("text"),
-        "propensity": record.get("propensity"),
-        "action_probs": record.get("action_probs"),
-        "latency_ms": {k: latency[k] for k in LATENCY_FIELDS},
-        "slices": record["slices"],
+        "obs_len": None if features is None else len(features),
+        "probs_len": None if probs is None else len(probs),
+        "vector_len": None if vector is None else len(vector),
+        "latency_total_ms": sum(latency[k] for k in LATENCY_FIELDS),
         "terminal": record["terminal"],
+        "detail": orjson.dumps(detail),
     }
 
 
@@ -214,7 +230,7 @@ class _Scanner:
                 record_id=_record_id(raw.kind, parsed, raw.payload),
             )
             return
-        digest = content_hash(parsed)
+        digest = content_hash(raw.payload)
         row = self._row(raw.kind, parsed, result)
         row.update(
             src=self.src,
