@@ -138,7 +138,11 @@ class ColumnBuffer:
 
 
 class PartitionWriter:
-    """Append-only Arrow IPC files ``<dir>/p<k>/<table>-<tag>.arrow``, flushed in batches."""
+    """Append-only Arrow IPC files ``<dir>/p<k>/<table>-<tag>.arrow``.
+
+    Buffers are flushed when the rows held across *all* partitions reach ``batch_size``, so
+    memory is bounded by the batch size whatever the number of partitions.
+    """
 
     def __init__(self, root: Path, n_partitions: int, tag: str, batch_size: int) -> None:
         self.root = root
@@ -147,6 +151,7 @@ class PartitionWriter:
         self.batch_size = batch_size
         self.buffers: dict[tuple[str, int], ColumnBuffer] = {}
         self.writers: dict[tuple[str, int], ipc.RecordBatchFileWriter] = {}
+        self.buffered = 0
 
     def path(self, table: str, partition: int) -> Path:
         return self.root / f"p{partition:05d}" / f"{table}-{self.tag}.arrow"
@@ -157,8 +162,15 @@ class PartitionWriter:
         if buf is None:
             buf = self.buffers[key] = ColumnBuffer(SCHEMAS[table])
         buf.append(row)
-        if buf.rows >= self.batch_size:
+        self.buffered += 1
+        if self.buffered >= self.batch_size:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write every non-empty buffer as one batch."""
+        for key in self.buffers:
             self._flush(key)
+        self.buffered = 0
 
     def append_batch(self, table: str, partition: int, batch: pa.RecordBatch) -> None:
         """Write a ready batch (any schema, fixed per table) straight to the partition file."""
@@ -179,8 +191,7 @@ class PartitionWriter:
         self._writer(key, buf.schema).write_batch(buf.take())
 
     def close(self) -> None:
-        for key in list(self.buffers):
-            self._flush(key)
+        self.flush()
         for writer in self.writers.values():
             writer.close()
         self.writers.clear()

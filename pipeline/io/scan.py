@@ -168,6 +168,16 @@ class _Scanner:
             settings.batch_size,
         )
         self.seq = 0
+        self._anonymised: dict[str, str] = {}
+
+    def _anonymise(self, value: str) -> str:
+        """Keyed hash of an id, memoised: a file holds few distinct users and annotators."""
+        out = self._anonymised.get(value)
+        if out is None:
+            if len(self._anonymised) > 100_000:
+                self._anonymised.clear()
+            out = self._anonymised[value] = anonymise(value, self.settings.anonymise_key)
+        return out
 
     def quarantine(
         self,
@@ -253,12 +263,12 @@ class _Scanner:
             result.slice_keys.update(record["slices"])
             row = step_row(record)
             if s.anonymise_key is not None:
-                row["user_id"] = anonymise(row["user_id"], s.anonymise_key)
+                row["user_id"] = self._anonymise(row["user_id"])
             return row
         if kind == "preference.pair":
             row = dict(record)
             if s.anonymise_key is not None:
-                row["annotator_id"] = anonymise(row["annotator_id"], s.anonymise_key)
+                row["annotator_id"] = self._anonymise(row["annotator_id"])
             return row
         return dict(record)
 
