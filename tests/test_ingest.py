@@ -648,3 +648,13 @@ def test_continuous_actions_and_a_wrong_vector_dimension(tmp_path):
     rows = all_rows(out, "transitions")
     assert len(rows) == 4 and all(len(r["action"]) == 2 for r in rows)
     assert load(out, "transitions", "train").features["action"].length == 2
+
+
+def test_parquet_export_matches_the_datasets(clean, tmp_path):
+    import pyarrow.parquet as pq
+
+    _, out = ingest(clean[0], tmp_path, export_parquet=True)
+    for split in ("train", "validation", "test"):
+        table = pq.read_table(out / "parquet" / "transitions" / f"{split}.parquet")
+        assert table.column("event_id").to_pylist() == load(out, "transitions", split)["event_id"]
+    assert (out / "parquet" / "quarantine.parquet").exists()

@@ -599,7 +599,7 @@ def assemble_partition(
     for name in SPLITS:
         sub = out.filter(pa.array(split == name))
         counts.splits[("transitions", name)] += sub.num_rows
-        _write_stream(work / "final" / "transitions" / name / f"q{part:05d}.arrow", sub)
+        write_stream(work / "final" / "transitions" / name / f"q{part:05d}.arrow", sub)
     for src in table["src"].to_pylist():
         counts.written[(src, "interaction.step")] += 1
     _reward_stats(counts, table, detail["slices"])
@@ -616,7 +616,7 @@ def assemble_partition(
         for name in SPLITS:
             sub = rows.filter(pa.array(split == name))
             counts.splits[(dataset, name)] += sub.num_rows
-            _write_stream(work / "final" / dataset / name / f"q{part:05d}.arrow", sub)
+            write_stream(work / "final" / dataset / name / f"q{part:05d}.arrow", sub)
     quarantine.close()
     return counts, dict(report)
 
@@ -625,7 +625,8 @@ def _cast(column, type_: pa.DataType):
     return column if column.type == type_ else column.cast(type_)
 
 
-def _write_stream(path: Path, table: pa.Table) -> None:
+def write_stream(path: Path, table: pa.Table) -> None:
+    """One Arrow IPC stream file (the format HF datasets memory-maps)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with pa.OSFile(str(path), "wb") as sink, ipc.new_stream(sink, table.schema) as writer:
         writer.write_table(table)

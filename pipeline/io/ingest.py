@@ -11,19 +11,21 @@ count or the late-outcome count; the manifest proves it per source and record ki
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import multiprocessing
+import os
 import shutil
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
-from datasets import Dataset, DatasetDict, Features, Value, disable_progress_bars
+import pyarrow.ipc as ipc
+from datasets import DatasetInfo, Features, Value, disable_progress_bars, load_from_disk
 from datasets import Sequence as HFSequence
-from datasets.table import MemoryMappedTable
 from tqdm import tqdm
 
 from pipeline.artifacts import file_sha256
@@ -36,6 +38,7 @@ from pipeline.io.assemble import (
     assemble_partition,
     join_partition,
     resolve_action_space,
+    write_stream,
 )
 from pipeline.io.partitions import LATENCY_FIELDS, read_partition
 from pipeline.io.privacy import anonymisation_key, key_fingerprint, validate_drop_fields
@@ -154,26 +157,52 @@ def _map(fn: Callable, items: Iterable[tuple], pool, desc: str, show: bool):
     bar.close()
 
 
-def _dataset(files: list[Path], features: Features) -> Dataset:
-    """One memory-mapped Dataset over phase-3 Arrow stream files, fingerprinted by content."""
+def publish_dataset(path: Path, files: list[Path], features: Features) -> str:
+    """Move Arrow stream files (written with ``features.arrow_schema``) into place as the
+    shards of an HF dataset, in the layout ``Dataset.save_to_disk`` writes, and return its
+    content fingerprint. No data is copied or read back into memory."""
+    path.mkdir(parents=True, exist_ok=True)
+    files = [f for f in files if _has_rows(f)]
+    if not files:
+        empty = path / "empty.arrow"
+        write_stream(empty, features.arrow_schema.empty_table())
+        files = [empty]
     digest = hashlib.sha256()
-    tables = []
-    for path in files:
-        digest.update(bytes.fromhex(file_sha256(path)))
-        tables.append(MemoryMappedTable.from_file(str(path)))
-    if tables:
-        table = tables[0] if len(tables) == 1 else pa.concat_tables([t.table for t in tables])
-        table = table if isinstance(table, MemoryMappedTable) else _in_memory(table)
-    else:
-        table = _in_memory(features.arrow_schema.empty_table())
-    ds = Dataset(table, fingerprint=digest.hexdigest()[:32])
-    return ds.cast(features) if ds.features != features else ds
+    names = []
+    for k, src in enumerate(files):
+        name = f"data-{k:05d}-of-{len(files):05d}.arrow"
+        digest.update(bytes.fromhex(file_sha256(src)))
+        os.replace(src, path / name)
+        names.append({"filename": name})
+    fingerprint = digest.hexdigest()[:32]
+    state = {
+        "_data_files": names,
+        "_fingerprint": fingerprint,
+        "_format_columns": None,
+        "_format_kwargs": {},
+        "_format_type": None,
+        "_output_all_columns": False,
+        "_split": None,
+    }
+    (path / "state.json").write_text(json.dumps(state, indent=2, sort_keys=True), "utf-8")
+    info = asdict(DatasetInfo(features=features))
+    info_sorted = {key: info[key] for key in sorted(info)}
+    (path / "dataset_info.json").write_text(json.dumps(info_sorted, indent=2), "utf-8")
+    return fingerprint
 
 
-def _in_memory(table: pa.Table):
-    from datasets.table import InMemoryTable
+def _has_rows(path: Path) -> bool:
+    with pa.memory_map(str(path)) as source:
+        return any(batch.num_rows for batch in ipc.open_stream(source))
 
-    return InMemoryTable(table)
+
+def publish_dataset_dict(path: Path, splits: dict[str, list[Path]], features: Features) -> dict:
+    """``publish_dataset`` per split plus ``dataset_dict.json``: a ``DatasetDict`` on disk."""
+    fingerprints = {
+        name: publish_dataset(path / name, files, features) for name, files in splits.items()
+    }
+    (path / "dataset_dict.json").write_text(json.dumps({"splits": list(splits)}), "utf-8")
+    return fingerprints
 
 
 def run_ingest(
@@ -283,21 +312,17 @@ def _run_phases(inputs, config, reward, out, work, settings, key, n_parts, pool,
     fingerprints: dict[str, dict[str, str]] = {}
     for name in DATASETS:
         splits = {
-            split: _dataset(sorted((work / "final" / name / split).glob("*.arrow")), features[name])
-            for split in SPLITS
+            split: sorted((work / "final" / name / split).glob("*.arrow")) for split in SPLITS
         }
-        DatasetDict(splits).save_to_disk(
-            str(out / name), num_shards={split: 1 for split, ds in splits.items() if not len(ds)}
+        fingerprints[name] = publish_dataset_dict(out / name, splits, features[name])
+    quarantine_rows = _write_quarantine(work, work / "final" / "quarantine.arrow")
+    fingerprints[QUARANTINE] = {
+        "all": publish_dataset(
+            out / QUARANTINE, [work / "final" / "quarantine.arrow"], QUARANTINE_FEATURES
         )
-        fingerprints[name] = {split: ds._fingerprint for split, ds in splits.items()}
-        if config.export_parquet:
-            for split, ds in splits.items():
-                ds.to_parquet(str(out / "parquet" / name / f"{split}.parquet"))
-    quarantine = _quarantine_dataset(work, n_parts)
-    quarantine.save_to_disk(str(out / QUARANTINE), num_shards=1 if not len(quarantine) else None)
-    fingerprints[QUARANTINE] = {"all": quarantine._fingerprint}
+    }
     if config.export_parquet:
-        quarantine.to_parquet(str(out / "parquet" / f"{QUARANTINE}.parquet"))
+        _export_parquet(out)
     shutil.rmtree(work, ignore_errors=True)
     manifest = _manifest(
         inputs,
@@ -310,27 +335,31 @@ def _run_phases(inputs, config, reward, out, work, settings, key, n_parts, pool,
         reward,
         key,
         fingerprints,
-        quarantine.num_rows,
+        quarantine_rows,
     )
     return manifest
 
 
-def _quarantine_dataset(work: Path, n_parts: int) -> Dataset:
-    """All quarantine rows in a stable order: by phase, source and position in it."""
-    tables = [read_partition(work / "scan", "quarantine", 0)]
-    for phase in ("quarantine2", "quarantine3"):
-        tables.append(read_partition(work / phase, "quarantine", 0))
+def _write_quarantine(work: Path, path: Path) -> int:
+    """All quarantine rows in a stable order (source, position in it) as one Arrow stream."""
+    tables = [
+        read_partition(work / phase, "quarantine", 0)
+        for phase in ("scan", "quarantine2", "quarantine3")
+    ]
     table = pa.concat_tables(tables).sort_by(
         [("src", "ascending"), ("seq", "ascending"), ("reason", "ascending")]
     )
     table = table.select(list(QUARANTINE_FEATURES)).cast(QUARANTINE_FEATURES.arrow_schema)
-    digest = hashlib.sha256()
-    for batch in table.to_batches():
-        for column in batch.columns:
-            for buf in column.buffers():
-                if buf is not None:
-                    digest.update(buf)
-    return Dataset(_in_memory(table), fingerprint=digest.hexdigest()[:32])
+    write_stream(path, table)
+    return table.num_rows
+
+
+def _export_parquet(out: Path) -> None:
+    """Every dataset split (and the quarantine) also as one Parquet file under parquet/."""
+    for name in DATASETS:
+        for split, ds in load_from_disk(str(out / name)).items():
+            ds.to_parquet(str(out / "parquet" / name / f"{split}.parquet"))
+    load_from_disk(str(out / QUARANTINE)).to_parquet(str(out / "parquet" / f"{QUARANTINE}.parquet"))
 
 
 def _manifest(
