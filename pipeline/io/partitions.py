@@ -14,6 +14,14 @@ import pyarrow.ipc as ipc
 
 LATENCY_FIELDS = ("queue", "prefill", "decode", "network", "render")
 
+# Where a row came from (source index, record number, position text) and its payload.
+PROVENANCE = [
+    ("src", pa.int32()),
+    ("seq", pa.int64()),
+    ("position", pa.string()),
+    ("content_hash", pa.binary()),
+    ("raw", pa.binary()),
+]
 STEP_SCHEMA = pa.schema(
     [
         ("event_id", pa.string()),
@@ -31,12 +39,8 @@ STEP_SCHEMA = pa.schema(
         # the nested fields (features, texts, probabilities, latency parts, slices) after
         # privacy rules, as one JSON object: Arrow's JSON reader decodes them in bulk later
         ("detail", pa.binary()),
-        ("src", pa.int32()),
-        ("seq", pa.int64()),
-        ("position", pa.string()),
-        ("content_hash", pa.binary()),
-        ("raw", pa.binary()),
     ]
+    + PROVENANCE
 )
 OUTCOME_SCHEMA = pa.schema(
     [
@@ -44,12 +48,8 @@ OUTCOME_SCHEMA = pa.schema(
         ("kind", pa.string()),
         ("value", pa.float64()),
         ("timestamp_ns", pa.int64()),
-        ("src", pa.int32()),
-        ("seq", pa.int64()),
-        ("position", pa.string()),
-        ("content_hash", pa.binary()),
-        ("raw", pa.binary()),
     ]
+    + PROVENANCE
 )
 PAIR_SCHEMA = pa.schema(
     [
@@ -61,12 +61,8 @@ PAIR_SCHEMA = pa.schema(
         ("margin", pa.float64()),
         ("prompt_id", pa.string()),
         ("timestamp_ns", pa.int64()),
-        ("src", pa.int32()),
-        ("seq", pa.int64()),
-        ("position", pa.string()),
-        ("content_hash", pa.binary()),
-        ("raw", pa.binary()),
     ]
+    + PROVENANCE
 )
 PROMPT_SCHEMA = pa.schema(
     [
@@ -75,12 +71,8 @@ PROMPT_SCHEMA = pa.schema(
         ("answer", pa.string()),
         ("task_type", pa.string()),
         ("timestamp_ns", pa.int64()),
-        ("src", pa.int32()),
-        ("seq", pa.int64()),
-        ("position", pa.string()),
-        ("content_hash", pa.binary()),
-        ("raw", pa.binary()),
     ]
+    + PROVENANCE
 )
 QUARANTINE_SCHEMA = pa.schema(
     [
