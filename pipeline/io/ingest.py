@@ -214,7 +214,10 @@ def run_ingest(
     *,
     progress: bool = False,
 ) -> dict[str, Any]:
-    """Ingest ``inputs`` into ``out`` (datasets) using ``work`` for partitions; the manifest."""
+    """Ingest ``inputs`` into ``out`` (datasets) using ``work`` for partitions; the manifest.
+
+    With ``config.workers`` > 1 the phases run in a ``spawn`` process pool, so a script that
+    calls this must guard its entry point with ``if __name__ == "__main__":``."""
     disable_progress_bars()
     if not inputs.paths:
         raise IngestError(
