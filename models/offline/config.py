@@ -1,0 +1,121 @@
+"""One typed config per offline algorithm (d3rlpy-style), recorded with every checkpoint.
+
+Defaults are the published ones: IQL expectile 0.7, β 3.0, weight cap 100 (Kostrikov et al.
+2022); CQL α 1.0 for discrete actions (Kumar et al. 2020, Atari) and 5.0 for continuous ones
+(their MuJoCo runs), 10 sampled actions, critic lr 3e-4 and actor lr 1e-4; Polyak τ 0.005.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Algorithm = Literal["bc", "cql", "iql"]
+PolicyMode = Literal["greedy", "stochastic"]
+
+
+class _Config(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, strict=True)
+
+
+class CommonConfig(_Config):
+    """Fields every algorithm has."""
+
+    gamma: float = Field(0.99, gt=0.0, le=1.0, description="Discount factor.")
+    batch_size: int = Field(256, ge=1, le=1 << 16, description="Transitions per gradient step.")
+    hidden_sizes: list[int] = Field(
+        [256, 256], description="Hidden layer widths of every MLP (empty: linear/tabular)."
+    )
+    normalise_obs: bool = Field(
+        True, description="Standardise observations with train-split mean/std (stored)."
+    )
+    reward_scale: float = Field(1.0, gt=0.0, description="Rewards are multiplied by this.")
+    policy_mode: PolicyMode | None = Field(
+        None,
+        description="How the exported policy acts: greedy/mean or stochastic "
+        "(default: stochastic for bc, greedy for cql and iql).",
+    )
+
+
+class BCConfig(CommonConfig):
+    """Behaviour cloning: maximum likelihood of the logged actions."""
+
+    learning_rate: float = Field(1e-3, gt=0.0, description="Adam learning rate.")
+    weight_decay: float = Field(1e-4, ge=0.0, description="AdamW weight decay.")
+
+
+class CQLConfig(CommonConfig):
+    """Conservative Q-learning: discrete (Double DQN + CQL(H)) or continuous (SAC + CQL(H))."""
+
+    alpha: float | None = Field(
+        None,
+        ge=0.0,
+        description="Weight of the CQL penalty (default 1.0 discrete, 5.0 continuous).",
+    )
+    critic_lr: float = Field(3e-4, gt=0.0, description="Critic Adam learning rate.")
+    actor_lr: float = Field(1e-4, gt=0.0, description="Actor Adam learning rate (continuous).")
+    temperature_lr: float = Field(1e-4, gt=0.0, description="SAC temperature learning rate.")
+    initial_temperature: float = Field(1.0, gt=0.0, description="Initial SAC temperature.")
+    target_entropy: float | None = Field(
+        None, description="SAC target entropy (default −action dim)."
+    )
+    n_action_samples: int = Field(
+        10, ge=1, le=256, description="Actions sampled per source for the continuous logsumexp."
+    )
+    lagrangian: bool = Field(
+        False, description="Tune α so the CQL gap approaches target_gap (continuous)."
+    )
+    target_gap: float = Field(10.0, description="CQL-Lagrange target gap τ.")
+    alpha_lr: float = Field(1e-4, gt=0.0, description="Learning rate of log α (Lagrangian).")
+    tau: float = Field(0.005, gt=0.0, le=1.0, description="Polyak rate of the target network.")
+
+    def resolved_alpha(self, discrete: bool) -> float:
+        return self.alpha if self.alpha is not None else (1.0 if discrete else 5.0)
+
+
+class IQLConfig(CommonConfig):
+    """Implicit Q-learning: expectile V, twin Q on r + γV(s′), advantage-weighted extraction."""
+
+    expectile: float = Field(0.7, gt=0.0, lt=1.0, description="Expectile τ of the V fit.")
+    beta: float = Field(3.0, ge=0.0, description="Inverse temperature β of exp(β·A).")
+    weight_cap: float = Field(100.0, gt=0.0, description="Clip of the advantage weights.")
+    critic_lr: float = Field(3e-4, gt=0.0, description="Q and V Adam learning rate.")
+    actor_lr: float = Field(3e-4, gt=0.0, description="Policy Adam learning rate.")
+    tau: float = Field(0.005, gt=0.0, le=1.0, description="Polyak rate of the target network.")
+
+
+class LoopConfig(_Config):
+    """The training loop around any algorithm."""
+
+    steps: int = Field(20_000, ge=1, le=100_000_000, description="Gradient steps.")
+    log_every: int = Field(250, ge=1, description="Steps between metric records.")
+    checkpoint_every: int = Field(
+        2_000, ge=1, description="Steps between resumable checkpoints (kill-safe)."
+    )
+    q_limit: float = Field(
+        1e6, gt=0.0, description="Stop as diverged when |Q| or a loss exceeds this (or is NaN)."
+    )
+    seed: int = Field(0, ge=0, description="Seed of initialisation and batch sampling.")
+
+    @model_validator(mode="after")
+    def _checkpoints_on_log_steps(self) -> LoopConfig:
+        if self.checkpoint_every % self.log_every:
+            raise ValueError(
+                f"checkpoint_every ({self.checkpoint_every}) must be a multiple of log_every "
+                f"({self.log_every}), so a resumed run logs exactly what an unbroken one does"
+            )
+        return self
+
+
+ALGORITHM_CONFIGS: dict[str, type[CommonConfig]] = {
+    "bc": BCConfig,
+    "cql": CQLConfig,
+    "iql": IQLConfig,
+}
+
+
+def default_policy_mode(algo: str, config: CommonConfig) -> PolicyMode:
+    if config.policy_mode is not None:
+        return config.policy_mode
+    return "stochastic" if algo == "bc" else "greedy"

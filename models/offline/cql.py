@@ -1,0 +1,154 @@
+"""Conservative Q-learning (Kumar et al. 2020).
+
+Discrete: Double-DQN Huber TD loss + α·E_s[logsumexp_a Q(s,a) − Q(s,a_data)]; the policy is
+greedy in Q. Continuous: CQL(H) on a SAC backbone with twin critics, the logsumexp estimated by
+importance sampling over uniform, π(·|s) and π(·|s′) actions, α fixed or tuned by a Lagrangian
+towards a target gap.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from models.offline.base import OfflineAlgorithm, optimise, polyak_update
+from models.offline.config import CQLConfig
+from models.offline.data import ActionSpace
+from models.offline.losses import (
+    continuous_cql_penalty,
+    discrete_cql_penalty,
+    double_dqn_target,
+    huber_td_loss,
+    lagrange_loss,
+    mse_td_loss,
+    sac_actor_loss,
+    temperature_loss,
+    value_target,
+)
+from models.offline.networks import ContinuousQ, DiscreteQ, SquashedGaussianPolicy
+from models.offline.replay import Batch
+
+LOG_ALPHA_MAX = math.log(1e6)
+
+
+class DiscreteCQL(OfflineAlgorithm):
+    name = "cql"
+    policy_module = "q"
+
+    def __init__(
+        self, obs_dim: int, space: ActionSpace, config: CQLConfig, generator: torch.Generator
+    ) -> None:
+        super().__init__(obs_dim, space, generator)
+        self.cfg = config
+        self.alpha = config.resolved_alpha(discrete=True)
+        self.q = self.add_module("q", DiscreteQ(obs_dim, space.n, tuple(config.hidden_sizes)))
+        self.q_target = self.add_target("q_target", self.q)
+        self.add_optimizer("q", self.q.parameters(), config.critic_lr)
+
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        with torch.no_grad():
+            target = double_dqn_target(
+                batch.reward,
+                cfg.gamma,
+                batch.bootstrap,
+                self.q(batch.next_obs)[0],
+                self.q_target(batch.next_obs)[0],
+            )
+        q_all = self.q(batch.obs)[0]
+        q_taken = q_all.gather(-1, batch.action.unsqueeze(-1)).squeeze(-1)
+        td = huber_td_loss(q_taken, target, batch.mask)
+        penalty = discrete_cql_penalty(q_all, batch.action)
+        optimise(self.optimizers["q"], td + self.alpha * penalty)
+        polyak_update(self.q_target, self.q, cfg.tau)
+        return {
+            "losses/td": td.detach(),
+            "losses/cql_penalty": penalty.detach(),
+            "q/mean": q_taken.detach().mean(),
+        }
+
+
+class ContinuousCQL(OfflineAlgorithm):
+    name = "cql"
+    policy_module = "actor"
+
+    def __init__(
+        self, obs_dim: int, space: ActionSpace, config: CQLConfig, generator: torch.Generator
+    ) -> None:
+        super().__init__(obs_dim, space, generator)
+        self.cfg = config
+        hidden = tuple(config.hidden_sizes)
+        self.actor = self.add_module("actor", SquashedGaussianPolicy(obs_dim, space.dim, hidden))
+        self.q = self.add_module("q", ContinuousQ(obs_dim, space.dim, hidden, members=2))
+        self.q_target = self.add_target("q_target", self.q)
+        self.log_temperature = torch.nn.Parameter(
+            torch.tensor(math.log(config.initial_temperature))
+        )
+        self.log_alpha = torch.nn.Parameter(torch.tensor(math.log(config.resolved_alpha(False))))
+        self.add_module(
+            "scalars",
+            torch.nn.ParameterDict(
+                {"log_temperature": self.log_temperature, "log_alpha": self.log_alpha}
+            ),
+        )
+        self.target_entropy = (
+            -float(space.dim) if config.target_entropy is None else config.target_entropy
+        )
+        self.add_optimizer("actor", self.actor.parameters(), config.actor_lr)
+        self.add_optimizer("q", self.q.parameters(), config.critic_lr)
+        self.add_optimizer("temperature", [self.log_temperature], config.temperature_lr)
+        if config.lagrangian:
+            self.add_optimizer("alpha", [self.log_alpha], config.alpha_lr)
+
+    def _sampled_q(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q(s, a_k) [E, B, 3K] and log μ(a_k|s) [B, 3K] for a_k uniform, ~π(·|s), ~π(·|s′)."""
+        k, (b, a_dim) = self.cfg.n_action_samples, batch.action.shape
+        obs = batch.obs.repeat_interleave(k, 0)
+        next_obs = batch.next_obs.repeat_interleave(k, 0)
+        uniform = torch.rand((b * k, a_dim), generator=self.generator) * 2.0 - 1.0
+        log_uniform = torch.full((b * k,), -a_dim * math.log(2.0))
+        with torch.no_grad():
+            a_pi, logp_pi = self.actor.rsample(obs, self.generator)
+            a_next, logp_next = self.actor.rsample(next_obs, self.generator)
+        actions = torch.cat([uniform, a_pi, a_next])
+        q = self.q(obs.repeat(3, 1), actions).view(-1, 3, b, k)  # [E, source, B, K]
+        log_density = torch.stack([log_uniform, logp_pi, logp_next]).view(3, b, k)
+        q = q.permute(0, 2, 1, 3).reshape(-1, b, 3 * k)
+        return q, log_density.permute(1, 0, 2).reshape(b, 3 * k)
+
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        temperature = self.log_temperature.exp()
+        with torch.no_grad():
+            a_next, logp_next = self.actor.rsample(batch.next_obs, self.generator)
+            soft_next = self.q_target(batch.next_obs, a_next).min(0).values
+            soft_next = soft_next - temperature * logp_next
+            target = value_target(batch.reward, cfg.gamma, batch.bootstrap, soft_next)
+        q_data = self.q(batch.obs, batch.action)
+        td = mse_td_loss(q_data, target, batch.mask)
+        q_sampled, log_density = self._sampled_q(batch)
+        penalty = continuous_cql_penalty(q_sampled, log_density, q_data)  # [E]
+        alpha = self.log_alpha.detach().clamp(max=LOG_ALPHA_MAX).exp()
+        gap = cfg.target_gap if cfg.lagrangian else 0.0
+        optimise(self.optimizers["q"], td + (alpha * (penalty - gap)).sum())
+        if cfg.lagrangian:
+            optimise(self.optimizers["alpha"], lagrange_loss(self.log_alpha, penalty, gap))
+
+        action, log_prob = self.actor.rsample(batch.obs, self.generator)
+        q_pi = self.q(batch.obs, action).min(0).values
+        actor = sac_actor_loss(q_pi, log_prob, temperature)
+        optimise(self.optimizers["actor"], actor)
+        temp = temperature_loss(self.log_temperature, log_prob, self.target_entropy)
+        optimise(self.optimizers["temperature"], temp)
+        polyak_update(self.q_target, self.q, cfg.tau)
+        return {
+            "losses/td": td.detach(),
+            "losses/cql_penalty": penalty.detach().mean(),
+            "losses/actor": actor.detach(),
+            "losses/temperature": temp.detach(),
+            "q/mean": q_data.detach().mean(),
+            "temperature": temperature.detach(),
+            "cql/alpha": alpha,
+            "entropy": -log_prob.detach().mean(),
+        }

@@ -1,0 +1,130 @@
+"""Networks for offline RL: MLP ensembles (twin critics), value heads and
+policies for discrete (categorical) and continuous (tanh-squashed Gaussian) actions.
+
+Continuous actions are handled in the normalised box [-1, 1]^A; the policy wrapper in
+``models.offline.policy`` maps them to the environment's bounds.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+ATANH_EPS = 1e-6
+
+
+class EnsembleMLP(nn.Module):
+    """E independent MLPs on the same input: [B, i] → [E, B, o] (twin critics when E = 2).
+
+    Separate ``nn.Linear`` stacks rather than one batched matmul: on CPU, at the batch sizes
+    CQL's sampled actions produce (B·K rows), per-member GEMMs are as fast or faster.
+    """
+
+    def __init__(self, members: int, in_features: int, hidden: tuple[int, ...], out: int) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(mlp(in_features, hidden, out) for _ in range(members))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.stack([member(x) for member in self.members])
+
+
+def mlp(in_features: int, hidden: tuple[int, ...], out: int) -> nn.Sequential:
+    """Plain MLP with ReLU hidden layers."""
+    sizes = (in_features, *hidden)
+    layers: list[nn.Module] = []
+    for a, b in zip(sizes[:-1], sizes[1:], strict=True):
+        layers += [nn.Linear(a, b), nn.ReLU()]
+    layers.append(nn.Linear(sizes[-1], out))
+    return nn.Sequential(*layers)
+
+
+class DiscreteQ(nn.Module):
+    """Q(s, ·) for every action: obs [B, D] → [E, B, A]."""
+
+    def __init__(self, obs_dim: int, n_actions: int, hidden: tuple[int, ...], members: int = 1):
+        super().__init__()
+        self.net = EnsembleMLP(members, obs_dim, hidden, n_actions)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs)
+
+
+class ContinuousQ(nn.Module):
+    """Q(s, a): obs [B, D], action [B, A] → [E, B]."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], members: int = 2):
+        super().__init__()
+        self.net = EnsembleMLP(members, obs_dim + act_dim, hidden, 1)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs, action], dim=-1)).squeeze(-1)
+
+
+class ValueNet(nn.Module):
+    """V(s): obs [B, D] → [B]."""
+
+    def __init__(self, obs_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, 1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs).squeeze(-1)
+
+
+class CategoricalPolicy(nn.Module):
+    """π(·|s) as logits: obs [B, D] → [B, A]."""
+
+    def __init__(self, obs_dim: int, n_actions: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, n_actions)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs)
+
+    def log_probs(self, obs: torch.Tensor) -> torch.Tensor:
+        """log π(a|s) for every action, [B, A]."""
+        return F.log_softmax(self(obs), dim=-1)
+
+
+class SquashedGaussianPolicy(nn.Module):
+    """a = tanh(u), u ~ N(μ(s), σ(s)²): a density on (-1, 1)^A with an exact log-probability,
+
+    log π(a|s) = Σ_i [log N(u_i; μ_i, σ_i) − log(1 − tanh(u_i)²)]  (SAC, Haarnoja 2018, App. C).
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, 2 * act_dim)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.net(obs).chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def rsample(
+        self, obs: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterised sample a [B, A] and its log-density [B]."""
+        mean, log_std = self(obs)
+        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        u = mean + log_std.exp() * noise
+        return torch.tanh(u), _squashed_log_prob(u, noise, log_std)
+
+    def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """log π(a|s) [B] of given actions in (-1, 1) (clipped away from ±1 for atanh)."""
+        mean, log_std = self(obs)
+        u = torch.atanh(action.clamp(-1 + ATANH_EPS, 1 - ATANH_EPS))
+        return _squashed_log_prob(u, (u - mean) / log_std.exp(), log_std)
+
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        """tanh(μ(s)): the action a deterministic deployment takes."""
+        return torch.tanh(self(obs)[0])
+
+
+def _squashed_log_prob(u: torch.Tensor, z: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    gaussian = -0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+    log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))  # log(1 - tanh(u)^2), stable
+    return (gaussian - log_det).sum(-1)

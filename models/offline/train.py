@@ -1,0 +1,243 @@
+"""The training loop: seeded batches, metric records, kill-safe checkpoints, divergence guard.
+
+``fit`` builds the algorithm from its config, trains for ``loop.steps`` gradient steps and
+returns the exported policy. Every ``checkpoint_every`` steps the complete training state
+(module weights, optimiser moments, the sampling generator) is written atomically to
+``resume_dir``; a later call with the same arguments continues from it and ends with the same
+weights as a run that was never interrupted. Metrics go to ``metrics.jsonl`` under stable names
+(``losses/td``, ``losses/cql_penalty``, ``losses/value``, ``losses/actor``, ``q/mean``,
+``adv/mean``, …) averaged over each ``log_every`` window.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from models.offline.base import OfflineAlgorithm
+from models.offline.bc import BC
+from models.offline.config import (
+    ALGORITHM_CONFIGS,
+    CommonConfig,
+    LoopConfig,
+    default_policy_mode,
+)
+from models.offline.cql import ContinuousCQL, DiscreteCQL
+from models.offline.data import ActionSpace, Transitions
+from models.offline.iql import IQL
+from models.offline.policy import OfflinePolicy, policy_network
+from models.offline.replay import ObsNormaliser, ReplayTensors
+
+STATE_FILE = "training_state.safetensors"
+META_FILE = "training_state.json"
+METRICS_FILE = "metrics.jsonl"
+
+
+class DivergenceError(RuntimeError):
+    """Q values or losses exploded or went NaN; the last good checkpoint is kept."""
+
+
+def make_algorithm(
+    algo: str, obs_dim: int, space: ActionSpace, config: CommonConfig, generator: torch.Generator
+) -> OfflineAlgorithm:
+    """The algorithm object for ``algo`` ('bc', 'cql', 'iql') and this action space."""
+    if algo == "bc":
+        return BC(obs_dim, space, config, generator)
+    if algo == "cql":
+        cls = DiscreteCQL if space.discrete else ContinuousCQL
+        return cls(obs_dim, space, config, generator)
+    if algo == "iql":
+        return IQL(obs_dim, space, config, generator)
+    raise ValueError(
+        f"unknown offline algorithm {algo!r}; choose one of {sorted(ALGORITHM_CONFIGS)}"
+    )
+
+
+@dataclass
+class TrainResult:
+    policy: OfflinePolicy
+    algorithm: OfflineAlgorithm
+    steps: int
+    resumed_from: int
+    last_metrics: dict[str, float]
+
+
+def fit(
+    algo: str,
+    data: Transitions,
+    config: CommonConfig,
+    loop: LoopConfig,
+    metrics_path: Path | None = None,
+    resume_dir: Path | None = None,
+    progress: bool = False,
+    on_log: Callable[[int, dict[str, float]], None] | None = None,
+) -> TrainResult:
+    """Train ``algo`` on ``data``; see the module docstring for checkpoints and metrics."""
+    if len(data) == 0:
+        raise ValueError("no transitions to train on")
+    torch.manual_seed(loop.seed)
+    generator = torch.Generator().manual_seed(loop.seed)
+    normaliser = ObsNormaliser.fit(data.obs, config.normalise_obs)
+    replay = ReplayTensors(data, normaliser, config.reward_scale)
+    algorithm = make_algorithm(algo, data.obs_dim, data.action_space, config, generator)
+
+    start = _load_state(resume_dir, algorithm) if resume_dir else 0
+    log = _MetricLog(metrics_path, start)
+    window: list[torch.Tensor] = []
+    names: list[str] = []
+    last: dict[str, float] = {}
+    bar = tqdm(total=loop.steps, initial=start, desc=f"train {algo}", disable=not progress)
+    for step in range(start + 1, loop.steps + 1):
+        metrics = algorithm.update(replay.sample(config.batch_size, generator))
+        names = list(metrics)
+        window.append(torch.stack(list(metrics.values())))
+        if step % loop.log_every == 0 or step == loop.steps:
+            last = dict(zip(names, torch.stack(window).mean(0).tolist(), strict=True))
+            window.clear()
+            _check_divergence(step, last, loop.q_limit, algo)
+            log.write(step, last)
+            if on_log:
+                on_log(step, last)
+            bar.set_postfix({k: f"{v:.3g}" for k, v in last.items() if k.startswith("losses/")})
+        if resume_dir and step % loop.checkpoint_every == 0 and step < loop.steps:
+            _check_finite_state(step, algorithm, algo)
+            _save_state(resume_dir, algorithm, step)
+        bar.update(1)
+    bar.close()
+    policy = export_policy(algo, algorithm, config, normaliser, loop)
+    return TrainResult(policy, algorithm, loop.steps, start, last)
+
+
+def export_policy(
+    algo: str,
+    algorithm: OfflineAlgorithm,
+    config: CommonConfig,
+    normaliser: ObsNormaliser,
+    loop: LoopConfig,
+) -> OfflinePolicy:
+    """The deployable policy: a copy of the policy module with its normaliser and config."""
+    kind = algorithm.policy_module
+    network = policy_network(kind, algorithm.obs_dim, algorithm.space, tuple(config.hidden_sizes))
+    network.load_state_dict(algorithm.modules[kind].state_dict())
+    record = {
+        "algorithm": algo,
+        "hyperparameters": config.model_dump(mode="json"),
+        "training": loop.model_dump(mode="json"),
+    }
+    mode = default_policy_mode(algo, config)
+    return OfflinePolicy(network, kind, algorithm.space, normaliser, mode, record)
+
+
+# ---- divergence ------------------------------------------------------------------------------
+def _check_divergence(step: int, metrics: dict[str, float], limit: float, algo: str) -> None:
+    bad = {k: v for k, v in metrics.items() if not math.isfinite(v) or abs(v) > limit}
+    if bad:
+        shown = ", ".join(f"{k}={v:.4g}" for k, v in bad.items())
+        raise DivergenceError(
+            f"{algo} diverged at step {step}: {shown} (limit {limit:g}). Training stopped; the "
+            "last good checkpoint is kept. Try a lower learning rate, a smaller reward_scale, "
+            "or a larger CQL alpha."
+        )
+
+
+def _check_finite_state(step: int, algorithm: OfflineAlgorithm, algo: str) -> None:
+    for name, module in algorithm.modules.items():
+        for key, tensor in module.state_dict().items():
+            if tensor.is_floating_point() and not torch.isfinite(tensor).all():
+                raise DivergenceError(
+                    f"{algo} diverged at step {step}: non-finite weights in {name}.{key}; "
+                    "the last good checkpoint is kept"
+                )
+
+
+# ---- checkpoints -----------------------------------------------------------------------------
+def _state_tensors(algorithm: OfflineAlgorithm) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    tensors: dict[str, torch.Tensor] = {}
+    meta: dict[str, Any] = {"optimizers": {}}
+    for name, module in algorithm.modules.items():
+        for key, value in module.state_dict().items():
+            tensors[f"module/{name}/{key}"] = value.detach().clone().contiguous()
+    for name, optimizer in algorithm.optimizers.items():
+        state = optimizer.state_dict()
+        for index, slots in state["state"].items():
+            for key, value in slots.items():
+                tensors[f"optim/{name}/{index}/{key}"] = torch.as_tensor(value).clone()
+        meta["optimizers"][name] = {"param_groups": state["param_groups"]}
+    tensors["generator"] = algorithm.generator.get_state()
+    return tensors, meta
+
+
+def _save_state(directory: Path, algorithm: OfflineAlgorithm, step: int) -> None:
+    """Write the state to a fresh directory, then swap it in with one rename."""
+    tensors, meta = _state_tensors(algorithm)
+    meta["step"] = step
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = directory.with_name(directory.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    save_file(tensors, str(tmp / STATE_FILE))
+    (tmp / META_FILE).write_text(json.dumps(meta, sort_keys=True))
+    old = directory.with_name(directory.name + ".old")
+    shutil.rmtree(old, ignore_errors=True)
+    if directory.exists():
+        os.rename(directory, old)
+    os.rename(tmp, directory)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _load_state(directory: Path, algorithm: OfflineAlgorithm) -> int:
+    """Restore the state in ``directory`` (or its ``.old`` twin after a kill mid-swap); the step."""
+    for candidate in (directory, directory.with_name(directory.name + ".old")):
+        if (candidate / META_FILE).is_file() and (candidate / STATE_FILE).is_file():
+            break
+    else:
+        return 0
+    tensors = load_file(str(candidate / STATE_FILE))
+    meta = json.loads((candidate / META_FILE).read_text())
+    for name, module in algorithm.modules.items():
+        prefix = f"module/{name}/"
+        module.load_state_dict(
+            {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+        )
+    for name, optimizer in algorithm.optimizers.items():
+        prefix = f"optim/{name}/"
+        slots: dict[int, dict[str, torch.Tensor]] = {}
+        for key, value in tensors.items():
+            if key.startswith(prefix):
+                index, slot = key[len(prefix) :].split("/", 1)
+                slots.setdefault(int(index), {})[slot] = value
+        optimizer.load_state_dict({"state": slots, **meta["optimizers"][name]})
+    algorithm.generator.set_state(tensors["generator"])
+    return int(meta["step"])
+
+
+class _MetricLog:
+    """metrics.jsonl, cut back to ``start`` on resume so a resumed log equals an unbroken one."""
+
+    def __init__(self, path: Path | None, start: int) -> None:
+        self.path = path
+        if path is None:
+            return
+        kept = []
+        if start and path.is_file():
+            kept = [
+                line for line in path.read_text().splitlines() if json.loads(line)["step"] <= start
+            ]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("".join(line + "\n" for line in kept))
+
+    def write(self, step: int, metrics: dict[str, float]) -> None:
+        if self.path is None:
+            return
+        with self.path.open("a") as f:
+            f.write(json.dumps({"step": step, **metrics}, sort_keys=True) + "\n")
