@@ -97,6 +97,13 @@ class LoopConfig(_Config):
         1e6, gt=0.0, description="Stop as diverged when |Q| or a loss exceeds this (or is NaN)."
     )
     seed: int = Field(0, ge=0, description="Seed of initialisation and batch sampling.")
+    threads: int = Field(
+        1,
+        ge=1,
+        le=256,
+        description="torch intra-op threads; small MLPs train fastest on one, and a busy "
+        "machine makes more threads much slower.",
+    )
 
     @model_validator(mode="after")
     def _checkpoints_on_log_steps(self) -> LoopConfig:

@@ -85,6 +85,15 @@ def fit(
     """Train ``algo`` on ``data``; see the module docstring for checkpoints and metrics."""
     if len(data) == 0:
         raise ValueError("no transitions to train on")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(loop.threads)
+    try:
+        return _fit(algo, data, config, loop, metrics_path, resume_dir, progress, on_log)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _fit(algo, data, config, loop, metrics_path, resume_dir, progress, on_log) -> TrainResult:
     torch.manual_seed(loop.seed)
     generator = torch.Generator().manual_seed(loop.seed)
     normaliser = ObsNormaliser.fit(data.obs, config.normalise_obs)

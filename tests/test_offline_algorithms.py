@@ -1,0 +1,315 @@
+"""BC, CQL and IQL against known answers: the monograph's extrapolation example, Q* of a tabular
+MDP by value iteration, a known behaviour policy, and exact save/load and resume."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from evals.calibration import expected_calibration_error, mean_nll
+from models.offline.config import BCConfig, CQLConfig, IQLConfig, LoopConfig
+from models.offline.data import ActionSpace, Transitions
+from models.offline.policy import OfflinePolicy
+from models.offline.replay import ObsNormaliser, ReplayTensors
+from models.offline.train import META_FILE, DivergenceError, fit, make_algorithm
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def one_step_data(obs, action, reward, space) -> Transitions:
+    n = len(obs)
+    return Transitions(
+        obs=obs.astype(np.float32),
+        action=action,
+        reward=reward.astype(np.float32),
+        next_obs=obs.astype(np.float32),
+        terminated=np.ones(n, bool),
+        truncated=np.zeros(n, bool),
+        has_next_obs=np.zeros(n, bool),
+        episode=np.arange(n),
+        action_space=space,
+    )
+
+
+def train(algorithm, replay: ReplayTensors, steps: int, batch: int, seed: int = 0) -> None:
+    generator = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        algorithm.update(replay.sample(batch, generator))
+
+
+# ---- the monograph's one-state extrapolation example (§16.2.2) -------------------------------
+def extrapolation_q(alpha: float) -> np.ndarray:
+    """Q(s, ·) after training from an optimistic Q(a3) = 0.9 on 100×a1 (mean 0.5), 100×a2 (0.3)."""
+    rng = np.random.default_rng(0)
+    action = np.repeat([0, 1], 100)
+    reward = np.where(action == 0, 0.5, 0.3) + rng.normal(0, 0.05, 200)
+    reward += np.where(action == 0, 0.5, 0.3) - np.array(
+        [reward[action == a].mean() for a in action]
+    )  # exact sample means 0.5 and 0.3
+    space = ActionSpace("discrete", n=3)
+    data = one_step_data(np.ones((200, 1)), action, reward, space)
+    cfg = CQLConfig(alpha=alpha, hidden_sizes=[], normalise_obs=False, critic_lr=0.01)
+    algorithm = make_algorithm("cql", 1, space, cfg, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        layer = algorithm.q.net.members[0][0]
+        layer.weight.zero_()
+        layer.bias.copy_(torch.tensor([0.0, 0.0, 0.9]))
+        algorithm.q_target.load_state_dict(algorithm.q.state_dict())
+    train(algorithm, ReplayTensors(data, ObsNormaliser.fit(data.obs, False)), 1500, 64)
+    with torch.no_grad():
+        return algorithm.q(torch.ones(1, 1))[0, 0].numpy()
+
+
+def test_fitted_q_without_pessimism_picks_the_unseen_action():
+    q = extrapolation_q(alpha=0.0)
+    assert q[:2] == pytest.approx([0.5, 0.3], abs=0.02)
+    assert q[2] == pytest.approx(0.9, abs=1e-6)  # no data, no gradient: the fiction survives
+    assert q.argmax() == 2
+
+
+def test_discrete_cql_prices_out_the_unseen_action():
+    q = extrapolation_q(alpha=1.0)
+    assert q[2] < q[1] < q[0]
+    assert q.argmax() == 0
+
+
+# ---- tabular MDP: Q* by value iteration -------------------------------------------------------
+def tabular_mdp(seed: int = 0, n_states: int = 5, n_actions: int = 3, gamma: float = 0.8):
+    rng = np.random.default_rng(seed)
+    p = rng.dirichlet(np.ones(n_states) * 0.5, size=(n_states, n_actions))
+    r = rng.uniform(0.0, 0.2, size=(n_states, n_actions))
+    q = np.zeros((n_states, n_actions))
+    for _ in range(2000):
+        q = r + gamma * p @ q.max(1)
+    return p, r, q, gamma
+
+
+def full_coverage_data(p, r, samples_per_pair: int, seed: int = 1) -> Transitions:
+    """Every (s, a) with ``samples_per_pair`` next states drawn from P(·|s, a); one-hot obs."""
+    rng = np.random.default_rng(seed)
+    n_states, n_actions = r.shape
+    s = np.repeat(np.arange(n_states), n_actions * samples_per_pair)
+    a = np.tile(np.repeat(np.arange(n_actions), samples_per_pair), n_states)
+    s_next = np.array([rng.choice(n_states, p=p[si, ai]) for si, ai in zip(s, a, strict=True)])
+    eye = np.eye(n_states, dtype=np.float32)
+    n = len(s)
+    return Transitions(
+        obs=eye[s],
+        action=a,
+        reward=r[s, a].astype(np.float32),
+        next_obs=eye[s_next],
+        terminated=np.zeros(n, bool),
+        truncated=np.zeros(n, bool),
+        has_next_obs=np.ones(n, bool),
+        episode=np.arange(n),
+        action_space=ActionSpace("discrete", n=n_actions),
+    )
+
+
+def empirical_q_star(data: Transitions, r, gamma) -> np.ndarray:
+    """Q* of the MDP whose transition probabilities are the dataset's empirical frequencies."""
+    n_states, n_actions = r.shape
+    s, s2 = data.obs.argmax(1), data.next_obs.argmax(1)
+    counts = np.zeros((n_states, n_actions, n_states))
+    np.add.at(counts, (s, data.action, s2), 1.0)
+    p_hat = counts / counts.sum(-1, keepdims=True)
+    q = np.zeros_like(r)
+    for _ in range(2000):
+        q = r + gamma * p_hat @ q.max(1)
+    return q
+
+
+@pytest.fixture(scope="module")
+def mdp():
+    p, r, q_star, gamma = tabular_mdp()
+    data = full_coverage_data(p, r, samples_per_pair=200)
+    return data, r, q_star, gamma
+
+
+def tabular_q(algo: str, cfg, data: Transitions, steps: int) -> np.ndarray:
+    algorithm = make_algorithm(algo, data.obs_dim, data.action_space, cfg, torch.Generator())
+    torch.manual_seed(0)
+    train(algorithm, ReplayTensors(data, ObsNormaliser.fit(data.obs, False)), steps, 512)
+    with torch.no_grad():
+        return algorithm.q(torch.eye(data.obs_dim)).min(0).values.numpy()
+
+
+def test_cql_without_penalty_recovers_q_star(mdp):
+    data, r, q_star, gamma = mdp
+    cfg = CQLConfig(
+        alpha=0.0, gamma=gamma, hidden_sizes=[], normalise_obs=False, critic_lr=0.01, tau=0.05
+    )
+    q = tabular_q("cql", cfg, data, 3000)
+    assert q == pytest.approx(empirical_q_star(data, r, gamma), abs=0.03)
+    assert q == pytest.approx(q_star, abs=0.08)
+
+
+def test_iql_with_expectile_near_one_recovers_q_star(mdp):
+    data, r, q_star, gamma = mdp
+    cfg = IQLConfig(
+        expectile=0.99, gamma=gamma, hidden_sizes=[], normalise_obs=False, critic_lr=0.01, tau=0.05
+    )
+    q = tabular_q("iql", cfg, data, 2000)
+    assert q == pytest.approx(empirical_q_star(data, r, gamma), abs=0.04)
+    assert (q.argmax(1) == q_star.argmax(1)).mean() >= 0.8
+
+
+# ---- BC: calibrated behaviour probabilities ---------------------------------------------------
+def test_bc_recovers_a_known_softmax_behaviour():
+    """Behaviour π(a|s) = softmax(W·s); BC's held-out NLL approaches the true policy's and its
+    probabilities are calibrated."""
+    rng = np.random.default_rng(0)
+    w = np.array([[1.5, -1.0], [0.0, 1.0], [-1.5, 0.0]])
+    obs = rng.normal(size=(24_000, 2))
+    logits = obs @ w.T
+    probs = np.exp(logits - logits.max(1, keepdims=True))
+    probs /= probs.sum(1, keepdims=True)
+    action = (rng.random(len(obs))[:, None] > probs.cumsum(1)).sum(1)
+    space = ActionSpace("discrete", n=3)
+    train_rows, test_rows = slice(0, 20_000), slice(20_000, None)
+    data = one_step_data(obs[train_rows], action[train_rows], np.zeros(20_000), space)
+    result = fit("bc", data, BCConfig(hidden_sizes=[64, 64]), LoopConfig(steps=2000, log_every=500))
+    predicted = result.policy.action_probs(obs[test_rows])
+    true_nll = mean_nll(probs[test_rows], action[test_rows])
+    assert mean_nll(predicted, action[test_rows]) < true_nll + 0.02
+    assert expected_calibration_error(predicted, action[test_rows]) < 0.03
+    assert np.abs(predicted - probs[test_rows]).mean() < 0.03
+
+
+# ---- checkpoints --------------------------------------------------------------------------------
+def small_chain(kind: str, n: int = 2000, seed: int = 0) -> Transitions:
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n, 3)).astype(np.float32)
+    if kind == "discrete":
+        space, action = ActionSpace("discrete", n=3), rng.integers(0, 3, n)
+    else:
+        space = ActionSpace("continuous", dim=2, low=(-2.0, -1.0), high=(2.0, 1.0))
+        action = rng.uniform(space.low, space.high, size=(n, 2)).astype(np.float32)
+    episode = np.arange(n) // 10
+    last = np.r_[episode[1:] != episode[:-1], True]
+    return Transitions(
+        obs=obs,
+        action=action,
+        reward=rng.normal(size=n).astype(np.float32),
+        next_obs=np.roll(obs, -1, 0),
+        terminated=last & (episode % 2 == 0),
+        truncated=last & (episode % 2 == 1),
+        has_next_obs=~(last & (episode % 2 == 1)),
+        episode=episode,
+        action_space=space,
+    )
+
+
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+@pytest.mark.parametrize("algo", ["bc", "cql", "iql"])
+def test_save_and_load_give_identical_actions_and_probabilities(tmp_path, algo, kind):
+    data = small_chain(kind)
+    cfg = {"bc": BCConfig, "cql": CQLConfig, "iql": IQLConfig}[algo](hidden_sizes=[32, 32])
+    policy = fit(algo, data, cfg, LoopConfig(steps=30, log_every=10, checkpoint_every=10)).policy
+    policy.save_pretrained(tmp_path / "p")
+    loaded = OfflinePolicy.from_pretrained(tmp_path / "p")
+    assert json.loads((tmp_path / "p" / "config.json").read_text())["algorithm"] == algo
+    obs = np.random.default_rng(5).normal(size=(64, 3)).astype(np.float32)
+    assert np.array_equal(policy.act(obs), loaded.act(obs))
+    if kind == "discrete":
+        assert np.array_equal(policy.action_probs(obs), loaded.action_probs(obs))
+        assert loaded.action_probs(obs).sum(1) == pytest.approx(np.ones(64))
+    elif algo != "cql" or loaded.mode == "stochastic":
+        stochastic = OfflinePolicy.from_pretrained(tmp_path / "p", mode="stochastic")
+        a = stochastic.sample(obs, seed=3)
+        assert np.array_equal(
+            a, OfflinePolicy.from_pretrained(tmp_path / "p", "stochastic").sample(obs, seed=3)
+        )
+        assert (a >= np.array(data.action_space.low)).all()
+        assert (a <= np.array(data.action_space.high)).all()
+        assert np.isfinite(stochastic.log_prob(obs, a)).all()
+
+
+RESUME_SCRIPT = """
+import sys, numpy as np, torch
+sys.path.insert(0, {repo!r}); sys.path.insert(0, {tests!r})
+torch.set_num_threads(1)
+from pathlib import Path
+from safetensors.torch import save_file
+from models.offline.config import IQLConfig, LoopConfig
+from models.offline.train import fit
+from test_offline_algorithms import small_chain
+out = Path(sys.argv[1])
+loop = LoopConfig(steps=int(sys.argv[2]), log_every=20, checkpoint_every=40, seed=7)
+result = fit("iql", small_chain("continuous"), IQLConfig(hidden_sizes=[32, 32]), loop,
+             metrics_path=out / "metrics.jsonl", resume_dir=out / "resume")
+state = {{f"{{m}}/{{k}}": v.contiguous() for m, mod in result.algorithm.modules.items()
+         for k, v in mod.state_dict().items()}}
+save_file(state, str(out / "final.safetensors"))
+print("resumed_from", result.resumed_from)
+"""
+
+
+def run_training(out: Path, steps: int) -> subprocess.Popen:
+    script = RESUME_SCRIPT.format(repo=str(REPO), tests=str(REPO / "tests"))
+    return subprocess.Popen(
+        [sys.executable, "-c", script, str(out), str(steps)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def test_resume_after_kill_reproduces_the_uninterrupted_weights(tmp_path):
+    from safetensors.torch import load_file
+
+    steps = 1200
+    clean = run_training(tmp_path / "clean", steps)
+    killed = run_training(tmp_path / "killed", steps)
+    marker = tmp_path / "killed" / "resume" / META_FILE
+    deadline = time.monotonic() + 120
+    while not marker.exists() and killed.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert killed.poll() is None, "training finished before it could be killed"
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    resumed = run_training(tmp_path / "killed", steps)
+    out, err = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, err
+    resumed_from = int(out.split()[-1])
+    assert 0 < resumed_from < steps
+    assert clean.wait(timeout=300) == 0, clean.stderr.read()
+    a = load_file(str(tmp_path / "clean" / "final.safetensors"))
+    b = load_file(str(tmp_path / "killed" / "final.safetensors"))
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    log_a = (tmp_path / "clean" / "metrics.jsonl").read_text()
+    assert log_a == (tmp_path / "killed" / "metrics.jsonl").read_text()
+    assert len(log_a.splitlines()) == steps // 20
+
+
+def test_divergence_stops_with_a_clear_message_and_keeps_the_last_good_checkpoint(tmp_path):
+    """γ = 1 with reward 1 forever and no episode end: Q has no fixed point and grows until it
+    crosses the limit; training stops there and the checkpoint before the crossing is kept."""
+    n = 512
+    data = Transitions(
+        obs=np.ones((n, 1), np.float32),
+        action=np.zeros(n, np.int64),
+        reward=np.ones(n, np.float32),
+        next_obs=np.ones((n, 1), np.float32),
+        terminated=np.zeros(n, bool),
+        truncated=np.zeros(n, bool),
+        has_next_obs=np.ones(n, bool),
+        episode=np.zeros(n, np.int64),
+        action_space=ActionSpace("discrete", n=2),
+    )
+    cfg = CQLConfig(hidden_sizes=[], normalise_obs=False, gamma=1.0, critic_lr=0.5, tau=1.0)
+    loop = LoopConfig(steps=5000, log_every=10, checkpoint_every=10, q_limit=20.0)
+    with pytest.raises(DivergenceError, match=r"cql diverged at step (\d+): q/mean=") as err:
+        fit("cql", data, cfg, loop, resume_dir=tmp_path / "resume")
+    diverged_at = int(err.value.args[0].split("step ")[1].split(":")[0])
+    kept = json.loads((tmp_path / "resume" / META_FILE).read_text())["step"]
+    assert 10 <= kept < diverged_at
