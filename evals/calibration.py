@@ -22,3 +22,20 @@ def expected_calibration_error(probs: np.ndarray, labels: np.ndarray, n_bins: in
     acc = np.bincount(bins, weights=correct, minlength=n_bins)
     conf = np.bincount(bins, weights=confidence, minlength=n_bins)
     return float(np.abs(acc - conf).sum() / max(len(labels), 1))
+
+
+def fit_temperature(logits: np.ndarray, labels: np.ndarray) -> float:
+    """The T > 0 minimising the NLL of softmax(logits / T) on held-out labels: temperature
+    scaling (Guo et al. 2017, §4.2), which fixes over-confidence without changing the argmax."""
+    from scipy.optimize import minimize_scalar
+
+    logits = np.asarray(logits, np.float64)
+
+    def nll(log_t: float) -> float:
+        z = logits / np.exp(log_t)
+        z = z - z.max(1, keepdims=True)
+        log_probs = z - np.log(np.exp(z).sum(1, keepdims=True))
+        return float(-log_probs[np.arange(len(labels)), labels].mean())
+
+    result = minimize_scalar(nll, bounds=(np.log(0.05), np.log(20.0)), method="bounded")
+    return float(np.exp(result.x))

@@ -242,6 +242,70 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     return 0
 
 
+def print_training_summary(algo: str, manifest: dict[str, Any], path: Path, file=None) -> None:
+    """One block per trained policy: data used, last logged losses, held-out records."""
+    w = (file or sys.stdout).write
+    w(f"{algo} policy: {path}\n")
+    w(
+        f"  trained on {manifest['train_rows']} transitions ({manifest['train_episodes']} "
+        f"episodes), {manifest['action_space']['kind']} actions\n"
+    )
+    final = ", ".join(f"{k}={v:.4g}" for k, v in manifest["final_metrics"].items())
+    w(f"  last metrics: {final}\n")
+    records = path / "metrics.json"
+    if records.exists():
+        for r in json.loads(records.read_text()):
+            w(f"  {r['split']} {r['name']} [{r['method']}]: {r['value']:.4f} (n={r['n']})\n")
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from pipeline.stages.offline import stage_name, train_offline
+
+    overrides: dict[str, Any] = {}
+    for name in ("steps", "seed"):
+        if getattr(args, name) is not None:
+            overrides[f"offline.loop.{name}"] = getattr(args, name)
+    cfg = _load(args, overrides)
+    algo = args.algo
+    if args.data is None:
+        runner = _runner(cfg, args.root)
+        record = runner.run([stage_name(algo)], force=args.force)
+        result = next(s for s in record.stages if s.name == stage_name(algo))
+        if not record.ok:
+            failed = next(s for s in record.stages if s.status == "failed")
+            print(f"rlpipe train: stage {failed.name} failed: {failed.error}", file=sys.stderr)
+            return EXIT_FAILED
+        path = Path(result.path)
+        manifest = json.loads((path / "manifest.json").read_text())
+        print_training_summary(algo, manifest, path)
+        return 0
+    data = Path(args.data)
+    if not (data / "manifest.json").is_file() or not (data / "transitions").is_dir():
+        raise ConfigError(f"{data}: not an ingest artifact (needs manifest.json and transitions/)")
+    if args.out is None:
+        raise ConfigError("train: --out DIR is required with --data")
+    ingest_manifest = json.loads((data / "manifest.json").read_text())
+    out = Path(args.out)
+    resume = out.with_name(out.name + ".resume")
+    summary = _write_atomically(
+        out,
+        args.force,
+        lambda tmp: train_offline(
+            algo,
+            data / "transitions",
+            ingest_manifest["action_space"],
+            getattr(cfg.offline, algo),
+            cfg.offline.loop,
+            tmp,
+            resume,
+            progress=sys.stderr.isatty(),
+        ),
+    )
+    shutil.rmtree(resume, ignore_errors=True)
+    print_training_summary(algo, summary, out)
+    return 0
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     cfg = _load(args)
     runner = _runner(cfg, args.root)
@@ -257,17 +321,52 @@ def cmd_run(args: argparse.Namespace) -> int:
 DEMO_KEY = "rlpipe-demo-key-not-for-production"
 
 
+def print_policy_truth(sim: dict[str, Any], policies: dict[str, Path], file=None) -> None:
+    """Exact true value of each trained policy next to the logged checkpoints and the optimum.
+
+    The demo's simulator knows its hidden model, so each policy is valued by backward induction
+    (``world.true_value``), not estimated: this is the yardstick the OPE stage is judged by.
+    """
+    from models.offline.policy import OfflinePolicy
+    from pipeline.simulate.generate import world_from_manifest
+
+    w = (file or sys.stdout).write
+    truth = sim["truth"]
+    world = world_from_manifest(sim)
+    w(f"policies (exact true value, discount {truth['gamma']}):\n")
+    for name, value in truth["checkpoints"].items():
+        w(f"  logged {name:<16} {value:+.4f}\n")
+    w(f"  behaviour mixture       {truth['behaviour_mixture']:+.4f}\n")
+    best_logged = max(truth["checkpoints"].values())
+    for algo, path in policies.items():
+        value = world.true_value(OfflinePolicy.from_pretrained(path))
+        gain = value - best_logged
+        w(f"  learned {algo:<15} {value:+.4f}  ({gain:+.4f} vs best logged)  {path}\n")
+    w(
+        f"  optimum                 {truth['optimal']:+.4f} "
+        f"({truth['optimal_ignoring_hidden_effects']:+.4f} from observable features)\n"
+    )
+
+
+DEMO_STEPS = 2000
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
+    from pipeline.stages.offline import stage_name
+
     overrides: dict[str, Any] = {"run.root": args.root}
     if args.sessions is not None:
         overrides["simulate.sessions"] = args.sessions
+    if args.config is None or args.steps is not None:
+        overrides["offline.loop.steps"] = args.steps or DEMO_STEPS
     cfg = _load(args, overrides)
     env = cfg.ingest.anonymise_key_env
     if cfg.ingest.anonymise and not os.environ.get(env):
         os.environ[env] = DEMO_KEY
         print(f"[demo] {env} is not set: using a fixed demo anonymisation key", file=sys.stderr)
     runner = _runner(cfg, None)
-    record = runner.run(["simulate", "ingest"])
+    train = [stage_name(algo) for algo in cfg.offline.algos]
+    record = runner.run(["simulate", "ingest", *train])
     if not record.ok:
         failed = next(s for s in record.stages if s.status == "failed")
         print(f"rlpipe demo: stage {failed.name} failed: {failed.error}", file=sys.stderr)
@@ -275,10 +374,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
     paths = {s.name: Path(s.path) for s in record.stages}
     log_dir = paths["simulate"] / "logs"
     with open(log_dir / "simulation.json", encoding="utf-8") as fh:
-        print_simulation_summary(json.load(fh), log_dir)
+        sim = json.load(fh)
+    print_simulation_summary(sim, log_dir)
     print()
     with open(paths["ingest"] / "manifest.json", encoding="utf-8") as fh:
         print_ingest_summary(json.load(fh), paths["ingest"])
+    print()
+    for algo in cfg.offline.algos:
+        path = paths[stage_name(algo)]
+        print_training_summary(algo, json.loads((path / "manifest.json").read_text()), path)
+    print()
+    print_policy_truth(sim, {algo: paths[stage_name(algo)] for algo in cfg.offline.algos})
     print(f"run record: {runner.store.runs_dir / (record.run_id + '.json')}")
     return 0
 
@@ -372,12 +478,20 @@ def build_parser() -> argparse.ArgumentParser:
     p = add(
         "demo",
         "run the whole product on the simulated coding assistant and print a summary",
-        "Simulate a default log directory through the pipeline runner and print what was "
-        "written: files, records per topic, per checkpoint and slice, and true values.",
+        "Simulate a coding-assistant log directory, ingest it, train the [offline].algos "
+        "policies (BC, CQL, IQL) on it, and print what was written and each policy's exact "
+        "true value next to the logged checkpoints' and the optimum.",
     )
     config_opt(p)
     p.add_argument("--root", default="demo-out", help="artifact store root (default: demo-out)")
     p.add_argument("--sessions", type=int, default=None, help="number of simulated sessions")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help=f"offline-RL gradient steps per algorithm (default: {DEMO_STEPS}, or "
+        "[offline.loop].steps of --config)",
+    )
     p.set_defaults(func=cmd_demo)
 
     p = add(
@@ -416,6 +530,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--force", action="store_true", help="re-run even if the artifact exists")
     p.set_defaults(func=cmd_ingest)
+
+    p = add(
+        "train",
+        "train a policy offline (bc, cql, iql) from an ingest transitions dataset",
+        "Train BC, CQL or IQL on the train split of an ingest `transitions` dataset and write a "
+        "policy checkpoint (config.json + model.safetensors, metrics.jsonl, metrics.json). "
+        "With --data/--out it trains on that ingest artifact into DIR; without, it runs the "
+        "pipeline stage train_<algo> (and whatever it depends on) in the artifact store. "
+        "Hyperparameters come from [offline.<algo>] and [offline.loop] of --config. Training "
+        "checkpoints every [offline.loop].checkpoint_every steps and a re-run after a kill "
+        "resumes from the last one.",
+    )
+    p.add_argument("kind", choices=["offline"], help="what to train (offline RL)")
+    p.add_argument("--algo", required=True, choices=["bc", "cql", "iql"], help="algorithm")
+    config_opt(p)
+    p.add_argument("--data", metavar="ARTIFACT", help="an ingest artifact directory")
+    p.add_argument("--out", "-o", metavar="DIR", help="checkpoint directory (with --data)")
+    p.add_argument("--steps", type=int, default=None, help="gradient steps ([offline.loop].steps)")
+    p.add_argument("--seed", type=int, default=None, help="training seed ([offline.loop].seed)")
+    p.add_argument("--root", default=None, help="artifact store root (default: [run].root)")
+    p.add_argument("--force", action="store_true", help="retrain / overwrite existing output")
+    p.set_defaults(func=cmd_train)
 
     p = add(
         "config",

@@ -15,6 +15,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from models.offline.config import Algorithm, BCConfig, CQLConfig, IQLConfig, LoopConfig
+
 
 class ConfigError(ValueError):
     """A configuration file or value that cannot be used; the message says where and why."""
@@ -289,6 +291,22 @@ class IngestConfig(Section):
         return self
 
 
+PIPELINE_GAMMA = 0.95  # the discount [simulate].gamma reports true values with
+
+
+class OfflineConfig(Section):
+    """Offline-RL training: which algorithms the pipeline trains, the loop, each algorithm."""
+
+    algos: list[Algorithm] = Field(
+        ["bc", "cql", "iql"],
+        description="Algorithms the pipeline trains, one stage each (train_bc, train_cql, ...).",
+    )
+    loop: LoopConfig = Field(default_factory=LoopConfig)
+    bc: BCConfig = Field(default_factory=lambda: BCConfig(gamma=PIPELINE_GAMMA))
+    cql: CQLConfig = Field(default_factory=lambda: CQLConfig(gamma=PIPELINE_GAMMA))
+    iql: IQLConfig = Field(default_factory=lambda: IQLConfig(gamma=PIPELINE_GAMMA))
+
+
 class RunConfig(Section):
     """Where artifacts go and how stages run."""
 
@@ -304,6 +322,7 @@ class PipelineConfig(Section):
     reward: RewardSpec = Field(default_factory=RewardSpec)
     simulate: SimulateConfig = Field(default_factory=SimulateConfig)
     ingest: IngestConfig = Field(default_factory=IngestConfig)
+    offline: OfflineConfig = Field(default_factory=OfflineConfig)
 
 
 def _model_at(model: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseModel] | None:
@@ -327,16 +346,27 @@ def _allowed(model: type[BaseModel], loc: tuple[Any, ...]) -> str:
     field = parent.model_fields.get(str(loc[-1]))
     if field is None:
         return ""
-    if typing.get_origin(field.annotation) is Literal:
-        return "allowed values: " + ", ".join(repr(v) for v in typing.get_args(field.annotation))
+    annotation, optional = _strip_optional(field.annotation)
+    suffix = " or unset" if optional else ""
+    if typing.get_origin(annotation) is Literal:
+        values = ", ".join(repr(v) for v in typing.get_args(annotation))
+        return f"allowed values: {values}{suffix}"
     bounds = []
     for meta in field.metadata:
         for name, sym in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<")):
             value = getattr(meta, name, None)
             if value is not None:
                 bounds.append(f"{sym} {value}")
-    ann = getattr(field.annotation, "__name__", str(field.annotation))
-    return f"expected {ann}" + (f" {' and '.join(bounds)}" if bounds else "")
+    ann = getattr(annotation, "__name__", str(annotation))
+    return f"expected {ann}" + (f" {' and '.join(bounds)}" if bounds else "") + suffix
+
+
+def _strip_optional(annotation: Any) -> tuple[Any, bool]:
+    """(X, True) for ``X | None``; (annotation, False) otherwise."""
+    args = typing.get_args(annotation)
+    if type(None) in args and len(args) == 2:
+        return next(a for a in args if a is not type(None)), True
+    return annotation, False
 
 
 def format_validation_error(exc: ValidationError, source: str, model: type[BaseModel]) -> str:
@@ -429,7 +459,10 @@ def default_config_toml(model: type[BaseModel] = PipelineConfig) -> str:
             extra = _allowed(section, (name,))
             desc = field.description or ""
             lines.append(f"# {desc}" + (f" ({extra})" if extra else ""))
-            lines.append(f"{name} = {_toml_value(value)}")
+            if value is None:
+                lines.append(f"# {name} =   (unset by default; TOML has no null)")
+            else:
+                lines.append(f"{name} = {_toml_value(value)}")
         for sub in nested:
             emit(*sub)
 

@@ -99,12 +99,18 @@ def _print_to_stderr(line: str) -> None:
 
 
 def _lookup(config: Any, key: str) -> Any:
-    if isinstance(config, Mapping):
-        return config[key]
-    try:
-        return getattr(config, key)
-    except AttributeError:
-        raise KeyError(key) from None
+    """``config[key]`` or ``config.key``; a dotted key ("offline.cql") walks nested sections."""
+    for part in key.split("."):
+        if isinstance(config, Mapping):
+            if part not in config:
+                raise KeyError(key)
+            config = config[part]
+            continue
+        try:
+            config = getattr(config, part)
+        except AttributeError:
+            raise KeyError(key) from None
+    return config
 
 
 def _utc_now() -> datetime:

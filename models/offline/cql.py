@@ -104,18 +104,14 @@ class ContinuousCQL(OfflineAlgorithm):
     def _sampled_q(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """Q(s, a_k) [E, B, 3K] and log μ(a_k|s) [B, 3K] for a_k uniform, ~π(·|s), ~π(·|s′)."""
         k, (b, a_dim) = self.cfg.n_action_samples, batch.action.shape
-        obs = batch.obs.repeat_interleave(k, 0)
-        next_obs = batch.next_obs.repeat_interleave(k, 0)
-        uniform = torch.rand((b * k, a_dim), generator=self.generator) * 2.0 - 1.0
-        log_uniform = torch.full((b * k,), -a_dim * math.log(2.0))
+        uniform = torch.rand((b, k, a_dim), generator=self.generator) * 2.0 - 1.0
+        log_uniform = torch.full((b, k), -a_dim * math.log(2.0))
         with torch.no_grad():
-            a_pi, logp_pi = self.actor.rsample(obs, self.generator)
-            a_next, logp_next = self.actor.rsample(next_obs, self.generator)
-        actions = torch.cat([uniform, a_pi, a_next])
-        q = self.q(obs.repeat(3, 1), actions).view(-1, 3, b, k)  # [E, source, B, K]
-        log_density = torch.stack([log_uniform, logp_pi, logp_next]).view(3, b, k)
-        q = q.permute(0, 2, 1, 3).reshape(-1, b, 3 * k)
-        return q, log_density.permute(1, 0, 2).reshape(b, 3 * k)
+            a_pi, logp_pi = self.actor.rsample(batch.obs, self.generator, n=k)
+            a_next, logp_next = self.actor.rsample(batch.next_obs, self.generator, n=k)
+        obs = batch.obs.repeat_interleave(k, 0)
+        q = [self.q(obs, a.reshape(b * k, a_dim)).view(-1, b, k) for a in (uniform, a_pi, a_next)]
+        return torch.cat(q, -1), torch.cat([log_uniform, logp_pi, logp_next], -1)
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         cfg = self.cfg

@@ -37,7 +37,7 @@ def mlp(in_features: int, hidden: tuple[int, ...], out: int) -> nn.Sequential:
     sizes = (in_features, *hidden)
     layers: list[nn.Module] = []
     for a, b in zip(sizes[:-1], sizes[1:], strict=True):
-        layers += [nn.Linear(a, b), nn.ReLU()]
+        layers += [nn.Linear(a, b), nn.ReLU(inplace=True)]
     layers.append(nn.Linear(sizes[-1], out))
     return nn.Sequential(*layers)
 
@@ -105,11 +105,17 @@ class SquashedGaussianPolicy(nn.Module):
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def rsample(
-        self, obs: torch.Tensor, generator: torch.Generator | None = None
+        self, obs: torch.Tensor, generator: torch.Generator | None = None, n: int | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """A reparameterised sample a [B, A] and its log-density [B]."""
+        """Reparameterised samples and their log-densities: a [B, A], log π [B]; with ``n``,
+        n draws per state from one forward pass: a [B, n, A], log π [B, n]."""
         mean, log_std = self(obs)
-        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        if n is not None:
+            mean, log_std = mean.unsqueeze(1), log_std.unsqueeze(1)
+            shape = (obs.shape[0], n, mean.shape[-1])
+        else:
+            shape = mean.shape
+        noise = torch.randn(shape, generator=generator, dtype=mean.dtype)
         u = mean + log_std.exp() * noise
         return torch.tanh(u), _squashed_log_prob(u, noise, log_std)
 

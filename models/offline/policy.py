@@ -50,6 +50,7 @@ class OfflinePolicy:
         normaliser: ObsNormaliser,
         mode: PolicyMode,
         config: dict[str, Any],
+        temperature: float = 1.0,
     ) -> None:
         if network_kind == "q" and mode != "greedy":
             raise ValueError("a Q-network policy (discrete CQL) can only act greedily")
@@ -59,6 +60,19 @@ class OfflinePolicy:
         self.normaliser = normaliser
         self.mode = mode
         self.config = config
+        self.temperature = temperature  # softmax(logits / T): calibration of a stochastic policy
+
+    def with_mode(self, mode: PolicyMode) -> OfflinePolicy:
+        """The same network acting greedily or stochastically."""
+        return OfflinePolicy(
+            self.network,
+            self.network_kind,
+            self.action_space,
+            self.normaliser,
+            mode,
+            self.config,
+            self.temperature,
+        )
 
     # ---- persistence -----------------------------------------------------------------------
     def save_pretrained(self, path: str | Path) -> None:
@@ -71,6 +85,7 @@ class OfflinePolicy:
             "format": FORMAT,
             "network": self.network_kind,
             "policy_mode": self.mode,
+            "temperature": self.temperature,
             "action_space": self.action_space.to_dict(),
             "obs_dim": int(self.normaliser.mean.size),
             "obs_normaliser": {
@@ -117,7 +132,8 @@ class OfflinePolicy:
         return torch.from_numpy(self.normaliser(obs))
 
     @torch.no_grad()
-    def _logits(self, obs: np.ndarray) -> torch.Tensor:
+    def logits(self, obs: np.ndarray) -> torch.Tensor:
+        """Action scores [N, A] before temperature: Q values (discrete CQL) or policy logits."""
         x = self._obs(obs)
         return self.network(x)[0] if self.network_kind == "q" else self.network(x)
 
@@ -125,10 +141,10 @@ class OfflinePolicy:
         """π(·|s) [N, A] for a discrete policy (one-hot when greedy)."""
         if not self.action_space.discrete:
             raise TypeError("action_probs is defined for discrete actions; use log_prob")
-        scores = self._logits(obs)
+        scores = self.logits(obs)
         if self.mode == "greedy":
             return np.eye(self.action_space.n)[scores.argmax(-1).numpy()]
-        return torch.softmax(scores.double(), -1).numpy()
+        return torch.softmax(scores.double() / self.temperature, -1).numpy()
 
     def log_prob(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         """log π(a|s) [N] in the environment's action units."""
@@ -149,7 +165,7 @@ class OfflinePolicy:
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The greedy (discrete) or mean (continuous) action [N] / [N, A]."""
         if self.action_space.discrete:
-            return self._logits(obs).argmax(-1).numpy()
+            return self.logits(obs).argmax(-1).numpy()
         with torch.no_grad():
             return from_unit_box(self.network.mode(self._obs(obs)).numpy(), self.action_space)
 

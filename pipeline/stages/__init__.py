@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from pipeline.config import PipelineConfig
 from pipeline.runner import Stage
-from pipeline.stages import ingest, simulate
+from pipeline.stages import ingest, offline, simulate
 
 
 def build_stages(config: PipelineConfig) -> list[Stage]:
     """Every stage of the pipeline for this configuration."""
-    return [simulate.STAGE, ingest.stage(config)]
+    return [simulate.STAGE, ingest.stage(config), *offline.stages(config)]

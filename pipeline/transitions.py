@@ -1,0 +1,97 @@
+"""Read a split of an ingest ``transitions`` dataset into :class:`models.offline.data.Transitions`.
+
+Columns are taken straight from Arrow (list columns flattened and reshaped, nulls → NaN), so a
+million-row split loads in seconds without a Python pass over its rows.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+from datasets import load_from_disk
+
+from models.offline.data import ActionSpace, Transitions
+
+
+def action_space_from_manifest(info: dict[str, Any], actions: np.ndarray) -> ActionSpace:
+    """The action space ingest resolved; continuous bounds are the logged actions' range."""
+    if info["action_type"] == "discrete":
+        return ActionSpace("discrete", n=int(info["n_actions"]))
+    dim = int(info["vector_dim"])
+    if len(actions) == 0:
+        raise ValueError("cannot infer continuous action bounds from an empty split")
+    low, high = actions.min(0).astype(float), actions.max(0).astype(float)
+    high = np.where(high > low, high, low + 1.0)
+    return ActionSpace("continuous", dim=dim, low=tuple(low), high=tuple(high))
+
+
+def load_transitions(
+    dataset_dir: Path, split: str, action_space: dict[str, Any] | ActionSpace
+) -> Transitions:
+    """Rows of ``split`` in episode/step order. ``action_space`` is the ingest manifest's
+    ``action_space`` entry, or a resolved :class:`ActionSpace` (to reuse the train split's)."""
+    splits = load_from_disk(str(dataset_dir))
+    if split not in splits:
+        raise ValueError(f"{dataset_dir}: no split {split!r}; it has {sorted(splits)}")
+    table = splits[split].data.table
+    if isinstance(action_space, ActionSpace):
+        discrete = action_space.discrete
+    else:
+        discrete = action_space["action_type"] == "discrete"
+    action = _column(table, "action").astype(np.int64) if discrete else _matrix(table, "action")
+    space = (
+        action_space
+        if isinstance(action_space, ActionSpace)
+        else action_space_from_manifest(action_space, action)
+    )
+    episode_ids = _column(table, "episode_id")
+    _, episode = np.unique(episode_ids, return_inverse=True)
+    order = np.lexsort((_column(table, "step"), episode))
+    probs = _matrix(table, "action_probs") if discrete else None
+    if probs is not None and probs.shape[1:] != (space.n,):
+        probs = None
+    data = Transitions(
+        obs=_matrix(table, "obs"),
+        action=action,
+        reward=_column(table, "reward").astype(np.float32),
+        next_obs=_matrix(table, "next_obs"),
+        terminated=_column(table, "terminated").astype(bool),
+        truncated=_column(table, "truncated").astype(bool),
+        has_next_obs=_column(table, "has_next_obs").astype(bool),
+        episode=episode.astype(np.int64),
+        action_space=space,
+        propensity=_column(table, "propensity").astype(np.float64),
+        action_probs=probs,
+        info={
+            "checkpoint": _column(table, "checkpoint").astype(object),
+            "episode_id": episode_ids.astype(object),
+        },
+    )
+    return data.subset(order)
+
+
+def _column(table: pa.Table, name: str) -> np.ndarray:
+    column = table.column(name).combine_chunks()
+    if pa.types.is_floating(column.type):
+        column = pc.fill_null(column, np.nan)
+    return column.to_numpy(zero_copy_only=False)
+
+
+def _matrix(table: pa.Table, name: str) -> np.ndarray | None:
+    """A list<float> column as a dense [N, K] float array (None when rows differ in length)."""
+    column = table.column(name).combine_chunks()
+    n = len(column)
+    if n == 0:
+        return np.zeros((0, 0), np.float32)
+    if column.null_count:
+        return None
+    lengths = pc.list_value_length(column).to_numpy(zero_copy_only=False)
+    if (lengths != lengths[0]).any():
+        return None
+    values = pc.list_flatten(column).to_numpy(zero_copy_only=False)
+    dtype = np.float64 if name == "action_probs" else np.float32
+    return values.astype(dtype).reshape(n, int(lengths[0]))
