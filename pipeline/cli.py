@@ -406,6 +406,8 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         data = json.load(fh)
     if data.get("stage") == "ingest":
         print_ingest_summary(data, path, rows=args.rows)
+    elif str(data.get("stage", "")).startswith("train_"):
+        print_training_summary(data["algorithm"], data, path)
     else:
         print(json.dumps(data, indent=2, sort_keys=True))
     return 0

@@ -90,6 +90,8 @@ def test_run_then_rerun_skips(tmp_path, capsys):
     config = tmp_path / "pipeline.toml"
     config.write_text(
         f'[run]\nroot = "{tmp_path / "store"}"\n[simulate]\nsessions = 30\nprompts = 3\npairs = 6\n'
+        "[offline.loop]\nsteps = 20\nlog_every = 10\ncheckpoint_every = 10\n"
+        + "".join(f"[offline.{a}]\nhidden_sizes = [16]\n" for a in ("bc", "cql", "iql"))
     )
     assert main(["run", "--config", str(config)]) == 0
     capsys.readouterr()
@@ -109,6 +111,10 @@ def test_run_then_rerun_skips(tmp_path, capsys):
     assert "records (read = written" in text and "transitions (train," in text
     assert main(["inspect", str(artifact / "logs")]) == 0
     assert "records per topic" in capsys.readouterr().out
+    policy = next((tmp_path / "store" / "train_iql").iterdir())
+    assert main(["inspect", str(policy)]) == 0
+    text = capsys.readouterr().out
+    assert "iql policy:" in text and "discrete actions" in text
 
 
 def test_config_command_prints_valid_defaults(tmp_path, capsys):
