@@ -108,7 +108,10 @@ def _ours(algo: str, kind: str, arrays: Any, seed: int) -> tuple[Callable, Calla
     from models.offline.config import CQLConfig, IQLConfig
     from models.offline.data import ActionSpace, Transitions
     from models.offline.replay import ObsNormaliser, ReplayTensors
+    from models.offline.runtime import keep_large_allocations
     from models.offline.train import make_algorithm
+
+    keep_large_allocations()  # what fit() does before training
 
     if kind == "discrete":
         space = ActionSpace("discrete", n=N_ACTIONS)

@@ -37,6 +37,7 @@ from models.offline.data import ActionSpace, Transitions
 from models.offline.iql import IQL
 from models.offline.policy import OfflinePolicy, policy_network
 from models.offline.replay import ObsNormaliser, ReplayTensors
+from models.offline.runtime import keep_large_allocations
 
 STATE_FILE = "training_state.safetensors"
 META_FILE = "training_state.json"
@@ -85,6 +86,7 @@ def fit(
     """Train ``algo`` on ``data``; see the module docstring for checkpoints and metrics."""
     if len(data) == 0:
         raise ValueError("no transitions to train on")
+    keep_large_allocations()
     threads = torch.get_num_threads()
     torch.set_num_threads(loop.threads)
     try:
