@@ -46,13 +46,15 @@ ANON_KEY = "bench-ingest-key"
 
 @dataclass(frozen=True)
 class Measurement:
-    """One child's result: events handled, seconds taken, peak RSS (MiB) of it and its kids."""
+    """One child's result: events handled, seconds taken, CPU seconds used (its own and its
+    kids'), peak RSS (MiB) of it and its kids."""
 
     events: int
     seconds: float
     rss_self_mib: float
     rss_children_mib: float
     rss_children_hwm_mib: float = 0.0
+    cpu_s: float = 0.0
 
     @property
     def events_per_s(self) -> float:
@@ -126,7 +128,13 @@ def _vm_hwm_kib(pid: int) -> int:
     return 0
 
 
-def _report(events: int, seconds: float, children_hwm_mib: float = 0.0) -> None:
+def _cpu_s() -> float:
+    """User + system CPU seconds of this process and of its children it has waited for."""
+    usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+    return sum(u.ru_utime + u.ru_stime for u in usage)
+
+
+def _report(events: int, seconds: float, cpu_s: float, children_hwm_mib: float = 0.0) -> None:
     """Print the child's result as one JSON line on stdout (the parent reads the last line)."""
     result = {
         "events": events,
@@ -134,6 +142,7 @@ def _report(events: int, seconds: float, children_hwm_mib: float = 0.0) -> None:
         "rss_self_mib": _peak_rss_mib(resource.RUSAGE_SELF),
         "rss_children_mib": _peak_rss_mib(resource.RUSAGE_CHILDREN),
         "rss_children_hwm_mib": children_hwm_mib,
+        "cpu_s": cpu_s,
     }
     print(json.dumps(result), flush=True)
 
@@ -144,14 +153,14 @@ def measure_baseline(logdir: Path) -> None:
     from mcap.reader import make_reader
 
     files = sorted(logdir.rglob("*.mcap"))
-    start = time.perf_counter()
+    cpu_start, start = _cpu_s(), time.perf_counter()
     events = 0
     for path in files:
         with open(path, "rb") as fh:
             for _schema, _channel, message in make_reader(fh).iter_messages():
                 orjson.loads(message.data)
                 events += 1
-    _report(events, time.perf_counter() - start)
+    _report(events, time.perf_counter() - start, _cpu_s() - cpu_start)
 
 
 def measure_ingest(logdir: Path, scratch: Path, workers: int) -> None:
@@ -162,7 +171,7 @@ def measure_ingest(logdir: Path, scratch: Path, workers: int) -> None:
     inputs = IngestInputs.from_specs([str(logdir)], root=logdir)
     sampler = ChildPeakSampler()
     sampler.start()
-    start = time.perf_counter()
+    cpu_start, start = _cpu_s(), time.perf_counter()
     manifest = run_ingest(
         inputs,
         IngestConfig(workers=workers),
@@ -170,10 +179,10 @@ def measure_ingest(logdir: Path, scratch: Path, workers: int) -> None:
         out=scratch / "out",
         work=scratch / "work",
     )
-    seconds = time.perf_counter() - start
+    seconds, cpu_s = time.perf_counter() - start, _cpu_s() - cpu_start
     workers_hwm_mib = sampler.stop()
     events = sum(t.get("read", 0) for t in manifest["totals"].values())
-    _report(events, seconds, workers_hwm_mib)
+    _report(events, seconds, cpu_s, workers_hwm_mib)
 
 
 def sessions_for(steps: int) -> int:
@@ -288,6 +297,8 @@ def _row(result: SizeResult) -> list[str]:
         f"{b.events_per_s:,.0f}",
         f"{i.events_per_s:,.0f}" if i else na,
         f"{i.events_per_s / b.events_per_s:.3f}" if i else na,
+        f"{b.cpu_s:.1f}",
+        f"{i.cpu_s:.1f}" if i else na,
         f"{b.rss_mib:.0f}",
         f"{i.rss_self_mib:.0f}" if i else na,
         f"{i.rss_children_mib:.0f}" if i else na,
@@ -304,6 +315,8 @@ HEADER = [
     "base ev/s",
     "ingest ev/s",
     "ratio",
+    "base cpu s",
+    "ingest cpu s",
     "base RSS",
     "ingest self",
     "workers rusage",
@@ -319,10 +332,12 @@ def print_table(results: list[SizeResult]) -> None:
     for row in rows:
         print("  ".join(cell.rjust(w) for cell, w in zip(row, widths, strict=True)))
     print(
-        "(RSS in MiB. ratio = ingest ev/s / base ev/s. ingest self = ru_maxrss of the ingest\n"
-        " process; workers rusage = RUSAGE_CHILDREN ru_maxrss of its pool workers, which starts\n"
-        " from the ingest process's RSS when they were spawned; workers hwm = sampled VmHWM, the\n"
-        " workers' own peak; ingest RSS = max(self, workers rusage).)"
+        "(RSS in MiB. ratio = ingest ev/s / base ev/s. cpu s = user + system CPU seconds of the\n"
+        " measurement, pool workers included: on a busy machine it moves less than the rates.\n"
+        " ingest self = ru_maxrss of the ingest process; workers rusage = RUSAGE_CHILDREN\n"
+        " ru_maxrss of its pool workers, which starts from the ingest process's RSS when they\n"
+        " were spawned; workers hwm = sampled VmHWM, the workers' own peak; ingest RSS =\n"
+        " max(self, workers rusage).)"
     )
 
 

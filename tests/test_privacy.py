@@ -9,6 +9,7 @@ import hmac
 import pytest
 
 from pipeline.config import DEFAULT_SCRUB_PATTERNS
+from pipeline.io import privacy
 from pipeline.io.privacy import (
     PrivacyError,
     Scrubber,
@@ -118,6 +119,19 @@ def test_patterns_apply_in_the_given_order():
     second = Scrubber({"digits": r"\d+", "word": r"abc\d+"})
     assert second.scrub(text) == "token abc[DIGITS] here"
     assert second.counts == {"digits": 1}
+
+
+def test_a_recurring_text_is_scrubbed_and_counted_every_time(monkeypatch):
+    """Results are memoised per text; a memo hit still counts its matches, and a full memo
+    or a long text changes nothing but the cost."""
+    monkeypatch.setattr(privacy, "MEMO_ENTRIES", 2)
+    long_text = "a@b.io " * (privacy.MEMO_TEXT_CHARS // 7 + 1)
+    texts = ["mail a@b.io", "clean", "x@y.io, z@w.io", long_text] * 3
+    scrubber = Scrubber(DEFAULT_SCRUB_PATTERNS)
+    fresh = [Scrubber(DEFAULT_SCRUB_PATTERNS).scrub(text) for text in texts]
+    assert [scrubber.scrub(text) for text in texts] == fresh
+    assert fresh[:3] == ["mail [EMAIL]", "clean", "[EMAIL], [EMAIL]"]
+    assert scrubber.counts == {"email": 3 * (1 + 2 + long_text.count("@"))}
 
 
 STEP = {

@@ -7,6 +7,7 @@ import hashlib
 import io
 import struct
 import zlib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -17,9 +18,15 @@ import pytest
 from _proto.interaction import OUTCOME_TYPE, STEP_TYPE, to_proto
 from google.protobuf import json_format
 from mcap.exceptions import InvalidMagic, McapError
+from mcap.opcode import Opcode
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Chunk
-from mcap.stream_reader import CRCValidationError, get_chunk_data_stream
+from mcap.stream_reader import (
+    CRCValidationError,
+    StreamReader,
+    breakup_chunk,
+    get_chunk_data_stream,
+)
 from mcap.writer import Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 from mcap_protobuf.writer import Writer as ProtobufWriter
@@ -296,6 +303,56 @@ def test_a_protobuf_message_that_does_not_parse_is_one_decode_error(tmp_path):
     assert [(i.code, i.position, i.raw) for i in issues] == [
         ("decode_error", f"log_time=1 sequence=1 channel={channel}", b"\xff\xff\xff")
     ]
+
+
+def test_chunks_of_messages_alone_parse_as_mcap_parses_them(mcap_file):
+    """Message-only chunks take a struct fast path; a chunk holding schemas or channels, or
+    one whose last record is cut or mislabelled, is read by ``breakup_chunk`` itself."""
+    chunks = [
+        record
+        for record in StreamReader(io.BytesIO(mcap_file.read_bytes()), emit_chunks=True).records
+        if isinstance(record, Chunk)
+    ]
+    fast = 0
+    for chunk in chunks:
+        payload = readers._decompress(chunk)
+        plain = replace(chunk, compression="", data=payload)
+        assert readers._parse_chunk(payload, chunk) == breakup_chunk(plain)
+        fast += readers._messages_only(payload) is not None
+        for damaged in (payload[:-1], payload[:-40], payload[:1] + b"\xff" * 8 + payload[9:]):
+            assert readers._messages_only(damaged) is None
+    assert 0 < fast < len(chunks)
+
+
+def stream_records(reader_type: type, path: Path) -> tuple[list, str | None]:
+    """The records a data-section reader yields from ``path``, and the error it stops with."""
+    records: list = []
+    try:
+        records += reader_type(readers._HashingFile(path)).records
+    except Exception as exc:
+        return records, f"{type(exc).__name__}: {exc}"
+    return records, None
+
+
+def test_message_indexes_are_read_as_mcap_reads_them_whole_or_damaged(mcap_file, tmp_path):
+    """A well-formed index takes one read; a cut one, or one whose lengths disagree, is read
+    by ``mcap`` itself and fails the same way."""
+    data = mcap_file.read_bytes()
+    indexes = [(a, b) for opcode, a, b in mcap_records(data) if opcode == Opcode.MESSAGE_INDEX]
+    assert len(indexes) >= 8
+    start, end = indexes[2]
+    entries_at = start + 9 + 2  # record header, channel id
+    short = bytearray(data)
+    short[entries_at : entries_at + 4] = struct.pack("<I", end - entries_at - 4 - 16)
+    for i, variant in enumerate((data, data[: (start + end) // 2], data[: start + 12], short)):
+        path = tmp_path / f"variant-{i}.mcap"
+        path.write_bytes(variant)
+        assert stream_records(readers._DataSectionReader, path) == stream_records(
+            lambda raw: StreamReader(
+                raw, emit_chunks=True, record_size_limit=readers.MCAP_RECORD_LIMIT_BYTES
+            ),
+            path,
+        )
 
 
 # --- damaged MCAP ----------------------------------------------------------------------------

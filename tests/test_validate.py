@@ -16,6 +16,8 @@ import pytest
 from mcap.reader import make_reader
 
 from pipeline.config import FaultsConfig, RewardSpec, SimulateConfig
+from pipeline.io import validate as validate_module
+from pipeline.io.schema_structs import Untranslatable, conformance_check, schema_type
 from pipeline.io.validate import (
     ACTION_PROBS_INVALID,
     INVALID_JSON,
@@ -29,10 +31,13 @@ from pipeline.io.validate import (
     UNKNOWN_TOPIC,
     RecordValidator,
     Rejection,
+    compiled_validators,
     iso_to_ns,
     parse_payload,
+    structural_check,
 )
-from pipeline.schemas import RECORD_KINDS, validator
+from pipeline.schemas import RECORD_KINDS, load_schema, validator
+from pipeline.simulate.faults import JSON_VIOLATIONS, PARQUET_VIOLATIONS, with_nan
 from pipeline.simulate.generate import simulate_logs
 
 T0 = 1_767_571_200_000_000_000  # 2026-01-05T00:00:00Z
@@ -281,6 +286,104 @@ def test_every_record_jsonschema_rejects_is_rejected_and_schema_codes_agree():
             assert error.code != SCHEMA_VIOLATION or not schema.is_valid(record), record
         else:
             assert schema.is_valid(record), record
+
+
+def schema_paths(schema: dict[str, Any], prefix: str = "") -> list[str]:
+    """Dotted paths of every declared property, nested objects included."""
+    paths = []
+    for name, child in schema.get("properties", {}).items():
+        paths.append(prefix + name)
+        paths += schema_paths(child, f"{prefix}{name}.")
+    return paths
+
+
+VARIANT_VALUES = [
+    *MUTATION_VALUES,
+    DELETE,
+    "",
+    "é" * 128,
+    "é" * 129,
+    "😀" * 128,
+    "😀" * 129,
+    "x" * 300,
+    1.0,
+    2**70,
+    -(2**70),
+    float("nan"),
+    float("inf"),
+    [0.5, None],
+    [float("nan")],
+    "accepted",
+    {"features": [0.5]},
+    {"text": "t"},
+    {"id": 1, "vector": [0.5]},
+]
+
+
+def record_variants(kind: str) -> list[dict]:
+    """Valid records of ``kind``, every declared field set to each of ``VARIANT_VALUES`` (or
+    deleted), an extra field in every object, and the simulator's faults for steps: all of
+    them decoded JSON, NaN and infinities included (a lenient parser's output)."""
+    base = VALID[kind]
+    paths = schema_paths(load_schema(kind))
+    variants = [base]
+    map_keys = ["slices.language"] if kind == "interaction.step" else []
+    for path in paths + map_keys:
+        parent = path.rpartition(".")[0]
+        if parent and not isinstance(_lookup(base, parent), dict):
+            continue
+        variants += [changed(base, path, copy.deepcopy(value)) for value in VARIANT_VALUES]
+    objects = [""] + [p for p in paths if isinstance(_lookup(base, p), dict)]
+    variants += [changed(base, f"{p}.extra" if p else "extra", 1) for p in objects]
+    if kind == "interaction.step":
+        variants += [CONTINUOUS_STEP]
+        variants += [violation(base)[0] for violation in (*JSON_VIOLATIONS, *PARQUET_VIOLATIONS)]
+        variants.append(with_nan(base, np.random.default_rng(0))[0])
+    return variants
+
+
+def _lookup(record: dict, path: str) -> Any:
+    node: Any = record
+    for key in path.split("."):
+        node = node.get(key) if isinstance(node, dict) else None
+    return node
+
+
+def verdict(validator_: RecordValidator, record: dict) -> tuple[str, str] | None:
+    try:
+        validator_.validate(record, decoded_json=True)
+    except Rejection as error:
+        return error.code, error.message
+    return None
+
+
+@pytest.mark.parametrize("kind", RECORD_KINDS)
+def test_msgspec_fast_path_gives_the_precise_paths_verdict_on_every_variant(kind, monkeypatch):
+    """The fast path confirms valid records, never confirms one the structural schema
+    refuses, and so every record gets the code and message of the precise path alone."""
+    fast = RecordValidator(kind, timestamp_min_ns=TS_MIN, timestamp_max_ns=TS_MAX)
+    monkeypatch.setattr(validate_module, "structural_check", lambda kind: lambda record: False)
+    precise = RecordValidator(kind, timestamp_min_ns=TS_MIN, timestamp_max_ns=TS_MAX)
+    conforms, explain = structural_check(kind), compiled_validators(kind)[1]
+    assert conforms(VALID[kind])
+    variants = record_variants(kind)
+    assert len(variants) > 100
+    for record in variants:
+        if conforms(record):
+            explain(record)
+        assert verdict(fast, record) == verdict(precise, record), record
+
+
+def test_an_untranslatable_schema_confirms_nothing():
+    schema = {"type": "object", "properties": {"a": {"type": ["string", "null"]}}}
+    with pytest.raises(Untranslatable):
+        schema_type(schema)
+    assert not conformance_check(schema)({"a": "x"})
+    assert conformance_check({"type": "object", "minProperties": 1})({"a": 1})
+    assert not conformance_check({"type": "object", "minProperties": 1})({})
+    labels = {"type": "object", "additionalProperties": {"type": "string"}}
+    assert conformance_check(labels)({"a": "x"})
+    assert not conformance_check({**labels, "required": ["a"]})({"a": "x"})
 
 
 def test_parse_problems_come_first():

@@ -1,4 +1,4 @@
-"""Columnar row buffers spilled to hash partitions as Arrow IPC files.
+"""Row buffers spilled to hash partitions as Arrow IPC files.
 
 Ingest never holds a whole input in memory: phase 1 appends validated rows to per-partition
 buffers that are flushed every ``batch_size`` rows; later phases load one partition at a time.
@@ -105,28 +105,23 @@ def partition_of(key: str, n_partitions: int) -> int:
     return zlib.crc32(key.encode("utf-8", "surrogatepass")) % n_partitions
 
 
-class ColumnBuffer:
-    """Rows of one table, column by column, for one partition."""
+class RowBuffer:
+    """Rows of one table for one partition; a missing column is null."""
 
     def __init__(self, schema: pa.Schema) -> None:
         self.schema = schema
-        self.columns: dict[str, list] = {name: [] for name in schema.names}
-        self._items = list(self.columns.items())
-        self.rows = 0
+        self.held: list[dict] = []
+
+    @property
+    def rows(self) -> int:
+        return len(self.held)
 
     def append(self, row: dict) -> None:
-        get = row.get
-        for name, column in self._items:
-            column.append(get(name))
-        self.rows += 1
+        self.held.append(row)
 
     def take(self) -> pa.RecordBatch:
-        arrays = [pa.array(self.columns[f.name], type=f.type) for f in self.schema]
-        batch = pa.RecordBatch.from_arrays(arrays, schema=self.schema)
-        self.columns = {name: [] for name in self.schema.names}
-        self._items = list(self.columns.items())
-        self.rows = 0
-        return batch
+        held, self.held = self.held, []
+        return pa.RecordBatch.from_pylist(held, schema=self.schema)
 
 
 class PartitionWriter:
@@ -141,7 +136,7 @@ class PartitionWriter:
         self.n = n_partitions
         self.tag = tag
         self.batch_size = batch_size
-        self.buffers: dict[tuple[str, int], ColumnBuffer] = {}
+        self.buffers: dict[tuple[str, int], RowBuffer] = {}
         self.writers: dict[tuple[str, int], ipc.RecordBatchFileWriter] = {}
         self.buffered = 0
 
@@ -152,7 +147,7 @@ class PartitionWriter:
         key = (table, partition)
         buf = self.buffers.get(key)
         if buf is None:
-            buf = self.buffers[key] = ColumnBuffer(SCHEMAS[table])
+            buf = self.buffers[key] = RowBuffer(SCHEMAS[table])
         buf.append(row)
         self.buffered += 1
         if self.buffered >= self.batch_size:

@@ -16,6 +16,8 @@ ANON_PREFIX = "anon-"
 ANON_HEX_CHARS = 24
 KEY_ID_SALT = b"rlpipe-key-id"
 KEY_ID_HEX_CHARS = 12
+MEMO_ENTRIES = 8192
+MEMO_TEXT_CHARS = 1024
 
 SCRUB_FIELDS: dict[str, tuple[str, ...]] = {
     "interaction.step": ("observation.text", "action.text"),
@@ -58,7 +60,9 @@ def key_fingerprint(key: bytes | None) -> str:
 class Scrubber:
     """Replaces every match of each named pattern by ``[NAME]``, in the order given.
 
-    ``counts`` accumulates the matches replaced per pattern name over all calls.
+    ``counts`` accumulates the matches replaced per pattern name over all calls. Results are
+    memoised per text, since snippets and completions recur across records: texts of up to
+    ``MEMO_TEXT_CHARS`` characters, ``MEMO_ENTRIES`` at a time.
     """
 
     def __init__(self, patterns: Mapping[str, str]) -> None:
@@ -67,14 +71,30 @@ class Scrubber:
             for name, pattern in patterns.items()
         ]
         self.counts: Counter[str] = Counter()
+        self._memo: dict[str, tuple[str, dict[str, int]]] = {}
 
     def scrub(self, text: str) -> str:
         """``text`` with every match replaced by its pattern's tag."""
+        found = self._memo.get(text)
+        if found is None:
+            found = self._scrubbed(text)
+            if len(text) <= MEMO_TEXT_CHARS:
+                if len(self._memo) >= MEMO_ENTRIES:
+                    self._memo.clear()
+                self._memo[text] = found
+        scrubbed, matches = found
+        if matches:
+            self.counts.update(matches)
+        return scrubbed
+
+    def _scrubbed(self, text: str) -> tuple[str, dict[str, int]]:
+        """The scrubbed text and its matches per pattern; ``search`` is cheaper than a
+        ``subn`` that finds nothing, and most text is clean."""
+        matches = {}
         for name, regex, tag in self.patterns:
-            text, n = regex.subn(tag, text)
-            if n:
-                self.counts[name] += n
-        return text
+            if regex.search(text) is not None:
+                text, matches[name] = regex.subn(tag, text)
+        return text, matches
 
 
 _DELETE = object()
@@ -139,11 +159,14 @@ def validate_drop_fields(kind: str, paths: Sequence[str]) -> None:
         )
 
 
+_SCRUB_PARTS = {kind: [path.split(".") for path in paths] for kind, paths in SCRUB_FIELDS.items()}
+
+
 def scrub_record(kind: str, record: dict[str, Any], scrubber: Scrubber) -> dict[str, Any]:
-    """A copy of ``record`` with the kind's free-text fields scrubbed."""
-    out = dict(record)
-    for path in SCRUB_FIELDS[kind]:
-        parts = path.split(".")
+    """``record`` with the kind's free-text fields scrubbed: a copy if any text changed
+    (``record`` itself is never modified)."""
+    out = record
+    for parts in _SCRUB_PARTS[kind]:
         holder = _holder(out, parts)
         text = None if holder is None else holder[parts[-1]]
         if isinstance(text, str):

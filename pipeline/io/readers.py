@@ -33,6 +33,7 @@ import glob
 import gzip
 import hashlib
 import os
+import struct
 import zlib
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -46,6 +47,7 @@ import zstandard
 from google.protobuf.descriptor import FieldDescriptor
 from google.protobuf.message import Message as ProtoMessage
 from mcap.exceptions import InvalidMagic
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, McapRecord, Message, MessageIndex, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
@@ -67,6 +69,10 @@ MAX_RAW_BYTES = 1 << 20
 READ_BLOCK_BYTES = 1 << 16
 PARQUET_BATCH_ROWS = 1024
 GLOB_CHARS = frozenset("*?[")
+_RECORD_HEADER = struct.Struct("<BQ")  # opcode, record length
+_MESSAGE_HEADER = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_INDEX_HEADER = struct.Struct("<HI")  # channel id, length of the entries
+_INDEX_ENTRY = struct.Struct("<QQ")  # log time, offset
 
 
 def _suffix(path: Path) -> str | None:
@@ -156,6 +162,10 @@ class _HashingFile:
         if len(self.head) < len(MCAP_MAGIC):
             self.head = (self.head + data)[: len(MCAP_MAGIC)]
         return data
+
+    def peek(self, n: int) -> bytes:
+        """At most ``n`` of the next bytes, without reading them (fewer at a buffer's end)."""
+        return self._fh.peek(n)[: min(n, self.size - self.count)]
 
     def drain(self) -> None:
         """Read (and hash) whatever the consumer left unread."""
@@ -428,7 +438,62 @@ def _decompress(chunk: Chunk) -> bytes:
 
 
 def _parse_chunk(payload: bytes, chunk: Chunk) -> list[McapRecord]:
+    messages = _messages_only(payload)
+    if messages is not None:
+        return messages
     return breakup_chunk(replace(chunk, compression="", data=payload))
+
+
+def _messages_only(payload: bytes) -> list[McapRecord] | None:
+    """The records of a chunk that holds only well-formed Message records, as ``mcap``'s
+    ``breakup_chunk`` reads them but with one ``struct`` call per record; None for any
+    other chunk (schemas, channels, odd lengths), which ``breakup_chunk`` itself reads."""
+    messages: list[McapRecord] = []
+    offset, end = 0, len(payload)
+    while offset < end:
+        if end - offset < _RECORD_HEADER.size + _MESSAGE_HEADER.size:
+            return None
+        opcode, length = _RECORD_HEADER.unpack_from(payload, offset)
+        body = offset + _RECORD_HEADER.size
+        offset = body + length
+        if opcode != Opcode.MESSAGE or length < _MESSAGE_HEADER.size or offset > end:
+            return None
+        channel_id, sequence, log_time, publish_time = _MESSAGE_HEADER.unpack_from(payload, body)
+        data = payload[body + _MESSAGE_HEADER.size : offset]
+        messages.append(Message(channel_id, log_time, data, publish_time, sequence))
+    return messages
+
+
+class _DataSectionReader(StreamReader):
+    """``mcap``'s ``StreamReader`` (chunks emitted whole), but a message index that is
+    complete and well formed is read in one call rather than two per entry (per message).
+    Any other index is left to ``mcap``, so a damaged file reads exactly as before."""
+
+    def __init__(self, raw: _HashingFile) -> None:
+        super().__init__(
+            raw,  # type: ignore[arg-type]
+            skip_magic=False,
+            emit_chunks=True,
+            record_size_limit=MCAP_RECORD_LIMIT_BYTES,
+        )
+        self._raw = raw
+
+    def _read_record(self, opcode: int, length: int) -> McapRecord | None:
+        if opcode == Opcode.MESSAGE_INDEX and self._whole_index(length):
+            body = memoryview(self._stream.read(length))
+            (channel_id, _) = _INDEX_HEADER.unpack_from(body)
+            entries = list(_INDEX_ENTRY.iter_unpack(body[_INDEX_HEADER.size :]))
+            return MessageIndex(channel_id, entries)
+        return super()._read_record(opcode, length)
+
+    def _whole_index(self, length: int) -> bool:
+        if length > self._raw.size - self._raw.count:
+            return False
+        head = self._raw.peek(_INDEX_HEADER.size)
+        if len(head) < _INDEX_HEADER.size:
+            return False
+        entries_length = _INDEX_HEADER.unpack(head)[1]
+        return entries_length == length - len(head) and entries_length % _INDEX_ENTRY.size == 0
 
 
 def _message_count(payload: bytes, chunk: Chunk) -> int | None:
@@ -488,13 +553,7 @@ class _McapSource:
         self._messages = 0
 
     def items(self, raw: _HashingFile) -> Iterator[Item]:
-        reader = StreamReader(
-            raw,  # type: ignore[arg-type]
-            skip_magic=False,
-            emit_chunks=True,
-            record_size_limit=MCAP_RECORD_LIMIT_BYTES,
-        )
-        records = iter(reader.records)
+        records = iter(_DataSectionReader(raw).records)
         start = len(MCAP_MAGIC)
         while True:
             try:
@@ -549,7 +608,11 @@ class _McapSource:
             self._rejected = _RejectedChunk(exc.code, message, where, exc.counted)
             return
         for record in records:
-            yield from self._record(record, start)
+            # Messages are the bulk of a chunk: no per-record generator for them.
+            if isinstance(record, Message):
+                yield self._message(record)
+            else:
+                yield from self._record(record, start)
 
     def _flush(self) -> Iterator[SourceIssue]:
         if self._rejected is not None:

@@ -102,6 +102,7 @@ def step_row(record: dict[str, Any]) -> dict[str, Any]:
     obs = record["observation"]
     action = record["action"]
     latency = record["latency_ms"]
+    latency_parts = [latency[k] for k in LATENCY_FIELDS]
     features = obs.get("features")
     probs = record.get("action_probs")
     vector = action.get("vector")
@@ -112,7 +113,7 @@ def step_row(record: dict[str, Any]) -> dict[str, Any]:
         "action_text": action.get("text"),
         "propensity": record.get("propensity"),
         "action_probs": probs,
-        "latency_ms": {k: latency[k] for k in LATENCY_FIELDS},
+        "latency_ms": dict(zip(LATENCY_FIELDS, latency_parts, strict=True)),
         "slices": record["slices"],
     }
     return {
@@ -126,13 +127,14 @@ def step_row(record: dict[str, Any]) -> dict[str, Any]:
         "obs_len": None if features is None else len(features),
         "probs_len": None if probs is None else len(probs),
         "vector_len": None if vector is None else len(vector),
-        "latency_total_ms": sum(latency[k] for k in LATENCY_FIELDS),
+        "latency_total_ms": sum(latency_parts),
         "terminal": record["terminal"],
         "detail": orjson.dumps(detail),
     }
 
 
-def _dims(record: dict[str, Any]) -> list[tuple[str, int]]:
+def _dims(record: dict[str, Any]) -> tuple[tuple[str, int], ...]:
+    """The ``(dimension, value)`` pairs of a step's action space: its shape."""
     out = []
     features = record["observation"].get("features")
     out.append(("feature_dim", -1 if features is None else len(features)))
@@ -145,7 +147,7 @@ def _dims(record: dict[str, Any]) -> list[tuple[str, int]]:
     if "id" in action:
         out.append(("max_action_id", action["id"]))
     out.append(("action_type", 0 if "id" in action else 1))
-    return out
+    return tuple(out)
 
 
 class _Scanner:
@@ -168,6 +170,7 @@ class _Scanner:
             settings.batch_size,
         )
         self.seq = 0
+        self.shapes: Counter[tuple[tuple[str, int], ...]] = Counter()  # steps per shape
         self._anonymised: dict[str, str] = {}
 
     def _anonymise(self, value: str) -> str:
@@ -227,7 +230,7 @@ class _Scanner:
         parsed: dict | None = None
         try:
             parsed = parse_payload(raw.payload)
-            self.validators[raw.kind].validate(parsed)
+            self.validators[raw.kind].validate(parsed, decoded_json=type(raw.payload) is bytes)
         except Rejection as rej:
             self.quarantine(
                 result,
@@ -259,7 +262,7 @@ class _Scanner:
         if self.scrubber is not None:
             record = scrub_record(kind, record, self.scrubber)
         if kind == "interaction.step":
-            result.dims.update(_dims(record))
+            self.shapes[_dims(record)] += 1
             result.slice_keys.update(record["slices"])
             row = step_row(record)
             if s.anonymise_key is not None:
@@ -297,6 +300,9 @@ def scan_source(src: int, path: str, source_name: str, settings: ScanSettings) -
         else:
             scanner.record(result, item)
     scanner.out.close()
+    for shape, steps in scanner.shapes.items():
+        for dimension in shape:
+            result.dims[dimension] += steps
     result.report = reader.report
     if scanner.scrubber is not None:
         result.scrubbed = Counter(scanner.scrubber.counts)

@@ -6,11 +6,12 @@ order so that a record with several problems always gets the same code: parsing
 then the semantic rules of the kind (``missing_action``, ``propensity_out_of_range``,
 ``action_probs_invalid``, ``timestamp_out_of_range``).
 
-The structural check is the kind's JSON Schema compiled by fastjsonschema, less the range
-rules that a more specific code owns (``propensity > 0`` and ``action_probs`` entries in
-[0, 1]), which the semantic rules enforce instead. Number arrays are checked for type and
-finiteness in one C-level pass rather than item by item; fastjsonschema still explains every
-structural failure.
+The structural schema is the kind's JSON Schema less the range rules that a more specific
+code owns (``propensity > 0`` and ``action_probs`` entries in [0, 1]), which the semantic
+rules enforce instead. A record is first checked against it by msgspec in one C call
+(:mod:`pipeline.io.schema_structs`); only a record that check does not confirm goes to the
+precise path: fastjsonschema (number arrays checked for type and finiteness in one C-level
+pass rather than item by item), which decides and explains every structural failure.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from typing import Any
 import fastjsonschema
 import orjson
 
+from pipeline.io.schema_structs import conformance_check
 from pipeline.schemas import load_schema
 
 INVALID_UTF8 = "invalid_utf8"
@@ -173,6 +175,21 @@ def _reject_non_finite(record: Any) -> None:
         raise Rejection(NON_FINITE_NUMBER, _non_finite_message(*found))
 
 
+def _step_numbers(record: dict[str, Any]) -> list:
+    """The values of a step's number fields and number arrays."""
+    numbers = list(record["latency_ms"].values())
+    for values in (
+        record["observation"].get("features"),
+        record["action"].get("vector"),
+        record.get("action_probs"),
+    ):
+        if values is not None:
+            numbers += values
+    if "propensity" in record:
+        numbers.append(record["propensity"])
+    return numbers
+
+
 def _all_finite_numbers(values: list) -> bool:
     """True when every value is an int or float and finite: one C-level pass for the lot."""
     if not set(map(type, values)) <= _NUMBER_TYPES:
@@ -209,19 +226,31 @@ def _plain_number_items(
     return plain
 
 
+def structural_schema(kind: str) -> dict[str, Any]:
+    """The kind's JSON Schema less the range rules that a semantic reason code owns."""
+    return _without(load_schema(kind), _OWNED_RULES.get(kind, ()))
+
+
 @cache
 def compiled_validators(kind: str) -> tuple[Callable[[Any], Any], Callable[[Any], Any]]:
     """``(fast, explain)`` fastjsonschema validators of a kind's structural schema.
 
-    ``explain`` checks the schema less the owned range rules; ``fast`` also leaves out the
-    item rules of number arrays, which :class:`RecordValidator` checks in bulk.
+    ``explain`` checks the structural schema; ``fast`` leaves out the item rules of number
+    arrays, which :class:`RecordValidator` checks in bulk.
     """
-    structural = _without(load_schema(kind), _OWNED_RULES.get(kind, ()))
+    structural = structural_schema(kind)
     fast = _without(structural, _plain_number_items(structural, _NUMBER_ARRAYS.get(kind, ())))
     return (
         fastjsonschema.compile(fast, detailed_exceptions=False),
         fastjsonschema.compile(structural),
     )
+
+
+@cache
+def structural_check(kind: str) -> Callable[[Any], bool]:
+    """msgspec's one-call check of the kind's structural schema: True only for decoded JSON
+    that schema accepts (see :func:`pipeline.io.schema_structs.conformance_check`)."""
+    return conformance_check(structural_schema(kind))
 
 
 def _brief(value: Any) -> str:
@@ -292,6 +321,7 @@ class RecordValidator:
         self.kind = kind
         self.timestamp_min_ns = timestamp_min_ns
         self.timestamp_max_ns = timestamp_max_ns
+        self._conforms = structural_check(kind)
         self._fast, self._explain = compiled_validators(kind)
         self._semantic = {
             STEP: self._check_step,
@@ -300,13 +330,26 @@ class RecordValidator:
             PROMPT: self._check_prompt,
         }[kind]
 
-    def validate(self, record: dict[str, Any]) -> None:
-        """Raise :class:`Rejection` unless ``record`` is a valid record of this kind."""
+    def validate(self, record: dict[str, Any], *, decoded_json: bool = False) -> None:
+        """Raise :class:`Rejection` unless ``record`` is a valid record of this kind.
+
+        ``decoded_json`` says that ``record`` is JSON as orjson decodes it (dicts, lists,
+        strings, ints, floats, bools, None): then msgspec may confirm its structure. msgspec
+        reads other objects (numpy scalars, for one) too leniently to be trusted with them.
+        """
+        if not (decoded_json and self._conforms(record)):
+            self._check_structure(record)
+        self._semantic(record)
+
+    def _check_structure(self, record: dict[str, Any]) -> None:
+        """The precise structural check, for records the msgspec check did not confirm
+        (which also confirms that every number is finite)."""
         try:
             self._fast(record)
         except fastjsonschema.JsonSchemaValueException:
             self._reject_structure(record)
-        self._semantic(record)
+        if self.kind == STEP and not _all_finite_numbers(_step_numbers(record)):
+            self._reject_structure(record)
 
     def _reject_structure(self, record: Any) -> None:
         """Raise ``non_finite_number`` or ``schema_violation``; return if neither applies.
@@ -330,17 +373,9 @@ class RecordValidator:
             )
 
     def _check_step(self, record: dict[str, Any]) -> None:
-        observation, action = record["observation"], record["action"]
+        action = record["action"]
         probs = record.get("action_probs")
         propensity = record.get("propensity")
-        numbers = list(record["latency_ms"].values())
-        for values in (observation.get("features"), action.get("vector"), probs):
-            if values is not None:
-                numbers += values
-        if propensity is not None:
-            numbers.append(propensity)
-        if not _all_finite_numbers(numbers):
-            self._reject_structure(record)
         if "id" not in action and "vector" not in action:
             raise Rejection(MISSING_ACTION, "action: has neither id (discrete) nor vector")
         if propensity is not None:

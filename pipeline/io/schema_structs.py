@@ -1,0 +1,157 @@
+"""JSON Schemas translated to msgspec types: a record's structure checked in one C call.
+
+:func:`conformance_check` is the fast path of validation. It is never more lenient than the
+schema it was translated from: every keyword it does not translate exactly or more strictly
+makes the translation fail, and then the check answers False for every record. Stricter
+where it helps: an integral float is not an ``integer`` here, and a ``number`` must be finite,
+so a record it confirms holds no NaN or infinity (which a lenient JSON parser lets through).
+False only means "not confirmed": the caller runs the precise validator, which alone decides
+and explains a rejection.
+"""
+
+from __future__ import annotations
+
+import keyword
+import sys
+from collections.abc import Callable, Mapping
+from typing import Annotated, Any, Literal
+
+import msgspec
+import msgspec.inspect
+
+_ANNOTATIONS = frozenset({"$schema", "$id", "title", "description", "x-version"})
+_BOUNDS = {"minimum": "ge", "maximum": "le", "exclusiveMinimum": "gt", "exclusiveMaximum": "lt"}
+_LENGTHS = {"minLength": "min_length", "maxLength": "max_length"}
+_ITEMS = {"minItems": "min_length", "maxItems": "max_length"}
+_PROPERTIES = ("minProperties", "maxProperties")
+
+# (object path, min properties, max properties): bounds msgspec cannot express on a Struct.
+PropertyBounds = list[tuple[tuple[str, ...], int, float]]
+
+
+class Untranslatable(ValueError):
+    """The schema uses a keyword (or a form of one) that has no exact msgspec translation."""
+
+
+def _meta(schema: Mapping[str, Any], names: Mapping[str, str], base: Any) -> Any:
+    constraints = {names[key]: schema[key] for key in names if key in schema}
+    return Annotated[base, msgspec.Meta(**constraints)] if constraints else base
+
+
+def _finite_float(schema: Mapping[str, Any]) -> Any:
+    """``float`` within the schema's bounds, and finite: NaN fails every bound, and the
+    largest finite floats bound a side that the schema leaves open."""
+    bounds = dict(schema)
+    if "minimum" not in bounds and "exclusiveMinimum" not in bounds:
+        bounds["minimum"] = -sys.float_info.max
+    if "maximum" not in bounds and "exclusiveMaximum" not in bounds:
+        bounds["maximum"] = sys.float_info.max
+    return _meta(bounds, _BOUNDS, float)
+
+
+def _allow(schema: Mapping[str, Any], *keywords: str) -> None:
+    unknown = set(schema) - _ANNOTATIONS - {"type", *keywords}
+    if unknown:
+        raise Untranslatable(f"keywords {sorted(unknown)} at {schema!r}")
+
+
+def _object_type(schema: Mapping[str, Any], path: tuple[str, ...], bounds: PropertyBounds) -> Any:
+    _allow(schema, "properties", "required", "additionalProperties", *_PROPERTIES)
+    if any(key in schema for key in _PROPERTIES):
+        if "*" in path:
+            raise Untranslatable(f"property-count bounds inside an array or map at {path}")
+        bounds.append(
+            (path, schema.get("minProperties", 0), schema.get("maxProperties", float("inf")))
+        )
+    properties = schema.get("properties", {})
+    extra = schema.get("additionalProperties", True)
+    if not properties and isinstance(extra, dict) and not schema.get("required"):
+        return dict[str, schema_type(extra, (*path, "*"), bounds)]
+    if not isinstance(extra, bool):
+        raise Untranslatable(f"additionalProperties with properties at {path}")
+    required = set(schema.get("required", ()))
+    if not required <= set(properties):
+        raise Untranslatable(f"required names an undeclared property at {path}")
+    fields = []
+    for name, child in properties.items():
+        if not name.isidentifier() or keyword.iskeyword(name) or name.startswith("_"):
+            raise Untranslatable(f"property name {name!r} at {path}")
+        kind = schema_type(child, (*path, name), bounds)
+        fields.append((name, kind) if name in required else (name, kind, msgspec.UNSET))
+    return msgspec.defstruct(
+        "_".join(("Record", *path)),
+        fields,
+        kw_only=True,
+        forbid_unknown_fields=not extra,
+    )
+
+
+def schema_type(
+    schema: Mapping[str, Any], path: tuple[str, ...] = (), bounds: PropertyBounds | None = None
+) -> Any:
+    """The msgspec type of ``schema``; object property-count bounds are added to ``bounds``.
+
+    Raises :class:`Untranslatable` for anything outside the translated subset.
+    """
+    bounds = [] if bounds is None else bounds
+    kind = schema.get("type")
+    if kind == "object":
+        return _object_type(schema, path, bounds)
+    if kind == "string" and "enum" in schema:
+        _allow(schema, "enum")
+        if not all(isinstance(value, str) for value in schema["enum"]):
+            raise Untranslatable(f"non-string enum at {path}")
+        return Literal[tuple(schema["enum"])]
+    if kind == "string":
+        _allow(schema, *_LENGTHS)
+        return _meta(schema, _LENGTHS, str)
+    if kind == "integer":
+        _allow(schema, *_BOUNDS)
+        return _meta(schema, _BOUNDS, int)
+    if kind == "number":
+        _allow(schema, *_BOUNDS)
+        return _meta(schema, _BOUNDS, int) | _finite_float(schema)
+    if kind == "boolean":
+        _allow(schema)
+        return bool
+    if kind == "array":
+        _allow(schema, "items", *_ITEMS)
+        items = schema_type(schema["items"], (*path, "*"), bounds) if "items" in schema else Any
+        return _meta(schema, _ITEMS, list[items])
+    raise Untranslatable(f"type {kind!r} at {path}")
+
+
+def _within(record: Mapping[str, Any], bounds: PropertyBounds) -> bool:
+    for path, low, high in bounds:
+        node: Any = record
+        for key in path:
+            node = node.get(key)
+            if node is None:
+                break
+        else:
+            if not low <= len(node) <= high:
+                return False
+    return True
+
+
+def conformance_check(schema: Mapping[str, Any]) -> Callable[[Any], bool]:
+    """``check(record)``: True only when ``record`` conforms to ``schema``.
+
+    ``record`` must be decoded JSON (dicts, lists, strings, numbers, bools, None): msgspec
+    takes any object with ``__getitem__`` (a numpy scalar, say) for a mapping.
+    """
+    bounds: PropertyBounds = []
+    try:
+        record_type = schema_type(schema, (), bounds)
+        msgspec.inspect.type_info(record_type)
+    except (Untranslatable, TypeError):
+        return lambda record: False
+
+    def check(record: Any) -> bool:
+        try:
+            msgspec.convert(record, record_type)
+        except msgspec.ValidationError:
+            return False
+        return _within(record, bounds)
+
+    return check
