@@ -1,4 +1,4 @@
-"""Gymnasium benchmark datasets: expert controllers, behaviour levels, exact propensities, flags."""
+"""Gymnasium benchmark datasets: controllers, behaviour levels, exact propensities, flags."""
 
 from __future__ import annotations
 
@@ -10,17 +10,20 @@ import pytest
 from models.offline.data import Transitions
 from pipeline.simulate.control import (
     CARTPOLE,
+    CONTROLLERS,
     ENV_IDS,
     EPSILON,
     LEVELS,
     MAX_TORQUE,
     PENDULUM,
     PENDULUM_SIGMA,
+    cartpole_medium,
     continuous_behaviour_density,
     evaluate_policy,
     expert_act,
     level_epsilon,
     make_control_dataset,
+    medium_act,
     normalised_score,
     pendulum_expert,
     pre_squash_mean,
@@ -68,6 +71,21 @@ def test_reference_returns_anchor_the_normalised_score() -> None:
     assert reference_returns(CARTPOLE) == pytest.approx((22.0, 500.0), abs=3.0)
 
 
+@pytest.mark.parametrize("env_id", ENV_IDS)
+def test_noise_free_medium_controller_is_clearly_worse_than_the_expert(env_id: str) -> None:
+    """Behaviour cloning of ``medium`` recovers at best its noise-free controller; that must score
+    well below the expert, or offline RL could not beat behaviour cloning on this benchmark."""
+    returns = evaluate_policy(env_id, medium_act(env_id), episodes=50, seed=1)
+    assert 25.0 <= normalised_score(returns, env_id) <= 70.0
+
+
+def test_cartpole_medium_balances_the_pole_but_drives_the_cart_off_the_track(datasets) -> None:
+    data = datasets[CARTPOLE, "medium"]
+    fallen = data.next_obs[data.terminated]
+    assert (np.abs(fallen[:, 0]) > 2.4).mean() > 0.9
+    assert 150.0 <= np.median(_episode_lengths(data)) <= 300.0
+
+
 def test_levels_are_ordered_and_medium_is_clearly_suboptimal(datasets) -> None:
     for env_id in ENV_IDS:
         score = {
@@ -89,6 +107,7 @@ def test_discrete_propensities_are_the_behaviour_probabilities_of_the_logged_act
     np.testing.assert_allclose(data.action_probs.sum(axis=1), 1.0)
     np.testing.assert_array_equal(data.propensity, data.action_probs[rows, data.action])
     np.testing.assert_allclose(data.action_probs.max(axis=1), 1.0 - epsilon / 2)
+    np.testing.assert_array_equal(data.action_probs.argmax(axis=1), cartpole_medium(data.obs))
     # P(a = 1) summed over rows is the expected count of action 1; the count is a sum of
     # independent Bernoullis, so it lies within 4 standard deviations.
     p1 = data.action_probs[:, 1]
@@ -121,7 +140,7 @@ def test_pendulum_propensities_are_the_density_of_the_logged_actions(datasets, l
     level, critical value 1.63/√n), and each stored propensity is F'(a|s) at the logged torque."""
     data, epsilon = datasets[PENDULUM, level], EPSILON[PENDULUM][level]
     action = data.action[:, 0].astype(np.float64)
-    mu = pre_squash_mean(pendulum_expert(data.obs))
+    mu = pre_squash_mean(CONTROLLERS[PENDULUM][level](data.obs))
     u = np.sort(_pendulum_behaviour_cdf(action, mu, epsilon))
     n = u.size
     ks = max(np.max(np.arange(1, n + 1) / n - u), np.max(u - np.arange(n) / n))
@@ -147,7 +166,8 @@ def test_continuous_samples_follow_the_stated_density(obs: list[float]) -> None:
     n, epsilon, edges = 100_000, 0.3, np.linspace(-MAX_TORQUE, MAX_TORQUE, 41)
     state = np.asarray([obs], dtype=np.float32)
     batch = np.repeat(state, n, axis=0)
-    action, _ = sample_behaviour(PENDULUM, epsilon, batch, np.random.default_rng(0))
+    rng = np.random.default_rng(0)
+    action, _ = sample_behaviour(PENDULUM, pendulum_expert, epsilon, batch, rng)
     counts, _ = np.histogram(action[:, 0], bins=edges)
     grid = edges[:-1, None] + (edges[1] - edges[0]) * np.linspace(0.0, 1.0, 2001)
     mu = pre_squash_mean(pendulum_expert(state))

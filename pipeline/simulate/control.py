@@ -1,14 +1,16 @@
 """Gymnasium classic-control benchmark datasets with exact behaviour propensities, D4RL-style.
 
 ``CartPole-v1`` (2 discrete actions) and ``Pendulum-v1`` (torque in [-2, 2]) are logged at four
-behaviour levels, as in D4RL (Fu et al. 2020, arXiv:2004.07219): ``random``, ``medium`` (clearly
-sub-optimal), ``expert`` (a hand-built controller with a little noise) and ``mixed`` (like D4RL's
-medium-replay: episodes of a sequence of policies improving from random to medium). Every
-behaviour is an epsilon-mixture of a uniform action with the expert (discrete) or with a
-tanh-squashed Gaussian around the expert's torque (continuous), so the probability or density
-of each logged action is known exactly. Uniform-action probability per level (see ``EPSILON``):
-CartPole 1 / 0.45 / 0.03, Pendulum 1 / 0.6 / 0 with pre-squash σ = 0.3. Scores are normalised as
-in D4RL: 100 · (R - R_random) / (R_expert - R_random).
+behaviour levels, as in D4RL (Fu et al. 2020, arXiv:2004.07219): ``random``, ``medium`` (a
+deliberately sub-optimal controller with a little exploration noise), ``expert`` (a hand-built
+controller with a little noise) and ``mixed`` (like D4RL's medium-replay: episodes of a sequence
+of policies improving from random to medium). As in D4RL, medium is a mediocre policy, not a
+noisy expert, so behaviour cloning recovers a mediocre policy. Every behaviour is an
+epsilon-mixture of a uniform action with the level's controller (discrete) or with a
+tanh-squashed Gaussian around the controller's torque (continuous), so the probability or
+density of each logged action is known exactly. Uniform-action probability per level (see
+``EPSILON``): CartPole 1 / 0.15 / 0.03, Pendulum 1 / 0.1 / 0 with pre-squash σ = 0.3. Scores are
+normalised as in D4RL: 100 · (R - R_random) / (R_expert - R_random).
 """
 
 from __future__ import annotations
@@ -32,17 +34,19 @@ ACTION_SPACES = {
     PENDULUM: ActionSpace("continuous", dim=1, low=(-MAX_TORQUE,), high=(MAX_TORQUE,)),
 }
 EPSILON = {
-    CARTPOLE: {"random": 1.0, "medium": 0.45, "expert": 0.03},
-    PENDULUM: {"random": 1.0, "medium": 0.6, "expert": 0.0},
+    CARTPOLE: {"random": 1.0, "medium": 0.15, "expert": 0.03},
+    PENDULUM: {"random": 1.0, "medium": 0.1, "expert": 0.0},
 }
 """Probability of a uniform action per level; ``mixed`` moves linearly from random to medium."""
 PENDULUM_SIGMA = 0.3
-"""Standard deviation of the pre-squash Gaussian around the expert torque."""
+"""Standard deviation of the pre-squash Gaussian around the controller's torque."""
 PENDULUM_MU_CLIP = 0.99
-"""The expert's saturated torque ±2 has no finite pre-squash mean; aim at ±2·0.99 instead."""
+"""A saturated torque ±2 has no finite pre-squash mean; aim at ±2·0.99 instead."""
 
 _CARTPOLE_GAINS = np.array([1.0, 1.6, 18.0, 3.0])
+_MEDIUM_LEAN = 0.03
 _SWING_UP_GAIN = 2.0
+_MEDIUM_SWING_UP_GAIN = 0.007
 _BALANCE_GAINS = np.array([10.0, 2.0])
 _BALANCE_COS = 0.9
 _MAX_WAVE = 32
@@ -50,6 +54,7 @@ _REFERENCE_EPISODES = 100
 _REFERENCE_SEED = 20_240_401
 
 Act = Callable[[np.ndarray], np.ndarray]
+Controller = Callable[[np.ndarray], np.ndarray]
 Behave = Callable[[np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]]
 
 
@@ -61,7 +66,15 @@ def cartpole_expert(obs: np.ndarray) -> np.ndarray:
     return (obs @ _CARTPOLE_GAINS > 0).astype(np.int64)
 
 
-def pendulum_expert(obs: np.ndarray) -> np.ndarray:
+def cartpole_medium(obs: np.ndarray) -> np.ndarray:
+    """Action [B] for obs [B, 4]: the expert's pole gains about a 0.03 rad lean, blind to the
+    cart, push right when 18 (θ - 0.03) + 3θ̇ > 0. Holding the pole leaned needs a steady push,
+    so the cart accelerates off the track after about 240 steps (normalised score about 45)."""
+    lean = _CARTPOLE_GAINS[2] * _MEDIUM_LEAN
+    return (obs[:, 2:] @ _CARTPOLE_GAINS[2:] > lean).astype(np.int64)
+
+
+def _pendulum_energy_control(obs: np.ndarray, swing_up_gain: float) -> np.ndarray:
     """Torque [B] for obs [B, 3] = (cos θ, sin θ, θ̇), θ = 0 upright.
 
     Gymnasium's pendulum obeys θ̈ = 15 sin θ + 3u, so E = θ̇²/2 + 15 (cos θ - 1) is its energy
@@ -71,21 +84,46 @@ def pendulum_expert(obs: np.ndarray) -> np.ndarray:
     cos, sin, omega = obs[:, 0], obs[:, 1], obs[:, 2]
     theta = np.arctan2(sin, cos)
     energy = 0.5 * omega**2 + 15.0 * (cos - 1.0)
-    swing_up = -_SWING_UP_GAIN * energy * omega
+    swing_up = -swing_up_gain * energy * omega
     balance = -(_BALANCE_GAINS[0] * theta + _BALANCE_GAINS[1] * omega)
     return np.clip(np.where(cos > _BALANCE_COS, balance, swing_up), -MAX_TORQUE, MAX_TORQUE)
 
 
-def discrete_behaviour_probs(expert_action: np.ndarray, epsilon: float, n: int) -> np.ndarray:
-    """π_b(a|s) = ε/n + (1 - ε)·1[a = expert(s)], as [B, n]."""
-    probs = np.full((expert_action.size, n), epsilon / n)
-    probs[np.arange(expert_action.size), expert_action] += 1.0 - epsilon
+def pendulum_expert(obs: np.ndarray) -> np.ndarray:
+    """Torque [B] for obs [B, 3]: energy-shaping swing-up with k = 2, then PD balance."""
+    return _pendulum_energy_control(obs, _SWING_UP_GAIN)
+
+
+def pendulum_medium(obs: np.ndarray) -> np.ndarray:
+    """Torque [B] for obs [B, 3]: the expert's law with swing-up gain k = 0.007 instead of 2,
+    which pumps so slowly that much of each episode is spent swinging up (normalised score about
+    50)."""
+    return _pendulum_energy_control(obs, _MEDIUM_SWING_UP_GAIN)
+
+
+CONTROLLERS: dict[str, dict[str, Controller]] = {
+    CARTPOLE: {"medium": cartpole_medium, "expert": cartpole_expert},
+    PENDULUM: {"medium": pendulum_medium, "expert": pendulum_expert},
+}
+"""Noise-free action [B] of obs [B, D] per env and controller."""
+
+
+def behaviour_controller(env_id: str, level: str) -> Controller:
+    """The controller that ``level`` mixes with uniform actions: the expert's for ``expert``,
+    the medium one otherwise (``random`` gives it weight 0, ``mixed`` moves towards it)."""
+    return CONTROLLERS[env_id]["expert" if level == "expert" else "medium"]
+
+
+def discrete_behaviour_probs(controller_action: np.ndarray, epsilon: float, n: int) -> np.ndarray:
+    """π_b(a|s) = ε/n + (1 - ε)·1[a = controller(s)], as [B, n]."""
+    probs = np.full((controller_action.size, n), epsilon / n)
+    probs[np.arange(controller_action.size), controller_action] += 1.0 - epsilon
     return probs
 
 
-def pre_squash_mean(expert_torque: np.ndarray) -> np.ndarray:
-    """μ(s) = atanh(clip(u/2, ±0.99)): the pre-squash mean whose squashed value is the expert's."""
-    return np.arctanh(np.clip(expert_torque / MAX_TORQUE, -PENDULUM_MU_CLIP, PENDULUM_MU_CLIP))
+def pre_squash_mean(torque: np.ndarray) -> np.ndarray:
+    """μ(s) = atanh(clip(u/2, ±0.99)): the pre-squash mean whose squashed value is torque u."""
+    return np.arctanh(np.clip(torque / MAX_TORQUE, -PENDULUM_MU_CLIP, PENDULUM_MU_CLIP))
 
 
 def squashed_gaussian_density(
@@ -111,16 +149,21 @@ def continuous_behaviour_density(
 
 
 def sample_behaviour(
-    env_id: str, epsilon: float, obs: np.ndarray, rng: np.random.Generator
+    env_id: str,
+    controller: Controller,
+    epsilon: float,
+    obs: np.ndarray,
+    rng: np.random.Generator,
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Draw one behaviour action per row of obs [B, D]; return it with its ``propensity`` (the
-    probability or density of the drawn action) and, for discrete actions, ``action_probs``."""
+    """Draw one action per row of obs [B, D] from the ε-mixture of uniform and ``controller``;
+    return it with its ``propensity`` (the probability or density of the drawn action) and, for
+    discrete actions, ``action_probs``."""
     batch = len(obs)
     if env_id == CARTPOLE:
-        probs = discrete_behaviour_probs(cartpole_expert(obs), epsilon, 2)
+        probs = discrete_behaviour_probs(controller(obs), epsilon, 2)
         action = (rng.random((batch, 1)) >= probs.cumsum(axis=1)[:, :-1]).sum(axis=1)
         return action, {"propensity": probs[np.arange(batch), action], "action_probs": probs}
-    mu = pre_squash_mean(pendulum_expert(obs))
+    mu = pre_squash_mean(controller(obs))
     squashed = MAX_TORQUE * np.tanh(mu + PENDULUM_SIGMA * rng.standard_normal(batch))
     uniform = rng.uniform(-MAX_TORQUE, MAX_TORQUE, batch)
     action = np.where(rng.random(batch) < epsilon, uniform, squashed).astype(np.float32)
@@ -194,11 +237,22 @@ def _random_act(env_id: str, rng: np.random.Generator) -> Act:
     return lambda obs: rng.uniform(-MAX_TORQUE, MAX_TORQUE, (len(obs), 1))
 
 
+def _controller_act(env_id: str, name: str) -> Act:
+    """Controller ``name`` of ``env_id`` as a batch policy for :func:`evaluate_policy`."""
+    controller = CONTROLLERS[_checked(env_id)][name]
+    if ACTION_SPACES[env_id].discrete:
+        return controller
+    return lambda obs: controller(obs)[:, None]
+
+
 def expert_act(env_id: str) -> Act:
     """The noise-free expert controller as a batch policy for :func:`evaluate_policy`."""
-    if env_id == CARTPOLE:
-        return cartpole_expert
-    return lambda obs: pendulum_expert(obs)[:, None]
+    return _controller_act(env_id, "expert")
+
+
+def medium_act(env_id: str) -> Act:
+    """The noise-free medium controller (what behaviour cloning of ``medium`` would recover)."""
+    return _controller_act(env_id, "medium")
 
 
 @cache
@@ -219,7 +273,8 @@ def normalised_score(returns: np.ndarray | float, env_id: str) -> float:
 
 def level_epsilon(env_id: str, level: str, progress: float) -> float:
     """Uniform-action probability of ``level`` after ``progress`` ∈ [0, 1) of the dataset: fixed
-    per level, except ``mixed``, which moves linearly from random (1) to medium."""
+    per level, except ``mixed``, which moves linearly from random (1) to medium's, so its
+    policies go from uniform to the medium behaviour."""
     if level == "mixed":
         medium = EPSILON[env_id]["medium"]
         return 1.0 - progress * (1.0 - medium)
@@ -239,6 +294,7 @@ def make_control_dataset(env_id: str, level: str, n_steps: int, seed: int) -> Tr
         raise ValueError(f"n_steps must be at least 1, got {n_steps}")
     max_steps = gym.spec(_checked(env_id)).max_episode_steps
     rng = np.random.default_rng(seed)
+    controller = behaviour_controller(env_id, level)
     envs = [gym.make(env_id) for _ in range(min(_MAX_WAVE, -(-n_steps // max_steps)))]
     parts: list[dict[str, np.ndarray]] = []
     logged = episodes = 0
@@ -246,7 +302,7 @@ def make_control_dataset(env_id: str, level: str, n_steps: int, seed: int) -> Tr
         epsilon = level_epsilon(env_id, level, logged / n_steps)
         wave = int(np.clip(-(-(n_steps - logged) // max_steps), 1, len(envs)))
         seeds = rng.integers(0, 2**31, wave)
-        behave = partial(sample_behaviour, env_id, epsilon, rng=rng)
+        behave = partial(sample_behaviour, env_id, controller, epsilon, rng=rng)
         rows = _rollout(envs[:wave], seeds, behave)
         ends = np.cumsum(np.bincount(rows["slot"], minlength=wave))
         keep = min(int(np.searchsorted(ends, n_steps - logged)) + 1, wave)
