@@ -1,0 +1,1 @@
+"""Off-policy evaluation: importance sampling, doubly robust and direct estimates, intervals."""

@@ -1,0 +1,66 @@
+"""Logged episodes as padded [n, H] arrays, the shape every OPE estimator works on.
+
+Padding after an episode's end has reward 0, ratio 1 and Q̂ = V̂ = 0: an ended episode is an
+absorbing state with no reward, so cumulative weights stay at their final value and every
+estimator handles variable lengths without special cases.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Episodes:
+    """reward, ratio (π(a_t|s_t)/μ(a_t|s_t)), q_hat (Q̂(s_t, a_t)), v_hat (E_{a∼π} Q̂(s_t, a)) and
+    mask (valid steps), all [n, H]; ``q_hat``/``v_hat`` are None without a value model."""
+
+    reward: np.ndarray
+    ratio: np.ndarray
+    mask: np.ndarray
+    q_hat: np.ndarray | None = None
+    v_hat: np.ndarray | None = None
+
+    @property
+    def n(self) -> int:
+        return self.reward.shape[0]
+
+    @property
+    def horizon(self) -> int:
+        return self.reward.shape[1]
+
+    def cumulative_weights(self) -> np.ndarray:
+        """w_t = Π_{k≤t} ρ_k, [n, H]."""
+        return np.cumprod(self.ratio, axis=1)
+
+    def discounts(self, gamma: float) -> np.ndarray:
+        """γ^t, [H]."""
+        return gamma ** np.arange(self.horizon)
+
+
+def pad_episodes(
+    episode: np.ndarray,
+    reward: np.ndarray,
+    ratio: np.ndarray,
+    q_hat: np.ndarray | None = None,
+    v_hat: np.ndarray | None = None,
+) -> Episodes:
+    """Flat per-step arrays (an episode's rows contiguous, in step order) → :class:`Episodes`."""
+    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+    lengths = np.diff(np.r_[starts, len(episode)])
+    n, horizon = len(starts), int(lengths.max(initial=0))
+    row = np.repeat(np.arange(n), lengths)
+    col = np.arange(len(episode)) - np.repeat(starts, lengths)
+
+    def pad(values: np.ndarray | None, fill: float) -> np.ndarray | None:
+        if values is None:
+            return None
+        out = np.full((n, horizon), fill, dtype=np.float64)
+        out[row, col] = values
+        return out
+
+    mask = np.zeros((n, horizon), dtype=bool)
+    mask[row, col] = True
+    return Episodes(pad(reward, 0.0), pad(ratio, 1.0), mask, pad(q_hat, 0.0), pad(v_hat, 0.0))

@@ -1,0 +1,147 @@
+"""Point estimators of a target policy's value from logged episodes.
+
+Every estimator is written as a sum of self-normalised columns,
+
+    V̂ = Σ_k (Σ_i N_ik) / (Σ_i D_ik),
+
+with one row per episode. Plain estimators (IS, PDIS, DR, DM) have a single column with
+D_i = 1, so V̂ is a mean of per-episode values; weighted ones (WIS, WPDIS, WDR) normalise by the
+summed weights, per time step where the estimator does. The same N and D give the bootstrap
+(resample rows), the jackknife (drop a row) and per-episode values for paired comparisons,
+without refitting anything.
+
+Notation: w_t = Π_{k≤t} π(a_k|s_k)/μ(a_k|s_k), w_{−1} = 1; G = Σ_t γ^t r_t.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from evals.ope.episodes import Episodes
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """V̂ = Σ_k Σ_i numerator[i, k] / Σ_i denominator[i, k]."""
+
+    method: str
+    numerator: np.ndarray
+    denominator: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return self.numerator.shape[0]
+
+    @property
+    def value(self) -> float:
+        return float(_safe_ratio(self.numerator.sum(0), self.denominator.sum(0)).sum())
+
+    def per_episode(self) -> np.ndarray:
+        """Per-episode contributions whose mean is :attr:`value` (for paired comparisons)."""
+        return self.n * _safe_ratio(self.numerator, self.denominator.sum(0)).sum(1)
+
+    def resampled(self, counts: np.ndarray) -> np.ndarray:
+        """V̂ on resampled data: counts [B, n] of how often each episode is drawn → [B]."""
+        return _safe_ratio(counts @ self.numerator, counts @ self.denominator).sum(1)
+
+    def leave_one_out(self) -> np.ndarray:
+        """V̂ without episode i, for every i → [n] (jackknife)."""
+        num, den = self.numerator.sum(0), self.denominator.sum(0)
+        return _safe_ratio(num - self.numerator, den - self.denominator).sum(1)
+
+
+def _safe_ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """num/den, with 0 where a column carries no weight at all (den = 0)."""
+    den = np.broadcast_to(den, np.broadcast_shapes(np.shape(num), np.shape(den)))
+    return np.divide(num, den, out=np.zeros(den.shape), where=den != 0)
+
+
+def _mean_of(method: str, values: np.ndarray) -> Estimate:
+    return Estimate(method, values[:, None].astype(np.float64), np.ones((len(values), 1)))
+
+
+def returns(ep: Episodes, gamma: float) -> np.ndarray:
+    """G_i = Σ_t γ^t r_t, [n]."""
+    return ep.reward @ ep.discounts(gamma)
+
+
+def is_estimate(ep: Episodes, gamma: float) -> Estimate:
+    """Trajectory-wise importance sampling: mean_i w_{T_i} G_i (Precup et al. 2000)."""
+    return _mean_of("is", ep.cumulative_weights()[:, -1] * returns(ep, gamma))
+
+
+def wis_estimate(ep: Episodes, gamma: float) -> Estimate:
+    """Weighted IS: Σ_i w_{T_i} G_i / Σ_i w_{T_i}; biased, consistent, within the returns' range."""
+    w = ep.cumulative_weights()[:, -1]
+    return Estimate("wis", (w * returns(ep, gamma))[:, None], w[:, None])
+
+
+def pdis_estimate(ep: Episodes, gamma: float) -> Estimate:
+    """Per-decision IS: mean_i Σ_t γ^t w_t r_t — a reward is weighted only by the past."""
+    return _mean_of("pdis", (ep.cumulative_weights() * ep.reward) @ ep.discounts(gamma))
+
+
+def wpdis_estimate(ep: Episodes, gamma: float) -> Estimate:
+    """Weighted PDIS: Σ_t γ^t Σ_i w_it r_it / Σ_i w_it."""
+    w = ep.cumulative_weights()
+    return Estimate("wpdis", w * ep.reward * ep.discounts(gamma), w)
+
+
+def dm_estimate(ep: Episodes) -> Estimate:
+    """Direct method: mean_i V̂(s_0^i) from a fitted Q (FQE) or reward model."""
+    _need_model(ep)
+    return _mean_of("dm", ep.v_hat[:, 0])
+
+
+def dr_estimate(ep: Episodes, gamma: float) -> Estimate:
+    """Per-decision doubly robust (Jiang & Li 2016, eq. 7 unrolled):
+
+        V̂_DR = mean_i Σ_t γ^t [w_t (r_t − Q̂(s_t, a_t)) + w_{t−1} V̂(s_t)].
+
+    Unbiased when the weights are right whatever Q̂ is; exact when Q̂ is the true Q^π.
+    """
+    _need_model(ep)
+    w = ep.cumulative_weights()
+    w_prev = _previous(w, 1.0)
+    per_step = w * (ep.reward - ep.q_hat) + w_prev * ep.v_hat
+    return _mean_of("dr", per_step @ ep.discounts(gamma))
+
+
+def wdr_estimate(ep: Episodes, gamma: float) -> Estimate:
+    """Weighted doubly robust (Thomas & Brunskill 2016, eq. 10): DR with w_t and w_{t−1}
+    replaced by their self-normalised versions w_t/Σ_j w_jt and w_{t−1}/Σ_j w_{j,t−1}."""
+    _need_model(ep)
+    w = ep.cumulative_weights()
+    w_prev = _previous(w, 1.0)
+    g = ep.discounts(gamma)
+    numerator = np.concatenate([w * (ep.reward - ep.q_hat) * g, w_prev * ep.v_hat * g], axis=1)
+    return Estimate("wdr", numerator, np.concatenate([w, w_prev], axis=1))
+
+
+def clip_ratios(ep: Episodes, max_weight: float) -> Episodes:
+    """Episodes whose cumulative weights are capped at ``max_weight`` (per-step ratios rescaled
+    so that w_t = min(w_t, c)). Lowers variance; the bias it buys is reported by
+    :func:`clipping_bias_bound`."""
+    w = ep.cumulative_weights()
+    clipped = np.minimum(w, max_weight)
+    prev = _previous(clipped, 1.0)
+    ratio = np.divide(clipped, prev, out=np.ones_like(clipped), where=prev > 0)
+    return Episodes(ep.reward, ratio, ep.mask, ep.q_hat, ep.v_hat)
+
+
+def clipping_bias_bound(ep: Episodes, max_weight: float, reward_bound: float, gamma: float):
+    """An estimate of the largest bias clipping can add to PDIS: Σ_t γ^t R_max·mean_i (w_t − c)+,
+    the weight mass removed times the largest reward it could have multiplied."""
+    excess = np.maximum(ep.cumulative_weights() - max_weight, 0.0) * ep.mask
+    return float(reward_bound * (excess.mean(0) @ ep.discounts(gamma)))
+
+
+def _previous(w: np.ndarray, first: float) -> np.ndarray:
+    return np.concatenate([np.full((w.shape[0], 1), first), w[:, :-1]], axis=1)
+
+
+def _need_model(ep: Episodes) -> None:
+    if ep.q_hat is None or ep.v_hat is None:
+        raise ValueError("this estimator needs q_hat and v_hat from a fitted value model (FQE)")

@@ -1,0 +1,133 @@
+"""Confidence intervals and high-confidence lower bounds for OPE estimates.
+
+The bootstrap resamples episodes by drawing multinomial counts and re-evaluating the estimate's
+sums (``Estimate.resampled``): no model is refitted and no Python loop runs per resample.
+Lower bounds are one-sided at level 1 − δ and need a stated range [a, b] of the per-episode
+values (for example the returns' bounds times the largest weight).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.stats import norm
+
+from evals.ope.estimators import Estimate
+
+CHUNK_ELEMENTS = 1 << 22  # resample counts held in memory at once (B_chunk × n)
+
+
+@dataclass(frozen=True)
+class Interval:
+    low: float
+    high: float
+    level: float
+    method: str
+
+
+def bootstrap_counts(n: int, resamples: int, rng: np.random.Generator):
+    """Yield blocks of multinomial(n, 1/n) count vectors, [b, n] float64, ``resamples`` in all."""
+    block = max(1, min(resamples, CHUNK_ELEMENTS // max(n, 1)))
+    done = 0
+    while done < resamples:
+        b = min(block, resamples - done)
+        draws = rng.integers(0, n, size=(b, n)) + (np.arange(b) * n)[:, None]
+        yield np.bincount(draws.ravel(), minlength=b * n).reshape(b, n).astype(np.float64)
+        done += b
+
+
+def bootstrap_values(estimate: Estimate, resamples: int, seed: int) -> np.ndarray:
+    """The estimate on ``resamples`` bootstrap resamples of the episodes, [resamples]."""
+    rng = np.random.default_rng(seed)
+    parts = [estimate.resampled(c) for c in bootstrap_counts(estimate.n, resamples, rng)]
+    return np.concatenate(parts)
+
+
+def percentile_interval(boot: np.ndarray, level: float) -> Interval:
+    """Two-sided percentile interval: the (1−level)/2 and (1+level)/2 quantiles (Efron 1979)."""
+    alpha = (1.0 - level) / 2.0
+    low, high = np.quantile(boot, [alpha, 1.0 - alpha])
+    return Interval(float(low), float(high), level, "bootstrap_percentile")
+
+
+def bca_interval(estimate: Estimate, boot: np.ndarray, level: float) -> Interval:
+    """Bias-corrected and accelerated percentile interval (Efron 1987; Efron & Tibshirani 1993,
+    §14.3): bias z0 = Φ⁻¹(P(θ* < θ̂)), acceleration a from the jackknife
+    a = Σ(θ̄ − θ_(i))³ / (6 [Σ(θ̄ − θ_(i))²]^{3/2}), quantiles Φ(z0 + (z0+z)/(1 − a(z0+z)))."""
+    theta = estimate.value
+    below = (boot < theta).mean() + 0.5 * (boot == theta).mean()
+    z0 = norm.ppf(np.clip(below, 1e-10, 1 - 1e-10))
+    jack = estimate.leave_one_out()
+    d = jack.mean() - jack
+    denom = 6.0 * (d @ d) ** 1.5
+    accel = float((d**3).sum() / denom) if denom > 0 else 0.0
+    alpha = (1.0 - level) / 2.0
+    quantiles = []
+    for z in (norm.ppf(alpha), norm.ppf(1.0 - alpha)):
+        quantiles.append(norm.cdf(z0 + (z0 + z) / (1.0 - accel * (z0 + z))))
+    low, high = np.quantile(boot, quantiles)
+    return Interval(float(low), float(high), level, "bootstrap_bca")
+
+
+def hoeffding_lower_bound(values: np.ndarray, delta: float, low: float, high: float) -> float:
+    """P(μ ≥ x̄ − (b − a)·√(ln(1/δ) / 2n)) ≥ 1 − δ for i.i.d. values in [a, b] (Hoeffding 1963)."""
+    _check_range(values, low, high)
+    n = len(values)
+    return float(values.mean() - (high - low) * math.sqrt(math.log(1.0 / delta) / (2.0 * n)))
+
+
+def empirical_bernstein_lower_bound(
+    values: np.ndarray, delta: float, low: float, high: float
+) -> float:
+    """x̄ − √(2 s² ln(2/δ)/n) − 7(b − a) ln(2/δ) / (3(n − 1)), s² the unbiased sample variance:
+    holds with probability ≥ 1 − δ (Maurer & Pontil 2009, Theorem 4)."""
+    _check_range(values, low, high)
+    n = len(values)
+    if n < 2:
+        return float(low)
+    log_term = math.log(2.0 / delta)
+    s2 = values.var(ddof=1)
+    width = math.sqrt(2.0 * s2 * log_term / n) + 7.0 * (high - low) * log_term / (3.0 * (n - 1))
+    return float(values.mean() - width)
+
+
+def truncated_lower_bound(values: np.ndarray, delta: float, threshold: float) -> float:
+    """Thomas, Theocharous & Ghavamzadeh (2015), Theorem 1 with one threshold c: for values
+    X ≥ 0, Y = min(X, c) has E[Y] ≤ E[X], and the empirical-Bernstein bound on Y ∈ [0, c] is a
+    1 − δ lower bound on E[X]. Truncating heavy importance weights trades a little bias (down,
+    so the bound stays valid) for a much smaller range term."""
+    if (values < 0).any():
+        raise ValueError("the truncated bound needs non-negative values (shift returns first)")
+    return empirical_bernstein_lower_bound(np.minimum(values, threshold), delta, 0.0, threshold)
+
+
+def best_truncation(values: np.ndarray, delta: float, n_final: int) -> float:
+    """The threshold c that maximises the truncated bound predicted for ``n_final`` values,
+    chosen on a separate split as Thomas et al. (2015, §4) do, so the final bound stays valid."""
+    candidates = np.unique(np.quantile(values, np.linspace(0.5, 1.0, 51)))
+    candidates = candidates[candidates > 0]
+    if candidates.size == 0:
+        return 1.0
+    log_term = math.log(2.0 / delta)
+
+    def predicted(c: float) -> float:
+        y = np.minimum(values, c)
+        return (
+            y.mean()
+            - math.sqrt(2.0 * y.var(ddof=1) * log_term / n_final)
+            - 7.0 * c * log_term / (3.0 * (n_final - 1))
+        )
+
+    return float(max(candidates, key=predicted))
+
+
+def _check_range(values: np.ndarray, low: float, high: float) -> None:
+    if low >= high:
+        raise ValueError(f"the stated range [{low}, {high}] is empty")
+    if values.min() < low or values.max() > high:
+        raise ValueError(
+            f"values span [{values.min():.4g}, {values.max():.4g}], outside the stated bound "
+            f"[{low}, {high}]: a concentration bound needs a true bound"
+        )

@@ -1,0 +1,248 @@
+"""OPE estimators and intervals against enumerated data, closed forms and exact truth."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from evals.ope.episodes import Episodes, pad_episodes
+from evals.ope.estimators import (
+    clip_ratios,
+    dm_estimate,
+    dr_estimate,
+    is_estimate,
+    pdis_estimate,
+    wdr_estimate,
+    wis_estimate,
+    wpdis_estimate,
+)
+from evals.ope.intervals import (
+    bca_interval,
+    bootstrap_values,
+    empirical_bernstein_lower_bound,
+    hoeffding_lower_bound,
+    percentile_interval,
+    truncated_lower_bound,
+)
+
+PI = np.array([0.9, 0.1])  # the monograph's target policy (§ importance sampling example)
+MU = np.array([0.5, 0.5])  # uniform behaviour
+
+
+def chained_copies(horizon: int) -> Episodes:
+    """Every action sequence of H chained one-state copies, once each (each has μ-probability
+    0.5^H, so a plain mean over rows is the expectation under μ). The return is the product of
+    per-step rewards r(a1) = 1, r(a2) = 0: only the all-a1 path pays, at its last step."""
+    paths = np.array(list(itertools.product([0, 1], repeat=horizon)))
+    ratio = PI[paths] / MU[paths]
+    reward = np.zeros(paths.shape)
+    reward[:, -1] = (paths == 0).all(1)
+    return Episodes(reward, ratio, np.ones(paths.shape, bool))
+
+
+def test_one_step_is_takes_values_1_8_or_0_with_mean_0_9():
+    ep = chained_copies(1)
+    est = is_estimate(ep, gamma=1.0)
+    assert sorted(est.per_episode().tolist()) == pytest.approx([0.0, 1.8])
+    assert est.value == pytest.approx(0.9)
+
+
+@pytest.mark.parametrize("horizon", [1, 2, 5, 10])
+def test_chained_copies_ratio_mean_and_variance_are_exact(horizon):
+    ep = chained_copies(horizon)
+    values = is_estimate(ep, 1.0).per_episode()
+    paying = ep.reward[:, -1] == 1
+    assert ep.cumulative_weights()[paying, -1] == pytest.approx([1.8**horizon])
+    assert values.mean() == pytest.approx(0.9**horizon)  # unbiased
+    second_moment = (values**2).mean()
+    assert second_moment == pytest.approx((1.8**2 * 0.5) ** horizon)  # 1.62^H
+    sd = values.std()
+    assert sd == pytest.approx(math.sqrt(1.62**horizon - 0.81**horizon))
+    assert sd / values.mean() == pytest.approx(math.sqrt(2.0**horizon - 1.0))
+
+
+def test_pdis_equals_is_when_rewards_are_only_terminal():
+    ep = chained_copies(6)
+    assert pdis_estimate(ep, 0.9).value == pytest.approx(is_estimate(ep, 0.9).value)
+    assert np.allclose(pdis_estimate(ep, 0.9).per_episode(), is_estimate(ep, 0.9).per_episode())
+
+
+def test_uniform_behaviour_deterministic_target_has_ratio_four():
+    """Behaviour uniform over 4 actions, target always a=2: ratio 4 on a=2 and 0 elsewhere.
+    Rewards by action (1, 2, 3, 5), each action logged 25 times: OIS = mean(4·1[a=2]·r) = 3."""
+    action = np.repeat(np.arange(4), 25)
+    reward = np.array([1.0, 2.0, 3.0, 5.0])[action]
+    ratio = np.where(action == 2, 1.0 / 0.25, 0.0)
+    ep = Episodes(reward[:, None], ratio[:, None], np.ones((100, 1), bool))
+    values = is_estimate(ep, 1.0).per_episode()
+    assert set(np.unique(ratio)) == {0.0, 4.0}
+    assert values.mean() == pytest.approx(3.0)  # the target's true value r(2) = 3
+    # X = 12 w.p. 1/4, else 0: Var = 144/4 − 9 = 27
+    assert values.var() == pytest.approx(27.0)
+    assert wis_estimate(ep, 1.0).value == pytest.approx(3.0)
+
+
+def test_weighted_estimators_stay_within_the_returns_range():
+    rng = np.random.default_rng(0)
+    n, h = 200, 6
+    reward = rng.uniform(0.0, 1.0, (n, h))
+    ratio = rng.lognormal(0.0, 1.5, (n, h))  # heavy weights: plain IS escapes the range
+    q = rng.normal(0.0, 3.0, (n, h))
+    ep = Episodes(reward, ratio, np.ones((n, h), bool), q_hat=q, v_hat=q + rng.normal(0, 1, (n, h)))
+    g = 0.9
+    returns = reward @ (g ** np.arange(h))
+    assert returns.min() <= wis_estimate(ep, g).value <= returns.max()
+    assert 0.0 <= wpdis_estimate(ep, g).value <= (g ** np.arange(h)).sum()
+
+
+# ---- a tabular MDP with exact truth ------------------------------------------------------------
+def tabular_problem(
+    seed: int = 0, n_states: int = 3, n_actions: int = 2, gamma: float = 0.9, deterministic=False
+):
+    rng = np.random.default_rng(seed)
+    p = rng.dirichlet(np.ones(n_states), size=(n_states, n_actions))
+    if deterministic:
+        p = np.eye(n_states)[p.argmax(-1)]
+    r = rng.uniform(0.0, 1.0, size=(n_states, n_actions))
+    pi = rng.dirichlet(np.ones(n_actions) * 2, size=n_states)
+    mu = rng.dirichlet(np.ones(n_actions) * 2, size=n_states)
+    horizon = 4
+    # finite-horizon exact Q^π_t by backward induction
+    q = np.zeros((horizon + 1, n_states, n_actions))
+    for t in range(horizon - 1, -1, -1):
+        v_next = (pi * q[t + 1]).sum(1)
+        q[t] = r + gamma * p @ v_next
+    start = np.full(n_states, 1.0 / n_states)
+    truth = float(start @ (pi * q[0]).sum(1))
+    return p, r, pi, mu, q, start, gamma, horizon, truth
+
+
+def simulate(problem, n: int, rng: np.random.Generator, exact_q: bool = True) -> Episodes:
+    p, r, pi, mu, q, start, gamma, horizon, _ = problem
+    n_states, n_actions = r.shape
+    s = rng.choice(n_states, size=n, p=start)
+    reward, ratio, q_hat, v_hat = (np.zeros((n, horizon)) for _ in range(4))
+    for t in range(horizon):
+        a = (rng.random(n)[:, None] > mu[s].cumsum(1)).sum(1)
+        reward[:, t] = r[s, a]
+        ratio[:, t] = pi[s, a] / mu[s, a]
+        model = q[t] if exact_q else q[t] + 0.7  # a deliberately wrong model
+        q_hat[:, t] = model[s, a]
+        v_hat[:, t] = (pi[s] * model[s]).sum(1)
+        s = (rng.random(n)[:, None] > p[s, a].cumsum(1)).sum(1)
+    return Episodes(reward, ratio, np.ones((n, horizon), bool), q_hat, v_hat)
+
+
+def test_dr_with_the_exact_q_is_exact_on_every_dataset():
+    """With deterministic dynamics every TD residual r + γV(s′) − Q(s, a) of the exact Q is 0,
+    so each episode's DR value is V^π(s_0) whatever actions the behaviour took."""
+    problem = tabular_problem(deterministic=True)
+    truth = problem[-1]
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        ep = simulate(problem, 50, rng)
+        per_episode = dr_estimate(ep, problem[6]).per_episode()
+        # each episode's DR value equals V^π(s_0) exactly: zero variance given the start state
+        v0 = ep.v_hat[:, 0]
+        assert per_episode == pytest.approx(v0, abs=1e-12)
+        assert dm_estimate(ep).value == pytest.approx(v0.mean())
+    big = simulate(problem, 20_000, rng)
+    assert dr_estimate(big, problem[6]).value == pytest.approx(truth, abs=0.01)
+
+
+def test_is_pdis_dr_are_unbiased_over_many_datasets():
+    problem = tabular_problem(seed=3)
+    gamma, truth = problem[6], problem[-1]
+    rng = np.random.default_rng(2)
+    means = {"is": [], "pdis": [], "dr": []}
+    for _ in range(400):
+        ep = simulate(problem, 40, rng, exact_q=False)
+        means["is"].append(is_estimate(ep, gamma).value)
+        means["pdis"].append(pdis_estimate(ep, gamma).value)
+        means["dr"].append(dr_estimate(ep, gamma).value)
+    for name, values in means.items():
+        values = np.array(values)
+        se = values.std(ddof=1) / math.sqrt(len(values))
+        assert abs(values.mean() - truth) < 4 * se, name
+    wrong = simulate(problem, 4000, rng, exact_q=False)
+    assert abs(dm_estimate(wrong).value - truth) > 0.5  # the wrong model alone is biased
+    assert abs(wdr_estimate(wrong, gamma).value - truth) < 0.1
+
+
+def test_pad_episodes_handles_variable_lengths():
+    episode = np.array([0, 0, 0, 1, 2, 2])
+    ep = pad_episodes(episode, np.arange(6.0), np.full(6, 2.0))
+    assert ep.reward.tolist() == [[0, 1, 2], [3, 0, 0], [4, 5, 0]]
+    assert ep.mask.sum(1).tolist() == [3, 1, 2]
+    assert ep.cumulative_weights()[1].tolist() == [2.0, 2.0, 2.0]  # padding keeps the weight
+
+
+def test_clipping_caps_cumulative_weights():
+    ep = chained_copies(4)
+    clipped = clip_ratios(ep, 3.0)
+    assert clipped.cumulative_weights().max() == pytest.approx(3.0)
+    w = ep.cumulative_weights()
+    assert np.allclose(clipped.cumulative_weights(), np.minimum(w, 3.0))
+
+
+# ---- intervals ---------------------------------------------------------------------------------
+def mean_estimate(values: np.ndarray):
+    return is_estimate(
+        Episodes(values[:, None], np.ones((len(values), 1)), np.ones((len(values), 1), bool)), 1.0
+    )
+
+
+def test_bootstrap_interval_matches_the_normal_theory_width():
+    """For the mean of n normal values the 95% percentile interval is ≈ x̄ ± 1.96 σ/√n: it uses
+    the 97.5% quantile, and halves when n quadruples."""
+    rng = np.random.default_rng(0)
+    widths = []
+    for n in (1000, 4000):
+        x = rng.normal(2.0, 1.5, n)
+        boot = bootstrap_values(mean_estimate(x), 2000, seed=1)
+        interval = percentile_interval(boot, 0.95)
+        widths.append(interval.high - interval.low)
+        assert widths[-1] == pytest.approx(2 * 1.959964 * x.std() / math.sqrt(n), rel=0.08)
+        bca = bca_interval(mean_estimate(x), boot, 0.95)
+        assert bca.low < x.mean() < bca.high
+    assert widths[0] / widths[1] == pytest.approx(2.0, rel=0.1)
+
+
+def test_bootstrap_covers_the_mean_about_95_percent_of_the_time():
+    rng = np.random.default_rng(5)
+    hits = 0
+    for trial in range(200):
+        x = rng.exponential(1.0, 200)
+        boot = bootstrap_values(mean_estimate(x), 400, seed=trial)
+        interval = bca_interval(mean_estimate(x), boot, 0.95)
+        hits += interval.low <= 1.0 <= interval.high
+    assert 0.89 <= hits / 200 <= 0.99
+
+
+def test_lower_bound_constants():
+    x = np.full(100, 0.5)
+    # Hoeffding: 0.5 − 1·√(ln(20)/200)
+    assert hoeffding_lower_bound(x, 0.05, 0.0, 1.0) == pytest.approx(
+        0.5 - math.sqrt(math.log(20) / 200)
+    )
+    # empirical Bernstein with zero variance leaves only the range term 7·ln(40)/(3·99)
+    eb = empirical_bernstein_lower_bound(x, 0.05, 0.0, 1.0)
+    assert eb == pytest.approx(0.5 - 7 * math.log(40) / (3 * 99))
+    assert truncated_lower_bound(x, 0.05, threshold=1.0) == pytest.approx(eb)
+    with pytest.raises(ValueError, match="outside the stated bound"):
+        hoeffding_lower_bound(np.array([2.0]), 0.05, 0.0, 1.0)
+
+
+def test_lower_bounds_hold_at_least_95_percent_of_the_time():
+    rng = np.random.default_rng(7)
+    misses = {"hoeffding": 0, "bernstein": 0, "truncated": 0}
+    mean = 0.2 * 5.0  # X = 5 w.p. 0.2 else 0 (an importance-weighted reward)
+    for _ in range(300):
+        x = np.where(rng.random(300) < 0.2, 5.0, 0.0)
+        misses["hoeffding"] += hoeffding_lower_bound(x, 0.05, 0.0, 5.0) > mean
+        misses["bernstein"] += empirical_bernstein_lower_bound(x, 0.05, 0.0, 5.0) > mean
+        misses["truncated"] += truncated_lower_bound(x, 0.05, 5.0) > mean
+    assert all(m / 300 <= 0.05 for m in misses.values()), misses
