@@ -54,14 +54,15 @@ OVERRIDES: dict[str, dict[str, dict[str, Any]]] = {
 
 @dataclass(frozen=True)
 class Budget:
-    steps: int
+    steps: int  # gradient steps per Gymnasium run
+    sim_steps: int  # per simulator run: 25-dim observations, slower to fit, cheap steps
     gym_rows: int
     sim_sessions: int
     eval_episodes: int
 
 
-FULL = Budget(steps=5000, gym_rows=100_000, sim_sessions=10_000, eval_episodes=20)
-QUICK = Budget(steps=1000, gym_rows=20_000, sim_sessions=3_000, eval_episodes=5)
+FULL = Budget(steps=5000, sim_steps=15_000, gym_rows=100_000, sim_sessions=10_000, eval_episodes=20)
+QUICK = Budget(steps=1000, sim_steps=2000, gym_rows=20_000, sim_sessions=3_000, eval_episodes=5)
 CONTINUOUS_CQL_STEPS = 0.4  # fraction of the budget: SAC-CQL costs ~15x a discrete step
 
 
@@ -147,7 +148,7 @@ def jobs_for(datasets: list[str], seeds: int, budget: Budget, cache: Path):
             else:
                 data, sim = gym_dataset(family, lv, budget.gym_rows), None
             for algo in ALGOS:
-                steps = budget.steps
+                steps = budget.sim_steps if family == "sim" else budget.steps
                 if algo == "cql" and not data.action_space.discrete:
                     steps = int(steps * CONTINUOUS_CQL_STEPS)
                 for seed in range(seeds):
@@ -257,13 +258,15 @@ def main() -> None:
     args = parser.parse_args()
     budget = QUICK if args.quick else FULL
     if args.steps:
-        budget = Budget(args.steps, budget.gym_rows, budget.sim_sessions, budget.eval_episodes)
+        budget = Budget(
+            args.steps, args.steps, budget.gym_rows, budget.sim_sessions, budget.eval_episodes
+        )
     seeds = 1 if args.quick else args.seeds
     jobs = list(jobs_for(args.datasets, seeds, budget, Path(args.cache)))
     sim = next((j["sim"] for j in jobs if j["family"] == "sim"), None)
     print(
-        f"{len(jobs)} runs, {budget.steps} steps each (continuous CQL "
-        f"{int(budget.steps * CONTINUOUS_CQL_STEPS)}), {args.workers} workers",
+        f"{len(jobs)} runs: {budget.sim_steps} steps on sim, {budget.steps} on Gymnasium "
+        f"(continuous CQL {int(budget.steps * CONTINUOUS_CQL_STEPS)}), {args.workers} workers",
         flush=True,
     )
     results = []
