@@ -306,6 +306,44 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_ope(args: argparse.Namespace) -> int:
+    from pipeline.stages.ope import run_ope
+
+    cfg = _load(args)
+    if args.data is None:
+        record = _runner(cfg, args.root).run(["ope"], force=args.force)
+        result = next(s for s in record.stages if s.name == "ope")
+        if not record.ok:
+            failed = next(s for s in record.stages if s.status == "failed")
+            print(f"rlpipe ope: stage {failed.name} failed: {failed.error}", file=sys.stderr)
+            return EXIT_FAILED
+        print((Path(result.path) / "report.md").read_text())
+        return 0
+    data = Path(args.data)
+    if not (data / "manifest.json").is_file() or not (data / "transitions").is_dir():
+        raise ConfigError(f"{data}: not an ingest artifact (needs manifest.json and transitions/)")
+    if args.out is None or not args.policy:
+        raise ConfigError("ope: --data needs --out DIR and at least one --policy CHECKPOINT")
+    policies = {}
+    for spec in args.policy:
+        name, _, path = spec.rpartition("=") if "=" in spec else ("", "", spec)
+        path = Path(path)
+        if not (path / "config.json").is_file():
+            raise ConfigError(f"--policy {spec}: {path} is not a policy checkpoint directory")
+        policies[name or path.name] = (path, str(path.resolve()))
+    manifest = json.loads((data / "manifest.json").read_text())
+    behaviour = Path(args.behaviour) if args.behaviour else None
+    _write_atomically(
+        Path(args.out),
+        args.force,
+        lambda tmp: run_ope(
+            data / "transitions", manifest["action_space"], policies, cfg.ope, tmp, behaviour
+        ),
+    )
+    print((Path(args.out) / "report.md").read_text())
+    return 0
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     cfg = _load(args)
     runner = _runner(cfg, args.root)
@@ -348,6 +386,39 @@ def print_policy_truth(sim: dict[str, Any], policies: dict[str, Path], file=None
     )
 
 
+def print_ope_summary(
+    sim: dict[str, Any], ope_dir: Path, policies: dict[str, Path], file=None
+) -> None:
+    """DM/FQE, WIS, DR and WDR with intervals per target, next to the simulator's true value."""
+    from models.offline.policy import OfflinePolicy
+    from pipeline.simulate.generate import world_from_manifest
+
+    w = (file or sys.stdout).write
+    report = json.loads((ope_dir / "ope_report.json").read_text())
+    world = world_from_manifest(sim)
+    truth = sim["truth"]
+    level = json.loads((ope_dir / "metrics.json").read_text())[0]["level"]
+    w(f"off-policy estimates ({level:.0%} BCa intervals, test split) vs exact true value:\n")
+    w(
+        f"  {'target':<20} {'true':>8}"
+        + "".join(f"{m.upper():>27}" for m in ("dm", "wis", "dr", "wdr"))
+    )
+    w("\n")
+    for target, r in report.items():
+        if target.startswith("current:"):
+            true = truth["checkpoints"][target.split(":", 1)[1]]
+        else:
+            true = world.true_value(OfflinePolicy.from_pretrained(policies[target]))
+        cells = []
+        for m in ("dm", "wis", "dr", "wdr"):
+            e = r["estimates"][m]
+            cells.append(f"{e['value']:+.3f} [{e['ci_low']:+.3f},{e['ci_high']:+.3f}]")
+        w(f"  {target:<20} {true:>+8.3f}" + "".join(f"{c:>27}" for c in cells) + "\n")
+        for warning in r["warnings"]:
+            w(f"      warning: {warning}\n")
+    w(f"  report: {ope_dir / 'report.md'}\n")
+
+
 DEMO_STEPS = 2000
 
 
@@ -366,7 +437,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"[demo] {env} is not set: using a fixed demo anonymisation key", file=sys.stderr)
     runner = _runner(cfg, None)
     train = [stage_name(algo) for algo in cfg.offline.algos]
-    record = runner.run(["simulate", "ingest", *train])
+    record = runner.run(["simulate", "ingest", *train, "ope"])
     if not record.ok:
         failed = next(s for s in record.stages if s.status == "failed")
         print(f"rlpipe demo: stage {failed.name} failed: {failed.error}", file=sys.stderr)
@@ -385,6 +456,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print_training_summary(algo, json.loads((path / "manifest.json").read_text()), path)
     print()
     print_policy_truth(sim, {algo: paths[stage_name(algo)] for algo in cfg.offline.algos})
+    print()
+    print_ope_summary(
+        sim, paths["ope"], {algo: paths[stage_name(algo)] for algo in cfg.offline.algos}
+    )
     print(f"run record: {runner.store.runs_dir / (record.run_id + '.json')}")
     return 0
 
@@ -554,6 +629,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", default=None, help="artifact store root (default: [run].root)")
     p.add_argument("--force", action="store_true", help="retrain / overwrite existing output")
     p.set_defaults(func=cmd_train)
+
+    p = add(
+        "ope",
+        "estimate policies' values off-policy (FQE, IS, WIS, PDIS, DR, WDR) with intervals",
+        "Estimate the value of one or more target policies from logged transitions: FQE is "
+        "fitted on the train split and DM, IS, WIS, PDIS, WPDIS, DR and WDR run on the test "
+        "split, each with a BCa bootstrap interval ([ope].level, [ope].resamples), plus the "
+        "current logging checkpoint (cloned by BC from its own steps). Writes metrics.json "
+        "(metric records), per_unit/*.parquet (per-episode values), ope_report.json "
+        "(diagnostics: ESS, weights, support violation, FQE TD error, warnings) and report.md. "
+        "With --data/--policy/--out it evaluates those checkpoints on that ingest artifact; "
+        "without, it runs the pipeline stage ope.",
+    )
+    config_opt(p)
+    p.add_argument("--data", metavar="ARTIFACT", help="an ingest artifact directory")
+    p.add_argument(
+        "--policy",
+        action="append",
+        metavar="[NAME=]DIR",
+        help="a policy checkpoint directory (repeatable)",
+    )
+    p.add_argument(
+        "--behaviour",
+        metavar="DIR",
+        help="BC checkpoint used as behaviour model when propensities were not logged",
+    )
+    p.add_argument("--out", "-o", metavar="DIR", help="output directory (with --data)")
+    p.add_argument("--root", default=None, help="artifact store root (default: [run].root)")
+    p.add_argument("--force", action="store_true", help="re-run / overwrite existing output")
+    p.set_defaults(func=cmd_ope)
 
     p = add(
         "config",

@@ -12,7 +12,7 @@ import pytest
 from pipeline.cli import build_parser, main
 from pipeline.config import PipelineConfig, SimulateConfig
 
-COMMANDS = ("simulate", "run", "demo", "inspect", "config", "ingest")
+COMMANDS = ("simulate", "run", "demo", "inspect", "config", "ingest", "train", "ope")
 
 
 def _help(*argv: str) -> str:

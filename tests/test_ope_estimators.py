@@ -246,3 +246,24 @@ def test_lower_bounds_hold_at_least_95_percent_of_the_time():
         misses["bernstein"] += empirical_bernstein_lower_bound(x, 0.05, 0.0, 5.0) > mean
         misses["truncated"] += truncated_lower_bound(x, 0.05, 5.0) > mean
     assert all(m / 300 <= 0.05 for m in misses.values()), misses
+
+
+def test_double_robustness_either_model_may_be_wrong():
+    """Wrong Q with right propensities, or right Q with wrong propensities: DR stays near the
+    truth, while DM fails in the first case and IS in the second."""
+    problem = tabular_problem(seed=4)
+    gamma, truth = problem[6], problem[-1]
+    rng = np.random.default_rng(9)
+    wrong_q = simulate(problem, 20_000, rng, exact_q=False)
+    assert abs(dm_estimate(wrong_q).value - truth) > 0.5
+    assert abs(dr_estimate(wrong_q, gamma).value - truth) < 0.08
+    right_q = simulate(problem, 20_000, rng, exact_q=True)
+    skewed = Episodes(
+        right_q.reward,
+        right_q.ratio * np.where(right_q.reward > 0.5, 1.6, 0.7),
+        right_q.mask,
+        right_q.q_hat,
+        right_q.v_hat,
+    )
+    assert abs(is_estimate(skewed, gamma).value - truth) > 0.3
+    assert abs(dr_estimate(skewed, gamma).value - truth) < 0.08

@@ -6,9 +6,10 @@ FQE iterates the Bellman *expectation* backup of π (Le, Voloshin & Yue 2019):
 
 with all actions weighted by π(a′|s′) for discrete actions and an average over sampled a′ ∼ π
 for continuous ones — never the greedy action. The expectation is precomputed as weights over
-candidate next actions, so each step is one regression. A Polyak target network, early stopping
-on the validation TD error, and the evaluated policy's own observation normaliser (so FQE and
-the policy see identical inputs).
+candidate next actions, so each step is one regression. A Polyak target network; early stopping
+when the validation TD error stops improving (after ``min_steps``), keeping the latest network:
+the lowest TD error belongs to under-propagated early values, not to the best Q; and the
+evaluated policy's own observation normaliser (so FQE and the policy see identical inputs).
 
 ``linear_fqe`` is the closed form on given features (LSTD-Q): the exact fixed point of the same
 backup in the span of the features, a fast reference on small problems.
@@ -35,10 +36,22 @@ class FQEConfig(BaseModel):
     hidden_sizes: list[int] = Field([256, 256], description="Q-network hidden widths.")
     learning_rate: float = Field(3e-4, gt=0.0, description="Adam learning rate.")
     batch_size: int = Field(256, ge=1, description="Transitions per step.")
-    steps: int = Field(5000, ge=1, description="Maximum gradient steps.")
-    tau: float = Field(0.005, gt=0.0, le=1.0, description="Polyak rate of the target network.")
+    steps: int = Field(4000, ge=1, description="Maximum gradient steps.")
+    min_steps: int = Field(
+        2000,
+        ge=0,
+        description="Steps before early stopping may end the fit (values must first "
+        "propagate over the horizon).",
+    )
+    tau: float = Field(
+        0.05,
+        gt=0.0,
+        le=1.0,
+        description="Polyak rate of the target network (0.005 propagates "
+        "values too slowly for a few thousand steps).",
+    )
     eval_every: int = Field(250, ge=1, description="Steps between validation TD checks.")
-    patience: int = Field(8, ge=1, description="Checks without improvement before stopping.")
+    patience: int = Field(4, ge=1, description="Checks without improvement before stopping.")
     next_action_samples: int = Field(10, ge=1, description="Sampled a′ ∼ π (continuous).")
     seed: int = Field(0, ge=0, description="Seed.")
 
@@ -100,7 +113,7 @@ def fit_fqe(
     optimiser = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
     tr = _Tensors(policy, train, normaliser, config)
     va = _Tensors(policy, validation, normaliser, config) if validation is not None else tr
-    best, best_state, since, step = np.inf, copy.deepcopy(net.state_dict()), 0, 0
+    best, since, step, error = np.inf, 0, 0, np.inf
     for step in range(1, config.steps + 1):
         rows = torch.randint(len(tr), (config.batch_size,), generator=generator)
         loss = tr.td_error(net, target, rows, config.gamma)
@@ -113,13 +126,12 @@ def fit_fqe(
             with torch.no_grad():
                 error = float(va.td_error(target, target, torch.arange(len(va)), config.gamma))
             if error < best:
-                best, best_state, since = error, copy.deepcopy(target.state_dict()), 0
+                best, since = error, 0
             else:
                 since += 1
-                if since >= config.patience:
+                if since >= config.patience and step >= config.min_steps:
                     break
-    net.load_state_dict(best_state)
-    return FQEResult(net.eval(), normaliser, discrete, best, step)
+    return FQEResult(target.eval(), normaliser, discrete, error, step)
 
 
 class _Tensors:

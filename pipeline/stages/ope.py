@@ -1,0 +1,203 @@
+"""Stage ``ope``: off-policy estimates of every trained policy and of the current checkpoint.
+
+Targets are the policies of the ``train_*`` stages and the current logging checkpoint (the one
+that logged last), which is cloned by BC from its own logged steps so that its probabilities
+exist at every logged state. FQE is fitted per target on the train split and every estimator
+runs on the test split (``evals.ope.evaluate``). Written:
+
+- ``metrics.json``: one metric record per target × estimator (DESIGN.md "Estimates are
+  records"), with the BCa interval and ``samples`` pointing at per-episode values;
+- ``per_unit/<target>__<estimator>.parquet``: episode_id and its value, for paired comparisons;
+- ``ope_report.json`` (estimates, diagnostics, warnings) and ``report.md`` for people.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from evals.ope.evaluate import ESTIMATORS, OPEConfig, PolicyEvaluation, evaluate_target
+from models.offline.config import BCConfig, LoopConfig
+from models.offline.data import Transitions
+from models.offline.policy import OfflinePolicy
+from models.offline.train import fit
+from pipeline.config import PipelineConfig
+from pipeline.runner import Stage, StageContext
+from pipeline.stages.offline import ALGORITHMS, stage_name
+from pipeline.transitions import load_transitions
+
+CURRENT_BC_STEPS = 2000
+REPORT_ESTIMATORS = ("dm", "wis", "dr", "wdr")
+
+
+def current_checkpoint(data: Transitions, timestamps: np.ndarray | None = None) -> str:
+    """The checkpoint that logged the last step (by timestamp when known, else by row order)."""
+    names = data.info["checkpoint"]
+    last = int(np.argmax(timestamps)) if timestamps is not None else len(names) - 1
+    return str(names[last])
+
+
+def clone_checkpoint(data: Transitions, name: str, gamma: float, seed: int) -> OfflinePolicy:
+    """A stochastic BC model of one logged checkpoint, fitted on the steps it took."""
+    rows = data.info["checkpoint"] == name
+    config = BCConfig(gamma=gamma, hidden_sizes=[64, 64])
+    loop = LoopConfig(steps=CURRENT_BC_STEPS, log_every=500, checkpoint_every=500, seed=seed)
+    return fit("bc", data.subset(np.flatnonzero(rows)), config, loop).policy
+
+
+def episode_ids(data: Transitions) -> list[str]:
+    """Episode ids in the order :func:`pad_episodes` lays the episodes out."""
+    ids = data.info["episode_id"]
+    starts = np.flatnonzero(np.r_[True, data.episode[1:] != data.episode[:-1]])
+    return [str(ids[i]) for i in starts]
+
+
+def metric_records(
+    target: str, fingerprint: str, evaluation: PolicyEvaluation, level: float
+) -> list[dict[str, Any]]:
+    records = []
+    for method, est in evaluation.estimates.items():
+        records.append(
+            {
+                "name": "policy_value",
+                "value": est["value"],
+                "ci_low": est["ci_low"],
+                "ci_high": est["ci_high"],
+                "level": level,
+                "method": f"{method}+bootstrap_bca",
+                "n": est["n"],
+                "slice": {},
+                "higher_is_better": True,
+                "policy": fingerprint,
+                "target": target,
+                "samples": f"per_unit/{target}__{method}.parquet",
+            }
+        )
+    return records
+
+
+def write_report(path: Path, results: dict[str, dict[str, Any]], level: float) -> None:
+    lines = [
+        "# Off-policy evaluation",
+        "",
+        f"Estimates on the held-out test split with {level:.0%} BCa bootstrap intervals. "
+        "FQE is fitted on the train split, so DR/WDR never correct the episodes their value "
+        "model was fitted on.",
+        "",
+        "| target | " + " | ".join(m.upper() for m in ESTIMATORS) + " | ESS | warnings |",
+        "|---|" + "---|" * (len(ESTIMATORS) + 2),
+    ]
+    for target, r in results.items():
+        cells = [
+            f"{e['value']:+.3f} [{e['ci_low']:+.3f}, {e['ci_high']:+.3f}]"
+            for e in (r["estimates"][m] for m in ESTIMATORS)
+        ]
+        diag = r["diagnostics"]
+        lines.append(
+            f"| {target} | " + " | ".join(cells) + f" | {diag['ess']:.0f}/{diag['episodes']} | "
+            f"{len(r['warnings'])} |"
+        )
+    lines.append("")
+    for target, r in results.items():
+        lines.append(f"## {target}")
+        lines.append("")
+        diag = r["diagnostics"]
+        lines.append(
+            f"Behaviour propensities: {diag['behaviour_source']}. Horizon up to "
+            f"{diag['horizon_max']} (mean {diag['horizon_mean']:.1f}). Weights: max "
+            f"{diag['weight_max']:.3g}, p99 {diag['weight_p99']:.3g}, ESS {diag['ess']:.1f}. "
+            f"Support violation {diag.get('support_violation', float('nan')):.2%}. FQE "
+            f"validation TD error {diag['fqe_validation_td_error']:.4g} after "
+            f"{diag['fqe_steps']} steps."
+        )
+        if "clipping_bias_bound" in diag:
+            lines.append(
+                f"Weights are clipped; the clipping can bias PDIS by up to "
+                f"{diag['clipping_bias_bound']:.4g}."
+            )
+        for warning in r["warnings"]:
+            lines.append(f"- **warning**: {warning}")
+        lines.append("")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def run_ope(
+    dataset_dir: Path,
+    action_space: dict[str, Any],
+    policies: dict[str, tuple[Path, str]],
+    config: OPEConfig,
+    out: Path,
+    behaviour_dir: Path | None = None,
+) -> dict[str, Any]:
+    """Evaluate ``policies`` (name → (checkpoint dir, fingerprint)) and the current checkpoint."""
+    train = load_transitions(dataset_dir, "train", action_space)
+    validation = load_transitions(dataset_dir, "validation", train.action_space)
+    test = load_transitions(dataset_dir, "test", train.action_space)
+    if len(test) == 0:
+        raise ValueError(f"{dataset_dir}: the test split is empty; nothing to evaluate on")
+    behaviour = OfflinePolicy.from_pretrained(behaviour_dir) if behaviour_dir else None
+    targets: dict[str, tuple[Any, str]] = {
+        name: (OfflinePolicy.from_pretrained(path), fp) for name, (path, fp) in policies.items()
+    }
+    if train.action_space.discrete:
+        current = current_checkpoint(train)
+        clone = clone_checkpoint(train, current, config.fqe.gamma, config.seed)
+        targets[f"current:{current}"] = (clone, f"checkpoint:{current}")
+    units = episode_ids(test)
+    (out / "per_unit").mkdir(parents=True, exist_ok=True)
+    records, results = [], {}
+    for name, (policy, fingerprint) in targets.items():
+        if not train.action_space.discrete and policy.mode == "greedy":
+            policy = policy.with_mode("stochastic")
+        evaluation = evaluate_target(policy, train, validation, test, config, behaviour)
+        records += metric_records(name, fingerprint, evaluation, config.level)
+        for method, values in evaluation.per_episode.items():
+            table = pa.table({"episode_id": units, "value": values.astype(np.float64)})
+            pq.write_table(table, out / "per_unit" / f"{name}__{method}.parquet")
+        results[name] = {
+            "policy": fingerprint,
+            "estimates": evaluation.estimates,
+            "diagnostics": evaluation.diagnostics,
+            "warnings": evaluation.warnings,
+        }
+    (out / "metrics.json").write_text(json.dumps(records, indent=2) + "\n")
+    (out / "ope_report.json").write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
+    write_report(out / "report.md", results, config.level)
+    return {"targets": list(results), "test_episodes": len(units), "results": results}
+
+
+def _run(ctx: StageContext) -> None:
+    config: OPEConfig = ctx.config
+    trained = [s for s in ctx.inputs if s.startswith("train_")]
+    policies = {
+        s.removeprefix("train_"): (ctx.inputs[s], ctx.input_manifests[s]["fingerprint"])
+        for s in trained
+    }
+    manifest = ctx.input_manifests["ingest"]
+    behaviour = ctx.inputs.get("train_bc")
+    ctx.manifest.update(
+        run_ope(
+            ctx.inputs["ingest"] / "transitions",
+            manifest["action_space"],
+            policies,
+            config,
+            ctx.out,
+            behaviour,
+        )
+    )
+
+
+def stage(config: PipelineConfig) -> Stage:
+    trained = tuple(stage_name(a) for a in ALGORITHMS if a in config.offline.algos)
+    return Stage(
+        name="ope",
+        section="ope",
+        inputs=("ingest", *trained),
+        fn=_run,
+        description="FQE/IS/WIS/PDIS/DR/WDR estimates with intervals for every trained policy.",
+    )

@@ -1,0 +1,99 @@
+"""The ope stage and `rlpipe ope` on a small ingested simulator log."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.cli import main
+
+SMALL = (
+    "[simulate]\nsessions = 300\nprompts = 3\npairs = 6\n"
+    '[offline]\nalgos = ["bc", "iql"]\n'
+    "[offline.loop]\nsteps = 40\nlog_every = 10\ncheckpoint_every = 20\n"
+    + "".join(f"[offline.{a}]\nhidden_sizes = [16]\n" for a in ("bc", "cql", "iql"))
+    + "[ope]\nresamples = 200\n"
+    "[ope.fqe]\nhidden_sizes = [16]\nsteps = 200\nmin_steps = 0\neval_every = 50\n"
+)
+ESTIMATORS = {"dm", "is", "wis", "pdis", "wpdis", "dr", "wdr"}
+
+
+@pytest.fixture(scope="module")
+def ope_artifact(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("ope-store")
+    config = root / "pipeline.toml"
+    config.write_text(f'[run]\nroot = "{root / "store"}"\n' + SMALL)
+    assert main(["run", "--config", str(config), "ope"]) == 0
+    return next((root / "store" / "ope").iterdir())
+
+
+def test_metric_records_cover_every_target_and_estimator(ope_artifact):
+    records = json.loads((ope_artifact / "metrics.json").read_text())
+    targets = {r["target"] for r in records}
+    assert {"bc", "iql"} <= targets and any(t.startswith("current:") for t in targets)
+    for target in targets:
+        methods = {r["method"].split("+")[0] for r in records if r["target"] == target}
+        assert methods == ESTIMATORS
+    for r in records:
+        assert set(r) >= {
+            "name",
+            "value",
+            "ci_low",
+            "ci_high",
+            "level",
+            "method",
+            "n",
+            "slice",
+            "higher_is_better",
+            "policy",
+            "samples",
+        }
+        assert r["name"] == "policy_value" and r["level"] == 0.95
+        assert r["ci_low"] <= r["ci_high"]
+        samples = pq.read_table(ope_artifact / r["samples"]).to_pandas()
+        assert len(samples) == r["n"] and samples["episode_id"].is_unique
+        assert samples["value"].mean() == pytest.approx(r["value"], rel=1e-9, abs=1e-12)
+
+
+def test_report_has_diagnostics_and_a_readable_table(ope_artifact):
+    report = json.loads((ope_artifact / "ope_report.json").read_text())
+    for target, r in report.items():
+        diag = r["diagnostics"]
+        assert diag["behaviour_source"] == "logged"
+        assert 0 < diag["ess"] <= diag["episodes"]
+        assert diag["support_violation"] == 0.0  # softmax logging policies cover every action
+        assert np.isfinite(diag["fqe_validation_td_error"])
+    text = (ope_artifact / "report.md").read_text()
+    assert "| target |" in text and "ESS" in text
+    assert all(f"## {t}" in text for t in report)
+
+
+def test_ope_command_on_explicit_checkpoints(ope_artifact, tmp_path, capsys):
+    store = ope_artifact.parents[1]
+    ingest = next((store / "ingest").iterdir())
+    iql = next((store / "train_iql").iterdir())
+    config = tmp_path / "c.toml"
+    config.write_text(SMALL)
+    out = tmp_path / "ope-out"
+    argv = [
+        "ope",
+        "--config",
+        str(config),
+        "--data",
+        str(ingest),
+        "--policy",
+        f"mine={iql}",
+        "--out",
+        str(out),
+    ]
+    assert main(argv) == 0
+    assert "| mine |" in capsys.readouterr().out
+    records = json.loads((out / "metrics.json").read_text())
+    assert {r["target"] for r in records} >= {"mine"}
+    bad = ["ope", "--data", str(ingest), "--policy", str(tmp_path), "--out", str(tmp_path / "x")]
+    assert main(bad) == 2
+    assert "not a policy checkpoint" in capsys.readouterr().err
