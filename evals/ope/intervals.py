@@ -1,7 +1,8 @@
 """Confidence intervals and high-confidence lower bounds for OPE estimates.
 
-The bootstrap resamples episodes by drawing multinomial counts and re-evaluating the estimate's
-sums (``Estimate.resampled``): no model is refitted and no Python loop runs per resample.
+The bootstrap resamples episodes by drawing n indices with replacement per resample and
+re-evaluating the estimate's column sums on them (gathered, or as multinomial counts through
+``Estimate.resampled``): no model is refitted and no Python loop runs per resample.
 Lower bounds are one-sided at level 1 − δ and need a stated range [a, b] of the per-episode
 values (for example the returns' bounds times the largest weight).
 """
@@ -14,9 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import norm
 
-from evals.ope.estimators import Estimate
+from evals.ope.estimators import Estimate, _safe_ratio
 
-CHUNK_ELEMENTS = 1 << 22  # resample counts held in memory at once (B_chunk × n)
+CHUNK_ELEMENTS = 1 << 22  # resampled indices held in memory at once (B_chunk × n)
+GATHER_MAX_COLUMNS = 4  # above this many varying columns, counts × columns is faster
 
 
 @dataclass(frozen=True)
@@ -27,21 +29,47 @@ class Interval:
     method: str
 
 
-def bootstrap_counts(n: int, resamples: int, rng: np.random.Generator):
-    """Yield blocks of multinomial(n, 1/n) count vectors, [b, n] float64, ``resamples`` in all."""
+def bootstrap_draws(n: int, resamples: int, rng: np.random.Generator):
+    """Yield blocks of resampled episode indices, [b, n] int64 (row r: n draws with replacement
+    from range(n)), ``resamples`` rows in all."""
     block = max(1, min(resamples, CHUNK_ELEMENTS // max(n, 1)))
     done = 0
     while done < resamples:
         b = min(block, resamples - done)
-        draws = rng.integers(0, n, size=(b, n)) + (np.arange(b) * n)[:, None]
-        yield np.bincount(draws.ravel(), minlength=b * n).reshape(b, n).astype(np.float64)
+        yield rng.integers(0, n, size=(b, n))
         done += b
 
 
+def bootstrap_counts(n: int, resamples: int, rng: np.random.Generator):
+    """Yield blocks of multinomial(n, 1/n) count vectors, [b, n] float64, ``resamples`` in all."""
+    for draws in bootstrap_draws(n, resamples, rng):
+        b = len(draws)
+        flat = (draws + (np.arange(b) * n)[:, None]).ravel()
+        yield np.bincount(flat, minlength=b * n).reshape(b, n).astype(np.float64)
+
+
 def bootstrap_values(estimate: Estimate, resamples: int, seed: int) -> np.ndarray:
-    """The estimate on ``resamples`` bootstrap resamples of the episodes, [resamples]."""
+    """The estimate on ``resamples`` bootstrap resamples of the episodes, [resamples].
+
+    With at most ``GATHER_MAX_COLUMNS`` non-constant numerator and denominator columns, each
+    resample's column sums are gathered from its draws (Σ_j x[draw_j]; n·c for a constant
+    column c); with more, they are counts times columns (``Estimate.resampled``). Both take the
+    same draws from ``rng``, so they give the same resamples; gathering a few columns costs less
+    than the bincount.
+    """
     rng = np.random.default_rng(seed)
-    parts = [estimate.resampled(c) for c in bootstrap_counts(estimate.n, resamples, rng)]
+    n, k = estimate.n, estimate.numerator.shape[1]
+    columns = np.ascontiguousarray(np.concatenate([estimate.numerator, estimate.denominator], 1).T)
+    constant = (columns == columns[:, :1]).all(1)
+    if n == 0 or (~constant).sum() > GATHER_MAX_COLUMNS:
+        parts = [estimate.resampled(c) for c in bootstrap_counts(n, resamples, rng)]
+        return np.concatenate(parts)
+    parts = []
+    for draws in bootstrap_draws(n, resamples, rng):
+        sums = np.empty((len(columns), len(draws)))
+        for c, column in enumerate(columns):
+            sums[c] = n * column[0] if constant[c] else np.take(column, draws).sum(1)
+        parts.append(_safe_ratio(sums[:k].T, sums[k:].T).sum(1))
     return np.concatenate(parts)
 
 
