@@ -92,6 +92,8 @@ def test_run_then_rerun_skips(tmp_path, capsys):
         f'[run]\nroot = "{tmp_path / "store"}"\n[simulate]\nsessions = 30\nprompts = 3\npairs = 6\n'
         "[offline.loop]\nsteps = 20\nlog_every = 10\ncheckpoint_every = 10\n"
         + "".join(f"[offline.{a}]\nhidden_sizes = [16]\n" for a in ("bc", "cql", "iql"))
+        + "[ope]\nresamples = 50\nclone_steps = 50\n"
+        + "[ope.fqe]\nhidden_sizes = [16]\nsteps = 50\nmin_steps = 0\n"
     )
     assert main(["run", "--config", str(config)]) == 0
     capsys.readouterr()

@@ -16,7 +16,7 @@ SMALL = (
     '[offline]\nalgos = ["bc", "iql"]\n'
     "[offline.loop]\nsteps = 40\nlog_every = 10\ncheckpoint_every = 20\n"
     + "".join(f"[offline.{a}]\nhidden_sizes = [16]\n" for a in ("bc", "cql", "iql"))
-    + "[ope]\nresamples = 200\n"
+    + "[ope]\nresamples = 200\nclone_steps = 100\n"
     "[ope.fqe]\nhidden_sizes = [16]\nsteps = 200\nmin_steps = 0\neval_every = 50\n"
 )
 ESTIMATORS = {"dm", "is", "wis", "pdis", "wpdis", "dr", "wdr"}
@@ -61,7 +61,7 @@ def test_metric_records_cover_every_target_and_estimator(ope_artifact):
 
 def test_report_has_diagnostics_and_a_readable_table(ope_artifact):
     report = json.loads((ope_artifact / "ope_report.json").read_text())
-    for target, r in report.items():
+    for r in report.values():
         diag = r["diagnostics"]
         assert diag["behaviour_source"] == "logged"
         assert 0 < diag["ess"] <= diag["episodes"]

@@ -44,6 +44,9 @@ class OPEConfig(BaseModel):
         None, gt=0.0, description="Clip cumulative importance weights at this (unset: no clip)."
     )
     seed: int = Field(0, ge=0, description="Seed of FQE and the bootstrap.")
+    clone_steps: int = Field(
+        2000, ge=1, description="BC steps to clone the current checkpoint from its own steps."
+    )
     fqe: FQEConfig = Field(default_factory=FQEConfig)
 
 

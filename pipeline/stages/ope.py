@@ -31,7 +31,6 @@ from pipeline.runner import Stage, StageContext
 from pipeline.stages.offline import ALGORITHMS, stage_name
 from pipeline.transitions import load_transitions
 
-CURRENT_BC_STEPS = 2000
 REPORT_ESTIMATORS = ("dm", "wis", "dr", "wdr")
 
 
@@ -42,11 +41,11 @@ def current_checkpoint(data: Transitions, timestamps: np.ndarray | None = None) 
     return str(names[last])
 
 
-def clone_checkpoint(data: Transitions, name: str, gamma: float, seed: int) -> OfflinePolicy:
+def clone_checkpoint(data: Transitions, name: str, steps: int, seed: int) -> OfflinePolicy:
     """A stochastic BC model of one logged checkpoint, fitted on the steps it took."""
     rows = data.info["checkpoint"] == name
-    config = BCConfig(gamma=gamma, hidden_sizes=[64, 64])
-    loop = LoopConfig(steps=CURRENT_BC_STEPS, log_every=500, checkpoint_every=500, seed=seed)
+    config = BCConfig(hidden_sizes=[64, 64])
+    loop = LoopConfig(steps=steps, log_every=steps, checkpoint_every=steps, seed=seed)
     return fit("bc", data.subset(np.flatnonzero(rows)), config, loop).policy
 
 
@@ -146,7 +145,7 @@ def run_ope(
     }
     if train.action_space.discrete:
         current = current_checkpoint(train)
-        clone = clone_checkpoint(train, current, config.fqe.gamma, config.seed)
+        clone = clone_checkpoint(train, current, config.clone_steps, config.seed)
         targets[f"current:{current}"] = (clone, f"checkpoint:{current}")
     units = episode_ids(test)
     (out / "per_unit").mkdir(parents=True, exist_ok=True)

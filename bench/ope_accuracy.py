@@ -1,0 +1,420 @@
+"""OPE accuracy against the simulator's exact truth: errors, interval coverage and ranking.
+
+Simulated coding-assistant logs (the mixture of the logged checkpoints) are simulated and
+ingested through the real stages into a kept store (``--cache``). Targets: BC, CQL and IQL
+trained on the train split (``models.offline.train.fit``, the overrides of
+``bench/offline_quality.py``), every logged checkpoint and a uniform-random policy. FQE is
+fitted once per target on the train split (validation for early stopping), and every estimator
+of ``evals.ope`` is compared with ``CodingAssistantWorld.true_value``:
+
+1. accuracy: |V̂ − V|/|V| of DM (FQE), IS, WIS, PDIS, DR and WDR on the logs' test split and on
+   a larger held-out draw of fresh sessions of the same logging mixture;
+2. calibration: over ``--seeds`` fresh evaluation draws of test-split size (FQE, the targets and
+   the truncation thresholds held fixed), how often DR's 95% BCa interval covers the truth and
+   how often the 95% empirical-Bernstein and truncated (Thomas et al. 2015) lower bounds fall
+   below it;
+3. ranking: Spearman correlation of DR estimates with the true values, and regret@1.
+
+    .venv/bin/python bench/ope_accuracy.py            # 10k sessions, 100 seeds
+    .venv/bin/python bench/ope_accuracy.py --quick    # 3k sessions, 20 seeds, small budgets
+
+Always exits 0; a missed target prints ``TARGET MISSED: ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+SHOWN = ("dm", "is", "wis", "pdis", "dr", "wdr")
+ERROR_TARGETS = {"dr": 0.05, "wdr": 0.05, "dm": 0.10}
+COVERAGE_RANGE = (0.90, 0.99)
+LOWER_BOUND_TARGET = 0.95
+LEVEL = 0.95
+LATENCY_CAP_S = 5.0  # stated bound on a shown suggestion's latency (medians sum to < 0.6 s)
+
+
+@dataclass(frozen=True)
+class Budget:
+    sessions: int  # logged sessions simulated and ingested
+    policy_steps: int  # gradient steps of BC/CQL/IQL
+    fqe_steps: int
+    fresh_sessions: int  # held-out accuracy draw
+    seeds: int  # calibration draws
+    resamples: int  # bootstrap resamples
+
+
+FULL = Budget(10_000, 5000, 4000, 10_000, 100, 1000)
+QUICK = Budget(3000, 1000, 1000, 3000, 20, 200)
+
+
+@dataclass(frozen=True)
+class WithNormaliser:
+    """A discrete policy plus the observation normaliser FQE reads from ``policy.normaliser``."""
+
+    policy: Any
+    normaliser: Any
+
+    def action_probs(self, obs: np.ndarray) -> np.ndarray:
+        return self.policy.action_probs(obs)
+
+
+class UniformPolicy:
+    """π(a|s) = 1/K."""
+
+    def __init__(self, n_actions: int) -> None:
+        self.n_actions = n_actions
+
+    def action_probs(self, obs: np.ndarray) -> np.ndarray:
+        return np.full((len(obs), self.n_actions), 1.0 / self.n_actions)
+
+
+# ---- data ------------------------------------------------------------------------------------
+def logged_splits(cache: Path, sessions: int):
+    """Simulate + ingest through the pipeline stages: (train, validation, test, world)."""
+    os.environ.setdefault("RLPIPE_ANON_KEY", "bench-offline-quality")
+    from pipeline.cli import _runner
+    from pipeline.config import parse_config
+    from pipeline.simulate.generate import world_from_manifest
+    from pipeline.transitions import load_transitions
+
+    config = parse_config(
+        {"run": {"root": str(cache)}, "simulate": {"sessions": sessions, "users": 2000}}
+    )
+    record = _runner(config, None).run(["simulate", "ingest"])
+    if not record.ok:
+        raise RuntimeError(f"simulate/ingest failed: {record.stages}")
+    paths = {s.name: Path(s.path) for s in record.stages}
+    manifest = json.loads((paths["ingest"] / "manifest.json").read_text())
+    sim = json.loads((paths["simulate"] / "logs" / "simulation.json").read_text())
+    root = paths["ingest"] / "transitions"
+    train = load_transitions(root, "train", manifest["action_space"])
+    validation = load_transitions(root, "validation", train.action_space)
+    test = load_transitions(root, "test", train.action_space)
+    return train, validation, test, world_from_manifest(sim)
+
+
+def fresh_sessions(world, n: int, rng: np.random.Generator):
+    """``n`` new sessions of the logging mixture (each under a uniformly drawn checkpoint, as the
+    logs' equal-length deployment windows give), rolled out by ``world.roll_out`` with the
+    world's own samplers and never cut off, as :class:`Transitions`."""
+    from models.offline.data import ActionSpace, Transitions
+
+    users, tasks = world.sample_initial(n, rng)
+    checkpoint = rng.integers(len(world.checkpoints), size=n)
+
+    def behaviour(idx: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        probs = np.empty((len(idx), len(world.checkpoints[0].bias) + 1))
+        for c, policy in enumerate(world.checkpoints):
+            sel = checkpoint[idx] == c
+            if sel.any():
+                probs[sel] = policy.action_probs(obs[sel])
+        return probs
+
+    cols: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("session", "step", "obs", "action", "probs", "reward", "terminal")
+    }
+    for step in world.roll_out(users, tasks, behaviour, rng):
+        for name, value in (
+            ("session", step.sessions),
+            ("step", np.full(len(step.sessions), step.t)),
+            ("obs", step.obs),
+            ("action", step.actions),
+            ("probs", step.probs),
+            ("reward", step.draw.reward),
+            ("terminal", step.terminal),
+        ):
+            cols[name].append(value)
+    flat = {k: np.concatenate(v) for k, v in cols.items()}
+    order = np.lexsort((flat["step"], flat["session"]))
+    flat = {k: v[order] for k, v in flat.items()}
+    rows = len(order)
+    same_next = np.r_[flat["session"][1:] == flat["session"][:-1], False]
+    next_obs = np.zeros_like(flat["obs"])
+    next_obs[:-1][same_next[:-1]] = flat["obs"][1:][same_next[:-1]]
+    action = flat["action"].astype(np.int64)
+    return Transitions(
+        obs=flat["obs"],
+        action=action,
+        reward=flat["reward"].astype(np.float32),
+        next_obs=next_obs,
+        terminated=flat["terminal"].astype(bool),
+        truncated=np.zeros(rows, bool),
+        has_next_obs=same_next,
+        episode=flat["session"].astype(np.int64),
+        action_space=ActionSpace("discrete", n=flat["probs"].shape[1]),
+        propensity=flat["probs"][np.arange(rows), action],
+        action_probs=flat["probs"],
+    )
+
+
+# ---- targets and estimates -------------------------------------------------------------------
+def candidate_policies(train, world, steps: int) -> dict[str, Any]:
+    """BC, CQL, IQL (trained on ``train``), the logged checkpoints and a uniform policy."""
+    import torch
+
+    from bench.offline_quality import algorithm_config
+    from models.offline.config import LoopConfig
+    from models.offline.replay import ObsNormaliser
+    from models.offline.train import fit
+
+    torch.set_num_threads(1)
+    policies: dict[str, Any] = {}
+    for algo in ("bc", "cql", "iql"):
+        loop = LoopConfig(steps=steps, log_every=250, checkpoint_every=250, seed=0)
+        start = time.perf_counter()
+        policies[algo] = fit(algo, train, algorithm_config("sim", algo), loop).policy
+        print(f"trained {algo} ({time.perf_counter() - start:.0f}s)", flush=True)
+    normaliser = ObsNormaliser.fit(train.obs)
+    for ckpt in world.checkpoints:
+        policies[ckpt.name] = WithNormaliser(ckpt, normaliser)
+    policies["uniform"] = WithNormaliser(UniformPolicy(train.action_space.n), normaliser)
+    return policies
+
+
+def estimates_on(target, fqe, data, config):
+    """Every estimator of ``evals.ope`` on ``data`` with a fixed FQE: (estimates, episodes)."""
+    from evals.ope.episodes import pad_episodes
+    from evals.ope.evaluate import all_estimates, model_values, step_ratios
+
+    ratio, pi, _, _ = step_ratios(target, data)
+    q_hat, v_hat = model_values(fqe, target, data, pi, config.fqe.next_action_samples, config.seed)
+    ep = pad_episodes(data.episode, data.reward, ratio, q_hat, v_hat)
+    return all_estimates(ep, config.fqe.gamma), ep
+
+
+def return_bounds(world) -> tuple[float, float]:
+    """A stated range [G_lo, G_hi] of discounted session returns: per-step rewards lie in
+    [−τ + Σ negative weights − λ_latency·cap, max(0, −τ + Σ positive weights)]."""
+    spec = world.reward_spec
+    weights = spec.weights.model_dump()
+    latency = weights.pop("latency_s")
+    r_lo = -spec.tau + sum(min(w, 0.0) for w in weights.values()) - abs(latency) * LATENCY_CAP_S
+    r_hi = max(0.0, -spec.tau + sum(max(w, 0.0) for w in weights.values()))
+    g = world.config.gamma
+    discount_sum = (1.0 - g**world.horizon) / (1.0 - g)
+    return r_lo * discount_sum, r_hi * discount_sum
+
+
+def max_trajectory_weight(world) -> float:
+    """A priori bound on Π_t π/μ: each softmax checkpoint's scores span at most ``scale``, so
+    μ(a|s) ≥ 1/(1 + (K − 1)·e^{scale/T}) for every action, and π ≤ 1."""
+    k = len(world.checkpoints[0].bias) + 1
+    mu_min = min(
+        1.0 / (1.0 + (k - 1) * math.exp(c.scale / c.temperature)) for c in world.checkpoints
+    )
+    return mu_min ** (-world.horizon)
+
+
+def shifted_is_values(ep, gamma: float, g_lo: float) -> np.ndarray:
+    """X_i = w_{T_i}·(G_i − G_lo) ≥ 0 with E[X] = V − G_lo (trajectory IS of shifted returns)."""
+    from evals.ope.estimators import returns
+
+    return ep.cumulative_weights()[:, -1] * (returns(ep, gamma) - g_lo)
+
+
+# ---- report ----------------------------------------------------------------------------------
+def relative_error(value: float, truth: float) -> float:
+    return abs(value - truth) / abs(truth)
+
+
+def accuracy_table(title: str, rows: dict[str, dict[str, Any]], truth: dict[str, float]):
+    print(f"\n{title}")
+    print(
+        f"{'target':<10}{'truth':>8}"
+        + "".join(f"{m.upper():>17}" for m in SHOWN)
+        + f"{'ESS':>13}{'FQE TD':>8}"
+    )
+    for name, r in rows.items():
+        cells = "".join(
+            f"{r['est'][m]:>9.3f} ({100 * relative_error(r['est'][m], truth[name]):4.1f}%)"
+            for m in SHOWN
+        )
+        print(f"{name:<10}{truth[name]:>8.3f}{cells}{r['ess']:>8.0f}/{r['n']:<5}{r['td']:>7.4f}")
+
+
+def ranking(estimated: dict[str, float], truth: dict[str, float]) -> tuple[float, str, float]:
+    """Spearman ρ of estimates with true values, the estimated best, and regret@1."""
+    from scipy.stats import spearmanr
+
+    names = list(truth)
+    rho = float(spearmanr([estimated[n] for n in names], [truth[n] for n in names]).statistic)
+    picked = max(names, key=lambda n: estimated[n])
+    return rho, picked, max(truth.values()) - truth[picked]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="3k sessions, 20 seeds, small budgets")
+    parser.add_argument("--seeds", type=int, default=None, help="calibration draws")
+    parser.add_argument(
+        "--cache", default="/tmp/rlpipe-bench-offline-quality", help="simulator artifact store"
+    )
+    args = parser.parse_args()
+    budget = QUICK if args.quick else FULL
+    seeds = args.seeds or budget.seeds
+
+    import torch
+
+    from evals.ope.evaluate import OPEConfig
+    from evals.ope.fqe import FQEConfig, fit_fqe
+    from evals.ope.intervals import (
+        bca_interval,
+        best_truncation,
+        bootstrap_values,
+        empirical_bernstein_lower_bound,
+        truncated_lower_bound,
+    )
+    from pipeline.config import PIPELINE_GAMMA
+
+    torch.set_num_threads(1)
+    start = time.perf_counter()
+    train, validation, test, world = logged_splits(Path(args.cache), budget.sessions)
+    n_test = len(np.unique(test.episode))
+    print(
+        f"logs: {budget.sessions} sessions; train {len(np.unique(train.episode))} / validation "
+        f"{len(np.unique(validation.episode))} / test {n_test} episodes "
+        f"({test.truncated.sum()} test episodes cut off by the log window)",
+        flush=True,
+    )
+    policies = candidate_policies(train, world, budget.policy_steps)
+    truth = dict(zip(policies, world.true_values(list(policies.values())), strict=True))
+    fqe_config = FQEConfig(
+        gamma=PIPELINE_GAMMA, steps=budget.fqe_steps, min_steps=min(2000, budget.fqe_steps // 2)
+    )
+    config = OPEConfig(resamples=budget.resamples, fqe=fqe_config)
+    fqes = {}
+    for name, policy in policies.items():
+        t0 = time.perf_counter()
+        fqes[name] = fit_fqe(policy, train, validation, fqe_config)
+        print(
+            f"FQE {name}: {fqes[name].steps} steps, validation TD "
+            f"{fqes[name].validation_td_error:.4f} ({time.perf_counter() - t0:.0f}s)",
+            flush=True,
+        )
+
+    fresh = fresh_sessions(
+        world, budget.fresh_sessions, np.random.default_rng([world.config.seed, 901])
+    )
+    evaluations = {"test": test, "fresh": fresh}
+    acc: dict[str, dict[str, dict[str, Any]]] = {k: {} for k in evaluations}
+    for split, data in evaluations.items():
+        for name, policy in policies.items():
+            est, ep = estimates_on(policy, fqes[name], data, config)
+            w = ep.cumulative_weights()[:, -1]
+            acc[split][name] = {
+                "est": {m: est[m].value for m in SHOWN},
+                "ess": float(w.sum() ** 2 / (w**2).sum()),
+                "n": ep.n,
+                "td": fqes[name].validation_td_error,
+            }
+    checked = [n for n in policies if n not in ("bc", "uniform")]
+    missed: list[str] = []
+    titles = {
+        "test": f"accuracy on the logs' test split ({n_test} episodes, as the ope stage does): "
+        "estimate (relative error)",
+        "fresh": f"accuracy on {budget.fresh_sessions} fresh held-out sessions of the logging "
+        "mixture (not cut off): estimate (relative error)",
+    }
+    for split in evaluations:
+        accuracy_table(titles[split], acc[split], truth)
+        for name in checked:
+            for method, limit in ERROR_TARGETS.items():
+                err = relative_error(acc[split][name]["est"][method], truth[name])
+                if err > limit:
+                    missed.append(
+                        f"{split}: {name} {method.upper()} relative error {100 * err:.1f}% > "
+                        f"{100 * limit:.0f}%"
+                    )
+
+    g_lo, g_hi = return_bounds(world)
+    w_max = max_trajectory_weight(world)
+    threshold_data = fresh_sessions(world, n_test, np.random.default_rng([world.config.seed, 902]))
+    thresholds = {}
+    for name, policy in policies.items():
+        _, ep = estimates_on(policy, fqes[name], threshold_data, config)
+        x = shifted_is_values(ep, PIPELINE_GAMMA, g_lo)
+        thresholds[name] = best_truncation(x, 1.0 - LEVEL, n_test)
+    calib = {name: {k: [] for k in ("dr", "low", "high", "eb", "trunc")} for name in policies}
+    for seed in range(seeds):
+        data = fresh_sessions(world, n_test, np.random.default_rng([world.config.seed, 1000, seed]))
+        for name, policy in policies.items():
+            est, ep = estimates_on(policy, fqes[name], data, config)
+            boot = bootstrap_values(est["dr"], budget.resamples, seed=seed)
+            ci = bca_interval(est["dr"], boot, LEVEL)
+            x = shifted_is_values(ep, PIPELINE_GAMMA, g_lo)
+            c = calib[name]
+            c["dr"].append(est["dr"].value)
+            c["low"].append(ci.low)
+            c["high"].append(ci.high)
+            c["eb"].append(
+                g_lo + empirical_bernstein_lower_bound(x, 1.0 - LEVEL, 0.0, w_max * (g_hi - g_lo))
+            )
+            c["trunc"].append(g_lo + truncated_lower_bound(x, 1.0 - LEVEL, thresholds[name]))
+    print(
+        f"\ncalibration over {seeds} seeds: each seed draws {n_test} fresh sessions of the logging "
+        "mixture (test-split size); FQE, the targets and the truncation thresholds c are fixed.\n"
+        f"Lower bounds at δ = {1 - LEVEL:.2f} on X = w·(G − G_lo), stated range G ∈ "
+        f"[{g_lo:.2f}, {g_hi:.2f}] (latency ≤ {LATENCY_CAP_S:.0f} s); empirical Bernstein with "
+        f"X ≤ w_max·(G_hi − G_lo), w_max = {w_max:.3g} (a priori); truncated at c chosen on a "
+        "separate fresh draw."
+    )
+    print(
+        f"{'target':<10}{'truth':>8}{'DR mean':>9}{'DR sd':>8}{'BCa width':>10}{'covered':>9}"
+        f"{'EB below':>9}{'EB mean':>11}{'trunc below':>12}{'trunc mean':>11}{'c':>9}"
+    )
+    for name, c in calib.items():
+        v = truth[name]
+        dr, low, high = (np.array(c[k]) for k in ("dr", "low", "high"))
+        eb, trunc = np.array(c["eb"]), np.array(c["trunc"])
+        covered = float(((low <= v) & (v <= high)).mean())
+        eb_below, trunc_below = float((eb <= v).mean()), float((trunc <= v).mean())
+        print(
+            f"{name:<10}{v:>8.3f}{dr.mean():>9.3f}{dr.std(ddof=1):>8.3f}"
+            f"{(high - low).mean():>10.3f}{100 * covered:>8.0f}%{100 * eb_below:>8.0f}%"
+            f"{eb.mean():>11.3g}{100 * trunc_below:>11.0f}%{trunc.mean():>11.3f}"
+            f"{thresholds[name]:>9.3g}"
+        )
+        if not COVERAGE_RANGE[0] <= covered <= COVERAGE_RANGE[1]:
+            missed.append(
+                f"calibration: {name} DR 95% BCa coverage {100 * covered:.0f}% outside "
+                f"[{100 * COVERAGE_RANGE[0]:.0f}%, {100 * COVERAGE_RANGE[1]:.0f}%]"
+            )
+        for label, below in (("empirical-Bernstein", eb_below), ("truncated", trunc_below)):
+            if below < LOWER_BOUND_TARGET:
+                missed.append(
+                    f"calibration: {name} {label} lower bound below the truth "
+                    f"{100 * below:.0f}% < {100 * LOWER_BOUND_TARGET:.0f}%"
+                )
+
+    print(f"\nranking of {len(policies)} candidates by DR: {', '.join(policies)}")
+    print(f"{'evaluation data':<34}{'Spearman':>9}{'picked':>10}{'regret@1':>10}")
+    for split in evaluations:
+        rho, picked, regret = ranking({n: acc[split][n]["est"]["dr"] for n in policies}, truth)
+        print(f"{split:<34}{rho:>9.3f}{picked:>10}{regret:>10.4f}")
+    per_seed = [ranking({n: calib[n]["dr"][s] for n in policies}, truth) for s in range(seeds)]
+    rhos, regrets = [r[0] for r in per_seed], [r[2] for r in per_seed]
+    print(
+        f"{f'calibration draws (mean of {seeds})':<34}{np.mean(rhos):>9.3f}{'':>10}"
+        f"{np.mean(regrets):>10.4f}   (regret 0 in {100 * np.mean(np.array(regrets) == 0):.0f}%)"
+    )
+    print(f"\nexact optimum {world.optimal_value():.3f}; total {time.perf_counter() - start:.0f}s")
+    for line in missed:
+        print(f"TARGET MISSED: {line}")
+    if not missed:
+        print("all targets met")
+
+
+if __name__ == "__main__":
+    main()
