@@ -95,7 +95,16 @@ def fit(
         torch.set_num_threads(threads)
 
 
-def _fit(algo, data, config, loop, metrics_path, resume_dir, progress, on_log) -> TrainResult:
+def _fit(
+    algo: str,
+    data: Transitions,
+    config: CommonConfig,
+    loop: LoopConfig,
+    metrics_path: Path | None,
+    resume_dir: Path | None,
+    progress: bool,
+    on_log: Callable[[int, dict[str, float]], None] | None,
+) -> TrainResult:
     torch.manual_seed(loop.seed)
     generator = torch.Generator().manual_seed(loop.seed)
     normaliser = ObsNormaliser.fit(data.obs, config.normalise_obs)
