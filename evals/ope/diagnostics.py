@@ -66,12 +66,12 @@ def warnings_for(diag: dict[str, Any]) -> list[str]:
             "of states: importance weights cannot account for them; trust DM/DR only as far "
             "as the value model extrapolates"
         )
-    if diag.get("fqe_validation_td_error") is not None and diag.get("reward_var"):
-        if diag["fqe_validation_td_error"] > diag["reward_var"]:
-            out.append(
-                "FQE's validation TD error exceeds the reward variance: the value model fits "
-                "no better than a constant; DM is unreliable"
-            )
+    td, spread = diag.get("fqe_validation_td_error"), diag.get("fqe_validation_target_var")
+    if td is not None and spread and td > spread:
+        out.append(
+            f"FQE's validation TD error ({td:.3g}) exceeds the variance of its targets "
+            f"({spread:.3g}): the value model fits no better than a constant; DM is unreliable"
+        )
     if diag.get("behaviour_source") == "bc_estimate":
         out.append(
             "behaviour propensities are estimated by behaviour cloning (none were logged): "

@@ -140,7 +140,7 @@ def evaluate_target(
         "behaviour_source": source,
         "fqe_validation_td_error": fqe.validation_td_error,
         "fqe_steps": fqe.steps,
-        "reward_var": float(test.reward.var()) if len(test) else 0.0,
+        "fqe_validation_target_var": fqe.validation_target_var,
         "gamma": config.fqe.gamma,
     }
     if pi is not None and mu_all is not None:

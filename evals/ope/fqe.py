@@ -64,6 +64,7 @@ class FQEResult:
     normaliser: ObsNormaliser
     discrete: bool
     validation_td_error: float
+    validation_target_var: float  # Var(y) of the same targets: TD error above it fits nothing
     steps: int
 
     @torch.no_grad()
@@ -131,7 +132,9 @@ def fit_fqe(
                 since += 1
                 if since >= config.patience and step >= config.min_steps:
                     break
-    return FQEResult(target.eval(), normaliser, discrete, error, step)
+    with torch.no_grad():
+        target_var = float(va.targets(target, config.gamma).var())
+    return FQEResult(target.eval(), normaliser, discrete, error, target_var, step)
 
 
 class _Tensors:
@@ -155,6 +158,12 @@ class _Tensors:
 
     def __len__(self) -> int:
         return len(self.obs)
+
+    def targets(self, target, gamma: float) -> torch.Tensor:
+        """y for every row that has one."""
+        rows = torch.arange(len(self))
+        y = self.reward + gamma * self.bootstrap * self._expected_next(target, rows)
+        return y[self.mask > 0]
 
     def td_error(self, net, target, rows: torch.Tensor, gamma: float) -> torch.Tensor:
         """Masked mean of (Q(s, a) − y)², y = r + γ(1 − d) Σ_a′ π(a′|s′) Q⁻(s′, a′)."""
