@@ -27,9 +27,9 @@ def test_support_violation_counts_states_with_unlogged_target_actions():
 
 
 def test_one_dominant_episode_and_estimated_propensities_are_warned_about():
-    ratio = np.ones((100, 2))
-    ratio[0] = 50.0
-    ep = Episodes(np.zeros((100, 2)), ratio, np.ones((100, 2), bool))
+    ratio = np.ones((300, 2))
+    ratio[0] = 50.0  # w = 2500 against 299 episodes of weight 1: ESS ≈ 1.2, under 1% of 300
+    ep = Episodes(np.zeros((300, 2)), ratio, np.ones((300, 2), bool))
     diag = weight_diagnostics(ep)
     assert diag["weight_max"] == 2500.0 and diag["horizon_max"] == 2
     diag.update(
