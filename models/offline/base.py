@@ -4,6 +4,7 @@ step that computes only the gradients it needs, and Polyak target updates."""
 from __future__ import annotations
 
 import copy
+from abc import ABC, abstractmethod
 from collections.abc import Iterable
 
 import torch
@@ -13,7 +14,7 @@ from models.offline.data import ActionSpace
 from models.offline.replay import Batch
 
 
-class OfflineAlgorithm:
+class OfflineAlgorithm(ABC):
     """Base of BC, CQL and IQL. Subclasses register modules/optimisers and define ``update``.
 
     ``modules`` and ``optimizers`` are the complete training state together with
@@ -31,9 +32,9 @@ class OfflineAlgorithm:
         self.modules: dict[str, nn.Module] = {}
         self.optimizers: dict[str, torch.optim.Optimizer] = {}
 
+    @abstractmethod
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         """One gradient step; returns detached scalar metrics under stable names."""
-        raise NotImplementedError
 
     def add_module(self, name: str, module: nn.Module) -> nn.Module:
         self.modules[name] = module
