@@ -69,6 +69,7 @@ def load_transitions(
         info={
             "checkpoint": _column(table, "checkpoint").astype(object),
             "episode_id": episode_ids.astype(object),
+            "timestamp_ns": _column(table, "timestamp_ns").astype(np.int64),
         },
     )
     return data.subset(order)

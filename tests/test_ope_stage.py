@@ -10,6 +10,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline.cli import main
+from pipeline.stages.ope import current_checkpoint
+from pipeline.transitions import load_transitions
 
 SMALL = (
     "[simulate]\nsessions = 300\nprompts = 3\npairs = 6\n"
@@ -57,6 +59,17 @@ def test_metric_records_cover_every_target_and_estimator(ope_artifact):
         samples = pq.read_table(ope_artifact / r["samples"]).to_pandas()
         assert len(samples) == r["n"] and samples["episode_id"].is_unique
         assert samples["value"].mean() == pytest.approx(r["value"], rel=1e-9, abs=1e-12)
+
+
+def test_the_current_checkpoint_is_the_one_that_logged_last(ope_artifact):
+    store = ope_artifact.parents[1]
+    ingest = next((store / "ingest").iterdir())
+    manifest = json.loads((ingest / "manifest.json").read_text())
+    train = load_transitions(ingest / "transitions", "train", manifest["action_space"])
+    latest = train.info["checkpoint"][train.info["timestamp_ns"].argmax()]
+    assert current_checkpoint(train) == latest == "assist-v3"  # checkpoints deploy in order
+    report = json.loads((ope_artifact / "ope_report.json").read_text())
+    assert "current:assist-v3" in report
 
 
 def test_report_has_diagnostics_and_a_readable_table(ope_artifact):

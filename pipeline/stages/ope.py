@@ -34,11 +34,9 @@ from pipeline.transitions import load_transitions
 REPORT_ESTIMATORS = ("dm", "wis", "dr", "wdr")
 
 
-def current_checkpoint(data: Transitions, timestamps: np.ndarray | None = None) -> str:
-    """The checkpoint that logged the last step (by timestamp when known, else by row order)."""
-    names = data.info["checkpoint"]
-    last = int(np.argmax(timestamps)) if timestamps is not None else len(names) - 1
-    return str(names[last])
+def current_checkpoint(data: Transitions) -> str:
+    """The checkpoint that logged the latest step."""
+    return str(data.info["checkpoint"][int(np.argmax(data.info["timestamp_ns"]))])
 
 
 def clone_checkpoint(data: Transitions, name: str, steps: int, seed: int) -> OfflinePolicy:
