@@ -81,12 +81,12 @@ def algorithm_config(family: str, algo: str) -> Any:
 
 
 # ---- datasets ----------------------------------------------------------------------------------
-def simulator_dataset(cache: Path, sessions: int) -> tuple[Any, dict[str, Any]]:
-    """Simulate + ingest through the pipeline stages; the train split and the simulator truth."""
+def simulated_logs(cache: Path, sessions: int) -> tuple[Path, dict[str, Any], dict[str, Any]]:
+    """Simulate + ingest through the pipeline stages (kept in ``cache``): the transitions
+    dataset directory, the ingest manifest and the simulator's ``simulation.json``."""
     os.environ.setdefault("RLPIPE_ANON_KEY", "bench-offline-quality")
     from pipeline.cli import _runner
     from pipeline.config import parse_config
-    from pipeline.transitions import load_transitions
 
     config = parse_config(
         {"run": {"root": str(cache)}, "simulate": {"sessions": sessions, "users": 2000}}
@@ -96,9 +96,16 @@ def simulator_dataset(cache: Path, sessions: int) -> tuple[Any, dict[str, Any]]:
         raise RuntimeError(f"simulate/ingest failed: {record.stages}")
     paths = {s.name: Path(s.path) for s in record.stages}
     manifest = json.loads((paths["ingest"] / "manifest.json").read_text())
-    data = load_transitions(paths["ingest"] / "transitions", "train", manifest["action_space"])
     sim = json.loads((paths["simulate"] / "logs" / "simulation.json").read_text())
-    return data, sim
+    return paths["ingest"] / "transitions", manifest, sim
+
+
+def simulator_dataset(cache: Path, sessions: int) -> tuple[Any, dict[str, Any]]:
+    """The train split of the simulated logs and the simulator truth."""
+    from pipeline.transitions import load_transitions
+
+    root, manifest, sim = simulated_logs(cache, sessions)
+    return load_transitions(root, "train", manifest["action_space"]), sim
 
 
 def gym_dataset(env_id: str, level: str, rows: int) -> Any:

@@ -24,9 +24,7 @@ Always exits 0; a missed target prints ``TARGET MISSED: ...``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -83,22 +81,11 @@ class UniformPolicy:
 # ---- data ------------------------------------------------------------------------------------
 def logged_splits(cache: Path, sessions: int):
     """Simulate + ingest through the pipeline stages: (train, validation, test, world)."""
-    os.environ.setdefault("RLPIPE_ANON_KEY", "bench-offline-quality")
-    from pipeline.cli import _runner
-    from pipeline.config import parse_config
+    from bench.offline_quality import simulated_logs
     from pipeline.simulate.generate import world_from_manifest
     from pipeline.transitions import load_transitions
 
-    config = parse_config(
-        {"run": {"root": str(cache)}, "simulate": {"sessions": sessions, "users": 2000}}
-    )
-    record = _runner(config, None).run(["simulate", "ingest"])
-    if not record.ok:
-        raise RuntimeError(f"simulate/ingest failed: {record.stages}")
-    paths = {s.name: Path(s.path) for s in record.stages}
-    manifest = json.loads((paths["ingest"] / "manifest.json").read_text())
-    sim = json.loads((paths["simulate"] / "logs" / "simulation.json").read_text())
-    root = paths["ingest"] / "transitions"
+    root, manifest, sim = simulated_logs(cache, sessions)
     train = load_transitions(root, "train", manifest["action_space"])
     validation = load_transitions(root, "validation", train.action_space)
     test = load_transitions(root, "test", train.action_space)
