@@ -258,6 +258,24 @@ def print_training_summary(algo: str, manifest: dict[str, Any], path: Path, file
             w(f"  {r['split']} {r['name']} [{r['method']}]: {r['value']:.4f} (n={r['n']})\n")
 
 
+def _run_one_stage(cfg: PipelineConfig, args: argparse.Namespace, name: str) -> Path | None:
+    """Run stage ``name`` (and what it needs); its artifact path, or None after printing why."""
+    record = _runner(cfg, args.root).run([name], force=args.force)
+    if not record.ok:
+        failed = next(s for s in record.stages if s.status == "failed")
+        print(f"rlpipe {args.command}: stage {failed.name} failed: {failed.error}", file=sys.stderr)
+        return None
+    return Path(next(s for s in record.stages if s.name == name).path)
+
+
+def _ingest_artifact(path: str) -> tuple[Path, dict[str, Any]]:
+    """An ingest artifact's transitions directory and manifest; a ConfigError if it is not one."""
+    data = Path(path)
+    if not (data / "manifest.json").is_file() or not (data / "transitions").is_dir():
+        raise ConfigError(f"{data}: not an ingest artifact (needs manifest.json and transitions/)")
+    return data / "transitions", json.loads((data / "manifest.json").read_text())
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from pipeline.stages.offline import stage_name, train_offline
 
@@ -268,23 +286,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     cfg = _load(args, overrides)
     algo = args.algo
     if args.data is None:
-        runner = _runner(cfg, args.root)
-        record = runner.run([stage_name(algo)], force=args.force)
-        result = next(s for s in record.stages if s.name == stage_name(algo))
-        if not record.ok:
-            failed = next(s for s in record.stages if s.status == "failed")
-            print(f"rlpipe train: stage {failed.name} failed: {failed.error}", file=sys.stderr)
+        path = _run_one_stage(cfg, args, stage_name(algo))
+        if path is None:
             return EXIT_FAILED
-        path = Path(result.path)
         manifest = json.loads((path / "manifest.json").read_text())
         print_training_summary(algo, manifest, path)
         return 0
-    data = Path(args.data)
-    if not (data / "manifest.json").is_file() or not (data / "transitions").is_dir():
-        raise ConfigError(f"{data}: not an ingest artifact (needs manifest.json and transitions/)")
+    transitions, ingest_manifest = _ingest_artifact(args.data)
     if args.out is None:
         raise ConfigError("train: --out DIR is required with --data")
-    ingest_manifest = json.loads((data / "manifest.json").read_text())
     out = Path(args.out)
     resume = out.with_name(out.name + ".resume")
     summary = _write_atomically(
@@ -292,7 +302,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         args.force,
         lambda tmp: train_offline(
             algo,
-            data / "transitions",
+            transitions,
             ingest_manifest["action_space"],
             getattr(cfg.offline, algo),
             cfg.offline.loop,
@@ -311,17 +321,12 @@ def cmd_ope(args: argparse.Namespace) -> int:
 
     cfg = _load(args)
     if args.data is None:
-        record = _runner(cfg, args.root).run(["ope"], force=args.force)
-        result = next(s for s in record.stages if s.name == "ope")
-        if not record.ok:
-            failed = next(s for s in record.stages if s.status == "failed")
-            print(f"rlpipe ope: stage {failed.name} failed: {failed.error}", file=sys.stderr)
+        path = _run_one_stage(cfg, args, "ope")
+        if path is None:
             return EXIT_FAILED
-        print((Path(result.path) / "report.md").read_text())
+        print((path / "report.md").read_text())
         return 0
-    data = Path(args.data)
-    if not (data / "manifest.json").is_file() or not (data / "transitions").is_dir():
-        raise ConfigError(f"{data}: not an ingest artifact (needs manifest.json and transitions/)")
+    transitions, manifest = _ingest_artifact(args.data)
     if args.out is None or not args.policy:
         raise ConfigError("ope: --data needs --out DIR and at least one --policy CHECKPOINT")
     policies = {}
@@ -331,13 +336,12 @@ def cmd_ope(args: argparse.Namespace) -> int:
         if not (path / "config.json").is_file():
             raise ConfigError(f"--policy {spec}: {path} is not a policy checkpoint directory")
         policies[name or path.name] = (path, str(path.resolve()))
-    manifest = json.loads((data / "manifest.json").read_text())
     behaviour = Path(args.behaviour) if args.behaviour else None
     _write_atomically(
         Path(args.out),
         args.force,
         lambda tmp: run_ope(
-            data / "transitions", manifest["action_space"], policies, cfg.ope, tmp, behaviour
+            transitions, manifest["action_space"], policies, cfg.ope, tmp, behaviour
         ),
     )
     print((Path(args.out) / "report.md").read_text())
