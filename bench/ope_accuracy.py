@@ -7,9 +7,10 @@ trained on the train split (``models.offline.train.fit``, the overrides of
 fitted once per target on the train split (validation for early stopping), and every estimator
 of ``evals.ope`` is compared with ``CodingAssistantWorld.true_value``:
 
-1. accuracy: |V̂ − V|/|V| of DM (FQE), IS, WIS, PDIS, DR and WDR on the logs' test split and on
-   a larger held-out draw of fresh sessions of the same logging mixture;
-2. calibration: over ``--seeds`` fresh evaluation draws of test-split size (FQE, the targets and
+1. accuracy: |V̂ − V|/|V| of DM (FQE), IS, WIS, PDIS, DR and WDR on the logs' held-out episodes
+   (validation and test splits, FQE cross-fitted as the ope stage does) and on a larger draw of
+   fresh sessions of the same logging mixture;
+2. calibration: over ``--seeds`` fresh evaluation draws of held-out size (FQE, the targets and
    the truncation thresholds held fixed), how often DR's 95% BCa interval covers the truth and
    how often the 95% empirical-Bernstein and truncated (Thomas et al. 2015) lower bounds fall
    below it;
@@ -80,16 +81,20 @@ class UniformPolicy:
 
 # ---- data ------------------------------------------------------------------------------------
 def logged_splits(cache: Path, sessions: int):
-    """Simulate + ingest through the pipeline stages: (train, validation, test, world)."""
+    """Simulate + ingest through the pipeline stages: (train, validation, all splits, held-out
+    row mask of the latter (validation and test), world)."""
     from bench.offline_quality import simulated_logs
     from pipeline.simulate.generate import world_from_manifest
     from pipeline.transitions import load_transitions
 
     root, manifest, sim = simulated_logs(cache, sessions)
+    from pipeline.stages.ope import EVALUATION_SPLITS
+
     train = load_transitions(root, "train", manifest["action_space"])
     validation = load_transitions(root, "validation", train.action_space)
-    test = load_transitions(root, "test", train.action_space)
-    return train, validation, test, world_from_manifest(sim)
+    data = load_transitions(root, ("train", *EVALUATION_SPLITS), train.action_space)
+    held_out = np.isin(data.info["split"], EVALUATION_SPLITS)
+    return train, validation, data, held_out, world_from_manifest(sim)
 
 
 def fresh_sessions(world, n: int, rng: np.random.Generator):
@@ -176,8 +181,22 @@ def estimates_on(target, fqe, data, config):
     from evals.ope.evaluate import all_estimates, model_values, step_ratios
 
     ratio, pi, _, _ = step_ratios(target, data)
-    q_hat, v_hat = model_values(fqe, target, data, pi, config.fqe.next_action_samples, config.seed)
-    ep = pad_episodes(data.episode, data.reward, ratio, q_hat, v_hat)
+    values = model_values(fqe, target, data, pi, config.fqe.next_action_samples, config.seed)
+    ep = pad_episodes(data.episode, data.reward, ratio, *values)
+    return all_estimates(ep, config.fqe.gamma), ep
+
+
+def cross_fitted_estimates_on(target, data, evaluate, config):
+    """As the ope stage does: FQE cross-fitted over ``config.folds`` folds of the held-out rows
+    (each fold's model fitted on train and the other folds), every estimator on the held-out
+    rows."""
+    from evals.ope.episodes import pad_episodes
+    from evals.ope.evaluate import all_estimates, cross_fitted_values, step_ratios
+
+    q_hat, v_hat, continuation, _ = cross_fitted_values(target, data, evaluate, config)
+    held_out = data.subset(evaluate)
+    ratio, _, _, _ = step_ratios(target, held_out)
+    ep = pad_episodes(held_out.episode, held_out.reward, ratio, q_hat, v_hat, continuation)
     return all_estimates(ep, config.fqe.gamma), ep
 
 
@@ -267,12 +286,12 @@ def main() -> None:
 
     torch.set_num_threads(1)
     start = time.perf_counter()
-    train, validation, test, world = logged_splits(Path(args.cache), budget.sessions)
-    n_test = len(np.unique(test.episode))
+    train, validation, logs, held_out, world = logged_splits(Path(args.cache), budget.sessions)
+    n_held_out = logs.subset(held_out).n_episodes
     print(
-        f"logs: {budget.sessions} sessions; train {len(np.unique(train.episode))} / validation "
-        f"{len(np.unique(validation.episode))} / test {n_test} episodes "
-        f"({test.truncated.sum()} test episodes cut off by the log window)",
+        f"logs: {budget.sessions} sessions; train {train.n_episodes} / held-out (validation + "
+        f"test) {n_held_out} episodes ({logs.truncated[held_out].sum()} held-out episodes cut off "
+        "by the log window)",
         flush=True,
     )
     policies = candidate_policies(train, world, budget.policy_steps)
@@ -294,11 +313,14 @@ def main() -> None:
     fresh = fresh_sessions(
         world, budget.fresh_sessions, np.random.default_rng([world.config.seed, 901])
     )
-    evaluations = {"test": test, "fresh": fresh}
+    evaluations = {"held-out": None, "fresh": fresh}
     acc: dict[str, dict[str, dict[str, Any]]] = {k: {} for k in evaluations}
     for split, data in evaluations.items():
         for name, policy in policies.items():
-            est, ep = estimates_on(policy, fqes[name], data, config)
+            if data is None:
+                est, ep = cross_fitted_estimates_on(policy, logs, held_out, config)
+            else:
+                est, ep = estimates_on(policy, fqes[name], data, config)
             w = ep.cumulative_weights()[:, -1]
             acc[split][name] = {
                 "est": {m: est[m].value for m in SHOWN},
@@ -309,8 +331,8 @@ def main() -> None:
     checked = [n for n in policies if n not in ("bc", "uniform")]
     missed: list[str] = []
     titles = {
-        "test": f"accuracy on the logs' test split ({n_test} episodes, as the ope stage does): "
-        "estimate (relative error)",
+        "held-out": f"accuracy on the logs' held-out episodes ({n_held_out}, FQE cross-fitted over "
+        f"{config.folds} folds, as the ope stage does): estimate (relative error)",
         "fresh": f"accuracy on {budget.fresh_sessions} fresh held-out sessions of the logging "
         "mixture (not cut off): estimate (relative error)",
     }
@@ -327,15 +349,19 @@ def main() -> None:
 
     g_lo, g_hi = return_bounds(world)
     w_max = max_trajectory_weight(world)
-    threshold_data = fresh_sessions(world, n_test, np.random.default_rng([world.config.seed, 902]))
+    threshold_data = fresh_sessions(
+        world, n_held_out, np.random.default_rng([world.config.seed, 902])
+    )
     thresholds = {}
     for name, policy in policies.items():
         _, ep = estimates_on(policy, fqes[name], threshold_data, config)
         x = shifted_is_values(ep, PIPELINE_GAMMA, g_lo)
-        thresholds[name] = best_truncation(x, 1.0 - LEVEL, n_test)
+        thresholds[name] = best_truncation(x, 1.0 - LEVEL, n_held_out)
     calib = {name: {k: [] for k in ("dr", "low", "high", "eb", "trunc")} for name in policies}
     for seed in range(seeds):
-        data = fresh_sessions(world, n_test, np.random.default_rng([world.config.seed, 1000, seed]))
+        data = fresh_sessions(
+            world, n_held_out, np.random.default_rng([world.config.seed, 1000, seed])
+        )
         for name, policy in policies.items():
             est, ep = estimates_on(policy, fqes[name], data, config)
             boot = bootstrap_values(est["dr"], budget.resamples, seed=seed)
@@ -350,8 +376,9 @@ def main() -> None:
             )
             c["trunc"].append(g_lo + truncated_lower_bound(x, 1.0 - LEVEL, thresholds[name]))
     print(
-        f"\ncalibration over {seeds} seeds: each seed draws {n_test} fresh sessions of the logging "
-        "mixture (test-split size); FQE, the targets and the truncation thresholds c are fixed.\n"
+        f"\ncalibration over {seeds} seeds: each seed draws {n_held_out} fresh sessions of the "
+        "logging mixture (held-out size); FQE, the targets and the truncation thresholds c are "
+        "fixed.\n"
         f"Lower bounds at δ = {1 - LEVEL:.2f} on X = w·(G − G_lo), stated range G ∈ "
         f"[{g_lo:.2f}, {g_hi:.2f}] (latency ≤ {LATENCY_CAP_S:.0f} s); empirical Bernstein with "
         f"X ≤ w_max·(G_hi − G_lo), w_max = {w_max:.3g} (a priori); truncated at c chosen on a "

@@ -39,3 +39,29 @@ def fit_temperature(logits: np.ndarray, labels: np.ndarray) -> float:
 
     result = minimize_scalar(nll, bounds=(np.log(0.05), np.log(20.0)), method="bounded")
     return float(np.exp(result.x))
+
+
+def reliability_bins(
+    probs: np.ndarray, labels: np.ndarray, n_bins: int = 10
+) -> dict[str, np.ndarray]:
+    """A reliability diagram over every (row, action) pair: equal-width bins of the predicted
+    p(a | x); per bin the mean prediction, the observed frequency of a, and the count. A
+    propensity model is calibrated when the two agree, which is what importance weights
+    1/μ̂(a|x) need for every action, not only the top one."""
+    n, k = probs.shape
+    p = probs.ravel()
+    hit = (labels[:, None] == np.arange(k)[None, :]).ravel().astype(np.float64)
+    bins = np.minimum((p * n_bins).astype(np.int64), n_bins - 1)
+    count = np.bincount(bins, minlength=n_bins).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        predicted = np.bincount(bins, weights=p, minlength=n_bins) / count
+        observed = np.bincount(bins, weights=hit, minlength=n_bins) / count
+    return {"predicted": predicted, "observed": observed, "count": count}
+
+
+def classwise_calibration_error(bins: dict[str, np.ndarray]) -> float:
+    """Σ_b (n_b / N)·|observed_b − predicted_b| over the bins of :func:`reliability_bins`."""
+    count = bins["count"]
+    seen = count > 0
+    gap = np.abs(bins["observed"][seen] - bins["predicted"][seen])
+    return float((count[seen] * gap).sum() / max(count.sum(), 1.0))

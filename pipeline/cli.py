@@ -398,11 +398,11 @@ def print_ope_summary(
     from pipeline.simulate.generate import world_from_manifest
 
     w = (file or sys.stdout).write
-    report = json.loads((ope_dir / "ope_report.json").read_text())
+    report = json.loads((ope_dir / "ope_report.json").read_text())["targets"]
     world = world_from_manifest(sim)
     truth = sim["truth"]
     level = json.loads((ope_dir / "metrics.json").read_text())[0]["level"]
-    w(f"off-policy estimates ({level:.0%} BCa intervals, test split) vs exact true value:\n")
+    w(f"off-policy estimates ({level:.0%} BCa intervals, held-out episodes) vs exact true value:\n")
     w(
         f"  {'target':<20} {'true':>8}"
         + "".join(f"{m.upper():>27}" for m in ("dm", "wis", "dr", "wdr"))

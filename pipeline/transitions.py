@@ -6,6 +6,7 @@ million-row split loads in seconds without a Python pass over its rows.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,14 +31,19 @@ def action_space_from_manifest(info: dict[str, Any], actions: np.ndarray) -> Act
 
 
 def load_transitions(
-    dataset_dir: Path, split: str, action_space: dict[str, Any] | ActionSpace
+    dataset_dir: Path, split: str | Sequence[str], action_space: dict[str, Any] | ActionSpace
 ) -> Transitions:
-    """Rows of ``split`` in episode/step order. ``action_space`` is the ingest manifest's
+    """Rows of ``split`` (one name or several, read together) in episode/step order; the split
+    of each row is ``info["split"]``. ``action_space`` is the ingest manifest's
     ``action_space`` entry, or a resolved :class:`ActionSpace` (to reuse the train split's)."""
     splits = load_from_disk(str(dataset_dir))
-    if split not in splits:
-        raise ValueError(f"{dataset_dir}: no split {split!r}; it has {sorted(splits)}")
-    table = splits[split].data.table
+    names = [split] if isinstance(split, str) else list(split)
+    for name in names:
+        if name not in splits:
+            raise ValueError(f"{dataset_dir}: no split {name!r}; it has {sorted(splits)}")
+    tables = [splits[name].data.table for name in names]
+    table = pa.concat_tables(tables) if len(tables) > 1 else tables[0]
+    split_of_row = np.repeat(np.array(names, dtype=object), [len(t) for t in tables])
     if isinstance(action_space, ActionSpace):
         discrete = action_space.discrete
     else:
@@ -70,6 +76,7 @@ def load_transitions(
             "checkpoint": _column(table, "checkpoint").astype(object),
             "episode_id": episode_ids.astype(object),
             "timestamp_ns": _column(table, "timestamp_ns").astype(np.int64),
+            "split": split_of_row,
         },
     )
     return data.subset(order)

@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from evals.calibration import expected_calibration_error, mean_nll
+from evals.calibration import (
+    classwise_calibration_error,
+    expected_calibration_error,
+    mean_nll,
+    reliability_bins,
+)
 from models.offline.losses import (
     awr_weights,
     continuous_cql_penalty,
@@ -145,3 +150,15 @@ def test_calibration_metrics_on_a_hand_example():
     labels = np.array([0, 0, 1, 0])
     assert expected_calibration_error(probs, labels, n_bins=10) == pytest.approx(0.05)
     assert mean_nll(probs, labels) == pytest.approx(-(3 * math.log(0.8) + math.log(0.2)) / 4)
+
+
+def test_reliability_bins_count_every_action_of_every_row():
+    """The same four rows as (row, action) pairs: four predictions of 0.8, of which 3 happened,
+    and four of 0.2, of which 1 happened, so both bins are off by 0.05."""
+    probs = np.array([[0.8, 0.2], [0.8, 0.2], [0.2, 0.8], [0.2, 0.8]])
+    labels = np.array([0, 0, 1, 0])
+    bins = reliability_bins(probs, labels, n_bins=10)
+    assert bins["count"][8] == 4 and bins["count"][2] == 4 and bins["count"].sum() == 8
+    assert bins["predicted"][8] == pytest.approx(0.8) and bins["observed"][8] == 0.75
+    assert bins["predicted"][2] == pytest.approx(0.2) and bins["observed"][2] == 0.25
+    assert classwise_calibration_error(bins) == pytest.approx(0.05)

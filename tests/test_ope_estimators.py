@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from evals.ope.episodes import Episodes, pad_episodes
+from evals.ope.episodes import Episodes, continuation_values, pad_episodes
 from evals.ope.estimators import (
     clip_ratios,
     dm_estimate,
@@ -151,6 +151,39 @@ def test_dr_with_the_exact_q_is_exact_on_every_dataset():
         assert dm_estimate(ep).value == pytest.approx(v0.mean())
     big = simulate(problem, 20_000, rng)
     assert dr_estimate(big, problem[6]).value == pytest.approx(truth, abs=0.01)
+
+
+def cut_off(ep: Episodes, lengths: np.ndarray, gamma: float) -> Episodes:
+    """The same episodes with only their first ``lengths`` steps logged (the log window closed,
+    no next obs), rebuilt through the flat-row path the pipeline uses."""
+    rows = np.arange(ep.horizon)[None, :] < lengths[:, None]
+    episode = np.repeat(np.arange(ep.n), lengths)
+    reward, q_hat = ep.reward[rows], ep.q_hat[rows]
+    last = np.r_[episode[1:] != episode[:-1], True]
+    truncated = last & (lengths < ep.horizon)[episode]
+    continuation = continuation_values(
+        truncated, np.zeros(len(episode), bool), reward, q_hat, np.zeros(len(episode)), gamma
+    )
+    return pad_episodes(episode, reward, ep.ratio[rows], q_hat, ep.v_hat[rows], continuation)
+
+
+def test_dr_completes_cut_off_episodes_with_the_value_model():
+    """Cut at a random step, a session loses its unlogged rewards: IS and PDIS fall, while DR
+    hands the rest to the model (Q̂(s_T, a_T) − r_T = γ·E V̂(s_{T+1})) and, with the exact Q on
+    deterministic dynamics, still gives every episode exactly V^π(s_0)."""
+    problem = tabular_problem(deterministic=True)
+    gamma = problem[6]
+    rng = np.random.default_rng(4)
+    full = simulate(problem, 400, rng)
+    lengths = rng.integers(1, full.horizon + 1, size=full.n)
+    cut = cut_off(full, lengths, gamma)
+    assert (cut.mask.sum(1) == lengths).all()
+    assert dr_estimate(cut, gamma).per_episode() == pytest.approx(full.v_hat[:, 0], abs=1e-12)
+    # WDR's residual and V̂ columns of one step share a normaliser, so they telescope too
+    assert wdr_estimate(cut, gamma).value == pytest.approx(full.v_hat[:, 0].mean(), abs=1e-12)
+    assert pdis_estimate(cut, gamma).value < pdis_estimate(full, gamma).value - 0.05
+    no_cut = cut_off(full, np.full(full.n, full.horizon), gamma)
+    assert not no_cut.continuation.any()
 
 
 def test_is_pdis_dr_are_unbiased_over_many_datasets():

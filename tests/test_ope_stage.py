@@ -10,6 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline.cli import main
+from pipeline.simulate.world import N_ACTIONS
 from pipeline.stages.ope import current_checkpoint
 from pipeline.transitions import load_transitions
 
@@ -68,12 +69,12 @@ def test_the_current_checkpoint_is_the_one_that_logged_last(ope_artifact):
     train = load_transitions(ingest / "transitions", "train", manifest["action_space"])
     latest = train.info["checkpoint"][train.info["timestamp_ns"].argmax()]
     assert current_checkpoint(train) == latest == "assist-v3"  # checkpoints deploy in order
-    report = json.loads((ope_artifact / "ope_report.json").read_text())
+    report = json.loads((ope_artifact / "ope_report.json").read_text())["targets"]
     assert "current:assist-v3" in report
 
 
 def test_report_has_diagnostics_and_a_readable_table(ope_artifact):
-    report = json.loads((ope_artifact / "ope_report.json").read_text())
+    report = json.loads((ope_artifact / "ope_report.json").read_text())["targets"]
     for r in report.values():
         diag = r["diagnostics"]
         assert diag["behaviour_source"] == "logged"
@@ -110,3 +111,49 @@ def test_ope_command_on_explicit_checkpoints(ope_artifact, tmp_path, capsys):
     bad = ["ope", "--data", str(ingest), "--policy", str(tmp_path), "--out", str(tmp_path / "x")]
     assert main(bad) == 2
     assert "not a policy checkpoint" in capsys.readouterr().err
+
+
+def test_estimates_cover_exactly_the_held_out_episodes(ope_artifact):
+    store = ope_artifact.parents[1]
+    ingest = next((store / "ingest").iterdir())
+    manifest = json.loads((ingest / "manifest.json").read_text())
+    space = manifest["action_space"]
+    held_out = load_transitions(ingest / "transitions", ("validation", "test"), space)
+    train = load_transitions(ingest / "transitions", "train", space)
+    ids = set(held_out.info["episode_id"])
+    samples = pq.read_table(ope_artifact / "per_unit" / "iql__dr.parquet").to_pandas()
+    assert set(samples["episode_id"]) == ids
+    assert not ids & set(train.info["episode_id"])
+    report = json.loads((ope_artifact / "ope_report.json").read_text())
+    assert all(r["diagnostics"]["folds"] == 2 for r in report["targets"].values())
+    for plot in report["plots"]:
+        assert (ope_artifact / plot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"]({plot})" in (ope_artifact / "report.md").read_text()
+    assert "behaviour_calibration" not in report  # propensities were logged
+
+
+def test_without_logged_propensities_bc_estimates_the_behaviour(tmp_path):
+    config = tmp_path / "pipeline.toml"
+    config.write_text(
+        f'[run]\nroot = "{tmp_path / "store"}"\n'
+        + SMALL.replace(
+            "[simulate]\n", "[simulate]\nlog_propensity = false\nlog_action_probs = false\n"
+        )
+    )
+    assert main(["run", "--config", str(config), "ope"]) == 0
+    artifact = next((tmp_path / "store" / "ope").iterdir())
+    report = json.loads((artifact / "ope_report.json").read_text())
+    assert {r["diagnostics"]["behaviour_source"] for r in report["targets"].values()} == {
+        "bc_estimate"
+    }
+    calibration = report["behaviour_calibration"]
+    counts = np.array(calibration["bins"]["count"])
+    assert counts.sum() == calibration["steps"] * N_ACTIONS  # every (step, action) pair
+    assert 0.0 <= calibration["classwise_calibration_error"] <= 1.0
+    assert calibration["nll"] > 0
+    text = (artifact / "report.md").read_text()
+    assert "No propensities were logged" in text and "behaviour_calibration.png" in text
+    assert (artifact / "plots" / "behaviour_calibration.png").exists()
+    assert all(
+        any("behaviour cloning" in w for w in r["warnings"]) for r in report["targets"].values()
+    )

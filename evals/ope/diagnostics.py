@@ -12,6 +12,7 @@ SUPPORT_EPS = 1e-6
 MIN_ESS_FRACTION = 0.01
 MAX_SUPPORT_VIOLATION = 0.01
 MAX_WEIGHT_SHARE = 0.2
+MAX_CUT_OFF_FRACTION = 0.01
 
 
 def effective_sample_size(weights: np.ndarray) -> float:
@@ -71,6 +72,12 @@ def warnings_for(diag: dict[str, Any]) -> list[str]:
         out.append(
             f"FQE's validation TD error ({td:.3g}) exceeds the variance of its targets "
             f"({spread:.3g}): the value model fits no better than a constant; DM is unreliable"
+        )
+    if diag.get("cut_off_fraction", 0.0) > MAX_CUT_OFF_FRACTION:
+        out.append(
+            f"{diag['cut_off_fraction']:.1%} of episodes were cut off before they ended (the log "
+            "window closed): IS/WIS/PDIS/WPDIS count only their logged rewards and lean towards "
+            "0; DM/DR/WDR complete them with the value model"
         )
     if diag.get("behaviour_source") == "bc_estimate":
         out.append(

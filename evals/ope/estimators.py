@@ -10,7 +10,9 @@ summed weights, per time step where the estimator does. The same N and D give th
 (resample rows), the jackknife (drop a row) and per-episode values for paired comparisons,
 without refitting anything.
 
-Notation: w_t = Π_{k≤t} π(a_k|s_k)/μ(a_k|s_k), w_{−1} = 1; G = Σ_t γ^t r_t.
+Notation: w_t = Π_{k≤t} π(a_k|s_k)/μ(a_k|s_k), w_{−1} = 1; G = Σ_t γ^t r_t; c_t is the model
+value of a cut-off episode's unlogged rest at its last logged step (0 elsewhere, see
+``evals.ope.episodes``).
 """
 
 from __future__ import annotations
@@ -98,14 +100,14 @@ def dm_estimate(ep: Episodes) -> Estimate:
 def dr_estimate(ep: Episodes, gamma: float) -> Estimate:
     """Per-decision doubly robust (Jiang & Li 2016, eq. 7 unrolled):
 
-        V̂_DR = mean_i Σ_t γ^t [w_t (r_t − Q̂(s_t, a_t)) + w_{t−1} V̂(s_t)].
+        V̂_DR = mean_i Σ_t γ^t [w_t (r_t + c_t − Q̂(s_t, a_t)) + w_{t−1} V̂(s_t)].
 
     Unbiased when the weights are right whatever Q̂ is; exact when Q̂ is the true Q^π.
     """
     _need_model(ep)
     w = ep.cumulative_weights()
     w_prev = _previous(w, 1.0)
-    per_step = w * (ep.reward - ep.q_hat) + w_prev * ep.v_hat
+    per_step = w * _residual(ep) + w_prev * ep.v_hat
     return _mean_of("dr", per_step @ ep.discounts(gamma))
 
 
@@ -116,7 +118,7 @@ def wdr_estimate(ep: Episodes, gamma: float) -> Estimate:
     w = ep.cumulative_weights()
     w_prev = _previous(w, 1.0)
     g = ep.discounts(gamma)
-    numerator = np.concatenate([w * (ep.reward - ep.q_hat) * g, w_prev * ep.v_hat * g], axis=1)
+    numerator = np.concatenate([w * _residual(ep) * g, w_prev * ep.v_hat * g], axis=1)
     return Estimate("wdr", numerator, np.concatenate([w, w_prev], axis=1))
 
 
@@ -128,7 +130,7 @@ def clip_ratios(ep: Episodes, max_weight: float) -> Episodes:
     clipped = np.minimum(w, max_weight)
     prev = _previous(clipped, 1.0)
     ratio = np.divide(clipped, prev, out=np.ones_like(clipped), where=prev > 0)
-    return Episodes(ep.reward, ratio, ep.mask, ep.q_hat, ep.v_hat)
+    return Episodes(ep.reward, ratio, ep.mask, ep.q_hat, ep.v_hat, ep.continuation)
 
 
 def clipping_bias_bound(ep: Episodes, max_weight: float, reward_bound: float, gamma: float):
@@ -136,6 +138,12 @@ def clipping_bias_bound(ep: Episodes, max_weight: float, reward_bound: float, ga
     the weight mass removed times the largest reward it could have multiplied."""
     excess = np.maximum(ep.cumulative_weights() - max_weight, 0.0) * ep.mask
     return float(reward_bound * (excess.mean(0) @ ep.discounts(gamma)))
+
+
+def _residual(ep: Episodes) -> np.ndarray:
+    """r_t + c_t − Q̂(s_t, a_t)."""
+    residual = ep.reward - ep.q_hat
+    return residual if ep.continuation is None else residual + ep.continuation
 
 
 def _previous(w: np.ndarray, first: float) -> np.ndarray:

@@ -1,12 +1,16 @@
 """Evaluate one target policy on logged data: FQE, every estimator, intervals, diagnostics.
 
-The value model is fitted on the train split (validation for early stopping) and the estimates
-are computed on the held-out test split, so DR's control variate never corrects the episodes it
-was fitted on (cross-fitting with one held-out fold).
+Cross-fitting (Chernozhukov et al. 2018; Kallus & Uehara 2020 for OPE): the evaluation episodes
+are split into K folds by a hash of their id. The FQE model that gives DM and DR/WDR's control
+variate on fold k is fitted on every other row (the other folds plus any rows that are only for
+fitting, such as the split the targets were trained on), with a hashed tenth of those episodes
+held out for its early stopping. So no episode is corrected by a model fitted on it, and every
+evaluation episode counts in the estimate.
 """
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -14,7 +18,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from evals.ope.diagnostics import support_violation, warnings_for, weight_diagnostics
-from evals.ope.episodes import Episodes, pad_episodes
+from evals.ope.episodes import Episodes, continuation_values, pad_episodes
 from evals.ope.estimators import (
     Estimate,
     clip_ratios,
@@ -33,6 +37,7 @@ from models.offline.data import Transitions
 from models.offline.replay import to_unit_box
 
 PROB_FLOOR = 1e-12
+FQE_STOPPING_FRACTION = 0.1
 
 
 class OPEConfig(BaseModel):
@@ -47,6 +52,13 @@ class OPEConfig(BaseModel):
     clone_steps: int = Field(
         2000, ge=1, description="BC steps to clone the current checkpoint from its own steps."
     )
+    folds: int = Field(
+        2,
+        ge=2,
+        le=20,
+        description="Cross-fitting folds of the evaluation episodes: FQE is fitted K times, "
+        "each time without the fold it corrects.",
+    )
     fqe: FQEConfig = Field(default_factory=FQEConfig)
 
 
@@ -55,12 +67,14 @@ ESTIMATORS = ("dm", "is", "wis", "pdis", "wpdis", "dr", "wdr")
 
 @dataclass
 class PolicyEvaluation:
-    """Every estimate with its interval, per-episode values and the diagnostics."""
+    """Every estimate with its interval, per-episode values, trajectory weights and the
+    diagnostics."""
 
     estimates: dict[str, dict[str, Any]]
     per_episode: dict[str, np.ndarray]
     diagnostics: dict[str, Any]
     warnings: list[str] = field(default_factory=list)
+    weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def step_ratios(
@@ -96,18 +110,35 @@ def step_ratios(
 
 def model_values(
     fqe: FQEResult, target, data: Transitions, pi: np.ndarray | None, samples: int, seed: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Q̂(s_t, a_t) and V̂(s_t) = E_{a∼π} Q̂(s_t, a) for every logged step."""
-    space = data.action_space
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Q̂(s_t, a_t), V̂(s_t) = E_{a∼π} Q̂(s_t, a) and the continuation value of cut-off episodes
+    (:func:`evals.ope.episodes.continuation_values`) for every logged step."""
+    q_taken, v = _q_and_v(fqe, target, data.obs, data.action, pi, data.action_space, samples, seed)
+    with_next = np.flatnonzero(data.truncated & data.has_next_obs)
+    next_v = np.zeros(len(data))
+    if with_next.size:
+        obs = data.next_obs[with_next]
+        pi_next = target.action_probs(obs) if data.action_space.discrete else None
+        next_v[with_next] = _q_and_v(
+            fqe, target, obs, None, pi_next, data.action_space, samples, seed
+        )[1]
+    continuation = continuation_values(
+        data.truncated, data.has_next_obs, data.reward, q_taken, next_v, fqe.gamma
+    )
+    return q_taken, v, continuation
+
+
+def _q_and_v(fqe, target, obs, action, pi, space, samples: int, seed: int):
+    """(Q̂(s, a) or None without actions, E_{a∼π} Q̂(s, a))."""
     if space.discrete:
-        q_all = fqe.q_values(data.obs)
-        return q_all[np.arange(len(data)), data.action], (pi * q_all).sum(1)
-    q_taken = fqe.q(data.obs, to_unit_box(data.action, space))
+        q_all = fqe.q_values(obs)
+        taken = None if action is None else q_all[np.arange(len(obs)), action]
+        return taken, (pi * q_all).sum(1)
+    taken = None if action is None else fqe.q(obs, to_unit_box(action, space))
     draws = [
-        fqe.q(data.obs, to_unit_box(target.sample(data.obs, seed=seed + k), space))
-        for k in range(samples)
+        fqe.q(obs, to_unit_box(target.sample(obs, seed=seed + k), space)) for k in range(samples)
     ]
-    return q_taken, np.mean(draws, axis=0)
+    return taken, np.mean(draws, axis=0)
 
 
 def all_estimates(ep: Episodes, gamma: float) -> dict[str, Estimate]:
@@ -122,25 +153,89 @@ def all_estimates(ep: Episodes, gamma: float) -> dict[str, Estimate]:
     }
 
 
+def unit_hash(keys: np.ndarray, salt: str) -> np.ndarray:
+    """A stable pseudo-uniform number in [0, 1) per key (blake2b of salt and key), so that fold
+    membership does not change when rows are reordered or new episodes are added."""
+    unique, inverse = np.unique(keys.astype(str), return_inverse=True)
+    digests = [
+        int.from_bytes(hashlib.blake2b(f"{salt}:{k}".encode(), digest_size=8).digest(), "big")
+        for k in unique
+    ]
+    return (np.array(digests, dtype=np.float64) / 2.0**64)[inverse]
+
+
+def episode_keys(data: Transitions) -> np.ndarray:
+    """Per-row episode identity: the logged ``episode_id`` where known, else the episode index."""
+    ids = data.info.get("episode_id")
+    return ids if isinstance(ids, np.ndarray) and len(ids) == len(data) else data.episode
+
+
+def cross_fit_folds(data: Transitions, evaluate: np.ndarray, folds: int) -> np.ndarray:
+    """Fold in [0, K) of every evaluation row (whole episodes together); −1 for fit-only rows."""
+    fold = np.floor(unit_hash(episode_keys(data), "ope-fold") * folds).astype(np.int64)
+    return np.where(evaluate, fold, -1)
+
+
+def cross_fitted_values(
+    target, data: Transitions, evaluate: np.ndarray, config: OPEConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[FQEResult]]:
+    """Q̂, V̂ and continuation values for the evaluation rows, each fold's from an FQE fitted
+    without it (early stopping on a hashed tenth of the remaining episodes); and the K fits."""
+    fold = cross_fit_folds(data, evaluate, config.folds)
+    stopping = unit_hash(episode_keys(data), "fqe-stop") < FQE_STOPPING_FRACTION
+    evaluated = fold[evaluate]
+    eval_data = data.subset(evaluate)
+    pi = target.action_probs(eval_data.obs) if data.action_space.discrete else None
+    q_hat, v_hat, continuation = (np.zeros(len(eval_data)) for _ in range(3))
+    fits = []
+    for k in range(config.folds):
+        rows = evaluated == k
+        if not rows.any():
+            continue
+        fit_rows = fold != k
+        fit_data = data.subset(fit_rows & ~stopping)
+        stop_data = data.subset(fit_rows & stopping)
+        fqe = fit_fqe(target, fit_data, stop_data if len(stop_data) else None, config.fqe)
+        fits.append(fqe)
+        part = eval_data.subset(np.flatnonzero(rows))
+        q_hat[rows], v_hat[rows], continuation[rows] = model_values(
+            fqe,
+            target,
+            part,
+            None if pi is None else pi[rows],
+            config.fqe.next_action_samples,
+            config.seed,
+        )
+    return q_hat, v_hat, continuation, fits
+
+
 def evaluate_target(
     target,
-    train: Transitions,
-    validation: Transitions,
-    test: Transitions,
+    data: Transitions,
+    evaluate: np.ndarray,
     config: OPEConfig,
     behaviour=None,
 ) -> PolicyEvaluation:
-    """Fit FQE for ``target`` and estimate its value on ``test`` with every estimator."""
-    fqe = fit_fqe(target, train, validation if len(validation) else None, config.fqe)
+    """Estimate the value of ``target`` on the episodes of ``data`` selected by the row mask
+    ``evaluate``, with every estimator, intervals and diagnostics; FQE is cross-fitted over
+    ``config.folds`` folds of them and may also learn from the other rows."""
+    evaluate = np.asarray(evaluate, dtype=bool)
+    if not evaluate.any():
+        raise ValueError("no evaluation episodes: the row mask selects nothing")
+    q_hat, v_hat, continuation, fits = cross_fitted_values(target, data, evaluate, config)
+    test = data.subset(evaluate)
     ratio, pi, mu_all, source = step_ratios(target, test, behaviour)
-    q_hat, v_hat = model_values(fqe, target, test, pi, config.fqe.next_action_samples, config.seed)
-    ep = pad_episodes(test.episode, test.reward, ratio, q_hat, v_hat)
+    ep = pad_episodes(test.episode, test.reward, ratio, q_hat, v_hat, continuation)
+    n_cut = int(test.truncated.sum())
     diagnostics: dict[str, Any] = {
         **weight_diagnostics(ep),
         "behaviour_source": source,
-        "fqe_validation_td_error": fqe.validation_td_error,
-        "fqe_steps": fqe.steps,
-        "fqe_validation_target_var": fqe.validation_target_var,
+        "folds": len(fits),
+        "fqe_validation_td_error": float(np.mean([f.validation_td_error for f in fits])),
+        "fqe_steps": int(np.mean([f.steps for f in fits])),
+        "fqe_validation_target_var": float(np.mean([f.validation_target_var for f in fits])),
+        "cut_off_episodes": n_cut,
+        "cut_off_fraction": n_cut / ep.n,
         "gamma": config.fqe.gamma,
     }
     if pi is not None and mu_all is not None:
@@ -165,4 +260,10 @@ def evaluate_target(
             "n": est.n,
         }
         per_episode[name] = est.per_episode()
-    return PolicyEvaluation(estimates, per_episode, diagnostics, warnings_for(diagnostics))
+    return PolicyEvaluation(
+        estimates,
+        per_episode,
+        diagnostics,
+        warnings_for(diagnostics),
+        ep.cumulative_weights()[:, -1],
+    )

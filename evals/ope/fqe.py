@@ -66,6 +66,7 @@ class FQEResult:
     validation_td_error: float
     validation_target_var: float  # Var(y) of the same targets: TD error above it fits nothing
     steps: int
+    gamma: float
 
     @torch.no_grad()
     def q_values(self, obs: np.ndarray) -> np.ndarray:
@@ -134,7 +135,7 @@ def fit_fqe(
                     break
     with torch.no_grad():
         target_var = float(va.targets(target, config.gamma).var())
-    return FQEResult(target.eval(), normaliser, discrete, error, target_var, step)
+    return FQEResult(target.eval(), normaliser, discrete, error, target_var, step, config.gamma)
 
 
 class _Tensors:

@@ -2,13 +2,16 @@
 
 Targets are the policies of the ``train_*`` stages and the current logging checkpoint (the one
 that logged last), which is cloned by BC from its own logged steps so that its probabilities
-exist at every logged state. FQE is fitted per target on the train split and every estimator
-runs on the test split (``evals.ope.evaluate``). Written:
+exist at every logged state. Every estimator runs on the held-out episodes (validation and test
+splits, never used to fit a target's weights); FQE is cross-fitted over folds of them and also
+learns from the train split (``evals.ope.evaluate``). Written:
 
 - ``metrics.json``: one metric record per target × estimator (DESIGN.md "Estimates are
   records"), with the BCa interval and ``samples`` pointing at per-episode values;
 - ``per_unit/<target>__<estimator>.parquet``: episode_id and its value, for paired comparisons;
-- ``ope_report.json`` (estimates, diagnostics, warnings) and ``report.md`` for people.
+- ``ope_report.json`` (per target: estimates, diagnostics, warnings; the behaviour model's
+  calibration when propensities were estimated) and ``report.md`` for people, with the
+  figures under ``plots/`` (estimates with intervals, trajectory weights, BC calibration).
 """
 
 from __future__ import annotations
@@ -21,7 +24,14 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from evals.calibration import (
+    classwise_calibration_error,
+    expected_calibration_error,
+    mean_nll,
+    reliability_bins,
+)
 from evals.ope.evaluate import ESTIMATORS, OPEConfig, PolicyEvaluation, evaluate_target
+from evals.report.plots import estimates_plot, reliability_plot, weights_plot
 from models.offline.config import BCConfig, LoopConfig
 from models.offline.data import Transitions
 from models.offline.policy import OfflinePolicy
@@ -32,6 +42,9 @@ from pipeline.stages.offline import ALGORITHMS, stage_name
 from pipeline.transitions import load_transitions
 
 REPORT_ESTIMATORS = ("dm", "wis", "dr", "wdr")
+EVALUATION_SPLITS = ("validation", "test")
+PLOTS = ("plots/estimates.png", "plots/weights.png")
+CALIBRATION_PLOT = "plots/behaviour_calibration.png"
 
 
 def current_checkpoint(data: Transitions) -> str:
@@ -78,13 +91,56 @@ def metric_records(
     return records
 
 
-def write_report(path: Path, results: dict[str, dict[str, Any]], level: float) -> None:
+def behaviour_calibration(behaviour, data: Transitions) -> dict[str, Any]:
+    """How well the BC behaviour model's probabilities match the logged actions on ``data``:
+    NLL, top-class ECE, the all-actions calibration error and its reliability bins."""
+    probs = behaviour.action_probs(data.obs)
+    bins = reliability_bins(probs, data.action)
+    return {
+        "episodes": data.n_episodes,
+        "steps": len(data),
+        "nll": mean_nll(probs, data.action),
+        "ece": expected_calibration_error(probs, data.action),
+        "classwise_calibration_error": classwise_calibration_error(bins),
+        "bins": {k: [None if np.isnan(x) else float(x) for x in v] for k, v in bins.items()},
+    }
+
+
+def write_plots(
+    out: Path, evaluations: dict[str, PolicyEvaluation], calibration: dict[str, Any] | None
+) -> list[str]:
+    """The report's figures under ``plots/``; returns their paths relative to ``out``."""
+    estimates_plot(
+        {t: e.estimates for t, e in evaluations.items()}, REPORT_ESTIMATORS, out / PLOTS[0]
+    )
+    weights_plot({t: e.weights for t, e in evaluations.items()}, out / PLOTS[1])
+    written = list(PLOTS)
+    if calibration is not None:
+        bins = {k: np.array(v, dtype=float) for k, v in calibration["bins"].items()}
+        title = (
+            f"BC behaviour model, {calibration['steps']} held-out steps\n"
+            f"calibration error {calibration['classwise_calibration_error']:.3f}"
+        )
+        reliability_plot(bins, title, out / CALIBRATION_PLOT)
+        written.append(CALIBRATION_PLOT)
+    return written
+
+
+def write_report(
+    path: Path,
+    results: dict[str, dict[str, Any]],
+    level: float,
+    plots: list[str],
+    calibration: dict[str, Any] | None,
+) -> None:
+    folds = next(iter(results.values()))["diagnostics"]["folds"] if results else 0
     lines = [
         "# Off-policy evaluation",
         "",
-        f"Estimates on the held-out test split with {level:.0%} BCa bootstrap intervals. "
-        "FQE is fitted on the train split, so DR/WDR never correct the episodes their value "
-        "model was fitted on.",
+        f"Estimates on the held-out episodes (validation and test splits) with {level:.0%} BCa "
+        f"bootstrap intervals. FQE is cross-fitted over {folds} folds: the value model of each "
+        "fold is fitted on the train split and the other folds, so DR/WDR never correct the "
+        "episodes their value model was fitted on.",
         "",
         "| target | " + " | ".join(m.upper() for m in ESTIMATORS) + " | ESS | warnings |",
         "|---|" + "---|" * (len(ESTIMATORS) + 2),
@@ -99,18 +155,34 @@ def write_report(path: Path, results: dict[str, dict[str, Any]], level: float) -
             f"| {target} | " + " | ".join(cells) + f" | {diag['ess']:.0f}/{diag['episodes']} | "
             f"{len(r['warnings'])} |"
         )
-    lines.append("")
+    lines += ["", f"![estimates]({plots[0]})", "", f"![trajectory weights]({plots[1]})", ""]
+    if calibration is not None:
+        lines += [
+            "## Behaviour model",
+            "",
+            "No propensities were logged: the behaviour probabilities μ̂(a|s) in every weight "
+            f"come from the BC model. On {calibration['steps']} held-out steps its NLL is "
+            f"{calibration['nll']:.4f} nats, top-class ECE {calibration['ece']:.4f} and the "
+            "all-actions calibration error (predicted vs observed frequency of every action) "
+            f"{calibration['classwise_calibration_error']:.4f}. Miscalibration biases IS, "
+            "WIS, PDIS and DR alike.",
+            "",
+            f"![behaviour calibration]({CALIBRATION_PLOT})",
+            "",
+        ]
     for target, r in results.items():
         lines.append(f"## {target}")
         lines.append("")
         diag = r["diagnostics"]
         lines.append(
             f"Behaviour propensities: {diag['behaviour_source']}. Horizon up to "
-            f"{diag['horizon_max']} (mean {diag['horizon_mean']:.1f}). Weights: max "
+            f"{diag['horizon_max']} (mean {diag['horizon_mean']:.1f}); "
+            f"{diag['cut_off_episodes']} episodes cut off by the log window. Weights: max "
             f"{diag['weight_max']:.3g}, p99 {diag['weight_p99']:.3g}, ESS {diag['ess']:.1f}. "
             f"Support violation {diag.get('support_violation', float('nan')):.2%}. FQE "
-            f"validation TD error {diag['fqe_validation_td_error']:.4g} after "
-            f"{diag['fqe_steps']} steps."
+            f"validation TD error {diag['fqe_validation_td_error']:.4g} (targets' variance "
+            f"{diag['fqe_validation_target_var']:.4g}) after {diag['fqe_steps']} steps "
+            "(mean over folds)."
         )
         if "clipping_bias_bound" in diag:
             lines.append(
@@ -133,10 +205,13 @@ def run_ope(
 ) -> dict[str, Any]:
     """Evaluate ``policies`` (name → (checkpoint dir, fingerprint)) and the current checkpoint."""
     train = load_transitions(dataset_dir, "train", action_space)
-    validation = load_transitions(dataset_dir, "validation", train.action_space)
-    test = load_transitions(dataset_dir, "test", train.action_space)
-    if len(test) == 0:
-        raise ValueError(f"{dataset_dir}: the test split is empty; nothing to evaluate on")
+    data = load_transitions(dataset_dir, ("train", *EVALUATION_SPLITS), train.action_space)
+    evaluate = np.isin(data.info["split"], EVALUATION_SPLITS)
+    if not evaluate.any():
+        raise ValueError(
+            f"{dataset_dir}: the {' and '.join(EVALUATION_SPLITS)} splits are empty; "
+            "nothing to evaluate on"
+        )
     behaviour = OfflinePolicy.from_pretrained(behaviour_dir) if behaviour_dir else None
     targets: dict[str, tuple[Any, str]] = {
         name: (OfflinePolicy.from_pretrained(path), fp) for name, (path, fp) in policies.items()
@@ -145,13 +220,14 @@ def run_ope(
         current = current_checkpoint(train)
         clone = clone_checkpoint(train, current, config.clone_steps, config.seed)
         targets[f"current:{current}"] = (clone, f"checkpoint:{current}")
-    units = episode_ids(test)
+    units = episode_ids(data.subset(evaluate))
     (out / "per_unit").mkdir(parents=True, exist_ok=True)
-    records, results = [], {}
+    records, results, evaluations = [], {}, {}
     for name, (policy, fingerprint) in targets.items():
         if not train.action_space.discrete and policy.mode == "greedy":
             policy = policy.with_mode("stochastic")
-        evaluation = evaluate_target(policy, train, validation, test, config, behaviour)
+        evaluation = evaluate_target(policy, data, evaluate, config, behaviour)
+        evaluations[name] = evaluation
         records += metric_records(name, fingerprint, evaluation, config.level)
         for method, values in evaluation.per_episode.items():
             table = pa.table({"episode_id": units, "value": values.astype(np.float64)})
@@ -162,10 +238,18 @@ def run_ope(
             "diagnostics": evaluation.diagnostics,
             "warnings": evaluation.warnings,
         }
+    sources = {r["diagnostics"]["behaviour_source"] for r in results.values()}
+    calibration = None
+    if "bc_estimate" in sources and behaviour is not None and train.action_space.discrete:
+        calibration = behaviour_calibration(behaviour, data.subset(evaluate))
+    plots = write_plots(out, evaluations, calibration)
+    report: dict[str, Any] = {"targets": results, "plots": plots}
+    if calibration is not None:
+        report["behaviour_calibration"] = calibration
     (out / "metrics.json").write_text(json.dumps(records, indent=2) + "\n")
-    (out / "ope_report.json").write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
-    write_report(out / "report.md", results, config.level)
-    return {"targets": list(results), "test_episodes": len(units), "results": results}
+    (out / "ope_report.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+    write_report(out / "report.md", results, config.level, plots, calibration)
+    return {"targets": list(results), "evaluation_episodes": len(units), "results": results}
 
 
 def _run(ctx: StageContext) -> None:

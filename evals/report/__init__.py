@@ -1,0 +1,1 @@
+"""Reports for people: figures and documents built from metric records and diagnostics."""

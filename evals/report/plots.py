@@ -1,0 +1,91 @@
+"""Figures of the OPE report, written as PNG files (matplotlib, headless Agg backend)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+DPI = 110
+
+
+def estimates_plot(
+    estimates: dict[str, dict[str, dict[str, float]]], methods: tuple[str, ...], path: Path
+) -> None:
+    """One row per target, one marker per estimator with its interval (a forest plot), so
+    estimators that disagree, and intervals that do not overlap, stand out. When some interval
+    reaches far beyond the point values (heavy importance weights), the axis turns symmetric-log,
+    linear within twice the median point value."""
+    targets = list(estimates)
+    points = np.array([estimates[t][m]["value"] for t in targets for m in methods])
+    ends = np.array(
+        [estimates[t][m][k] for t in targets for m in methods for k in ("ci_low", "ci_high")]
+    )
+    fig, ax = plt.subplots(figsize=(7.5, 0.7 + 0.55 * len(targets) * len(methods) / 2))
+    offsets = np.linspace(-0.3, 0.3, len(methods))
+    for m, (method, dy) in enumerate(zip(methods, offsets, strict=True)):
+        y = np.arange(len(targets)) + dy
+        value = np.array([estimates[t][method]["value"] for t in targets])
+        low = np.array([estimates[t][method]["ci_low"] for t in targets])
+        high = np.array([estimates[t][method]["ci_high"] for t in targets])
+        ax.errorbar(
+            value, y, xerr=[value - low, high - value], fmt="o", ms=4, capsize=2,
+            color=f"C{m}", label=method.upper(),
+        )  # fmt: skip
+    ax.set_yticks(np.arange(len(targets)), targets)
+    ax.invert_yaxis()
+    linear = max(2.0 * float(np.median(np.abs(points))) if points.size else 0.0, 1e-3)
+    if np.abs(ends).max(initial=0.0) > 10 * linear:
+        ax.set_xscale("symlog", linthresh=linear)
+    ax.set_xlabel("estimated policy value (with interval)")
+    ax.grid(axis="x", alpha=0.3)
+    ax.legend(loc="best", fontsize=8, ncol=len(methods))
+    _save(fig, path)
+
+
+def weights_plot(weights: dict[str, np.ndarray], path: Path) -> None:
+    """Histogram of log10 trajectory weights per target, with the share of zero weights and the
+    ESS in the legend: a long right tail or a tall zero bar is why IS-type estimates wobble."""
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    positive = [np.log10(w[w > 0]) for w in weights.values() if (w > 0).any()]
+    lo = min((p.min() for p in positive), default=-1.0)
+    hi = max((p.max() for p in positive), default=1.0)
+    edges = np.linspace(lo, max(hi, lo + 1e-6), 41)
+    for k, (name, w) in enumerate(weights.items()):
+        ess = w.sum() ** 2 / (w**2).sum() if (w**2).sum() > 0 else 0.0
+        label = f"{name} (ESS {ess:.0f}/{len(w)}, {np.mean(w == 0):.0%} zero)"
+        if (w > 0).any():
+            ax.hist(np.log10(w[w > 0]), bins=edges, histtype="step", color=f"C{k}", label=label)
+    ax.axvline(0.0, color="grey", lw=0.8, ls="--")
+    ax.set_xlabel("log10 trajectory weight Π π/μ (non-zero weights)")
+    ax.set_ylabel("episodes")
+    ax.legend(fontsize=7)
+    _save(fig, path)
+
+
+def reliability_plot(bins: dict[str, np.ndarray], title: str, path: Path) -> None:
+    """Predicted vs observed action frequency per bin (the diagonal is perfect calibration),
+    marker area proportional to the bin's count."""
+    fig, ax = plt.subplots(figsize=(4.2, 4.2))
+    seen = bins["count"] > 0
+    size = 200 * bins["count"][seen] / bins["count"].max()
+    ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls="--")
+    ax.plot(bins["predicted"][seen], bins["observed"][seen], color="C0", lw=1)
+    ax.scatter(bins["predicted"][seen], bins["observed"][seen], s=size, color="C0")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("predicted μ̂(a | s)")
+    ax.set_ylabel("observed frequency of a")
+    ax.set_title(title, fontsize=9)
+    _save(fig, path)
+
+
+def _save(fig, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI, metadata={"Software": None})
+    plt.close(fig)
