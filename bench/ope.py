@@ -142,7 +142,8 @@ def _ours_fqe(arrays: dict[str, Any], seed: int) -> tuple[Callable, Callable]:
     import numpy as np
     import torch
 
-    from evals.ope.fqe import FQEConfig, _Tensors
+    from evals.ope.config import FQEConfig
+    from evals.ope.fqe import _Tensors
     from models.offline.data import ActionSpace, Transitions
     from models.offline.networks import DiscreteQ
     from models.offline.replay import ObsNormaliser

@@ -273,8 +273,8 @@ def main() -> None:
 
     import torch
 
-    from evals.ope.evaluate import OPEConfig
-    from evals.ope.fqe import FQEConfig, fit_fqe
+    from evals.ope.config import FQEConfig, OPEConfig
+    from evals.ope.fqe import fit_fqe
     from evals.ope.intervals import (
         bca_interval,
         best_truncation,

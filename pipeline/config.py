@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from evals.ope.evaluate import OPEConfig
+from evals.ope.config import OPEConfig
 from models.offline.config import Algorithm, BCConfig, CQLConfig, IQLConfig, LoopConfig
 
 

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 import evals.ope.evaluate as evaluate_module
-from evals.ope.evaluate import OPEConfig, cross_fit_folds, evaluate_target, unit_hash
-from evals.ope.fqe import FQEConfig, FQEResult
+from evals.ope.config import FQEConfig, OPEConfig
+from evals.ope.evaluate import cross_fit_folds, evaluate_target, unit_hash
+from evals.ope.fqe import FQEResult
 from models.offline.data import ActionSpace, Transitions
 from models.offline.replay import ObsNormaliser
 

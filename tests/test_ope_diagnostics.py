@@ -37,8 +37,10 @@ def test_one_dominant_episode_and_estimated_propensities_are_warned_about():
         support_violation=0.05,
         fqe_validation_td_error=2.0,
         fqe_validation_target_var=1.0,
+        cut_off_fraction=0.08,
     )
     text = " ".join(warnings_for(diag))
+    assert "8.0% of episodes were cut off" in text
     assert "effective sample size" in text and "carries" in text
     assert "never-logged actions" in text and "behaviour cloning" in text
     assert "no better than a constant" in text
@@ -50,5 +52,6 @@ def test_one_dominant_episode_and_estimated_propensities_are_warned_about():
         support_violation=0.0,
         fqe_validation_td_error=0.1,
         fqe_validation_target_var=1.0,
+        cut_off_fraction=0.005,
     )
     assert warnings_for(healthy) == []

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evals.ope.fqe import FQEConfig, fit_fqe, linear_fqe
+from evals.ope.config import FQEConfig
+from evals.ope.fqe import fit_fqe, linear_fqe
 from models.offline.data import ActionSpace, Transitions
 from models.offline.replay import ObsNormaliser
 

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
+from evals.ope.config import OPEConfig
 from evals.ope.diagnostics import support_violation, warnings_for, weight_diagnostics
 from evals.ope.episodes import Episodes, continuation_values, pad_episodes
 from evals.ope.estimators import (
@@ -31,35 +31,13 @@ from evals.ope.estimators import (
     wis_estimate,
     wpdis_estimate,
 )
-from evals.ope.fqe import FQEConfig, FQEResult, fit_fqe
+from evals.ope.fqe import FQEResult, fit_fqe
 from evals.ope.intervals import bca_interval, bootstrap_values, percentile_interval
 from models.offline.data import Transitions
 from models.offline.replay import to_unit_box
 
 PROB_FLOOR = 1e-12
 FQE_STOPPING_FRACTION = 0.1
-
-
-class OPEConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
-
-    level: float = Field(0.95, gt=0.0, lt=1.0, description="Two-sided interval level.")
-    resamples: int = Field(1000, ge=10, le=100_000, description="Bootstrap resamples.")
-    max_weight: float | None = Field(
-        None, gt=0.0, description="Clip cumulative importance weights at this (unset: no clip)."
-    )
-    seed: int = Field(0, ge=0, description="Seed of FQE and the bootstrap.")
-    clone_steps: int = Field(
-        2000, ge=1, description="BC steps to clone the current checkpoint from its own steps."
-    )
-    folds: int = Field(
-        2,
-        ge=2,
-        le=20,
-        description="Cross-fitting folds of the evaluation episodes: FQE is fitted K times, "
-        "each time without the fold it corrects.",
-    )
-    fqe: FQEConfig = Field(default_factory=FQEConfig)
 
 
 ESTIMATORS = ("dm", "is", "wis", "pdis", "wpdis", "dr", "wdr")

@@ -22,38 +22,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
 
+from evals.ope.config import FQEConfig
 from models.offline.data import Transitions
 from models.offline.networks import ContinuousQ, DiscreteQ
 from models.offline.replay import ObsNormaliser, to_unit_box
-
-
-class FQEConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
-
-    gamma: float = Field(0.95, gt=0.0, le=1.0, description="Discount of the evaluated value.")
-    hidden_sizes: list[int] = Field([256, 256], description="Q-network hidden widths.")
-    learning_rate: float = Field(3e-4, gt=0.0, description="Adam learning rate.")
-    batch_size: int = Field(256, ge=1, description="Transitions per step.")
-    steps: int = Field(4000, ge=1, description="Maximum gradient steps.")
-    min_steps: int = Field(
-        2000,
-        ge=0,
-        description="Steps before early stopping may end the fit (values must first "
-        "propagate over the horizon).",
-    )
-    tau: float = Field(
-        0.05,
-        gt=0.0,
-        le=1.0,
-        description="Polyak rate of the target network (0.005 propagates "
-        "values too slowly for a few thousand steps).",
-    )
-    eval_every: int = Field(250, ge=1, description="Steps between validation TD checks.")
-    patience: int = Field(4, ge=1, description="Checks without improvement before stopping.")
-    next_action_samples: int = Field(10, ge=1, description="Sampled a′ ∼ π (continuous).")
-    seed: int = Field(0, ge=0, description="Seed.")
 
 
 @dataclass

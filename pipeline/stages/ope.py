@@ -30,7 +30,8 @@ from evals.calibration import (
     mean_nll,
     reliability_bins,
 )
-from evals.ope.evaluate import ESTIMATORS, OPEConfig, PolicyEvaluation, evaluate_target
+from evals.ope.config import OPEConfig
+from evals.ope.evaluate import ESTIMATORS, PolicyEvaluation, evaluate_target
 from evals.report.plots import estimates_plot, reliability_plot, weights_plot
 from models.offline.config import BCConfig, LoopConfig
 from models.offline.data import Transitions
