@@ -11,7 +11,8 @@ of ``evals.ope`` is compared with ``CodingAssistantWorld.true_value``:
    (validation and test splits, FQE cross-fitted as the ope stage does) and on a larger draw of
    fresh sessions of the same logging mixture;
 2. calibration: over ``--seeds`` fresh evaluation draws of held-out size (FQE, the targets and
-   the truncation thresholds held fixed), how often DR's 95% BCa interval covers the truth and
+   the truncation thresholds held fixed), how often DR's 95% bootstrap intervals (normal with the
+   bootstrap SE — the ope stage's default — percentile and BCa) cover the truth and
    how often the 95% empirical-Bernstein and truncated (Thomas et al. 2015) lower bounds fall
    below it;
 3. ranking: Spearman correlation of DR estimates with the true values, and regret@1.
@@ -235,19 +236,30 @@ def relative_error(value: float, truth: float) -> float:
     return abs(value - truth) / abs(truth)
 
 
-def accuracy_table(title: str, rows: dict[str, dict[str, Any]], truth: dict[str, float]):
+def accuracy_table(
+    title: str,
+    rows: dict[str, dict[str, Any]],
+    truth: dict[str, float],
+    floor: dict[str, float],
+):
+    """Estimates with relative errors; ``floor`` is the 95% relative error of an on-policy
+    Monte Carlo mean over as many sessions (running the target itself): no off-policy estimate
+    on that many sessions can be expected to do better."""
     print(f"\n{title}")
     print(
         f"{'target':<10}{'truth':>8}"
         + "".join(f"{m.upper():>17}" for m in SHOWN)
-        + f"{'ESS':>13}{'FQE TD':>8}"
+        + f"{'ESS':>13}{'FQE TD':>8}{'MC floor':>10}"
     )
     for name, r in rows.items():
         cells = "".join(
             f"{r['est'][m]:>9.3f} ({100 * relative_error(r['est'][m], truth[name]):4.1f}%)"
             for m in SHOWN
         )
-        print(f"{name:<10}{truth[name]:>8.3f}{cells}{r['ess']:>8.0f}/{r['n']:<5}{r['td']:>7.4f}")
+        print(
+            f"{name:<10}{truth[name]:>8.3f}{cells}{r['ess']:>8.0f}/{r['n']:<5}{r['td']:>7.4f}"
+            f"{100 * floor[name]:>9.1f}%"
+        )
 
 
 def ranking(estimated: dict[str, float], truth: dict[str, float]) -> tuple[float, str, float]:
@@ -280,6 +292,8 @@ def main() -> None:
         best_truncation,
         bootstrap_values,
         empirical_bernstein_lower_bound,
+        normal_interval,
+        percentile_interval,
         truncated_lower_bound,
     )
     from pipeline.config import PIPELINE_GAMMA
@@ -336,15 +350,25 @@ def main() -> None:
         "fresh": f"accuracy on {budget.fresh_sessions} fresh held-out sessions of the logging "
         "mixture (not cut off): estimate (relative error)",
     }
+    floors = {
+        split: {
+            name: 1.96
+            * world.monte_carlo_value(policy, acc[split][name]["n"], seed=11)[1]
+            / abs(truth[name])
+            for name, policy in policies.items()
+        }
+        for split in evaluations
+    }
     for split in evaluations:
-        accuracy_table(titles[split], acc[split], truth)
+        accuracy_table(titles[split], acc[split], truth, floors[split])
         for name in checked:
             for method, limit in ERROR_TARGETS.items():
                 err = relative_error(acc[split][name]["est"][method], truth[name])
                 if err > limit:
                     missed.append(
                         f"{split}: {name} {method.upper()} relative error {100 * err:.1f}% > "
-                        f"{100 * limit:.0f}%"
+                        f"{100 * limit:.0f}% (on-policy Monte Carlo floor "
+                        f"{100 * floors[split][name]:.1f}%)"
                     )
 
     g_lo, g_hi = return_bounds(world)
@@ -357,7 +381,11 @@ def main() -> None:
         _, ep = estimates_on(policy, fqes[name], threshold_data, config)
         x = shifted_is_values(ep, PIPELINE_GAMMA, g_lo)
         thresholds[name] = best_truncation(x, 1.0 - LEVEL, n_held_out)
-    calib = {name: {k: [] for k in ("dr", "low", "high", "eb", "trunc")} for name in policies}
+    methods = ("normal", "percentile", "bca")
+    calib = {
+        name: {k: [] for k in ("dr", "eb", "trunc", *(f"{m}_{e}" for m in methods for e in "lh"))}
+        for name in policies
+    }
     for seed in range(seeds):
         data = fresh_sessions(
             world, n_held_out, np.random.default_rng([world.config.seed, 1000, seed])
@@ -365,12 +393,17 @@ def main() -> None:
         for name, policy in policies.items():
             est, ep = estimates_on(policy, fqes[name], data, config)
             boot = bootstrap_values(est["dr"], budget.resamples, seed=seed)
-            ci = bca_interval(est["dr"], boot, LEVEL)
+            intervals = {
+                "normal": normal_interval(est["dr"], boot, LEVEL),
+                "percentile": percentile_interval(boot, LEVEL),
+                "bca": bca_interval(est["dr"], boot, LEVEL),
+            }
             x = shifted_is_values(ep, PIPELINE_GAMMA, g_lo)
             c = calib[name]
             c["dr"].append(est["dr"].value)
-            c["low"].append(ci.low)
-            c["high"].append(ci.high)
+            for method, ci in intervals.items():
+                c[f"{method}_l"].append(ci.low)
+                c[f"{method}_h"].append(ci.high)
             c["eb"].append(
                 g_lo + empirical_bernstein_lower_bound(x, 1.0 - LEVEL, 0.0, w_max * (g_hi - g_lo))
             )
@@ -385,24 +418,38 @@ def main() -> None:
         "separate fresh draw."
     )
     print(
-        f"{'target':<10}{'truth':>8}{'DR mean':>9}{'DR sd':>8}{'BCa width':>10}{'covered':>9}"
-        f"{'EB below':>9}{'EB mean':>11}{'trunc below':>12}{'trunc mean':>11}{'c':>9}"
+        f"DR's 95% intervals: 'covered' is the share of seeds whose interval holds the truth "
+        f"(normal = DR ± 1.96·bootstrap SE, the ope stage's default '{config.interval}' is "
+        "checked), 'width' the mean width."
+    )
+    print(
+        f"{'target':<10}{'truth':>8}{'DR mean':>9}{'DR sd':>8}"
+        + "".join(f"{m + ' covered':>19}" for m in methods)
+        + f"{'width':>8}{'EB below':>9}{'EB mean':>11}{'trunc below':>12}{'trunc mean':>11}"
+        f"{'c':>9}"
     )
     for name, c in calib.items():
         v = truth[name]
-        dr, low, high = (np.array(c[k]) for k in ("dr", "low", "high"))
+        dr = np.array(c["dr"])
         eb, trunc = np.array(c["eb"]), np.array(c["trunc"])
-        covered = float(((low <= v) & (v <= high)).mean())
+        covered = {
+            m: float(((np.array(c[f"{m}_l"]) <= v) & (v <= np.array(c[f"{m}_h"]))).mean())
+            for m in methods
+        }
+        width = np.mean(np.array(c[f"{config.interval}_h"]) - np.array(c[f"{config.interval}_l"]))
         eb_below, trunc_below = float((eb <= v).mean()), float((trunc <= v).mean())
         print(
             f"{name:<10}{v:>8.3f}{dr.mean():>9.3f}{dr.std(ddof=1):>8.3f}"
-            f"{(high - low).mean():>10.3f}{100 * covered:>8.0f}%{100 * eb_below:>8.0f}%"
+            + "".join(f"{100 * covered[m]:>18.0f}%" for m in methods)
+            + f"{width:>8.3f}{100 * eb_below:>8.0f}%"
             f"{eb.mean():>11.3g}{100 * trunc_below:>11.0f}%{trunc.mean():>11.3f}"
             f"{thresholds[name]:>9.3g}"
         )
-        if not COVERAGE_RANGE[0] <= covered <= COVERAGE_RANGE[1]:
+        chosen = covered[config.interval]
+        if not COVERAGE_RANGE[0] <= chosen <= COVERAGE_RANGE[1]:
             missed.append(
-                f"calibration: {name} DR 95% BCa coverage {100 * covered:.0f}% outside "
+                f"calibration: {name} DR 95% {config.interval} interval coverage "
+                f"{100 * chosen:.0f}% outside "
                 f"[{100 * COVERAGE_RANGE[0]:.0f}%, {100 * COVERAGE_RANGE[1]:.0f}%]"
             )
         for label, below in (("empirical-Bernstein", eb_below), ("truncated", trunc_below)):

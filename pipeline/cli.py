@@ -401,8 +401,12 @@ def print_ope_summary(
     report = json.loads((ope_dir / "ope_report.json").read_text())["targets"]
     world = world_from_manifest(sim)
     truth = sim["truth"]
-    level = json.loads((ope_dir / "metrics.json").read_text())[0]["level"]
-    w(f"off-policy estimates ({level:.0%} BCa intervals, held-out episodes) vs exact true value:\n")
+    first = json.loads((ope_dir / "metrics.json").read_text())[0]
+    interval = first["method"].split("+", 1)[1].removeprefix("bootstrap_")
+    w(
+        f"off-policy estimates ({first['level']:.0%} bootstrap {interval} intervals, held-out "
+        "episodes) vs exact true value:\n"
+    )
     w(
         f"  {'target':<20} {'true':>8}"
         + "".join(f"{m.upper():>27}" for m in ("dm", "wis", "dr", "wdr"))
@@ -639,7 +643,7 @@ def build_parser() -> argparse.ArgumentParser:
         "estimate policies' values off-policy (FQE, IS, WIS, PDIS, DR, WDR) with intervals",
         "Estimate the value of one or more target policies from logged transitions: DM, IS, "
         "WIS, PDIS, WPDIS, DR and WDR run on the held-out episodes (validation and test "
-        "splits), each with a BCa bootstrap interval ([ope].level, [ope].resamples), with FQE "
+        "splits), each with a bootstrap interval ([ope].interval, .level, .resamples), with FQE "
         "cross-fitted over [ope].folds folds of them (each fold's model fitted on the train "
         "split and the other folds), plus the current logging checkpoint (cloned by BC from "
         "its own steps). Writes metrics.json (metric records), per_unit/*.parquet "

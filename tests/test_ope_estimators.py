@@ -24,6 +24,7 @@ from evals.ope.intervals import (
     bootstrap_values,
     empirical_bernstein_lower_bound,
     hoeffding_lower_bound,
+    normal_interval,
     percentile_interval,
     truncated_lower_bound,
 )
@@ -241,17 +242,22 @@ def test_bootstrap_interval_matches_the_normal_theory_width():
         assert widths[-1] == pytest.approx(2 * 1.959964 * x.std() / math.sqrt(n), rel=0.08)
         bca = bca_interval(mean_estimate(x), boot, 0.95)
         assert bca.low < x.mean() < bca.high
+        normal = normal_interval(mean_estimate(x), boot, 0.95)
+        assert (normal.low + normal.high) / 2 == pytest.approx(x.mean(), abs=1e-12)
+        assert normal.high - normal.low == pytest.approx(2 * 1.959964 * boot.std(ddof=1))
+        assert normal.high - normal.low == pytest.approx(widths[-1], rel=0.08)
     assert widths[0] / widths[1] == pytest.approx(2.0, rel=0.1)
 
 
-def test_bootstrap_covers_the_mean_about_95_percent_of_the_time():
+@pytest.mark.parametrize("interval", [bca_interval, normal_interval])
+def test_bootstrap_covers_the_mean_about_95_percent_of_the_time(interval):
     rng = np.random.default_rng(5)
     hits = 0
     for trial in range(200):
         x = rng.exponential(1.0, 200)
         boot = bootstrap_values(mean_estimate(x), 400, seed=trial)
-        interval = bca_interval(mean_estimate(x), boot, 0.95)
-        hits += interval.low <= 1.0 <= interval.high
+        ci = interval(mean_estimate(x), boot, 0.95)
+        hits += ci.low <= 1.0 <= ci.high
     assert 0.89 <= hits / 200 <= 0.99
 
 

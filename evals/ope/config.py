@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -36,6 +38,12 @@ class OPEConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     level: float = Field(0.95, gt=0.0, lt=1.0, description="Two-sided interval level.")
+    interval: Literal["normal", "percentile", "bca"] = Field(
+        "normal",
+        description="The interval in the metric records: 'normal' (estimate ± z·bootstrap SE), "
+        "'percentile' or 'bca'; all three are in ope_report.json. 'normal' covered the truth "
+        "best under heavy importance weights in bench/ope_accuracy.py.",
+    )
     resamples: int = Field(1000, ge=10, le=100_000, description="Bootstrap resamples.")
     max_weight: float | None = Field(
         None, gt=0.0, description="Clip cumulative importance weights at this (unset: no clip)."

@@ -32,7 +32,12 @@ from evals.ope.estimators import (
     wpdis_estimate,
 )
 from evals.ope.fqe import FQEResult, fit_fqe
-from evals.ope.intervals import bca_interval, bootstrap_values, percentile_interval
+from evals.ope.intervals import (
+    bca_interval,
+    bootstrap_values,
+    normal_interval,
+    percentile_interval,
+)
 from models.offline.data import Transitions
 from models.offline.replay import to_unit_box
 
@@ -226,14 +231,19 @@ def evaluate_target(
     estimates, per_episode = {}, {}
     for k, (name, est) in enumerate(all_estimates(ep, config.fqe.gamma).items()):
         boot = bootstrap_values(est, config.resamples, seed=config.seed + k)
-        bca = bca_interval(est, boot, config.level)
-        pct = percentile_interval(boot, config.level)
+        intervals = {
+            "normal": normal_interval(est, boot, config.level),
+            "percentile": percentile_interval(boot, config.level),
+            "bca": bca_interval(est, boot, config.level),
+        }
+        chosen = intervals[config.interval]
         estimates[name] = {
             "value": est.value,
-            "ci_low": bca.low,
-            "ci_high": bca.high,
-            "percentile_low": pct.low,
-            "percentile_high": pct.high,
+            "ci_low": chosen.low,
+            "ci_high": chosen.high,
+            "interval": chosen.method,
+            **{f"{k}_low": v.low for k, v in intervals.items()},
+            **{f"{k}_high": v.high for k, v in intervals.items()},
             "bootstrap_se": float(boot.std(ddof=1)),
             "n": est.n,
         }

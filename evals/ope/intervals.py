@@ -80,6 +80,16 @@ def percentile_interval(boot: np.ndarray, level: float) -> Interval:
     return Interval(float(low), float(high), level, "bootstrap_percentile")
 
 
+def normal_interval(estimate: Estimate, boot: np.ndarray, level: float) -> Interval:
+    """θ̂ ± Φ⁻¹((1+level)/2)·ŝe with the bootstrap standard error ŝe = sd(θ*) (Efron &
+    Tibshirani 1993, §13.2, the "standard" interval). Symmetric, so a resample's luck with the
+    rare heavy-weight episodes moves its centre but not its shape: on importance-weighted OPE
+    estimates it covers more reliably than the percentile or BCa intervals (bench/ope_accuracy)."""
+    z = norm.ppf(0.5 + level / 2.0)
+    se = float(boot.std(ddof=1)) if len(boot) > 1 else 0.0
+    return Interval(estimate.value - z * se, estimate.value + z * se, level, "bootstrap_normal")
+
+
 def bca_interval(estimate: Estimate, boot: np.ndarray, level: float) -> Interval:
     """Bias-corrected and accelerated percentile interval (Efron 1987; Efron & Tibshirani 1993,
     §14.3): bias z0 = Φ⁻¹(P(θ* < θ̂)), acceleration a from the jackknife

@@ -7,7 +7,8 @@ splits, never used to fit a target's weights); FQE is cross-fitted over folds of
 learns from the train split (``evals.ope.evaluate``). Written:
 
 - ``metrics.json``: one metric record per target × estimator (DESIGN.md "Estimates are
-  records"), with the BCa interval and ``samples`` pointing at per-episode values;
+  records"), with the ``[ope].interval`` bootstrap interval and ``samples`` pointing at
+  per-episode values;
 - ``per_unit/<target>__<estimator>.parquet``: episode_id and its value, for paired comparisons;
 - ``ope_report.json`` (per target: estimates, diagnostics, warnings; the behaviour model's
   calibration when propensities were estimated) and ``report.md`` for people, with the
@@ -44,6 +45,11 @@ from pipeline.transitions import load_transitions
 
 REPORT_ESTIMATORS = ("dm", "wis", "dr", "wdr")
 EVALUATION_SPLITS = ("validation", "test")
+INTERVAL_TEXT = {
+    "normal": "estimate ± z·bootstrap standard error",
+    "percentile": "bootstrap percentiles",
+    "bca": "bias-corrected and accelerated bootstrap percentiles",
+}
 PLOTS = ("plots/estimates.png", "plots/weights.png")
 CALIBRATION_PLOT = "plots/behaviour_calibration.png"
 
@@ -80,7 +86,7 @@ def metric_records(
                 "ci_low": est["ci_low"],
                 "ci_high": est["ci_high"],
                 "level": level,
-                "method": f"{method}+bootstrap_bca",
+                "method": f"{method}+{est['interval']}",
                 "n": est["n"],
                 "slice": {},
                 "higher_is_better": True,
@@ -134,14 +140,17 @@ def write_report(
     plots: list[str],
     calibration: dict[str, Any] | None,
 ) -> None:
-    folds = next(iter(results.values()))["diagnostics"]["folds"] if results else 0
+    first = next(iter(results.values()))
+    folds = first["diagnostics"]["folds"]
+    interval = first["estimates"]["dr"]["interval"].removeprefix("bootstrap_")
     lines = [
         "# Off-policy evaluation",
         "",
-        f"Estimates on the held-out episodes (validation and test splits) with {level:.0%} BCa "
-        f"bootstrap intervals. FQE is cross-fitted over {folds} folds: the value model of each "
-        "fold is fitted on the train split and the other folds, so DR/WDR never correct the "
-        "episodes their value model was fitted on.",
+        f"Estimates on the held-out episodes (validation and test splits) with {level:.0%} "
+        f"bootstrap intervals ({interval}: {INTERVAL_TEXT[interval]}). FQE is cross-fitted "
+        f"over {folds} folds: the value model of each fold is fitted on the train split and "
+        "the other folds, so DR/WDR never correct the episodes their value model was fitted "
+        "on.",
         "",
         "| target | " + " | ".join(m.upper() for m in ESTIMATORS) + " | ESS | warnings |",
         "|---|" + "---|" * (len(ESTIMATORS) + 2),
