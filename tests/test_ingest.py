@@ -134,6 +134,30 @@ def test_rewards_are_the_spec_applied_to_outcomes_within_the_window(clean):
         assert row["reward"] == pytest.approx(reward_from_components(spec, comps))
 
 
+def test_reward_statistics_per_checkpoint_and_slice_match_the_rows(clean):
+    """The manifest's reward statistics, recomputed from the written transitions."""
+    _, _, manifest, out = clean
+    rows = all_rows(out, "transitions")
+    stats = manifest["reward_stats"]
+    groups = {"checkpoint": lambda r: r["checkpoint"]}
+    for key in rows[0]["slices"]:
+        groups[f"slice.{key}"] = lambda r, key=key: r["slices"][key]
+    assert set(stats) == set(groups)
+    for group, value_of in groups.items():
+        by_value: dict[str, list[dict]] = {}
+        for r in rows:
+            by_value.setdefault(str(value_of(r)), []).append(r)
+        assert set(stats[group]) == set(by_value)
+        for value, members in by_value.items():
+            shown = sum(m["reward_components"]["shown"] for m in members)
+            accepted = sum(m["reward_components"]["accepted"] for m in members)
+            s = stats[group][value]
+            assert s["steps"] == len(members)
+            assert s["reward_mean"] == pytest.approx(np.mean([m["reward"] for m in members]))
+            assert s["shown_rate"] == pytest.approx(shown / len(members))
+            assert s["accept_rate"] == pytest.approx(accepted / shown)
+
+
 def test_transitions_chain_next_obs_and_mark_episode_ends(clean):
     _, _, _, out = clean
     rows = sorted(all_rows(out, "transitions"), key=lambda r: (r["episode_id"], r["step"]))

@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.ipc as ipc
@@ -657,30 +656,32 @@ def decode_details(details: pa.ChunkedArray, transitions: pa.Schema) -> pa.Table
 
 def _reward_stats(counts: PhaseCounts, table: pa.Table, slices: pa.ChunkedArray) -> None:
     """Accumulate [steps, Σ reward, shown, accepted] per checkpoint and per slice value."""
-    frame = pd.DataFrame(
-        {
-            "reward": table["reward"].to_numpy(),
-            "shown": table["c_shown"].to_numpy(),
-            "accepted": table["c_accepted"].to_numpy(),
-            "checkpoint": table["checkpoint"].to_pylist(),
-        }
-    )
+    columns = {
+        "reward": table["reward"],
+        "shown": table["c_shown"],
+        "accepted": table["c_accepted"],
+        "checkpoint": table["checkpoint"],
+    }
     keys = ["checkpoint"]
     flat = slices.combine_chunks() if len(slices) else None
     for i, slice_field in enumerate(slices.type):
         name = f"slice.{slice_field.name}"
-        frame[name] = flat.field(i).to_pylist() if flat is not None else []
+        columns[name] = flat.field(i) if flat is not None else pa.array([], slice_field.type)
         keys.append(name)
+    frame = pa.table(columns)
+    every_row = pc.CountOptions(mode="all")
     for key in keys:
-        grouped = frame.groupby(key, dropna=False).agg(
-            n=("reward", "size"),
-            reward=("reward", "sum"),
-            shown=("shown", "sum"),
-            accepted=("accepted", "sum"),
+        grouped = frame.group_by(key, use_threads=False).aggregate(
+            [
+                ("reward", "count", every_row),
+                ("reward", "sum"),
+                ("shown", "sum"),
+                ("accepted", "sum"),
+            ]
         )
-        for value, row in grouped.iterrows():
-            acc = counts.reward_by.setdefault((key, value), [0, 0.0, 0, 0])
-            acc[0] += int(row["n"])
-            acc[1] += float(row["reward"])
-            acc[2] += int(row["shown"])
-            acc[3] += int(row["accepted"])
+        for row in grouped.to_pylist():
+            acc = counts.reward_by.setdefault((key, row[key]), [0, 0.0, 0, 0])
+            acc[0] += int(row["reward_count"])
+            acc[1] += float(row["reward_sum"])
+            acc[2] += int(row["shown_sum"])
+            acc[3] += int(row["accepted_sum"])

@@ -17,7 +17,7 @@ import multiprocessing
 import os
 import shutil
 from collections import Counter
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -26,7 +26,6 @@ import pyarrow as pa
 import pyarrow.ipc as ipc
 from datasets import DatasetInfo, Features, Value, disable_progress_bars, load_from_disk
 from datasets import Sequence as HFSequence
-from tqdm import tqdm
 
 from pipeline.artifacts import file_sha256
 from pipeline.config import IngestConfig, RewardSpec
@@ -41,6 +40,7 @@ from pipeline.io.assemble import (
     write_stream,
 )
 from pipeline.io.partitions import LATENCY_FIELDS, read_partition
+from pipeline.io.pool import ordered_map
 from pipeline.io.privacy import anonymisation_key, key_fingerprint, validate_drop_fields
 from pipeline.io.readers import discover_sources
 from pipeline.io.scan import ScanResult, ScanSettings, scan_source
@@ -141,22 +141,6 @@ class IngestInputs:
         return IngestInputs(paths, names)
 
 
-def _call(job: tuple[Callable, tuple]) -> Any:
-    fn, args = job
-    return fn(*args)
-
-
-def _map(fn: Callable, items: Iterable[tuple], pool, desc: str, show: bool):
-    """Ordered map over argument tuples: in ``pool`` when there is one and more than one job."""
-    jobs = [(fn, args) for args in items]
-    bar = tqdm(total=len(jobs), desc=desc, unit="part", disable=not show, leave=False)
-    results = map(_call, jobs) if pool is None or len(jobs) <= 1 else pool.imap(_call, jobs)
-    for result in results:
-        bar.update()
-        yield result
-    bar.close()
-
-
 def publish_dataset(path: Path, files: list[Path], features: Features) -> str:
     """Move Arrow stream files (written with ``features.arrow_schema``) into place as the
     shards of an HF dataset, in the layout ``Dataset.save_to_disk`` writes, and return its
@@ -254,7 +238,7 @@ def run_ingest(
 def _run_phases(inputs, config, reward, out, work, settings, key, n_parts, pool, progress):
     """Scan, join and assemble (in ``pool`` if given), then write the datasets."""
     scans: list[ScanResult] = list(
-        _map(
+        ordered_map(
             scan_source,
             ((i, str(p), inputs.names[i], settings) for i, p in enumerate(inputs.paths)),
             pool,
@@ -276,7 +260,7 @@ def _run_phases(inputs, config, reward, out, work, settings, key, n_parts, pool,
     keys = sorted(slice_keys)
 
     counts = PhaseCounts()
-    for c in _map(
+    for c in ordered_map(
         join_partition,
         (
             (p, work, n_parts, inputs.names, space, reward, config.batch_size)
@@ -294,7 +278,7 @@ def _run_phases(inputs, config, reward, out, work, settings, key, n_parts, pool,
     )
     fractions = (config.splits.train, config.splits.validation, config.splits.test)
     episodes: Counter = Counter()
-    for c, report in _map(
+    for c, report in ordered_map(
         assemble_partition,
         (
             (p, work, inputs.names, schemas, keys, fractions, config.batch_size)
