@@ -32,6 +32,13 @@ class FQEConfig(BaseModel):
     patience: int = Field(4, ge=1, description="Checks without improvement before stopping.")
     next_action_samples: int = Field(10, ge=1, description="Sampled a′ ∼ π (continuous).")
     seed: int = Field(0, ge=0, description="Seed.")
+    threads: int = Field(
+        1,
+        ge=1,
+        le=256,
+        description="torch intra-op threads (as [offline.loop].threads: small networks fit "
+        "fastest on one, and a busy machine makes more threads much slower).",
+    )
 
 
 class OPEConfig(BaseModel):

@@ -27,6 +27,7 @@ from evals.ope.config import FQEConfig
 from models.offline.data import Transitions
 from models.offline.networks import ContinuousQ, DiscreteQ
 from models.offline.replay import ObsNormaliser, to_unit_box
+from models.offline.runtime import torch_threads
 
 
 @dataclass
@@ -75,6 +76,13 @@ def fit_fqe(
     policy, train: Transitions, validation: Transitions | None, config: FQEConfig
 ) -> FQEResult:
     """Fit Q^π on ``train``; stop when the validation TD error stops improving."""
+    with torch_threads(config.threads):
+        return _fit_fqe(policy, train, validation, config)
+
+
+def _fit_fqe(
+    policy, train: Transitions, validation: Transitions | None, config: FQEConfig
+) -> FQEResult:
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     normaliser = policy.normaliser

@@ -37,7 +37,7 @@ from models.offline.data import ActionSpace, Transitions
 from models.offline.iql import IQL
 from models.offline.policy import OfflinePolicy, policy_network
 from models.offline.replay import ObsNormaliser, ReplayTensors
-from models.offline.runtime import keep_large_allocations
+from models.offline.runtime import keep_large_allocations, torch_threads
 
 STATE_FILE = "training_state.safetensors"
 META_FILE = "training_state.json"
@@ -87,12 +87,8 @@ def fit(
     if len(data) == 0:
         raise ValueError("no transitions to train on")
     keep_large_allocations()
-    threads = torch.get_num_threads()
-    torch.set_num_threads(loop.threads)
-    try:
+    with torch_threads(loop.threads):
         return _fit(algo, data, config, loop, metrics_path, resume_dir, progress, on_log)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _fit(
