@@ -37,7 +37,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-SHOWN = ("dm", "is", "wis", "pdis", "dr", "wdr")
+SHOWN = ("dm", "is", "wis", "pdis", "dr", "wdr", "dr_tuned")
 ERROR_TARGETS = {"dr": 0.05, "wdr": 0.05, "dm": 0.10}
 COVERAGE_RANGE = (0.90, 0.99)
 LOWER_BOUND_TARGET = 0.95

@@ -393,7 +393,8 @@ def print_policy_truth(sim: dict[str, Any], policies: dict[str, Path], file=None
 def print_ope_summary(
     sim: dict[str, Any], ope_dir: Path, policies: dict[str, Path], file=None
 ) -> None:
-    """DM/FQE, WIS, DR and WDR with intervals per target, next to the simulator's true value."""
+    """DM/FQE, WIS, DR, WDR and DR-TUNED with intervals per target, next to the simulator's
+    true value."""
     from models.offline.policy import OfflinePolicy
     from pipeline.simulate.generate import world_from_manifest
 
@@ -407,10 +408,7 @@ def print_ope_summary(
         f"off-policy estimates ({first['level']:.0%} bootstrap {interval} intervals, held-out "
         "episodes) vs exact true value:\n"
     )
-    w(
-        f"  {'target':<20} {'true':>8}"
-        + "".join(f"{m.upper():>27}" for m in ("dm", "wis", "dr", "wdr"))
-    )
+    w(f"  {'target':<20} {'true':>8}" + "".join(f"{m.upper():>27}" for m in DEMO_ESTIMATORS))
     w("\n")
     for target, r in report.items():
         if target.startswith("current:"):
@@ -418,7 +416,7 @@ def print_ope_summary(
         else:
             true = world.true_value(OfflinePolicy.from_pretrained(policies[target]))
         cells = []
-        for m in ("dm", "wis", "dr", "wdr"):
+        for m in DEMO_ESTIMATORS:
             e = r["estimates"][m]
             cells.append(f"{e['value']:+.3f} [{e['ci_low']:+.3f},{e['ci_high']:+.3f}]")
         w(f"  {target:<20} {true:>+8.3f}" + "".join(f"{c:>27}" for c in cells) + "\n")
@@ -428,6 +426,7 @@ def print_ope_summary(
 
 
 DEMO_STEPS = 2000
+DEMO_ESTIMATORS = ("dm", "wis", "dr", "wdr", "dr_tuned")
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

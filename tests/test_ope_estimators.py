@@ -15,6 +15,7 @@ from evals.ope.estimators import (
     dr_estimate,
     is_estimate,
     pdis_estimate,
+    tuned_dr_estimate,
     wdr_estimate,
     wis_estimate,
     wpdis_estimate,
@@ -204,6 +205,42 @@ def test_is_pdis_dr_are_unbiased_over_many_datasets():
     wrong = simulate(problem, 4000, rng, exact_q=False)
     assert abs(dm_estimate(wrong).value - truth) > 0.5  # the wrong model alone is biased
     assert abs(wdr_estimate(wrong, gamma).value - truth) < 0.1
+
+
+def test_tuned_dr_keeps_dr_when_weights_are_light():
+    """Weights never above 1: nothing to clip, tuned DR is DR itself."""
+    problem = tabular_problem(seed=5)
+    p, r, pi, mu, q, start, gamma, horizon, truth = problem
+    same = (p, r, mu, mu, q, start, gamma, horizon, truth)  # target = behaviour: every ratio 1
+    ep = simulate(same, 300, np.random.default_rng(6))
+    est, clip = tuned_dr_estimate(ep, gamma)
+    assert np.isinf(clip) and est.value == dr_estimate(ep, gamma).value
+
+
+def test_tuned_dr_trades_a_little_bias_for_much_less_error_under_heavy_weights():
+    """A near-deterministic target against a behaviour that rarely takes its actions, with a
+    wrong value model (Q + 0.7): over many datasets the MSE-tuned clipping has a much lower RMSE
+    than DR, and its bias stays a fraction of DR's RMSE."""
+    problem = tabular_problem(seed=7)
+    p, r, pi, mu, q, start, gamma, horizon, truth = problem
+    greedy = np.eye(pi.shape[1])[pi.argmax(1)] * 0.98 + 0.01
+    rare = np.eye(mu.shape[1])[pi.argmax(1)] * 0.15 + (1 - 0.15) / (mu.shape[1] - 1) * (
+        1 - np.eye(mu.shape[1])[pi.argmax(1)]
+    )
+    q_greedy = np.zeros_like(q)
+    for t in range(horizon - 1, -1, -1):
+        q_greedy[t] = r + gamma * p @ (greedy * q_greedy[t + 1]).sum(1)
+    truth = float(start @ (greedy * q_greedy[0]).sum(1))
+    heavy = (p, r, greedy, rare, q_greedy, start, gamma, horizon, truth)
+    rng = np.random.default_rng(8)
+    dr_err, tuned_err = [], []
+    for _ in range(300):
+        ep = simulate(heavy, 100, rng, exact_q=False)
+        dr_err.append(dr_estimate(ep, gamma).value - truth)
+        tuned_err.append(tuned_dr_estimate(ep, gamma)[0].value - truth)
+    rmse = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
+    assert rmse(tuned_err) < 0.7 * rmse(dr_err)
+    assert abs(np.mean(tuned_err)) < 0.5 * rmse(dr_err)
 
 
 def test_pad_episodes_handles_variable_lengths():

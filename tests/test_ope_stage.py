@@ -22,7 +22,7 @@ SMALL = (
     + "[ope]\nresamples = 200\nclone_steps = 100\n"
     "[ope.fqe]\nhidden_sizes = [16]\nsteps = 200\nmin_steps = 0\neval_every = 50\n"
 )
-ESTIMATORS = {"dm", "is", "wis", "pdis", "wpdis", "dr", "wdr"}
+ESTIMATORS = {"dm", "is", "wis", "pdis", "wpdis", "dr", "wdr", "dr_tuned"}
 
 
 @pytest.fixture(scope="module")

@@ -122,6 +122,29 @@ def wdr_estimate(ep: Episodes, gamma: float) -> Estimate:
     return Estimate("wdr", numerator, np.concatenate([w, w_prev], axis=1))
 
 
+def tuned_dr_estimate(ep: Episodes, gamma: float, z: float = 2.0) -> tuple[Estimate, float]:
+    """DR with its cumulative weights clipped at the threshold that minimises an estimate of
+    its mean squared error, se_c² + b_c², over the grid c = 1, 2, 4, … up to the largest
+    weight, then no clip. The bias b_c is estimated as MAGIC does (Thomas & Brunskill 2016,
+    §6): the distance from DR_c to the interval DR ± z·se of unclipped (unbiased) DR, 0 inside
+    it. Heavy weights are clipped when the variance they add is larger than the bias their
+    clipping can be shown to cost. Returns the estimate (method 'dr_tuned') and the chosen
+    threshold (inf: no clip)."""
+    top = float(ep.cumulative_weights().max(initial=1.0))
+    grid = [2.0**k for k in range(int(np.ceil(np.log2(max(top, 1.0)))))] + [np.inf]
+    candidates = [dr_estimate(ep if np.isinf(c) else clip_ratios(ep, c), gamma) for c in grid]
+    se = np.array([_standard_error(est.per_episode()) for est in candidates])
+    values = np.array([est.value for est in candidates])
+    bias = np.maximum(np.abs(values - values[-1]) - z * se[-1], 0.0)
+    best = int(np.argmin(se**2 + bias**2))
+    chosen = candidates[best]
+    return Estimate("dr_tuned", chosen.numerator, chosen.denominator), grid[best]
+
+
+def _standard_error(values: np.ndarray) -> float:
+    return float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else 0.0
+
+
 def clip_ratios(ep: Episodes, max_weight: float) -> Episodes:
     """Episodes whose cumulative weights are capped at ``max_weight`` (per-step ratios rescaled
     so that w_t = min(w_t, c)). Lowers variance; the bias it buys is reported by

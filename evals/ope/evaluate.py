@@ -27,6 +27,7 @@ from evals.ope.estimators import (
     dr_estimate,
     is_estimate,
     pdis_estimate,
+    tuned_dr_estimate,
     wdr_estimate,
     wis_estimate,
     wpdis_estimate,
@@ -45,7 +46,7 @@ PROB_FLOOR = 1e-12
 FQE_STOPPING_FRACTION = 0.1
 
 
-ESTIMATORS = ("dm", "is", "wis", "pdis", "wpdis", "dr", "wdr")
+ESTIMATORS = ("dm", "is", "wis", "pdis", "wpdis", "dr", "wdr", "dr_tuned")
 
 
 @dataclass
@@ -133,6 +134,7 @@ def all_estimates(ep: Episodes, gamma: float) -> dict[str, Estimate]:
         "wpdis": wpdis_estimate(ep, gamma),
         "dr": dr_estimate(ep, gamma),
         "wdr": wdr_estimate(ep, gamma),
+        "dr_tuned": tuned_dr_estimate(ep, gamma)[0],
     }
 
 
@@ -228,6 +230,8 @@ def evaluate_target(
             ep, config.max_weight, float(np.abs(test.reward).max(initial=0.0)), config.fqe.gamma
         )
         ep = clip_ratios(ep, config.max_weight)
+    tuned_clip = tuned_dr_estimate(ep, config.fqe.gamma)[1]
+    diagnostics["dr_tuned_clip"] = None if np.isinf(tuned_clip) else tuned_clip
     estimates, per_episode = {}, {}
     for k, (name, est) in enumerate(all_estimates(ep, config.fqe.gamma).items()):
         boot = bootstrap_values(est, config.resamples, seed=config.seed + k)

@@ -43,7 +43,7 @@ from pipeline.runner import Stage, StageContext
 from pipeline.stages.offline import ALGORITHMS, stage_name
 from pipeline.transitions import load_transitions
 
-REPORT_ESTIMATORS = ("dm", "wis", "dr", "wdr")
+REPORT_ESTIMATORS = ("dm", "wis", "dr", "wdr", "dr_tuned")
 EVALUATION_SPLITS = ("validation", "test")
 INTERVAL_TEXT = {
     "normal": "estimate ± z·bootstrap standard error",
@@ -192,7 +192,12 @@ def write_report(
             f"Support violation {diag.get('support_violation', float('nan')):.2%}. FQE "
             f"validation TD error {diag['fqe_validation_td_error']:.4g} (targets' variance "
             f"{diag['fqe_validation_target_var']:.4g}) after {diag['fqe_steps']} steps "
-            "(mean over folds)."
+            "(mean over folds). DR_TUNED clips cumulative weights at "
+            + (
+                "nothing (the data showed no need)."
+                if diag["dr_tuned_clip"] is None
+                else f"{diag['dr_tuned_clip']:g} (the least estimated MSE)."
+            )
         )
         if "clipping_bias_bound" in diag:
             lines.append(
