@@ -459,15 +459,17 @@ def main() -> None:
                     f"{100 * below:.0f}% < {100 * LOWER_BOUND_TARGET:.0f}%"
                 )
 
-    print(f"\nranking of {len(policies)} candidates by DR: {', '.join(policies)}")
+    print(f"\nranking of {len(policies)} candidates: {', '.join(policies)}")
     print(f"{'evaluation data':<34}{'Spearman':>9}{'picked':>10}{'regret@1':>10}")
     for split in evaluations:
-        rho, picked, regret = ranking({n: acc[split][n]["est"]["dr"] for n in policies}, truth)
-        print(f"{split:<34}{rho:>9.3f}{picked:>10}{regret:>10.4f}")
+        for method in ("dr", "dr_tuned"):
+            estimated = {n: acc[split][n]["est"][method] for n in policies}
+            rho, picked, regret = ranking(estimated, truth)
+            print(f"{f'{split}, {method.upper()}':<34}{rho:>9.3f}{picked:>10}{regret:>10.4f}")
     per_seed = [ranking({n: calib[n]["dr"][s] for n in policies}, truth) for s in range(seeds)]
     rhos, regrets = [r[0] for r in per_seed], [r[2] for r in per_seed]
     print(
-        f"{f'calibration draws (mean of {seeds})':<34}{np.mean(rhos):>9.3f}{'':>10}"
+        f"{f'calibration draws (mean of {seeds}), DR':<34}{np.mean(rhos):>9.3f}{'':>10}"
         f"{np.mean(regrets):>10.4f}   (regret 0 in {100 * np.mean(np.array(regrets) == 0):.0f}%)"
     )
     print(f"\nexact optimum {world.optimal_value():.3f}; total {time.perf_counter() - start:.0f}s")
