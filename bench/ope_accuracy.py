@@ -311,7 +311,9 @@ def main() -> None:
     policies = candidate_policies(train, world, budget.policy_steps)
     truth = dict(zip(policies, world.true_values(list(policies.values())), strict=True))
     fqe_config = FQEConfig(
-        gamma=PIPELINE_GAMMA, steps=budget.fqe_steps, min_steps=min(2000, budget.fqe_steps // 2)
+        gamma=PIPELINE_GAMMA,
+        steps=budget.fqe_steps,
+        min_steps=min(FQEConfig().min_steps, budget.fqe_steps // 2),
     )
     config = OPEConfig(resamples=budget.resamples, fqe=fqe_config)
     fqes = {}
@@ -460,16 +462,16 @@ def main() -> None:
                 )
 
     print(f"\nranking of {len(policies)} candidates: {', '.join(policies)}")
-    print(f"{'evaluation data':<34}{'Spearman':>9}{'picked':>10}{'regret@1':>10}")
+    print(f"{'evaluation data':<40}{'Spearman':>9}{'picked':>10}{'regret@1':>10}")
     for split in evaluations:
         for method in ("dr", "dr_tuned"):
             estimated = {n: acc[split][n]["est"][method] for n in policies}
             rho, picked, regret = ranking(estimated, truth)
-            print(f"{f'{split}, {method.upper()}':<34}{rho:>9.3f}{picked:>10}{regret:>10.4f}")
+            print(f"{f'{split}, {method.upper()}':<40}{rho:>9.3f}{picked:>10}{regret:>10.4f}")
     per_seed = [ranking({n: calib[n]["dr"][s] for n in policies}, truth) for s in range(seeds)]
     rhos, regrets = [r[0] for r in per_seed], [r[2] for r in per_seed]
     print(
-        f"{f'calibration draws (mean of {seeds}), DR':<34}{np.mean(rhos):>9.3f}{'':>10}"
+        f"{f'calibration draws (mean of {seeds}), DR':<40}{np.mean(rhos):>9.3f}{'':>10}"
         f"{np.mean(regrets):>10.4f}   (regret 0 in {100 * np.mean(np.array(regrets) == 0):.0f}%)"
     )
     print(f"\nexact optimum {world.optimal_value():.3f}; total {time.perf_counter() - start:.0f}s")

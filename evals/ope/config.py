@@ -16,10 +16,11 @@ class FQEConfig(BaseModel):
     batch_size: int = Field(256, ge=1, description="Transitions per step.")
     steps: int = Field(4000, ge=1, description="Maximum gradient steps.")
     min_steps: int = Field(
-        2000,
+        1000,
         ge=0,
-        description="Steps before early stopping may end the fit (values must first "
-        "propagate over the horizon).",
+        description="Steps before early stopping may end the fit: values must first propagate "
+        "over the horizon, while longer fits let greedy targets' rarely logged actions drift "
+        "up (DM on the simulator: CQL +15% at 2000 steps, +24% at 6000, +7% at 1250).",
     )
     tau: float = Field(
         0.05,
