@@ -11,6 +11,7 @@ from evals.ope.evaluate import cross_fit_folds, evaluate_target, unit_hash
 from evals.ope.fqe import FQEResult
 from models.offline.data import ActionSpace, Transitions
 from models.offline.replay import ObsNormaliser
+from pipeline.simulate.control import MAX_TORQUE, PENDULUM, make_control_dataset
 
 N_ACTIONS = 3
 
@@ -97,3 +98,38 @@ def test_each_fold_is_corrected_by_a_model_fitted_without_it(monkeypatch):
     first = np.r_[True, evaluated.episode[1:] != evaluated.episode[:-1]]
     assert result.estimates["dm"]["value"] == pytest.approx((fold[first] + 1).mean())
     assert result.estimates["dm"]["n"] == 400
+
+
+class UniformTorque:
+    """π(a|s) = 1/4 on [−2, 2]: Pendulum's random behaviour, as a continuous target."""
+
+    def __init__(self, obs: np.ndarray) -> None:
+        self.normaliser = ObsNormaliser.fit(obs)
+
+    def log_prob(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        return np.full(len(obs), np.log(1.0 / (2 * MAX_TORQUE)))
+
+    def sample(self, obs: np.ndarray, seed: int | None = None) -> np.ndarray:
+        rng = np.random.default_rng(seed)
+        return rng.uniform(-MAX_TORQUE, MAX_TORQUE, (len(obs), 1)).astype(np.float32)
+
+
+def test_continuous_actions_with_time_limit_cut_offs():
+    """Pendulum's random data evaluated for the behaviour itself: every density ratio is 1, so
+    IS, WIS and PDIS are the mean logged return exactly; every episode ends at the time limit
+    (truncated, with its final obs), which the diagnostics report and DR completes with V̂(s′)."""
+    data = make_control_dataset(PENDULUM, "random", 600, seed=0)
+    target = UniformTorque(data.obs)
+    config = OPEConfig(
+        folds=2,
+        resamples=50,
+        fqe=FQEConfig(gamma=0.9, hidden_sizes=[16], steps=20, min_steps=0, next_action_samples=2),
+    )
+    result = evaluate_target(target, data, np.ones(len(data), bool), config)
+    mean_return = data.episode_returns(0.9).mean()
+    for name in ("is", "wis", "pdis"):
+        assert result.estimates[name]["value"] == pytest.approx(mean_return, rel=1e-9)
+    assert result.diagnostics["cut_off_fraction"] == 1.0 and result.diagnostics["folds"] == 2
+    assert result.diagnostics["ess"] == pytest.approx(data.n_episodes)
+    assert any("cut off" in w for w in result.warnings)
+    assert np.isfinite(result.estimates["dr"]["value"])

@@ -75,9 +75,10 @@ def warnings_for(diag: dict[str, Any]) -> list[str]:
         )
     if diag.get("cut_off_fraction", 0.0) > MAX_CUT_OFF_FRACTION:
         out.append(
-            f"{diag['cut_off_fraction']:.1%} of episodes were cut off before they ended (the log "
-            "window closed): IS/WIS/PDIS/WPDIS count only their logged rewards and lean towards "
-            "0; DM/DR/WDR complete them with the value model"
+            f"{diag['cut_off_fraction']:.1%} of episodes were cut off before they ended "
+            "(truncated: the log window closed or a time limit hit): IS/WIS/PDIS/WPDIS count "
+            "only their logged rewards and lean towards 0; DM/DR/WDR complete them with the "
+            "value model"
         )
     if diag.get("behaviour_source") == "bc_estimate":
         out.append(
