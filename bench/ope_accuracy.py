@@ -292,6 +292,7 @@ def main() -> None:
         best_truncation,
         bootstrap_values,
         empirical_bernstein_lower_bound,
+        interval_hull,
         normal_interval,
         percentile_interval,
         truncated_lower_bound,
@@ -385,7 +386,18 @@ def main() -> None:
         thresholds[name] = best_truncation(x, 1.0 - LEVEL, n_held_out)
     methods = ("normal", "percentile", "bca")
     calib = {
-        name: {k: [] for k in ("dr", "eb", "trunc", *(f"{m}_{e}" for m in methods for e in "lh"))}
+        name: {
+            k: []
+            for k in (
+                "dr",
+                "eb",
+                "trunc",
+                "tuned",
+                "tuned_l",
+                "tuned_h",
+                *(f"{m}_{e}" for m in methods for e in "lh"),
+            )
+        }
         for name in policies
     }
     for seed in range(seeds):
@@ -403,6 +415,14 @@ def main() -> None:
             x = shifted_is_values(ep, PIPELINE_GAMMA, g_lo)
             c = calib[name]
             c["dr"].append(est["dr"].value)
+            tuned = est["dr_tuned"]
+            tuned_ci = interval_hull(
+                normal_interval(tuned, bootstrap_values(tuned, budget.resamples, seed), LEVEL),
+                intervals["normal"],
+            )
+            c["tuned"].append(tuned.value)
+            c["tuned_l"].append(tuned_ci.low)
+            c["tuned_h"].append(tuned_ci.high)
             for method, ci in intervals.items():
                 c[f"{method}_l"].append(ci.low)
                 c[f"{method}_h"].append(ci.high)
@@ -422,13 +442,15 @@ def main() -> None:
     print(
         f"DR's 95% intervals: 'covered' is the share of seeds whose interval holds the truth "
         f"(normal = DR ± 1.96·bootstrap SE, the ope stage's default '{config.interval}' is "
-        "checked), 'width' the mean width."
+        "checked), 'width' the mean width. DR_TUNED: RMSE over the seeds and the coverage of "
+        "its interval as the ope stage reports it (the hull of its own normal interval and "
+        "DR's)."
     )
     print(
         f"{'target':<10}{'truth':>8}{'DR mean':>9}{'DR sd':>8}"
         + "".join(f"{m + ' covered':>19}" for m in methods)
         + f"{'width':>8}{'EB below':>9}{'EB mean':>11}{'trunc below':>12}{'trunc mean':>11}"
-        f"{'c':>9}"
+        f"{'c':>9}{'DR_TUNED rmse':>15}{'normal covered':>16}"
     )
     for name, c in calib.items():
         v = truth[name]
@@ -440,12 +462,14 @@ def main() -> None:
         }
         width = np.mean(np.array(c[f"{config.interval}_h"]) - np.array(c[f"{config.interval}_l"]))
         eb_below, trunc_below = float((eb <= v).mean()), float((trunc <= v).mean())
+        tuned_rmse = float(np.sqrt(np.mean((np.array(c["tuned"]) - v) ** 2)))
+        tuned_cover = float(((np.array(c["tuned_l"]) <= v) & (v <= np.array(c["tuned_h"]))).mean())
         print(
             f"{name:<10}{v:>8.3f}{dr.mean():>9.3f}{dr.std(ddof=1):>8.3f}"
             + "".join(f"{100 * covered[m]:>18.0f}%" for m in methods)
             + f"{width:>8.3f}{100 * eb_below:>8.0f}%"
             f"{eb.mean():>11.3g}{100 * trunc_below:>11.0f}%{trunc.mean():>11.3f}"
-            f"{thresholds[name]:>9.3g}"
+            f"{thresholds[name]:>9.3g}{tuned_rmse:>15.3f}{100 * tuned_cover:>15.0f}%"
         )
         chosen = covered[config.interval]
         if not COVERAGE_RANGE[0] <= chosen <= COVERAGE_RANGE[1]:

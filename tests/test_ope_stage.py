@@ -157,3 +157,15 @@ def test_without_logged_propensities_bc_estimates_the_behaviour(tmp_path):
     assert all(
         any("behaviour cloning" in w for w in r["warnings"]) for r in report["targets"].values()
     )
+
+
+def test_tuned_dr_interval_contains_drs(ope_artifact):
+    """Tuned DR's bootstrap cannot see the bias its clipping buys, so its reported interval is
+    widened to contain unbiased DR's (and its own point estimate)."""
+    report = json.loads((ope_artifact / "ope_report.json").read_text())["targets"]
+    for r in report.values():
+        dr, tuned = r["estimates"]["dr"], r["estimates"]["dr_tuned"]
+        for kind in ("normal", "percentile", "bca"):
+            assert tuned[f"{kind}_low"] <= dr[f"{kind}_low"]
+            assert tuned[f"{kind}_high"] >= dr[f"{kind}_high"]
+        assert tuned["ci_low"] <= tuned["value"] <= tuned["ci_high"]

@@ -34,8 +34,10 @@ from evals.ope.estimators import (
 )
 from evals.ope.fqe import FQEResult, fit_fqe
 from evals.ope.intervals import (
+    Interval,
     bca_interval,
     bootstrap_values,
+    interval_hull,
     normal_interval,
     percentile_interval,
 )
@@ -233,6 +235,7 @@ def evaluate_target(
     tuned_clip = tuned_dr_estimate(ep, config.fqe.gamma)[1]
     diagnostics["dr_tuned_clip"] = None if np.isinf(tuned_clip) else tuned_clip
     estimates, per_episode = {}, {}
+    dr_intervals: dict[str, Interval] = {}
     for k, (name, est) in enumerate(all_estimates(ep, config.fqe.gamma).items()):
         boot = bootstrap_values(est, config.resamples, seed=config.seed + k)
         intervals = {
@@ -240,6 +243,10 @@ def evaluate_target(
             "percentile": percentile_interval(boot, config.level),
             "bca": bca_interval(est, boot, config.level),
         }
+        if name == "dr":
+            dr_intervals.update(intervals)
+        if name == "dr_tuned":  # its bootstrap cannot see the clipping's bias: widen to DR's
+            intervals = {k: interval_hull(v, dr_intervals[k]) for k, v in intervals.items()}
         chosen = intervals[config.interval]
         estimates[name] = {
             "value": est.value,

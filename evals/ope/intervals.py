@@ -90,6 +90,14 @@ def normal_interval(estimate: Estimate, boot: np.ndarray, level: float) -> Inter
     return Interval(estimate.value - z * se, estimate.value + z * se, level, "bootstrap_normal")
 
 
+def interval_hull(inner: Interval, outer: Interval) -> Interval:
+    """The smallest interval containing both: how a biased, low-variance estimate (tuned DR)
+    borrows the coverage of an unbiased one whose bootstrap sees no bias (DR)."""
+    return Interval(
+        min(inner.low, outer.low), max(inner.high, outer.high), inner.level, inner.method
+    )
+
+
 def bca_interval(estimate: Estimate, boot: np.ndarray, level: float) -> Interval:
     """Bias-corrected and accelerated percentile interval (Efron 1987; Efron & Tibshirani 1993,
     §14.3): bias z0 = Φ⁻¹(P(θ* < θ̂)), acceleration a from the jackknife
