@@ -37,8 +37,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-SHOWN = ("dm", "is", "wis", "pdis", "dr", "wdr", "dr_tuned")
-ERROR_TARGETS = {"dr": 0.05, "wdr": 0.05, "dm": 0.10}
+SHOWN = ("dm", "is", "wis", "pdis", "dr", "wdr", "dr_tuned", "mdr")
+ERROR_TARGETS = {"dr": 0.05, "wdr": 0.05, "mdr": 0.05, "dm": 0.10}
 COVERAGE_RANGE = (0.90, 0.99)
 LOWER_BOUND_TARGET = 0.95
 LEVEL = 0.95
@@ -137,6 +137,7 @@ def fresh_sessions(world, n: int, rng: np.random.Generator):
     next_obs = np.zeros_like(flat["obs"])
     next_obs[:-1][same_next[:-1]] = flat["obs"][1:][same_next[:-1]]
     action = flat["action"].astype(np.int64)
+    names = np.array(world.checkpoint_names, dtype=object)
     return Transitions(
         obs=flat["obs"],
         action=action,
@@ -149,6 +150,7 @@ def fresh_sessions(world, n: int, rng: np.random.Generator):
         action_space=ActionSpace("discrete", n=flat["probs"].shape[1]),
         propensity=flat["probs"][np.arange(rows), action],
         action_probs=flat["probs"],
+        info={"checkpoint": names[checkpoint[flat["session"]]]},
     )
 
 
@@ -176,28 +178,59 @@ def candidate_policies(train, world, steps: int) -> dict[str, Any]:
     return policies
 
 
-def estimates_on(target, fqe, data, config):
-    """Every estimator of ``evals.ope`` on ``data`` with a fixed FQE: (estimates, episodes)."""
+def fit_models(policy, train, validation, config):
+    """FQE (validation for early stopping) and the state-ratio model, both on ``train``."""
+    from evals.ope.evaluate import step_ratios
+    from evals.ope.fqe import fit_fqe
+    from evals.ope.marginal import fit_state_ratio
+
+    fqe = fit_fqe(policy, train, validation, config.fqe)
+    ratio = step_ratios(policy, train)[0]
+    state_ratio = fit_state_ratio(
+        train.obs,
+        train.info["checkpoint"],
+        train.episode,
+        ratio,
+        policy.normaliser,
+        config.state_ratio,
+    )
+    return fqe, state_ratio
+
+
+def estimates_on(target, models, data, config):
+    """Every estimator of ``evals.ope`` on ``data`` with fixed (FQE, state-ratio) models:
+    (estimates, episodes)."""
     from evals.ope.episodes import pad_episodes
     from evals.ope.evaluate import all_estimates, model_values, step_ratios
+    from evals.ope.marginal import step_positions
 
+    fqe, state_ratio = models
     ratio, pi, _, _ = step_ratios(target, data)
     values = model_values(fqe, target, data, pi, config.fqe.next_action_samples, config.seed)
-    ep = pad_episodes(data.episode, data.reward, ratio, *values)
+    w_hat = state_ratio(data.obs, data.info["checkpoint"], step_positions(data.episode))
+    ep = pad_episodes(data.episode, data.reward, ratio, *values, w_hat)
     return all_estimates(ep, config.fqe.gamma), ep
 
 
 def cross_fitted_estimates_on(target, data, evaluate, config):
-    """As the ope stage does: FQE cross-fitted over ``config.folds`` folds of the held-out rows
-    (each fold's model fitted on train and the other folds), every estimator on the held-out
-    rows."""
+    """As the ope stage does: FQE and the state ratios cross-fitted over ``config.folds`` folds
+    of the held-out rows (each fold's models fitted on train and the other folds), every
+    estimator on the held-out rows."""
     from evals.ope.episodes import pad_episodes
     from evals.ope.evaluate import all_estimates, cross_fitted_values, step_ratios
 
-    q_hat, v_hat, continuation, _ = cross_fitted_values(target, data, evaluate, config)
+    cf = cross_fitted_values(target, data, evaluate, config)
     held_out = data.subset(evaluate)
     ratio, _, _, _ = step_ratios(target, held_out)
-    ep = pad_episodes(held_out.episode, held_out.reward, ratio, q_hat, v_hat, continuation)
+    ep = pad_episodes(
+        held_out.episode,
+        held_out.reward,
+        ratio,
+        cf.q_hat,
+        cf.v_hat,
+        cf.continuation,
+        cf.state_ratio,
+    )
     return all_estimates(ep, config.fqe.gamma), ep
 
 
@@ -286,7 +319,6 @@ def main() -> None:
     import torch
 
     from evals.ope.config import FQEConfig, OPEConfig
-    from evals.ope.fqe import fit_fqe
     from evals.ope.intervals import (
         bca_interval,
         best_truncation,
@@ -317,13 +349,14 @@ def main() -> None:
         min_steps=min(FQEConfig().min_steps, budget.fqe_steps // 2),
     )
     config = OPEConfig(resamples=budget.resamples, fqe=fqe_config)
-    fqes = {}
+    models = {}
     for name, policy in policies.items():
         t0 = time.perf_counter()
-        fqes[name] = fit_fqe(policy, train, validation, fqe_config)
+        models[name] = fit_models(policy, train, validation, config)
+        fqe = models[name][0]
         print(
-            f"FQE {name}: {fqes[name].steps} steps, validation TD "
-            f"{fqes[name].validation_td_error:.4f} ({time.perf_counter() - t0:.0f}s)",
+            f"FQE + state ratio {name}: {fqe.steps} FQE steps, validation TD "
+            f"{fqe.validation_td_error:.4f} ({time.perf_counter() - t0:.0f}s)",
             flush=True,
         )
 
@@ -337,13 +370,13 @@ def main() -> None:
             if data is None:
                 est, ep = cross_fitted_estimates_on(policy, logs, held_out, config)
             else:
-                est, ep = estimates_on(policy, fqes[name], data, config)
+                est, ep = estimates_on(policy, models[name], data, config)
             w = ep.cumulative_weights()[:, -1]
             acc[split][name] = {
                 "est": {m: est[m].value for m in SHOWN},
                 "ess": float(w.sum() ** 2 / (w**2).sum()),
                 "n": ep.n,
-                "td": fqes[name].validation_td_error,
+                "td": models[name][0].validation_td_error,
             }
     checked = [n for n in policies if n not in ("bc", "uniform")]
     missed: list[str] = []
@@ -381,7 +414,7 @@ def main() -> None:
     )
     thresholds = {}
     for name, policy in policies.items():
-        _, ep = estimates_on(policy, fqes[name], threshold_data, config)
+        _, ep = estimates_on(policy, models[name], threshold_data, config)
         x = shifted_is_values(ep, PIPELINE_GAMMA, g_lo)
         thresholds[name] = best_truncation(x, 1.0 - LEVEL, n_held_out)
     methods = ("normal", "percentile", "bca")
@@ -395,6 +428,9 @@ def main() -> None:
                 "tuned",
                 "tuned_l",
                 "tuned_h",
+                "mdr",
+                "mdr_l",
+                "mdr_h",
                 *(f"{m}_{e}" for m in methods for e in "lh"),
             )
         }
@@ -405,7 +441,7 @@ def main() -> None:
             world, n_held_out, np.random.default_rng([world.config.seed, 1000, seed])
         )
         for name, policy in policies.items():
-            est, ep = estimates_on(policy, fqes[name], data, config)
+            est, ep = estimates_on(policy, models[name], data, config)
             boot = bootstrap_values(est["dr"], budget.resamples, seed=seed)
             intervals = {
                 "normal": normal_interval(est["dr"], boot, LEVEL),
@@ -423,6 +459,11 @@ def main() -> None:
             c["tuned"].append(tuned.value)
             c["tuned_l"].append(tuned_ci.low)
             c["tuned_h"].append(tuned_ci.high)
+            mdr = est["mdr"]
+            mdr_ci = normal_interval(mdr, bootstrap_values(mdr, budget.resamples, seed), LEVEL)
+            c["mdr"].append(mdr.value)
+            c["mdr_l"].append(mdr_ci.low)
+            c["mdr_h"].append(mdr_ci.high)
             for method, ci in intervals.items():
                 c[f"{method}_l"].append(ci.low)
                 c[f"{method}_h"].append(ci.high)
@@ -444,13 +485,15 @@ def main() -> None:
         f"(normal = DR ± 1.96·bootstrap SE, the ope stage's default '{config.interval}' is "
         "checked), 'width' the mean width. DR_TUNED: RMSE over the seeds and the coverage of "
         "its interval as the ope stage reports it (the hull of its own normal interval and "
-        "DR's)."
+        "DR's). MDR: bias, sd and RMSE over the seeds and the coverage of its normal interval "
+        "(its state-ratio model fixed, as FQE is)."
     )
     print(
         f"{'target':<10}{'truth':>8}{'DR mean':>9}{'DR sd':>8}"
         + "".join(f"{m + ' covered':>19}" for m in methods)
         + f"{'width':>8}{'EB below':>9}{'EB mean':>11}{'trunc below':>12}{'trunc mean':>11}"
         f"{'c':>9}{'DR_TUNED rmse':>15}{'normal covered':>16}"
+        f"{'MDR bias':>10}{'MDR sd':>8}{'MDR rmse':>10}{'normal covered':>16}"
     )
     for name, c in calib.items():
         v = truth[name]
@@ -464,12 +507,16 @@ def main() -> None:
         eb_below, trunc_below = float((eb <= v).mean()), float((trunc <= v).mean())
         tuned_rmse = float(np.sqrt(np.mean((np.array(c["tuned"]) - v) ** 2)))
         tuned_cover = float(((np.array(c["tuned_l"]) <= v) & (v <= np.array(c["tuned_h"]))).mean())
+        mdr = np.array(c["mdr"])
+        mdr_cover = float(((np.array(c["mdr_l"]) <= v) & (v <= np.array(c["mdr_h"]))).mean())
         print(
             f"{name:<10}{v:>8.3f}{dr.mean():>9.3f}{dr.std(ddof=1):>8.3f}"
             + "".join(f"{100 * covered[m]:>18.0f}%" for m in methods)
             + f"{width:>8.3f}{100 * eb_below:>8.0f}%"
             f"{eb.mean():>11.3g}{100 * trunc_below:>11.0f}%{trunc.mean():>11.3f}"
             f"{thresholds[name]:>9.3g}{tuned_rmse:>15.3f}{100 * tuned_cover:>15.0f}%"
+            f"{mdr.mean() - v:>+10.3f}{mdr.std(ddof=1):>8.3f}"
+            f"{np.sqrt(np.mean((mdr - v) ** 2)):>10.3f}{100 * mdr_cover:>15.0f}%"
         )
         chosen = covered[config.interval]
         if not COVERAGE_RANGE[0] <= chosen <= COVERAGE_RANGE[1]:
@@ -488,16 +535,20 @@ def main() -> None:
     print(f"\nranking of {len(policies)} candidates: {', '.join(policies)}")
     print(f"{'evaluation data':<40}{'Spearman':>9}{'picked':>10}{'regret@1':>10}")
     for split in evaluations:
-        for method in ("dr", "dr_tuned"):
+        for method in ("dr", "dr_tuned", "mdr"):
             estimated = {n: acc[split][n]["est"][method] for n in policies}
             rho, picked, regret = ranking(estimated, truth)
             print(f"{f'{split}, {method.upper()}':<40}{rho:>9.3f}{picked:>10}{regret:>10.4f}")
-    per_seed = [ranking({n: calib[n]["dr"][s] for n in policies}, truth) for s in range(seeds)]
-    rhos, regrets = [r[0] for r in per_seed], [r[2] for r in per_seed]
-    print(
-        f"{f'calibration draws (mean of {seeds}), DR':<40}{np.mean(rhos):>9.3f}{'':>10}"
-        f"{np.mean(regrets):>10.4f}   (regret 0 in {100 * np.mean(np.array(regrets) == 0):.0f}%)"
-    )
+    for method in ("dr", "mdr"):
+        per_seed = [
+            ranking({n: calib[n][method][s] for n in policies}, truth) for s in range(seeds)
+        ]
+        rhos, regrets = [r[0] for r in per_seed], [r[2] for r in per_seed]
+        print(
+            f"{f'calibration draws (mean of {seeds}), {method.upper()}':<40}"
+            f"{np.mean(rhos):>9.3f}{'':>10}{np.mean(regrets):>10.4f}"
+            f"   (regret 0 in {100 * np.mean(np.array(regrets) == 0):.0f}%)"
+        )
     print(f"\nexact optimum {world.optimal_value():.3f}; total {time.perf_counter() - start:.0f}s")
     for line in missed:
         print(f"TARGET MISSED: {line}")

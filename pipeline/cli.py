@@ -393,7 +393,7 @@ def print_policy_truth(sim: dict[str, Any], policies: dict[str, Path], file=None
 def print_ope_summary(
     sim: dict[str, Any], ope_dir: Path, policies: dict[str, Path], file=None
 ) -> None:
-    """DM/FQE, WIS, DR, WDR and DR-TUNED with intervals per target, next to the simulator's
+    """DM/FQE, WIS, DR, WDR, DR-TUNED and MDR with intervals per target, next to the simulator's
     true value."""
     from models.offline.policy import OfflinePolicy
     from pipeline.simulate.generate import world_from_manifest
@@ -426,7 +426,7 @@ def print_ope_summary(
 
 
 DEMO_STEPS = 2000
-DEMO_ESTIMATORS = ("dm", "wis", "dr", "wdr", "dr_tuned")
+DEMO_ESTIMATORS = ("dm", "wis", "dr", "wdr", "dr_tuned", "mdr")
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import evals.ope.evaluate as evaluate_module
-from evals.ope.config import FQEConfig, OPEConfig
+from evals.ope.config import FQEConfig, OPEConfig, StateRatioConfig
 from evals.ope.evaluate import cross_fit_folds, evaluate_target, unit_hash
 from evals.ope.fqe import FQEResult
 from models.offline.data import ActionSpace, Transitions
@@ -66,6 +66,19 @@ class RecordingFQE:
         return result
 
 
+class RecordingStateRatio:
+    """Stands in for ``fit_state_ratio``: remembers the episodes of each fit, answers ŵ = the
+    index of the fit."""
+
+    def __init__(self) -> None:
+        self.seen: list[set[int]] = []
+
+    def __call__(self, obs, checkpoint, episode, ratio, normaliser, config):
+        self.seen.append(set(obs[:, 0].astype(int)))
+        index = float(len(self.seen))
+        return lambda obs, checkpoint, step: np.full(len(obs), index)
+
+
 def test_folds_are_stable_whole_episodes_and_roughly_equal():
     data = logged(2000)
     fold = cross_fit_folds(data, np.ones(len(data), bool), 4)
@@ -82,22 +95,26 @@ def test_folds_are_stable_whole_episodes_and_roughly_equal():
 def test_each_fold_is_corrected_by_a_model_fitted_without_it(monkeypatch):
     data = logged(600)
     fit_only = data.episode < 200  # e.g. the split the targets were trained on
-    recorder = RecordingFQE()
+    recorder, ratio_recorder = RecordingFQE(), RecordingStateRatio()
     monkeypatch.setattr(evaluate_module, "fit_fqe", recorder)
+    monkeypatch.setattr(evaluate_module, "fit_state_ratio", ratio_recorder)
     config = OPEConfig(folds=3, resamples=50, fqe=FQEConfig(steps=1, min_steps=0))
     result = evaluate_target(Uniform(), data, ~fit_only, config)
     assert len(recorder.seen) == 3 and result.diagnostics["folds"] == 3
     evaluated = data.subset(~fit_only)
     fold = cross_fit_folds(data, ~fit_only, 3)[~fit_only]
     all_episodes = set(np.unique(data.episode))
-    for k, seen in enumerate(recorder.seen):
+    for k in range(3):
         own = set(np.unique(evaluated.episode[fold == k]))
-        assert not own & seen  # never fitted on the episodes it corrects
-        assert seen == all_episodes - own  # ... and fitted on everything else
+        for seen in (recorder.seen[k], ratio_recorder.seen[k]):
+            assert not own & seen  # never fitted on the episodes it corrects
+            assert seen == all_episodes - own  # ... and fitted on everything else
     # DM is the mean of V̂(s_0); each episode's V̂ is the index of the fit that corrected it
     first = np.r_[True, evaluated.episode[1:] != evaluated.episode[:-1]]
     assert result.estimates["dm"]["value"] == pytest.approx((fold[first] + 1).mean())
     assert result.estimates["dm"]["n"] == 400
+    assert result.diagnostics["state_ratio_max"] == 3.0  # every row got its own fold's ŵ
+    assert result.diagnostics["state_ratio_mean"] == pytest.approx((fold + 1).mean())
 
 
 class UniformTorque:
@@ -118,12 +135,13 @@ def test_continuous_actions_with_time_limit_cut_offs():
     """Pendulum's random data evaluated for the behaviour itself: every density ratio is 1, so
     IS, WIS and PDIS are the mean logged return exactly; every episode ends at the time limit
     (truncated, with its final obs), which the diagnostics report and DR completes with V̂(s′)."""
-    data = make_control_dataset(PENDULUM, "random", 600, seed=0)
+    data = make_control_dataset(PENDULUM, "random", 4000, seed=0)
     target = UniformTorque(data.obs)
     config = OPEConfig(
         folds=2,
         resamples=50,
         fqe=FQEConfig(gamma=0.9, hidden_sizes=[16], steps=20, min_steps=0, next_action_samples=2),
+        state_ratio=StateRatioConfig(hidden_sizes=[16], learning_rate=1e-2, min_stage_steps=20),
     )
     result = evaluate_target(target, data, np.ones(len(data), bool), config)
     mean_return = data.episode_returns(0.9).mean()
@@ -133,3 +151,7 @@ def test_continuous_actions_with_time_limit_cut_offs():
     assert result.diagnostics["ess"] == pytest.approx(data.n_episodes)
     assert any("cut off" in w for w in result.warnings)
     assert np.isfinite(result.estimates["dr"]["value"])
+    # target = behaviour: every w_{t−1} is 1, and so, near enough, is the regressed state ratio
+    assert result.diagnostics["state_ratio_mean"] == pytest.approx(1.0, abs=0.1)
+    dr = result.estimates["dr"]["value"]
+    assert result.estimates["mdr"]["value"] == pytest.approx(dr, abs=0.1 * abs(dr))

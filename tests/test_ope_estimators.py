@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -14,6 +15,7 @@ from evals.ope.estimators import (
     dm_estimate,
     dr_estimate,
     is_estimate,
+    marginal_dr_estimate,
     pdis_estimate,
     tuned_dr_estimate,
     wdr_estimate,
@@ -126,16 +128,20 @@ def simulate(problem, n: int, rng: np.random.Generator, exact_q: bool = True) ->
     p, r, pi, mu, q, start, gamma, horizon, _ = problem
     n_states, n_actions = r.shape
     s = rng.choice(n_states, size=n, p=start)
-    reward, ratio, q_hat, v_hat = (np.zeros((n, horizon)) for _ in range(4))
+    reward, ratio, q_hat, v_hat, state_ratio = (np.zeros((n, horizon)) for _ in range(5))
+    d_pi, d_mu = start, start  # exact state distributions at step t under π and μ
     for t in range(horizon):
         a = (rng.random(n)[:, None] > mu[s].cumsum(1)).sum(1)
         reward[:, t] = r[s, a]
         ratio[:, t] = pi[s, a] / mu[s, a]
+        state_ratio[:, t] = d_pi[s] / d_mu[s]
+        d_pi, d_mu = d_pi @ (pi[:, :, None] * p).sum(1), d_mu @ (mu[:, :, None] * p).sum(1)
         model = q[t] if exact_q else q[t] + 0.7  # a deliberately wrong model
         q_hat[:, t] = model[s, a]
         v_hat[:, t] = (pi[s] * model[s]).sum(1)
         s = (rng.random(n)[:, None] > p[s, a].cumsum(1)).sum(1)
-    return Episodes(reward, ratio, np.ones((n, horizon), bool), q_hat, v_hat)
+    mask = np.ones((n, horizon), bool)
+    return Episodes(reward, ratio, mask, q_hat, v_hat, state_ratio=state_ratio)
 
 
 def test_dr_with_the_exact_q_is_exact_on_every_dataset():
@@ -205,6 +211,57 @@ def test_is_pdis_dr_are_unbiased_over_many_datasets():
     wrong = simulate(problem, 4000, rng, exact_q=False)
     assert abs(dm_estimate(wrong).value - truth) > 0.5  # the wrong model alone is biased
     assert abs(wdr_estimate(wrong, gamma).value - truth) < 0.1
+
+
+def with_state_ratio(ep: Episodes, state_ratio: np.ndarray) -> Episodes:
+    return dataclasses.replace(ep, state_ratio=state_ratio)
+
+
+def previous_cumulative(ep: Episodes) -> np.ndarray:
+    return np.concatenate([np.ones((ep.n, 1)), ep.cumulative_weights()[:, :-1]], axis=1)
+
+
+def test_marginal_dr_with_the_cumulative_weights_is_dr():
+    """ŵ_t = w_{t−1} (the single path's weight) turns marginalised DR back into per-decision DR,
+    episode by episode, cut-off episodes included."""
+    problem = tabular_problem(seed=2)
+    gamma = problem[6]
+    rng = np.random.default_rng(3)
+    full = simulate(problem, 300, rng, exact_q=False)
+    cut = cut_off(full, rng.integers(1, full.horizon + 1, size=full.n), gamma)
+    for ep in (full, cut):
+        ep = with_state_ratio(ep, previous_cumulative(ep))
+        assert marginal_dr_estimate(ep, gamma).per_episode() == pytest.approx(
+            dr_estimate(ep, gamma).per_episode(), abs=1e-12
+        )
+
+
+def test_marginal_dr_with_the_exact_q_is_exact_whatever_the_state_ratio():
+    """Every TD residual of the exact Q is 0 on deterministic dynamics: any ŵ gives V^π(s_0)."""
+    problem = tabular_problem(deterministic=True)
+    ep = simulate(problem, 200, np.random.default_rng(5))
+    wrong = with_state_ratio(ep, np.random.default_rng(6).uniform(0.0, 5.0, ep.reward.shape))
+    assert marginal_dr_estimate(wrong, problem[6]).per_episode() == pytest.approx(
+        ep.v_hat[:, 0], abs=1e-12
+    )
+
+
+def test_marginal_dr_is_unbiased_with_the_exact_state_ratio_and_a_wrong_q():
+    """With the exact d^π_t/d^μ_t and Q̂ = Q + 0.7, marginalised DR averages to the truth over
+    many datasets, where DM is 0.5 off; and it varies less than DR, whose cumulative weights
+    multiply the per-step ratios' noise."""
+    problem = tabular_problem(seed=3)
+    gamma, truth = problem[6], problem[-1]
+    rng = np.random.default_rng(2)
+    mdr, dr = [], []
+    for _ in range(400):
+        ep = simulate(problem, 40, rng, exact_q=False)
+        mdr.append(marginal_dr_estimate(ep, gamma).value)
+        dr.append(dr_estimate(ep, gamma).value)
+    mdr, dr = np.array(mdr), np.array(dr)
+    assert abs(mdr.mean() - truth) < 4 * mdr.std(ddof=1) / math.sqrt(len(mdr))
+    assert mdr.std() < 0.8 * dr.std()
+    assert abs(dm_estimate(ep).value - truth) > 0.5
 
 
 def test_tuned_dr_keeps_dr_when_weights_are_light():

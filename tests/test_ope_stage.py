@@ -21,8 +21,9 @@ SMALL = (
     + "".join(f"[offline.{a}]\nhidden_sizes = [16]\n" for a in ("bc", "cql", "iql"))
     + "[ope]\nresamples = 200\nclone_steps = 100\n"
     "[ope.fqe]\nhidden_sizes = [16]\nsteps = 200\nmin_steps = 0\neval_every = 50\n"
+    "[ope.state_ratio]\nhidden_sizes = [16]\nsteps = 200\n"
 )
-ESTIMATORS = {"dm", "is", "wis", "pdis", "wpdis", "dr", "wdr", "dr_tuned"}
+ESTIMATORS = {"dm", "is", "wis", "pdis", "wpdis", "dr", "wdr", "dr_tuned", "mdr"}
 
 
 @pytest.fixture(scope="module")

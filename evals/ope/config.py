@@ -42,6 +42,27 @@ class FQEConfig(BaseModel):
     )
 
 
+class StateRatioConfig(BaseModel):
+    """The stage-wise regression of marginal state ratios behind marginalised DR
+    (``evals.ope.marginal``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+    hidden_sizes: list[int] = Field([128, 128], description="MLP hidden widths.")
+    learning_rate: float = Field(
+        1e-3, gt=0.0, description="Adam learning rate, cosine-decayed within each stage."
+    )
+    batch_size: int = Field(1024, ge=1, description="Rows per step.")
+    steps: int = Field(
+        4000, ge=1, description="Gradient steps over all stages (one stage per step t ≥ 1)."
+    )
+    min_stage_steps: int = Field(
+        100, ge=1, description="Fewest gradient steps of a stage, whatever the horizon."
+    )
+    seed: int = Field(0, ge=0, description="Seed.")
+    threads: int = Field(1, ge=1, le=256, description="torch intra-op threads.")
+
+
 class OPEConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
@@ -68,3 +89,4 @@ class OPEConfig(BaseModel):
         "each time without the fold it corrects.",
     )
     fqe: FQEConfig = Field(default_factory=FQEConfig)
+    state_ratio: StateRatioConfig = Field(default_factory=StateRatioConfig)

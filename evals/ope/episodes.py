@@ -9,6 +9,9 @@ An episode cut off before it ended (the log window closed, ``truncated``) has an
 γ·E V̂(s_{t+1}): γ·V̂(s_{t+1}) when s_{t+1} was logged, else Q̂(s_t, a_t) − r_t (whose mean
 given (s_t, a_t) is the same quantity when Q̂ is right). Model-based estimators (DR, WDR) add it;
 the IS family cannot, and treats a cut-off episode as ended.
+
+``state_ratio`` holds ŵ_t ≈ d^π_t(s_t)/d^μ_t(s_t), the marginal state ratio that marginalised DR
+uses in place of the cumulative weight w_{t−1} (``evals.ope.marginal``).
 """
 
 from __future__ import annotations
@@ -22,8 +25,8 @@ import numpy as np
 class Episodes:
     """reward, ratio (π(a_t|s_t)/μ(a_t|s_t)), q_hat (Q̂(s_t, a_t)), v_hat (E_{a∼π} Q̂(s_t, a)),
     continuation (model value of a cut-off episode's unlogged rest, at its last logged step; 0
-    elsewhere) and mask (valid steps), all [n, H]; the model arrays are None without a value
-    model."""
+    elsewhere), state_ratio (ŵ_t) and mask (valid steps), all [n, H]; the model arrays are None
+    without a value model, state_ratio without a state-ratio model."""
 
     reward: np.ndarray
     ratio: np.ndarray
@@ -31,6 +34,7 @@ class Episodes:
     q_hat: np.ndarray | None = None
     v_hat: np.ndarray | None = None
     continuation: np.ndarray | None = None
+    state_ratio: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -56,6 +60,7 @@ def pad_episodes(
     q_hat: np.ndarray | None = None,
     v_hat: np.ndarray | None = None,
     continuation: np.ndarray | None = None,
+    state_ratio: np.ndarray | None = None,
 ) -> Episodes:
     """Flat per-step arrays (an episode's rows contiguous, in step order) → :class:`Episodes`."""
     starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
@@ -80,6 +85,7 @@ def pad_episodes(
         pad(q_hat, 0.0),
         pad(v_hat, 0.0),
         pad(continuation, 0.0),
+        pad(state_ratio, 0.0),
     )
 
 

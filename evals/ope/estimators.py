@@ -17,6 +17,7 @@ value of a cut-off episode's unlogged rest at its last logged step (0 elsewhere,
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -122,6 +123,25 @@ def wdr_estimate(ep: Episodes, gamma: float) -> Estimate:
     return Estimate("wdr", numerator, np.concatenate([w, w_prev], axis=1))
 
 
+def marginal_dr_estimate(ep: Episodes, gamma: float) -> Estimate:
+    """Marginalised doubly robust (Kallus & Uehara 2020, "Double reinforcement learning",
+    finite-horizon form): DR with the cumulative weight w_{t−1} replaced by the marginal state
+    ratio ŵ_t(s_t) ≈ d^π_t(s_t)/d^μ_t(s_t),
+
+        V̂_MDR = mean_i [V̂(s_0) + Σ_t γ^t ŵ_t ρ_t (r_t + c_t + γ V̂(s_{t+1}) − Q̂(s_t, a_t))],
+
+    V̂(s_{t+1}) = 0 after an episode's last logged step (c_t completes a cut-off one). It is
+    consistent when either ŵ or Q̂ is right, equals DR when ŵ_t = w_{t−1}, and its variance
+    does not grow with the product of the per-step ratios.
+    """
+    _need_model(ep)
+    if ep.state_ratio is None:
+        raise ValueError("marginalised DR needs state_ratio from a state-ratio model")
+    v_next = np.concatenate([ep.v_hat[:, 1:], np.zeros((ep.n, 1))], axis=1)
+    correction = ep.state_ratio * ep.ratio * (_residual(ep) + gamma * v_next) * ep.mask
+    return _mean_of("mdr", ep.v_hat[:, 0] + correction @ ep.discounts(gamma))
+
+
 def tuned_dr_estimate(ep: Episodes, gamma: float, z: float = 2.0) -> tuple[Estimate, float]:
     """DR with its cumulative weights clipped at the threshold that minimises an estimate of
     its mean squared error, se_c² + b_c², over the grid c = 1, 2, 4, … up to the largest
@@ -155,7 +175,7 @@ def clip_ratios(ep: Episodes, max_weight: float) -> Episodes:
     clipped = np.minimum(w, max_weight)
     prev = _previous(clipped, 1.0)
     ratio = np.divide(clipped, prev, out=np.ones_like(clipped), where=prev > 0)
-    return Episodes(ep.reward, ratio, ep.mask, ep.q_hat, ep.v_hat, ep.continuation)
+    return dataclasses.replace(ep, ratio=ratio)
 
 
 def clipping_bias_bound(ep: Episodes, max_weight: float, reward_bound: float, gamma: float):

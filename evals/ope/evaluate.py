@@ -4,7 +4,8 @@ Cross-fitting (Chernozhukov et al. 2018; Kallus & Uehara 2020 for OPE): the eval
 are split into K folds by a hash of their id. The FQE model that gives DM and DR/WDR's control
 variate on fold k is fitted on every other row (the other folds plus any rows that are only for
 fitting, such as the split the targets were trained on), with a hashed tenth of those episodes
-held out for its early stopping. So no episode is corrected by a model fitted on it, and every
+held out for its early stopping. The state-ratio model of marginalised DR (``evals.ope.marginal``)
+is cross-fitted the same way. So no episode is corrected by a model fitted on it, and every
 evaluation episode counts in the estimate.
 """
 
@@ -26,6 +27,7 @@ from evals.ope.estimators import (
     dm_estimate,
     dr_estimate,
     is_estimate,
+    marginal_dr_estimate,
     pdis_estimate,
     tuned_dr_estimate,
     wdr_estimate,
@@ -41,6 +43,7 @@ from evals.ope.intervals import (
     normal_interval,
     percentile_interval,
 )
+from evals.ope.marginal import StateRatioModel, fit_state_ratio, step_positions
 from models.offline.data import Transitions
 from models.offline.replay import to_unit_box
 
@@ -48,7 +51,7 @@ PROB_FLOOR = 1e-12
 FQE_STOPPING_FRACTION = 0.1
 
 
-ESTIMATORS = ("dm", "is", "wis", "pdis", "wpdis", "dr", "wdr", "dr_tuned")
+ESTIMATORS = ("dm", "is", "wis", "pdis", "wpdis", "dr", "wdr", "dr_tuned", "mdr")
 
 
 @dataclass
@@ -128,7 +131,8 @@ def _q_and_v(fqe, target, obs, action, pi, space, samples: int, seed: int):
 
 
 def all_estimates(ep: Episodes, gamma: float) -> dict[str, Estimate]:
-    return {
+    """Every estimator of :data:`ESTIMATORS` that ``ep`` has the models for."""
+    estimates = {
         "dm": dm_estimate(ep),
         "is": is_estimate(ep, gamma),
         "wis": wis_estimate(ep, gamma),
@@ -138,6 +142,9 @@ def all_estimates(ep: Episodes, gamma: float) -> dict[str, Estimate]:
         "wdr": wdr_estimate(ep, gamma),
         "dr_tuned": tuned_dr_estimate(ep, gamma)[0],
     }
+    if ep.state_ratio is not None:
+        estimates["mdr"] = marginal_dr_estimate(ep, gamma)
+    return estimates
 
 
 def unit_hash(keys: np.ndarray, salt: str) -> np.ndarray:
@@ -163,18 +170,39 @@ def cross_fit_folds(data: Transitions, evaluate: np.ndarray, folds: int) -> np.n
     return np.where(evaluate, fold, -1)
 
 
+def logged_checkpoints(data: Transitions) -> np.ndarray | None:
+    """Per-row name of the logging checkpoint, where the logs say."""
+    names = data.info.get("checkpoint")
+    return names if isinstance(names, np.ndarray) and len(names) == len(data) else None
+
+
+@dataclass
+class CrossFitted:
+    """Per evaluation row: Q̂, V̂, continuation values and the state ratio ŵ, each fold's from
+    models fitted without it; and those models."""
+
+    q_hat: np.ndarray
+    v_hat: np.ndarray
+    continuation: np.ndarray
+    state_ratio: np.ndarray
+    fits: list[FQEResult]
+    state_ratio_models: list[StateRatioModel]
+
+
 def cross_fitted_values(
-    target, data: Transitions, evaluate: np.ndarray, config: OPEConfig
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[FQEResult]]:
-    """Q̂, V̂ and continuation values for the evaluation rows, each fold's from an FQE fitted
-    without it (early stopping on a hashed tenth of the remaining episodes); and the K fits."""
+    target, data: Transitions, evaluate: np.ndarray, config: OPEConfig, behaviour=None
+) -> CrossFitted:
+    """Cross-fitted FQE (early stopping on a hashed tenth of the remaining episodes) and
+    stage-wise state-ratio regression (on all the remaining episodes) for the evaluation rows."""
     fold = cross_fit_folds(data, evaluate, config.folds)
     stopping = unit_hash(episode_keys(data), "fqe-stop") < FQE_STOPPING_FRACTION
     evaluated = fold[evaluate]
+    ratio, pi_all, _, _ = step_ratios(target, data, behaviour)
+    checkpoints = logged_checkpoints(data)
     eval_data = data.subset(evaluate)
-    pi = target.action_probs(eval_data.obs) if data.action_space.discrete else None
-    q_hat, v_hat, continuation = (np.zeros(len(eval_data)) for _ in range(3))
-    fits = []
+    eval_checkpoints = None if checkpoints is None else checkpoints[evaluate]
+    pi = None if pi_all is None else pi_all[evaluate]
+    out = CrossFitted(*(np.zeros(len(eval_data)) for _ in range(4)), [], [])
     for k in range(config.folds):
         rows = evaluated == k
         if not rows.any():
@@ -183,9 +211,18 @@ def cross_fitted_values(
         fit_data = data.subset(fit_rows & ~stopping)
         stop_data = data.subset(fit_rows & stopping)
         fqe = fit_fqe(target, fit_data, stop_data if len(stop_data) else None, config.fqe)
-        fits.append(fqe)
+        ratio_model = fit_state_ratio(
+            data.obs[fit_rows],
+            None if checkpoints is None else checkpoints[fit_rows],
+            data.episode[fit_rows],
+            ratio[fit_rows],
+            target.normaliser,
+            config.state_ratio,
+        )
+        out.fits.append(fqe)
+        out.state_ratio_models.append(ratio_model)
         part = eval_data.subset(np.flatnonzero(rows))
-        q_hat[rows], v_hat[rows], continuation[rows] = model_values(
+        out.q_hat[rows], out.v_hat[rows], out.continuation[rows] = model_values(
             fqe,
             target,
             part,
@@ -193,7 +230,12 @@ def cross_fitted_values(
             config.fqe.next_action_samples,
             config.seed,
         )
-    return q_hat, v_hat, continuation, fits
+        out.state_ratio[rows] = ratio_model(
+            part.obs,
+            None if eval_checkpoints is None else eval_checkpoints[rows],
+            step_positions(part.episode),
+        )
+    return out
 
 
 def evaluate_target(
@@ -209,10 +251,13 @@ def evaluate_target(
     evaluate = np.asarray(evaluate, dtype=bool)
     if not evaluate.any():
         raise ValueError("no evaluation episodes: the row mask selects nothing")
-    q_hat, v_hat, continuation, fits = cross_fitted_values(target, data, evaluate, config)
+    cf = cross_fitted_values(target, data, evaluate, config, behaviour)
+    fits = cf.fits
     test = data.subset(evaluate)
     ratio, pi, mu_all, source = step_ratios(target, test, behaviour)
-    ep = pad_episodes(test.episode, test.reward, ratio, q_hat, v_hat, continuation)
+    ep = pad_episodes(
+        test.episode, test.reward, ratio, cf.q_hat, cf.v_hat, cf.continuation, cf.state_ratio
+    )
     n_cut = int(test.truncated.sum())
     diagnostics: dict[str, Any] = {
         **weight_diagnostics(ep),
@@ -224,6 +269,8 @@ def evaluate_target(
         "cut_off_episodes": n_cut,
         "cut_off_fraction": n_cut / ep.n,
         "gamma": config.fqe.gamma,
+        "state_ratio_mean": float(cf.state_ratio.mean()),
+        "state_ratio_max": float(cf.state_ratio.max()),
     }
     if pi is not None and mu_all is not None:
         diagnostics["support_violation"] = support_violation(pi, mu_all)

@@ -43,7 +43,7 @@ from pipeline.runner import Stage, StageContext
 from pipeline.stages.offline import ALGORITHMS, stage_name
 from pipeline.transitions import load_transitions
 
-REPORT_ESTIMATORS = ("dm", "wis", "dr", "wdr", "dr_tuned")
+REPORT_ESTIMATORS = ("dm", "wis", "dr", "wdr", "dr_tuned", "mdr")
 EVALUATION_SPLITS = ("validation", "test")
 INTERVAL_TEXT = {
     "normal": "estimate ± z·bootstrap standard error",
@@ -150,7 +150,9 @@ def write_report(
         f"bootstrap intervals ({interval}: {INTERVAL_TEXT[interval]}). FQE is cross-fitted "
         f"over {folds} folds: the value model of each fold is fitted on the train split and "
         "the other folds, so DR/WDR never correct the episodes their value model was fitted "
-        "on.",
+        "on. MDR is marginalised DR: the cumulative weight of each step replaced by a "
+        "regressed state-distribution ratio d^π_t(s)/d^μ_t(s), cross-fitted the same way; it "
+        "is not hostage to a few heavy path weights, but trusts the observations to be Markov.",
         "",
         "| target | " + " | ".join(m.upper() for m in ESTIMATORS) + " | ESS | warnings |",
         "|---|" + "---|" * (len(ESTIMATORS) + 2),
@@ -192,7 +194,9 @@ def write_report(
             f"Support violation {diag.get('support_violation', float('nan')):.2%}. FQE "
             f"validation TD error {diag['fqe_validation_td_error']:.4g} (targets' variance "
             f"{diag['fqe_validation_target_var']:.4g}) after {diag['fqe_steps']} steps "
-            "(mean over folds). DR_TUNED clips cumulative weights at "
+            "(mean over folds). MDR's state ratios: mean "
+            f"{diag['state_ratio_mean']:.3g}, max {diag['state_ratio_max']:.3g}. "
+            "DR_TUNED clips cumulative weights at "
             + (
                 "nothing (the data showed no need)."
                 if diag["dr_tuned_clip"] is None

@@ -1,0 +1,139 @@
+"""Marginal state ratios ŵ_t(s) ≈ d^π_t(s)/d^μ_t(s) for marginalised doubly robust OPE.
+
+The ratio of the target's and the behaviour's state distributions at step t obeys a forward
+recursion: in an MDP, with s′ the state after (s, a),
+
+    w_0 = 1,    w_{t+1}(s′) = E_μ[w_t(s_t) · π(a_t|s_t)/μ(a_t|s_t) | s_{t+1} = s′]
+
+(Xie, Ma & Wang 2019; Kallus & Uehara 2020, "Double reinforcement learning", §4). So ŵ is fitted
+stage by stage, as finite-horizon FQE is but forward in time: at step t, a least-squares
+regression of ŵ_{t−1}(s_{t−1})·ρ_{t−1} on s_t. Each regression target carries one step's ratio,
+where regressing the logged cumulative weight w_{t−1} directly carries the product of t of them,
+whose variance grows exponentially with t (on the simulator that made marginalised DR 4× noisier
+for a greedy target). s_t is the observation plus, when the logs say which checkpoint acted, that
+checkpoint: a session keeps its logging policy, so the ratio depends on it.
+
+Each stage is a small MLP with a softplus output (ratios are ≥ 0), warm-started from the
+previous stage and fitted with a cosine-decayed learning rate so that its final weights are not
+the noise of the last heavy minibatch; least squares, because the conditional mean is what the
+recursion needs. A stage's predictions are then rescaled so that their mean over its rows is the
+mean of its targets (what a converged least-squares fit with an intercept gives), so that
+unconverged fits cannot make the ratios drift over a long horizon.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from evals.ope.config import StateRatioConfig
+from models.offline.replay import ObsNormaliser
+from models.offline.runtime import torch_threads
+
+
+def step_positions(episode: np.ndarray) -> np.ndarray:
+    """t of every row within its episode (rows of an episode contiguous, in step order)."""
+    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+    lengths = np.diff(np.r_[starts, len(episode)])
+    return np.arange(len(episode)) - np.repeat(starts, lengths)
+
+
+@dataclass
+class StateRatioModel:
+    """ŵ_t(s, checkpoint): one network and output scale per step t ≥ 1 (ŵ_0 = 1; steps past
+    the fitted horizon use the last stage), the observation normaliser they read and the
+    checkpoint names of their one-hot inputs (empty: the checkpoint is not an input)."""
+
+    networks: list[torch.nn.Module]
+    scales: list[float]
+    normaliser: ObsNormaliser
+    checkpoints: tuple[str, ...]
+
+    def features(self, obs: np.ndarray, checkpoint: np.ndarray | None) -> torch.Tensor:
+        x = self.normaliser(obs)
+        if self.checkpoints:
+            if checkpoint is None:
+                raise ValueError("this state-ratio model was fitted per checkpoint; pass them")
+            names = np.array(self.checkpoints, dtype=object)
+            onehot = np.asarray(checkpoint, dtype=object)[:, None] == names[None, :]
+            x = np.concatenate([x, onehot.astype(np.float32)], axis=1)
+        return torch.from_numpy(x)
+
+    @torch.no_grad()
+    def __call__(
+        self, obs: np.ndarray, checkpoint: np.ndarray | None, step: np.ndarray
+    ) -> np.ndarray:
+        """ŵ [N] (float64) at the given steps."""
+        x = self.features(obs, checkpoint)
+        out = np.ones(len(obs))
+        stage = np.minimum(step, len(self.networks))
+        for t in np.unique(stage[stage > 0]):
+            rows = np.flatnonzero(stage == t)
+            out[rows] = (
+                self.scales[t - 1] * _predict(self.networks[t - 1], x[rows]).double().numpy()
+            )
+        return out
+
+
+def fit_state_ratio(
+    obs: np.ndarray,
+    checkpoint: np.ndarray | None,
+    episode: np.ndarray,
+    ratio: np.ndarray,
+    normaliser: ObsNormaliser,
+    config: StateRatioConfig,
+) -> StateRatioModel:
+    """Fit ŵ_1, ŵ_2, … in turn on logged rows (episodes contiguous, in step order): stage t
+    regresses ŵ_{t−1}(s_{t−1})·ρ_{t−1} on the rows at step t."""
+    names = () if checkpoint is None else tuple(sorted({str(c) for c in checkpoint}))
+    names = names if len(names) > 1 else ()
+    step = step_positions(episode)
+    horizon = int(step.max(initial=0)) + 1
+    with torch_threads(config.threads):
+        torch.manual_seed(config.seed)
+        generator = torch.Generator().manual_seed(config.seed)
+        model = StateRatioModel([], [], normaliser, names)
+        x = model.features(obs, checkpoint if names else None)
+        net = _mlp(x.shape[1], config.hidden_sizes)
+        current = np.ones(len(obs))  # ŵ_t at each row, filled stage by stage
+        per_stage = max(config.steps // max(horizon - 1, 1), config.min_stage_steps)
+        for t in range(1, horizon):
+            rows = np.flatnonzero(step == t)
+            y = torch.from_numpy((current[rows - 1] * ratio[rows - 1]).astype(np.float32))
+            _fit_stage(net, x[rows], y, per_stage, config, generator)
+            frozen = copy.deepcopy(net).eval().requires_grad_(False)
+            with torch.no_grad():
+                fitted = _predict(frozen, x[rows]).double().numpy()
+            scale = float(y.double().mean()) / max(float(fitted.mean()), 1e-12)
+            model.networks.append(frozen)
+            model.scales.append(scale)
+            current[rows] = scale * fitted
+    return model
+
+
+def _fit_stage(net, x, y, steps: int, config: StateRatioConfig, generator) -> None:
+    optimiser = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
+    batch = min(config.batch_size, len(x))
+    for _ in range(steps):
+        rows = torch.randint(len(x), (batch,), generator=generator)
+        loss = (_predict(net, x[rows]) - y[rows]).pow(2).mean()
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+
+
+def _predict(net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+    return torch.nn.functional.softplus(net(x).squeeze(1))
+
+
+def _mlp(inputs: int, hidden: list[int]) -> torch.nn.Module:
+    layers: list[torch.nn.Module] = []
+    for width in hidden:
+        layers += [torch.nn.Linear(inputs, width), torch.nn.ReLU()]
+        inputs = width
+    return torch.nn.Sequential(*layers, torch.nn.Linear(inputs, 1))
