@@ -49,16 +49,20 @@ class StateRatioConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     hidden_sizes: list[int] = Field([128, 128], description="MLP hidden widths.")
-    learning_rate: float = Field(
-        1e-3, gt=0.0, description="Adam learning rate, cosine-decayed within each stage."
-    )
+    learning_rate: float = Field(1e-3, gt=0.0, description="Adam learning rate.")
     batch_size: int = Field(1024, ge=1, description="Rows per step.")
     steps: int = Field(
         4000, ge=1, description="Gradient steps over all stages (one stage per step t ≥ 1)."
     )
     min_stage_steps: int = Field(
-        100, ge=1, description="Fewest gradient steps of a stage, whatever the horizon."
+        100,
+        ge=1,
+        description="Most gradient steps of a stage are at least this, whatever the horizon.",
     )
+    eval_every: int = Field(
+        25, ge=1, description="Steps between checks of a stage's held-out squared error."
+    )
+    patience: int = Field(4, ge=1, description="Checks without improvement before a stage stops.")
     seed: int = Field(0, ge=0, description="Seed.")
     threads: int = Field(1, ge=1, le=256, description="torch intra-op threads.")
 

@@ -14,9 +14,9 @@ for a greedy target). s_t is the observation plus, when the logs say which check
 checkpoint: a session keeps its logging policy, so the ratio depends on it.
 
 Each stage is a small MLP with a softplus output (ratios are ≥ 0), warm-started from the
-previous stage and fitted with a cosine-decayed learning rate so that its final weights are not
-the noise of the last heavy minibatch; least squares, because the conditional mean is what the
-recursion needs. A stage's predictions are then rescaled so that their mean over its rows is the
+previous stage and fitted by least squares, because the conditional mean is what the recursion
+needs; cross-fitted over two halves of the episodes (see :func:`fit_state_ratio`). A stage's
+predictions are then rescaled so that their mean over its rows is the
 mean of its targets (what a converged least-squares fit with an intercept gives), so that
 unconverged fits cannot make the ratios drift over a long horizon.
 """
@@ -43,12 +43,13 @@ def step_positions(episode: np.ndarray) -> np.ndarray:
 
 @dataclass
 class StateRatioModel:
-    """ŵ_t(s, checkpoint): one network and output scale per step t ≥ 1 (ŵ_0 = 1; steps past
-    the fitted horizon use the last stage), the observation normaliser they read and the
-    checkpoint names of their one-hot inputs (empty: the checkpoint is not an input)."""
+    """ŵ_t(s, checkpoint): per step t ≥ 1 (ŵ_0 = 1; steps past the fitted horizon use the last
+    stage) two networks, one per half of the episodes, and their output scales, averaged; the
+    observation normaliser they read and the checkpoint names of their one-hot inputs (empty:
+    the checkpoint is not an input)."""
 
-    networks: list[torch.nn.Module]
-    scales: list[float]
+    networks: list[tuple[torch.nn.Module, torch.nn.Module]]
+    scales: list[tuple[float, float]]
     normaliser: ObsNormaliser
     checkpoints: tuple[str, ...]
 
@@ -72,8 +73,12 @@ class StateRatioModel:
         stage = np.minimum(step, len(self.networks))
         for t in np.unique(stage[stage > 0]):
             rows = np.flatnonzero(stage == t)
-            out[rows] = (
-                self.scales[t - 1] * _predict(self.networks[t - 1], x[rows]).double().numpy()
+            out[rows] = np.mean(
+                [
+                    c * _predict(net, x[rows]).double().numpy()
+                    for net, c in zip(self.networks[t - 1], self.scales[t - 1], strict=True)
+                ],
+                axis=0,
             )
         return out
 
@@ -87,44 +92,85 @@ def fit_state_ratio(
     config: StateRatioConfig,
 ) -> StateRatioModel:
     """Fit ŵ_1, ŵ_2, … in turn on logged rows (episodes contiguous, in step order): stage t
-    regresses ŵ_{t−1}(s_{t−1})·ρ_{t−1} on the rows at step t."""
+    regresses ŵ_{t−1}(s_{t−1})·ρ_{t−1} on the rows at step t.
+
+    The episodes are split in two halves; each stage fits one network per half, stopped early
+    on the other half's squared error, and a row's ŵ_t (and so the next stage's target) comes
+    from the network that did not see it. A network that memorised its rows would otherwise
+    hand each row back its own noisy target, and the recursion would rebuild the path products
+    it is meant to replace (on 2,000 simulated sessions that made ŵ grow ×10⁴ over 18 steps).
+    """
     names = () if checkpoint is None else tuple(sorted({str(c) for c in checkpoint}))
     names = names if len(names) > 1 else ()
     step = step_positions(episode)
     horizon = int(step.max(initial=0)) + 1
+    _, episode_index = np.unique(episode, return_inverse=True)
+    half = np.random.default_rng(config.seed).integers(2, size=episode_index.max(initial=0) + 1)
+    half = half[episode_index]
     with torch_threads(config.threads):
         torch.manual_seed(config.seed)
         generator = torch.Generator().manual_seed(config.seed)
         model = StateRatioModel([], [], normaliser, names)
         x = model.features(obs, checkpoint if names else None)
-        net = _mlp(x.shape[1], config.hidden_sizes)
-        current = np.ones(len(obs))  # ŵ_t at each row, filled stage by stage
+        nets = [_mlp(x.shape[1], config.hidden_sizes) for _ in range(2)]
+        current = np.ones(len(obs))  # out-of-half ŵ_t at each row, filled stage by stage
         per_stage = max(config.steps // max(horizon - 1, 1), config.min_stage_steps)
         for t in range(1, horizon):
-            rows = np.flatnonzero(step == t)
-            y = torch.from_numpy((current[rows - 1] * ratio[rows - 1]).astype(np.float32))
-            _fit_stage(net, x[rows], y, per_stage, config, generator)
-            frozen = copy.deepcopy(net).eval().requires_grad_(False)
-            with torch.no_grad():
-                fitted = _predict(frozen, x[rows]).double().numpy()
-            scale = float(y.double().mean()) / max(float(fitted.mean()), 1e-12)
-            model.networks.append(frozen)
-            model.scales.append(scale)
-            current[rows] = scale * fitted
+            rows, before = np.flatnonzero(step == t), np.flatnonzero(step == t - 1)
+            # E_μ[ρ | s] = 1, so E_μ[ŵ_{t−1} ρ_{t−1}] = E_μ[ŵ_{t−1}] over all step-(t−1) rows;
+            # rare heavy ratios make the sample version drift (×1.49 per step on demo logs)
+            drift = (current[before] * ratio[before]).sum() / max(current[before].sum(), 1e-12)
+            y = torch.from_numpy((current[rows - 1] * ratio[rows - 1] / drift).astype(np.float32))
+            stage_nets, stage_scales = [], []
+            for h in (0, 1):
+                fit, held = half[rows] == h, half[rows] != h
+                if not fit.any() or not held.any():
+                    fit = held = np.ones(len(rows), bool)
+                _fit_stage(nets[h], x[rows[fit]], y[fit], x[rows[held]], y[held], per_stage,
+                           config, generator)  # fmt: skip
+                frozen = copy.deepcopy(nets[h]).eval().requires_grad_(False)
+                with torch.no_grad():
+                    fitted = _predict(frozen, x[rows[held]]).double().numpy()
+                scale = float(y[held].double().mean()) / max(float(fitted.mean()), 1e-12)
+                current[rows[held]] = scale * fitted
+                stage_nets.append(frozen)
+                stage_scales.append(scale)
+            model.networks.append((stage_nets[0], stage_nets[1]))
+            model.scales.append((stage_scales[0], stage_scales[1]))
     return model
 
 
-def _fit_stage(net, x, y, steps: int, config: StateRatioConfig, generator) -> None:
+def _fit_stage(net, x, y, x_held, y_held, steps: int, config: StateRatioConfig, generator) -> None:
+    """Adam on the squared error; keeps the weights with the least held-out squared error
+    (checked every ``config.eval_every`` steps, stopping after ``config.patience`` checks
+    without improvement)."""
     optimiser = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
     batch = min(config.batch_size, len(x))
-    for _ in range(steps):
+    best, best_state, since = (
+        _held_out_error(net, x_held, y_held),
+        copy.deepcopy(net.state_dict()),
+        0,
+    )
+    for step in range(1, steps + 1):
         rows = torch.randint(len(x), (batch,), generator=generator)
         loss = (_predict(net, x[rows]) - y[rows]).pow(2).mean()
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
-        schedule.step()
+        if step % config.eval_every == 0 or step == steps:
+            error = _held_out_error(net, x_held, y_held)
+            if error < best:
+                best, best_state, since = error, copy.deepcopy(net.state_dict()), 0
+            else:
+                since += 1
+                if since >= config.patience:
+                    break
+    net.load_state_dict(best_state)
+
+
+@torch.no_grad()
+def _held_out_error(net, x, y) -> float:
+    return float((_predict(net, x) - y).pow(2).mean())
 
 
 def _predict(net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
