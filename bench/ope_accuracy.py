@@ -3,19 +3,21 @@
 Simulated coding-assistant logs (the mixture of the logged checkpoints) are simulated and
 ingested through the real stages into a kept store (``--cache``). Targets: BC, CQL and IQL
 trained on the train split (``models.offline.train.fit``, the overrides of
-``bench/offline_quality.py``), every logged checkpoint and a uniform-random policy. FQE is
-fitted once per target on the train split (validation for early stopping), and every estimator
-of ``evals.ope`` is compared with ``CodingAssistantWorld.true_value``:
+``bench/offline_quality.py``), every logged checkpoint and a uniform-random policy. FQE
+(validation for early stopping) and MDR's state-ratio model are fitted once per target on the
+train split, and every estimator of ``evals.ope`` is compared with
+``CodingAssistantWorld.true_value``:
 
-1. accuracy: |V̂ − V|/|V| of DM (FQE), IS, WIS, PDIS, DR and WDR on the logs' held-out episodes
-   (validation and test splits, FQE cross-fitted as the ope stage does) and on a larger draw of
-   fresh sessions of the same logging mixture;
+1. accuracy: |V̂ − V|/|V| of DM (FQE), IS, WIS, PDIS, DR, WDR, DR_TUNED and MDR on the logs'
+   held-out episodes (validation and test splits, the models cross-fitted as the ope stage does)
+   and on a larger draw of fresh sessions of the same logging mixture;
 2. calibration: over ``--seeds`` fresh evaluation draws of held-out size (FQE, the targets and
    the truncation thresholds held fixed), how often DR's 95% bootstrap intervals (normal with the
    bootstrap SE — the ope stage's default — percentile and BCa) cover the truth and
    how often the 95% empirical-Bernstein and truncated (Thomas et al. 2015) lower bounds fall
-   below it;
-3. ranking: Spearman correlation of DR estimates with the true values, and regret@1.
+   below it; and MDR's bias, sd, RMSE and normal-interval coverage;
+3. ranking: Spearman correlation of DR (DR_TUNED, MDR) estimates with the true values, and
+   regret@1.
 
     .venv/bin/python bench/ope_accuracy.py            # 10k sessions, 100 seeds
     .venv/bin/python bench/ope_accuracy.py --quick    # 3k sessions, 20 seeds, small budgets
@@ -51,12 +53,13 @@ class Budget:
     policy_steps: int  # gradient steps of BC/CQL/IQL
     fqe_steps: int
     fresh_sessions: int  # held-out accuracy draw
+    scale_sessions: int  # a larger fresh draw, where the on-policy floor is below the targets
     seeds: int  # calibration draws
     resamples: int  # bootstrap resamples
 
 
-FULL = Budget(10_000, 5000, 4000, 10_000, 100, 1000)
-QUICK = Budget(3000, 1000, 1000, 3000, 20, 200)
+FULL = Budget(10_000, 5000, 4000, 10_000, 200_000, 100, 1000)
+QUICK = Budget(3000, 1000, 1000, 3000, 20_000, 20, 200)
 
 
 @dataclass(frozen=True)
@@ -360,12 +363,18 @@ def main() -> None:
             flush=True,
         )
 
-    fresh = fresh_sessions(
-        world, budget.fresh_sessions, np.random.default_rng([world.config.seed, 901])
-    )
-    evaluations = {"held-out": None, "fresh": fresh}
+    evaluations = {
+        "held-out": None,
+        "fresh": (budget.fresh_sessions, 901),
+        "at scale": (budget.scale_sessions, 903),
+    }
     acc: dict[str, dict[str, dict[str, Any]]] = {k: {} for k in evaluations}
-    for split, data in evaluations.items():
+    for split, draw in evaluations.items():
+        data = None
+        if draw is not None:
+            data = fresh_sessions(
+                world, draw[0], np.random.default_rng([world.config.seed, draw[1]])
+            )
         for name, policy in policies.items():
             if data is None:
                 est, ep = cross_fitted_estimates_on(policy, logs, held_out, config)
@@ -378,6 +387,7 @@ def main() -> None:
                 "n": ep.n,
                 "td": models[name][0].validation_td_error,
             }
+        del data
     checked = [n for n in policies if n not in ("bc", "uniform")]
     missed: list[str] = []
     titles = {
@@ -385,6 +395,8 @@ def main() -> None:
         f"{config.folds} folds, as the ope stage does): estimate (relative error)",
         "fresh": f"accuracy on {budget.fresh_sessions} fresh held-out sessions of the logging "
         "mixture (not cut off): estimate (relative error)",
+        "at scale": f"accuracy on {budget.scale_sessions} fresh sessions (the same models): "
+        "where the MC floor is below the 5% target, so that it can be met",
     }
     floors = {
         split: {

@@ -69,3 +69,22 @@ def test_the_regression_recovers_the_exact_state_ratio_per_checkpoint():
         ).reshape(HORIZON, 3)
         assert fitted == pytest.approx(exact[c], rel=0.1)
     assert np.abs(exact[0] - exact[1]).max() > 0.2  # the checkpoints' ratios do differ
+
+
+def test_a_sample_mean_ratio_off_one_does_not_compound_over_the_stages():
+    """One state, actions that do not move it: d^π_t = d^μ_t, every state ratio is 1. The
+    behaviour is uniform and π = (0.9, 0.1), but the sample took a1 70% of the time, so its mean
+    ρ is 0.7·1.8 + 0.3·0.2 = 1.32 instead of E_μ[ρ] = 1. Regressing ŵ_{t−1}·ρ_{t−1} as it is
+    would give 1.32^t; the stages remove that drift and stay at 1."""
+    n = 4000
+    rng = np.random.default_rng(0)
+    took_a1 = rng.random((n, HORIZON)) < 0.7
+    ratios = np.where(took_a1, 0.9 / 0.5, 0.1 / 0.5).ravel()
+    assert ratios.mean() == pytest.approx(1.32, abs=0.01)
+    steps = np.tile(np.arange(HORIZON), n)
+    obs = observation(np.zeros(n * HORIZON, int), steps)
+    normaliser = ObsNormaliser(np.zeros(4, np.float32), np.ones(4, np.float32))
+    config = StateRatioConfig(hidden_sizes=[16], min_stage_steps=200)
+    model = fit_state_ratio(obs, None, np.repeat(np.arange(n), HORIZON), ratios, normaliser, config)
+    fitted = model(observation(np.zeros(HORIZON, int), np.arange(HORIZON)), None, np.arange(4))
+    assert fitted == pytest.approx(np.ones(HORIZON), abs=0.03)
