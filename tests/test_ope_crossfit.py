@@ -155,3 +155,22 @@ def test_continuous_actions_with_time_limit_cut_offs():
     assert result.diagnostics["state_ratio_mean"] == pytest.approx(1.0, abs=0.1)
     dr = result.estimates["dr"]["value"]
     assert result.estimates["mdr"]["value"] == pytest.approx(dr, abs=0.1 * abs(dr))
+
+
+def test_clipping_caps_path_weights_but_leaves_marginalised_dr_alone(monkeypatch):
+    """[ope].max_weight caps the cumulative weights of the IS family and DR, and states the
+    bias it may add; MDR has no path weights, so its per-step ratios stay as logged."""
+    monkeypatch.setattr(evaluate_module, "fit_fqe", RecordingFQE())
+    monkeypatch.setattr(evaluate_module, "fit_state_ratio", RecordingStateRatio())
+    data = logged(300, seed=1)
+    evaluate = data.episode >= 100
+    base = OPEConfig(resamples=20, fqe=FQEConfig(steps=1, min_steps=0))
+    free = evaluate_target(Uniform(), data, evaluate, base)
+    monkeypatch.setattr(evaluate_module, "fit_fqe", RecordingFQE())
+    monkeypatch.setattr(evaluate_module, "fit_state_ratio", RecordingStateRatio())
+    clipped = evaluate_target(
+        Uniform(), data, evaluate, base.model_copy(update={"max_weight": 0.5})
+    )
+    assert clipped.estimates["mdr"]["value"] == free.estimates["mdr"]["value"]
+    assert clipped.estimates["is"]["value"] == pytest.approx(0.5 * free.estimates["is"]["value"])
+    assert clipped.diagnostics["clipping_bias_bound"] > 0

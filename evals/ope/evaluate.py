@@ -274,6 +274,7 @@ def evaluate_target(
     }
     if pi is not None and mu_all is not None:
         diagnostics["support_violation"] = support_violation(pi, mu_all)
+    unclipped = ep
     if config.max_weight is not None:
         diagnostics["clipping_bias_bound"] = clipping_bias_bound(
             ep, config.max_weight, float(np.abs(test.reward).max(initial=0.0)), config.fqe.gamma
@@ -283,7 +284,10 @@ def evaluate_target(
     diagnostics["dr_tuned_clip"] = None if np.isinf(tuned_clip) else tuned_clip
     estimates, per_episode = {}, {}
     dr_intervals: dict[str, Interval] = {}
-    for k, (name, est) in enumerate(all_estimates(ep, config.fqe.gamma).items()):
+    computed = all_estimates(ep, config.fqe.gamma)
+    # clipping caps path weights; MDR has none, and its per-step ratios must stay unclipped
+    computed["mdr"] = marginal_dr_estimate(unclipped, config.fqe.gamma)
+    for k, (name, est) in enumerate(computed.items()):
         boot = bootstrap_values(est, config.resamples, seed=config.seed + k)
         intervals = {
             "normal": normal_interval(est, boot, config.level),
