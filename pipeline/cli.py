@@ -639,15 +639,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add(
         "ope",
-        "estimate policies' values off-policy (FQE, IS, WIS, PDIS, DR, WDR) with intervals",
+        "estimate policies' values off-policy (FQE, IS, WIS, PDIS, DR, WDR, MDR) with intervals",
         "Estimate the value of one or more target policies from logged transitions: DM, IS, "
-        "WIS, PDIS, WPDIS, DR and WDR run on the held-out episodes (validation and test "
-        "splits), each with a bootstrap interval ([ope].interval, .level, .resamples), with FQE "
-        "cross-fitted over [ope].folds folds of them (each fold's model fitted on the train "
+        "WIS, PDIS, WPDIS, DR, WDR, tuned DR and marginalised DR (MDR) run on the held-out "
+        "episodes (validation and test splits), each with a bootstrap interval "
+        "([ope].interval, .level, .resamples), with FQE and MDR's state-ratio model "
+        "cross-fitted over [ope].folds folds of them (each fold's models fitted on the train "
         "split and the other folds), plus the current logging checkpoint (cloned by BC from "
         "its own steps). Writes metrics.json (metric records), per_unit/*.parquet "
         "(per-episode values), ope_report.json (diagnostics: ESS, weights, support violation, "
-        "FQE TD error, cut-off sessions, warnings), report.md and its plots/. "
+        "FQE TD error, state ratios, cut-off sessions, warnings), report.md and its plots/. "
         "With --data/--policy/--out it evaluates those checkpoints on that ingest artifact; "
         "without, it runs the pipeline stage ope.",
     )

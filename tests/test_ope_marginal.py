@@ -88,3 +88,18 @@ def test_a_sample_mean_ratio_off_one_does_not_compound_over_the_stages():
     model = fit_state_ratio(obs, None, np.repeat(np.arange(n), HORIZON), ratios, normaliser, config)
     fitted = model(observation(np.zeros(HORIZON, int), np.arange(HORIZON)), None, np.arange(4))
     assert fitted == pytest.approx(np.ones(HORIZON), abs=0.03)
+
+
+def test_a_target_that_never_takes_the_logged_actions_gets_zero_ratios_not_nan():
+    """π puts no mass on any logged action at step 0: every path weight is 0 from then on, and
+    so is every state ratio (no 0/0 from the drift correction)."""
+    n = 200
+    ratios = np.tile([0.0, 1.0, 1.0, 1.0], n)
+    steps = np.tile(np.arange(HORIZON), n)
+    obs = observation(np.zeros(n * HORIZON, int), steps)
+    normaliser = ObsNormaliser(np.zeros(4, np.float32), np.ones(4, np.float32))
+    config = StateRatioConfig(hidden_sizes=[8], min_stage_steps=50)
+    model = fit_state_ratio(obs, None, np.repeat(np.arange(n), HORIZON), ratios, normaliser, config)
+    fitted = model(obs[:HORIZON], None, np.arange(HORIZON))
+    assert fitted[0] == 1.0 and np.isfinite(fitted).all()
+    assert fitted[1:] == pytest.approx(0.0, abs=0.02)

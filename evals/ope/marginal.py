@@ -119,7 +119,8 @@ def fit_state_ratio(
             rows, before = np.flatnonzero(step == t), np.flatnonzero(step == t - 1)
             # E_μ[ρ | s] = 1, so E_μ[ŵ_{t−1} ρ_{t−1}] = E_μ[ŵ_{t−1}] over all step-(t−1) rows;
             # rare heavy ratios make the sample version drift (×1.49 per step on demo logs)
-            drift = (current[before] * ratio[before]).sum() / max(current[before].sum(), 1e-12)
+            mass, weighted = current[before].sum(), (current[before] * ratio[before]).sum()
+            drift = weighted / mass if weighted > 0 and mass > 0 else 1.0
             y = torch.from_numpy((current[rows - 1] * ratio[rows - 1] / drift).astype(np.float32))
             stage_nets, stage_scales = [], []
             for h in (0, 1):
