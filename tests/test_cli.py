@@ -94,6 +94,7 @@ def test_run_then_rerun_skips(tmp_path, capsys):
         + "".join(f"[offline.{a}]\nhidden_sizes = [16]\n" for a in ("bc", "cql", "iql"))
         + "[ope]\nresamples = 50\nclone_steps = 50\n"
         + "[ope.fqe]\nhidden_sizes = [16]\nsteps = 50\nmin_steps = 0\n"
+        + "[ope.state_ratio]\nhidden_sizes = [16]\nsteps = 200\n"
     )
     assert main(["run", "--config", str(config)]) == 0
     capsys.readouterr()
