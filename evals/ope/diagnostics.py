@@ -77,7 +77,7 @@ def warnings_for(diag: dict[str, Any]) -> list[str]:
         out.append(
             f"{diag['cut_off_fraction']:.1%} of episodes were cut off before they ended "
             "(truncated: the log window closed or a time limit hit): IS/WIS/PDIS/WPDIS count "
-            "only their logged rewards and lean towards 0; DM/DR/WDR complete them with the "
+            "only their logged rewards and lean towards 0; DM/DR/WDR/MDR complete them with the "
             "value model"
         )
     if diag.get("behaviour_source") == "bc_estimate":
