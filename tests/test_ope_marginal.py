@@ -103,3 +103,15 @@ def test_a_target_that_never_takes_the_logged_actions_gets_zero_ratios_not_nan()
     fitted = model(obs[:HORIZON], None, np.arange(HORIZON))
     assert fitted[0] == 1.0 and np.isfinite(fitted).all()
     assert fitted[1:] == pytest.approx(0.0, abs=0.02)
+
+
+def test_one_step_data_has_no_stages_and_unit_ratios():
+    """Contextual-bandit logs (every episode one step): nothing to fit, ŵ_0 = 1, so marginalised
+    DR is DR."""
+    n = 50
+    obs = observation(np.zeros(n, int), np.zeros(n))
+    normaliser = ObsNormaliser(np.zeros(4, np.float32), np.ones(4, np.float32))
+    model = fit_state_ratio(
+        obs, None, np.arange(n), np.full(n, 3.0), normaliser, StateRatioConfig()
+    )
+    assert model.networks == [] and (model(obs, None, np.zeros(n, int)) == 1.0).all()
