@@ -15,10 +15,12 @@ checkpoint: a session keeps its logging policy, so the ratio depends on it.
 
 Each stage is a small MLP with a softplus output (ratios are ≥ 0), warm-started from the
 previous stage and fitted by least squares, because the conditional mean is what the recursion
-needs; cross-fitted over two halves of the episodes (see :func:`fit_state_ratio`). A stage's
-predictions are then rescaled so that their mean over its rows is the
-mean of its targets (what a converged least-squares fit with an intercept gives), so that
-unconverged fits cannot make the ratios drift over a long horizon.
+needs; cross-fitted over two halves of the episodes (see :func:`fit_state_ratio`). Two
+rescalings keep the ratios from drifting over a long horizon: a stage's targets are divided by
+the ŵ-weighted sample mean of the previous step's ratios, whose expectation is exactly 1
+(E_μ[ρ | s] = 1) but whose sample value rare heavy ratios push far from it; and its predictions
+are rescaled so that their mean over its rows is the mean of its targets (what a converged
+least-squares fit with an intercept gives).
 """
 
 from __future__ import annotations
