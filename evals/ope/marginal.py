@@ -129,8 +129,8 @@ def fit_state_ratio(
                 fit, held = half[rows] == h, half[rows] != h
                 if not fit.any() or not held.any():
                     fit = held = np.ones(len(rows), bool)
-                _fit_stage(nets[h], x[rows[fit]], y[fit], x[rows[held]], y[held], per_stage,
-                           config, generator)  # fmt: skip
+                train, check = (x[rows[fit]], y[fit]), (x[rows[held]], y[held])
+                _fit_stage(nets[h], train, check, per_stage, config, generator)
                 frozen = copy.deepcopy(nets[h]).eval().requires_grad_(False)
                 with torch.no_grad():
                     fitted = _predict(frozen, x[rows[held]]).double().numpy()
@@ -143,17 +143,15 @@ def fit_state_ratio(
     return model
 
 
-def _fit_stage(net, x, y, x_held, y_held, steps: int, config: StateRatioConfig, generator) -> None:
-    """Adam on the squared error; keeps the weights with the least held-out squared error
-    (checked every ``config.eval_every`` steps, stopping after ``config.patience`` checks
-    without improvement)."""
+def _fit_stage(net, train, held, steps: int, config: StateRatioConfig, generator) -> None:
+    """Adam on the squared error of ``train`` = (x, y); keeps the weights with the least squared
+    error on ``held`` (checked every ``config.eval_every`` steps, stopping after
+    ``config.patience`` checks without improvement)."""
+    (x, y), (x_held, y_held) = train, held
     optimiser = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
     batch = min(config.batch_size, len(x))
-    best, best_state, since = (
-        _held_out_error(net, x_held, y_held),
-        copy.deepcopy(net.state_dict()),
-        0,
-    )
+    best, since = _held_out_error(net, x_held, y_held), 0
+    best_state = copy.deepcopy(net.state_dict())
     for step in range(1, steps + 1):
         rows = torch.randint(len(x), (batch,), generator=generator)
         loss = (_predict(net, x[rows]) - y[rows]).pow(2).mean()
