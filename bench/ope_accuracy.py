@@ -220,15 +220,14 @@ def cross_fitted_estimates_on(target, data, evaluate, config):
     of the held-out rows (each fold's models fitted on train and the other folds), every
     estimator on the held-out rows."""
     from evals.ope.episodes import pad_episodes
-    from evals.ope.evaluate import all_estimates, cross_fitted_values, step_ratios
+    from evals.ope.evaluate import all_estimates, cross_fitted_values
 
     cf = cross_fitted_values(target, data, evaluate, config)
     held_out = data.subset(evaluate)
-    ratio, _, _, _ = step_ratios(target, held_out)
     ep = pad_episodes(
         held_out.episode,
         held_out.reward,
-        ratio,
+        cf.ratios[0],
         cf.q_hat,
         cf.v_hat,
         cf.continuation,

@@ -179,7 +179,8 @@ def logged_checkpoints(data: Transitions) -> np.ndarray | None:
 @dataclass
 class CrossFitted:
     """Per evaluation row: Q̂, V̂, continuation values and the state ratio ŵ, each fold's from
-    models fitted without it; and those models."""
+    models fitted without it; those models; and :func:`step_ratios` of the evaluation rows
+    (ratio, π [N, A], μ [N, A], the propensities' source)."""
 
     q_hat: np.ndarray
     v_hat: np.ndarray
@@ -187,6 +188,7 @@ class CrossFitted:
     state_ratio: np.ndarray
     fits: list[FQEResult]
     state_ratio_models: list[StateRatioModel]
+    ratios: tuple[np.ndarray, np.ndarray | None, np.ndarray | None, str]
 
 
 def cross_fitted_values(
@@ -197,12 +199,15 @@ def cross_fitted_values(
     fold = cross_fit_folds(data, evaluate, config.folds)
     stopping = unit_hash(episode_keys(data), "fqe-stop") < FQE_STOPPING_FRACTION
     evaluated = fold[evaluate]
-    ratio, pi_all, _, _ = step_ratios(target, data, behaviour)
+    ratio, pi_all, mu_all, source = step_ratios(target, data, behaviour)
     checkpoints = logged_checkpoints(data)
     eval_data = data.subset(evaluate)
     eval_checkpoints = None if checkpoints is None else checkpoints[evaluate]
     pi = None if pi_all is None else pi_all[evaluate]
-    out = CrossFitted(*(np.zeros(len(eval_data)) for _ in range(4)), [], [])
+    mu = None if mu_all is None else mu_all[evaluate]
+    out = CrossFitted(
+        *(np.zeros(len(eval_data)) for _ in range(4)), [], [], (ratio[evaluate], pi, mu, source)
+    )
     for k in range(config.folds):
         rows = evaluated == k
         if not rows.any():
@@ -254,7 +259,7 @@ def evaluate_target(
     cf = cross_fitted_values(target, data, evaluate, config, behaviour)
     fits = cf.fits
     test = data.subset(evaluate)
-    ratio, pi, mu_all, source = step_ratios(target, test, behaviour)
+    ratio, pi, mu_all, source = cf.ratios
     ep = pad_episodes(
         test.episode, test.reward, ratio, cf.q_hat, cf.v_hat, cf.continuation, cf.state_ratio
     )
