@@ -8,6 +8,7 @@ import os
 import shutil
 import sys
 import tempfile
+import traceback
 import typing
 from collections.abc import Sequence
 from pathlib import Path
@@ -23,11 +24,13 @@ from pipeline.config import (
     default_config_toml,
     load_config,
 )
+from pipeline.errors import ExpectedError
 from pipeline.runner import Runner
 from pipeline.schemas import RECORD_KINDS
 
 EXIT_CONFIG = 2
 EXIT_FAILED = 1
+EXIT_INTERRUPTED = 130
 
 
 def _option_name(prefix: str, field: str) -> str:
@@ -144,11 +147,12 @@ def _progress(args: argparse.Namespace):
     return lambda msg: print(f"[simulate] {msg}", file=sys.stderr, flush=True)
 
 
-def _runner(cfg: PipelineConfig, root: str | None) -> Runner:
+def _runner(cfg: PipelineConfig, root: str | None, debug: bool = False) -> Runner:
+    """A runner over every stage; with ``debug`` it logs the traceback of any failure."""
     from pipeline.stages import build_stages
 
     store = ArtifactStore(root or cfg.run.root)
-    return Runner(store, build_stages(cfg), cfg, seed=cfg.run.seed)
+    return Runner(store, build_stages(cfg), cfg, seed=cfg.run.seed, debug=debug)
 
 
 def print_ingest_summary(manifest: dict[str, Any], path: Path, file=None, rows: int = 0) -> None:
@@ -166,6 +170,13 @@ def print_ingest_summary(manifest: dict[str, Any], path: Path, file=None, rows: 
             f"  {kind:<22} read={t.get('read', 0):>9} written={t.get('written', 0):>9} "
             f"quarantined={t.get('quarantined', 0):>7} duplicates={t.get('duplicates', 0):>6} "
             f"late={t.get('late', 0):>6}\n"
+        )
+    loss = manifest.get("loss")
+    if loss is not None:
+        w(
+            f"unreadable input: {loss['bytes_lost']} of {loss['bytes']} bytes "
+            f"({loss['fraction']:.2%}, limit {loss['max_fraction']:.2%}) in {loss['regions']} "
+            f"damaged region(s), {loss['messages_lost_known']} messages known lost\n"
         )
     q = manifest["quarantine"]
     w(f"quarantine: {q['records']} records ({q['fraction']:.2%}), {q['rows']} rows\n")
@@ -193,6 +204,8 @@ def print_ingest_summary(manifest: dict[str, Any], path: Path, file=None, rows: 
         + (", ".join(f"{k}={v}" for k, v in priv["scrubbed"].items()) or "none")
         + "\n"
     )
+    for warning in manifest.get("warnings", ()):
+        w(f"warning: {warning}\n")
     if rows:
         from datasets import load_from_disk
 
@@ -230,13 +243,14 @@ def cmd_ingest(args: argparse.Namespace) -> int:
         raise ConfigError(
             "ingest: no sources: give log files/directories/globs or [ingest].sources"
         )
-    runner = _runner(cfg, args.root)
+    runner = _runner(cfg, args.root, args.debug)
     record = runner.run(["ingest"], force=args.force)
-    stage = next(s for s in record.stages if s.name == "ingest")
     if not record.ok:
-        print(f"rlpipe ingest: {stage.error}", file=sys.stderr)
+        failed = next(s for s in record.stages if s.status == "failed")
+        where = "" if failed.name == "ingest" else f"stage {failed.name} failed: "
+        print(f"rlpipe ingest: {where}{failed.error}", file=sys.stderr)
         return EXIT_FAILED
-    path = Path(stage.path)
+    path = Path(next(s for s in record.stages if s.name == "ingest").path)
     with open(path / "manifest.json", encoding="utf-8") as fh:
         print_ingest_summary(json.load(fh), path)
     return 0
@@ -260,7 +274,7 @@ def print_training_summary(algo: str, manifest: dict[str, Any], path: Path, file
 
 def _run_one_stage(cfg: PipelineConfig, args: argparse.Namespace, name: str) -> Path | None:
     """Run stage ``name`` (and what it needs); its artifact path, or None after printing why."""
-    record = _runner(cfg, args.root).run([name], force=args.force)
+    record = _runner(cfg, args.root, args.debug).run([name], force=args.force)
     if not record.ok:
         failed = next(s for s in record.stages if s.status == "failed")
         print(f"rlpipe {args.command}: stage {failed.name} failed: {failed.error}", file=sys.stderr)
@@ -350,7 +364,7 @@ def cmd_ope(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     cfg = _load(args)
-    runner = _runner(cfg, args.root)
+    runner = _runner(cfg, args.root, args.debug)
     if args.dry_run:
         for stage, fp, exists in runner.plan(args.stages or None):
             state = "exists, would skip" if exists else "would run"
@@ -442,7 +456,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if cfg.ingest.anonymise and not os.environ.get(env):
         os.environ[env] = DEMO_KEY
         print(f"[demo] {env} is not set: using a fixed demo anonymisation key", file=sys.stderr)
-    runner = _runner(cfg, None)
+    runner = _runner(cfg, None, args.debug)
     train = [stage_name(algo) for algo in cfg.offline.algos]
     record = runner.run(["simulate", "ingest", *train, "ope"])
     if not record.ok:
@@ -513,6 +527,11 @@ def build_parser() -> argparse.ArgumentParser:
             "Offline-RL and LLM-alignment pipeline: logs -> datasets -> reward models and "
             "policies -> off-policy estimates -> ship/block gates."
         ),
+    )
+    parser.add_argument(
+        "--debug",
+        action="store_true",
+        help="print the traceback of every failure, expected ones (bad input, missing key) too",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -596,7 +615,8 @@ def build_parser() -> argparse.ArgumentParser:
         "variable named by [ingest].anonymise_key_env), scrub secrets, de-duplicate, join "
         "outcomes into rewards and write HF datasets plus a quarantine of every rejected "
         "record. Exits 1 when the input is unusable as a whole (no readable file, or more "
-        "than [ingest].max_quarantine_fraction quarantined).",
+        "than [ingest].max_quarantine_fraction quarantined) or no anonymisation key is set, "
+        "and 2, writing nothing, when a source matches no log file.",
     )
     config_opt(p)
     p.add_argument(
@@ -683,12 +703,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; expected failures print ``rlpipe: <message>``, not a traceback.
+
+    Exit codes: 0 success, 1 a stage or the input failed, 2 a usage or config error, 130
+    interrupted. ``--debug`` adds the traceback to every failure.
+    """
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except ConfigError as exc:
+    except ExpectedError as exc:
+        if args.debug:
+            traceback.print_exc()
         print(f"rlpipe: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
+        return EXIT_CONFIG if isinstance(exc, ConfigError) else EXIT_FAILED
+    except KeyboardInterrupt:
+        if args.debug:
+            traceback.print_exc()
+        print(f"rlpipe: {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

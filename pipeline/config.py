@@ -17,9 +17,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from evals.ope.config import OPEConfig
 from models.offline.config import Algorithm, BCConfig, CQLConfig, IQLConfig, LoopConfig
+from pipeline.errors import ExpectedError
 
 
-class ConfigError(ValueError):
+class ConfigError(ExpectedError, ValueError):
     """A configuration file or value that cannot be used; the message says where and why."""
 
 
@@ -109,6 +110,29 @@ class FaultsConfig(Section):
         ge=0.0,
         le=0.5,
         description="Fraction of step records replaced by undecodable bytes (JSON formats).",
+    )
+    deep_nesting: float = Field(
+        0.0,
+        ge=0.0,
+        le=0.5,
+        description="Fraction of step records replaced by 2,000 nested arrays (JSON formats).",
+    )
+    long_token: float = Field(
+        0.0,
+        ge=0.0,
+        le=0.5,
+        description="Fraction of step records whose observation.text gains one unbroken token of "
+        "long_token_chars letters and digits (adversarial for scrub patterns; still valid).",
+    )
+    long_token_chars: int = Field(
+        30_000, ge=16, le=10_000_000, description="Length of each long_token fault's token."
+    )
+    secret_violation: float = Field(
+        0.0,
+        ge=0.0,
+        le=0.5,
+        description="Fraction of step records made schema-invalid with an e-mail address, an API "
+        "key and a GitHub token in their text (quarantined; must not leak there).",
     )
     truncated_files: int = Field(0, ge=0, description="Number of log files cut short.")
     bad_crc_files: int = Field(
@@ -252,6 +276,29 @@ class IngestConfig(Section):
         le=1.0,
         description="Fail the run when more records than this are quarantined.",
     )
+    max_lost_fraction: float = Field(
+        0.01,
+        ge=0.0,
+        le=1.0,
+        description="Fail the run when more than this fraction of the input bytes is unreadable "
+        "(cut files, bad chunks, undecodable messages).",
+    )
+    max_nesting_depth: int = Field(
+        32,
+        ge=8,
+        le=512,
+        description="Quarantine records nested deeper than this (objects and arrays) as too_deep.",
+    )
+    max_field_chars: int = Field(
+        1_000_000,
+        ge=1024,
+        description="Quarantine records with a string field longer than this as field_too_long.",
+    )
+    quarantine_raw: bool = Field(
+        False,
+        description="Keep rejected payloads exactly as logged (raw ids and secrets included) "
+        "instead of anonymised and scrubbed; the manifest warns when set.",
+    )
     timestamp_min: str = Field(
         "2000-01-01T00:00:00Z", description="Earliest sane timestamp (ISO-8601 UTC)."
     )
@@ -273,7 +320,6 @@ class IngestConfig(Section):
 
     @model_validator(mode="after")
     def _check(self) -> IngestConfig:
-        import re
         from datetime import datetime
 
         for key in ("timestamp_min", "timestamp_max"):
@@ -282,13 +328,13 @@ class IngestConfig(Section):
                 datetime.fromisoformat(value.replace("Z", "+00:00"))
             except ValueError as exc:
                 raise ValueError(f"{key}: not an ISO-8601 time: {value!r}") from exc
+        from pipeline.io.privacy import compile_linear
+
         for name, pattern in self.scrub_patterns.items():
             try:
-                re.compile(pattern)
-            except re.error as exc:
-                raise ValueError(
-                    f"scrub_patterns.{name}: invalid regular expression: {exc}"
-                ) from exc
+                compile_linear(pattern)
+            except ValueError as exc:
+                raise ValueError(f"scrub_patterns.{name}: {exc}") from exc
         return self
 
 
@@ -405,8 +451,9 @@ def load_config(
 ) -> PipelineConfig:
     """Load a TOML file (or the defaults when ``path`` is None) and apply dotted overrides.
 
-    ``overrides`` maps dotted keys to values, e.g. ``{"simulate.sessions": 100}``; they are
-    validated like the file itself.
+    ``overrides`` maps dotted keys to values, e.g. ``{"simulate.sessions": 100}``. The file is
+    validated as written before they are applied, so an invalid value in it is reported (with
+    the file and key) even when an override would replace it; the result is validated again.
     """
     data: dict[str, Any] = {}
     source = "<defaults>"
@@ -419,7 +466,10 @@ def load_config(
             raise ConfigError(f"{source}: config file not found") from None
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{source}: not valid TOML: {exc}") from None
-    for dotted, value in (overrides or {}).items():
+    config = parse_config(data, source)
+    if not overrides:
+        return config
+    for dotted, value in overrides.items():
         node = data
         *parents, leaf = dotted.split(".")
         for part in parents:
@@ -427,7 +477,7 @@ def load_config(
             if not isinstance(node, dict):
                 raise ConfigError(f"{source}: {dotted}: {part} is not a section")
         node[leaf] = value
-    return parse_config(data, source)
+    return parse_config(data, f"{source} + overrides")
 
 
 def _toml_value(value: Any) -> str:

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from pipeline.artifacts import ArtifactStore, canonical_json, fingerprint
+from pipeline.errors import ExpectedError
 from pipeline.version import code_version as current_code_version
 
 Status = Literal["completed", "skipped", "failed", "not_run"]
@@ -121,7 +122,9 @@ class Runner:
     """Runs the stages needed for some targets, skipping those whose artifact already exists.
 
     ``config`` holds one section per stage, looked up by ``Stage.section`` as an attribute or a
-    mapping key, and an optional ``seed`` (default 0) passed to every stage.
+    mapping key, and an optional ``seed`` (default 0) passed to every stage. A stage failing
+    with an :class:`~pipeline.errors.ExpectedError` is logged as one line, its message; other
+    exceptions (bugs) also log their traceback, as every failure does with ``debug``.
     """
 
     def __init__(
@@ -133,8 +136,10 @@ class Runner:
         log: Callable[[str], None] = _print_to_stderr,
         code_version: str | None = None,
         seed: int | None = None,
+        debug: bool = False,
     ) -> None:
         self.store = store
+        self.debug = debug
         self.stages: dict[str, Stage] = {}
         for stage in stages:
             if stage.name in self.stages:
@@ -298,9 +303,11 @@ class Runner:
                 )
         except Exception as error:
             duration_s = time.perf_counter() - start
-            message = f"{type(error).__name__}: {error}"
+            expected = isinstance(error, ExpectedError)
+            message = str(error) if expected else f"{type(error).__name__}: {error}"
             self.log(f"[run] {stage.name} {fp[:8]}…  failed in {duration_s:.1f}s: {message}")
-            self.log("".join(traceback.format_exception(error)).rstrip())
+            if self.debug or not expected:
+                self.log("".join(traceback.format_exception(error)).rstrip())
             return StageResult(
                 stage.name, fp, "failed", duration_s, str(self.store.path(stage.name, fp)), message
             )

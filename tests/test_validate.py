@@ -494,7 +494,7 @@ def test_rejection_carries_code_and_message_and_pickles():
     again = pickle.loads(pickle.dumps(error))
     assert (again.code, again.message) == (error.code, error.message)
     assert UNKNOWN_TOPIC == "unknown_topic" and UNKNOWN_TOPIC in REJECTION_CODES
-    assert len(set(REJECTION_CODES)) == 10
+    assert len(set(REJECTION_CODES)) == len(REJECTION_CODES) == 13
 
 
 def test_bad_timestamp_bounds_are_refused():

@@ -29,6 +29,7 @@ from datasets import Sequence as HFSequence
 
 from pipeline.artifacts import file_sha256
 from pipeline.config import IngestConfig, RewardSpec
+from pipeline.errors import ExpectedError
 from pipeline.io.assemble import (
     SPLITS,
     OutputSchemas,
@@ -41,7 +42,13 @@ from pipeline.io.assemble import (
 )
 from pipeline.io.partitions import LATENCY_FIELDS, read_partition
 from pipeline.io.pool import ordered_map
-from pipeline.io.privacy import anonymisation_key, key_fingerprint, validate_drop_fields
+from pipeline.io.privacy import (
+    QuarantineSanitiser,
+    Scrubber,
+    anonymisation_key,
+    key_fingerprint,
+    validate_drop_fields,
+)
 from pipeline.io.readers import discover_sources
 from pipeline.io.scan import ScanResult, ScanSettings, scan_source
 from pipeline.io.validate import iso_to_ns
@@ -52,7 +59,7 @@ DATASETS = ("transitions", "preferences", "prompts")
 QUARANTINE = "quarantine"
 
 
-class IngestError(RuntimeError):
+class IngestError(ExpectedError, RuntimeError):
     """The input is unusable as a whole (no readable file, too much quarantined)."""
 
 
@@ -120,6 +127,10 @@ QUARANTINE_FEATURES = Features(
         "message": Value("string"),
         "record_id": Value("string"),
         "raw": Value("binary"),
+        "raw_kept": Value("string"),
+        "raw_prefix": Value("string"),
+        "raw_bytes": Value("int64"),
+        "raw_sha256": Value("string"),
     }
 )
 
@@ -221,6 +232,8 @@ def run_ingest(
         n_partitions=n_parts,
         batch_size=config.batch_size,
         work_dir=str(work),
+        max_depth=config.max_nesting_depth,
+        max_field_chars=config.max_field_chars,
     )
     jobs = max(len(inputs.paths), n_parts)
     workers = min(config.workers, jobs)
@@ -302,7 +315,13 @@ def _run_phases(inputs, config, reward, out, work, settings, key, n_parts, pool,
             split: sorted((work / "final" / name / split).glob("*.arrow")) for split in SPLITS
         }
         fingerprints[name] = publish_dataset_dict(out / name, splits, features[name])
-    quarantine_rows = _write_quarantine(work, work / "final" / "quarantine.arrow")
+    sanitiser = QuarantineSanitiser(
+        key,
+        Scrubber(config.scrub_patterns) if config.scrub else None,
+        keep_raw=config.quarantine_raw,
+        max_depth=config.max_nesting_depth,
+    )
+    quarantine_rows = _write_quarantine(work, work / "final" / "quarantine.arrow", sanitiser)
     fingerprints[QUARANTINE] = {
         "all": publish_dataset(
             out / QUARANTINE, [work / "final" / "quarantine.arrow"], QUARANTINE_FEATURES
@@ -323,12 +342,14 @@ def _run_phases(inputs, config, reward, out, work, settings, key, n_parts, pool,
         key,
         fingerprints,
         quarantine_rows,
+        sanitiser,
     )
     return manifest
 
 
-def _write_quarantine(work: Path, path: Path) -> int:
-    """All quarantine rows in a stable order (source, position in it) as one Arrow stream."""
+def _write_quarantine(work: Path, path: Path, sanitiser: QuarantineSanitiser) -> int:
+    """All quarantine rows in a stable order (source, position in it) as one Arrow stream,
+    each payload, message and id kept only as the privacy rules allow (``sanitiser``)."""
     tables = [
         read_partition(work / phase, "quarantine", 0)
         for phase in ("scan", "quarantine2", "quarantine3")
@@ -336,6 +357,28 @@ def _write_quarantine(work: Path, path: Path) -> int:
     table = pa.concat_tables(tables).sort_by(
         [("src", "ascending"), ("seq", "ascending"), ("reason", "ascending")]
     )
+    safe = [sanitiser.payload(raw) for raw in table["raw"].to_pylist()]
+    columns = {
+        "message": [
+            sanitiser.text(message, p.ids)
+            for message, p in zip(table["message"].to_pylist(), safe, strict=True)
+        ],
+        "record_id": [
+            None if rid is None else sanitiser.text(rid) for rid in table["record_id"].to_pylist()
+        ],
+        "raw": [p.raw for p in safe],
+        "raw_kept": [p.kept for p in safe],
+        "raw_prefix": [p.prefix for p in safe],
+        "raw_bytes": [p.size for p in safe],
+        "raw_sha256": [p.sha256 for p in safe],
+    }
+    for name, values in columns.items():
+        field = QUARANTINE_FEATURES.arrow_schema.field(name)
+        array = pa.array(values, type=field.type)
+        if name in table.column_names:
+            table = table.set_column(table.column_names.index(name), field, array)
+        else:
+            table = table.append_column(field, array)
     table = table.select(list(QUARANTINE_FEATURES)).cast(QUARANTINE_FEATURES.arrow_schema)
     write_stream(path, table)
     return table.num_rows
@@ -361,8 +404,16 @@ def _manifest(
     key,
     fingerprints,
     quarantine_rows,
+    sanitiser: QuarantineSanitiser,
 ) -> dict[str, Any]:
     """Row accounting per source and kind, file reports, reward statistics, privacy facts."""
+    warnings = []
+    if config.quarantine_raw:
+        warnings.append(
+            "[ingest].quarantine_raw = true: the quarantine keeps rejected payloads exactly as "
+            "logged, raw user/annotator ids and secrets included; restrict access to it"
+        )
+    quarantine_scrubbed = sanitiser.scrubber.counts if sanitiser.scrubber else Counter()
     kinds = (*RECORD_KINDS, "unknown")
     per_source = []
     totals = {k: Counter() for k in kinds}
@@ -405,9 +456,12 @@ def _manifest(
                 "message": i.message,
                 "position": i.position,
                 "messages_lost": i.messages_lost,
+                "bytes_lost": i.bytes_lost,
             }
             for i in scan.report.issues
         ]
+        entry["bytes_lost"] = min(sum(i.bytes_lost for i in scan.report.issues), entry["bytes"])
+        entry["messages_lost"] = sum(i.messages_lost or 0 for i in scan.report.issues)
         entry["salvaged"] = sum(scan.report.records.values())
         if entry["issues"]:
             file_issues.append(
@@ -425,6 +479,17 @@ def _manifest(
             reasons[f"{kind}:{reason}"] += n
     for (_s, kind, reason), n in counts.quarantined.items():
         reasons[f"{kind}:{reason}"] += n
+    bytes_total = sum(entry["bytes"] for entry in per_source)
+    bytes_lost = sum(entry["bytes_lost"] for entry in per_source)
+    loss = {
+        "bytes": bytes_total,
+        "bytes_lost": bytes_lost,
+        "fraction": bytes_lost / bytes_total if bytes_total else 0.0,
+        "max_fraction": config.max_lost_fraction,
+        "messages_lost_known": sum(entry["messages_lost"] for entry in per_source),
+        "regions": sum(len(entry["issues"]) for entry in per_source),
+        "unreadable_sources": sum(entry["status"] == "unreadable" for entry in per_source),
+    }
     read_total = sum(t["read"] for t in totals.values())
     quarantined_total = sum(t["quarantined"] for t in totals.values())
     fraction = quarantined_total / read_total if read_total else 1.0
@@ -451,6 +516,7 @@ def _manifest(
             "max_fraction": config.max_quarantine_fraction,
             "by_reason": dict(sorted(reasons.items())),
         },
+        "loss": loss,
         "file_issues": file_issues,
         "episodes": dict(sorted(episodes.items())),
         "splits": {f"{d}/{s}": n for (d, s), n in sorted(counts.splits.items())},
@@ -468,13 +534,16 @@ def _manifest(
             "key_id": key_fingerprint(key),
             "scrubbed": dict(sorted(scrubbed.items())),
             "dropped_fields": list(config.drop_fields),
+            "quarantine_raw": config.quarantine_raw,
+            "quarantine_scrubbed": dict(sorted(quarantine_scrubbed.items())),
         },
+        "warnings": warnings,
         "datasets": {name: {"path": name, "fingerprints": fp} for name, fp in fingerprints.items()},
     }
 
 
 def check_usable(manifest: dict[str, Any]) -> None:
-    """Raise IngestError when too much of the input was quarantined."""
+    """Raise IngestError when too much of the input was quarantined or unreadable."""
     q = manifest["quarantine"]
     if q["fraction"] > q["max_fraction"]:
         top = ", ".join(
@@ -483,4 +552,17 @@ def check_usable(manifest: dict[str, Any]) -> None:
         raise IngestError(
             f"{q['records']} of the records read were quarantined ({q['fraction']:.1%}), more than "
             f"max_quarantine_fraction = {q['max_fraction']:.1%}; most common reasons: {top}"
+        )
+    loss = manifest["loss"]
+    if loss["fraction"] > loss["max_fraction"]:
+        worst = sorted(manifest["sources"], key=lambda src: -src["bytes_lost"])[:3]
+        where = ", ".join(
+            f"{src['source']} ({src['bytes_lost']} bytes, {src['status']})"
+            for src in worst
+            if src["bytes_lost"]
+        )
+        raise IngestError(
+            f"{loss['bytes_lost']} of {loss['bytes']} input bytes were unreadable "
+            f"({loss['fraction']:.1%}), more than max_lost_fraction = {loss['max_fraction']:.1%}; "
+            f"most loss in: {where}; set [ingest].max_lost_fraction to accept it"
         )

@@ -4,12 +4,18 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import json
 import os
-import re
 from collections import Counter
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
+import orjson
+import re2
+
+from pipeline.errors import ExpectedError
+from pipeline.io.validate import nesting_depth
 from pipeline.schemas import load_schema
 
 ANON_PREFIX = "anon-"
@@ -19,6 +25,9 @@ KEY_ID_HEX_CHARS = 12
 MEMO_ENTRIES = 8192
 MEMO_TEXT_CHARS = 1024
 
+_RE2_OPTIONS = re2.Options()
+_RE2_OPTIONS.log_errors = False
+
 SCRUB_FIELDS: dict[str, tuple[str, ...]] = {
     "interaction.step": ("observation.text", "action.text"),
     "interaction.outcome": (),
@@ -27,7 +36,7 @@ SCRUB_FIELDS: dict[str, tuple[str, ...]] = {
 }
 
 
-class PrivacyError(ValueError):
+class PrivacyError(ExpectedError, ValueError):
     """Ingest cannot honour the privacy settings (e.g. anonymisation without a key)."""
 
 
@@ -57,19 +66,39 @@ def key_fingerprint(key: bytes | None) -> str:
     return hashlib.sha256(KEY_ID_SALT + key).hexdigest()[:KEY_ID_HEX_CHARS]
 
 
+def compile_linear(pattern: str) -> re2._Regexp:
+    """``pattern`` compiled by RE2, whose matching time is linear in the text's length.
+
+    Log text is untrusted: a backtracking engine spends time quadratic (or worse) in a long
+    unbroken token on patterns like ``[a-z]+@...``. RE2 has no backreferences or lookaround;
+    a pattern using them is refused (ValueError naming why).
+    """
+    try:
+        return re2.compile(pattern, options=_RE2_OPTIONS)
+    except re2.error as exc:
+        why = exc.args[0].decode() if exc.args and isinstance(exc.args[0], bytes) else str(exc)
+        raise ValueError(
+            f"invalid regular expression for RE2, the linear-time engine scrubbing uses "
+            f"(no backreferences or lookaround): {why}"
+        ) from None
+
+
 class Scrubber:
     """Replaces every match of each named pattern by ``[NAME]``, in the order given.
 
-    ``counts`` accumulates the matches replaced per pattern name over all calls. Results are
-    memoised per text, since snippets and completions recur across records: texts of up to
-    ``MEMO_TEXT_CHARS`` characters, ``MEMO_ENTRIES`` at a time.
+    Patterns run on RE2 (:func:`compile_linear`), so scrubbing is linear in the text length.
+    One search for all patterns at once screens out clean text. ``counts`` accumulates the
+    matches replaced per pattern name over all calls. Results are memoised per text, since
+    snippets and completions recur across records: texts of up to ``MEMO_TEXT_CHARS``
+    characters, ``MEMO_ENTRIES`` at a time.
     """
 
     def __init__(self, patterns: Mapping[str, str]) -> None:
         self.patterns = [
-            (name, re.compile(pattern), f"[{name.upper()}]".replace("\\", r"\\"))
+            (name, compile_linear(pattern), f"[{name.upper()}]".replace("\\", r"\\"))
             for name, pattern in patterns.items()
         ]
+        self._any = compile_linear("|".join(f"(?:{pattern})" for pattern in patterns.values()))
         self.counts: Counter[str] = Counter()
         self._memo: dict[str, tuple[str, dict[str, int]]] = {}
 
@@ -88,9 +117,10 @@ class Scrubber:
         return scrubbed
 
     def _scrubbed(self, text: str) -> tuple[str, dict[str, int]]:
-        """The scrubbed text and its matches per pattern; ``search`` is cheaper than a
-        ``subn`` that finds nothing, and most text is clean."""
-        matches = {}
+        """The scrubbed text and its matches per pattern."""
+        matches: dict[str, int] = {}
+        if not self.patterns or self._any.search(text) is None:
+            return text, matches
         for name, regex, tag in self.patterns:
             if regex.search(text) is not None:
                 text, matches[name] = regex.subn(tag, text)
@@ -174,3 +204,139 @@ def scrub_record(kind: str, record: dict[str, Any], scrubber: Scrubber) -> dict[
             if scrubbed != text:
                 out = _replaced(out, parts, scrubbed)
     return out
+
+
+ID_FIELDS = ("user_id", "annotator_id")
+QUARANTINE_PREFIX_CHARS = 256
+BINARY_FRACTION = 0.1
+_ID_IN_TEXT = compile_linear(
+    r"""(["']?(?:user_id|annotator_id)["']?\s*[:=]\s*)"""
+    r"""(?:"((?:[^"\\]|\\.)*)(?:"|\z)|'([^'\n]*)(?:'|\z)|(-?[0-9][0-9.eE+-]*))"""
+)
+
+
+@dataclass(frozen=True)
+class SafePayload:
+    """A rejected payload as the quarantine may keep it.
+
+    ``kept`` says what ``raw`` holds: ``"exact"`` (the bytes as logged, only with
+    ``[ingest].quarantine_raw``), ``"sanitised"`` (the record re-encoded as JSON with its id
+    fields anonymised and every string scrubbed), ``"summary"`` (nothing: the payload does not
+    parse; ``prefix`` is its start with ids and secrets replaced, None for binary data) or
+    ``"none"`` (no payload). ``size`` and ``sha256`` describe the bytes as logged.
+    """
+
+    raw: bytes | None
+    kept: str
+    prefix: str | None
+    size: int | None
+    sha256: str | None
+    ids: tuple[str, ...] = ()
+
+
+class QuarantineSanitiser:
+    """Applies the datasets' privacy rules to quarantine rows, which would otherwise keep raw
+    ids and secrets: id fields anonymised wherever readable, all text scrubbed, unparseable
+    payloads reduced to length, hash and a scrubbed prefix (unless ``keep_raw``).
+
+    ``key`` None (anonymisation off) keeps ids; ``scrubber`` None (scrubbing off) keeps text.
+    """
+
+    def __init__(
+        self,
+        key: bytes | None,
+        scrubber: Scrubber | None,
+        *,
+        keep_raw: bool = False,
+        max_depth: int = 32,
+    ) -> None:
+        self.key = key
+        self.scrubber = scrubber
+        self.keep_raw = keep_raw
+        self.max_depth = max_depth
+
+    def payload(self, raw: bytes | None) -> SafePayload:
+        """What the quarantine keeps of ``raw``."""
+        if raw is None:
+            return SafePayload(None, "none", None, None, None)
+        size, digest = len(raw), hashlib.sha256(raw).hexdigest()
+        if self.keep_raw:
+            return SafePayload(raw, "exact", None, size, digest)
+        record = self._parsed(raw)
+        if record is not None:
+            ids: list[str] = []
+            clean = self._clean(record, ids)
+            data = json.dumps(clean, ensure_ascii=False, separators=(",", ":"), allow_nan=True)
+            return SafePayload(data.encode("utf-8"), "sanitised", None, size, digest, tuple(ids))
+        text = raw.decode("utf-8", errors="replace")
+        if text.count("\ufffd") > BINARY_FRACTION * max(len(text), 1):
+            return SafePayload(None, "summary", None, size, digest)
+        ids = []
+        text = self.text(self._ids_in_text(text, ids))
+        return SafePayload(
+            None, "summary", text[:QUARANTINE_PREFIX_CHARS], size, digest, tuple(ids)
+        )
+
+    def text(self, value: str, ids: Sequence[str] = ()) -> str:
+        """``value`` scrubbed, with every raw id in ``ids`` replaced by its pseudonym."""
+        if self.key is not None:
+            for raw_id in sorted(set(ids), key=len, reverse=True):
+                if raw_id:
+                    value = value.replace(raw_id, anonymise(raw_id, self.key))
+        return value if self.scrubber is None else self.scrubber.scrub(value)
+
+    def _parsed(self, raw: bytes) -> Any:
+        """The decoded JSON of ``raw`` (NaN literals allowed) within the depth limit, or None."""
+        try:
+            value = orjson.loads(raw)
+        except orjson.JSONDecodeError:
+            try:
+                value = json.loads(raw.decode("utf-8"))
+            except (ValueError, UnicodeDecodeError, RecursionError):
+                return None
+        return value if nesting_depth(value, self.max_depth) <= self.max_depth else None
+
+    def _pseudonym(self, value: Any, ids: list[str]) -> Any:
+        if self.key is None or value is None:
+            return value
+        raw_id = value if isinstance(value, str) else json.dumps(value, allow_nan=True)
+        ids.append(raw_id)
+        return anonymise(raw_id, self.key)
+
+    def _clean(self, value: Any, ids: list[str]) -> Any:
+        """A copy of a decoded value (of bounded depth) with id fields anonymised at any depth
+        and every string, keys included, scrubbed."""
+        if isinstance(value, str):
+            return self.text(value)
+        if isinstance(value, list):
+            return [self._clean(item, ids) for item in value]
+        if isinstance(value, dict):
+            out = {}
+            for key, item in value.items():
+                name = self.text(str(key))
+                out[name] = (
+                    self._pseudonym(item, ids) if key in ID_FIELDS else self._clean(item, ids)
+                )
+            return out
+        return value
+
+    def _ids_in_text(self, text: str, ids: list[str]) -> str:
+        """``text`` with the values of id fields that appear in it (JSON or similar, possibly
+        cut off) replaced by pseudonyms."""
+        if self.key is None:
+            return text
+
+        def replace(match: Any) -> str:
+            double, single, number = match.group(2), match.group(3), match.group(4)
+            if double is not None:
+                try:
+                    value = json.loads(f'"{double}"')
+                except ValueError:
+                    value = double
+                ids.extend({value, double})
+                return f'{match.group(1)}"{anonymise(value, self.key)}"'
+            value = single if single is not None else number
+            ids.append(value)
+            return f"{match.group(1)}'{anonymise(value, self.key)}'"
+
+        return _ID_IN_TEXT.sub(replace, text)

@@ -32,6 +32,7 @@ import base64
 import glob
 import gzip
 import hashlib
+import math
 import os
 import struct
 import zlib
@@ -262,8 +263,12 @@ def _jsonl_items(
         read = gzip.GzipFile(fileobj=raw, mode="rb").read1  # type: ignore[arg-type]
     buffer = bytearray()
     line = 0
+    consumed = 0
     try:
-        while block := read(READ_BLOCK_BYTES):
+        while True:
+            consumed = raw.count
+            if not (block := read(READ_BLOCK_BYTES)):
+                break
             searched = len(buffer)
             buffer += block
             start = 0
@@ -284,6 +289,7 @@ def _jsonl_items(
             source,
             f"line={line + 1}",
             raw=_keepable(bytes(buffer)) if buffer else None,
+            bytes_lost=raw.size - consumed + len(buffer),
         )
         return
     if bytes(buffer).strip():
@@ -297,6 +303,7 @@ def _jsonl_cut(tail: bytes, line: int, source: str, why: str) -> SourceIssue:
         source,
         f"line={line}",
         raw=_keepable(tail) if tail else None,
+        bytes_lost=len(tail),
     )
 
 
@@ -321,7 +328,10 @@ def _parquet_items(path: Path, source: str, topic: str, kind: str | None) -> Ite
     try:
         parquet = pq.ParquetFile(path)
     except (pa.ArrowException, OSError) as exc:
-        yield SourceIssue("unreadable_file", f"not a readable Parquet file: {exc}", source, "row=0")
+        message = f"not a readable Parquet file: {exc}"
+        yield SourceIssue(
+            "unreadable_file", message, source, "row=0", bytes_lost=path.stat().st_size
+        )
         return
     with parquet:
         first = 0
@@ -341,13 +351,21 @@ def _row_group_items(
                 yield RawRecord(kind, topic, drop_nulls(values), source, f"row={row}")
                 row += 1
     except (pa.ArrowException, OSError, KeyError) as exc:
+        lost = first + rows - row
         yield SourceIssue(
             "unreadable_file",
             f"row group {group} (rows {first}..{first + rows - 1}) unreadable at row {row}: {exc}",
             source,
             f"row={row}",
-            messages_lost=first + rows - row,
+            messages_lost=lost,
+            bytes_lost=math.ceil(_row_group_bytes(parquet, group) * lost / max(rows, 1)),
         )
+
+
+def _row_group_bytes(parquet: pq.ParquetFile, group: int) -> int:
+    """Bytes of a row group in the file: its column chunks, compressed."""
+    meta = parquet.metadata.row_group(group)
+    return sum(meta.column(c).total_compressed_size for c in range(meta.num_columns))
 
 
 # --- protobuf messages as JSON records ------------------------------------------------------------
@@ -406,11 +424,14 @@ class _RejectedChunk:
     message: str
     position: str
     counted: int | None
+    size: int
     indexed: int | None = None
 
     def issue(self, source: str) -> SourceIssue:
         lost = self.counted if self.counted is not None else self.indexed
-        return SourceIssue(self.code, self.message, source, self.position, messages_lost=lost)
+        return SourceIssue(
+            self.code, self.message, source, self.position, messages_lost=lost, bytes_lost=self.size
+        )
 
 
 class _Damage(Exception):
@@ -553,6 +574,7 @@ class _McapSource:
         self._messages = 0
 
     def items(self, raw: _HashingFile) -> Iterator[Item]:
+        self._raw = raw
         records = iter(_DataSectionReader(raw).records)
         start = len(MCAP_MAGIC)
         while True:
@@ -576,14 +598,20 @@ class _McapSource:
         reason = f"{type(exc).__name__}: {exc}"
         if not MCAP_MAGIC.startswith(raw.head):
             message = f"not an MCAP file: it does not start with the MCAP magic ({reason})"
-            return SourceIssue("not_mcap", message, self.source, "offset=0")
+            return SourceIssue("not_mcap", message, self.source, "offset=0", bytes_lost=raw.size)
         salvaged = f"{self._messages} messages salvaged from bytes 0..{start} of {raw.size}"
         # InvalidMagic here is the closing magic: bytes are there, but wrong.
         if raw.count >= raw.size and not isinstance(exc, InvalidMagic):
             code, what = "truncated_file", "file cut inside a record"
         else:
             code, what = "unreadable_file", "corrupt record, rest of the file not read"
-        return SourceIssue(code, f"{what} ({reason}); {salvaged}", self.source, f"offset={start}")
+        return SourceIssue(
+            code,
+            f"{what} ({reason}); {salvaged}",
+            self.source,
+            f"offset={start}",
+            bytes_lost=raw.size - start,
+        )
 
     def _record(self, record: McapRecord, start: int) -> Iterator[Item]:
         if isinstance(record, Schema):
@@ -605,7 +633,8 @@ class _McapSource:
         except _Damage as exc:
             message = f"chunk {index} at byte {start}: {exc}; its messages are dropped"
             where = f"chunk={index} offset={start}"
-            self._rejected = _RejectedChunk(exc.code, message, where, exc.counted)
+            size = self._raw.count - start
+            self._rejected = _RejectedChunk(exc.code, message, where, exc.counted, size)
             return
         for record in records:
             # Messages are the bulk of a chunk: no per-record generator for them.
@@ -626,7 +655,13 @@ class _McapSource:
             payload = self._decode(channel, message)
         except _Damage as exc:
             return SourceIssue(
-                "decode_error", str(exc), self.source, position, 1, _keepable(message.data)
+                "decode_error",
+                str(exc),
+                self.source,
+                position,
+                1,
+                _keepable(message.data),
+                len(message.data),
             )
         self._messages += 1
         return RawRecord(

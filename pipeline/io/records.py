@@ -40,6 +40,8 @@ class SourceIssue:
     ``unknown_compression``, ``unreadable_file``, ``decode_error``); ``messages_lost`` is the
     number of messages known to be in the region (None when unknown, e.g. after a cut).
     ``raw`` holds bytes of the region when they are small enough to keep (≤ 1 MiB).
+    ``bytes_lost`` is the size of the region in the file: the bytes whose records are lost
+    (for gzip, compressed bytes from the failing block on, plus a partial line).
     """
 
     code: str
@@ -48,6 +50,7 @@ class SourceIssue:
     position: str
     messages_lost: int | None = None
     raw: bytes | None = None
+    bytes_lost: int = 0
 
 
 @dataclass

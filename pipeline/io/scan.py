@@ -20,7 +20,14 @@ from pipeline.io.partitions import LATENCY_FIELDS, PartitionWriter, partition_of
 from pipeline.io.privacy import Scrubber, anonymise, drop_fields, scrub_record
 from pipeline.io.readers import SourceReader
 from pipeline.io.records import RawRecord, SourceIssue, SourceReport
-from pipeline.io.validate import RecordValidator, Rejection, parse_payload
+from pipeline.io.validate import (
+    DEFAULT_MAX_DEPTH,
+    DEFAULT_MAX_FIELD_CHARS,
+    RECORD_ERROR,
+    RecordValidator,
+    Rejection,
+    parse_payload,
+)
 
 KIND_TABLE = {
     "interaction.step": "steps",
@@ -49,6 +56,8 @@ class ScanSettings:
     n_partitions: int
     batch_size: int
     work_dir: str
+    max_depth: int = DEFAULT_MAX_DEPTH
+    max_field_chars: int = DEFAULT_MAX_FIELD_CHARS
 
 
 @dataclass
@@ -88,7 +97,7 @@ def _record_id(kind: str, parsed: dict | None, payload: bytes | dict) -> str | N
     if parsed is None:
         try:
             parsed = payload if isinstance(payload, dict) else json.loads(payload)
-        except (ValueError, UnicodeDecodeError):
+        except (ValueError, UnicodeDecodeError, RecursionError):
             return None
     rid = parsed.get(ID_FIELD[kind]) if isinstance(parsed, dict) else None
     return rid if isinstance(rid, str) else None
@@ -159,6 +168,8 @@ class _Scanner:
                 kind,
                 timestamp_min_ns=settings.timestamp_min_ns,
                 timestamp_max_ns=settings.timestamp_max_ns,
+                max_depth=settings.max_depth,
+                max_field_chars=settings.max_field_chars,
             )
             for kind in KIND_TABLE
         }
@@ -212,68 +223,87 @@ class _Scanner:
             self.out.append("rejected", part, {"event_id": record_id})
 
     def record(self, result: ScanResult, raw: RawRecord) -> None:
+        """Validate one record and spill it as a row, or quarantine it; any exception the
+        record provokes quarantines that record alone (``record_error``)."""
         kind = raw.kind or "unknown"
         result.read[kind] += 1
         self.seq += 1
-        if raw.kind is None:
-            self.quarantine(
-                result,
-                kind="unknown",
-                reason="unknown_topic",
-                message=f"topic {raw.topic!r} maps to no record kind (see [ingest].topics)",
-                source=raw.source,
-                position=raw.position,
-                raw=_raw_bytes(raw.payload),
-                record_id=None,
+        try:
+            self._record(result, raw)
+        except (OSError, MemoryError):
+            raise  # the machine's trouble (disk, memory), not this record's
+        except Exception as exc:
+            self._reject(
+                result, raw, RECORD_ERROR, f"record could not be processed: {exc!r:.300}", None
             )
+
+    def _reject(
+        self, result: ScanResult, raw: RawRecord, code: str, message: str, parsed: dict | None
+    ) -> None:
+        kind = raw.kind or "unknown"
+        try:
+            record_id = _record_id(kind, parsed, raw.payload) if raw.kind else None
+        except Exception:
+            record_id = None
+        self.quarantine(
+            result,
+            kind=kind,
+            reason=code,
+            message=message,
+            source=raw.source,
+            position=raw.position,
+            raw=_raw_bytes(raw.payload),
+            record_id=record_id,
+        )
+
+    def _record(self, result: ScanResult, raw: RawRecord) -> None:
+        if raw.kind is None:
+            message = f"topic {raw.topic!r} maps to no record kind (see [ingest].topics)"
+            self._reject(result, raw, "unknown_topic", message, None)
             return
         parsed: dict | None = None
+        json_bytes = type(raw.payload) is bytes
         try:
-            parsed = parse_payload(raw.payload)
-            self.validators[raw.kind].validate(parsed, decoded_json=type(raw.payload) is bytes)
-        except Rejection as rej:
-            self.quarantine(
-                result,
-                kind=raw.kind,
-                reason=rej.code,
-                message=rej.message,
-                source=raw.source,
-                position=raw.position,
-                raw=_raw_bytes(raw.payload),
-                record_id=_record_id(raw.kind, parsed, raw.payload),
+            parsed = parse_payload(raw.payload, self.settings.max_depth)
+            self.validators[raw.kind].validate(
+                parsed,
+                decoded_json=json_bytes,
+                size_bytes=len(raw.payload) if json_bytes else None,
             )
+        except Rejection as rej:
+            self._reject(result, raw, rej.code, rej.message, parsed)
             return
-        digest = content_hash(raw.payload)
-        row = self._row(raw.kind, parsed, result)
+        row, shape, slice_keys = self._row(raw.kind, parsed)
         row.update(
             src=self.src,
             seq=self.seq,
             position=raw.position,
-            content_hash=digest,
+            content_hash=content_hash(raw.payload),
             raw=_raw_bytes(raw.payload),
         )
         key = row[ID_FIELD[raw.kind]]
         self.out.append(KIND_TABLE[raw.kind], partition_of(key, self.settings.n_partitions), row)
+        if shape is not None:
+            self.shapes[shape] += 1
+            result.slice_keys.update(slice_keys)
 
-    def _row(self, kind: str, record: dict, result: ScanResult) -> dict:
+    def _row(self, kind: str, record: dict) -> tuple[dict, tuple | None, list[str]]:
+        """The row of a valid record, and for a step its action-space shape and slice keys
+        (counted by the caller only once the row is written)."""
         s = self.settings
         if s.drop_fields and kind == "interaction.step":
             record = drop_fields(record, s.drop_fields)
         if self.scrubber is not None:
             record = scrub_record(kind, record, self.scrubber)
         if kind == "interaction.step":
-            self.shapes[_dims(record)] += 1
-            result.slice_keys.update(record["slices"])
             row = step_row(record)
             if s.anonymise_key is not None:
                 row["user_id"] = self._anonymise(row["user_id"])
-            return row
-        if kind == "preference.pair":
-            row = dict(record)
-            if s.anonymise_key is not None:
-                row["annotator_id"] = self._anonymise(row["annotator_id"])
-            return row
-        return dict(record)
+            return row, _dims(record), list(record["slices"])
+        row = dict(record)
+        if kind == "preference.pair" and s.anonymise_key is not None:
+            row["annotator_id"] = self._anonymise(row["annotator_id"])
+        return row, None, []
 
     def issue(self, result: ScanResult, issue: SourceIssue) -> None:
         self.seq += 1

@@ -2,7 +2,9 @@
 
 A rejected record raises :class:`Rejection` with a stable reason code. Checks run in a fixed
 order so that a record with several problems always gets the same code: parsing
-(``invalid_utf8``, ``invalid_json``), then ``non_finite_number``, then ``schema_violation``,
+(``invalid_utf8``, ``invalid_json``; ``too_deep`` for JSON nested past what a parser takes), then
+``too_deep`` (objects and arrays nested past ``max_depth``), then ``field_too_long`` (a string
+longer than ``max_field_chars``), then ``non_finite_number``, then ``schema_violation``,
 then the semantic rules of the kind (``missing_action``, ``propensity_out_of_range``,
 ``action_probs_invalid``, ``timestamp_out_of_range``).
 
@@ -40,9 +42,14 @@ ACTION_PROBS_INVALID = "action_probs_invalid"
 TIMESTAMP_OUT_OF_RANGE = "timestamp_out_of_range"
 ACTION_SPACE_MISMATCH = "action_space_mismatch"
 UNKNOWN_TOPIC = "unknown_topic"
+TOO_DEEP = "too_deep"
+FIELD_TOO_LONG = "field_too_long"
+RECORD_ERROR = "record_error"
 REJECTION_CODES: tuple[str, ...] = (
     INVALID_UTF8,
     INVALID_JSON,
+    TOO_DEEP,
+    FIELD_TOO_LONG,
     NON_FINITE_NUMBER,
     SCHEMA_VIOLATION,
     MISSING_ACTION,
@@ -51,7 +58,10 @@ REJECTION_CODES: tuple[str, ...] = (
     TIMESTAMP_OUT_OF_RANGE,
     ACTION_SPACE_MISMATCH,
     UNKNOWN_TOPIC,
+    RECORD_ERROR,
 )
+DEFAULT_MAX_DEPTH = 32
+DEFAULT_MAX_FIELD_CHARS = 1_000_000
 
 PROBS_SUM_TOLERANCE = 1e-6
 PROPENSITY_TOLERANCE = 1e-9
@@ -101,21 +111,28 @@ def iso_to_ns(text: str) -> int:
     return (delta.days * 86_400 + delta.seconds) * 1_000_000_000 + delta.microseconds * 1_000
 
 
-def parse_payload(payload: bytes | dict[str, Any]) -> dict[str, Any]:
-    """The record in a payload: JSON bytes (strict, UTF-8, an object) or a decoded mapping."""
+def parse_payload(
+    payload: bytes | dict[str, Any], max_depth: int = DEFAULT_MAX_DEPTH
+) -> dict[str, Any]:
+    """The record in a payload: JSON bytes (strict, UTF-8, an object) or a decoded mapping.
+
+    A decoded mapping deeper than ``max_depth`` is ``too_deep``; JSON bytes are checked for
+    depth by the validator, once their structure is in doubt.
+    """
     if isinstance(payload, dict):
+        check_depth(payload, max_depth)
         _reject_non_finite(payload)
         return payload
     try:
         record = orjson.loads(payload)
     except orjson.JSONDecodeError as exc:
-        raise _parse_failure(bytes(payload), exc) from None
+        raise _parse_failure(bytes(payload), exc, max_depth) from None
     if type(record) is not dict:
         raise Rejection(INVALID_JSON, f"payload is a JSON {_json_type(record)}, not an object")
     return record
 
 
-def _parse_failure(payload: bytes, exc: orjson.JSONDecodeError) -> Rejection:
+def _parse_failure(payload: bytes, exc: orjson.JSONDecodeError, max_depth: int) -> Rejection:
     try:
         text = payload.decode("utf-8")
     except UnicodeDecodeError as bad:
@@ -123,15 +140,63 @@ def _parse_failure(payload: bytes, exc: orjson.JSONDecodeError) -> Rejection:
         return Rejection(
             INVALID_UTF8, f"payload is not UTF-8: byte 0x{byte:02x} at offset {bad.start}"
         )
+    if str(exc).startswith("depth limit exceeded"):
+        return Rejection(TOO_DEEP, f"payload nests more than {max_depth} levels deep ({exc})")
     try:
         lenient = json.loads(text)
-    except (ValueError, RecursionError):
+    except RecursionError:
+        return Rejection(TOO_DEEP, f"payload nests more than {max_depth} levels deep")
+    except ValueError:
         return Rejection(INVALID_JSON, f"payload is not valid JSON: {exc}")
+    try:
+        check_depth(lenient, max_depth)
+    except Rejection as rej:
+        return rej
     found = non_finite_path(lenient)
     if found is not None:
         path, value = found
         return Rejection(NON_FINITE_NUMBER, _non_finite_message(path, value))
     return Rejection(INVALID_JSON, f"payload is not valid JSON: {exc}")
+
+
+def nesting_depth(value: Any, limit: int) -> int:
+    """Levels of objects and arrays in a decoded value (a scalar is 0), counted level by level
+    without recursion and only up to ``limit + 1``: enough to say that ``value`` is too deep."""
+    depth = 0
+    level = [value]
+    while depth <= limit:
+        containers = [item for item in level if isinstance(item, (dict, list, tuple))]
+        if not containers:
+            break
+        depth += 1
+        level = [child for c in containers for child in (c.values() if isinstance(c, dict) else c)]
+    return depth
+
+
+def check_depth(value: Any, max_depth: int) -> None:
+    """Raise ``too_deep`` when ``value`` nests objects and arrays more than ``max_depth`` deep."""
+    if nesting_depth(value, max_depth) > max_depth:
+        raise Rejection(TOO_DEEP, f"record nests more than {max_depth} levels of objects/arrays")
+
+
+def long_string_path(value: Any, max_chars: int) -> tuple[str, int] | None:
+    """``(dotted path, length)`` of the first string (key or value) longer than ``max_chars``
+    in a decoded value of bounded depth, else None."""
+    stack: list[tuple[str, Any]] = [("", value)]
+    while stack:
+        path, item = stack.pop()
+        if isinstance(item, str):
+            if len(item) > max_chars:
+                return path or "record", len(item)
+        elif isinstance(item, dict):
+            for key, child in item.items():
+                child_path = f"{path}.{key}" if path else str(key)
+                if isinstance(key, str) and len(key) > max_chars:
+                    return (path or "record") + " (a key)", len(key)
+                stack.append((child_path, child))
+        elif isinstance(item, (list, tuple)):
+            stack.extend((f"{path}[{i}]", child) for i, child in enumerate(item))
+    return None
 
 
 def _json_type(value: Any) -> str:
@@ -253,6 +318,10 @@ def structural_check(kind: str) -> Callable[[Any], bool]:
     return conformance_check(structural_schema(kind))
 
 
+def _brief_path(path: str) -> str:
+    return path if len(path) <= _BRIEF_CHARS else path[: _BRIEF_CHARS - 3] + "..."
+
+
 def _brief(value: Any) -> str:
     text = repr(value)
     return text if len(text) <= _BRIEF_CHARS else text[: _BRIEF_CHARS - 3] + "..."
@@ -307,18 +376,30 @@ def describe_schema_error(exc: fastjsonschema.JsonSchemaValueException) -> str:
 
 
 class RecordValidator:
-    """Checks decoded records of one kind: schema, finiteness and the kind's semantic rules.
+    """Checks decoded records of one kind: depth, string lengths, schema, finiteness and the
+    kind's semantic rules.
 
-    Timestamps must lie in ``[timestamp_min_ns, timestamp_max_ns]`` (inclusive).
+    Timestamps must lie in ``[timestamp_min_ns, timestamp_max_ns]`` (inclusive); objects and
+    arrays may nest ``max_depth`` levels, strings hold at most ``max_field_chars`` characters.
     """
 
-    def __init__(self, kind: str, *, timestamp_min_ns: int, timestamp_max_ns: int) -> None:
+    def __init__(
+        self,
+        kind: str,
+        *,
+        timestamp_min_ns: int,
+        timestamp_max_ns: int,
+        max_depth: int = DEFAULT_MAX_DEPTH,
+        max_field_chars: int = DEFAULT_MAX_FIELD_CHARS,
+    ) -> None:
         if not 0 <= timestamp_min_ns <= timestamp_max_ns:
             raise ValueError(
                 f"timestamp bounds: need 0 <= timestamp_min_ns <= timestamp_max_ns, got "
                 f"{timestamp_min_ns} and {timestamp_max_ns}"
             )
         self.kind = kind
+        self.max_depth = max_depth
+        self.max_field_chars = max_field_chars
         self.timestamp_min_ns = timestamp_min_ns
         self.timestamp_max_ns = timestamp_max_ns
         self._conforms = structural_check(kind)
@@ -330,16 +411,35 @@ class RecordValidator:
             PROMPT: self._check_prompt,
         }[kind]
 
-    def validate(self, record: dict[str, Any], *, decoded_json: bool = False) -> None:
+    def validate(
+        self, record: dict[str, Any], *, decoded_json: bool = False, size_bytes: int | None = None
+    ) -> None:
         """Raise :class:`Rejection` unless ``record`` is a valid record of this kind.
 
         ``decoded_json`` says that ``record`` is JSON as orjson decodes it (dicts, lists,
-        strings, ints, floats, bools, None): then msgspec may confirm its structure. msgspec
-        reads other objects (numpy scalars, for one) too leniently to be trusted with them.
+        strings, ints, floats, bools, None): then msgspec may confirm its structure (and so a
+        depth the schema bounds). msgspec reads other objects (numpy scalars, for one) too
+        leniently to be trusted with them. ``size_bytes``, the payload's length as logged,
+        spares the string-length walk when no string can be that long.
         """
-        if not (decoded_json and self._conforms(record)):
+        conforms = decoded_json and self._conforms(record)
+        if not conforms:
+            check_depth(record, self.max_depth)
+        if size_bytes is None or size_bytes > self.max_field_chars:
+            self._check_lengths(record)
+        if not conforms:
             self._check_structure(record)
         self._semantic(record)
+
+    def _check_lengths(self, record: dict[str, Any]) -> None:
+        found = long_string_path(record, self.max_field_chars)
+        if found is not None:
+            path, length = found
+            raise Rejection(
+                FIELD_TOO_LONG,
+                f"{_brief_path(path)}: {length} characters, more than max_field_chars = "
+                f"{self.max_field_chars}",
+            )
 
     def _check_structure(self, record: dict[str, Any]) -> None:
         """The precise structural check, for records the msgspec check did not confirm

@@ -31,7 +31,17 @@ from pipeline.simulate.writers import FileInfo, LogMessage, encode_json, file_in
 STEP = "interaction.step"
 OUTCOME = "interaction.outcome"
 LOG_FORMATS = ("mcap", "jsonl", "parquet")
-REPLACING_FAULTS = ("schema_violation", "nan", "invalid_json")
+REPLACING_FAULTS = (
+    "schema_violation",
+    "nan",
+    "invalid_json",
+    "deep_nesting",
+    "long_token",
+    "secret_violation",
+)
+JSON_ONLY_FAULTS = ("invalid_json", "deep_nesting")
+DEEP_NESTING_LEVELS = 2000
+TOKEN_CHARS = "abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789"
 ADDING_FAULTS = ("duplicate", "conflict")
 TRUNCATE_FRACTION = (0.35, 0.8)
 MCAP_MAGIC_SIZE = 8
@@ -115,6 +125,42 @@ def undecodable(record: Record, way: int, rng: np.random.Generator) -> tuple[byt
     return b"\xff" + payload[1:], "first byte 0xff: not UTF-8"
 
 
+def deeply_nested() -> tuple[bytes, str]:
+    """Valid JSON nested past any sane depth: 2,000 arrays, the line of the ingest report."""
+    n = DEEP_NESTING_LEVELS
+    return b"[" * n + b"]" * n, f"{n} nested arrays (valid JSON, too deep for a record)"
+
+
+def random_token(rng: np.random.Generator, n: int) -> str:
+    """``n`` letters and digits with no break: the worst case of a backtracking scrub pattern."""
+    return "".join(np.array(list(TOKEN_CHARS))[rng.integers(len(TOKEN_CHARS), size=n)])
+
+
+def with_long_token(record: Record, n: int, rng: np.random.Generator) -> tuple[Record, str]:
+    """A copy whose observation.text ends with one unbroken ``n``-character token (still valid)."""
+    out = copy.deepcopy(record)
+    observation = out.setdefault("observation", {})
+    observation["text"] = (observation.get("text") or "") + " " + random_token(rng, n)
+    return out, f"observation.text gained an unbroken {n}-character token"
+
+
+def secrets_text(rng: np.random.Generator) -> str:
+    """Text holding an e-mail address, an API key and a GitHub token, as pasted by a user."""
+    return (
+        f"ping dev{int(rng.integers(1000))}@example.org; "
+        f'api_key="sk-live-{random_token(rng, 24)}"; token ghp_{random_token(rng, 36)}'
+    )
+
+
+def with_secrets(record: Record, rng: np.random.Generator) -> tuple[Record, str]:
+    """A copy without its required checkpoint and with secrets in observation.text: a record
+    the quarantine receives, which must keep none of its raw ids or secrets."""
+    out, detail = _drop_checkpoint(record)
+    observation = out.setdefault("observation", {})
+    observation["text"] = (observation.get("text") or "") + "\n" + secrets_text(rng)
+    return out, f"{detail}; e-mail, API key and GitHub token in observation.text"
+
+
 def conflicting(record: Record, way: int, rng: np.random.Generator) -> tuple[Record, str]:
     """A schema-valid copy with different content: another action id or a shifted number."""
     out = copy.deepcopy(record)
@@ -162,24 +208,41 @@ def orphan_outcome(
 
 
 def fault_counts(n_steps: int, faults: FaultsConfig, fmt: str) -> dict[str, int]:
-    """Records per fault kind: ``round(fraction * n_steps)``; Parquet gets no invalid JSON."""
+    """Records per fault kind: ``round(fraction * n_steps)``; Parquet gets no raw-bytes faults
+    (invalid JSON, deep nesting)."""
     counts = {
         kind: round(getattr(faults, kind) * n_steps)
         for kind in (*REPLACING_FAULTS, *ADDING_FAULTS, "orphan_outcome")
     }
     if fmt == "parquet":
-        counts["invalid_json"] = 0
+        counts.update(dict.fromkeys(JSON_ONLY_FAULTS, 0))
     return counts
 
 
 def faulty_step(
-    kind: str, message: LogMessage, way: int, rng: np.random.Generator, fmt: str
+    kind: str,
+    message: LogMessage,
+    way: int,
+    rng: np.random.Generator,
+    fmt: str,
+    faults: FaultsConfig | None = None,
 ) -> tuple[LogMessage, str]:
     """The faulty message for a step fault (replacing or added) and what it changed.
 
-    ``way`` cycles through a kind's variants; Parquet gets no raw bytes.
+    ``way`` cycles through a kind's variants; Parquet gets no raw bytes. ``faults`` gives the
+    sizes of size-dependent faults (the long token's length).
     """
     json_format = fmt != "parquet"
+    if kind == "deep_nesting":
+        raw, detail = deeply_nested()
+        return replace(message, raw=raw), detail
+    if kind == "long_token":
+        n = (faults or FaultsConfig()).long_token_chars
+        record, detail = with_long_token(message.record, n, rng)
+        return replace(message, record=record, raw=None), detail
+    if kind == "secret_violation":
+        record, detail = with_secrets(message.record, rng)
+        return replace(message, record=record, raw=None), detail
     if kind == "schema_violation":
         violations = JSON_VIOLATIONS if json_format else PARQUET_VIOLATIONS
         record, detail = violations[way % len(violations)](message.record)
@@ -205,7 +268,7 @@ def inject_record_faults(
 ) -> tuple[list[list[LogMessage]], list[dict[str, Any]]]:
     """Replace or add faulty records; returns new parts (sorted by log time) and fault entries.
 
-    Replaced steps (schema_violation, nan, invalid_json) keep their outcomes in the log;
+    Replaced steps (every fault of ``REPLACING_FAULTS``) keep their outcomes in the log;
     duplicates, conflicts and orphan outcomes are added to a random part.
     """
     if fmt not in LOG_FORMATS:
@@ -231,7 +294,7 @@ def inject_record_faults(
         for way, s in enumerate(selected):
             p, i = steps[s]
             event_id = parts[p][i].record["event_id"]
-            faulty, detail = faulty_step(kind, parts[p][i], way, rng, fmt)
+            faulty, detail = faulty_step(kind, parts[p][i], way, rng, fmt, faults)
             entry = {"fault": kind, "topic": STEP, "event_id": event_id, "part": p}
             if kind in REPLACING_FAULTS:
                 new_parts[p][i] = faulty

@@ -20,7 +20,12 @@ from tqdm import tqdm
 from pipeline.artifacts import canonical_json
 from pipeline.config import RewardSpec, SimulateConfig
 from pipeline.schemas import RECORD_KINDS, schema_version
-from pipeline.simulate.faults import apply_file_faults, inject_record_faults
+from pipeline.simulate.faults import (
+    ADDING_FAULTS,
+    REPLACING_FAULTS,
+    apply_file_faults,
+    inject_record_faults,
+)
 from pipeline.simulate.sessions import roll_out_sessions, step_records
 from pipeline.simulate.text import TextWorld, generate_text_world
 from pipeline.simulate.world import CodingAssistantWorld
@@ -151,15 +156,7 @@ def simulate_logs(
 
     faults = config.faults
     record_faults = any(
-        getattr(faults, k) > 0
-        for k in (
-            "schema_violation",
-            "nan",
-            "duplicate",
-            "conflict",
-            "orphan_outcome",
-            "invalid_json",
-        )
+        getattr(faults, k) > 0 for k in (*REPLACING_FAULTS, *ADDING_FAULTS, "orphan_outcome")
     )
     files: list[FileInfo] = []
     fault_entries: list[dict] = []

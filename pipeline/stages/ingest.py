@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 
 from pipeline.artifacts import file_sha256
-from pipeline.config import PipelineConfig
+from pipeline.config import ConfigError, PipelineConfig
 from pipeline.io.ingest import IngestInputs, check_usable, run_ingest
 from pipeline.io.privacy import anonymisation_key, key_fingerprint
 from pipeline.io.readers import discover_sources
@@ -28,11 +28,19 @@ def run(ctx: StageContext) -> None:
 
 
 def external_inputs(section: dict) -> dict[str, str]:
-    """Checksums of configured source files and the anonymisation key's id (never the key)."""
+    """Checksums of configured source files and the anonymisation key's id (never the key).
+
+    Runs while the runner fingerprints, before anything is written, so a source that names no
+    log file is reported here as a ConfigError (a usage error) rather than as a crash.
+    """
     cfg = section["ingest"]
     out = {"anonymisation_key": key_fingerprint(_key_or_none(cfg))}
     if cfg.sources:
-        for path in discover_sources(list(cfg.sources)):
+        try:
+            paths = discover_sources(list(cfg.sources))
+        except (FileNotFoundError, ValueError) as exc:
+            raise ConfigError(f"ingest: {exc}") from None
+        for path in paths:
             out[str(path)] = file_sha256(path)
     return out
 
