@@ -41,24 +41,16 @@ def _stderr_lines(capsys) -> list[str]:
     return capsys.readouterr().err.splitlines()
 
 
-def test_ingest_of_a_path_that_does_not_exist_is_a_usage_error(tmp_path, capsys):
-    missing = tmp_path / "nonexistent"
+@pytest.mark.parametrize("kind", ["missing", "no_log_files"])
+def test_ingest_of_a_source_without_log_files_is_a_usage_error(tmp_path, capsys, kind):
+    source = tmp_path / "nonexistent"
+    if kind == "no_log_files":
+        source.mkdir()
+        (source / "notes.txt").write_text("not a log\n")
     root = tmp_path / "store"
-    assert main(["ingest", str(missing), "--root", str(root)]) == EXIT_CONFIG
+    assert main(["ingest", str(source), "--root", str(root)]) == EXIT_CONFIG
     assert _stderr_lines(capsys) == [
-        f"rlpipe: ingest: log source '{missing}' matches no {SUFFIXES} file"
-    ]
-    assert not root.exists()
-
-
-def test_ingest_of_a_directory_without_log_files_is_a_usage_error(tmp_path, capsys):
-    empty = tmp_path / "empty"
-    empty.mkdir()
-    (empty / "notes.txt").write_text("not a log\n")
-    root = tmp_path / "store"
-    assert main(["ingest", str(empty), "--root", str(root)]) == EXIT_CONFIG
-    assert _stderr_lines(capsys) == [
-        f"rlpipe: ingest: log source '{empty}' matches no {SUFFIXES} file"
+        f"rlpipe: ingest: log source '{source}' matches no {SUFFIXES} file"
     ]
     assert not root.exists()
 

@@ -359,3 +359,23 @@ def test_unreadable_files_count_their_whole_size(clean_logs, tmp_path):
     lost = {s["source"]: s["bytes_lost"] for s in manifest["sources"] if s["bytes_lost"]}
     assert lost == {"junk.mcap": 3100, "broken.interaction.step.parquet": 3004}
     assert manifest["loss"]["unreadable_sources"] == 2
+
+
+def test_a_huge_rejected_record_leaves_a_summary_not_a_copy(clean_logs, tmp_path):
+    log_dir, _ = clean_logs
+    record = mcap_steps(next(iter(sorted(log_dir.glob("*.mcap")))))[0]
+    record = dict(record, event_id="e-" + "9" * 300_000)
+    record["observation"] = dict(record["observation"], text="x" * 2_000_000)
+    line = json.dumps(record)
+    d = tmp_path / "d"
+    d.mkdir()
+    (d / "x.interaction.step.jsonl").write_text(line + "\n")
+    manifest, out = ingest(d, tmp_path)
+    (row,) = quarantine_rows(out)
+    assert row["reason"] == "field_too_long"
+    assert (
+        row["message"]
+        == "observation.text: 2000000 characters, more than max_field_chars = 1000000"
+    )
+    assert (row["raw"], row["raw_kept"], row["raw_bytes"]) == (None, "summary", len(line))
+    assert len(row["raw_prefix"]) == 256 and len(row["record_id"]) == 256

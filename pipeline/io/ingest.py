@@ -363,9 +363,7 @@ def _write_quarantine(work: Path, path: Path, sanitiser: QuarantineSanitiser) ->
             sanitiser.text(message, p.ids)
             for message, p in zip(table["message"].to_pylist(), safe, strict=True)
         ],
-        "record_id": [
-            None if rid is None else sanitiser.text(rid) for rid in table["record_id"].to_pylist()
-        ],
+        "record_id": [sanitiser.record_id(rid) for rid in table["record_id"].to_pylist()],
         "raw": [p.raw for p in safe],
         "raw_kept": [p.kept for p in safe],
         "raw_prefix": [p.prefix for p in safe],

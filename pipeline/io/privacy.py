@@ -208,6 +208,8 @@ def scrub_record(kind: str, record: dict[str, Any], scrubber: Scrubber) -> dict[
 
 ID_FIELDS = ("user_id", "annotator_id")
 QUARANTINE_PREFIX_CHARS = 256
+QUARANTINE_MAX_RAW_BYTES = 1 << 20  # larger payloads keep a summary: the quarantine is no dump
+QUARANTINE_ID_CHARS = 256
 BINARY_FRACTION = 0.1
 _ID_IN_TEXT = compile_linear(
     r"""(["']?(?:user_id|annotator_id)["']?\s*[:=]\s*)"""
@@ -222,7 +224,8 @@ class SafePayload:
     ``kept`` says what ``raw`` holds: ``"exact"`` (the bytes as logged, only with
     ``[ingest].quarantine_raw``), ``"sanitised"`` (the record re-encoded as JSON with its id
     fields anonymised and every string scrubbed), ``"summary"`` (nothing: the payload does not
-    parse; ``prefix`` is its start with ids and secrets replaced, None for binary data) or
+    parse or is over ``QUARANTINE_MAX_RAW_BYTES``; ``prefix`` is its start with ids and
+    secrets replaced, None for binary data) or
     ``"none"`` (no payload). ``size`` and ``sha256`` describe the bytes as logged.
     """
 
@@ -262,13 +265,13 @@ class QuarantineSanitiser:
         size, digest = len(raw), hashlib.sha256(raw).hexdigest()
         if self.keep_raw:
             return SafePayload(raw, "exact", None, size, digest)
-        record = self._parsed(raw)
+        record = self._parsed(raw) if size <= QUARANTINE_MAX_RAW_BYTES else None
         if record is not None:
             ids: list[str] = []
             clean = self._clean(record, ids)
             data = json.dumps(clean, ensure_ascii=False, separators=(",", ":"), allow_nan=True)
             return SafePayload(data.encode("utf-8"), "sanitised", None, size, digest, tuple(ids))
-        text = raw.decode("utf-8", errors="replace")
+        text = raw[:QUARANTINE_MAX_RAW_BYTES].decode("utf-8", errors="replace")
         if text.count("\ufffd") > BINARY_FRACTION * max(len(text), 1):
             return SafePayload(None, "summary", None, size, digest)
         ids = []
@@ -276,6 +279,11 @@ class QuarantineSanitiser:
         return SafePayload(
             None, "summary", text[:QUARANTINE_PREFIX_CHARS], size, digest, tuple(ids)
         )
+
+    def record_id(self, value: str | None) -> str | None:
+        """A rejected record's id as the quarantine keeps it: scrubbed, at most
+        ``QUARANTINE_ID_CHARS`` characters (an id can be as hostile as any field)."""
+        return None if value is None else self.text(value[:QUARANTINE_ID_CHARS])
 
     def text(self, value: str, ids: Sequence[str] = ()) -> str:
         """``value`` scrubbed, with every raw id in ``ids`` replaced by its pseudonym."""
