@@ -281,7 +281,7 @@ class IngestConfig(Section):
         ge=0.0,
         le=1.0,
         description="Fail the run when more than this fraction of the input bytes is unreadable "
-        "(cut files, bad chunks, undecodable messages).",
+        "(bad chunks, undecodable messages, unreadable files, a partial record at a cut).",
     )
     max_nesting_depth: int = Field(
         32,
