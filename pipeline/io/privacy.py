@@ -15,7 +15,7 @@ import orjson
 import re2
 
 from pipeline.errors import ExpectedError
-from pipeline.io.validate import nesting_depth
+from pipeline.io.validate import DEFAULT_MAX_DEPTH, nesting_depth
 from pipeline.schemas import load_schema
 
 ANON_PREFIX = "anon-"
@@ -122,8 +122,9 @@ class Scrubber:
         if not self.patterns or self._any.search(text) is None:
             return text, matches
         for name, regex, tag in self.patterns:
-            if regex.search(text) is not None:
-                text, matches[name] = regex.subn(tag, text)
+            text, n = regex.subn(tag, text)
+            if n:
+                matches[name] = n
         return text, matches
 
 
@@ -251,7 +252,7 @@ class QuarantineSanitiser:
         scrubber: Scrubber | None,
         *,
         keep_raw: bool = False,
-        max_depth: int = 32,
+        max_depth: int = DEFAULT_MAX_DEPTH,
     ) -> None:
         self.key = key
         self.scrubber = scrubber

@@ -190,10 +190,9 @@ def long_string_path(value: Any, max_chars: int) -> tuple[str, int] | None:
                 return path or "record", len(item)
         elif isinstance(item, dict):
             for key, child in item.items():
-                child_path = f"{path}.{key}" if path else str(key)
                 if isinstance(key, str) and len(key) > max_chars:
                     return (path or "record") + " (a key)", len(key)
-                stack.append((child_path, child))
+                stack.append((f"{path}.{key}" if path else str(key), child))
         elif isinstance(item, (list, tuple)):
             stack.extend((f"{path}[{i}]", child) for i, child in enumerate(item))
     return None
