@@ -326,10 +326,10 @@ def main() -> None:
         best_truncation,
         bootstrap_values,
         empirical_bernstein_lower_bound,
-        interval_hull,
         normal_interval,
         percentile_interval,
         truncated_lower_bound,
+        tuned_dr_interval,
     )
     from pipeline.config import PIPELINE_GAMMA
 
@@ -463,7 +463,8 @@ def main() -> None:
             c = calib[name]
             c["dr"].append(est["dr"].value)
             tuned = est["dr_tuned"]
-            tuned_ci = interval_hull(
+            tuned_ci = tuned_dr_interval(
+                tuned.value,
                 normal_interval(tuned, bootstrap_values(tuned, budget.resamples, seed), LEVEL),
                 intervals["normal"],
             )
@@ -495,9 +496,9 @@ def main() -> None:
         f"DR's 95% intervals: 'covered' is the share of seeds whose interval holds the truth "
         f"(normal = DR ± 1.96·bootstrap SE, the ope stage's default '{config.interval}' is "
         "checked), 'width' the mean width. DR_TUNED: RMSE over the seeds and the coverage of "
-        "its interval as the ope stage reports it (the hull of its own normal interval and "
-        "DR's). MDR: bias, sd and RMSE over the seeds and the coverage of its normal interval "
-        "(its state-ratio model fixed, as FQE is)."
+        "its interval as the ope stage reports it (centred on its point, covering its own "
+        "normal interval and DR's). MDR: bias, sd and RMSE over the seeds and the coverage of "
+        "its normal interval (its state-ratio model fixed, as FQE is)."
     )
     print(
         f"{'target':<10}{'truth':>8}{'DR mean':>9}{'DR sd':>8}"

@@ -432,10 +432,12 @@ def print_ope_summary(
         cells = []
         for m in DEMO_ESTIMATORS:
             e = r["estimates"][m]
-            cells.append(f"{e['value']:+.3f} [{e['ci_low']:+.3f},{e['ci_high']:+.3f}]")
+            mark = "" if e["reliable"] else "*"
+            cells.append(f"{e['value']:+.3f} [{e['ci_low']:+.3f},{e['ci_high']:+.3f}]{mark}")
         w(f"  {target:<20} {true:>+8.3f}" + "".join(f"{c:>27}" for c in cells) + "\n")
         for warning in r["warnings"]:
             w(f"      warning: {warning}\n")
+    w("  * reliable = false: the estimator's own diagnostics break its interval (see the record)\n")
     w(f"  report: {ope_dir / 'report.md'}\n")
 
 

@@ -67,6 +67,42 @@ class StateRatioConfig(BaseModel):
     threads: int = Field(1, ge=1, le=256, description="torch intra-op threads.")
 
 
+class TrustConfig(BaseModel):
+    """When an estimator's own diagnostics say its interval cannot be trusted: its record then
+    carries ``reliable = false`` and the reason, and the report warns."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+    min_ess_fraction: float = Field(
+        0.01,
+        ge=0.0,
+        le=1.0,
+        description="Least effective sample size of the trajectory weights, as a fraction of "
+        "the episodes, for the estimators that weight whole paths (IS, WIS, PDIS, WPDIS, DR, "
+        "WDR, DR_TUNED).",
+    )
+    max_weight_share: float = Field(
+        0.2,
+        gt=0.0,
+        le=1.0,
+        description="Largest share of the total trajectory weight one episode may carry.",
+    )
+    max_support_violation: float = Field(
+        0.01,
+        ge=0.0,
+        le=1.0,
+        description="Largest fraction of logged states where the target may put mass on an "
+        "action the behaviour never takes (every estimator with importance ratios).",
+    )
+    max_cut_off_fraction: float = Field(
+        0.01,
+        ge=0.0,
+        le=1.0,
+        description="Largest fraction of cut-off episodes for IS, WIS, PDIS and WPDIS, which "
+        "count only the logged rewards of a cut-off episode.",
+    )
+
+
 class OPEConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
@@ -92,5 +128,14 @@ class OPEConfig(BaseModel):
         description="Cross-fitting folds of the evaluation episodes: FQE is fitted K times, "
         "each time without the fold it corrects.",
     )
+    time_limit_is_terminal: bool = Field(
+        False,
+        description="Whether a session cut off at its end (truncated) ends the task there: "
+        "then every estimator targets the return up to the cut (the H-step value) and FQE does "
+        "not bootstrap past it. Set it when the horizon is the task (a session of at most H "
+        "decisions); leave it false when the cut is a time limit of a longer task, whose value "
+        "DM/DR/WDR/MDR complete with V̂(s′).",
+    )
     fqe: FQEConfig = Field(default_factory=FQEConfig)
     state_ratio: StateRatioConfig = Field(default_factory=StateRatioConfig)
+    trust: TrustConfig = Field(default_factory=TrustConfig)

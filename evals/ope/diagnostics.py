@@ -6,13 +6,18 @@ from typing import Any
 
 import numpy as np
 
+from evals.ope.config import TrustConfig
 from evals.ope.episodes import Episodes
 
 SUPPORT_EPS = 1e-6
-MIN_ESS_FRACTION = 0.01
-MAX_SUPPORT_VIOLATION = 0.01
-MAX_WEIGHT_SHARE = 0.2
-MAX_CUT_OFF_FRACTION = 0.01
+IMPORTANCE_ESTIMATORS = frozenset({"is", "wis", "pdis", "wpdis"})
+PATH_WEIGHT_ESTIMATORS = IMPORTANCE_ESTIMATORS | {"dr", "wdr", "dr_tuned"}
+RATIO_ESTIMATORS = PATH_WEIGHT_ESTIMATORS | {"mdr"}
+MODEL_ESTIMATORS = frozenset({"dm", "dr", "wdr", "dr_tuned", "mdr"})
+DM_INTERVAL_REASON = (
+    "DM's interval bootstraps episodes around one fitted FQE model and ignores that model's "
+    "error: it is far too narrow to be a confidence interval"
+)
 
 
 def effective_sample_size(weights: np.ndarray) -> float:
@@ -48,37 +53,91 @@ def weight_diagnostics(ep: Episodes) -> dict[str, float]:
     }
 
 
-def warnings_for(diag: dict[str, Any]) -> list[str]:
-    """Human-readable reasons not to trust an importance-weighted estimate."""
-    out = []
-    if diag.get("ess_fraction", 1.0) < MIN_ESS_FRACTION:
-        out.append(
-            f"effective sample size {diag['ess']:.1f} is below {MIN_ESS_FRACTION:.0%} of "
-            f"{diag['episodes']} episodes: IS/WIS/PDIS rest on a handful of episodes"
+def _ess_problem(diag: dict[str, Any], trust: TrustConfig) -> str | None:
+    found = []
+    if diag.get("ess_fraction", 1.0) < trust.min_ess_fraction:
+        found.append(
+            f"effective sample size {diag['ess']:.1f} is below {trust.min_ess_fraction:.0%} of "
+            f"{diag['episodes']} episodes"
         )
-    if diag.get("max_weight_share", 0.0) > MAX_WEIGHT_SHARE:
-        out.append(
-            f"one episode carries {diag['max_weight_share']:.0%} of the total weight: "
-            "importance-weighted estimates are dominated by it"
-        )
-    if diag.get("support_violation", 0.0) > MAX_SUPPORT_VIOLATION:
-        out.append(
+    if diag.get("max_weight_share", 0.0) > trust.max_weight_share:
+        found.append(f"one episode carries {diag['max_weight_share']:.0%} of the total weight")
+    return ", and ".join(found) or None
+
+
+def _support_problem(diag: dict[str, Any], trust: TrustConfig) -> str | None:
+    if diag.get("support_violation", 0.0) > trust.max_support_violation:
+        return (
             f"the target puts mass on never-logged actions in {diag['support_violation']:.1%} "
-            "of states: importance weights cannot account for them; trust DM/DR only as far "
-            "as the value model extrapolates"
+            "of states"
         )
+    return None
+
+
+def _cut_off_problem(diag: dict[str, Any], trust: TrustConfig) -> str | None:
+    if diag.get("cut_off_fraction", 0.0) > trust.max_cut_off_fraction:
+        return f"{diag['cut_off_fraction']:.1%} of episodes were cut off before they ended"
+    return None
+
+
+def _fqe_problem(diag: dict[str, Any]) -> str | None:
     td, spread = diag.get("fqe_validation_td_error"), diag.get("fqe_validation_target_var")
     if td is not None and spread and td > spread:
+        return f"FQE's validation TD error ({td:.3g}) exceeds the variance of its targets"
+    return None
+
+
+def reliability(
+    estimator: str, diag: dict[str, Any], trust: TrustConfig | None = None
+) -> tuple[bool, str | None]:
+    """Whether ``estimator``'s interval can be trusted given the diagnostics of its target, and
+    if not, why (the problems joined by '; ').
+
+    Each estimator answers for the diagnostics it depends on: path weights (ESS, one
+    episode's weight share) for IS/WIS/PDIS/WPDIS/DR/WDR/DR_TUNED; support of the importance
+    ratios for those and MDR; cut-off episodes for the IS family, which cannot complete them;
+    FQE's fit for DM/DR/WDR/DR_TUNED/MDR. DM is never reliable: its bootstrap holds the fitted
+    FQE model fixed, so its interval misses the model error (0 of 9 targets covered on a
+    finite MDP with exact truth, issue 16).
+    """
+    trust = trust or TrustConfig()
+    problems = []
+    if estimator == "dm":
+        problems.append(DM_INTERVAL_REASON)
+    if estimator in PATH_WEIGHT_ESTIMATORS:
+        problems.append(_ess_problem(diag, trust))
+    if estimator in RATIO_ESTIMATORS:
+        problems.append(_support_problem(diag, trust))
+    if estimator in IMPORTANCE_ESTIMATORS:
+        problems.append(_cut_off_problem(diag, trust))
+    if estimator in MODEL_ESTIMATORS:
+        problems.append(_fqe_problem(diag))
+    found = [p for p in problems if p is not None]
+    return not found, "; ".join(found) or None
+
+
+def warnings_for(diag: dict[str, Any], trust: TrustConfig | None = None) -> list[str]:
+    """Human-readable reasons not to trust an estimate, with the estimators each concerns."""
+    trust = trust or TrustConfig()
+    out = []
+    ess = _ess_problem(diag, trust)
+    if ess is not None:
+        out.append(f"{ess}: IS/WIS/PDIS and DR/WDR rest on a handful of episodes")
+    support = _support_problem(diag, trust)
+    if support is not None:
         out.append(
-            f"FQE's validation TD error ({td:.3g}) exceeds the variance of its targets "
-            f"({spread:.3g}): the value model fits no better than a constant; DM is unreliable"
+            f"{support}: importance weights cannot account for them; trust DM/DR only as far "
+            "as the value model extrapolates"
         )
-    if diag.get("cut_off_fraction", 0.0) > MAX_CUT_OFF_FRACTION:
+    fqe = _fqe_problem(diag)
+    if fqe is not None:
+        out.append(f"{fqe}: the value model fits no better than a constant; DM is unreliable")
+    cut = _cut_off_problem(diag, trust)
+    if cut is not None:
         out.append(
-            f"{diag['cut_off_fraction']:.1%} of episodes were cut off before they ended "
-            "(truncated: the log window closed or a time limit hit): IS/WIS/PDIS/WPDIS count "
-            "only their logged rewards and lean towards 0; DM/DR/WDR/MDR complete them with the "
-            "value model"
+            f"{cut} (truncated: the log window closed or a time limit hit): IS/WIS/PDIS/WPDIS "
+            "count only their logged rewards and lean towards 0; DM/DR/WDR/MDR complete them "
+            "with the value model"
         )
     if diag.get("behaviour_source") == "bc_estimate":
         out.append(

@@ -12,13 +12,18 @@ evaluation episode counts in the estimate.
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from evals.ope.config import OPEConfig
-from evals.ope.diagnostics import support_violation, warnings_for, weight_diagnostics
+from evals.ope.diagnostics import (
+    reliability,
+    support_violation,
+    warnings_for,
+    weight_diagnostics,
+)
 from evals.ope.episodes import Episodes, continuation_values, pad_episodes
 from evals.ope.estimators import (
     Estimate,
@@ -39,9 +44,9 @@ from evals.ope.intervals import (
     Interval,
     bca_interval,
     bootstrap_values,
-    interval_hull,
     normal_interval,
     percentile_interval,
+    tuned_dr_interval,
 )
 from evals.ope.marginal import StateRatioModel, fit_state_ratio, step_positions
 from models.offline.data import Transitions
@@ -243,6 +248,15 @@ def cross_fitted_values(
     return out
 
 
+def ends_at_cut_off(data: Transitions) -> Transitions:
+    """``data`` with each episode's last step, where truncated, marked terminated instead: the
+    cut is the end of the task (``[ope].time_limit_is_terminal``), so nothing completes or
+    bootstraps past it. A truncation inside an episode (the step before a gap) stays."""
+    last = np.r_[data.episode[1:] != data.episode[:-1], True]
+    cut = data.truncated & last
+    return replace(data, terminated=data.terminated | cut, truncated=data.truncated & ~cut)
+
+
 def evaluate_target(
     target,
     data: Transitions,
@@ -256,6 +270,8 @@ def evaluate_target(
     evaluate = np.asarray(evaluate, dtype=bool)
     if not evaluate.any():
         raise ValueError("no evaluation episodes: the row mask selects nothing")
+    if config.time_limit_is_terminal:
+        data = ends_at_cut_off(data)
     cf = cross_fitted_values(target, data, evaluate, config, behaviour)
     fits = cf.fits
     test = data.subset(evaluate)
@@ -301,9 +317,12 @@ def evaluate_target(
         }
         if name == "dr":
             dr_intervals.update(intervals)
-        if name == "dr_tuned":  # its bootstrap cannot see the clipping's bias: widen to DR's
-            intervals = {k: interval_hull(v, dr_intervals[k]) for k, v in intervals.items()}
+        if name == "dr_tuned":  # its bootstrap cannot see the clipping's bias: cover DR's
+            intervals = {
+                k: tuned_dr_interval(est.value, v, dr_intervals[k]) for k, v in intervals.items()
+            }
         chosen = intervals[config.interval]
+        reliable, reason = reliability(name, diagnostics, config.trust)
         estimates[name] = {
             "value": est.value,
             "ci_low": chosen.low,
@@ -313,12 +332,14 @@ def evaluate_target(
             **{f"{k}_high": v.high for k, v in intervals.items()},
             "bootstrap_se": float(boot.std(ddof=1)),
             "n": est.n,
+            "reliable": reliable,
+            "reason": reason,
         }
         per_episode[name] = est.per_episode()
     return PolicyEvaluation(
         estimates,
         per_episode,
         diagnostics,
-        warnings_for(diagnostics),
+        warnings_for(diagnostics, config.trust),
         ep.cumulative_weights()[:, -1],
     )

@@ -98,6 +98,23 @@ def interval_hull(inner: Interval, outer: Interval) -> Interval:
     )
 
 
+def centred_cover(value: float, interval: Interval) -> Interval:
+    """The narrowest interval centred on ``value`` that contains ``interval``.
+
+    How tuned DR reports: its point (clipped towards DM) may sit far from the centre of the
+    interval it borrows from DR; centred on the point, the half-width is
+    max(z·se_c, z·se_DR + |DR_c − DR|) for normal intervals, i.e. DR's half-width widened by
+    the estimated clipping bias |DR_c − DR|, and never less than its own."""
+    half = max(value - interval.low, interval.high - value, 0.0)
+    return Interval(value - half, value + half, interval.level, interval.method)
+
+
+def tuned_dr_interval(value: float, own: Interval, dr: Interval) -> Interval:
+    """Tuned DR's reported interval: centred on its point, covering its own bootstrap interval
+    (blind to the clipping bias) and DR's (unbiased)."""
+    return centred_cover(value, interval_hull(own, dr))
+
+
 def bca_interval(estimate: Estimate, boot: np.ndarray, level: float) -> Interval:
     """Bias-corrected and accelerated percentile interval (Efron 1987; Efron & Tibshirani 1993,
     §14.3): bias z0 = Φ⁻¹(P(θ* < θ̂)), acceleration a from the jackknife

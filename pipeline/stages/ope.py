@@ -88,6 +88,8 @@ def metric_records(
                 "level": level,
                 "method": f"{method}+{est['interval']}",
                 "n": est["n"],
+                "reliable": est["reliable"],
+                "reason": est["reason"],
                 "slice": {},
                 "higher_is_better": True,
                 "policy": fingerprint,
@@ -160,6 +162,7 @@ def write_report(
     for target, r in results.items():
         cells = [
             f"{e['value']:+.3f} [{e['ci_low']:+.3f}, {e['ci_high']:+.3f}]"
+            + ("" if e["reliable"] else " *")
             for e in (r["estimates"][m] for m in ESTIMATORS)
         ]
         diag = r["diagnostics"]
@@ -167,7 +170,17 @@ def write_report(
             f"| {target} | " + " | ".join(cells) + f" | {diag['ess']:.0f}/{diag['episodes']} | "
             f"{len(r['warnings'])} |"
         )
-    lines += ["", f"![estimates]({plots[0]})", "", f"![trajectory weights]({plots[1]})", ""]
+    lines += [
+        "",
+        "\\* `reliable = false` in the metric record: the estimator's own diagnostics (ESS, "
+        "support, cut-off sessions, FQE's fit) say its interval cannot be trusted; DM's "
+        "interval never can, as it holds the fitted FQE model fixed. `reason` says why.",
+        "",
+        f"![estimates]({plots[0]})",
+        "",
+        f"![trajectory weights]({plots[1]})",
+        "",
+    ]
     if calibration is not None:
         lines += [
             "## Behaviour model",

@@ -1,0 +1,212 @@
+"""What an OPE record promises: ``reliable = false`` with the reason where the estimator's own
+diagnostics break its interval, tuned DR's interval centred on its point, and the H-step value
+when the horizon is the task."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import evals.ope.evaluate as evaluate_module
+from evals.ope.config import FQEConfig, OPEConfig, TrustConfig
+from evals.ope.diagnostics import DM_INTERVAL_REASON, reliability
+from evals.ope.evaluate import ends_at_cut_off, evaluate_target
+from evals.ope.fqe import FQEResult
+from evals.ope.intervals import Interval, tuned_dr_interval
+from models.offline.data import ActionSpace, Transitions
+from models.offline.replay import ObsNormaliser
+from pipeline.stages.ope import metric_records
+
+N_ACTIONS = 3
+GAMMA = 0.9
+
+
+class Policy:
+    """π(a|s) fixed: ``probs`` for every state."""
+
+    normaliser = ObsNormaliser(np.zeros(1, np.float32), np.ones(1, np.float32))
+
+    def __init__(self, probs) -> None:
+        self.probs = np.asarray(probs, dtype=float)
+
+    def action_probs(self, obs: np.ndarray) -> np.ndarray:
+        return np.tile(self.probs, (len(obs), 1))
+
+
+def chain(n_episodes: int, horizon: int, seed: int = 0, noise: float = 0.0) -> Transitions:
+    """Every episode: obs = [t] for t = 0 … H−1, reward 1 (+ noise) whatever the action,
+    uniform behaviour, cut off after step H−1 (truncated, with its next obs [H])."""
+    rng = np.random.default_rng(seed)
+    n = n_episodes * horizon
+    t = np.tile(np.arange(horizon), n_episodes)
+    last = t == horizon - 1
+    return Transitions(
+        obs=t[:, None].astype(np.float32),
+        action=rng.integers(N_ACTIONS, size=n),
+        reward=(1.0 + noise * rng.normal(size=n)).astype(np.float32),
+        next_obs=(t + 1)[:, None].astype(np.float32),
+        terminated=np.zeros(n, bool),
+        truncated=last,
+        has_next_obs=np.ones(n, bool),
+        episode=np.repeat(np.arange(n_episodes), horizon),
+        action_space=ActionSpace("discrete", n=N_ACTIONS),
+        propensity=np.full(n, 1.0 / N_ACTIONS),
+        action_probs=np.full((n, N_ACTIONS), 1.0 / N_ACTIONS),
+        info={"episode_id": np.array([f"ep-{e:04d}" for e in range(n_episodes)]).repeat(horizon)},
+    )
+
+
+def exact_fqe(horizon: int, td_error: float = 0.0, target_var: float = 1.0):
+    """Stands in for ``fit_fqe`` with the exact Q of the chain *as its fit data define it*: the
+    H-step value Σ_{k<H−t} γ^k when no episode is cut off (the cut is terminal), the endless
+    value 1/(1 − γ) when cut-off steps bootstrap. ``flags`` records what each fit saw."""
+    flags = []
+
+    def fit(policy, train, validation, config) -> FQEResult:
+        flags.append((train.terminated.sum(), train.truncated.sum()))
+        continuing = bool(train.truncated.any())
+        result = FQEResult(None, policy.normaliser, True, td_error, target_var, 1, config.gamma)
+
+        def q_values(obs: np.ndarray) -> np.ndarray:
+            left = np.clip(horizon - obs[:, 0].astype(np.float64), 0, None)
+            value = (
+                np.full(len(obs), 1.0 / (1.0 - GAMMA))
+                if continuing
+                else (1.0 - GAMMA**left) / (1.0 - GAMMA)
+            )
+            return np.repeat(value[:, None], N_ACTIONS, axis=1)
+
+        result.q_values = q_values
+        return result
+
+    return fit, flags
+
+
+def unit_state_ratio(obs, checkpoint, episode, ratio, normaliser, config):
+    return lambda obs, checkpoint, step: np.ones(len(obs))
+
+
+CONFIG = OPEConfig(resamples=50, fqe=FQEConfig(gamma=GAMMA, steps=1, min_steps=0))
+
+
+# ---- the horizon option --------------------------------------------------------------------
+
+
+def test_horizon_as_the_task_gives_the_exact_h_step_value(monkeypatch):
+    """With the exact Q, every estimator gives the 3-step value 1 + γ + γ² exactly once the cut
+    is terminal; left as a time limit, the model-based ones give the endless value 1/(1 − γ)
+    (completing each session with γ·V̂(s′)), which is right for a continuing task."""
+    horizon, data = 3, chain(40, 3)
+    h_step = 1 + GAMMA + GAMMA**2
+    monkeypatch.setattr(evaluate_module, "fit_state_ratio", unit_state_ratio)
+    fit, flags = exact_fqe(horizon)
+    monkeypatch.setattr(evaluate_module, "fit_fqe", fit)
+    task = CONFIG.model_copy(update={"time_limit_is_terminal": True})
+    result = evaluate_target(Policy([1 / 3] * 3), data, np.ones(len(data), bool), task)
+    for name in ("dm", "is", "wis", "pdis", "dr", "wdr", "dr_tuned", "mdr"):
+        assert result.estimates[name]["value"] == pytest.approx(h_step, abs=1e-9), name
+    assert all(truncated == 0 and terminated > 0 for terminated, truncated in flags)
+    assert result.diagnostics["cut_off_fraction"] == 0.0
+    fit, flags = exact_fqe(horizon)
+    monkeypatch.setattr(evaluate_module, "fit_fqe", fit)
+    limit = evaluate_target(Policy([1 / 3] * 3), data, np.ones(len(data), bool), CONFIG)
+    for name in ("dm", "dr", "wdr", "mdr"):
+        assert limit.estimates[name]["value"] == pytest.approx(1 / (1 - GAMMA), abs=1e-9), name
+    assert limit.estimates["is"]["value"] == pytest.approx(h_step, abs=1e-9)
+    assert limit.diagnostics["cut_off_fraction"] == 1.0
+
+
+def test_only_an_episodes_final_cut_becomes_terminal():
+    data = chain(2, 3)
+    gap = data.truncated.copy()
+    gap[1] = True  # a truncation inside episode 0 (the step before a gap in the log)
+    marked = ends_at_cut_off(
+        Transitions(**{**data.__dict__, "truncated": gap, "has_next_obs": data.has_next_obs})
+    )
+    assert marked.terminated.tolist() == [False, False, True, False, False, True]
+    assert marked.truncated.tolist() == [False, True, False, False, False, False]
+
+
+# ---- reliable = false, and why -------------------------------------------------------------
+
+
+HEALTHY = {
+    "episodes": 1000,
+    "ess": 900.0,
+    "ess_fraction": 0.9,
+    "max_weight_share": 0.01,
+    "support_violation": 0.0,
+    "cut_off_fraction": 0.0,
+    "fqe_validation_td_error": 0.1,
+    "fqe_validation_target_var": 1.0,
+}
+
+
+def test_each_estimator_answers_for_the_diagnostics_it_depends_on():
+    assert reliability("wis", HEALTHY) == (True, None)
+    assert reliability("mdr", HEALTHY) == (True, None)
+    assert reliability("dm", HEALTHY) == (False, DM_INTERVAL_REASON)
+    tiny = dict(HEALTHY, ess=5.0, ess_fraction=0.005)
+    for name in ("is", "wis", "pdis", "wpdis", "dr", "wdr", "dr_tuned"):
+        ok, why = reliability(name, tiny)
+        assert not ok and why == "effective sample size 5.0 is below 1% of 1000 episodes"
+    assert reliability("mdr", tiny) == (True, None), "MDR carries no path weights"
+    cut = dict(HEALTHY, cut_off_fraction=0.3)
+    assert reliability("wis", cut)[1] == "30.0% of episodes were cut off before they ended"
+    assert reliability("dr", cut) == (True, None), "DR completes cut-off sessions"
+    unsupported = dict(HEALTHY, support_violation=0.2)
+    assert not reliability("mdr", unsupported)[0] and reliability("dm", unsupported)[1] == (
+        DM_INTERVAL_REASON
+    )
+    bad_fit = dict(HEALTHY, fqe_validation_td_error=2.0)
+    assert reliability("wis", bad_fit) == (True, None)
+    assert "FQE's validation TD error (2)" in reliability("dr", bad_fit)[1]
+    loose = TrustConfig(min_ess_fraction=0.001)
+    assert reliability("wis", tiny, loose) == (True, None)
+
+
+def test_a_near_greedy_target_with_tiny_ess_is_marked_unreliable_in_its_records(monkeypatch):
+    """A deterministic target over 3 uniform actions and 6 steps: a session keeps weight
+    3⁶ = 729 only if every logged action matches (1 in 729), so the trajectory ESS is a few of
+    2,000 episodes. The IS family and DR say so in the records the gate reads; MDR does not."""
+    data = chain(2000, 6, seed=3, noise=0.5)
+    fit, _ = exact_fqe(6)
+    monkeypatch.setattr(evaluate_module, "fit_fqe", fit)
+    monkeypatch.setattr(evaluate_module, "fit_state_ratio", unit_state_ratio)
+    config = CONFIG.model_copy(update={"time_limit_is_terminal": True})
+    result = evaluate_target(Policy([1.0, 0.0, 0.0]), data, np.ones(len(data), bool), config)
+    assert result.diagnostics["ess_fraction"] < 0.01
+    records = {r["method"].split("+")[0]: r for r in metric_records("greedy", "fp", result, 0.95)}
+    for name in ("is", "wis", "pdis", "dr", "wdr"):
+        assert records[name]["reliable"] is False
+        assert records[name]["reason"].startswith("effective sample size"), name
+    assert records["mdr"]["reliable"] is True and records["mdr"]["reason"] is None
+    assert records["dm"]["reliable"] is False and records["dm"]["reason"] == DM_INTERVAL_REASON
+    assert any("effective sample size" in w for w in result.warnings)
+
+
+# ---- tuned DR's interval is its own ----------------------------------------------------------
+
+
+def test_tuned_dr_interval_is_centred_on_its_point_and_covers_drs():
+    own, dr = Interval(2.124, 2.138, 0.95, "n"), Interval(1.971, 2.711, 0.95, "n")
+    ci = tuned_dr_interval(2.131, own, dr)
+    assert (ci.low + ci.high) / 2 == pytest.approx(2.131)
+    assert ci.low <= dr.low and ci.high >= dr.high
+    assert ci.high - 2.131 == pytest.approx(2.711 - 2.131), "DR's half-width + |DR_c − DR|"
+
+
+def test_clipped_at_one_tuned_dr_point_lies_at_the_centre_of_its_interval(monkeypatch):
+    """A greedy target with noisy rewards and a value model that is exactly right: clipping at
+    1 loses nothing, so tuned DR clips there; its record's interval is centred on its point."""
+    data = chain(600, 6, seed=4, noise=2.0)
+    fit, _ = exact_fqe(6)
+    monkeypatch.setattr(evaluate_module, "fit_fqe", fit)
+    monkeypatch.setattr(evaluate_module, "fit_state_ratio", unit_state_ratio)
+    config = CONFIG.model_copy(update={"time_limit_is_terminal": True})
+    result = evaluate_target(Policy([1.0, 0.0, 0.0]), data, np.ones(len(data), bool), config)
+    assert result.diagnostics["dr_tuned_clip"] == 1.0
+    tuned, dr = result.estimates["dr_tuned"], result.estimates["dr"]
+    assert tuned["ci_low"] < tuned["value"] < tuned["ci_high"]
+    assert (tuned["ci_low"] + tuned["ci_high"]) / 2 == pytest.approx(tuned["value"])
+    assert tuned["ci_low"] <= dr["ci_low"] and tuned["ci_high"] >= dr["ci_high"]
