@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import evals.ope.evaluate as evaluate_module
-from evals.ope.config import FQEConfig, OPEConfig, TrustConfig
+from evals.ope.config import FQEConfig, OPEConfig, StateRatioConfig, TrustConfig
 from evals.ope.diagnostics import DM_INTERVAL_REASON, reliability
 from evals.ope.evaluate import ends_at_cut_off, evaluate_target
 from evals.ope.fqe import FQEResult
@@ -210,3 +210,25 @@ def test_clipped_at_one_tuned_dr_point_lies_at_the_centre_of_its_interval(monkey
     assert tuned["ci_low"] < tuned["value"] < tuned["ci_high"]
     assert (tuned["ci_low"] + tuned["ci_high"]) / 2 == pytest.approx(tuned["value"])
     assert tuned["ci_low"] <= dr["ci_low"] and tuned["ci_high"] >= dr["ci_high"]
+
+
+# ---- targets in parallel ---------------------------------------------------------------------
+
+
+def test_targets_evaluated_in_worker_processes_give_the_same_estimates():
+    """[ope].workers only changes where each target runs: every number is the same."""
+    from pipeline.stages.ope import evaluate_targets
+
+    data = chain(120, 4, seed=5, noise=1.0)
+    targets = {"uniform": (Policy([1 / 3] * 3), "a"), "greedy": (Policy([0.8, 0.1, 0.1]), "b")}
+    tiny = OPEConfig(
+        resamples=20,
+        fqe=FQEConfig(gamma=GAMMA, hidden_sizes=[8], steps=30, min_steps=0, eval_every=10),
+        state_ratio=StateRatioConfig(hidden_sizes=[8], steps=30, min_stage_steps=10),
+    )
+    rows = np.ones(len(data), bool)
+    alone = list(evaluate_targets(targets, data, rows, tiny.model_copy(update={"workers": 1})))
+    pooled = list(evaluate_targets(targets, data, rows, tiny.model_copy(update={"workers": 2})))
+    for a, b in zip(alone, pooled, strict=True):
+        assert a.estimates == b.estimates
+        assert all(np.array_equal(a.per_episode[k], b.per_episode[k]) for k in a.per_episode)

@@ -121,6 +121,13 @@ class OPEConfig(BaseModel):
     clone_steps: int = Field(
         2000, ge=1, description="BC steps to clone the current checkpoint from its own steps."
     )
+    workers: int = Field(
+        2,
+        ge=1,
+        le=256,
+        description="Processes evaluating targets in parallel (each fits on one thread); the "
+        "estimates do not depend on it.",
+    )
     folds: int = Field(
         2,
         ge=2,

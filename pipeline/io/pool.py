@@ -1,4 +1,4 @@
-"""The ordered map that ingest's phases run in a process pool.
+"""The ordered map that ingest's phases and the ope stage's targets run in a process pool.
 
 Pool workers unpickle ``_call`` by module path, so this module imports only what that needs:
 a spawned worker then loads the phase modules (scan, assemble) and not HF ``datasets``.

@@ -18,6 +18,8 @@ learns from the train split (``evals.ope.evaluate``). Written:
 from __future__ import annotations
 
 import json
+import multiprocessing
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +41,7 @@ from models.offline.data import Transitions
 from models.offline.policy import OfflinePolicy
 from models.offline.train import fit
 from pipeline.config import PipelineConfig
+from pipeline.io.pool import ordered_map
 from pipeline.runner import Stage, StageContext
 from pipeline.stages.offline import ALGORITHMS, stage_name
 from pipeline.transitions import load_transitions
@@ -227,6 +230,30 @@ def write_report(
     path.write_text("\n".join(lines) + "\n")
 
 
+def evaluate_targets(
+    targets: dict[str, tuple[Any, str]],
+    data: Transitions,
+    evaluate: np.ndarray,
+    config: OPEConfig,
+    behaviour=None,
+) -> Iterator[PolicyEvaluation]:
+    """``evaluate_target`` for each target in order, in ``config.workers`` spawned processes
+    when there are several targets: each is seeded alone, so the results are the same."""
+    jobs = []
+    for policy, _ in targets.values():
+        if not data.action_space.discrete and policy.mode == "greedy":
+            policy = policy.with_mode("stochastic")
+        jobs.append((policy, data, evaluate, config, behaviour))
+    workers = min(config.workers, len(jobs))
+    pool = multiprocessing.get_context("spawn").Pool(workers) if workers > 1 else None
+    try:
+        yield from ordered_map(evaluate_target, jobs, pool, "ope", show=False)
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+
+
 def run_ope(
     dataset_dir: Path,
     action_space: dict[str, Any],
@@ -255,10 +282,9 @@ def run_ope(
     units = episode_ids(data.subset(evaluate))
     (out / "per_unit").mkdir(parents=True, exist_ok=True)
     records, results, evaluations = [], {}, {}
-    for name, (policy, fingerprint) in targets.items():
-        if not train.action_space.discrete and policy.mode == "greedy":
-            policy = policy.with_mode("stochastic")
-        evaluation = evaluate_target(policy, data, evaluate, config, behaviour)
+    for (name, (_, fingerprint)), evaluation in zip(
+        targets.items(), evaluate_targets(targets, data, evaluate, config, behaviour), strict=True
+    ):
         evaluations[name] = evaluation
         records += metric_records(name, fingerprint, evaluation, config.level)
         for method, values in evaluation.per_episode.items():
