@@ -17,10 +17,15 @@ train split, and every estimator of ``evals.ope`` is compared with
    how often the 95% empirical-Bernstein and truncated (Thomas et al. 2015) lower bounds fall
    below it; and MDR's bias, sd, RMSE and normal-interval coverage;
 3. ranking: Spearman correlation of DR (DR_TUNED, MDR) estimates with the true values, and
-   regret@1.
+   regret@1;
+4. with ``--refit DRAWS`` instead, end-to-end calibration: the ope stage's own evaluation on
+   DRAWS fresh logs with FQE and the state ratios refitted on each, reporting per estimator
+   and target bias, RMSE, the share of records marked reliable and the coverage of the
+   interval each record carries.
 
     .venv/bin/python bench/ope_accuracy.py            # 10k sessions, 100 seeds
     .venv/bin/python bench/ope_accuracy.py --quick    # 3k sessions, 20 seeds, small budgets
+    .venv/bin/python bench/ope_accuracy.py --quick --refit 50   # end-to-end: models refitted
 
 Always exits 0; a missed target prints ``TARGET MISSED: ...``.
 """
@@ -236,6 +241,88 @@ def cross_fitted_estimates_on(target, data, evaluate, config):
     return all_estimates(ep, config.fqe.gamma), ep
 
 
+REFIT_TARGETS = ("bc", "cql", "iql", "assist-v3")
+REFIT_EVALUATED = 0.2  # share of each draw's episodes evaluated, as validation + test splits
+
+
+def refit_draw(world, sessions: int, draw: int):
+    """One fresh log of ``sessions`` sessions (a new user's data) and its evaluated-row mask:
+    the hashed fifth of the episodes the ope stage would hold out."""
+    from evals.ope.evaluate import unit_hash
+
+    data = fresh_sessions(world, sessions, np.random.default_rng([world.config.seed, 5000, draw]))
+    ids = np.array([f"draw{draw}-{e}" for e in data.episode], dtype=object)
+    data.info["episode_id"] = ids
+    return data, unit_hash(ids, "refit-evaluated") < REFIT_EVALUATED
+
+
+def end_to_end_calibration(policies, truth, world, draws: int, sessions: int, config) -> list:
+    """The ope stage's estimator as a user runs it, on ``draws`` fresh logs: FQE and the state
+    ratios refitted and cross-fitted on each (``evaluate_targets``, the stage's own code), then
+    per estimator and target the bias, RMSE, the share of records marked reliable and the
+    coverage of the interval each record carries (all records, and the reliable ones). The
+    table is printed after 10 and 25 draws too, so a long run reports as it goes. Returns the
+    lines of targets missed: coverage outside 90–99% for records that claim a confidence
+    interval (reliable)."""
+    from evals.ope.evaluate import ESTIMATORS
+    from pipeline.stages.ope import evaluate_targets
+
+    targets = {name: (policies[name], name) for name in REFIT_TARGETS}
+    rows: dict[str, dict[str, list]] = {n: {m: [] for m in ESTIMATORS} for n in targets}
+    start = time.perf_counter()
+    missed: list[str] = []
+    for draw in range(draws):
+        data, evaluated = refit_draw(world, sessions, draw)
+        for name, result in zip(
+            targets, evaluate_targets(targets, data, evaluated, config), strict=True
+        ):
+            for m in ESTIMATORS:
+                e = result.estimates[m]
+                rows[name][m].append((e["value"], e["ci_low"], e["ci_high"], e["reliable"]))
+        print(f"draw {draw + 1}/{draws} ({time.perf_counter() - start:.0f}s)", flush=True)
+        if draw + 1 in (10, 25) or draw + 1 == draws:
+            missed = calibration_table(rows, truth, draw + 1, sessions, config)
+    return missed
+
+
+def calibration_table(rows, truth, draws: int, sessions: int, config) -> list[str]:
+    """Print the end-to-end table of ``rows`` (target → estimator → per-draw (value, ci_low,
+    ci_high, reliable)); return the missed targets."""
+    print(
+        f"\nend-to-end calibration over {draws} fresh logs of {sessions} sessions "
+        f"({REFIT_EVALUATED:.0%} of the episodes evaluated): FQE and state ratios refitted and "
+        f"cross-fitted on each draw, stage defaults; {config.level:.0%} {config.interval} "
+        "intervals as the records carry them"
+    )
+    print(
+        f"{'target':<11}{'estimator':<10}{'truth':>8}{'bias':>8}{'rmse':>8}{'reliable':>9}"
+        f"{'covered':>9}{'covered|reliable':>18}",
+        flush=True,
+    )
+    missed = []
+    for name, per in rows.items():
+        v = truth[name]
+        for m, values in per.items():
+            a = np.array([r[:3] for r in values], dtype=float)
+            ok = np.array([r[3] for r in values], dtype=bool)
+            hit = (a[:, 1] <= v) & (v <= a[:, 2])
+            cov_ok = float(hit[ok].mean()) if ok.any() else float("nan")
+            print(
+                f"{name:<11}{m:<10}{v:>8.3f}{a[:, 0].mean() - v:>+8.3f}"
+                f"{np.sqrt(np.mean((a[:, 0] - v) ** 2)):>8.3f}{100 * ok.mean():>8.0f}%"
+                f"{100 * hit.mean():>8.0f}%"
+                + (f"{100 * cov_ok:>17.0f}%" if ok.any() else f"{'-':>18}"),
+                flush=True,
+            )
+            if ok.sum() >= 10 and not COVERAGE_RANGE[0] <= cov_ok <= COVERAGE_RANGE[1]:
+                missed.append(
+                    f"end-to-end: {name} {m.upper()} coverage {100 * cov_ok:.0f}% of its "
+                    f"{ok.sum()} reliable records outside "
+                    f"[{100 * COVERAGE_RANGE[0]:.0f}%, {100 * COVERAGE_RANGE[1]:.0f}%]"
+                )
+    return missed
+
+
 def return_bounds(world) -> tuple[float, float]:
     """A stated range [G_lo, G_hi] of discounted session returns: per-step rewards lie in
     [−τ + Σ negative weights − λ_latency·cap, max(0, −τ + Σ positive weights)]."""
@@ -314,6 +401,16 @@ def main() -> None:
     parser.add_argument(
         "--cache", default="/tmp/rlpipe-bench-offline-quality", help="simulator artifact store"
     )
+    parser.add_argument(
+        "--refit",
+        type=int,
+        default=0,
+        metavar="DRAWS",
+        help="only the end-to-end calibration: DRAWS fresh logs, every nuisance model refitted",
+    )
+    parser.add_argument(
+        "--refit-sessions", type=int, default=2000, help="sessions per end-to-end draw"
+    )
     args = parser.parse_args()
     budget = QUICK if args.quick else FULL
     seeds = args.seeds or budget.seeds
@@ -351,6 +448,16 @@ def main() -> None:
         min_steps=min(FQEConfig().min_steps, budget.fqe_steps // 2),
     )
     config = OPEConfig(resamples=budget.resamples, fqe=fqe_config)
+    if args.refit:
+        missed = end_to_end_calibration(
+            policies, truth, world, args.refit, args.refit_sessions, OPEConfig()
+        )
+        print(f"total {time.perf_counter() - start:.0f}s")
+        for line in missed:
+            print(f"TARGET MISSED: {line}")
+        if not missed:
+            print("all targets met")
+        return
     models = {}
     for name, policy in policies.items():
         t0 = time.perf_counter()
