@@ -256,14 +256,19 @@ def refit_draw(world, sessions: int, draw: int):
     return data, unit_hash(ids, "refit-evaluated") < REFIT_EVALUATED
 
 
-def end_to_end_calibration(policies, truth, world, draws: int, sessions: int, config) -> list:
+def end_to_end_calibration(
+    policies, truth, world, draws: int, sessions: int, config, log: Path | None = None
+) -> list:
     """The ope stage's estimator as a user runs it, on ``draws`` fresh logs: FQE and the state
     ratios refitted and cross-fitted on each (``evaluate_targets``, the stage's own code), then
     per estimator and target the bias, RMSE, the share of records marked reliable and the
     coverage of the interval each record carries (all records, and the reliable ones). The
     table is printed after 10 and 25 draws too, so a long run reports as it goes. Returns the
     lines of targets missed: coverage outside 90–99% for records that claim a confidence
-    interval (reliable)."""
+    interval (reliable). With ``log``, every draw's records and diagnostics are appended to it
+    as JSON lines (to choose the ``[ope.trust]`` thresholds by these numbers)."""
+    import json
+
     from evals.ope.evaluate import ESTIMATORS
     from pipeline.stages.ope import evaluate_targets
 
@@ -279,6 +284,11 @@ def end_to_end_calibration(policies, truth, world, draws: int, sessions: int, co
             for m in ESTIMATORS:
                 e = result.estimates[m]
                 rows[name][m].append((e["value"], e["ci_low"], e["ci_high"], e["reliable"]))
+            if log is not None:
+                line = {"draw": draw, "target": name, "truth": truth[name]}
+                line |= {"estimates": result.estimates, "diagnostics": result.diagnostics}
+                with open(log, "a") as fh:
+                    fh.write(json.dumps(line, default=float) + "\n")
         print(f"draw {draw + 1}/{draws} ({time.perf_counter() - start:.0f}s)", flush=True)
         if draw + 1 in (10, 25) or draw + 1 == draws:
             missed = calibration_table(rows, truth, draw + 1, sessions, config)
@@ -409,7 +419,10 @@ def main() -> None:
         help="only the end-to-end calibration: DRAWS fresh logs, every nuisance model refitted",
     )
     parser.add_argument(
-        "--refit-sessions", type=int, default=2000, help="sessions per end-to-end draw"
+        "--refit-sessions", type=int, default=1000, help="sessions per end-to-end draw"
+    )
+    parser.add_argument(
+        "--refit-log", default=None, help="append each end-to-end draw's records here (JSONL)"
     )
     args = parser.parse_args()
     budget = QUICK if args.quick else FULL
@@ -449,8 +462,9 @@ def main() -> None:
     )
     config = OPEConfig(resamples=budget.resamples, fqe=fqe_config)
     if args.refit:
+        log = Path(args.refit_log) if args.refit_log else None
         missed = end_to_end_calibration(
-            policies, truth, world, args.refit, args.refit_sessions, OPEConfig()
+            policies, truth, world, args.refit, args.refit_sessions, OPEConfig(), log
         )
         print(f"total {time.perf_counter() - start:.0f}s")
         for line in missed:
