@@ -74,7 +74,7 @@ class TrustConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     min_ess_fraction: float = Field(
-        0.01,
+        0.1,
         ge=0.0,
         le=1.0,
         description="Least effective sample size of the trajectory weights, as a fraction of "

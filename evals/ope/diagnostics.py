@@ -18,6 +18,10 @@ DM_INTERVAL_REASON = (
     "DM's interval bootstraps episodes around one fitted FQE model and ignores that model's "
     "error: it is far too narrow to be a confidence interval"
 )
+IS_INTERVAL_REASON = (
+    "trajectory IS's bootstrap interval misses its skewed sampling distribution and "
+    "under-covers at any effective sample size"
+)
 
 
 def effective_sample_size(weights: np.ndarray) -> float:
@@ -96,14 +100,19 @@ def reliability(
     Each estimator answers for the diagnostics it depends on: path weights (ESS, one
     episode's weight share) for IS/WIS/PDIS/WPDIS/DR/WDR/DR_TUNED; support of the importance
     ratios for those and MDR; cut-off episodes for the IS family, which cannot complete them;
-    FQE's fit for DM/DR/WDR/DR_TUNED/MDR. DM is never reliable: its bootstrap holds the fitted
-    FQE model fixed, so its interval misses the model error (0 of 9 targets covered on a
-    finite MDP with exact truth, issue 16).
+    FQE's fit for DM/DR/WDR/DR_TUNED/MDR. Two are never reliable, by the end-to-end
+    calibration of ``bench/ope_accuracy.py --refit`` (models refitted on each of 20 fresh
+    simulator logs): DM, whose bootstrap holds the fitted FQE model fixed (70% of its 95%
+    intervals covered the truth; 0 of 9 targets on a finite MDP, issue 16), and trajectory IS
+    (50% overall, 82% even at ESS ≥ 10%). The default ESS fraction of 10% is where the others
+    reach 88–100%.
     """
     trust = trust or TrustConfig()
     problems = []
     if estimator == "dm":
         problems.append(DM_INTERVAL_REASON)
+    if estimator == "is":
+        problems.append(IS_INTERVAL_REASON)
     if estimator in PATH_WEIGHT_ESTIMATORS:
         problems.append(_ess_problem(diag, trust))
     if estimator in RATIO_ESTIMATORS:
