@@ -85,13 +85,13 @@ def simulated_logs(cache: Path, sessions: int) -> tuple[Path, dict[str, Any], di
     """Simulate + ingest through the pipeline stages (kept in ``cache``): the transitions
     dataset directory, the ingest manifest and the simulator's ``simulation.json``."""
     os.environ.setdefault("RLPIPE_ANON_KEY", "bench-offline-quality")
-    from pipeline.cli import _runner
+    from pipeline.cli.common import runner_for
     from pipeline.config import parse_config
 
     config = parse_config(
         {"run": {"root": str(cache)}, "simulate": {"sessions": sessions, "users": 2000}}
     )
-    record = _runner(config, None).run(["simulate", "ingest"])
+    record = runner_for(config, None).run(["simulate", "ingest"])
     if not record.ok:
         raise RuntimeError(f"simulate/ingest failed: {record.stages}")
     paths = {s.name: Path(s.path) for s in record.stages}

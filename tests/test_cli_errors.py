@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-import pipeline.cli
+import pipeline.cli.data
 from pipeline.artifacts import ArtifactStore
 from pipeline.cli import EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED, main
 from pipeline.config import ConfigError, load_config
@@ -155,7 +155,7 @@ def test_expected_error_outside_a_stage_exits_1_without_traceback(capsys, monkey
     def refuse(args) -> int:
         raise PrivacyError("set RLPIPE_ANON_KEY")
 
-    monkeypatch.setattr(pipeline.cli, "cmd_ingest", refuse)
+    monkeypatch.setattr(pipeline.cli.data, "cmd_ingest", refuse)
     assert main(["ingest", "logs"]) == EXIT_FAILED
     assert capsys.readouterr().err == "rlpipe: set RLPIPE_ANON_KEY\n"
 
@@ -164,7 +164,7 @@ def test_interrupt_exits_130_with_one_line(capsys, monkeypatch):
     def interrupted(args) -> int:
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(pipeline.cli, "cmd_ingest", interrupted)
+    monkeypatch.setattr(pipeline.cli.data, "cmd_ingest", interrupted)
     assert main(["ingest", "logs"]) == EXIT_INTERRUPTED == 130
     assert capsys.readouterr().err == "rlpipe: ingest: interrupted\n"
 

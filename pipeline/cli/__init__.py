@@ -1,0 +1,63 @@
+"""The ``rlpipe`` command line: one module per command group, wired here.
+
+Exit codes: 0 success, 1 a stage or the input failed, 2 a usage or config error, 130
+interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import traceback
+from collections.abc import Sequence
+
+from pipeline.cli import data, ope, run, train
+from pipeline.cli.common import EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED
+from pipeline.config import ConfigError
+from pipeline.errors import ExpectedError
+
+__all__ = ["EXIT_CONFIG", "EXIT_FAILED", "EXIT_INTERRUPTED", "build_parser", "main"]
+
+COMMAND_GROUPS = (data, run, train, ope)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``rlpipe`` parser with every command group's subcommands."""
+    parser = argparse.ArgumentParser(
+        prog="rlpipe",
+        description=(
+            "Offline-RL and LLM-alignment pipeline: logs -> datasets -> reward models and "
+            "policies -> off-policy estimates -> ship/block gates."
+        ),
+    )
+    parser.add_argument(
+        "--debug",
+        action="store_true",
+        help="print the traceback of every failure, expected ones (bad input, missing key) too",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    for group in COMMAND_GROUPS:
+        group.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; expected failures print ``rlpipe: <message>``, not a traceback.
+
+    Exit codes: 0 success, 1 a stage or the input failed, 2 a usage or config error, 130
+    interrupted. ``--debug`` adds the traceback to every failure.
+    """
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except ExpectedError as exc:
+        if args.debug:
+            traceback.print_exc()
+        print(f"rlpipe: {exc}", file=sys.stderr)
+        return EXIT_CONFIG if isinstance(exc, ConfigError) else EXIT_FAILED
+    except KeyboardInterrupt:
+        if args.debug:
+            traceback.print_exc()
+        print(f"rlpipe: {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED

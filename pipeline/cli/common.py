@@ -1,0 +1,123 @@
+"""What every ``rlpipe`` command shares: exit codes, config loading, options from config
+models, atomic output directories and the stage runner."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import typing
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel
+
+from pipeline.artifacts import ArtifactStore
+from pipeline.config import ConfigError, PipelineConfig, load_config
+from pipeline.runner import Runner
+
+EXIT_CONFIG = 2
+EXIT_FAILED = 1
+EXIT_INTERRUPTED = 130
+
+
+def add_command(
+    sub: argparse._SubParsersAction, name: str, help_: str, description: str
+) -> argparse.ArgumentParser:
+    """A subcommand parser with its one-line help and its description."""
+    return sub.add_parser(name, help=help_, description=description)
+
+
+def config_opt(p: argparse.ArgumentParser) -> None:
+    """The ``--config TOML`` option every stage command takes."""
+    p.add_argument(
+        "--config",
+        "-c",
+        metavar="TOML",
+        default=None,
+        help="pipeline config file (TOML); `rlpipe config` prints every key with its default",
+    )
+
+
+def option_name(prefix: str, field: str) -> str:
+    return "--" + (prefix + field).replace("_", "-")
+
+
+def add_model_options(
+    parser: argparse.ArgumentParser, model: type[BaseModel], dest_prefix: str, opt_prefix: str = ""
+) -> None:
+    """One option per field of ``model`` (nested sections get ``--<section>-<field>``)."""
+    for name, field in model.model_fields.items():
+        ann = field.annotation
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            add_model_options(parser, ann, f"{dest_prefix}{name}.", f"{opt_prefix}{name}_")
+            continue
+        dest = f"{dest_prefix}{name}"
+        help_ = f"{field.description} (default: {field.default!r})"
+        flag = option_name(opt_prefix, name)
+        if ann is bool:
+            parser.add_argument(
+                flag, dest=dest, action=argparse.BooleanOptionalAction, default=None, help=help_
+            )
+        elif typing.get_origin(ann) is Literal:
+            choices = typing.get_args(ann)
+            parser.add_argument(flag, dest=dest, choices=choices, default=None, help=help_)
+        else:
+            parser.add_argument(
+                flag, dest=dest, type=ann, default=None, metavar=name.upper(), help=help_
+            )
+
+
+def overrides_with(args: argparse.Namespace, prefix: str) -> dict[str, Any]:
+    return {k: v for k, v in vars(args).items() if k.startswith(prefix) and v is not None}
+
+
+def load(args: argparse.Namespace, overrides: dict[str, Any] | None = None) -> PipelineConfig:
+    return load_config(getattr(args, "config", None), overrides)
+
+
+def write_atomically(out: Path, overwrite: bool, write) -> Any:
+    """Run ``write(tmp_dir)`` then rename the directory to ``out``; nothing partial is left."""
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise ConfigError(f"{out}: exists and is not empty (pass --overwrite to replace it)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        result = write(tmp)
+        if out.exists():
+            shutil.rmtree(out)
+        os.rename(tmp, out)
+        return result
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def runner_for(cfg: PipelineConfig, root: str | None, debug: bool = False) -> Runner:
+    """A runner over every stage; with ``debug`` it logs the traceback of any failure."""
+    from pipeline.stages import build_stages
+
+    store = ArtifactStore(root or cfg.run.root)
+    return Runner(store, build_stages(cfg), cfg, seed=cfg.run.seed, debug=debug)
+
+
+def run_one_stage(cfg: PipelineConfig, args: argparse.Namespace, name: str) -> Path | None:
+    """Run stage ``name`` (and what it needs); its artifact path, or None after printing why."""
+    record = runner_for(cfg, args.root, args.debug).run([name], force=args.force)
+    if not record.ok:
+        failed = next(s for s in record.stages if s.status == "failed")
+        print(f"rlpipe {args.command}: stage {failed.name} failed: {failed.error}", file=sys.stderr)
+        return None
+    return Path(next(s for s in record.stages if s.name == name).path)
+
+
+def ingest_artifact(path: str) -> tuple[Path, dict[str, Any]]:
+    """An ingest artifact's transitions directory and manifest; a ConfigError if it is not one."""
+    data = Path(path)
+    if not (data / "manifest.json").is_file() or not (data / "transitions").is_dir():
+        raise ConfigError(f"{data}: not an ingest artifact (needs manifest.json and transitions/)")
+    return data / "transitions", json.loads((data / "manifest.json").read_text())

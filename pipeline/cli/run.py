@@ -1,0 +1,113 @@
+"""``rlpipe run`` and ``rlpipe demo``: the stage DAG, and the whole product on the simulator."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from pipeline.cli.common import EXIT_FAILED, add_command, config_opt, load, runner_for
+from pipeline.cli.data import print_ingest_summary, print_simulation_summary
+from pipeline.cli.ope import print_ope_summary, print_policy_truth
+from pipeline.cli.train import print_training_summary
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    cfg = load(args)
+    runner = runner_for(cfg, args.root, args.debug)
+    if args.dry_run:
+        for stage, fp, exists in runner.plan(args.stages or None):
+            state = "exists, would skip" if exists else "would run"
+            print(f"{stage.name:<12} {fp}  {state}")
+        return 0
+    record = runner.run(args.stages or None, force=args.force)
+    return 0 if record.ok else EXIT_FAILED
+
+
+DEMO_KEY = "rlpipe-demo-key-not-for-production"
+
+
+DEMO_STEPS = 2000
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from pipeline.stages.offline import stage_name
+
+    overrides: dict[str, Any] = {"run.root": args.root}
+    if args.sessions is not None:
+        overrides["simulate.sessions"] = args.sessions
+    if args.config is None or args.steps is not None:
+        overrides["offline.loop.steps"] = args.steps or DEMO_STEPS
+    cfg = load(args, overrides)
+    env = cfg.ingest.anonymise_key_env
+    if cfg.ingest.anonymise and not os.environ.get(env):
+        os.environ[env] = DEMO_KEY
+        print(f"[demo] {env} is not set: using a fixed demo anonymisation key", file=sys.stderr)
+    runner = runner_for(cfg, None, args.debug)
+    train = [stage_name(algo) for algo in cfg.offline.algos]
+    record = runner.run(["simulate", "ingest", *train, "ope"])
+    if not record.ok:
+        failed = next(s for s in record.stages if s.status == "failed")
+        print(f"rlpipe demo: stage {failed.name} failed: {failed.error}", file=sys.stderr)
+        return EXIT_FAILED
+    paths = {s.name: Path(s.path) for s in record.stages}
+    log_dir = paths["simulate"] / "logs"
+    with open(log_dir / "simulation.json", encoding="utf-8") as fh:
+        sim = json.load(fh)
+    print_simulation_summary(sim, log_dir)
+    print()
+    with open(paths["ingest"] / "manifest.json", encoding="utf-8") as fh:
+        print_ingest_summary(json.load(fh), paths["ingest"])
+    print()
+    for algo in cfg.offline.algos:
+        path = paths[stage_name(algo)]
+        print_training_summary(algo, json.loads((path / "manifest.json").read_text()), path)
+    print()
+    print_policy_truth(sim, {algo: paths[stage_name(algo)] for algo in cfg.offline.algos})
+    print()
+    print_ope_summary(
+        sim, paths["ope"], {algo: paths[stage_name(algo)] for algo in cfg.offline.algos}
+    )
+    print(f"run record: {runner.store.runs_dir / (record.run_id + '.json')}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add this module's commands to the ``rlpipe`` parser."""
+    p = add_command(
+        sub,
+        "run",
+        "run pipeline stages, skipping those whose artifact exists",
+        "Run the stage DAG (or the named stages and what they depend on). Each stage's "
+        "artifact directory is named by its fingerprint; existing artifacts are reused. "
+        "A run record is written to <root>/runs/.",
+    )
+    config_opt(p)
+    p.add_argument("stages", nargs="*", metavar="STAGE", help="stages to run (default: all)")
+    p.add_argument("--root", default=None, help="artifact store root (default: [run].root)")
+    p.add_argument("--force", action="store_true", help="re-run stages even if artifacts exist")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and fingerprints only")
+    p.set_defaults(func=cmd_run)
+
+    p = add_command(
+        sub,
+        "demo",
+        "run the whole product on the simulated coding assistant and print a summary",
+        "Simulate a coding-assistant log directory, ingest it, train the [offline].algos "
+        "policies (BC, CQL, IQL) on it, and print what was written and each policy's exact "
+        "true value next to the logged checkpoints' and the optimum.",
+    )
+    config_opt(p)
+    p.add_argument("--root", default="demo-out", help="artifact store root (default: demo-out)")
+    p.add_argument("--sessions", type=int, default=None, help="number of simulated sessions")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help=f"offline-RL gradient steps per algorithm (default: {DEMO_STEPS}, or "
+        "[offline.loop].steps of --config)",
+    )
+    p.set_defaults(func=cmd_demo)

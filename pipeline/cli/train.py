@@ -1,0 +1,103 @@
+"""``rlpipe train``: offline-RL policies from an ingest artifact, and their summary."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+from pipeline.cli.common import (
+    EXIT_FAILED,
+    add_command,
+    config_opt,
+    ingest_artifact,
+    load,
+    run_one_stage,
+    write_atomically,
+)
+from pipeline.config import ConfigError
+
+
+def print_training_summary(algo: str, manifest: dict[str, Any], path: Path, file=None) -> None:
+    """One block per trained policy: data used, last logged losses, held-out records."""
+    w = (file or sys.stdout).write
+    w(f"{algo} policy: {path}\n")
+    w(
+        f"  trained on {manifest['train_rows']} transitions ({manifest['train_episodes']} "
+        f"episodes), {manifest['action_space']['kind']} actions\n"
+    )
+    final = ", ".join(f"{k}={v:.4g}" for k, v in manifest["final_metrics"].items())
+    w(f"  last metrics: {final}\n")
+    records = path / "metrics.json"
+    if records.exists():
+        for r in json.loads(records.read_text()):
+            w(f"  {r['split']} {r['name']} [{r['method']}]: {r['value']:.4f} (n={r['n']})\n")
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from pipeline.stages.offline import stage_name, train_offline
+
+    overrides: dict[str, Any] = {}
+    for name in ("steps", "seed"):
+        if getattr(args, name) is not None:
+            overrides[f"offline.loop.{name}"] = getattr(args, name)
+    cfg = load(args, overrides)
+    algo = args.algo
+    if args.data is None:
+        path = run_one_stage(cfg, args, stage_name(algo))
+        if path is None:
+            return EXIT_FAILED
+        manifest = json.loads((path / "manifest.json").read_text())
+        print_training_summary(algo, manifest, path)
+        return 0
+    transitions, ingest_manifest = ingest_artifact(args.data)
+    if args.out is None:
+        raise ConfigError("train: --out DIR is required with --data")
+    out = Path(args.out)
+    resume = out.with_name(out.name + ".resume")
+    summary = write_atomically(
+        out,
+        args.force,
+        lambda tmp: train_offline(
+            algo,
+            transitions,
+            ingest_manifest["action_space"],
+            getattr(cfg.offline, algo),
+            cfg.offline.loop,
+            tmp,
+            resume,
+            progress=sys.stderr.isatty(),
+        ),
+    )
+    shutil.rmtree(resume, ignore_errors=True)
+    print_training_summary(algo, summary, out)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add this module's commands to the ``rlpipe`` parser."""
+    p = add_command(
+        sub,
+        "train",
+        "train a policy offline (bc, cql, iql) from an ingest transitions dataset",
+        "Train BC, CQL or IQL on the train split of an ingest `transitions` dataset and write a "
+        "policy checkpoint (config.json + model.safetensors, metrics.jsonl, metrics.json). "
+        "With --data/--out it trains on that ingest artifact into DIR; without, it runs the "
+        "pipeline stage train_<algo> (and whatever it depends on) in the artifact store. "
+        "Hyperparameters come from [offline.<algo>] and [offline.loop] of --config. Training "
+        "checkpoints every [offline.loop].checkpoint_every steps and a re-run after a kill "
+        "resumes from the last one.",
+    )
+    p.add_argument("kind", choices=["offline"], help="what to train (offline RL)")
+    p.add_argument("--algo", required=True, choices=["bc", "cql", "iql"], help="algorithm")
+    config_opt(p)
+    p.add_argument("--data", metavar="ARTIFACT", help="an ingest artifact directory")
+    p.add_argument("--out", "-o", metavar="DIR", help="checkpoint directory (with --data)")
+    p.add_argument("--steps", type=int, default=None, help="gradient steps ([offline.loop].steps)")
+    p.add_argument("--seed", type=int, default=None, help="training seed ([offline.loop].seed)")
+    p.add_argument("--root", default=None, help="artifact store root (default: [run].root)")
+    p.add_argument("--force", action="store_true", help="retrain / overwrite existing output")
+    p.set_defaults(func=cmd_train)
