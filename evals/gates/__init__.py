@@ -1,0 +1,1 @@
+"""Decision rules for replacing a baseline checkpoint: deltas on intervals, drift."""

@@ -1,0 +1,588 @@
+"""Ship, block or inconclusive: a gate policy's checks applied to a candidate's and a baseline's
+metric records (DESIGN.md "Estimates are records"), decided on intervals, never on points.
+
+Every check compares the sign-adjusted Δ = s·(M(candidate) − M(baseline)), s = +1 when higher
+is better and −1 otherwise, with a threshold θ: −ε for a guardrail (non-inferiority), +δ for a
+success metric, and, for a floor, the candidate's own metric against the floor. Δ's interval is
+a bootstrap-t over the records' per-unit values (``evals.gates.stats``), paired when both sides
+were measured on the same units. A check passes when the one-sided (1 − α) lower bound is above
+θ, fails when the upper bound is below θ, and is inconclusive in between, with the number of
+units that would decide it at the observed variance. Success checks are Holm-corrected
+together and at least one must pass; slices of a check are corrected by Holm or BH.
+
+Nothing here reads files: callers give :class:`Measurement` objects (a record and its units).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from evals.gates.drift import (
+    DriftThresholds,
+    drift_outcome,
+    jensen_shannon_divergence,
+    population_stability_index,
+    psi_continuous,
+)
+from evals.gates.policy import GateCheck, GatePolicy
+from evals.gates.stats import (
+    DeltaEstimate,
+    align_units,
+    benjamini_hochberg,
+    holm,
+    paired_delta,
+    units_to_decide,
+    unpaired_delta,
+)
+
+Outcome = Literal["pass", "fail", "inconclusive", "skipped"]
+Verdict = Literal["ship", "block", "inconclusive"]
+EXIT_CODES: dict[str, int] = {"ship": 0, "block": 1, "inconclusive": 2}
+DECISION_VERSION = 1
+
+
+@dataclass(frozen=True)
+class UnitValues:
+    """Per-unit values of one metric: unit keys (episode or prompt ids), values, and the slice
+    value of every unit per slice key."""
+
+    keys: np.ndarray
+    values: np.ndarray
+    slices: Mapping[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if len(self.keys) != len(self.values):
+            raise ValueError(f"{len(self.keys)} unit keys but {len(self.values)} values")
+        for key, column in self.slices.items():
+            if len(column) != len(self.values):
+                raise ValueError(f"slice {key!r} has {len(column)} values for {len(self.keys)}")
+
+    def where(self, mask: np.ndarray) -> UnitValues:
+        """The units where ``mask`` holds."""
+        return UnitValues(
+            self.keys[mask], self.values[mask], {k: v[mask] for k, v in self.slices.items()}
+        )
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """A metric record and, when the record points at them, its per-unit values."""
+
+    record: Mapping[str, Any]
+    units: UnitValues | None = None
+
+
+@dataclass
+class Comparison:
+    """Δ of one check on one set of units, with its one-sided bounds and tests."""
+
+    outcome: Outcome
+    delta: float  # M(candidate) − M(baseline) in the metric's own direction (floor: M − floor)
+    ci_low: float  # the (1 − 2α) two-sided interval of that Δ: both one-sided (1 − α) bounds
+    ci_high: float
+    threshold: float  # θ in the same direction as delta
+    p_pass: float  # p of H0 "the check should not pass" (Δ on the wrong side of θ)
+    p_fail: float  # p of H0 "the check should not fail"
+    n_candidate: int
+    n_baseline: int
+    paired: bool
+    method: str
+    units_needed: int | None
+
+
+@dataclass
+class SliceResult:
+    key: str
+    value: str
+    outcome: Outcome
+    sentence: str
+    comparison: Comparison | None = None
+    p_adjusted: float | None = None
+
+
+@dataclass
+class CheckResult:
+    """The outcome of one check, its numbers, and one plain sentence saying why."""
+
+    name: str
+    role: str
+    area: str
+    metric: str
+    estimator: str | None
+    severity: str
+    outcome: Outcome
+    sentence: str
+    alpha: float
+    margin: float | None = None  # ε or δ resolved to the metric's units
+    higher_is_better: bool | None = None
+    candidate_value: float | None = None
+    baseline_value: float | None = None
+    comparison: Comparison | None = None
+    p_adjusted: float | None = None
+    slices: list[SliceResult] = field(default_factory=list)
+    records: dict[str, Any] = field(default_factory=dict)  # {"candidate": rec, "baseline": rec}
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def blocks(self) -> bool:
+        return self.outcome == "fail" and self.severity == "fail"
+
+
+@dataclass
+class Decision:
+    """The gate's verdict, every check, and the sentences that explain the verdict."""
+
+    verdict: Verdict
+    reasons: list[str]
+    checks: list[CheckResult]
+    warnings: list[str]
+    policy_name: str
+    policy_digest: str
+    candidate: str
+    baseline: str
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES[self.verdict]
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["version"] = DECISION_VERSION
+        out["exit_code"] = self.exit_code
+        return _finite(out)
+
+
+Lookup = Callable[[str, GateCheck], Measurement | None]
+
+
+# ---- one comparison -------------------------------------------------------------------------
+def estimate_delta(
+    candidate: UnitValues, baseline: UnitValues, resamples: int, seed: int
+) -> DeltaEstimate:
+    """Δ = mean(candidate) − mean(baseline), paired by unit key when both sides hold the same
+    units, unpaired otherwise."""
+    aligned = align_units(candidate.keys, candidate.values, baseline.keys, baseline.values)
+    if aligned is not None:
+        return paired_delta(*aligned, resamples=resamples, seed=seed)
+    return unpaired_delta(candidate.values, baseline.values, resamples=resamples, seed=seed)
+
+
+def compare(estimate: DeltaEstimate, sign: float, threshold: float, alpha: float) -> Comparison:
+    """Three-way test of the sign-adjusted ``estimate`` against ``threshold`` (both in the
+    higher-is-better direction): pass iff the (1 − α) lower bound is above θ, fail iff the upper
+    bound is below θ. The returned numbers are turned back into the metric's own direction."""
+    low, high = estimate.lower_bound(alpha), estimate.upper_bound(alpha)
+    p_pass, p_fail = estimate.p_above(threshold), estimate.p_below(threshold)
+    outcome = _three_way(p_pass, p_fail, alpha)
+    needed = None if outcome != "inconclusive" else units_to_decide(estimate, threshold, alpha)
+    ci = sorted((sign * low, sign * high))
+    return Comparison(
+        outcome=outcome,
+        delta=sign * estimate.delta,
+        ci_low=ci[0],
+        ci_high=ci[1],
+        threshold=sign * threshold,
+        p_pass=p_pass,
+        p_fail=p_fail,
+        n_candidate=estimate.n_candidate,
+        n_baseline=estimate.n_baseline,
+        paired=estimate.paired,
+        method=estimate.method,
+        units_needed=needed,
+    )
+
+
+def _three_way(p_pass: float, p_fail: float, alpha: float) -> Outcome:
+    if p_pass < alpha:
+        return "pass"
+    return "fail" if p_fail < alpha else "inconclusive"
+
+
+def resolved_margin(check: GateCheck, baseline_value: float | None) -> float:
+    """ε (or δ) in the metric's units: absolute, or a fraction of |M(baseline)|."""
+    if check.margin_kind == "absolute":
+        return check.margin
+    if baseline_value is None:
+        raise ValueError(f"check {check.name!r}: a relative margin needs a baseline value")
+    return check.margin * abs(baseline_value)
+
+
+def threshold_for(check: GateCheck, margin: float) -> float:
+    """θ in the higher-is-better direction: −ε (guardrail), +δ (success), 0 (floor: M − floor)."""
+    if check.role == "guardrail":
+        return -margin
+    if check.role == "success":
+        return margin
+    return 0.0
+
+
+def _compare_units(
+    check: GateCheck,
+    candidate: UnitValues,
+    baseline: UnitValues | None,
+    sign: float,
+    margin: float,
+    policy: GatePolicy,
+) -> Comparison:
+    if check.role == "floor":
+        floor = np.full_like(candidate.values, float(check.floor), dtype=np.float64)
+        estimate = paired_delta(
+            sign * candidate.values, sign * floor, resamples=policy.resamples, seed=policy.seed
+        )
+    else:
+        assert baseline is not None
+        signed_c = UnitValues(candidate.keys, sign * candidate.values)
+        signed_b = UnitValues(baseline.keys, sign * baseline.values)
+        estimate = estimate_delta(signed_c, signed_b, policy.resamples, policy.seed)
+    return compare(estimate, sign, threshold_for(check, margin), check.alpha)
+
+
+# ---- sentences --------------------------------------------------------------------------------
+def _num(x: float) -> str:
+    return f"{x:+.4g}"
+
+
+def _label(check: GateCheck, where: str = "") -> str:
+    est = f" ({check.estimator})" if check.estimator else ""
+    return f"{check.metric}{est}{where}"
+
+
+def comparison_sentence(check: GateCheck, c: Comparison, where: str = "") -> str:
+    """One plain sentence: what moved, by how much, against which margin, and the outcome."""
+    level = 1 - 2 * check.alpha
+    what = _label(check, where)
+    if check.role == "floor":
+        body = (
+            f"{what} is {_num(c.delta)} [{_num(c.ci_low)}, {_num(c.ci_high)}] "
+            f"({level:.0%} interval) from the floor {check.floor:g}"
+        )
+    else:
+        body = (
+            f"{what} changed by {_num(c.delta)} [{_num(c.ci_low)}, {_num(c.ci_high)}] "
+            f"({level:.0%} interval, {'paired' if c.paired else 'unpaired'}, "
+            f"n = {c.n_candidate})"
+        )
+    limit = _limit(check, c.threshold)
+    if c.outcome == "pass":
+        return f"{body}: {limit[0]}."
+    if c.outcome == "fail":
+        return f"{body}: {limit[1]}."
+    more = (
+        f"; about {c.units_needed} units per side would decide it at the observed variance"
+        if c.units_needed is not None
+        else ""
+    )
+    return f"{body}: the interval straddles {limit[2]}, undecided{more}."
+
+
+def _limit(check: GateCheck, threshold: float) -> tuple[str, str, str]:
+    """(pass, fail, straddle) phrases for the check's role."""
+    if check.role == "guardrail":
+        return (
+            f"within the {_num(threshold)} margin (non-inferior)",
+            f"beyond the {_num(threshold)} margin (a regression)",
+            f"the {_num(threshold)} margin",
+        )
+    if check.role == "success":
+        return (
+            f"a significant improvement past {_num(threshold)}",
+            f"significantly short of {_num(threshold)} (no improvement)",
+            f"{_num(threshold)}",
+        )
+    return ("above the floor", "below the floor", "the floor")
+
+
+# ---- one check ----------------------------------------------------------------------------------
+def evaluate_check(
+    check: GateCheck,
+    candidate: Measurement | None,
+    baseline: Measurement | None,
+    policy: GatePolicy,
+) -> CheckResult:
+    """Apply one check to the candidate's and the baseline's measurements (the baseline is not
+    used by floor checks). Holm over success checks is applied later, by :func:`decide`."""
+    result = CheckResult(
+        name=check.name,
+        role=check.role,
+        area=check.area,
+        metric=check.metric,
+        estimator=check.estimator,
+        severity=check.severity,
+        outcome="inconclusive",
+        sentence="",
+        alpha=check.alpha,
+    )
+    missing = _missing(check, candidate, baseline)
+    if missing:
+        result.outcome = "inconclusive" if check.required else "skipped"
+        result.sentence = f"{_label(check)}: {missing}."
+        return result
+    assert candidate is not None
+    result.records = {"candidate": dict(candidate.record)}
+    result.candidate_value = _value(candidate.record)
+    if baseline is not None and check.role != "floor":
+        result.records["baseline"] = dict(baseline.record)
+        result.baseline_value = _value(baseline.record)
+    hib = check.higher_is_better
+    if hib is None:
+        hib = bool(candidate.record.get("higher_is_better", True))
+    result.higher_is_better = hib
+    if check.role == "drift":
+        return _evaluate_drift(check, candidate, baseline, result)
+    unreliable = _unreliable(check, candidate, baseline)
+    if unreliable:
+        result.sentence = f"{_label(check)}: cannot be decided: {unreliable}."
+        return result
+    cu, bu = candidate.units, baseline.units if baseline is not None else None
+    if cu is None or (check.role != "floor" and bu is None):
+        result.sentence = (
+            f"{_label(check)}: a record has no per-unit samples, so Δ has no interval."
+        )
+        return result
+    few = min(len(cu.values), len(bu.values) if bu is not None else math.inf)
+    if few < check.min_units:
+        result.sentence = (
+            f"{_label(check)}: {few} units, fewer than the {check.min_units} the check needs."
+        )
+        return result
+    sign = 1.0 if hib else -1.0
+    margin = resolved_margin(check, result.baseline_value)
+    result.margin = margin
+    comparison = _compare_units(check, cu, bu, sign, margin, policy)
+    result.comparison = comparison
+    result.outcome = comparison.outcome
+    result.sentence = comparison_sentence(check, comparison)
+    if check.slices:
+        result.slices = _evaluate_slices(check, cu, bu, sign, margin, policy)
+        failed = [s for s in result.slices if s.outcome == "fail"]
+        if failed and result.outcome != "fail":
+            result.outcome = "fail"
+            result.sentence += " " + " ".join(s.sentence for s in failed)
+    return result
+
+
+def _missing(
+    check: GateCheck, candidate: Measurement | None, baseline: Measurement | None
+) -> str | None:
+    if candidate is None:
+        return "no record for the candidate"
+    if check.role not in ("floor",) and baseline is None:
+        return "no record for the baseline"
+    return None
+
+
+def _value(record: Mapping[str, Any]) -> float | None:
+    value = record.get("value")
+    return None if value is None else float(value)
+
+
+def _unreliable(
+    check: GateCheck, candidate: Measurement, baseline: Measurement | None
+) -> str | None:
+    if not check.require_reliable:
+        return None
+    sides = [("candidate", candidate)]
+    if baseline is not None and check.role != "floor":
+        sides.append(("baseline", baseline))
+    for side, m in sides:
+        if m.record.get("reliable") is False:
+            reason = m.record.get("reason") or "its diagnostics break its interval"
+            return f"the {side}'s {m.record.get('method', 'estimate')} is not reliable ({reason})"
+    return None
+
+
+def _evaluate_slices(
+    check: GateCheck,
+    candidate: UnitValues,
+    baseline: UnitValues | None,
+    sign: float,
+    margin: float,
+    policy: GatePolicy,
+) -> list[SliceResult]:
+    """The check on every value of every slice key with enough units on both sides; the slice
+    p-values (to pass and to fail) are corrected together by the policy's Holm or BH."""
+    results: list[SliceResult] = []
+    tested: list[SliceResult] = []
+    for key in check.slices:
+        if key not in candidate.slices or (baseline is not None and key not in baseline.slices):
+            results.append(
+                SliceResult(key, "", "skipped", f"no slice column {key!r} in the per-unit samples")
+            )
+            continue
+        for value in sorted({str(v) for v in candidate.slices[key]}):
+            cu = candidate.where(candidate.slices[key].astype(str) == value)
+            bu = None
+            if baseline is not None:
+                bu = baseline.where(baseline.slices[key].astype(str) == value)
+            few = min(len(cu.values), len(bu.values) if bu is not None else math.inf)
+            where = f" [{key}={value}]"
+            if few < check.slice_min_units:
+                results.append(
+                    SliceResult(
+                        key,
+                        value,
+                        "skipped",
+                        f"{_label(check, where)}: {few} units, fewer than "
+                        f"{check.slice_min_units}; not checked.",
+                    )
+                )
+                continue
+            comparison = _compare_units(check, cu, bu, sign, margin, policy)
+            item = SliceResult(key, value, comparison.outcome, "", comparison)
+            results.append(item)
+            tested.append(item)
+    if tested:
+        correct = holm if policy.slice_correction == "holm" else benjamini_hochberg
+        p_pass = correct([t.comparison.p_pass for t in tested])
+        p_fail = correct([t.comparison.p_fail for t in tested])
+        for item, pp, pf in zip(tested, p_pass, p_fail, strict=True):
+            c = item.comparison
+            c.outcome = _three_way(pp, pf, check.alpha)
+            item.outcome = c.outcome
+            item.p_adjusted = float(pp if c.outcome != "fail" else pf)
+            where = f" [{item.key}={item.value}]"
+            item.sentence = comparison_sentence(check, c, where) + (
+                f" ({policy.slice_correction}-adjusted p = {item.p_adjusted:.3g})"
+            )
+    return results
+
+
+def _evaluate_drift(
+    check: GateCheck,
+    candidate: Measurement,
+    baseline: Measurement | None,
+    result: CheckResult,
+) -> CheckResult:
+    """PSI of the two records' ``distribution`` shares (with JS beside it), or of the per-unit
+    values over the baseline's quantile bins when the records carry no distribution."""
+    assert baseline is not None
+    thresholds = DriftThresholds(warn=check.warn_at, fail=check.fail_at)
+    cd, bd = candidate.record.get("distribution"), baseline.record.get("distribution")
+    if cd is not None and bd is not None:
+        if len(cd) != len(bd):
+            result.sentence = (
+                f"{_label(check)}: the distributions have {len(cd)} and {len(bd)} categories."
+            )
+            return result
+        psi = population_stability_index(bd, cd)
+        js = jensen_shannon_divergence(bd, cd)
+        names = candidate.record.get("categories") or [str(i) for i in range(len(cd))]
+        moved = max(range(len(cd)), key=lambda i: abs(float(cd[i]) - float(bd[i])))
+        what = (
+            f"PSI {psi:.3f}, JS {js:.3f} bits; most moved: {names[moved]} "
+            f"{float(bd[moved]):.1%} → {float(cd[moved]):.1%}"
+        )
+    elif candidate.units is not None and baseline.units is not None:
+        psi = psi_continuous(baseline.units.values, candidate.units.values)
+        what = f"PSI {psi:.3f} over the baseline's deciles of the per-unit values"
+    else:
+        result.sentence = f"{_label(check)}: neither distributions nor per-unit samples to compare."
+        return result
+    level = drift_outcome(psi, thresholds)
+    result.comparison = None
+    result.candidate_value, result.baseline_value = psi, 0.0
+    result.margin = check.fail_at
+    if level == "fail":
+        result.outcome = "fail"
+        result.sentence = f"{_label(check)} drifted: {what} (fail at {check.fail_at:g})."
+    elif level == "warn":
+        result.outcome = "pass"
+        result.warnings.append(f"{_label(check)} drifted: {what} (warn at {check.warn_at:g}).")
+        result.sentence = f"{_label(check)}: {what}: above the warning level {check.warn_at:g}."
+    else:
+        result.outcome = "pass"
+        result.sentence = f"{_label(check)}: {what}: no drift past {check.warn_at:g}."
+    return result
+
+
+# ---- the decision ----------------------------------------------------------------------------
+def decide(
+    policy: GatePolicy,
+    lookup: Lookup,
+    candidate: str,
+    baseline: str,
+    *,
+    warnings: Sequence[str] = (),
+) -> Decision:
+    """Evaluate every check of ``policy`` for ``candidate`` against ``baseline`` (measurements
+    found by ``lookup(target, check)``) and combine them.
+
+    Block when a fail-severity guardrail, floor or drift check fails, or when the success group
+    fails (no success check passes after Holm and every one is significantly short of its
+    threshold). Otherwise inconclusive when a required fail-severity check could not be decided
+    or the success group is undecided; otherwise ship.
+    """
+    results = [
+        evaluate_check(check, lookup(candidate, check), lookup(baseline, check), policy)
+        for check in policy.checks
+    ]
+    success = _holm_success(policy, results)
+    reasons: list[str] = []
+    notes = list(warnings)
+    for r in results:
+        notes += r.warnings
+        if r.severity == "warn" and r.outcome in ("fail", "inconclusive"):
+            notes.append(r.sentence)
+    blocking = [r for r in results if r.role != "success" and r.blocks]
+    undecided = [
+        r
+        for r in results
+        if r.role != "success" and r.severity == "fail" and r.outcome == "inconclusive"
+    ]
+    reasons += [r.sentence for r in blocking]
+    if success == "fail":
+        reasons += [r.sentence for r in results if r.role == "success"]
+    if blocking or success == "fail":
+        verdict: Verdict = "block"
+    elif undecided or success == "inconclusive":
+        verdict = "inconclusive"
+        reasons += [r.sentence for r in undecided]
+        if success == "inconclusive":
+            reasons += [r.sentence for r in results if r.role == "success"]
+    else:
+        verdict = "ship"
+        reasons += [r.sentence for r in results if r.role == "success" and r.outcome == "pass"]
+    return Decision(
+        verdict, reasons, results, notes, policy.name, policy.digest(), candidate, baseline
+    )
+
+
+def _holm_success(policy: GatePolicy, results: list[CheckResult]) -> Outcome:
+    """Holm over the success checks that could be tested: "pass" when at least one passes,
+    "fail" when every one is significantly short of its threshold, else "inconclusive"."""
+    success = [r for r in results if r.role == "success"]
+    if not success:
+        return "pass"
+    tested = [r for r in success if r.comparison is not None]
+    if tested:
+        adjusted = holm([r.comparison.p_pass for r in tested])
+        for r, p in zip(tested, adjusted, strict=True):
+            r.p_adjusted = float(p)
+            if r.outcome == "pass" and p >= r.alpha:
+                r.outcome = "inconclusive"
+                r.sentence += f" (not significant after Holm over the success checks: p = {p:.3g})"
+    if any(r.outcome == "pass" for r in success):
+        return "pass"
+    if success and all(r.outcome == "fail" for r in success):
+        return "fail"
+    return "inconclusive"
+
+
+def _finite(value: Any) -> Any:
+    """JSON-safe copy: non-finite floats become None, arrays lists."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _finite(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

@@ -1,0 +1,249 @@
+"""Gate statistics: adjusted p-values by hand, bootstrap-t bounds against closed forms and a
+simulated non-inferiority boundary, and the errors a caller sees."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import false_discovery_control, norm
+
+from evals.gates.stats import (
+    DeltaEstimate,
+    align_units,
+    benjamini_hochberg,
+    holm,
+    paired_delta,
+    units_to_decide,
+    unpaired_delta,
+)
+
+
+def test_holm_matches_the_hand_worked_step_down():
+    # sorted 0.005, 0.01, 0.03, 0.04 × (4, 3, 2, 1) = 0.02, 0.03, 0.06, 0.04; running max makes
+    # the last 0.06; back in input order.
+    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+
+
+def test_holm_caps_at_one_and_keeps_ties_in_order():
+    assert holm([0.5, 0.6]) == pytest.approx([1.0, 1.0])
+    assert holm([0.02, 0.02, 0.9]) == pytest.approx([0.06, 0.06, 0.9])
+    assert holm([]).shape == (0,)
+
+
+def test_benjamini_hochberg_matches_the_hand_worked_step_up():
+    # sorted 0.005, 0.01, 0.03, 0.04 × 4/(1, 2, 3, 4) = 0.02, 0.02, 0.04, 0.04.
+    assert benjamini_hochberg([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.02, 0.04, 0.04, 0.02])
+    # × 3/(1, 2, 3) = 0.06, 0.045, 0.04: the running minimum from the top gives 0.04 to all.
+    assert benjamini_hochberg([0.02, 0.03, 0.04]) == pytest.approx([0.04, 0.04, 0.04])
+
+
+def test_benjamini_hochberg_agrees_with_scipy():
+    p = np.random.default_rng(3).uniform(0, 0.2, size=37) ** 2
+    assert benjamini_hochberg(p) == pytest.approx(false_discovery_control(p, method="bh"))
+
+
+def test_adjusted_p_values_reject_out_of_range_inputs():
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        holm([0.1, 1.2])
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        benjamini_hochberg([float("nan")])
+
+
+def correlated_pair(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """b = x with sd 1 across units, c = x + 0.1 + noise of sd 0.05: the unit explains nearly
+    all the variance, so pairing removes it."""
+    rng = np.random.default_rng(seed)
+    x = rng.normal(0.0, 1.0, n)
+    return x + 0.1 + rng.normal(0.0, 0.05, n), x
+
+
+def test_pairing_removes_the_unit_variance():
+    c, b = correlated_pair(100, seed=1)
+    paired = paired_delta(c, b, resamples=500)
+    unpaired = unpaired_delta(c, b, resamples=500)
+    assert paired.delta == pytest.approx(unpaired.delta)
+    assert paired.delta == pytest.approx(0.1, abs=0.02)
+    assert paired.se < unpaired.se / 10
+    eps = 0.05
+    assert paired.lower_bound(0.05) > -eps
+    assert paired.p_above(-eps) < 0.05
+    assert unpaired.lower_bound(0.05) < -eps
+    assert unpaired.p_above(-eps) > 0.05
+
+
+def test_noninferiority_false_pass_rate_at_the_boundary_is_at_most_alpha():
+    # True Δ is exactly −ε: passing (lower bound above −ε) is a false pass, rate ≤ α.
+    alpha, eps, n, reps = 0.05, 0.1, 200, 400
+    rng = np.random.default_rng(7)
+    passes = 0
+    for r in range(reps):
+        b = rng.normal(0.0, 1.0, n)
+        c = b + rng.normal(-eps, 1.0, n)
+        est = paired_delta(c, b, resamples=500, seed=r)
+        passed = est.lower_bound(alpha) > -eps
+        assert passed == (est.p_above(-eps) < alpha)
+        passes += passed
+    mc_se = math.sqrt(alpha * (1 - alpha) / reps)
+    assert passes / reps <= alpha + 3 * mc_se
+
+
+def test_noninferiority_passes_a_clearly_better_candidate():
+    # True Δ = +0.5 sd of the differences: the bound clears −ε nearly always.
+    alpha, eps, n, reps = 0.05, 0.1, 200, 100
+    rng = np.random.default_rng(8)
+    passes = 0
+    for r in range(reps):
+        b = rng.normal(0.0, 1.0, n)
+        c = b + rng.normal(0.5, 1.0, n)
+        passes += paired_delta(c, b, resamples=500, seed=r).lower_bound(alpha) > -eps
+    assert passes / reps >= 0.95
+
+
+def test_unpaired_false_pass_rate_at_the_boundary_is_at_most_alpha():
+    alpha, eps, reps = 0.05, 0.2, 200
+    rng = np.random.default_rng(9)
+    passes = 0
+    for r in range(reps):
+        c = rng.normal(-eps, 1.0, 150)
+        b = rng.normal(0.0, 2.0, 250)
+        passes += unpaired_delta(c, b, resamples=500, seed=r).lower_bound(alpha) > -eps
+    assert passes / reps <= alpha + 3 * math.sqrt(alpha * (1 - alpha) / reps)
+
+
+@pytest.mark.parametrize("paired", [True, False])
+def test_bound_and_p_value_agree_over_a_grid_of_margins(paired):
+    c, b = correlated_pair(60, seed=2)
+    b = b + np.random.default_rng(4).normal(0.0, 0.3, 60)
+    est = (paired_delta if paired else unpaired_delta)(c, b, resamples=499, seed=5)
+    for alpha in (0.002, 0.01, 0.05, 0.1, 0.2, 0.5):
+        for eps in np.linspace(0.0, 0.5, 401):
+            assert (est.p_above(-eps) < alpha) == (est.lower_bound(alpha) > -eps)
+    assert est.lower_bound(0.05) < est.delta < est.upper_bound(0.05)
+
+
+def test_too_few_resamples_for_alpha_give_an_infinite_bound():
+    c, b = correlated_pair(30, seed=3)
+    est = paired_delta(c, b, resamples=99)
+    # p ≥ 1/(1 + B) = 0.01, so no test at α = 0.01 can reject.
+    assert est.lower_bound(0.01) == -math.inf
+    assert est.upper_bound(0.01) == math.inf
+    assert est.p_above(-10.0) == pytest.approx(0.01)
+
+
+@pytest.mark.parametrize("paired", [True, False])
+def test_large_normal_sample_bound_is_the_normal_one(paired):
+    # n = 20 000, sd 2 per side: ŝe = sd/√n and the bootstrap-t quantile ≈ z_0.95 = 1.645.
+    rng = np.random.default_rng(11)
+    n = 20_000
+    b = rng.normal(0.0, 2.0, n)
+    c = rng.normal(0.3, 2.0, n)
+    est = (paired_delta if paired else unpaired_delta)(c, b, resamples=2000, seed=1)
+    sd = math.sqrt(8.0)  # of c − b, or √(var_c + var_b)
+    assert est.sd == pytest.approx(sd, rel=0.02)
+    assert est.se == pytest.approx(est.sd / math.sqrt(n))
+    assert (est.delta - est.lower_bound(0.05)) / est.se == pytest.approx(norm.ppf(0.95), rel=0.06)
+    assert (est.upper_bound(0.05) - est.delta) / est.se == pytest.approx(norm.ppf(0.95), rel=0.06)
+
+
+def test_unpaired_se_and_sd_on_unequal_sides():
+    rng = np.random.default_rng(12)
+    c, b = rng.normal(0, 1, 300), rng.normal(0, 3, 500)
+    est = unpaired_delta(c, b, resamples=200)
+    se = math.sqrt(c.var(ddof=1) / 300 + b.var(ddof=1) / 500)
+    assert est.se == pytest.approx(se)
+    assert est.sd == pytest.approx(se * math.sqrt(300))
+    assert (est.n_candidate, est.n_baseline, est.paired) == (300, 500, False)
+    assert est.method == "unpaired_bootstrap_t"
+
+
+def test_the_bootstrap_is_reproducible_from_its_seed():
+    c, b = correlated_pair(100, seed=6)
+    first = paired_delta(c, b, resamples=300, seed=3)
+    assert np.array_equal(first.t_star, paired_delta(c, b, resamples=300, seed=3).t_star)
+    assert not np.array_equal(first.t_star, paired_delta(c, b, resamples=300, seed=4).t_star)
+
+
+def test_equal_differences_give_a_degenerate_interval():
+    # Every unit gains exactly 0.5: ŝe = 0, the bounds are Δ̂, and the test is decided by the
+    # sign of Δ̂ + ε alone (p = 1/(1 + B) or 1).
+    b = np.arange(10.0)
+    est = paired_delta(b + 0.5, b, resamples=199)
+    assert (est.delta, est.se, est.sd) == (0.5, 0.0, 0.0)
+    assert est.lower_bound(0.05) == est.upper_bound(0.05) == 0.5
+    assert est.p_above(0.0) == pytest.approx(1 / 200)
+    worse = paired_delta(b - 0.5, b, resamples=199)
+    assert worse.p_above(-0.1) == 1.0
+    assert worse.p_above(-0.5) == 1.0  # Δ = −ε is in H0
+    assert worse.p_above(-0.6) == pytest.approx(1 / 200)
+    for eps in (0.1, 0.5, 0.6):
+        assert (worse.p_above(-eps) < 0.05) == (worse.lower_bound(0.05) > -eps)
+
+
+def test_constant_sides_unpaired_are_degenerate_too():
+    est = unpaired_delta([1.0, 1.0, 1.0], [0.0, 0.0], resamples=99)
+    assert (est.delta, est.se) == (1.0, 0.0)
+    assert est.lower_bound(0.1) == 1.0
+
+
+def estimate(delta: float, sd: float) -> DeltaEstimate:
+    return DeltaEstimate(delta, sd / 10, sd, 100, 100, True, "paired_bootstrap_t", np.zeros(0))
+
+
+def test_units_to_decide_closed_form():
+    # z_0.95 = 1.6449, sd = 1, Δ̂ + ε = 0.1: (16.449)² = 270.6, so 271 units
+    # (1.6449/√271 = 0.09992 < 0.1 < 1.6449/√270 = 0.10011).
+    assert units_to_decide(estimate(0.05, 1.0), threshold=-0.05, alpha=0.05) == 271
+    # Δ̂ + ε = −0.2 decides the other way: (8.2243)² = 67.6, so 68.
+    assert units_to_decide(estimate(-0.3, 1.0), threshold=-0.1, alpha=0.05) == 68
+    assert units_to_decide(estimate(-0.25, 1.0), threshold=-0.25, alpha=0.05) is None
+    assert units_to_decide(estimate(0.5, 0.0), threshold=0.0, alpha=0.05) == 2
+
+
+def test_values_are_checked_per_side():
+    good = np.ones(5)
+    with pytest.raises(ValueError, match="candidate has 1 non-finite values .*index 2"):
+        paired_delta([1.0, 2.0, float("nan"), 4.0, 5.0], good)
+    with pytest.raises(ValueError, match="baseline is empty"):
+        unpaired_delta(good, [])
+    with pytest.raises(ValueError, match="baseline has 1 value"):
+        unpaired_delta(good, [1.0])
+    with pytest.raises(ValueError, match="candidate has 5 values, baseline has 4"):
+        paired_delta(good, np.ones(4))
+    with pytest.raises(ValueError, match="alpha"):
+        paired_delta(good, good + 1).lower_bound(1.5)
+    with pytest.raises(ValueError, match="threshold must be finite"):
+        paired_delta(good, good + 1).p_above(float("inf"))
+
+
+def test_align_units_pairs_shuffled_keys():
+    c_keys = ["u3", "u1", "u2"]
+    b_keys = ["u1", "u2", "u3"]
+    aligned = align_units(c_keys, [30.0, 10.0, 20.0], b_keys, [1.0, 2.0, 3.0])
+    assert aligned is not None
+    c, b = aligned
+    assert c.tolist() == [30.0, 10.0, 20.0]
+    assert b.tolist() == [3.0, 1.0, 2.0]
+
+
+def test_align_units_gives_none_when_the_keys_differ():
+    assert align_units(["a", "b"], [1.0, 2.0], ["a", "c"], [1.0, 2.0]) is None
+    assert align_units(["a", "b"], [1.0, 2.0], ["a"], [1.0]) is None
+
+
+def test_align_units_rejects_duplicate_keys():
+    with pytest.raises(ValueError, match="baseline has key 'u1' twice"):
+        align_units(["u1", "u2"], [1.0, 2.0], ["u1", "u1"], [1.0, 2.0])
+    with pytest.raises(ValueError, match="candidate has 2 keys but 3 values"):
+        align_units(["u1", "u2"], [1.0, 2.0, 3.0], ["u1", "u2"], [1.0, 2.0])
+
+
+@pytest.mark.parametrize("paired", [True, False])
+def test_p_below_is_the_mirror_of_the_upper_bound(paired):
+    """H0: Δ ≥ θ is rejected at α exactly when the one-sided upper bound is below θ."""
+    c, b = correlated_pair(60, seed=2)
+    est = (paired_delta if paired else unpaired_delta)(c, b, resamples=499, seed=5)
+    for alpha in (0.01, 0.05, 0.2):
+        for theta in np.linspace(est.delta - 1.0, est.delta + 1.0, 201):
+            assert (est.p_below(theta) < alpha) == (est.upper_bound(alpha) < theta)
