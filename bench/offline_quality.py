@@ -3,17 +3,19 @@
 Datasets (all generated locally):
 
 - ``sim``: logs of the coding-assistant simulator (the mixture of its logged checkpoints),
-  simulated and ingested through the real pipeline stages; every learned policy is valued
-  exactly by the simulator's backward induction, next to the best logged checkpoint, the
-  behaviour mixture and the optimum.
+  simulated and ingested through the real pipeline stages; CQL and IQL publish the snapshot
+  selected by OPE on the validation split, as the train stages do (``[offline.loop].selection
+  = "ope"``), and both that one and the last step are valued exactly by the simulator's
+  backward induction, next to the best logged checkpoint, the behaviour mixture and the
+  optimum.
 - ``CartPole-v1`` (discrete) and ``Pendulum-v1`` (continuous) at behaviour levels random /
   medium / expert / mixed (``pipeline.simulate.control``); each policy is rolled out in the real
   environment and scored D4RL-style, 100·(R − R_random)/(R_expert − R_random).
 
 Every (dataset, algorithm, seed) run is one job in a process pool; the table shows mean ± std
-over seeds. Targets (issue 4): on ``sim``, CQL and IQL beat every logged checkpoint and BC and
-reach ≥ 90% of the way from the behaviour mixture's value to the optimum; on the Gymnasium
-medium and mixed datasets CQL and IQL beat BC, and CartPole-medium scores ≥ 90.
+over seeds. Targets (issues 4 and 16): on ``sim``, the selected CQL and IQL beat every logged
+checkpoint and BC and reach ≥ 90% of the way from the behaviour mixture's value to the optimum;
+on the Gymnasium medium and mixed datasets CQL and IQL beat BC, and CartPole-medium scores ≥ 90.
 
     .venv/bin/python bench/offline_quality.py                 # everything, 3 seeds (long)
     .venv/bin/python bench/offline_quality.py --quick         # 1 seed, small budgets
@@ -42,11 +44,18 @@ ALGOS = ("bc", "cql", "iql")
 GYM_LEVELS = ("random", "medium", "expert", "mixed")
 
 # Hyperparameters that differ from the published defaults, per dataset family. The simulator's
-# logging policies explore every action (softmax), so less pessimism pays: CQL α and IQL's
-# expectile/β were picked by a sweep on simulator seed 0 (α ∈ {0.1, 0.3, 1}; β ∈ {3, 10},
-# τ ∈ {0.7, 0.9}) and are then fixed for every seed.
+# logging policies explore every action (softmax), so less pessimism pays. With the training
+# step chosen by OPE, what counts is the best snapshot's value, not the last one's; a sweep on
+# simulator seed 0 (snapshots every 500 steps, each valued by 30,000 simulated sessions) took
+# CQL from α = 0.1 (peak 86% of the way from the behaviour mixture to the optimum) to α = 0.03
+# with critic lr 1e-4 (90%; α ∈ {0, 0.01, 0.03, 0.1, 0.3}, lr ∈ {5e-5, 1e-4, 3e-4}, batch 512,
+# 512×512 and τ 0.01 were no better) and IQL from β = 10 (90%) to β = 20 (92%; β 30 and
+# τ ∈ {0.8, 0.95} were no better). They are then fixed for every seed.
 OVERRIDES: dict[str, dict[str, dict[str, Any]]] = {
-    "sim": {"cql": {"alpha": 0.1}, "iql": {"beta": 10.0, "expectile": 0.9}},
+    "sim": {
+        "cql": {"alpha": 0.03, "critic_lr": 1e-4},
+        "iql": {"beta": 20.0, "expectile": 0.9},
+    },
     "CartPole-v1": {},
     "Pendulum-v1": {},
 }
@@ -100,12 +109,16 @@ def simulated_logs(cache: Path, sessions: int) -> tuple[Path, dict[str, Any], di
     return paths["ingest"] / "transitions", manifest, sim
 
 
-def simulator_dataset(cache: Path, sessions: int) -> tuple[Any, dict[str, Any]]:
-    """The train split of the simulated logs and the simulator truth."""
+def simulator_dataset(cache: Path, sessions: int) -> tuple[Any, dict[str, Any], tuple[Any, Any]]:
+    """The train split of the simulated logs, the simulator truth, and what the train stages
+    select a snapshot with: the train + validation transitions and the validation split."""
     from pipeline.transitions import load_transitions
 
     root, manifest, sim = simulated_logs(cache, sessions)
-    return load_transitions(root, "train", manifest["action_space"]), sim
+    train = load_transitions(root, "train", manifest["action_space"])
+    fit_on = load_transitions(root, ["train", "validation"], train.action_space)
+    validation = load_transitions(root, "validation", train.action_space)
+    return train, sim, (fit_on, validation)
 
 
 def gym_dataset(env_id: str, level: str, rows: int) -> Any:
@@ -125,22 +138,34 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
     torch.set_num_threads(1)
     family, algo, seed = job["family"], job["algo"], job["seed"]
     loop = LoopConfig(steps=job["steps"], log_every=250, checkpoint_every=250, seed=seed)
+    config = algorithm_config(family, algo)
     start = time.perf_counter()
-    policy = fit(algo, job["data"], algorithm_config(family, algo), loop).policy
+    result = fit(algo, job["data"], config, loop)
     seconds = time.perf_counter() - start
-    if family == "sim":
-        from pipeline.simulate.generate import world_from_manifest
-
-        score = world_from_manifest(job["sim"]).true_value(policy)
-    else:
+    out = {k: job[k] for k in ("family", "level", "algo", "seed")}
+    if family != "sim":
         from pipeline.simulate.control import evaluate_policy, normalised_score
 
-        returns = evaluate_policy(family, policy.act, job["episodes"], seed=10_000 + seed)
-        score = normalised_score(returns, family)
+        returns = evaluate_policy(family, result.policy.act, job["episodes"], seed=10_000 + seed)
+        return {**out, "score": normalised_score(returns, family), "seconds": seconds}
+
+    from pipeline.simulate.generate import world_from_manifest
+    from pipeline.stages.offline import select_snapshot
+
+    world = world_from_manifest(job["sim"])
+    if algo == "bc" or loop.selection != "ope":
+        return {**out, "score": world.true_value(result.policy), "seconds": seconds}
+    start = time.perf_counter()
+    selection = select_snapshot(result, *job["selection_data"], config, loop)
+    selection_seconds = time.perf_counter() - start
+    last, chosen = world.true_values([result.policy, result.policy_at(selection.selected)])
     return {
-        **{k: job[k] for k in ("family", "level", "algo", "seed")},
-        "score": score,
+        **out,
+        "score": last,
+        "selected_score": chosen,
+        "selected_step": selection.selected,
         "seconds": seconds,
+        "selection_seconds": selection_seconds,
     }
 
 
@@ -151,9 +176,9 @@ def jobs_for(datasets: list[str], seeds: int, budget: Budget, cache: Path):
         levels = [level] if level else ([""] if family == "sim" else list(GYM_LEVELS))
         for lv in levels:
             if family == "sim":
-                data, sim = simulator_dataset(cache, budget.sim_sessions)
+                data, sim, selection_data = simulator_dataset(cache, budget.sim_sessions)
             else:
-                data, sim = gym_dataset(family, lv, budget.gym_rows), None
+                data, sim, selection_data = gym_dataset(family, lv, budget.gym_rows), None, None
             for algo in ALGOS:
                 steps = budget.sim_steps if family == "sim" else budget.steps
                 if algo == "cql" and not data.action_space.discrete:
@@ -166,64 +191,106 @@ def jobs_for(datasets: list[str], seeds: int, budget: Budget, cache: Path):
                         "seed": seed,
                         "data": data,
                         "sim": sim,
+                        "selection_data": selection_data,
                         "steps": steps,
                         "episodes": budget.eval_episodes,
                     }
 
 
 # ---- report ------------------------------------------------------------------------------------
-def summarise(results: list[dict[str, Any]]) -> dict[tuple[str, str], dict[str, tuple]]:
-    table: dict[tuple[str, str], dict[str, tuple]] = {}
+@dataclass(frozen=True)
+class Stats:
+    """One (dataset, algorithm) cell over seeds: the published policy's score (the selected
+    snapshot where there was a selection) and, with a selection, the last step's."""
+
+    mean: float
+    std: float
+    n: int
+    seconds: float
+    last: tuple[float, float] | None = None
+    selected_steps: tuple[int, ...] = ()
+    selection_seconds: float = 0.0
+
+
+def summarise(results: list[dict[str, Any]]) -> dict[tuple[str, str], dict[str, Stats]]:
+    table: dict[tuple[str, str], dict[str, list[dict[str, Any]]]] = {}
     for r in results:
         table.setdefault((r["family"], r["level"]), {}).setdefault(r["algo"], []).append(r)
-    out = {}
+    out: dict[tuple[str, str], dict[str, Stats]] = {}
     for key, per_algo in table.items():
         out[key] = {}
         for algo, rows in per_algo.items():
-            scores = np.array([row["score"] for row in rows])
+            rows = sorted(rows, key=lambda row: row["seed"])
+            published = np.array([row.get("selected_score", row["score"]) for row in rows])
             seconds = float(np.mean([row["seconds"] for row in rows]))
-            out[key][algo] = (scores.mean(), scores.std(), len(scores), seconds)
+            stats = Stats(published.mean(), published.std(), len(rows), seconds)
+            if all("selected_score" in row for row in rows):
+                last = np.array([row["score"] for row in rows])
+                stats = Stats(
+                    *(published.mean(), published.std(), len(rows), seconds),
+                    last=(last.mean(), last.std()),
+                    selected_steps=tuple(row["selected_step"] for row in rows),
+                    selection_seconds=float(np.mean([row["selection_seconds"] for row in rows])),
+                )
+            out[key][algo] = stats
     return out
 
 
-def print_report(summary, sim: dict[str, Any] | None) -> list[str]:
+def print_report(summary: dict[tuple[str, str], dict[str, Stats]], sim: dict | None) -> list[str]:
     missed: list[str] = []
     print("\nnormalised score (Gymnasium) / exact true value (sim), mean ± std over seeds")
+    print("(sim: CQL and IQL as published, the snapshot selected by OPE)")
     print(f"{'dataset':<24}" + "".join(f"{a:>22}" for a in ALGOS))
     for (family, level), per_algo in sorted(summary.items()):
         cells = []
         for algo in ALGOS:
             if algo in per_algo:
-                mean, std, n, seconds = per_algo[algo]
-                cells.append(f"{mean:>9.3f} ± {std:6.3f} ({seconds:3.0f}s)")
+                st = per_algo[algo]
+                cells.append(f"{st.mean:>9.3f} ± {st.std:6.3f} ({st.seconds:3.0f}s)")
             else:
                 cells.append(f"{'-':>22}")
         print(f"{family + ':' + level:<24}" + "".join(f"{c:>22}" for c in cells))
         missed += check_targets(family, level, per_algo, sim)
     if sim is not None:
-        truth = sim["truth"]
-        best = max(truth["checkpoints"].values())
-        print(
-            f"\nsim truth (discount {truth['gamma']}): logged checkpoints "
-            + ", ".join(f"{k} {v:+.3f}" for k, v in truth["checkpoints"].items())
-            + f"; behaviour mixture {truth['behaviour_mixture']:+.3f}; best logged {best:+.3f}; "
-            f"optimum {truth['optimal']:+.3f} ({truth['optimal_ignoring_hidden_effects']:+.3f} "
-            "from observable features)"
-        )
-        mix, opt = truth["behaviour_mixture"], truth["optimal"]
-        for algo in ("bc", "cql", "iql"):
-            stats = summary.get(("sim", "logs"), {}).get(algo)
-            if stats:
-                print(
-                    f"  {algo}: {100 * (stats[0] - mix) / (opt - mix):5.1f}% of the way "
-                    "from the behaviour mixture to the optimum"
-                )
+        print_sim_truth(summary.get(("sim", "logs"), {}), sim["truth"])
     return missed
 
 
-def check_targets(family, level, per_algo, sim) -> list[str]:
+def print_sim_truth(per_algo: dict[str, Stats], truth: dict[str, Any]) -> None:
+    """The simulator's reference values and, per algorithm, the last and the selected snapshot
+    with the fraction of the way from the behaviour mixture to the optimum each covers."""
+    best = max(truth["checkpoints"].values())
+    print(
+        f"\nsim truth (discount {truth['gamma']}): logged checkpoints "
+        + ", ".join(f"{k} {v:+.3f}" for k, v in truth["checkpoints"].items())
+        + f"; behaviour mixture {truth['behaviour_mixture']:+.3f}; best logged {best:+.3f}; "
+        f"optimum {truth['optimal']:+.3f} ({truth['optimal_ignoring_hidden_effects']:+.3f} "
+        "from observable features)"
+    )
+    mix, opt = truth["behaviour_mixture"], truth["optimal"]
+
+    def way(value: float) -> str:
+        return f"{100 * (value - mix) / (opt - mix):5.1f}%"
+
+    print(f"  {'algo':<5}{'last step':>26}{'selected (OPE)':>26}  selected steps, FQE seconds")
+    for algo in ALGOS:
+        st = per_algo.get(algo)
+        if st is None:
+            continue
+        if st.last is None:
+            print(f"  {algo:<5}{st.mean:>9.3f} ± {st.std:5.3f} ({way(st.mean)})")
+            continue
+        last_mean, last_std = st.last
+        print(
+            f"  {algo:<5}{last_mean:>9.3f} ± {last_std:5.3f} ({way(last_mean)})"
+            f"{st.mean:>9.3f} ± {st.std:5.3f} ({way(st.mean)})"
+            f"  {list(st.selected_steps)}, {st.selection_seconds:.0f}s"
+        )
+
+
+def check_targets(family, level, per_algo: dict[str, Stats], sim) -> list[str]:
     missed = []
-    mean = {a: v[0] for a, v in per_algo.items()}
+    mean = {a: v.mean for a, v in per_algo.items()}
     if family == "sim" and sim is not None:
         truth = sim["truth"]
         best = max(truth["checkpoints"].values())
@@ -234,7 +301,7 @@ def check_targets(family, level, per_algo, sim) -> list[str]:
             if mean[algo] <= best or ("bc" in mean and mean[algo] <= mean["bc"]):
                 missed.append(f"sim: {algo} {mean[algo]:.3f} does not beat best logged/BC")
             if mean[algo] < goal:
-                missed.append(f"sim: {algo} {mean[algo]:.3f} < 90% goal {goal:.3f}")
+                missed.append(f"sim: selected {algo} {mean[algo]:.3f} < 90% goal {goal:.3f}")
     if family != "sim" and level in ("medium", "mixed") and "bc" in mean:
         for algo in ("cql", "iql"):
             if algo in mean and mean[algo] <= mean["bc"]:
@@ -280,9 +347,15 @@ def main() -> None:
     with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
         for r in pool.imap_unordered(run_job, jobs):
             results.append(r)
+            chosen = (
+                f", selected step {r['selected_step']}: {r['selected_score']:.3f} "
+                f"(selection {r['selection_seconds']:.0f}s)"
+                if "selected_score" in r
+                else ""
+            )
             print(
                 f"[{len(results)}/{len(jobs)}] {r['family']}:{r['level']} {r['algo']} "
-                f"seed {r['seed']}: {r['score']:.3f} ({r['seconds']:.0f}s)",
+                f"seed {r['seed']}: {r['score']:.3f} ({r['seconds']:.0f}s){chosen}",
                 flush=True,
             )
     if args.json:

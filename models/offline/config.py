@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 Algorithm = Literal["bc", "cql", "iql"]
 PolicyMode = Literal["greedy", "stochastic"]
+Selection = Literal["ope", "last"]
 
 
 class _Config(BaseModel):
@@ -92,6 +93,29 @@ class LoopConfig(_Config):
     log_every: int = Field(250, ge=1, description="Steps between metric records.")
     checkpoint_every: int = Field(
         2_000, ge=1, description="Steps between resumable checkpoints (kill-safe)."
+    )
+    eval_every: int = Field(
+        500,
+        ge=1,
+        description="Steps between candidate snapshots of the policy network (the last step is "
+        "always one); selection chooses among them.",
+    )
+    selection: Selection = Field(
+        "ope",
+        description="Which snapshot the cql and iql stages publish: 'ope' (the highest cheap "
+        "FQE estimate of the value on the validation split) or 'last' (the final step). BC, "
+        "the behaviour estimate, always publishes its last step.",
+    )
+    selection_fqe_steps: int = Field(
+        1000,
+        ge=1,
+        description="Gradient steps of each snapshot's FQE fit (selection = 'ope'). On the "
+        "simulator (20 snapshots of a 10,000-step CQL and IQL run), 500 steps under-propagate "
+        "values and favour early snapshots (rank correlation with the exact values 0.83 and "
+        "0.63); 1,000 steps gave 0.96 and 0.90 and chose the best snapshot of both.",
+    )
+    selection_fqe_hidden_sizes: list[int] = Field(
+        [64, 64], description="Hidden widths of the selection FQE's Q network."
     )
     q_limit: float = Field(
         1e6, gt=0.0, description="Stop as diverged when |Q| or a loss exceeds this (or is NaN)."

@@ -7,16 +7,22 @@ returns the exported policy. Every ``checkpoint_every`` steps the complete train
 weights as a run that was never interrupted. Metrics go to ``metrics.jsonl`` under stable names
 (``losses/td``, ``losses/cql_penalty``, ``losses/value``, ``losses/actor``, ``q/mean``,
 ``adv/mean``, …) averaged over each ``log_every`` window.
+
+Every ``eval_every`` steps, and at the last step, the policy network's weights are kept as a
+candidate snapshot (``TrainResult.snapshots``; ``TrainResult.policy_at(step)``), so a later
+judge can choose the training step; the snapshots are part of the checkpoint, so a resumed run
+has the same candidates as an unbroken one.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
 import shutil
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,8 +46,11 @@ from models.offline.replay import ObsNormaliser, ReplayTensors
 from models.offline.runtime import keep_large_allocations, torch_threads
 
 STATE_FILE = "training_state.safetensors"
+SNAPSHOTS_FILE = "snapshots.safetensors"
 META_FILE = "training_state.json"
 METRICS_FILE = "metrics.jsonl"
+
+Weights = dict[str, torch.Tensor]
 
 
 class DivergenceError(RuntimeError):
@@ -66,11 +75,42 @@ def make_algorithm(
 
 @dataclass
 class TrainResult:
+    """The policy after the last step, the trained algorithm, and the candidate snapshots of
+    the policy network by step (every ``eval_every`` steps and the last)."""
+
     policy: OfflinePolicy
     algorithm: OfflineAlgorithm
     steps: int
     resumed_from: int
     last_metrics: dict[str, float]
+    snapshots: dict[int, Weights] = field(default_factory=dict)
+
+    def policy_at(self, step: int) -> OfflinePolicy:
+        """The exported policy with the network weights of the snapshot taken at ``step``."""
+        if step not in self.snapshots:
+            raise KeyError(f"no snapshot at step {step}; snapshots at {sorted(self.snapshots)}")
+        return with_weights(self.policy, self.snapshots[step])
+
+
+def with_weights(policy: OfflinePolicy, weights: Weights) -> OfflinePolicy:
+    """A copy of ``policy`` (normaliser, mode, config, temperature) with other network weights."""
+    network = copy.deepcopy(policy.network)
+    network.load_state_dict(weights)
+    return OfflinePolicy(
+        network,
+        policy.network_kind,
+        policy.action_space,
+        policy.normaliser,
+        policy.mode,
+        policy.config,
+        policy.temperature,
+    )
+
+
+def policy_weights(algorithm: OfflineAlgorithm) -> Weights:
+    """A detached copy of the weights of the module the exported policy is made of."""
+    module = algorithm.modules[algorithm.policy_module]
+    return {k: v.detach().clone().contiguous() for k, v in module.state_dict().items()}
 
 
 def fit(
@@ -107,7 +147,7 @@ def _fit(
     replay = ReplayTensors(data, normaliser, config.reward_scale)
     algorithm = make_algorithm(algo, data.obs_dim, data.action_space, config, generator)
 
-    start = _load_state(resume_dir, algorithm) if resume_dir else 0
+    start, snapshots = _load_state(resume_dir, algorithm) if resume_dir else (0, {})
     log = _MetricLog(metrics_path, start)
     window: list[torch.Tensor] = []
     names: list[str] = []
@@ -125,13 +165,15 @@ def _fit(
             if on_log:
                 on_log(step, last)
             bar.set_postfix({k: f"{v:.3g}" for k, v in last.items() if k.startswith("losses/")})
+        if step % loop.eval_every == 0 or step == loop.steps:
+            snapshots[step] = policy_weights(algorithm)
         if resume_dir and step % loop.checkpoint_every == 0 and step < loop.steps:
             _check_finite_state(step, algorithm, algo)
-            _save_state(resume_dir, algorithm, step)
+            _save_state(resume_dir, algorithm, step, snapshots)
         bar.update(1)
     bar.close()
     policy = export_policy(algo, algorithm, config, normaliser, loop)
-    return TrainResult(policy, algorithm, loop.steps, start, last)
+    return TrainResult(policy, algorithm, loop.steps, start, last, snapshots)
 
 
 def export_policy(
@@ -193,8 +235,11 @@ def _state_tensors(algorithm: OfflineAlgorithm) -> tuple[dict[str, torch.Tensor]
     return tensors, meta
 
 
-def _save_state(directory: Path, algorithm: OfflineAlgorithm, step: int) -> None:
-    """Write the state to a fresh directory, then swap it in with one rename."""
+def _save_state(
+    directory: Path, algorithm: OfflineAlgorithm, step: int, snapshots: dict[int, Weights]
+) -> None:
+    """Write the state and the snapshots so far to a fresh directory, then swap it in with one
+    rename."""
     tensors, meta = _state_tensors(algorithm)
     meta["step"] = step
     directory.parent.mkdir(parents=True, exist_ok=True)
@@ -202,6 +247,8 @@ def _save_state(directory: Path, algorithm: OfflineAlgorithm, step: int) -> None
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     save_file(tensors, str(tmp / STATE_FILE))
+    flat = {f"{s}/{k}": v for s, weights in snapshots.items() for k, v in weights.items()}
+    save_file(flat, str(tmp / SNAPSHOTS_FILE))
     (tmp / META_FILE).write_text(json.dumps(meta, sort_keys=True))
     old = directory.with_name(directory.name + ".old")
     shutil.rmtree(old, ignore_errors=True)
@@ -211,13 +258,15 @@ def _save_state(directory: Path, algorithm: OfflineAlgorithm, step: int) -> None
     shutil.rmtree(old, ignore_errors=True)
 
 
-def _load_state(directory: Path, algorithm: OfflineAlgorithm) -> int:
-    """Restore the state in ``directory`` (or its ``.old`` twin after a kill mid-swap); the step."""
+def _load_state(directory: Path, algorithm: OfflineAlgorithm) -> tuple[int, dict[int, Weights]]:
+    """Restore the state in ``directory`` (or its ``.old`` twin after a kill mid-swap); the step
+    and the snapshots taken up to it."""
+    files = (META_FILE, STATE_FILE, SNAPSHOTS_FILE)
     for candidate in (directory, directory.with_name(directory.name + ".old")):
-        if (candidate / META_FILE).is_file() and (candidate / STATE_FILE).is_file():
+        if all((candidate / name).is_file() for name in files):
             break
     else:
-        return 0
+        return 0, {}
     tensors = load_file(str(candidate / STATE_FILE))
     meta = json.loads((candidate / META_FILE).read_text())
     for name, module in algorithm.modules.items():
@@ -234,7 +283,11 @@ def _load_state(directory: Path, algorithm: OfflineAlgorithm) -> int:
                 slots.setdefault(int(index), {})[slot] = value
         optimizer.load_state_dict({"state": slots, **meta["optimizers"][name]})
     algorithm.generator.set_state(tensors["generator"])
-    return int(meta["step"])
+    snapshots: dict[int, Weights] = {}
+    for key, value in load_file(str(candidate / SNAPSHOTS_FILE)).items():
+        step, name = key.split("/", 1)
+        snapshots.setdefault(int(step), {})[name] = value
+    return int(meta["step"]), dict(sorted(snapshots.items()))
 
 
 class _MetricLog:

@@ -4,6 +4,13 @@ The artifact directory is itself the policy checkpoint (``config.json`` + ``mode
 loadable with ``OfflinePolicy.from_pretrained``), with the training log ``metrics.jsonl`` and
 ``metrics.json``: metric records on the test split (NLL/ECE of the behaviour estimate for BC,
 whose softmax temperature is fitted on the validation split; action agreement for all).
+
+With ``[offline.loop].selection = "ope"`` the CQL and IQL stages publish the snapshot (one every
+``eval_every`` steps) with the highest FQE estimate of its value on the validation split
+(``evals.ope.selection``); ``selection.json`` holds the curve as metric records, one per
+snapshot, and ``metrics.json`` the selected one's. BC is the behaviour estimate, judged by its
+likelihood rather than its value, and always publishes its last step.
+
 Resumable training state lives beside the staging area under a name fixed by the fingerprint,
 so a killed run continues where it stopped.
 """
@@ -19,15 +26,20 @@ from typing import Any
 import numpy as np
 
 from evals.calibration import expected_calibration_error, fit_temperature, mean_nll
+from evals.ope.config import FQEConfig
+from evals.ope.selection import Selection, select_by_fqe
+from models.offline.config import CommonConfig, LoopConfig
 from models.offline.data import Transitions
 from models.offline.policy import OfflinePolicy
-from models.offline.train import METRICS_FILE, fit
+from models.offline.train import METRICS_FILE, TrainResult, fit
 from pipeline.config import PipelineConfig
 from pipeline.runner import Stage, StageContext
 from pipeline.transitions import load_transitions
 
 ALGORITHMS = ("bc", "cql", "iql")
 METRIC_RECORDS = "metrics.json"
+SELECTION_FILE = "selection.json"
+SELECTION_METHOD = "fqe_dm"
 
 
 def stage_name(algo: str) -> str:
@@ -49,20 +61,31 @@ def train_offline(
     resume: Path | None,
     progress: bool,
 ) -> dict[str, Any]:
-    """Train on ``train``, calibrate a discrete BC policy's temperature on ``validation``, save
-    the policy into ``out`` and write metric records measured on ``test``."""
+    """Train on ``train``, choose the published snapshot on ``validation`` (see the module
+    docstring), calibrate a discrete BC policy's temperature there, save the policy into ``out``
+    and write metric records measured on ``test``."""
     data = load_transitions(dataset_dir, "train", action_space)
     if len(data) == 0:
         raise ValueError(f"{dataset_dir}: the train split is empty; nothing to learn from")
     result = fit(algo, data, config, loop, out / METRICS_FILE, resume, progress)
-    policy = result.policy
     validation = load_transitions(dataset_dir, "validation", data.action_space)
+    selection = None
+    if algo != "bc" and loop.selection == "ope" and len(validation):
+        fit_on = load_transitions(dataset_dir, ["train", "validation"], data.action_space)
+        selection = select_snapshot(result, fit_on, validation, config, loop)
+    policy = result.policy if selection is None else result.policy_at(selection.selected)
     if algo == "bc" and data.action_space.discrete and len(validation):
         logits = policy.logits(validation.obs).numpy()
         policy.temperature = fit_temperature(logits, validation.action)
     policy.save_pretrained(out)
     test = load_transitions(dataset_dir, "test", data.action_space)
     records = policy_metric_records(algo, policy, test)
+    if selection is not None:
+        curve = selection_records(algo, selection)
+        records += [r for r in curve if r["selected"]]
+        (out / SELECTION_FILE).write_text(
+            json.dumps(selection_summary(selection, curve, loop, config), indent=2) + "\n"
+        )
     (out / METRIC_RECORDS).write_text(json.dumps(records, indent=2) + "\n")
     return {
         "algorithm": algo,
@@ -74,6 +97,68 @@ def train_offline(
         "final_metrics": result.last_metrics,
         "temperature": policy.temperature,
         "resumed_from_step": result.resumed_from,
+        "selection": "last" if selection is None else loop.selection,
+        "selected_step": result.steps if selection is None else selection.selected,
+    }
+
+
+def selection_fqe_config(config: CommonConfig, loop: LoopConfig) -> FQEConfig:
+    """The small FQE that scores snapshots: the policy's discount, the loop's budget and seed."""
+    return FQEConfig(
+        gamma=config.gamma,
+        hidden_sizes=list(loop.selection_fqe_hidden_sizes),
+        steps=loop.selection_fqe_steps,
+        min_steps=loop.selection_fqe_steps,
+        eval_every=loop.selection_fqe_steps,
+        seed=loop.seed,
+        threads=loop.threads,
+    )
+
+
+def select_snapshot(
+    result: TrainResult,
+    fit_on: Transitions,
+    validation: Transitions,
+    config: CommonConfig,
+    loop: LoopConfig,
+) -> Selection:
+    """FQE-score every snapshot of ``result`` (fitted on ``fit_on``, valued on the initial
+    states of ``validation``) and pick the best."""
+    candidates = {step: result.policy_at(step) for step in result.snapshots}
+    return select_by_fqe(candidates, fit_on, validation, selection_fqe_config(config, loop))
+
+
+def selection_records(algo: str, selection: Selection) -> list[dict[str, Any]]:
+    """One metric record per snapshot: its estimated value on the validation split."""
+    return [
+        {
+            "name": "snapshot_value",
+            "value": value,
+            "method": SELECTION_METHOD,
+            "n": selection.n_episodes,
+            "slice": {},
+            "split": "validation",
+            "higher_is_better": True,
+            "target": algo,
+            "step": step,
+            "selected": step == selection.selected,
+        }
+        for step, value in selection.curve.items()
+    ]
+
+
+def selection_summary(
+    selection: Selection, curve: list[dict[str, Any]], loop: LoopConfig, config: CommonConfig
+) -> dict[str, Any]:
+    """``selection.json``: what was chosen, how, and the whole curve."""
+    return {
+        "selection": loop.selection,
+        "method": SELECTION_METHOD,
+        "selected_step": selection.selected,
+        "last_step": max(selection.curve),
+        "eval_every": loop.eval_every,
+        "fqe": selection_fqe_config(config, loop).model_dump(mode="json"),
+        "curve": curve,
     }
 
 
