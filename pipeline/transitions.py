@@ -30,11 +30,16 @@ def action_space_from_manifest(info: dict[str, Any], actions: np.ndarray) -> Act
     return ActionSpace("continuous", dim=dim, low=tuple(low), high=tuple(high))
 
 
+SLICE_PREFIX = "slice."
+COMPONENT_PREFIX = "component."
+
+
 def load_transitions(
     dataset_dir: Path, split: str | Sequence[str], action_space: dict[str, Any] | ActionSpace
 ) -> Transitions:
     """Rows of ``split`` (one name or several, read together) in episode/step order; the split
-    of each row is ``info["split"]``. ``action_space`` is the ingest manifest's
+    of each row is ``info["split"]``, its slice values ``info["slice.<key>"]`` and reward
+    components ``info["component.<name>"]``. ``action_space`` is the ingest manifest's
     ``action_space`` entry, or a resolved :class:`ActionSpace` (to reuse the train split's)."""
     splits = load_from_disk(str(dataset_dir))
     names = [split] if isinstance(split, str) else list(split)
@@ -77,9 +82,28 @@ def load_transitions(
             "episode_id": episode_ids.astype(object),
             "timestamp_ns": _column(table, "timestamp_ns").astype(np.int64),
             "split": split_of_row,
+            **_struct_columns(table, "slices", SLICE_PREFIX),
+            **_struct_columns(table, "reward_components", COMPONENT_PREFIX),
         },
     )
     return data.subset(order)
+
+
+def _struct_columns(table: pa.Table, name: str, prefix: str) -> dict[str, np.ndarray]:
+    """The fields of a struct column as ``{prefix + field: values}`` (none when absent)."""
+    if name not in table.column_names:
+        return {}
+    column = table.column(name).combine_chunks()
+    if not pa.types.is_struct(column.type):
+        return {}
+    out = {}
+    for i in range(column.type.num_fields):
+        field = column.type.field(i)
+        values = column.field(i)
+        if pa.types.is_floating(field.type):
+            values = pc.fill_null(values, np.nan)
+        out[prefix + field.name] = values.to_numpy(zero_copy_only=False)
+    return out
 
 
 def _column(table: pa.Table, name: str) -> np.ndarray:

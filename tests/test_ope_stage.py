@@ -35,14 +35,39 @@ def ope_artifact(tmp_path_factory) -> Path:
     return next((root / "store" / "ope").iterdir())
 
 
+COMPONENTS = {
+    "shown",
+    "accepted",
+    "persisted",
+    "reverted",
+    "dissatisfied_followup",
+    "tool_error",
+    "latency_s",
+}
+COMPONENT_ESTIMATORS = {"wpdis", "dr", "wdr", "mdr"}
+
+
 def test_metric_records_cover_every_target_and_estimator(ope_artifact):
     records = json.loads((ope_artifact / "metrics.json").read_text())
     targets = {r["target"] for r in records}
     assert {"bc", "iql"} <= targets and any(t.startswith("current:") for t in targets)
+    value = [r for r in records if r["name"] == "policy_value"]
     for target in targets:
-        methods = {r["method"].split("+")[0] for r in records if r["target"] == target}
+        methods = {
+            r["method"].split("+")[0]
+            for r in value
+            if r["target"] == target and not r["method"].startswith("on_policy")
+        }
         assert methods == ESTIMATORS
-    for r in records:
+        for component in COMPONENTS:
+            found = {
+                r["method"].split("+")[0]
+                for r in records
+                if r["target"] == target and r["name"] == f"components/{component}"
+            }
+            assert found == COMPONENT_ESTIMATORS, (target, component)
+    sampled = [r for r in records if "samples" in r]
+    for r in sampled:
         assert set(r) >= {
             "name",
             "value",
@@ -51,16 +76,46 @@ def test_metric_records_cover_every_target_and_estimator(ope_artifact):
             "level",
             "method",
             "n",
+            "reliable",
             "slice",
             "higher_is_better",
             "policy",
             "samples",
         }
-        assert r["name"] == "policy_value" and r["level"] == 0.95
-        assert r["ci_low"] <= r["ci_high"]
+        assert r["level"] == 0.95 and r["ci_low"] <= r["ci_high"]
         samples = pq.read_table(ope_artifact / r["samples"]).to_pandas()
         assert len(samples) == r["n"] and samples["episode_id"].is_unique
         assert samples["value"].mean() == pytest.approx(r["value"], rel=1e-9, abs=1e-12)
+        assert {"language", "task_type", "workflow"} <= set(samples.columns)
+    direction = {r["name"]: r["higher_is_better"] for r in sampled}
+    assert direction["components/accepted"] and not direction["components/reverted"]
+    assert not direction["components/latency_s"] and direction["policy_value"]
+
+
+def test_the_current_checkpoint_has_an_on_policy_value_from_its_own_sessions(ope_artifact):
+    """The mean discounted return of the held-out sessions the current checkpoint logged."""
+    store = ope_artifact.parents[1]
+    ingest = next((store / "ingest").iterdir())
+    manifest = json.loads((ingest / "manifest.json").read_text())
+    held_out = load_transitions(
+        ingest / "transitions", ["validation", "test"], manifest["action_space"]
+    )
+    own = held_out.subset(np.flatnonzero(held_out.info["checkpoint"] == "assist-v3"))
+    records = json.loads((ope_artifact / "metrics.json").read_text())
+    (on_policy,) = [r for r in records if r["method"].startswith("on_policy_return")]
+    assert on_policy["target"] == "current:assist-v3"
+    assert on_policy["value"] == pytest.approx(own.episode_returns(0.95).mean())
+    assert on_policy["n"] == own.n_episodes
+
+
+def test_every_target_has_its_action_distribution_on_the_held_out_states(ope_artifact):
+    records = json.loads((ope_artifact / "metrics.json").read_text())
+    dists = {r["target"]: r for r in records if r["name"] == "action_distribution"}
+    assert {"bc", "iql"} <= set(dists) and any(t.startswith("current:") for t in dists)
+    for r in dists.values():
+        assert sum(r["distribution"]) == pytest.approx(1.0)
+        assert r["categories"][0] == "silent"
+        assert r["value"] == pytest.approx(1.0 - r["distribution"][0])
 
 
 def test_the_current_checkpoint_is_the_one_that_logged_last(ope_artifact):

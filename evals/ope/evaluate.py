@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from evals.ope.components import cross_fitted_component_values
 from evals.ope.config import OPEConfig
 from evals.ope.diagnostics import (
     reliability,
@@ -69,6 +70,8 @@ class PolicyEvaluation:
     diagnostics: dict[str, Any]
     warnings: list[str] = field(default_factory=list)
     weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    components: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
+    component_per_episode: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
 
 
 def step_ratios(
@@ -263,10 +266,15 @@ def evaluate_target(
     evaluate: np.ndarray,
     config: OPEConfig,
     behaviour=None,
+    component_rewards: dict[str, np.ndarray] | None = None,
 ) -> PolicyEvaluation:
     """Estimate the value of ``target`` on the episodes of ``data`` selected by the row mask
     ``evaluate``, with every estimator, intervals and diagnostics; FQE is cross-fitted over
-    ``config.folds`` folds of them and may also learn from the other rows."""
+    ``config.folds`` folds of them and may also learn from the other rows.
+
+    ``component_rewards`` (name → per-row values of a reward component, aligned with ``data``)
+    adds the expected discounted sum of each under the target, by WPDIS, DR, WDR and MDR
+    (``evals.ope.components``), as ``components`` and ``component_per_episode``."""
     evaluate = np.asarray(evaluate, dtype=bool)
     if not evaluate.any():
         raise ValueError("no evaluation episodes: the row mask selects nothing")
@@ -303,11 +311,60 @@ def evaluate_target(
         ep = clip_ratios(ep, config.max_weight)
     tuned_clip = tuned_dr_estimate(ep, config.fqe.gamma)[1]
     diagnostics["dr_tuned_clip"] = None if np.isinf(tuned_clip) else tuned_clip
-    estimates, per_episode = {}, {}
-    dr_intervals: dict[str, Interval] = {}
     computed = all_estimates(ep, config.fqe.gamma)
     # clipping caps path weights; MDR has none, and its per-step ratios must stay unclipped
     computed["mdr"] = marginal_dr_estimate(unclipped, config.fqe.gamma)
+    estimates, per_episode = estimate_summaries(computed, diagnostics, config)
+    components, component_per_episode = {}, {}
+    if component_rewards:
+        names = list(component_rewards)
+        rewards = np.stack([np.asarray(component_rewards[k], np.float64) for k in names], axis=1)
+        q_k, v_k, cont_k = cross_fitted_component_values(
+            target,
+            data,
+            rewards,
+            cross_fit_folds(data, evaluate, config.folds),
+            evaluate,
+            config.fqe.gamma,
+            config.fqe.next_action_samples,
+            config.seed,
+        )
+        for k, name in enumerate(names):
+            fields = {
+                "reward": rewards[evaluate, k],
+                "q_hat": q_k[:, k],
+                "v_hat": v_k[:, k],
+                "continuation": cont_k[:, k],
+            }
+            clipped = _with_step_values(ep, test.episode, fields)
+            raw = _with_step_values(unclipped, test.episode, fields)
+            found = {
+                "wpdis": wpdis_estimate(clipped, config.fqe.gamma),
+                "dr": dr_estimate(clipped, config.fqe.gamma),
+                "wdr": wdr_estimate(clipped, config.fqe.gamma),
+                "mdr": marginal_dr_estimate(raw, config.fqe.gamma),
+            }
+            components[name], component_per_episode[name] = estimate_summaries(
+                found, diagnostics, config
+            )
+    return PolicyEvaluation(
+        estimates,
+        per_episode,
+        diagnostics,
+        warnings_for(diagnostics, config.trust),
+        ep.cumulative_weights()[:, -1],
+        components,
+        component_per_episode,
+    )
+
+
+def estimate_summaries(
+    computed: dict[str, Estimate], diagnostics: dict[str, Any], config: OPEConfig
+) -> tuple[dict[str, dict[str, Any]], dict[str, np.ndarray]]:
+    """Every estimate with its bootstrap intervals (the chosen ``[ope].interval`` as
+    ``ci_low``/``ci_high``), its reliability, and its per-episode values."""
+    estimates, per_episode = {}, {}
+    dr_intervals: dict[str, Interval] = {}
     for k, (name, est) in enumerate(computed.items()):
         boot = bootstrap_values(est, config.resamples, seed=config.seed + k)
         intervals = {
@@ -336,10 +393,23 @@ def evaluate_target(
             "reason": reason,
         }
         per_episode[name] = est.per_episode()
-    return PolicyEvaluation(
-        estimates,
-        per_episode,
-        diagnostics,
-        warnings_for(diagnostics, config.trust),
-        ep.cumulative_weights()[:, -1],
+    return estimates, per_episode
+
+
+def _with_step_values(ep: Episodes, episode: np.ndarray, fields: dict[str, np.ndarray]) -> Episodes:
+    """``ep`` with some per-step arrays (flat, episode-contiguous rows) replaced."""
+    padded = pad_episodes(
+        episode,
+        fields["reward"],
+        np.ones(len(episode)),
+        fields["q_hat"],
+        fields["v_hat"],
+        fields["continuation"],
+    )
+    return replace(
+        ep,
+        reward=padded.reward,
+        q_hat=padded.q_hat,
+        v_hat=padded.v_hat,
+        continuation=padded.continuation,
     )

@@ -48,7 +48,13 @@ def cmd_ope(args: argparse.Namespace) -> int:
         Path(args.out),
         args.force,
         lambda tmp: run_ope(
-            transitions, manifest["action_space"], policies, cfg.ope, tmp, behaviour
+            transitions,
+            manifest["action_space"],
+            policies,
+            cfg.ope,
+            tmp,
+            behaviour,
+            manifest.get("reward_spec"),
         ),
     )
     print((Path(args.out) / "report.md").read_text())

@@ -34,7 +34,13 @@ from evals.calibration import (
     reliability_bins,
 )
 from evals.ope.config import OPEConfig
-from evals.ope.evaluate import ESTIMATORS, PolicyEvaluation, evaluate_target
+from evals.ope.estimators import Estimate
+from evals.ope.evaluate import (
+    ESTIMATORS,
+    PolicyEvaluation,
+    estimate_summaries,
+    evaluate_target,
+)
 from evals.report.plots import estimates_plot, reliability_plot, weights_plot
 from models.offline.config import BCConfig, LoopConfig
 from models.offline.data import Transitions
@@ -44,7 +50,7 @@ from pipeline.config import PipelineConfig
 from pipeline.io.pool import ordered_map
 from pipeline.runner import Stage, StageContext
 from pipeline.stages.offline import ALGORITHMS, stage_name
-from pipeline.transitions import load_transitions
+from pipeline.transitions import COMPONENT_PREFIX, SLICE_PREFIX, load_transitions
 
 REPORT_ESTIMATORS = ("dm", "wis", "dr", "wdr", "dr_tuned", "mdr")
 EVALUATION_SPLITS = ("validation", "test")
@@ -54,6 +60,7 @@ INTERVAL_TEXT = {
     "bca": "bias-corrected and accelerated bootstrap percentiles",
 }
 PLOTS = ("plots/estimates.png", "plots/weights.png")
+COMPONENT_METRIC = "components/"
 CALIBRATION_PLOT = "plots/behaviour_calibration.png"
 
 
@@ -78,13 +85,37 @@ def episode_ids(data: Transitions) -> list[str]:
 
 
 def metric_records(
-    target: str, fingerprint: str, evaluation: PolicyEvaluation, level: float
+    target: str,
+    fingerprint: str,
+    evaluation: PolicyEvaluation,
+    level: float,
+    component_directions: dict[str, bool] | None = None,
+) -> list[dict[str, Any]]:
+    """One record per estimator of the value, and per component × estimator of each reward
+    component's expected discounted sum (``components/<name>``; its direction is the sign of
+    its weight in the reward spec)."""
+    records = value_records(target, fingerprint, evaluation.estimates, level)
+    for component, estimates in evaluation.components.items():
+        higher = (component_directions or {}).get(component, True)
+        for record in value_records(target, fingerprint, estimates, level, component):
+            records.append({**record, "higher_is_better": higher})
+    return records
+
+
+def value_records(
+    target: str,
+    fingerprint: str,
+    estimates: dict[str, dict[str, Any]],
+    level: float,
+    component: str | None = None,
 ) -> list[dict[str, Any]]:
     records = []
-    for method, est in evaluation.estimates.items():
+    name = "policy_value" if component is None else f"{COMPONENT_METRIC}{component}"
+    prefix = "" if component is None else f"{component}__"
+    for method, est in estimates.items():
         records.append(
             {
-                "name": "policy_value",
+                "name": name,
                 "value": est["value"],
                 "ci_low": est["ci_low"],
                 "ci_high": est["ci_high"],
@@ -97,10 +128,92 @@ def metric_records(
                 "higher_is_better": True,
                 "policy": fingerprint,
                 "target": target,
-                "samples": f"per_unit/{target}__{method}.parquet",
+                "samples": f"per_unit/{target}__{prefix}{method}.parquet",
             }
         )
     return records
+
+
+def component_directions(reward_spec: dict[str, Any]) -> dict[str, bool]:
+    """Whether more of each reward component is better: the sign of its weight (``shown`` is
+    priced by the threshold τ, a cost)."""
+    weights = dict(reward_spec.get("weights", {}))
+    directions = {name: weight >= 0 for name, weight in weights.items()}
+    directions["shown"] = False
+    return directions
+
+
+def episode_slices(data: Transitions) -> dict[str, np.ndarray]:
+    """Slice values of every episode (its first step's), in :func:`episode_ids` order."""
+    starts = np.flatnonzero(np.r_[True, data.episode[1:] != data.episode[:-1]])
+    return {
+        key.removeprefix(SLICE_PREFIX): np.asarray(values[starts]).astype(str)
+        for key, values in data.info.items()
+        if key.startswith(SLICE_PREFIX)
+    }
+
+
+def on_policy_record(
+    name: str, data: Transitions, config: OPEConfig, out: Path
+) -> dict[str, Any] | None:
+    """The logged checkpoint ``name``'s own held-out sessions' mean discounted return: an
+    on-policy estimate of its value beside the off-policy ones (no weights, no model), with a
+    bootstrap interval; per-episode returns under ``per_unit``. Cut-off sessions count their
+    logged steps only, so it targets the H-step value."""
+    rows = data.info["checkpoint"] == name
+    if not rows.any():
+        return None
+    own = data.subset(np.flatnonzero(rows))
+    gamma = config.fqe.gamma
+    returns = own.episode_returns(gamma)
+    est = Estimate("on_policy", returns[:, None].astype(np.float64), np.ones((len(returns), 1)))
+    summary = estimate_summaries({"on_policy": est}, {}, config)[0]["on_policy"]
+    target = f"current:{name}"
+    path = f"per_unit/{target}__on_policy.parquet"
+    units = episode_ids(own)
+    table = {"episode_id": units, "value": returns.astype(np.float64), **episode_slices(own)}
+    pq.write_table(pa.table(table), out / path)
+    return {
+        "name": "policy_value",
+        "value": summary["value"],
+        "ci_low": summary["ci_low"],
+        "ci_high": summary["ci_high"],
+        "level": config.level,
+        "method": f"on_policy_return+{summary['interval']}",
+        "n": summary["n"],
+        "reliable": True,
+        "reason": None,
+        "slice": {},
+        "higher_is_better": True,
+        "policy": f"checkpoint:{name}",
+        "target": target,
+        "samples": path,
+        "cut_off_fraction": float(own.truncated.sum() / max(len(returns), 1)),
+    }
+
+
+def action_distribution_record(
+    target: str, fingerprint: str, policy, data: Transitions, silent_action: int | None
+) -> dict[str, Any] | None:
+    """The target's mean action distribution over the held-out states (the drift monitors'
+    input): shares per action, and as ``value`` the share of steps it would show something."""
+    if not data.action_space.discrete:
+        return None
+    shares = np.asarray(policy.action_probs(data.obs), np.float64).mean(0)
+    names = ["silent" if a == silent_action else f"action {a}" for a in range(data.action_space.n)]
+    show = 1.0 - float(shares[silent_action]) if silent_action is not None else float("nan")
+    return {
+        "name": "action_distribution",
+        "value": show,
+        "distribution": shares.tolist(),
+        "categories": names,
+        "method": "mean_action_probs",
+        "n": len(data),
+        "slice": {},
+        "higher_is_better": None,
+        "policy": fingerprint,
+        "target": target,
+    }
 
 
 def behaviour_calibration(behaviour, data: Transitions) -> dict[str, Any]:
@@ -236,6 +349,7 @@ def evaluate_targets(
     evaluate: np.ndarray,
     config: OPEConfig,
     behaviour=None,
+    component_rewards: dict[str, np.ndarray] | None = None,
 ) -> Iterator[PolicyEvaluation]:
     """``evaluate_target`` for each target in order, in ``config.workers`` spawned processes
     when there are several targets: each is seeded alone, so the results are the same."""
@@ -243,7 +357,7 @@ def evaluate_targets(
     for policy, _ in targets.values():
         if not data.action_space.discrete and policy.mode == "greedy":
             policy = policy.with_mode("stochastic")
-        jobs.append((policy, data, evaluate, config, behaviour))
+        jobs.append((policy, data, evaluate, config, behaviour, component_rewards))
     workers = min(config.workers, len(jobs))
     pool = multiprocessing.get_context("spawn").Pool(workers) if workers > 1 else None
     try:
@@ -261,8 +375,12 @@ def run_ope(
     config: OPEConfig,
     out: Path,
     behaviour_dir: Path | None = None,
+    reward_spec: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Evaluate ``policies`` (name → (checkpoint dir, fingerprint)) and the current checkpoint."""
+    """Evaluate ``policies`` (name → (checkpoint dir, fingerprint)) and the current checkpoint:
+    the value and every reward component logged with the transitions, per-episode values with
+    the episodes' slices, the current checkpoint's on-policy return, and each target's action
+    distribution on the held-out states."""
     train = load_transitions(dataset_dir, "train", action_space)
     data = load_transitions(dataset_dir, ("train", *EVALUATION_SPLITS), train.action_space)
     evaluate = np.isin(data.info["split"], EVALUATION_SPLITS)
@@ -275,27 +393,50 @@ def run_ope(
     targets: dict[str, tuple[Any, str]] = {
         name: (OfflinePolicy.from_pretrained(path), fp) for name, (path, fp) in policies.items()
     }
+    current = None
     if train.action_space.discrete:
         current = current_checkpoint(train)
         clone = clone_checkpoint(train, current, config.clone_steps, config.seed)
         targets[f"current:{current}"] = (clone, f"checkpoint:{current}")
-    units = episode_ids(data.subset(evaluate))
+    held_out = data.subset(evaluate)
+    units = episode_ids(held_out)
+    slices = episode_slices(held_out)
+    components = {
+        key.removeprefix(COMPONENT_PREFIX): np.asarray(values, np.float64)
+        for key, values in data.info.items()
+        if key.startswith(COMPONENT_PREFIX)
+    }
+    spec = (reward_spec or {}).get("spec", reward_spec or {})
+    directions = component_directions(spec)
+    silent = spec.get("silent_action")
     (out / "per_unit").mkdir(parents=True, exist_ok=True)
     records, results, evaluations = [], {}, {}
-    for (name, (_, fingerprint)), evaluation in zip(
-        targets.items(), evaluate_targets(targets, data, evaluate, config, behaviour), strict=True
-    ):
+    evaluated = evaluate_targets(targets, data, evaluate, config, behaviour, components or None)
+    for (name, (policy, fingerprint)), evaluation in zip(targets.items(), evaluated, strict=True):
         evaluations[name] = evaluation
-        records += metric_records(name, fingerprint, evaluation, config.level)
-        for method, values in evaluation.per_episode.items():
-            table = pa.table({"episode_id": units, "value": values.astype(np.float64)})
-            pq.write_table(table, out / "per_unit" / f"{name}__{method}.parquet")
+        records += metric_records(name, fingerprint, evaluation, config.level, directions)
+        per_unit = {"": evaluation.per_episode}
+        per_unit |= {f"{c}__": v for c, v in evaluation.component_per_episode.items()}
+        for prefix, values_by_method in per_unit.items():
+            for method, values in values_by_method.items():
+                table = pa.table(
+                    {"episode_id": units, "value": values.astype(np.float64), **slices}
+                )
+                pq.write_table(table, out / "per_unit" / f"{name}__{prefix}{method}.parquet")
+        actions = action_distribution_record(name, fingerprint, policy, held_out, silent)
+        if actions is not None:
+            records.append(actions)
         results[name] = {
             "policy": fingerprint,
             "estimates": evaluation.estimates,
+            "components": evaluation.components,
             "diagnostics": evaluation.diagnostics,
             "warnings": evaluation.warnings,
         }
+    if current is not None:
+        on_policy = on_policy_record(current, held_out, config, out)
+        if on_policy is not None:
+            records.append(on_policy)
     sources = {r["diagnostics"]["behaviour_source"] for r in results.values()}
     calibration = None
     if "bc_estimate" in sources and behaviour is not None and train.action_space.discrete:
@@ -327,6 +468,7 @@ def _run(ctx: StageContext) -> None:
             config,
             ctx.out,
             behaviour,
+            manifest.get("reward_spec"),
         )
     )
 
