@@ -6,7 +6,8 @@ PYTEST_ARGS ?=
 export HF_HUB_OFFLINE := 1
 export HF_DATASETS_OFFLINE := 1
 
-.PHONY: demo test lint clean
+.PHONY: demo test lint clean browser
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -23,8 +24,17 @@ $(VENV)/.installed-dev: pyproject.toml $(VENV)/.installed
 demo: $(VENV)/.installed
 	$(BIN)/rlpipe demo
 
-test: $(VENV)/.installed-dev
+test: $(VENV)/.installed-dev browser
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# Headless Chromium renders the gate scorecard in tests/test_scorecard.py (Debian's package;
+# about 25 s to install). RLPIPE_SKIP_BROWSER=1 skips both the install and the browser tests.
+browser:
+	@[ "$$RLPIPE_SKIP_BROWSER" = 1 ] || command -v chromium >/dev/null 2>&1 \
+	  || command -v chromium-browser >/dev/null 2>&1 \
+	  || { echo "installing Debian chromium for the scorecard browser tests"; \
+	       $(SUDO) apt-get update \
+	       && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y --no-install-recommends chromium; }
 
 lint: $(VENV)/.installed-dev
 	$(BIN)/ruff check pipeline models evals tests bench
