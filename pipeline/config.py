@@ -354,6 +354,23 @@ class OfflineConfig(Section):
     iql: IQLConfig = Field(default_factory=lambda: IQLConfig(gamma=PIPELINE_GAMMA))
 
 
+class GateConfig(Section):
+    """The gate stage: which candidates it decides on, against what, under which policy."""
+
+    policy: str | None = Field(
+        None,
+        description="Gate policy TOML ([[checks]] tables); unset: the shipped default for the "
+        "simulated assistant, pipeline/gates/assistant.toml.",
+    )
+    baseline: str = Field(
+        "current", min_length=1, description="Baseline target; 'current': the current checkpoint."
+    )
+    candidates: list[str] = Field(
+        [], description="Candidate targets; empty: every trained policy except BC."
+    )
+    junit: bool = Field(True, description="Also write a JUnit XML file per candidate.")
+
+
 class RunConfig(Section):
     """Where artifacts go and how stages run."""
 
@@ -371,6 +388,7 @@ class PipelineConfig(Section):
     ingest: IngestConfig = Field(default_factory=IngestConfig)
     offline: OfflineConfig = Field(default_factory=OfflineConfig)
     ope: OPEConfig = Field(default_factory=OPEConfig)
+    gate: GateConfig = Field(default_factory=GateConfig)
 
 
 def _model_at(model: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseModel] | None:

@@ -129,3 +129,23 @@ def test_a_component_equal_to_the_reward_gets_the_values_weighted_estimate(monke
     )
     for method in ("wpdis", "dr", "wdr", "mdr"):
         assert result.components["all"][method]["reliable"] == result.estimates[method]["reliable"]
+
+
+def test_fqe_fit_does_not_mark_the_component_estimates_unreliable(monkeypatch):
+    """A failed FQE fit (TD error above its targets' variance) makes the value's DR/MDR
+    unreliable; the components' control variates are LSTD-Q fits, which FQE does not judge."""
+    _stub_models(monkeypatch)
+    fit = evaluate_module.fit_fqe
+
+    def bad_fit(policy, train, validation, config):
+        result = fit(policy, train, validation, config)
+        result.validation_td_error, result.validation_target_var = 2.0, 1.0
+        return result
+
+    monkeypatch.setattr(evaluate_module, "fit_fqe", bad_fit)
+    data, c = two_step_world(300, seed=3)
+    result = evaluate_target(
+        TARGET, data, np.ones(len(data), bool), CONFIG, None, {"accepted": c[:, 0]}
+    )
+    assert not result.estimates["mdr"]["reliable"] and "FQE" in result.estimates["mdr"]["reason"]
+    assert result.components["accepted"]["mdr"]["reliable"]

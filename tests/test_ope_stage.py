@@ -225,3 +225,26 @@ def test_tuned_dr_interval_contains_drs(ope_artifact):
             assert tuned[f"{kind}_low"] <= dr[f"{kind}_low"]
             assert tuned[f"{kind}_high"] >= dr[f"{kind}_high"]
         assert tuned["ci_low"] <= tuned["value"] <= tuned["ci_high"]
+
+
+def test_the_gate_stage_decides_every_trained_policy_against_the_current_checkpoint(
+    ope_artifact, capsys
+):
+    """The pipeline's last stage reads the ope records: one decision per trained policy but BC,
+    against current:assist-v3, with the default policy's checks, and the exit code of
+    ``rlpipe gate`` is the combined verdict."""
+    config = ope_artifact.parents[2] / "pipeline.toml"
+    code = main(["gate", "--config", str(config)])
+    store = ope_artifact.parents[1]
+    gate_dir = next((store / "gate").iterdir())
+    summary = json.loads((gate_dir / "decision.json").read_text())
+    assert summary["baseline"] == "current:assist-v3"
+    assert set(summary["candidates"]) == {"iql"}  # the fixture trains bc and iql
+    verdict = summary["candidates"]["iql"]["verdict"]
+    assert code == {"ship": 0, "block": 1, "inconclusive": 2}[verdict]
+    decision = json.loads((gate_dir / "decisions" / "iql.json").read_text())
+    assert decision["candidate"] == "iql" and len(decision["checks"]) == 9
+    assert decision["inputs"][0]["name"] == "ope"
+    assert decision["inputs"][0]["fingerprint"] == ope_artifact.name
+    assert (gate_dir / "scorecards" / "iql.html").is_file()
+    assert f"iql              {verdict.upper()}" in capsys.readouterr().out

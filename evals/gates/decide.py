@@ -288,6 +288,8 @@ def _limit(check: GateCheck, threshold: float) -> tuple[str, str, str]:
             f"beyond the {_num(threshold)} margin (a regression)",
             f"the {_num(threshold)} margin",
         )
+    if check.role == "success" and threshold == 0:
+        return ("a significant improvement", "significantly worse (no improvement)", "0")
     if check.role == "success":
         return (
             f"a significant improvement past {_num(threshold)}",
@@ -548,7 +550,14 @@ def decide(
         verdict = "ship"
         reasons += [r.sentence for r in results if r.role == "success" and r.outcome == "pass"]
     return Decision(
-        verdict, reasons, results, notes, policy.name, policy.digest(), candidate, baseline
+        verdict,
+        list(dict.fromkeys(reasons)),
+        results,
+        list(dict.fromkeys(notes)),
+        policy.name,
+        policy.digest(),
+        candidate,
+        baseline,
     )
 
 
@@ -571,6 +580,31 @@ def _holm_success(policy: GatePolicy, results: list[CheckResult]) -> Outcome:
     if success and all(r.outcome == "fail" for r in success):
         return "fail"
     return "inconclusive"
+
+
+def consistency_warning(off_policy: Mapping[str, Any], on_policy: Mapping[str, Any]) -> str | None:
+    """A warning when the baseline's off-policy estimate and its own logged sessions' return
+    disagree beyond both intervals: a biased baseline biases every Δ against it."""
+    try:
+        a_low, a_high = float(off_policy["ci_low"]), float(off_policy["ci_high"])
+        b_low, b_high = float(on_policy["ci_low"]), float(on_policy["ci_high"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    if a_high >= b_low and b_high >= a_low:
+        return None
+    cut = on_policy.get("cut_off_fraction")
+    note = (
+        f"; {cut:.0%} of its sessions were cut off, and the on-policy return counts only their "
+        "logged steps while the off-policy estimators complete them"
+        if isinstance(cut, float) and cut > 0
+        else ""
+    )
+    return (
+        f"the baseline's {off_policy.get('name')} by {off_policy.get('method')} is "
+        f"{float(off_policy['value']):+.4g} [{a_low:+.4g}, {a_high:+.4g}] but its own sessions "
+        f"returned {float(on_policy['value']):+.4g} [{b_low:+.4g}, {b_high:+.4g}]: the intervals "
+        f"do not overlap, so every Δ against this baseline may be biased{note}"
+    )
 
 
 def _finite(value: Any) -> Any:

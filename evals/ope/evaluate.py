@@ -329,6 +329,10 @@ def evaluate_target(
             config.fqe.next_action_samples,
             config.seed,
         )
+        # their control variates are LSTD-Q fits, not FQE: FQE's fit does not bear on them
+        component_diagnostics = {
+            k: v for k, v in diagnostics.items() if not k.startswith("fqe_validation")
+        }
         for k, name in enumerate(names):
             fields = {
                 "reward": rewards[evaluate, k],
@@ -345,7 +349,7 @@ def evaluate_target(
                 "mdr": marginal_dr_estimate(raw, config.fqe.gamma),
             }
             components[name], component_per_episode[name] = estimate_summaries(
-                found, diagnostics, config
+                found, component_diagnostics, config
             )
     return PolicyEvaluation(
         estimates,

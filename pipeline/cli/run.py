@@ -11,6 +11,7 @@ from typing import Any
 
 from pipeline.cli.common import EXIT_FAILED, add_command, config_opt, load, runner_for
 from pipeline.cli.data import print_ingest_summary, print_simulation_summary
+from pipeline.cli.gate import print_gate_summary
 from pipeline.cli.ope import print_ope_summary, print_policy_truth
 from pipeline.cli.train import print_training_summary
 
@@ -48,7 +49,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"[demo] {env} is not set: using a fixed demo anonymisation key", file=sys.stderr)
     runner = runner_for(cfg, None, args.debug)
     train = [stage_name(algo) for algo in cfg.offline.algos]
-    record = runner.run(["simulate", "ingest", *train, "ope"])
+    record = runner.run(["simulate", "ingest", *train, "ope", "gate"])
     if not record.ok:
         failed = next(s for s in record.stages if s.status == "failed")
         print(f"rlpipe demo: stage {failed.name} failed: {failed.error}", file=sys.stderr)
@@ -71,6 +72,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print_ope_summary(
         sim, paths["ope"], {algo: paths[stage_name(algo)] for algo in cfg.offline.algos}
     )
+    print()
+    summary = json.loads((paths["gate"] / "decision.json").read_text())
+    print_gate_summary(summary, paths["gate"])
     print(f"run record: {runner.store.runs_dir / (record.run_id + '.json')}")
     return 0
 

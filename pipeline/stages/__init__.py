@@ -4,9 +4,15 @@ from __future__ import annotations
 
 from pipeline.config import PipelineConfig
 from pipeline.runner import Stage
-from pipeline.stages import ingest, offline, ope, simulate
+from pipeline.stages import gate, ingest, offline, ope, simulate
 
 
 def build_stages(config: PipelineConfig) -> list[Stage]:
     """Every stage of the pipeline for this configuration."""
-    return [simulate.STAGE, ingest.stage(config), *offline.stages(config), ope.stage(config)]
+    return [
+        simulate.STAGE,
+        ingest.stage(config),
+        *offline.stages(config),
+        ope.stage(config),
+        gate.stage(config),
+    ]

@@ -1,0 +1,318 @@
+"""Stage ``gate``: may each candidate replace the baseline? A decision per candidate, on the
+metric records of the stages before it (``evals.gates.decide``).
+
+Inputs are any artifacts with a ``metrics.json`` of metric records (DESIGN.md "Estimates are
+records") whose ``samples`` point at per-unit parquet files (a unit key column ``episode_id``
+or ``prompt_id``, ``value``, and slice columns). Nothing here knows which stage wrote them.
+Written per candidate: ``decisions/<candidate>.json`` (the decision record, versioned),
+``scorecards/<candidate>.html`` (self-contained) and ``junit/<candidate>.xml``; and
+``decision.json`` with every candidate's verdict and exit code (0 ship, 1 block,
+2 inconclusive). A blocked candidate is a finished stage, not a failed one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tomllib
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+from xml.sax.saxutils import escape, quoteattr
+
+import pyarrow.parquet as pq
+from pydantic import ValidationError
+
+from evals.gates.decide import (
+    EXIT_CODES,
+    Decision,
+    Measurement,
+    UnitValues,
+    consistency_warning,
+    decide,
+)
+from evals.gates.policy import GateCheck, GatePolicy
+from evals.report.scorecard import write_scorecard
+from pipeline.config import ConfigError, GateConfig, PipelineConfig, format_validation_error
+from pipeline.runner import Stage, StageContext
+
+DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "gates" / "assistant.toml"
+UNIT_KEYS = ("episode_id", "prompt_id", "unit_id")
+RECORDS_FILE = "metrics.json"
+CURRENT_PREFIX = "current:"
+
+
+def policy_path(path: str | Path | None) -> Path:
+    """The gate policy file: ``path``, or the shipped default for the simulated assistant."""
+    return DEFAULT_POLICY if path is None else Path(path)
+
+
+def load_gate_policy(path: str | Path | None) -> GatePolicy:
+    """Read and validate a gate policy TOML; a ConfigError naming the file and key otherwise."""
+    source = policy_path(path)
+    try:
+        with open(source, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{source}: gate policy file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    try:
+        return GatePolicy.model_validate(data)
+    except ValidationError as exc:
+        message = format_validation_error(exc, str(source), GatePolicy)
+        raise ConfigError(message.replace("invalid configuration", "invalid gate policy")) from None
+
+
+def policy_file_digest(path: str | Path | None) -> str:
+    """SHA-256 of the policy file's bytes (enters the stage's fingerprint)."""
+    source = policy_path(path)
+    if not source.is_file():
+        raise ConfigError(f"{source}: gate policy file not found")
+    return hashlib.sha256(source.read_bytes()).hexdigest()
+
+
+class RecordIndex:
+    """Metric records of one or more artifact directories, found by target and check."""
+
+    def __init__(self, directories: Iterable[Path]) -> None:
+        self.entries: list[tuple[Path, dict[str, Any]]] = []
+        self.directories = [Path(d) for d in directories]
+        for directory in self.directories:
+            path = directory / RECORDS_FILE
+            if not path.is_file():
+                raise ConfigError(f"{directory}: no {RECORDS_FILE} of metric records")
+            try:
+                records = json.loads(path.read_text())
+            except json.JSONDecodeError as exc:
+                raise ConfigError(f"{path}: not valid JSON: {exc}") from None
+            if not isinstance(records, list):
+                raise ConfigError(f"{path}: expected a list of metric records")
+            for i, record in enumerate(records):
+                if not isinstance(record, dict) or "name" not in record or "target" not in record:
+                    raise ConfigError(f"{path}: record {i} has no 'name' or 'target'")
+                self.entries.append((directory, record))
+
+    @property
+    def targets(self) -> list[str]:
+        return sorted({str(r["target"]) for _, r in self.entries})
+
+    def matching(self, target: str, check: GateCheck) -> list[tuple[Path, dict[str, Any]]]:
+        """Overall (unsliced) records of ``check.metric`` for ``target`` by the check's
+        estimator (the record method before '+'); on-policy records only when asked for."""
+        found = []
+        for directory, record in self.entries:
+            if record["target"] != target or record["name"] != check.metric:
+                continue
+            if record.get("slice"):
+                continue
+            method = str(record.get("method", "")).split("+", 1)[0]
+            if check.estimator is not None and method != check.estimator:
+                continue
+            if check.estimator is None and method.startswith("on_policy"):
+                continue
+            found.append((directory, record))
+        return found
+
+    def lookup(self, target: str, check: GateCheck) -> Measurement | None:
+        """The one record ``check`` names for ``target`` with its per-unit values, or None."""
+        found = self.matching(target, check)
+        if len(found) > 1:
+            methods = sorted(str(r.get("method")) for _, r in found)
+            raise ConfigError(
+                f"gate check {check.name!r}: {len(found)} records of {check.metric!r} for "
+                f"{target!r} ({', '.join(methods)}); set 'estimator' to choose one"
+            )
+        if not found:
+            return None
+        directory, record = found[0]
+        samples = record.get("samples")
+        return Measurement(record, read_units(directory / samples) if samples else None)
+
+    def on_policy(self, target: str, metric: str) -> dict[str, Any] | None:
+        for _, record in self.entries:
+            method = str(record.get("method", ""))
+            if record["target"] == target and record["name"] == metric:
+                if method.startswith("on_policy") and not record.get("slice"):
+                    return record
+        return None
+
+
+def read_units(path: Path) -> UnitValues:
+    """Per-unit values: the unit key column, ``value``, every other column a slice key."""
+    if not path.is_file():
+        raise ConfigError(f"{path}: the per-unit samples a metric record points at are missing")
+    table = pq.read_table(path)
+    key = next((k for k in UNIT_KEYS if k in table.column_names), None)
+    if key is None or "value" not in table.column_names:
+        raise ConfigError(f"{path}: needs a unit key column ({', '.join(UNIT_KEYS)}) and 'value'")
+    columns = {
+        name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names
+    }
+    slices = {k: v.astype(str) for k, v in columns.items() if k not in (key, "value")}
+    return UnitValues(columns[key].astype(str), columns["value"].astype(float), slices)
+
+
+def gate_one(policy: GatePolicy, index: RecordIndex, candidate: str, baseline: str) -> Decision:
+    """The decision for ``candidate`` against ``baseline``; a warning when the baseline's
+    off-policy value disagrees with its own on-policy return beyond both intervals."""
+    for name in (candidate, baseline):
+        if name not in index.targets:
+            raise ConfigError(
+                f"no metric records for {name!r}; targets with records: " + ", ".join(index.targets)
+            )
+    warnings = []
+    for check in policy.checks:
+        if check.role in ("success", "guardrail"):
+            measured = index.lookup(baseline, check)
+            on_policy = index.on_policy(baseline, check.metric)
+            if measured is not None and on_policy is not None:
+                warning = consistency_warning(measured.record, on_policy)
+                if warning and warning not in warnings:
+                    warnings.append(warning)
+    return decide(policy, index.lookup, candidate, baseline, warnings=warnings)
+
+
+def decision_record(
+    decision: Decision, index: RecordIndex, inputs: dict[str, str], policy_file: Path
+) -> dict[str, Any]:
+    """``Decision.to_dict()`` with the input artifacts, the policy file, and the diagnostics
+    (the warnings of the records the checks used)."""
+    record = decision.to_dict()
+    record["inputs"] = [
+        {"name": name, "fingerprint": fp, "path": str(path)}
+        for (name, fp), path in zip(inputs.items(), index.directories, strict=False)
+    ]
+    record["policy_file"] = str(policy_file)
+    record["policy_file_sha256"] = hashlib.sha256(policy_file.read_bytes()).hexdigest()
+    reasons = {
+        str(r.get("reason"))
+        for c in decision.checks
+        for r in c.records.values()
+        if r.get("reliable") is False and r.get("reason")
+    }
+    record["diagnostics"] = sorted(reasons)
+    return record
+
+
+def junit_xml(record: dict[str, Any]) -> str:
+    """The checks as one JUnit test suite: a failure per failing check, a skip per
+    inconclusive or skipped one, for CI systems that read JUnit."""
+    checks = record["checks"]
+    suite = f"gate {record['candidate']} vs {record['baseline']}"
+    failures = sum(c["outcome"] == "fail" and c["severity"] == "fail" for c in checks)
+    skipped = sum(c["outcome"] in ("inconclusive", "skipped") for c in checks)
+    lines = [
+        '<?xml version="1.0" encoding="UTF-8"?>',
+        f'<testsuite name={quoteattr(suite)} tests="{len(checks)}" '
+        f'failures="{failures}" skipped="{skipped}">',
+    ]
+    for c in checks:
+        lines.append(f"  <testcase classname={quoteattr(c['area'])} name={quoteattr(c['name'])}>")
+        if c["outcome"] == "fail" and c["severity"] == "fail":
+            lines.append(f"    <failure message={quoteattr(c['sentence'])}/>")
+        elif c["outcome"] in ("inconclusive", "skipped"):
+            lines.append(f"    <skipped message={quoteattr(c['sentence'])}/>")
+        lines.append(f"    <system-out>{escape(c['sentence'])}</system-out>")
+        lines.append("  </testcase>")
+    lines.append("</testsuite>")
+    return "\n".join(lines) + "\n"
+
+
+def write_decision(out: Path, name: str, record: dict[str, Any], junit: bool) -> dict[str, str]:
+    """decision, scorecard (and JUnit) files for one candidate; their paths relative to out."""
+    paths = {"decision": f"decisions/{name}.json", "scorecard": f"scorecards/{name}.html"}
+    (out / "decisions").mkdir(parents=True, exist_ok=True)
+    (out / paths["decision"]).write_text(json.dumps(record, indent=2, allow_nan=False) + "\n")
+    write_scorecard(record, out / paths["scorecard"])
+    if junit:
+        paths["junit"] = f"junit/{name}.xml"
+        (out / "junit").mkdir(parents=True, exist_ok=True)
+        (out / paths["junit"]).write_text(junit_xml(record))
+    return paths
+
+
+def safe_name(target: str) -> str:
+    """A file name for a target name (``current:assist-v3`` → ``current_assist-v3``)."""
+    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in target)
+
+
+def run_gate(
+    record_dirs: Sequence[Path],
+    inputs: dict[str, str],
+    candidates: Sequence[str],
+    baseline: str,
+    policy_file: str | Path | None,
+    out: Path,
+    junit: bool = True,
+) -> dict[str, Any]:
+    """Decide every candidate against the baseline and write the outputs into ``out``."""
+    policy = load_gate_policy(policy_file)
+    index = RecordIndex(record_dirs)
+    summary: dict[str, Any] = {
+        "baseline": baseline,
+        "policy": policy.name,
+        "policy_digest": policy.digest(),
+        "candidates": {},
+    }
+    for candidate in candidates:
+        decision = gate_one(policy, index, candidate, baseline)
+        record = decision_record(decision, index, inputs, policy_path(policy_file))
+        paths = write_decision(out, safe_name(candidate), record, junit)
+        summary["candidates"][candidate] = {
+            "verdict": decision.verdict,
+            "exit_code": decision.exit_code,
+            "reasons": decision.reasons,
+            **paths,
+        }
+    (out / "decision.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def resolve_baseline(baseline: str, targets: Sequence[str]) -> str:
+    """``current`` names the current logging checkpoint's target (``current:<name>``)."""
+    if baseline != "current":
+        return baseline
+    current = [t for t in targets if t.startswith(CURRENT_PREFIX)]
+    if len(current) != 1:
+        raise ConfigError(f"[gate].baseline = 'current': {len(current)} current checkpoint targets")
+    return current[0]
+
+
+def default_candidates(targets: Sequence[str], baseline: str) -> list[str]:
+    """Every trained policy but BC (the behaviour estimate) and the baseline."""
+    return [t for t in targets if t not in (baseline, "bc") and not t.startswith(CURRENT_PREFIX)]
+
+
+def combined_exit_code(verdicts: Iterable[str]) -> int:
+    """0 when every candidate ships, 1 when any is blocked, else 2 (some inconclusive)."""
+    verdicts = list(verdicts)
+    if "block" in verdicts:
+        return EXIT_CODES["block"]
+    if "inconclusive" in verdicts:
+        return EXIT_CODES["inconclusive"]
+    return EXIT_CODES["ship"]
+
+
+def _run(ctx: StageContext) -> None:
+    config: GateConfig = ctx.config
+    index = RecordIndex([ctx.inputs["ope"]])
+    baseline = resolve_baseline(config.baseline, index.targets)
+    candidates = config.candidates or default_candidates(index.targets, baseline)
+    inputs = {"ope": ctx.input_manifests["ope"]["fingerprint"]}
+    ctx.manifest.update(
+        run_gate(
+            [ctx.inputs["ope"]], inputs, candidates, baseline, config.policy, ctx.out, config.junit
+        )
+    )
+
+
+def stage(config: PipelineConfig) -> Stage:
+    return Stage(
+        name="gate",
+        section="gate",
+        inputs=("ope",),
+        fn=_run,
+        description="Ship/block/inconclusive per candidate against the current checkpoint.",
+        external_inputs=lambda section: {"gate_policy": policy_file_digest(section.policy)},
+    )

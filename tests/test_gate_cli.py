@@ -1,0 +1,157 @@
+"""``rlpipe gate --records``: any artifact with metric records and per-unit samples is a valid
+input; the exit code is the decision (0 ship, 1 block, 2 inconclusive or a bad policy)."""
+
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.cli import main
+
+N = 300
+
+
+def write_records(directory: Path, metrics: dict[str, dict[str, np.ndarray]]) -> Path:
+    """metrics.json + per_unit parquet for {target: {metric: per-prompt values}}, keyed by
+    prompt_id like an LM evaluation would be, with a task_type slice."""
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / "per_unit").mkdir(exist_ok=True)
+    records = []
+    task = np.where(np.arange(N) % 3 == 0, "math", "code")
+    for target, by_metric in metrics.items():
+        for metric, values in by_metric.items():
+            path = f"per_unit/{target}__{metric}.parquet"
+            table = {"prompt_id": [f"p{i}" for i in range(N)], "value": values, "task_type": task}
+            pq.write_table(pa.table(table), directory / path)
+            records.append(
+                {
+                    "name": metric,
+                    "value": float(np.mean(values)),
+                    "method": "mean",
+                    "n": N,
+                    "slice": {},
+                    "higher_is_better": metric != "latency_ms",
+                    "target": target,
+                    "samples": path,
+                }
+            )
+    (directory / "metrics.json").write_text(json.dumps(records))
+    (directory / "manifest.json").write_text(json.dumps({"fingerprint": "f" * 20}))
+    return directory
+
+
+POLICY = """
+version = 1
+name = "lm"
+[[checks]]
+name = "pass rate improves"
+metric = "pass_rate"
+role = "success"
+area = "Quality"
+[[checks]]
+name = "latency holds"
+metric = "latency_ms"
+role = "guardrail"
+area = "Systems"
+margin = 0.10
+margin_kind = "relative"
+"""
+
+
+@pytest.fixture
+def records(tmp_path):
+    rng = np.random.default_rng(0)
+    solved = rng.random(N)
+    latency = rng.lognormal(np.log(500), 0.3, N)
+
+    def make(pass_share: float, latency_factor: float) -> dict[str, np.ndarray]:
+        return {
+            "pass_rate": (solved < pass_share).astype(float),
+            "latency_ms": latency * latency_factor,
+        }
+
+    metrics = {
+        "base": make(0.5, 1.0),
+        "better": make(0.7, 1.02),
+        "slower": make(0.7, 1.5),
+        "same": make(0.5, 1.0),
+    }
+    policy = tmp_path / "gates.toml"
+    policy.write_text(POLICY)
+    return write_records(tmp_path / "eval", metrics), policy
+
+
+def gate(records, policy, out, *candidates, extra=()) -> int:
+    argv = ["gate", "--records", str(records), "--policy", str(policy), "--baseline", "base"]
+    for c in candidates:
+        argv += ["--candidate", c]
+    return main([*argv, "--out", str(out), *extra])
+
+
+def test_ship_block_and_inconclusive_exit_codes(records, tmp_path, capsys):
+    data, policy = records
+    assert gate(data, policy, tmp_path / "ship", "better") == 0
+    assert gate(data, policy, tmp_path / "block", "slower") == 1
+    assert gate(data, policy, tmp_path / "same", "same") == 2
+    out = capsys.readouterr().out
+    assert "BETTER" not in out and "SHIP" in out and "BLOCK" in out and "INCONCLUSIVE" in out
+    decision = json.loads((tmp_path / "block" / "decisions" / "slower.json").read_text())
+    assert decision["verdict"] == "block" and decision["exit_code"] == 1
+    latency = next(c for c in decision["checks"] if c["name"] == "latency holds")
+    assert latency["outcome"] == "fail" and latency["comparison"]["paired"]
+    assert "regression" in latency["sentence"]
+    assert decision["inputs"][0]["fingerprint"] == "f" * 20
+    assert len(decision["policy_file_sha256"]) == 64
+    assert (tmp_path / "block" / "scorecards" / "slower.html").read_text().count("BLOCK") >= 1
+    junit = ET.parse(tmp_path / "block" / "junit" / "slower.xml").getroot()
+    assert junit.get("failures") == "1" and junit.get("tests") == "2"
+
+
+def test_several_candidates_exit_with_the_worst_verdict(records, tmp_path):
+    data, policy = records
+    assert gate(data, policy, tmp_path / "two", "better", "slower") == 1
+    summary = json.loads((tmp_path / "two" / "decision.json").read_text())
+    assert {k: v["verdict"] for k, v in summary["candidates"].items()} == {
+        "better": "ship",
+        "slower": "block",
+    }
+
+
+def test_a_missing_required_metric_is_inconclusive(records, tmp_path):
+    data, policy = records
+    policy.write_text(
+        POLICY + '[[checks]]\nname = "tool use"\nmetric = "tool_calls"\nrole = "guardrail"\n'
+    )
+    assert gate(data, policy, tmp_path / "missing", "better") == 2
+    decision = json.loads((tmp_path / "missing" / "decisions" / "better.json").read_text())
+    assert "tool_calls: no record for the candidate" in " ".join(decision["reasons"])
+
+
+def test_a_malformed_policy_names_the_key_exits_2_and_writes_nothing(records, tmp_path, capsys):
+    data, policy = records
+    policy.write_text(POLICY.replace("margin = 0.10", "margin = -0.1"))
+    out = tmp_path / "bad"
+    assert gate(data, policy, out, "better") == 2
+    err = capsys.readouterr().err
+    assert "checks.1.margin" in err and str(policy) in err and "Traceback" not in err
+    assert not out.exists()
+    policy.write_text(POLICY.replace('role = "guardrail"', 'role = "gaurdrail"'))
+    assert gate(data, policy, out, "better") == 2
+    assert "checks.1.role" in capsys.readouterr().err and not out.exists()
+
+
+def test_unknown_targets_and_missing_records_are_one_line_errors(records, tmp_path, capsys):
+    data, policy = records
+    assert gate(data, policy, tmp_path / "x", "nobody") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "rlpipe: no metric records for 'nobody'; targets with records: base, better, same, slower"
+    ]
+    assert main(["gate", "--records", str(tmp_path / "nothing"), "--out", str(tmp_path / "y")]) == 2
+    assert "no metrics.json" in capsys.readouterr().err
