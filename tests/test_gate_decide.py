@@ -274,6 +274,31 @@ def test_drift_of_an_action_distribution_by_psi():
     assert decision.verdict == "ship" and "drifted" in decision.warnings[0]
 
 
+def test_drift_hidden_in_one_slice_fails_the_drift_check_with_slices():
+    """Overall the shares hardly move; on rust sessions the candidate shows 90% instead of 50%."""
+    rec = {"name": "action_distribution", "value": 0.0, "categories": ["silent", "show"]}
+
+    def side(overall, rust):
+        return Measurement(
+            {**rec, "distribution": overall},
+            sliced={"language": {"rust": {**rec, "distribution": rust}, "go": {**rec}}},
+        )
+
+    base = side([0.5, 0.5], [0.5, 0.5])
+    base.sliced["language"]["go"]["distribution"] = [0.4, 0.6]
+    cand = side([0.46, 0.54], [0.1, 0.9])
+    cand.sliced["language"]["go"]["distribution"] = [0.4, 0.6]
+    table = {("c", "action_distribution"): cand, ("b", "action_distribution"): base}
+    check = GateCheck(name="d", metric="action_distribution", role="drift", area="Behaviour")
+    assert decide(policy(check), lookup_from(table), "c", "b").verdict == "ship"
+    sliced = check.model_copy(update={"slices": ["language"]})
+    decision = decide(policy(sliced), lookup_from(table), "c", "b")
+    assert decision.verdict == "block"
+    outcomes = {(s.key, s.value): s.outcome for s in decision.checks[0].slices}
+    assert outcomes == {("language", "go"): "pass", ("language", "rust"): "fail"}
+    assert "[language=rust] drifted" in decision.reasons[0]
+
+
 def test_the_policy_refuses_incoherent_checks_and_hashes_what_it_decided_under():
     with pytest.raises(ValidationError, match="two checks are named 'reward'"):
         policy(REWARD, REWARD)

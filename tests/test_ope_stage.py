@@ -110,12 +110,18 @@ def test_the_current_checkpoint_has_an_on_policy_value_from_its_own_sessions(ope
 
 def test_every_target_has_its_action_distribution_on_the_held_out_states(ope_artifact):
     records = json.loads((ope_artifact / "metrics.json").read_text())
-    dists = {r["target"]: r for r in records if r["name"] == "action_distribution"}
-    assert {"bc", "iql"} <= set(dists) and any(t.startswith("current:") for t in dists)
-    for r in dists.values():
+    dists = [r for r in records if r["name"] == "action_distribution"]
+    overall = {r["target"]: r for r in dists if not r["slice"]}
+    assert {"bc", "iql"} <= set(overall) and any(t.startswith("current:") for t in overall)
+    for r in dists:
         assert sum(r["distribution"]) == pytest.approx(1.0)
         assert r["categories"][0] == "silent"
         assert r["value"] == pytest.approx(1.0 - r["distribution"][0])
+    for target, r in overall.items():
+        by_language = [d for d in dists if d["target"] == target and "language" in d["slice"]]
+        assert sum(d["n"] for d in by_language) == r["n"]
+        mixed = sum(np.array(d["distribution"]) * d["n"] for d in by_language) / r["n"]
+        np.testing.assert_allclose(mixed, r["distribution"], atol=1e-9)
 
 
 def test_the_current_checkpoint_is_the_one_that_logged_last(ope_artifact):

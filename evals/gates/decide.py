@@ -26,6 +26,7 @@ from evals.gates.drift import (
     DriftThresholds,
     drift_outcome,
     jensen_shannon_divergence,
+    ks_statistic,
     population_stability_index,
     psi_continuous,
 )
@@ -71,10 +72,12 @@ class UnitValues:
 
 @dataclass(frozen=True)
 class Measurement:
-    """A metric record and, when the record points at them, its per-unit values."""
+    """A metric record, its per-unit values when the record points at them, and the same
+    metric's per-slice records (slice key → slice value → record) where there are some."""
 
     record: Mapping[str, Any]
     units: UnitValues | None = None
+    sliced: Mapping[str, Mapping[str, Mapping[str, Any]]] = field(default_factory=dict)
 
 
 @dataclass
@@ -454,52 +457,90 @@ def _evaluate_slices(
     return results
 
 
+def drift_between(candidate: Measurement, baseline: Measurement) -> tuple[float, str] | None:
+    """(PSI, what moved) between two measurements: of the records' ``distribution`` shares
+    (with Jensen–Shannon beside it), else of the per-unit values over the baseline's deciles
+    (with the two-sample KS statistic); None when neither is there to compare."""
+    cd, bd = candidate.record.get("distribution"), baseline.record.get("distribution")
+    if cd is not None and bd is not None:
+        if len(cd) != len(bd):
+            raise ValueError(f"the distributions have {len(cd)} and {len(bd)} categories")
+        psi = population_stability_index(bd, cd)
+        js = jensen_shannon_divergence(bd, cd)
+        names = candidate.record.get("categories") or [str(i) for i in range(len(cd))]
+        moved = max(range(len(cd)), key=lambda i: abs(float(cd[i]) - float(bd[i])))
+        return psi, (
+            f"PSI {psi:.3f}, JS {js:.3f} bits; most moved: {names[moved]} "
+            f"{float(bd[moved]):.1%} → {float(cd[moved]):.1%}"
+        )
+    if candidate.units is not None and baseline.units is not None:
+        psi = psi_continuous(baseline.units.values, candidate.units.values)
+        ks, p = ks_statistic(baseline.units.values, candidate.units.values)
+        return psi, (
+            f"PSI {psi:.3f} over the baseline's deciles of the per-unit values, "
+            f"KS {ks:.3f} (p = {p:.2g})"
+        )
+    return None
+
+
 def _evaluate_drift(
     check: GateCheck,
     candidate: Measurement,
     baseline: Measurement | None,
     result: CheckResult,
 ) -> CheckResult:
-    """PSI of the two records' ``distribution`` shares (with JS beside it), or of the per-unit
-    values over the baseline's quantile bins when the records carry no distribution."""
+    """Drift of the candidate's behaviour from the baseline's (:func:`drift_between`), overall
+    and, for every slice value both sides have a record of, per slice: fail at or above
+    ``fail_at``, warn at or above ``warn_at``."""
     assert baseline is not None
     thresholds = DriftThresholds(warn=check.warn_at, fail=check.fail_at)
-    cd, bd = candidate.record.get("distribution"), baseline.record.get("distribution")
-    if cd is not None and bd is not None:
-        if len(cd) != len(bd):
-            result.sentence = (
-                f"{_label(check)}: the distributions have {len(cd)} and {len(bd)} categories."
-            )
-            return result
-        psi = population_stability_index(bd, cd)
-        js = jensen_shannon_divergence(bd, cd)
-        names = candidate.record.get("categories") or [str(i) for i in range(len(cd))]
-        moved = max(range(len(cd)), key=lambda i: abs(float(cd[i]) - float(bd[i])))
-        what = (
-            f"PSI {psi:.3f}, JS {js:.3f} bits; most moved: {names[moved]} "
-            f"{float(bd[moved]):.1%} → {float(cd[moved]):.1%}"
-        )
-    elif candidate.units is not None and baseline.units is not None:
-        psi = psi_continuous(baseline.units.values, candidate.units.values)
-        what = f"PSI {psi:.3f} over the baseline's deciles of the per-unit values"
-    else:
+    try:
+        found = drift_between(candidate, baseline)
+    except ValueError as exc:
+        result.sentence = f"{_label(check)}: {exc}."
+        return result
+    if found is None:
         result.sentence = f"{_label(check)}: neither distributions nor per-unit samples to compare."
         return result
-    level = drift_outcome(psi, thresholds)
-    result.comparison = None
+    psi, what = found
     result.candidate_value, result.baseline_value = psi, 0.0
     result.margin = check.fail_at
-    if level == "fail":
+    level = drift_outcome(psi, thresholds)
+    result.outcome = "fail" if level == "fail" else "pass"
+    result.sentence = _drift_sentence(check, level, what)
+    if level == "warn":
+        result.warnings.append(result.sentence)
+    for key in check.slices:
+        for value, record in sorted(candidate.sliced.get(key, {}).items()):
+            other = baseline.sliced.get(key, {}).get(value)
+            where = f" [{key}={value}]"
+            if other is None:
+                result.slices.append(
+                    SliceResult(key, value, "skipped", f"{_label(check, where)}: no baseline.")
+                )
+                continue
+            psi_s, what_s = drift_between(Measurement(record), Measurement(other)) or (0.0, "")
+            level_s = drift_outcome(psi_s, thresholds)
+            sentence = _drift_sentence(check, level_s, what_s, where)
+            outcome: Outcome = "fail" if level_s == "fail" else "pass"
+            result.slices.append(SliceResult(key, value, outcome, sentence))
+            if level_s == "warn":
+                result.warnings.append(sentence)
+    failed = [s for s in result.slices if s.outcome == "fail"]
+    if failed:
+        if result.outcome != "fail":
+            result.sentence += " " + " ".join(s.sentence for s in failed)
         result.outcome = "fail"
-        result.sentence = f"{_label(check)} drifted: {what} (fail at {check.fail_at:g})."
-    elif level == "warn":
-        result.outcome = "pass"
-        result.warnings.append(f"{_label(check)} drifted: {what} (warn at {check.warn_at:g}).")
-        result.sentence = f"{_label(check)}: {what}: above the warning level {check.warn_at:g}."
-    else:
-        result.outcome = "pass"
-        result.sentence = f"{_label(check)}: {what}: no drift past {check.warn_at:g}."
     return result
+
+
+def _drift_sentence(check: GateCheck, level: str, what: str, where: str = "") -> str:
+    label = _label(check, where)
+    if level == "fail":
+        return f"{label} drifted: {what} (fail at {check.fail_at:g})."
+    if level == "warn":
+        return f"{label} drifted: {what} (warn at {check.warn_at:g})."
+    return f"{label}: {what}: no drift past {check.warn_at:g}."
 
 
 # ---- the decision ----------------------------------------------------------------------------

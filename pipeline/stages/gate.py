@@ -127,7 +127,20 @@ class RecordIndex:
             return None
         directory, record = found[0]
         samples = record.get("samples")
-        return Measurement(record, read_units(directory / samples) if samples else None)
+        units = read_units(directory / samples) if samples else None
+        return Measurement(record, units, self.sliced(directory, record))
+
+    def sliced(self, directory: Path, overall: dict[str, Any]) -> dict[str, dict[str, dict]]:
+        """The records of the same metric, method and target on one slice value each."""
+        out: dict[str, dict[str, Any]] = {}
+        for d, record in self.entries:
+            where = record.get("slice") or {}
+            if d != directory or len(where) != 1:
+                continue
+            if all(record.get(k) == overall.get(k) for k in ("name", "target", "method")):
+                ((key, value),) = where.items()
+                out.setdefault(str(key), {})[str(value)] = record
+        return out
 
     def on_policy(self, target: str, metric: str) -> dict[str, Any] | None:
         for _, record in self.entries:

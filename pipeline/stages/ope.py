@@ -192,24 +192,49 @@ def on_policy_record(
     }
 
 
-def action_distribution_record(
+def action_distribution_records(
     target: str, fingerprint: str, policy, data: Transitions, silent_action: int | None
-) -> dict[str, Any] | None:
+) -> list[dict[str, Any]]:
     """The target's mean action distribution over the held-out states (the drift monitors'
-    input): shares per action, and as ``value`` the share of steps it would show something."""
+    input), overall and on every slice value's states: shares per action, and as ``value``
+    the share of steps it would show something."""
     if not data.action_space.discrete:
-        return None
-    shares = np.asarray(policy.action_probs(data.obs), np.float64).mean(0)
-    names = ["silent" if a == silent_action else f"action {a}" for a in range(data.action_space.n)]
-    show = 1.0 - float(shares[silent_action]) if silent_action is not None else float("nan")
+        return []
+    probs = np.asarray(policy.action_probs(data.obs), np.float64)
+    n = data.action_space.n
+    records = [_action_record(target, fingerprint, probs, {}, n, silent_action)]
+    for key, values in data.info.items():
+        if not key.startswith(SLICE_PREFIX):
+            continue
+        values = np.asarray(values).astype(str)
+        for value in sorted(set(values)):
+            where = {key.removeprefix(SLICE_PREFIX): value}
+            rows = values == value
+            records.append(
+                _action_record(target, fingerprint, probs[rows], where, n, silent_action)
+            )
+    return records
+
+
+def _action_record(
+    target: str,
+    fingerprint: str,
+    probs: np.ndarray,
+    where: dict[str, str],
+    n_actions: int,
+    silent_action: int | None,
+) -> dict[str, Any]:
+    shares = probs.mean(0)
+    names = ["silent" if a == silent_action else f"action {a}" for a in range(n_actions)]
+    show = 1.0 - float(shares[silent_action]) if silent_action is not None else None
     return {
         "name": "action_distribution",
         "value": show,
         "distribution": shares.tolist(),
         "categories": names,
         "method": "mean_action_probs",
-        "n": len(data),
-        "slice": {},
+        "n": len(probs),
+        "slice": where,
         "higher_is_better": None,
         "policy": fingerprint,
         "target": target,
@@ -423,9 +448,7 @@ def run_ope(
                     {"episode_id": units, "value": values.astype(np.float64), **slices}
                 )
                 pq.write_table(table, out / "per_unit" / f"{name}__{prefix}{method}.parquet")
-        actions = action_distribution_record(name, fingerprint, policy, held_out, silent)
-        if actions is not None:
-            records.append(actions)
+        records += action_distribution_records(name, fingerprint, policy, held_out, silent)
         results[name] = {
             "policy": fingerprint,
             "estimates": evaluation.estimates,
