@@ -237,3 +237,53 @@ def test_targets_evaluated_in_worker_processes_give_the_same_estimates():
     for a, b in zip(alone, pooled, strict=True):
         assert a.estimates == b.estimates
         assert all(np.array_equal(a.per_episode[k], b.per_episode[k]) for k in a.per_episode)
+
+
+# ---- DM's interval is not a confidence interval ----------------------------------------------
+
+
+def test_dm_with_a_wrong_fixed_model_misses_the_truth_and_its_record_says_so(monkeypatch):
+    """The chain's 3-step value is 1 + γ + γ² = 2.71; a value model that is 10% too high gives
+    DM a tight bootstrap interval that misses it (the bootstrap holds the model fixed). The
+    record carries ``reliable = false`` with the reason, and a gate check on DM cannot decide;
+    DR, unbiased whatever the model, still covers the truth."""
+    from evals.gates.decide import Measurement, UnitValues, decide
+    from evals.gates.policy import GateCheck, GatePolicy
+
+    horizon, data = 3, chain(400, 3, seed=6, noise=1.0)
+    truth = 1 + GAMMA + GAMMA**2
+    fit, _ = exact_fqe(horizon)
+
+    def wrong(policy, train, validation, config):
+        result = fit(policy, train, validation, config)
+        exact = result.q_values
+        result.q_values = lambda obs: 1.1 * exact(obs)
+        return result
+
+    monkeypatch.setattr(evaluate_module, "fit_fqe", wrong)
+    monkeypatch.setattr(evaluate_module, "fit_state_ratio", unit_state_ratio)
+    config = CONFIG.model_copy(update={"time_limit_is_terminal": True, "resamples": 400})
+    result = evaluate_target(Policy([1 / 3] * 3), data, np.ones(len(data), bool), config)
+    dm, dr = result.estimates["dm"], result.estimates["dr"]
+    assert dm["value"] == pytest.approx(1.1 * truth)
+    assert not dm["ci_low"] <= truth <= dm["ci_high"]
+    assert dr["ci_low"] <= truth <= dr["ci_high"]
+    records = {r["method"].split("+")[0]: r for r in metric_records("t", "fp", result, 0.95)}
+    assert records["dm"]["reliable"] is False and records["dm"]["reason"] == DM_INTERVAL_REASON
+    assert records["dr"]["reliable"] is True
+
+    keys = np.array([f"ep-{e:04d}" for e in range(400)])
+    table = {
+        (name, "policy_value"): Measurement(
+            records["dm"], UnitValues(keys, result.per_episode["dm"] + shift)
+        )
+        for name, shift in (("cand", 0.1), ("base", 0.0))
+    }
+    check = GateCheck(name="dm", metric="policy_value", estimator="dm", role="guardrail")
+    decision = decide(
+        GatePolicy(checks=[check], resamples=200),
+        lambda t, c: table.get((t, c.metric)),
+        "cand",
+        "base",
+    )
+    assert decision.verdict == "inconclusive" and "not reliable" in decision.reasons[0]
