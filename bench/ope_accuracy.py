@@ -257,7 +257,14 @@ def refit_draw(world, sessions: int, draw: int):
 
 
 def end_to_end_calibration(
-    policies, truth, world, draws: int, sessions: int, config, log: Path | None = None
+    policies,
+    truth,
+    world,
+    draws: int,
+    sessions: int,
+    config,
+    log: Path | None = None,
+    start: int = 0,
 ) -> list:
     """The ope stage's estimator as a user runs it, on ``draws`` fresh logs: FQE and the state
     ratios refitted and cross-fitted on each (``evaluate_targets``, the stage's own code), then
@@ -266,7 +273,8 @@ def end_to_end_calibration(
     table is printed after 10 and 25 draws too, so a long run reports as it goes. Returns the
     lines of targets missed: coverage outside 90–99% for records that claim a confidence
     interval (reliable). With ``log``, every draw's records and diagnostics are appended to it
-    as JSON lines (to choose the ``[ope.trust]`` thresholds by these numbers)."""
+    as JSON lines (to choose the ``[ope.trust]`` thresholds by these numbers); ``start`` is the
+    first draw's index, so a later run adds new fresh logs to the same log file."""
     import json
 
     from evals.ope.evaluate import ESTIMATORS
@@ -274,9 +282,9 @@ def end_to_end_calibration(
 
     targets = {name: (policies[name], name) for name in REFIT_TARGETS}
     rows: dict[str, dict[str, list]] = {n: {m: [] for m in ESTIMATORS} for n in targets}
-    start = time.perf_counter()
+    began = time.perf_counter()
     missed: list[str] = []
-    for draw in range(draws):
+    for done, draw in enumerate(range(start, start + draws), start=1):
         data, evaluated = refit_draw(world, sessions, draw)
         for name, result in zip(
             targets, evaluate_targets(targets, data, evaluated, config), strict=True
@@ -289,9 +297,43 @@ def end_to_end_calibration(
                 line |= {"estimates": result.estimates, "diagnostics": result.diagnostics}
                 with open(log, "a") as fh:
                     fh.write(json.dumps(line, default=float) + "\n")
-        print(f"draw {draw + 1}/{draws} ({time.perf_counter() - start:.0f}s)", flush=True)
-        if draw + 1 in (10, 25) or draw + 1 == draws:
-            missed = calibration_table(rows, truth, draw + 1, sessions, config)
+        print(f"draw {done}/{draws} ({time.perf_counter() - began:.0f}s)", flush=True)
+        if done in (10, 25) or done == draws:
+            missed = calibration_table(rows, truth, done, sessions, config)
+    return missed
+
+
+def summarise_refit_log(log: Path, sessions: int, config) -> list[str]:
+    """The end-to-end table of every draw in ``log`` (several runs appended), each record's
+    reliability recomputed from its diagnostics under ``config.trust``; the missed targets."""
+    import json
+
+    from evals.ope.diagnostics import reliability
+    from evals.ope.evaluate import ESTIMATORS
+
+    rows: dict[str, dict[str, list]] = {}
+    truth: dict[str, float] = {}
+    draws: set[int] = set()
+    for line in log.read_text().splitlines():
+        r = json.loads(line)
+        draws.add(r["draw"])
+        truth[r["target"]] = r["truth"]
+        per = rows.setdefault(r["target"], {m: [] for m in ESTIMATORS})
+        for m in ESTIMATORS:
+            e = r["estimates"][m]
+            ok = reliability(m, r["diagnostics"], config.trust)[0]
+            per[m].append((e["value"], e["ci_low"], e["ci_high"], ok))
+    missed = calibration_table(rows, truth, len(draws), sessions, config)
+    for m in ESTIMATORS:
+        hits = [(lo <= truth[t] <= hi, ok) for t, per in rows.items() for _, lo, hi, ok in per[m]]
+        covered = np.array([h for h, _ in hits])
+        reliable = np.array([ok for _, ok in hits])
+        share = (
+            f"{100 * covered[reliable].mean():.0f}% of {reliable.sum()}" if reliable.any() else "-"
+        )
+        print(
+            f"  {m:<9} all records {100 * covered.mean():.0f}% of {len(covered)}; reliable {share}"
+        )
     return missed
 
 
@@ -424,7 +466,23 @@ def main() -> None:
     parser.add_argument(
         "--refit-log", default=None, help="append each end-to-end draw's records here (JSONL)"
     )
+    parser.add_argument(
+        "--refit-start", type=int, default=0, help="index of the first end-to-end draw"
+    )
+    parser.add_argument(
+        "--refit-summary",
+        default=None,
+        metavar="LOG",
+        help="only print the end-to-end table of every draw in LOG (--refit-log files)",
+    )
     args = parser.parse_args()
+    if args.refit_summary:
+        from evals.ope.config import OPEConfig
+
+        missed = summarise_refit_log(Path(args.refit_summary), args.refit_sessions, OPEConfig())
+        for line in missed:
+            print(f"TARGET MISSED: {line}")
+        return
     budget = QUICK if args.quick else FULL
     seeds = args.seeds or budget.seeds
 
@@ -464,7 +522,14 @@ def main() -> None:
     if args.refit:
         log = Path(args.refit_log) if args.refit_log else None
         missed = end_to_end_calibration(
-            policies, truth, world, args.refit, args.refit_sessions, OPEConfig(), log
+            policies,
+            truth,
+            world,
+            args.refit,
+            args.refit_sessions,
+            OPEConfig(),
+            log,
+            args.refit_start,
         )
         print(f"total {time.perf_counter() - start:.0f}s")
         for line in missed:
