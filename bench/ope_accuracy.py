@@ -303,6 +303,19 @@ def end_to_end_calibration(
     return missed
 
 
+def current_tuned_interval(tuned: dict, dr_value: float, level: float) -> tuple[float, float]:
+    """Tuned DR's normal interval by today's rule from a logged record (its own bootstrap SE and
+    DR's point), so draws logged under an earlier rule are scored the same way."""
+    from scipy.stats import norm
+
+    from evals.ope.intervals import Interval, tuned_dr_interval
+
+    half = norm.ppf(0.5 + level / 2.0) * tuned["bootstrap_se"]
+    own = Interval(tuned["value"] - half, tuned["value"] + half, level, "bootstrap_normal")
+    ci = tuned_dr_interval(tuned["value"], own, dr_value)
+    return ci.low, ci.high
+
+
 def summarise_refit_log(log: Path, sessions: int, config) -> list[str]:
     """The end-to-end table of every draw in ``log`` (several runs appended), each record's
     reliability recomputed from its diagnostics under ``config.trust``; the missed targets."""
@@ -322,7 +335,10 @@ def summarise_refit_log(log: Path, sessions: int, config) -> list[str]:
         for m in ESTIMATORS:
             e = r["estimates"][m]
             ok = reliability(m, r["diagnostics"], config.trust)[0]
-            per[m].append((e["value"], e["ci_low"], e["ci_high"], ok))
+            low, high = e["ci_low"], e["ci_high"]
+            if m == "dr_tuned" and e["interval"] == "bootstrap_normal":
+                low, high = current_tuned_interval(e, r["estimates"]["dr"]["value"], config.level)
+            per[m].append((e["value"], low, high, ok))
     missed = calibration_table(rows, truth, len(draws), sessions, config)
     for m in ESTIMATORS:
         hits = [(lo <= truth[t] <= hi, ok) for t, per in rows.items() for _, lo, hi, ok in per[m]]
@@ -652,7 +668,7 @@ def main() -> None:
             tuned_ci = tuned_dr_interval(
                 tuned.value,
                 normal_interval(tuned, bootstrap_values(tuned, budget.resamples, seed), LEVEL),
-                intervals["normal"],
+                est["dr"].value,
             )
             c["tuned"].append(tuned.value)
             c["tuned_l"].append(tuned_ci.low)

@@ -221,15 +221,18 @@ def test_without_logged_propensities_bc_estimates_the_behaviour(tmp_path):
     )
 
 
-def test_tuned_dr_interval_contains_drs(ope_artifact):
-    """Tuned DR's bootstrap cannot see the bias its clipping buys, so its reported interval is
-    widened to contain unbiased DR's (and its own point estimate)."""
+def test_tuned_dr_interval_is_widened_by_its_clipping_bias(ope_artifact):
+    """Tuned DR's bootstrap cannot see the bias its clipping buys, so each of its reported
+    intervals reaches |DR_c − DR| further on both sides; the normal one stays centred."""
     report = json.loads((ope_artifact / "ope_report.json").read_text())["targets"]
     for r in report.values():
         dr, tuned = r["estimates"]["dr"], r["estimates"]["dr_tuned"]
-        for kind in ("normal", "percentile", "bca"):
-            assert tuned[f"{kind}_low"] <= dr[f"{kind}_low"]
-            assert tuned[f"{kind}_high"] >= dr[f"{kind}_high"]
+        bias = abs(tuned["value"] - dr["value"])
+        half = tuned["normal_high"] - tuned["value"]
+        assert tuned["value"] - tuned["normal_low"] == pytest.approx(half)
+        assert half == pytest.approx(1.959963984540054 * tuned["bootstrap_se"] + bias)
+        for kind in ("percentile", "bca"):
+            assert tuned[f"{kind}_high"] - tuned[f"{kind}_low"] >= 2 * bias
         assert tuned["ci_low"] <= tuned["value"] <= tuned["ci_high"]
 
 

@@ -193,12 +193,15 @@ def test_a_near_greedy_target_with_tiny_ess_is_marked_unreliable_in_its_records(
 # ---- tuned DR's interval is its own ----------------------------------------------------------
 
 
-def test_tuned_dr_interval_is_centred_on_its_point_and_covers_drs():
-    own, dr = Interval(2.124, 2.138, 0.95, "n"), Interval(1.971, 2.711, 0.95, "n")
-    ci = tuned_dr_interval(2.131, own, dr)
+def test_tuned_dr_interval_is_its_own_widened_by_the_clipping_bias():
+    """Issue 16's case: clipped at 1 the point equals DM, 2.131, with its own narrow interval
+    [2.124, 2.138], while unclipped DR says 2.341: the estimated bias is 0.21, so the interval
+    is 2.131 ± (0.007 + 0.21), centred on the point."""
+    own = Interval(2.124, 2.138, 0.95, "bootstrap_normal")
+    ci = tuned_dr_interval(2.131, own, dr_value=2.341)
+    assert (ci.low, ci.high) == pytest.approx((2.124 - 0.21, 2.138 + 0.21))
     assert (ci.low + ci.high) / 2 == pytest.approx(2.131)
-    assert ci.low <= dr.low and ci.high >= dr.high
-    assert ci.high - 2.131 == pytest.approx(2.711 - 2.131), "DR's half-width + |DR_c − DR|"
+    assert tuned_dr_interval(2.131, own, dr_value=2.131) == own, "no clipping, no widening"
 
 
 def test_clipped_at_one_tuned_dr_point_lies_at_the_centre_of_its_interval(monkeypatch):
@@ -214,7 +217,8 @@ def test_clipped_at_one_tuned_dr_point_lies_at_the_centre_of_its_interval(monkey
     tuned, dr = result.estimates["dr_tuned"], result.estimates["dr"]
     assert tuned["ci_low"] < tuned["value"] < tuned["ci_high"]
     assert (tuned["ci_low"] + tuned["ci_high"]) / 2 == pytest.approx(tuned["value"])
-    assert tuned["ci_low"] <= dr["ci_low"] and tuned["ci_high"] >= dr["ci_high"]
+    half = 1.959963984540054 * tuned["bootstrap_se"] + abs(tuned["value"] - dr["value"])
+    assert tuned["ci_high"] - tuned["value"] == pytest.approx(half)
 
 
 # ---- targets in parallel ---------------------------------------------------------------------

@@ -151,8 +151,8 @@ def tuned_dr_estimate(ep: Episodes, gamma: float, z: float = 2.0) -> tuple[Estim
     clipping can be shown to cost. Returns the estimate (method 'dr_tuned') and the chosen
     threshold (inf: no clip). Its own bootstrap interval ignores the clipping bias (it covered
     the simulator's truth in as few as 3% of draws); ``evaluate_target`` reports
-    :func:`evals.ope.intervals.tuned_dr_interval` instead: centred on this point, covering
-    its own interval and DR's."""
+    :func:`evals.ope.intervals.tuned_dr_interval` instead: its own interval widened by the
+    estimated clipping bias |DR_c − DR| on both sides."""
     top = float(ep.cumulative_weights().max(initial=1.0))
     grid = [2.0**k for k in range(int(np.ceil(np.log2(max(top, 1.0)))))] + [np.inf]
     candidates = [dr_estimate(ep if np.isinf(c) else clip_ratios(ep, c), gamma) for c in grid]

@@ -42,7 +42,6 @@ from evals.ope.estimators import (
 )
 from evals.ope.fqe import FQEResult, fit_fqe
 from evals.ope.intervals import (
-    Interval,
     bca_interval,
     bootstrap_values,
     normal_interval,
@@ -368,7 +367,6 @@ def estimate_summaries(
     """Every estimate with its bootstrap intervals (the chosen ``[ope].interval`` as
     ``ci_low``/``ci_high``), its reliability, and its per-episode values."""
     estimates, per_episode = {}, {}
-    dr_intervals: dict[str, Interval] = {}
     for k, (name, est) in enumerate(computed.items()):
         boot = bootstrap_values(est, config.resamples, seed=config.seed + k)
         intervals = {
@@ -376,12 +374,9 @@ def estimate_summaries(
             "percentile": percentile_interval(boot, config.level),
             "bca": bca_interval(est, boot, config.level),
         }
-        if name == "dr":
-            dr_intervals.update(intervals)
-        if name == "dr_tuned":  # its bootstrap cannot see the clipping's bias: cover DR's
-            intervals = {
-                k: tuned_dr_interval(est.value, v, dr_intervals[k]) for k, v in intervals.items()
-            }
+        if name == "dr_tuned":  # its bootstrap cannot see the clipping's bias
+            dr_value = computed["dr"].value
+            intervals = {k: tuned_dr_interval(est.value, v, dr_value) for k, v in intervals.items()}
         chosen = intervals[config.interval]
         reliable, reason = reliability(name, diagnostics, config.trust)
         estimates[name] = {
