@@ -299,6 +299,55 @@ def test_drift_hidden_in_one_slice_fails_the_drift_check_with_slices():
     assert "[language=rust] drifted" in decision.reasons[0]
 
 
+def test_a_pass_resting_on_one_unit_is_inconclusive_and_a_fail_stays_a_fail():
+    """400 sessions where the candidate is a little better, plus one session whose difference
+    is +60: without the guard Δ's lower bound clears the margin, but that session carries
+    nearly all of the variance, so the interval is no confidence interval. A clear regression
+    with an outlier still blocks."""
+    rng = np.random.default_rng(7)
+    base = rng.normal(1.0, 0.2, N)
+    cand = base + rng.normal(0.05, 0.05, N)
+    cand[0] += 60.0
+    check = GateCheck(name="g", metric="m", role="guardrail", margin=0.1)
+    table = {("c", "m"): measurement("m", cand), ("b", "m"): measurement("m", base)}
+    loose = policy(check, max_tail_ratio=1e9)
+    assert decide(loose, lookup_from(table), "c", "b").verdict == "ship"
+    decision = decide(policy(check), lookup_from(table), "c", "b")
+    result = decision.checks[0]
+    assert decision.verdict == "inconclusive" and result.comparison.heavy_tailed
+    assert result.comparison.largest_unit_share > 0.95
+    assert "one unit carries" in result.sentence and "tail ratio" in result.sentence
+    worse = base - 1.0 + rng.normal(0.0, 0.05, N)
+    worse[0] += 10.0
+    table[("c", "m")] = measurement("m", worse)
+    bad = decide(policy(check), lookup_from(table), "c", "b")
+    assert bad.verdict == "block" and bad.checks[0].comparison.heavy_tailed
+
+
+def test_the_guard_spares_small_normal_samples_and_large_samples_of_rare_events():
+    rng = np.random.default_rng(8)
+    check = GateCheck(name="g", metric="m", role="guardrail", margin=0.1, min_units=10)
+    base = rng.normal(1.0, 0.3, 30)
+    small = {("c", "m"): measurement("m", base + 0.2), ("b", "m"): measurement("m", base)}
+    small[("c", "m")].units.values[:] += rng.normal(0.0, 0.05, 30)
+    result = decide(policy(check), lookup_from(small), "c", "b").checks[0]
+    assert result.outcome == "pass" and not result.comparison.heavy_tailed
+    n = 20_000
+    rare = GateCheck(name="r", metric="e", role="guardrail", margin=0.005, higher_is_better=False)
+    table = {  # about 200 tool errors in each arm, on different sessions (unpaired)
+        (side, "e"): measurement(
+            "e",
+            (rng.random(n) < 0.01).astype(float),
+            higher=False,
+            keys=[f"{side}{i}" for i in range(n)],
+        )
+        for side in ("c", "b")
+    }
+    result = decide(policy(rare), lookup_from(table), "c", "b").checks[0]
+    assert result.comparison.largest_unit_share < 0.01 and result.outcome == "pass"
+    assert not result.comparison.heavy_tailed
+
+
 def test_the_policy_refuses_incoherent_checks_and_hashes_what_it_decided_under():
     with pytest.raises(ValidationError, match="two checks are named 'reward'"):
         policy(REWARD, REWARD)

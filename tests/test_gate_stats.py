@@ -247,3 +247,25 @@ def test_p_below_is_the_mirror_of_the_upper_bound(paired):
     for alpha in (0.01, 0.05, 0.2):
         for theta in np.linspace(est.delta - 1.0, est.delta + 1.0, 201):
             assert (est.p_below(theta) < alpha) == (est.upper_bound(alpha) < theta)
+
+
+def test_largest_share_and_tail_ratio_by_hand():
+    """[0, 0, 0, 0, 10]: deviations −2 ×4 and +8, Σ = 80, the largest share 64/80 = 0.8;
+    max z² = 0.8·(5 − 1) = 3.2 against 2 ln 5 = 3.219: ratio 0.994."""
+    from evals.gates.stats import largest_share, tail_ratio
+
+    share = largest_share(np.array([0.0, 0, 0, 0, 10]))
+    assert share == pytest.approx(0.8)
+    assert tail_ratio(share, 5) == pytest.approx(3.2 / (2 * math.log(5)))
+    assert largest_share(np.ones(4)) == 0.0
+
+
+def test_the_tail_ratio_is_about_one_for_normal_samples_of_any_size():
+    from evals.gates.stats import largest_share, tail_ratio
+
+    rng = np.random.default_rng(11)
+    for n in (30, 300, 3000):
+        ratios = [tail_ratio(largest_share(rng.normal(size=n)), n) for _ in range(100)]
+        assert 0.5 < np.median(ratios) < 1.2 and max(ratios) < 2.5, n
+    heavy = rng.standard_cauchy(3000)
+    assert tail_ratio(largest_share(heavy), 3000) > 20

@@ -96,6 +96,9 @@ class Comparison:
     paired: bool
     method: str
     units_needed: int | None
+    largest_unit_share: float = 0.0
+    tail_ratio: float = 0.0
+    heavy_tailed: bool = False
 
 
 @dataclass
@@ -175,14 +178,30 @@ def estimate_delta(
     return unpaired_delta(candidate.values, baseline.values, resamples=resamples, seed=seed)
 
 
-def compare(estimate: DeltaEstimate, sign: float, threshold: float, alpha: float) -> Comparison:
+def compare(
+    estimate: DeltaEstimate,
+    sign: float,
+    threshold: float,
+    alpha: float,
+    max_tail_ratio: float = math.inf,
+    max_unit_share: float = 1.0,
+) -> Comparison:
     """Three-way test of the sign-adjusted ``estimate`` against ``threshold`` (both in the
     higher-is-better direction): pass iff the (1 − α) lower bound is above θ, fail iff the upper
-    bound is below θ. The returned numbers are turned back into the metric's own direction."""
+    bound is below θ. A pass becomes inconclusive when the per-unit values are too heavy-tailed
+    for the interval to be trusted: one unit carries more than ``max_unit_share`` of ŝe² AND
+    its tail ratio exceeds ``max_tail_ratio`` (the share alone would flag small normal samples,
+    the ratio alone large samples of a rare binary event). A fail stays a fail. The
+    returned numbers are turned back into the metric's own direction."""
     low, high = estimate.lower_bound(alpha), estimate.upper_bound(alpha)
     p_pass, p_fail = estimate.p_above(threshold), estimate.p_below(threshold)
     outcome = _three_way(p_pass, p_fail, alpha)
-    needed = None if outcome != "inconclusive" else units_to_decide(estimate, threshold, alpha)
+    heavy = estimate.tail_ratio > max_tail_ratio and estimate.largest_unit_share > max_unit_share
+    if heavy and outcome == "pass":
+        outcome = "inconclusive"
+    needed = None
+    if outcome == "inconclusive" and not heavy:
+        needed = units_to_decide(estimate, threshold, alpha)
     ci = sorted((sign * low, sign * high))
     return Comparison(
         outcome=outcome,
@@ -197,6 +216,9 @@ def compare(estimate: DeltaEstimate, sign: float, threshold: float, alpha: float
         paired=estimate.paired,
         method=estimate.method,
         units_needed=needed,
+        largest_unit_share=estimate.largest_unit_share,
+        tail_ratio=estimate.tail_ratio,
+        heavy_tailed=heavy,
     )
 
 
@@ -242,7 +264,14 @@ def _compare_units(
         signed_c = UnitValues(candidate.keys, sign * candidate.values)
         signed_b = UnitValues(baseline.keys, sign * baseline.values)
         estimate = estimate_delta(signed_c, signed_b, policy.resamples, policy.seed)
-    return compare(estimate, sign, threshold_for(check, margin), check.alpha)
+    return compare(
+        estimate,
+        sign,
+        threshold_for(check, margin),
+        check.alpha,
+        policy.max_tail_ratio,
+        policy.max_unit_share,
+    )
 
 
 # ---- sentences --------------------------------------------------------------------------------
@@ -275,6 +304,12 @@ def comparison_sentence(check: GateCheck, c: Comparison, where: str = "") -> str
         return f"{body}: {limit[0]}."
     if c.outcome == "fail":
         return f"{body}: {limit[1]}."
+    if c.heavy_tailed:
+        return (
+            f"{body}: one unit carries {c.largest_unit_share:.0%} of Δ's variance (tail "
+            f"ratio {c.tail_ratio:.1f}), too heavy a tail for the interval to be a confidence "
+            "interval; undecided."
+        )
     more = (
         f"; about {c.units_needed} units per side would decide it at the observed variance"
         if c.units_needed is not None

@@ -94,6 +94,20 @@ class GatePolicy(_Strict):
         "holm", description="Multiplicity correction over a check's slices: 'holm' or 'bh'."
     )
     resamples: int = Field(2000, ge=100, description="Bootstrap resamples of each Δ.")
+    max_unit_share: float = Field(
+        0.05,
+        gt=0.0,
+        le=1.0,
+        description="With max_tail_ratio: a check cannot pass when one unit carries more than "
+        "this share of Δ's variance (fewer than about 1/share units decide it) ...",
+    )
+    max_tail_ratio: float = Field(
+        4.0,
+        gt=0.0,
+        description="... and its z² exceeds this many times 2·ln(n), what the largest of n "
+        "normal draws reaches: so heavy a tail that the bootstrap-t interval is not a "
+        "confidence interval (evals.gates.stats.tail_ratio).",
+    )
     seed: int = Field(0, ge=0, description="Seed of the bootstrap.")
     checks: list[GateCheck] = Field(min_length=1, description="The checks, [[checks]] tables.")
 

@@ -46,6 +46,8 @@ class DeltaEstimate:
     paired: bool
     method: str
     t_star: np.ndarray = field(compare=False, repr=False)
+    largest_unit_share: float = 0.0  # the most any one unit contributes to ŝe²
+    tail_ratio: float = 0.0  # max z² / (2 ln n) of the per-unit values: ≈ 1 for normal tails
 
     @property
     def resamples(self) -> int:
@@ -128,7 +130,10 @@ def paired_delta(
         rng = np.random.default_rng(seed)
         means, variances = _resampled_moments(d, resamples, rng)
         t_star = _studentised(means - delta, variances / n)
-    return DeltaEstimate(delta, se, sd, n, n, True, "paired_bootstrap_t", t_star)
+    share = largest_share(d)
+    return DeltaEstimate(
+        delta, se, sd, n, n, True, "paired_bootstrap_t", t_star, share, tail_ratio(share, n)
+    )
 
 
 def unpaired_delta(
@@ -155,7 +160,34 @@ def unpaired_delta(
         mean_b, var_b = _resampled_moments(b, resamples, rng)
         t_star = _studentised(mean_c - mean_b - delta, var_c / n_c + var_b / n_b)
     sd = se * math.sqrt(min(n_c, n_b))
-    return DeltaEstimate(delta, se, sd, n_c, n_b, False, "unpaired_bootstrap_t", t_star)
+    share, ratio = 0.0, 0.0
+    if se > 0.0:
+        sides = [(largest_share(x), len(x), _sd(x) ** 2 / len(x) / se**2) for x in (c, b)]
+        share = max(s * w for s, _, w in sides)
+        ratio = max(tail_ratio(s, n) * w for s, n, w in sides)
+    return DeltaEstimate(
+        delta, se, sd, n_c, n_b, False, "unpaired_bootstrap_t", t_star, share, ratio
+    )
+
+
+def tail_ratio(share: float, n: int) -> float:
+    """max z² / (2 ln n) from the largest unit's share of the sum of squares, z its distance
+    from the mean in standard deviations (max z² = share·(n − 1)). The largest of n normal
+    draws has z² ≈ 2 ln n, so the ratio is about 1 for normal tails at any n and grows with
+    heavier ones; with importance-weighted episodes it reached tens (bench/gate_calibration)."""
+    return share * (n - 1) / (2.0 * math.log(n)) if n > 2 else 0.0
+
+
+def largest_share(values: np.ndarray) -> float:
+    """max_i (x_i − x̄)² / Σ_j (x_j − x̄)²: the share of the sample variance one unit carries.
+
+    A bootstrap-t interval leans on the central limit theorem; when one unit carries a large
+    share (heavy-tailed per-unit values, such as importance-weighted episodes), the interval
+    is far too narrow in a typical draw and its error rate is not the stated one (the gate's
+    calibration, bench/gate_calibration.py); see :func:`tail_ratio`. 0 for constant values."""
+    dev = np.asarray(values, dtype=np.float64) - float(np.mean(values))
+    total = float(dev @ dev)
+    return float((dev * dev).max() / total) if total > 0.0 else 0.0
 
 
 def align_units(
