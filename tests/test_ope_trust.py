@@ -9,7 +9,12 @@ import pytest
 
 import evals.ope.evaluate as evaluate_module
 from evals.ope.config import FQEConfig, OPEConfig, StateRatioConfig, TrustConfig
-from evals.ope.diagnostics import DM_INTERVAL_REASON, IS_INTERVAL_REASON, reliability
+from evals.ope.diagnostics import (
+    DM_INTERVAL_REASON,
+    IS_INTERVAL_REASON,
+    WEIGHTED_INTERVAL_REASON,
+    reliability,
+)
 from evals.ope.evaluate import ends_at_cut_off, evaluate_target
 from evals.ope.fqe import FQEResult
 from evals.ope.intervals import Interval, tuned_dr_interval
@@ -143,30 +148,32 @@ HEALTHY = {
 
 
 def test_each_estimator_answers_for_the_diagnostics_it_depends_on():
-    assert reliability("wis", HEALTHY) == (True, None)
-    assert reliability("mdr", HEALTHY) == (True, None)
+    for name in ("dr", "wdr", "dr_tuned", "mdr"):
+        assert reliability(name, HEALTHY) == (True, None), name
     assert reliability("dm", HEALTHY) == (False, DM_INTERVAL_REASON)
     assert reliability("is", HEALTHY) == (False, IS_INTERVAL_REASON)
+    for name in ("wis", "pdis", "wpdis"):
+        assert reliability(name, HEALTHY) == (False, WEIGHTED_INTERVAL_REASON), name
     tiny = dict(HEALTHY, ess=50.0, ess_fraction=0.05)
-    for name in ("wis", "pdis", "wpdis", "dr", "wdr", "dr_tuned"):
+    for name in ("dr", "wdr", "dr_tuned"):
         ok, why = reliability(name, tiny)
         assert not ok and why == "effective sample size 50.0 is below 10% of 1000 episodes"
-    assert reliability("is", tiny)[1] == (
-        f"{IS_INTERVAL_REASON}; effective sample size 50.0 is below 10% of 1000 episodes"
+    assert reliability("wis", tiny)[1] == (
+        f"{WEIGHTED_INTERVAL_REASON}; effective sample size 50.0 is below 10% of 1000 episodes"
     )
     assert reliability("mdr", tiny) == (True, None), "MDR carries no path weights"
     cut = dict(HEALTHY, cut_off_fraction=0.3)
-    assert reliability("wis", cut)[1] == "30.0% of episodes were cut off before they ended"
+    assert reliability("wis", cut)[1].endswith("30.0% of episodes were cut off before they ended")
     assert reliability("dr", cut) == (True, None), "DR completes cut-off sessions"
     unsupported = dict(HEALTHY, support_violation=0.2)
     assert not reliability("mdr", unsupported)[0] and reliability("dm", unsupported)[1] == (
         DM_INTERVAL_REASON
     )
     bad_fit = dict(HEALTHY, fqe_validation_td_error=2.0)
-    assert reliability("wis", bad_fit) == (True, None)
+    assert "FQE" not in reliability("wis", bad_fit)[1]
     assert "FQE's validation TD error (2)" in reliability("dr", bad_fit)[1]
     loose = TrustConfig(min_ess_fraction=0.01)
-    assert reliability("wis", tiny, loose) == (True, None)
+    assert reliability("dr", tiny, loose) == (True, None)
 
 
 def test_a_near_greedy_target_with_tiny_ess_is_marked_unreliable_in_its_records(monkeypatch):
@@ -183,7 +190,7 @@ def test_a_near_greedy_target_with_tiny_ess_is_marked_unreliable_in_its_records(
     records = {r["method"].split("+")[0]: r for r in metric_records("greedy", "fp", result, 0.95)}
     for name in ("wis", "pdis", "dr", "wdr"):
         assert records[name]["reliable"] is False
-        assert records[name]["reason"].startswith("effective sample size"), name
+        assert "effective sample size" in records[name]["reason"], name
     assert records["is"]["reliable"] is False and "effective sample size" in records["is"]["reason"]
     assert records["mdr"]["reliable"] is True and records["mdr"]["reason"] is None
     assert records["dm"]["reliable"] is False and records["dm"]["reason"] == DM_INTERVAL_REASON

@@ -22,6 +22,18 @@ IS_INTERVAL_REASON = (
     "trajectory IS's bootstrap interval misses its skewed sampling distribution and "
     "under-covers at any effective sample size"
 )
+WEIGHTED_INTERVAL_REASON = (
+    "an importance-sampling estimate without a value model has a skewed sampling distribution "
+    "its bootstrap interval misses: end to end, 83–88% of such 95% intervals covered the truth "
+    "even at an effective sample size of 10% or more"
+)
+NO_INTERVAL = {
+    "dm": DM_INTERVAL_REASON,
+    "is": IS_INTERVAL_REASON,
+    "wis": WEIGHTED_INTERVAL_REASON,
+    "pdis": WEIGHTED_INTERVAL_REASON,
+    "wpdis": WEIGHTED_INTERVAL_REASON,
+}
 
 
 def effective_sample_size(weights: np.ndarray) -> float:
@@ -100,19 +112,17 @@ def reliability(
     Each estimator answers for the diagnostics it depends on: path weights (ESS, one
     episode's weight share) for IS/WIS/PDIS/WPDIS/DR/WDR/DR_TUNED; support of the importance
     ratios for those and MDR; cut-off episodes for the IS family, which cannot complete them;
-    FQE's fit for DM/DR/WDR/DR_TUNED/MDR. Two are never reliable, by the end-to-end
-    calibration of ``bench/ope_accuracy.py --refit`` (models refitted on each of 20 fresh
-    simulator logs): DM, whose bootstrap holds the fitted FQE model fixed (70% of its 95%
-    intervals covered the truth; 0 of 9 targets on a finite MDP, issue 16), and trajectory IS
-    (50% overall, 82% even at ESS ≥ 10%). The default ESS fraction of 10% is where the others
-    reach 88–100%.
+    FQE's fit for DM/DR/WDR/DR_TUNED/MDR. The estimators of :data:`NO_INTERVAL` are never
+    reliable, by the end-to-end calibration of ``bench/ope_accuracy.py --refit`` (every model
+    refitted on each of 50 fresh simulator logs, 200 records per estimator): DM, whose
+    bootstrap holds the fitted FQE model fixed (74% of its 95% intervals covered the truth; 0
+    of 9 targets on a finite MDP, issue 16), trajectory IS (50%), and WIS, PDIS and WPDIS
+    (84%, 88%, 83% of the 82 records with ESS ≥ 10%; 72–83% on the 18 draws that tested a 20%
+    rule chosen on the first 32). The estimators with a value model, DR, WDR, tuned DR and
+    MDR, covered 94%, 90%, 98% and 92% of their reliable records.
     """
     trust = trust or TrustConfig()
-    problems = []
-    if estimator == "dm":
-        problems.append(DM_INTERVAL_REASON)
-    if estimator == "is":
-        problems.append(IS_INTERVAL_REASON)
+    problems = [NO_INTERVAL.get(estimator)]
     if estimator in PATH_WEIGHT_ESTIMATORS:
         problems.append(_ess_problem(diag, trust))
     if estimator in RATIO_ESTIMATORS:
