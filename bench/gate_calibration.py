@@ -40,6 +40,10 @@ every episode one of two values, with the exact logged propensities (w_t = Π_{k
   J(π) (the tables' horizon, discount and states are right) and so must the mean DR value.
 * ``--estimator pdis``: per-decision importance sampling Σ_t γ^t w_t r_t
   (``evals.ope.estimators.pdis_estimate``), no value model.
+* ``--estimator mdr_exact``: marginalised DR (the estimator of the default gate policy) with the
+  exact Q^π and the exact state ratios d^π_t(z, f)/d^μ_t(z, f), μ the uniform checkpoint
+  mixture, by forward induction over the latent states (:func:`state_ratio_tables`); the cumulative
+  weight w_{t−1} is replaced by that ratio (``marginal_dr_estimate``). Checked like dr_exact.
 
 Exact Q does NOT make these values light-tailed here. With Q exact, DR's per-episode value is
 V^π(s_0) + Σ_t γ^t w_t (r_t + γ V^π(s_{t+1}) − Q^π(s_t, a_t)): it removes the variance of the
@@ -103,7 +107,11 @@ from bench.ope_accuracy import UniformPolicy, fresh_sessions  # noqa: E402
 from evals.gates.decide import Comparison, Measurement, UnitValues, decide  # noqa: E402
 from evals.gates.policy import GateCheck, GatePolicy  # noqa: E402
 from evals.ope.episodes import pad_episodes  # noqa: E402
-from evals.ope.estimators import dr_estimate, pdis_estimate  # noqa: E402
+from evals.ope.estimators import (  # noqa: E402
+    dr_estimate,
+    marginal_dr_estimate,
+    pdis_estimate,
+)
 from evals.ope.evaluate import step_ratios  # noqa: E402
 from pipeline.config import SimulateConfig  # noqa: E402
 from pipeline.simulate.world import (  # noqa: E402
@@ -129,6 +137,10 @@ METRIC = "policy_value"
 ESTIMATORS = {  # --estimator -> what the table says and the metric record's method
     "dr_exact": ("per-decision DR with the exact Q^π (oracle value model)", "dr+exact_q"),
     "pdis": ("per-decision importance sampling, no value model", "pdis"),
+    "mdr_exact": (
+        "marginalised DR with the exact Q^π and the exact state ratios d^π_t/d^μ_t",
+        "mdr+exact",
+    ),
 }
 GUARD_TAIL_RATIO = GatePolicy.model_fields["max_tail_ratio"].default
 GUARD_UNIT_SHARE = GatePolicy.model_fields["max_unit_share"].default
@@ -200,8 +212,10 @@ class Setup:
     candidates: dict[str, Any]  # scenario -> policy
     true_delta: dict[str, float]
     slice_share: float
-    exact_q: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # dr_exact only:
+    exact_q: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # dr/mdr_exact:
     # BASELINE and every scenario -> Q^π_t(s, a) [H, S, K] over the latent states (exact_q_tables)
+    state_ratio: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # mdr_exact:
+    # BASELINE and every scenario -> d^π_t / d^μ_t [H, Z·F] (state_ratio_tables)
 
 
 def make_world() -> CodingAssistantWorld:
@@ -336,7 +350,9 @@ def check_exact_q(setup: Setup, seed: int) -> list[str]:
     per-episode sd of DR and PDIS beside them."""
     world, gamma = setup.world, setup.world.config.gamma
     shown = shown_policies(setup)
-    tables = exact_q_tables(world, [policy for policy, _ in shown.values()], gamma)
+    policies = [policy for policy, _ in shown.values()]
+    tables = exact_q_tables(world, policies, gamma)
+    ratios = state_ratio_tables(world, policies)
     data = fresh_sessions(world, MONTE_CARLO_SESSIONS, np.random.default_rng([seed, 99]))
     log = make_log(world, data, "")
     first = np.flatnonzero(np.r_[True, data.episode[1:] != data.episode[:-1]])
@@ -347,13 +363,14 @@ def check_exact_q(setup: Setup, seed: int) -> list[str]:
         f"(sd: per episode):"
     )
     missed = []
-    for (name, (policy, exact)), table in zip(shown.items(), tables, strict=True):
+    for (name, (policy, exact)), table, ratio in zip(shown.items(), tables, ratios, strict=True):
         q_first = table[log.step[first], log.state[first]].astype(np.float64)
         v0 = (np.asarray(policy.action_probs(data.obs[first])) * q_first).sum(axis=1)
         dr = episode_values(policy, log, gamma, table)
+        mdr = episode_values(policy, log, gamma, table, ratio)
         pdis = episode_values(policy, log, gamma)
         cells = []
-        for label, values in (("mean V(s0)", v0), ("DR", dr)):
+        for label, values in (("mean V(s0)", v0), ("DR", dr), ("MDR", mdr)):
             mean, se = float(values.mean()), float(values.std(ddof=1) / math.sqrt(len(values)))
             z = (mean - exact) / se
             cells.append(f"{label} {mean:.5f} ± {se:.5f} z = {z:+.2f}")
@@ -361,7 +378,7 @@ def check_exact_q(setup: Setup, seed: int) -> list[str]:
                 missed.append(f"{label} of {name} {mean:.5f} is {z:+.1f} SE from exact {exact:.5f}")
         print(
             f"  {name:<14} exact {exact:.5f}  {'  '.join(cells)}  sd DR {dr.std(ddof=1):.3f} "
-            f"PDIS {pdis.std(ddof=1):.3f}"
+            f"MDR {mdr.std(ddof=1):.3f} PDIS {pdis.std(ddof=1):.3f}"
         )
     return missed
 
@@ -403,6 +420,38 @@ def exact_q_tables(
     return q
 
 
+def state_occupancy(world: CodingAssistantWorld, policies: Sequence[Any]) -> np.ndarray:
+    """d^π_t(z, f): the probability that a session of type z is still running at step t with
+    fatigue f, [P, H, Z, F], by forward induction over the world's latent states (the context
+    is drawn afresh each step given the task, so it needs no tracking)."""
+    users, tasks, weights = world.session_types()
+    nz, nf, nm = len(users), world.params.fatigue_levels, world.n_contexts
+    grid_z = np.repeat(np.arange(nz), nf * nm)
+    grid_f = np.tile(np.repeat(np.arange(nf), nm), nz)
+    grid_c = np.tile(np.arange(nm), nz * nf)
+    u, k = users[grid_z], tasks[grid_z]
+    stays = world.fatigue_transition(u, k, grid_f, grid_c) * (1.0 - world.leave_prob(np.arange(nf)))
+    context = world.context_probs(tasks)  # [Z, M]
+    d = np.zeros((len(policies), world.horizon, nz, nf))
+    d[:, 0, :, 0] = weights
+    for t in range(world.horizon - 1):
+        obs = world.observe(u, k, np.full(len(u), t), grid_f, grid_c)
+        for i, policy in enumerate(policies):
+            probs = np.asarray(policy.action_probs(obs), dtype=np.float64)
+            moves = np.einsum("sk,skf->sf", probs, stays).reshape(nz, nf, nm, nf)
+            d[i, t + 1] = np.einsum("zf,zm,zfmg->zg", d[i, t], context, moves)
+    return d
+
+
+def state_ratio_tables(world: CodingAssistantWorld, policies: Sequence[Any]) -> np.ndarray:
+    """d^π_t(z, f) / d^μ_t(z, f), μ the uniform mixture of the logged checkpoints (each session
+    logs under one), float32 [P, H, Z·F]; 0 where no logged session can be."""
+    d_pi = state_occupancy(world, policies)
+    d_mu = state_occupancy(world, world.checkpoints).mean(axis=0)
+    ratio = np.divide(d_pi, d_mu[None], out=np.zeros_like(d_pi), where=d_mu[None] > 0)
+    return ratio.reshape(len(policies), world.horizon, -1).astype(np.float32)
+
+
 def latent_states(world: CodingAssistantWorld, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(step t, latent state index s = (z·F + f)·M + c with z = user·|tasks| + task) of each
     logged observation. The observation determines the latent state, hidden per-user effects
@@ -422,22 +471,29 @@ class Log:
     state: np.ndarray  # [N] latent state index (latent_states)
     language: np.ndarray  # [n episodes]
     keys: np.ndarray  # [n episodes]
+    contexts: int  # M of the state layout s = (z·F + f)·M + c
 
 
 def make_log(world: CodingAssistantWorld, data: Any, prefix: str) -> Log:
     step, state = latent_states(world, data.obs)
     keys = np.char.add(prefix, np.unique(data.episode).astype(str))
-    return Log(data, step, state, episode_slices(data), keys)
+    return Log(data, step, state, episode_slices(data), keys, world.n_contexts)
 
 
 # ---- one repetition ---------------------------------------------------------------------------
 def episode_values(
-    policy: Any, log: Log, gamma: float, q_table: np.ndarray | None = None
+    policy: Any,
+    log: Log,
+    gamma: float,
+    q_table: np.ndarray | None = None,
+    ratio_table: np.ndarray | None = None,
 ) -> np.ndarray:
     """Per-episode values of ``policy`` with the logged propensities, [n episodes]: PDIS
     Σ_t γ^t w_t r_t without ``q_table``; with Q^π's table [H, S, K], per-decision DR
-    Σ_t γ^t [w_t (r_t − Q^π(s_t, a_t)) + w_{t−1} V^π(s_t)], V^π(s) = Σ_a π(a|s) Q^π(s, a).
-    Both are unbiased for the episode's value under the target (the logs are never cut off)."""
+    Σ_t γ^t [w_t (r_t − Q^π(s_t, a_t)) + w_{t−1} V^π(s_t)], V^π(s) = Σ_a π(a|s) Q^π(s, a);
+    with the state-ratio table [H, Z·F] too, marginalised DR, w_{t−1} replaced by
+    d^π_t(s_t)/d^μ_t(s_t) (``marginal_dr_estimate``). All are unbiased for the episode's value
+    under the target (the logs are never cut off)."""
     data = log.data
     ratio, target_probs, _, _ = step_ratios(policy, data)
     if q_table is None:
@@ -445,8 +501,12 @@ def episode_values(
     q = q_table[log.step, log.state].astype(np.float64)  # [N, K]
     q_taken = q[np.arange(len(q)), data.action]
     v = (target_probs * q).sum(axis=1)
-    episodes = pad_episodes(data.episode, data.reward, ratio, q_taken, v)
-    return dr_estimate(episodes, gamma).per_episode()
+    if ratio_table is None:
+        episodes = pad_episodes(data.episode, data.reward, ratio, q_taken, v)
+        return dr_estimate(episodes, gamma).per_episode()
+    weight = ratio_table[log.step, log.state // log.contexts].astype(np.float64)
+    episodes = pad_episodes(data.episode, data.reward, ratio, q_taken, v, state_ratio=weight)
+    return marginal_dr_estimate(episodes, gamma).per_episode()
 
 
 def episode_slices(data: Any) -> np.ndarray:
@@ -504,19 +564,25 @@ _SETUP: Setup | None = None
 _ESTIMATOR = "dr_exact"
 
 
-def with_exact_q(setup: Setup) -> Setup:
-    """``setup`` with the Q^π tables of its baseline and every candidate (for dr_exact)."""
+def with_exact_q(setup: Setup, state_ratios: bool = False) -> Setup:
+    """``setup`` with the Q^π tables of its baseline and every candidate (dr_exact), and their
+    state-ratio tables (mdr_exact)."""
     names = [BASELINE, *setup.candidates]
     policies = [setup.baseline, *setup.candidates.values()]
     tables = exact_q_tables(setup.world, policies, setup.world.config.gamma)
-    return dataclasses.replace(setup, exact_q=dict(zip(names, tables, strict=True)))
+    ratios = state_ratio_tables(setup.world, policies) if state_ratios else []
+    return dataclasses.replace(
+        setup,
+        exact_q=dict(zip(names, tables, strict=True)),
+        state_ratio=dict(zip(names, ratios, strict=False)),
+    )
 
 
 def _init_worker(weights: dict[str, float], estimator: str) -> None:
     global _SETUP, _ESTIMATOR
     _SETUP, _ESTIMATOR = _setup(make_world(), weights, math.nan, {}), estimator
-    if estimator == "dr_exact":
-        _SETUP = with_exact_q(_SETUP)
+    if estimator in ("dr_exact", "mdr_exact"):
+        _SETUP = with_exact_q(_SETUP, state_ratios=estimator == "mdr_exact")
 
 
 @dataclass(frozen=True)
@@ -559,7 +625,9 @@ def one_repetition(task: tuple[int, int, int]) -> dict[str, Outcome]:
     ]
 
     def measured(name: str, policy: Any, side: int) -> Measurement:
-        values = episode_values(policy, logs[side], gamma, setup.exact_q.get(name))
+        values = episode_values(
+            policy, logs[side], gamma, setup.exact_q.get(name), setup.state_ratio.get(name)
+        )
         return measurement(values, logs[side], method)
 
     def outcome(
@@ -692,7 +760,7 @@ def main() -> None:
     start = time.perf_counter()
     setup, weights = build_setup(verbose=True)
     missed = check_exact(setup)
-    if args.estimator == "dr_exact":
+    if args.estimator in ("dr_exact", "mdr_exact"):
         missed += check_exact_q(setup, args.seed)
     print(
         f"\n{reps} repetitions of {sessions} fresh logged sessions (logging mixture of "
