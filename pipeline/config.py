@@ -435,7 +435,9 @@ def _strip_optional(annotation: Any) -> tuple[Any, bool]:
     return annotation, False
 
 
-def format_validation_error(exc: ValidationError, source: str, model: type[BaseModel]) -> str:
+def format_validation_error(
+    exc: ValidationError, source: str, model: type[BaseModel], title: str = "configuration"
+) -> str:
     """One line per problem: ``source: key.path: message (allowed values)``."""
     lines = []
     for err in exc.errors():
@@ -453,7 +455,7 @@ def format_validation_error(exc: ValidationError, source: str, model: type[BaseM
         got = err.get("input")
         got_s = f" (got {got!r})" if loc and not isinstance(got, dict) else ""
         lines.append(f"{source}: {key}: {msg}{got_s}" + (f"; {detail}" if detail else ""))
-    return "invalid configuration:\n  " + "\n  ".join(lines)
+    return f"invalid {title}:\n  " + "\n  ".join(lines)
 
 
 def parse_config(data: dict[str, Any], source: str = "<config>") -> PipelineConfig:
@@ -462,6 +464,18 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> PipelineConf
         return PipelineConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(format_validation_error(exc, source, PipelineConfig)) from None
+
+
+def read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    """The TOML file at ``path`` as a mapping; a ConfigError saying which ``what`` is missing or
+    where it is not valid TOML."""
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: {what} not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
 
 
 def load_config(
@@ -477,13 +491,7 @@ def load_config(
     source = "<defaults>"
     if path is not None:
         source = str(path)
-        try:
-            with open(path, "rb") as fh:
-                data = tomllib.load(fh)
-        except FileNotFoundError:
-            raise ConfigError(f"{source}: config file not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+        data = read_toml(path, "config file")
     config = parse_config(data, source)
     if not overrides:
         return config

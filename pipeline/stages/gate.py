@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import tomllib
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,13 @@ from evals.gates.decide import (
 )
 from evals.gates.policy import GateCheck, GatePolicy
 from evals.report.scorecard import write_scorecard
-from pipeline.config import ConfigError, GateConfig, PipelineConfig, format_validation_error
+from pipeline.config import (
+    ConfigError,
+    GateConfig,
+    PipelineConfig,
+    format_validation_error,
+    read_toml,
+)
 from pipeline.runner import Stage, StageContext
 
 DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "gates" / "assistant.toml"
@@ -50,18 +55,12 @@ def policy_path(path: str | Path | None) -> Path:
 def load_gate_policy(path: str | Path | None) -> GatePolicy:
     """Read and validate a gate policy TOML; a ConfigError naming the file and key otherwise."""
     source = policy_path(path)
-    try:
-        with open(source, "rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"{source}: gate policy file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    data = read_toml(source, "gate policy file")
     try:
         return GatePolicy.model_validate(data)
     except ValidationError as exc:
-        message = format_validation_error(exc, str(source), GatePolicy)
-        raise ConfigError(message.replace("invalid configuration", "invalid gate policy")) from None
+        message = format_validation_error(exc, str(source), GatePolicy, "gate policy")
+        raise ConfigError(message) from None
 
 
 def policy_file_digest(path: str | Path | None) -> str:
