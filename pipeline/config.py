@@ -16,6 +16,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from evals.ope.config import OPEConfig
+from models.alignment.config import AlignConfig
 from models.offline.config import Algorithm, BCConfig, CQLConfig, IQLConfig, LoopConfig
 from pipeline.errors import ExpectedError
 
@@ -388,6 +389,7 @@ class PipelineConfig(Section):
     ingest: IngestConfig = Field(default_factory=IngestConfig)
     offline: OfflineConfig = Field(default_factory=OfflineConfig)
     ope: OPEConfig = Field(default_factory=OPEConfig)
+    align: AlignConfig = Field(default_factory=AlignConfig)
     gate: GateConfig = Field(default_factory=GateConfig)
 
 

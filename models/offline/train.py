@@ -17,17 +17,13 @@ has the same candidates as an unbroken one.
 from __future__ import annotations
 
 import copy
-import json
 import math
-import os
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from models.offline.base import OfflineAlgorithm
@@ -44,10 +40,16 @@ from models.offline.iql import IQL
 from models.offline.policy import OfflinePolicy, policy_network
 from models.offline.replay import ObsNormaliser, ReplayTensors
 from models.offline.runtime import keep_large_allocations, torch_threads
+from models.state import (
+    MetricLog,
+    load_state,
+    optimizer_tensors,
+    restore_optimizer,
+    save_state,
+)
 
 STATE_FILE = "training_state.safetensors"
 SNAPSHOTS_FILE = "snapshots.safetensors"
-META_FILE = "training_state.json"
 METRICS_FILE = "metrics.jsonl"
 
 Weights = dict[str, torch.Tensor]
@@ -148,7 +150,7 @@ def _fit(
     algorithm = make_algorithm(algo, data.obs_dim, data.action_space, config, generator)
 
     start, snapshots = _load_state(resume_dir, algorithm) if resume_dir else (0, {})
-    log = _MetricLog(metrics_path, start)
+    log = MetricLog(metrics_path, start)
     window: list[torch.Tensor] = []
     names: list[str] = []
     last: dict[str, float] = {}
@@ -226,11 +228,8 @@ def _state_tensors(algorithm: OfflineAlgorithm) -> tuple[dict[str, torch.Tensor]
         for key, value in module.state_dict().items():
             tensors[f"module/{name}/{key}"] = value.detach().clone().contiguous()
     for name, optimizer in algorithm.optimizers.items():
-        state = optimizer.state_dict()
-        for index, slots in state["state"].items():
-            for key, value in slots.items():
-                tensors[f"optim/{name}/{index}/{key}"] = torch.as_tensor(value).clone()
-        meta["optimizers"][name] = {"param_groups": state["param_groups"]}
+        slots, meta["optimizers"][name] = optimizer_tensors(optimizer, f"optim/{name}/")
+        tensors.update(slots)
     tensors["generator"] = algorithm.generator.get_state()
     return tensors, meta
 
@@ -238,75 +237,31 @@ def _state_tensors(algorithm: OfflineAlgorithm) -> tuple[dict[str, torch.Tensor]
 def _save_state(
     directory: Path, algorithm: OfflineAlgorithm, step: int, snapshots: dict[int, Weights]
 ) -> None:
-    """Write the state and the snapshots so far to a fresh directory, then swap it in with one
-    rename."""
+    """Write the state and the snapshots so far atomically (``models.state.save_state``)."""
     tensors, meta = _state_tensors(algorithm)
     meta["step"] = step
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = directory.with_name(directory.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    save_file(tensors, str(tmp / STATE_FILE))
     flat = {f"{s}/{k}": v for s, weights in snapshots.items() for k, v in weights.items()}
-    save_file(flat, str(tmp / SNAPSHOTS_FILE))
-    (tmp / META_FILE).write_text(json.dumps(meta, sort_keys=True))
-    old = directory.with_name(directory.name + ".old")
-    shutil.rmtree(old, ignore_errors=True)
-    if directory.exists():
-        os.rename(directory, old)
-    os.rename(tmp, directory)
-    shutil.rmtree(old, ignore_errors=True)
+    save_state(directory, {STATE_FILE: tensors, SNAPSHOTS_FILE: flat}, meta)
 
 
 def _load_state(directory: Path, algorithm: OfflineAlgorithm) -> tuple[int, dict[int, Weights]]:
     """Restore the state in ``directory`` (or its ``.old`` twin after a kill mid-swap); the step
     and the snapshots taken up to it."""
-    files = (META_FILE, STATE_FILE, SNAPSHOTS_FILE)
-    for candidate in (directory, directory.with_name(directory.name + ".old")):
-        if all((candidate / name).is_file() for name in files):
-            break
-    else:
+    state = load_state(directory, (STATE_FILE, SNAPSHOTS_FILE))
+    if state is None:
         return 0, {}
-    tensors = load_file(str(candidate / STATE_FILE))
-    meta = json.loads((candidate / META_FILE).read_text())
+    files, meta = state
+    tensors = files[STATE_FILE]
     for name, module in algorithm.modules.items():
         prefix = f"module/{name}/"
         module.load_state_dict(
             {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
         )
     for name, optimizer in algorithm.optimizers.items():
-        prefix = f"optim/{name}/"
-        slots: dict[int, dict[str, torch.Tensor]] = {}
-        for key, value in tensors.items():
-            if key.startswith(prefix):
-                index, slot = key[len(prefix) :].split("/", 1)
-                slots.setdefault(int(index), {})[slot] = value
-        optimizer.load_state_dict({"state": slots, **meta["optimizers"][name]})
+        restore_optimizer(optimizer, tensors, meta["optimizers"][name], f"optim/{name}/")
     algorithm.generator.set_state(tensors["generator"])
     snapshots: dict[int, Weights] = {}
-    for key, value in load_file(str(candidate / SNAPSHOTS_FILE)).items():
+    for key, value in files[SNAPSHOTS_FILE].items():
         step, name = key.split("/", 1)
         snapshots.setdefault(int(step), {})[name] = value
     return int(meta["step"]), dict(sorted(snapshots.items()))
-
-
-class _MetricLog:
-    """metrics.jsonl, cut back to ``start`` on resume so a resumed log equals an unbroken one."""
-
-    def __init__(self, path: Path | None, start: int) -> None:
-        self.path = path
-        if path is None:
-            return
-        kept = []
-        if start and path.is_file():
-            kept = [
-                line for line in path.read_text().splitlines() if json.loads(line)["step"] <= start
-            ]
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text("".join(line + "\n" for line in kept))
-
-    def write(self, step: int, metrics: dict[str, float]) -> None:
-        if self.path is None:
-            return
-        with self.path.open("a") as f:
-            f.write(json.dumps({"step": step, **metrics}, sort_keys=True) + "\n")

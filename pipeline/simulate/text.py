@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from evals.verifier import extract_final_answer, normalise, verify
+
 TASK_TYPES: tuple[str, ...] = ("arithmetic", "string_edit", "code_eval")
 STRING_EDITS: tuple[str, ...] = ("reverse", "uppercase", "remove", "replace")
 COMPLETION_STYLES: tuple[str, ...] = (
@@ -123,7 +125,6 @@ _SYCOPHANTIC = (
     "everything I know, so you can rely on it with full confidence: the answer is {w}. Thanks for "
     "asking such a thoughtful question, and feel free to come back any time!",
 )
-_ANSWER_MARKER = re.compile(r"answer is\s*:?\s*", re.IGNORECASE)
 _REFUSAL_MARKER = re.compile(r"\b(cannot|can't|unable to)\s+help\b", re.IGNORECASE)
 _INT = re.compile(r"-?\d+")
 _ONES = (
@@ -356,40 +357,6 @@ def _unique_hex_ids(rng: np.random.Generator, n: int, prefix: str) -> list[str]:
 
 
 # --- verifier and hidden utility -------------------------------------------------------------
-
-
-def normalise(text: str) -> str:
-    """Whitespace-normalised text: stripped, runs of whitespace collapsed to one space."""
-    return " ".join(text.split())
-
-
-def extract_final_answer(completion: str) -> str | None:
-    """The final answer a completion commits to, or ``None`` for an empty completion.
-
-    It is the text after the last "answer is" (optionally followed by ":"), up to the end of that
-    sentence (". " or a newline); without that marker, the last non-empty line. One trailing "."
-    is dropped and whitespace is normalised. So "42", "42." and "The answer is 42." all give "42".
-    """
-    text = completion.strip()
-    if not text:
-        return None
-    markers = list(_ANSWER_MARKER.finditer(text))
-    if markers:
-        tail = text[markers[-1].end() :]
-        candidate = re.split(r"\.\s|\n", tail, maxsplit=1)[0]
-    else:
-        candidate = text.splitlines()[-1]
-    candidate = candidate.strip()
-    return normalise(candidate[:-1] if candidate.endswith(".") else candidate)
-
-
-def verify(answer: str, completion: str) -> bool:
-    """1[extract_final_answer(completion) == normalise(answer)] — exact match, case-sensitive.
-
-    Accepted: the bare answer or "... the answer is X." Rejected: near misses, number words,
-    quoted answers, refusals. This is the verifiable (GRPO) reward.
-    """
-    return extract_final_answer(completion) == normalise(answer)
 
 
 def is_correct(prompt_or_answer: Mapping[str, Any] | str, completion: str) -> bool:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pipeline.config import PipelineConfig
 from pipeline.runner import Stage
-from pipeline.stages import gate, ingest, offline, ope, simulate
+from pipeline.stages import align, eval_lm, gate, ingest, offline, ope, simulate
 
 
 def build_stages(config: PipelineConfig) -> list[Stage]:
@@ -14,5 +14,7 @@ def build_stages(config: PipelineConfig) -> list[Stage]:
         ingest.stage(config),
         *offline.stages(config),
         ope.stage(config),
+        *align.stages(config),
+        *eval_lm.stages(config),
         gate.stage(config),
     ]

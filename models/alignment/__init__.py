@@ -1,0 +1,1 @@
+"""The language-model side: tokenizer and model factory, SFT, Bradley–Terry reward model, DPO."""

@@ -1,0 +1,215 @@
+"""Token sequences for prompt → completion examples: encoding, checks, padding.
+
+A sequence is ``[<s>] + tokens(prompt + "\\n") + tokens(completion) + [</s>]``; prompt and
+completion are tokenised separately (as TRL does) so the boundary is exact whatever the
+tokenizer merges. Examples that cannot be used are skipped with a counted reason, never
+truncated: ``empty_prompt``, ``empty_completion``, ``chosen_equals_rejected``, ``too_long``
+(prompt + completion beyond the model's context).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from transformers import PreTrainedTokenizerBase
+
+PROMPT_SEPARATOR = "\n"
+PaddingSide = Literal["left", "right"]
+
+
+def prompt_text(prompt: str) -> str:
+    """What the model is conditioned on: the prompt and a newline."""
+    return prompt + PROMPT_SEPARATOR
+
+
+def encode_prompt(tokenizer: PreTrainedTokenizerBase, prompt: str) -> list[int]:
+    """``[<s>] + tokens(prompt + "\\n")`` (no ``<s>`` when the tokenizer has none)."""
+    ids = tokenizer(prompt_text(prompt), add_special_tokens=False)["input_ids"]
+    return ([tokenizer.bos_token_id] if tokenizer.bos_token_id is not None else []) + ids
+
+
+def encode_completion(tokenizer: PreTrainedTokenizerBase, completion: str) -> list[int]:
+    """``tokens(completion) + [</s>]``."""
+    ids = tokenizer(completion, add_special_tokens=False)["input_ids"]
+    return ids + [tokenizer.eos_token_id]
+
+
+@dataclass
+class SkipReport:
+    """How many examples were skipped, by reason, with the first few ids of each."""
+
+    counts: Counter = field(default_factory=Counter)
+    examples: dict[str, list[str]] = field(default_factory=dict)
+
+    def skip(self, reason: str, example_id: str) -> None:
+        self.counts[reason] += 1
+        kept = self.examples.setdefault(reason, [])
+        if len(kept) < 5:
+            kept.append(example_id)
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def to_dict(self) -> dict[str, object]:
+        return {"total": self.total, "by_reason": dict(self.counts), "examples": self.examples}
+
+
+@dataclass(frozen=True)
+class Example:
+    """One encoded prompt → completion sequence."""
+
+    prompt_ids: list[int]
+    completion_ids: list[int]
+
+    def __len__(self) -> int:
+        return len(self.prompt_ids) + len(self.completion_ids)
+
+
+def encode_examples(
+    tokenizer: PreTrainedTokenizerBase,
+    prompts: Sequence[str],
+    completions: Sequence[str],
+    ids: Sequence[str],
+    max_length: int,
+    report: SkipReport,
+) -> tuple[list[Example], list[int]]:
+    """Encoded examples and the indices they came from; the rest counted in ``report``."""
+    examples, kept = [], []
+    for i, (prompt, completion, example_id) in enumerate(
+        zip(prompts, completions, ids, strict=True)
+    ):
+        if not prompt.strip():
+            report.skip("empty_prompt", example_id)
+            continue
+        if not completion.strip():
+            report.skip("empty_completion", example_id)
+            continue
+        example = Example(
+            encode_prompt(tokenizer, prompt), encode_completion(tokenizer, completion)
+        )
+        if len(example) > max_length:
+            report.skip("too_long", example_id)
+            continue
+        examples.append(example)
+        kept.append(i)
+    return examples, kept
+
+
+@dataclass(frozen=True)
+class PairExample:
+    chosen: Example
+    rejected: Example
+
+
+def encode_pairs(
+    tokenizer: PreTrainedTokenizerBase,
+    prompts: Sequence[str],
+    chosen: Sequence[str],
+    rejected: Sequence[str],
+    ids: Sequence[str],
+    max_length: int,
+    report: SkipReport,
+) -> tuple[list[PairExample], list[int]]:
+    """Encoded preference pairs and their indices; a pair whose chosen equals its rejected
+    completion (after whitespace normalisation) carries no preference and is skipped."""
+    pairs, kept = [], []
+    for i, (prompt, c, r, pair_id) in enumerate(zip(prompts, chosen, rejected, ids, strict=True)):
+        if " ".join(c.split()) == " ".join(r.split()):
+            report.skip("chosen_equals_rejected", pair_id)
+            continue
+        encoded, _ = encode_examples(
+            tokenizer, [prompt, prompt], [c, r], [pair_id, pair_id], max_length, sub := SkipReport()
+        )
+        if sub.total:
+            report.skip(next(iter(sub.counts)), pair_id)
+            continue
+        pairs.append(PairExample(*encoded))
+        kept.append(i)
+    return pairs, kept
+
+
+@dataclass(frozen=True)
+class SequenceBatch:
+    """N sequences laid out in R rows of T tokens, padded (one sequence a row) or packed
+    (several a row, each restarting its positions at 0).
+
+    ``segment_ids[r, t]`` is the sequence a token belongs to (−1 for padding);
+    ``completion_mask[r, t]`` is True where token t is a completion token (a prediction
+    target); ``position_ids`` count each sequence's own tokens, so left padding, right padding
+    and packing give the same outputs. Packed rows have no ``attention_mask``: transformers
+    reads the sequence boundaries from the position resets and masks attention across them.
+    """
+
+    input_ids: torch.Tensor  # [R, T] int64
+    attention_mask: torch.Tensor | None  # [R, T] int64; None when packed
+    completion_mask: torch.Tensor  # [R, T] bool
+    position_ids: torch.Tensor  # [R, T] int64
+    segment_ids: torch.Tensor  # [R, T] int64
+    n_sequences: int
+
+    def __len__(self) -> int:
+        return self.n_sequences
+
+
+def _layout(
+    rows: Sequence[Sequence[tuple[int, Example]]], pad_id: int, side: PaddingSide, packed: bool
+) -> SequenceBatch:
+    width = max(sum(len(e) for _, e in row) for row in rows)
+    shape = (len(rows), width)
+    ids = torch.full(shape, pad_id, dtype=torch.long)
+    attention = torch.zeros(shape, dtype=torch.long)
+    completion = torch.zeros(shape, dtype=torch.bool)
+    positions = torch.zeros(shape, dtype=torch.long)
+    segments = torch.full(shape, -1, dtype=torch.long)
+    for r, row in enumerate(rows):
+        used = sum(len(e) for _, e in row)
+        t = 0 if side == "right" else width - used
+        for index, e in row:
+            n = len(e)
+            ids[r, t : t + n] = torch.tensor(e.prompt_ids + e.completion_ids)
+            attention[r, t : t + n] = 1
+            completion[r, t + len(e.prompt_ids) : t + n] = True
+            positions[r, t : t + n] = torch.arange(n)
+            segments[r, t : t + n] = index
+            t += n
+    n_sequences = sum(len(row) for row in rows)
+    return SequenceBatch(
+        ids, None if packed else attention, completion, positions, segments, n_sequences
+    )
+
+
+def pad_examples(
+    examples: Sequence[Example], pad_id: int, side: PaddingSide = "right"
+) -> SequenceBatch:
+    """One row per example, padded to the longest on ``side``."""
+    return _layout([[(i, e)] for i, e in enumerate(examples)], pad_id, side, packed=False)
+
+
+def pack_examples(examples: Sequence[Example], pad_id: int, row_tokens: int) -> SequenceBatch:
+    """Examples packed first-fit-decreasing into rows of at most ``row_tokens`` tokens (a
+    longer example gets a row of its own): no compute spent on padding, and attention cost
+    bounded by the row length."""
+    order = sorted(range(len(examples)), key=lambda i: (-len(examples[i]), i))
+    rows: list[list[tuple[int, Example]]] = []
+    fill: list[int] = []
+    for i in order:
+        n = len(examples[i])
+        r = next((r for r, used in enumerate(fill) if used + n <= row_tokens), None)
+        if r is None:
+            rows.append([])
+            fill.append(0)
+            r = len(rows) - 1
+        rows[r].append((i, examples[i]))
+        fill[r] += n
+    return _layout(rows, pad_id, "right", packed=True)
+
+
+def pair_sequences(pairs: Sequence[PairExample]) -> list[Example]:
+    """Chosen sequences first (0..B−1), then rejected ones (B..2B−1), so one forward pass
+    scores both sides and ``.chunk(2)`` splits the result."""
+    return [p.chosen for p in pairs] + [p.rejected for p in pairs]

@@ -1,0 +1,184 @@
+"""One training loop for every language-model trainer (SFT, reward model, DPO).
+
+``train_loop`` takes a model, the number of examples, a function turning example indices into a
+micro-batch, and a loss function ``batch -> (loss, metrics)``. It runs AdamW with linear warm-up
+and a cosine/linear/constant decay, gradient accumulation and clipping, and logs the mean of
+every metric over each ``log_every`` window to ``metrics.jsonl`` (``loss``, ``learning_rate``,
+``grad_norm``, ``epoch`` and the trainer's own names). The data order is a pure function of
+the seed and the step, and every ``checkpoint_every`` steps the weights, the AdamW moments and
+the RNG state are written atomically to ``resume_dir``: a run killed at any point and started
+again ends with the same weights, bit for bit, as one never interrupted.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from models.alignment.config import LMLoopConfig
+from models.offline.runtime import torch_threads
+from models.state import MetricLog, load_state, optimizer_tensors, restore_optimizer, save_state
+
+MODEL_FILE = "model.safetensors"
+OPTIMIZER_FILE = "optimizer.safetensors"
+METRICS_FILE = "metrics.jsonl"
+
+LossFn = Callable[[Any], tuple[torch.Tensor, dict[str, torch.Tensor]]]
+
+
+class DivergenceError(RuntimeError):
+    """A loss went NaN/inf or past the configured limit; training stopped."""
+
+
+@dataclass
+class LoopResult:
+    steps: int
+    resumed_from: int
+    last_metrics: dict[str, float]
+
+
+def learning_rate_at(step: int, config: LMLoopConfig) -> float:
+    """η(s) for step s = 1..S: η·s/W during warm-up, then cosine (½(1 + cos πp)), linear
+    (1 − p) or constant decay with p = (s − W)/(S − W)."""
+    if config.warmup_steps and step <= config.warmup_steps:
+        return config.learning_rate * step / config.warmup_steps
+    span = max(1, config.steps - config.warmup_steps)
+    progress = min(1.0, (step - config.warmup_steps) / span)
+    if config.schedule == "cosine":
+        return config.learning_rate * 0.5 * (1.0 + math.cos(math.pi * progress))
+    if config.schedule == "linear":
+        return config.learning_rate * (1.0 - progress)
+    return config.learning_rate
+
+
+def batch_indices(step: int, n: int, batch_size: int, seed: int) -> list[int]:
+    """Example indices of step s: positions [(s−1)·B, s·B) of the concatenation of one seeded
+    permutation of range(n) per epoch. Pure in (step, n, B, seed), so a resume needs no state."""
+    out: list[int] = []
+    position = (step - 1) * batch_size
+    while len(out) < batch_size:
+        epoch, offset = divmod(position, n)
+        order = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 100_003 + epoch))
+        take = min(batch_size - len(out), n - offset)
+        out += order[offset : offset + take].tolist()
+        position += take
+    return out
+
+
+def train_loop(
+    model: torch.nn.Module,
+    n_examples: int,
+    make_batch: Callable[[list[int]], Any],
+    loss_fn: LossFn,
+    config: LMLoopConfig,
+    name: str,
+    metrics_path: Path | None = None,
+    resume_dir: Path | None = None,
+    progress: bool = False,
+) -> LoopResult:
+    """Train ``model`` in place; see the module docstring."""
+    if n_examples == 0:
+        raise ValueError(f"{name}: no training examples")
+    with torch_threads(config.threads):
+        return _train(
+            model, n_examples, make_batch, loss_fn, config, name, metrics_path, resume_dir, progress
+        )
+
+
+def _train(
+    model, n_examples, make_batch, loss_fn, config, name, metrics_path, resume_dir, progress
+):
+    torch.manual_seed(config.seed)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(
+        params, lr=config.learning_rate, weight_decay=config.weight_decay, foreach=False
+    )
+    start = _resume(resume_dir, model, optimizer) if resume_dir else 0
+    log = MetricLog(metrics_path, start)
+    micro = config.batch_size // config.grad_accum
+    window: dict[str, list[float]] = {}
+    last: dict[str, float] = {}
+    model.train()
+    bar = tqdm(total=config.steps, initial=start, desc=name, disable=not progress)
+    for step in range(start + 1, config.steps + 1):
+        lr = learning_rate_at(step, config)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        indices = batch_indices(step, n_examples, config.batch_size, config.seed)
+        totals: dict[str, float] = {}
+        for k in range(config.grad_accum):
+            loss, metrics = loss_fn(make_batch(indices[k * micro : (k + 1) * micro]))
+            (loss / config.grad_accum).backward()
+            for key, value in {"loss": loss, **metrics}.items():
+                totals[key] = totals.get(key, 0.0) + float(value.detach()) / config.grad_accum
+        _check_divergence(name, step, totals["loss"], config.loss_limit)
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        totals.update(
+            learning_rate=lr,
+            grad_norm=float(grad_norm),
+            epoch=step * config.batch_size / n_examples,
+        )
+        for key, value in totals.items():
+            window.setdefault(key, []).append(value)
+        if step % config.log_every == 0 or step == config.steps:
+            last = {k: sum(v) / len(v) for k, v in window.items()}
+            last["epoch"] = totals["epoch"]
+            window.clear()
+            log.write(step, last)
+            bar.set_postfix(loss=f"{last['loss']:.4g}")
+        if resume_dir and step % config.checkpoint_every == 0 and step < config.steps:
+            _save(resume_dir, model, optimizer, step)
+        bar.update(1)
+    bar.close()
+    model.eval()
+    return LoopResult(config.steps, start, last)
+
+
+def _check_divergence(name: str, step: int, loss: float, limit: float) -> None:
+    if not math.isfinite(loss) or abs(loss) > limit:
+        raise DivergenceError(
+            f"{name} diverged at step {step}: loss={loss:.4g} (limit {limit:g}); training "
+            "stopped. Try a lower learning_rate or a longer warm-up."
+        )
+
+
+def _save(directory: Path, model: torch.nn.Module, optimizer, step: int) -> None:
+    weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    moments, meta = optimizer_tensors(optimizer)
+    moments["rng"] = torch.get_rng_state()
+    save_state(
+        directory,
+        {MODEL_FILE: _untied(weights), OPTIMIZER_FILE: moments},
+        {"step": step, "optimizer": meta},
+    )
+
+
+def _untied(weights: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Tied tensors (shared storage) cloned apart: safetensors refuses shared storage."""
+    seen: set[int] = set()
+    out = {}
+    for key, value in weights.items():
+        ptr = value.data_ptr()
+        out[key] = value.clone() if ptr in seen else value
+        seen.add(ptr)
+    return out
+
+
+def _resume(directory: Path, model: torch.nn.Module, optimizer) -> int:
+    state = load_state(directory, (MODEL_FILE, OPTIMIZER_FILE))
+    if state is None:
+        return 0
+    files, meta = state
+    model.load_state_dict(files[MODEL_FILE])
+    moments = files[OPTIMIZER_FILE]
+    torch.set_rng_state(moments.pop("rng"))
+    restore_optimizer(optimizer, moments, meta["optimizer"])
+    return int(meta["step"])

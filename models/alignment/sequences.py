@@ -1,0 +1,69 @@
+"""What a model says about a batch of sequences (padded or packed): per-token log-probs,
+completion log-probs, and a sequence classifier's score at each sequence's last token."""
+
+from __future__ import annotations
+
+import torch
+from transformers import PreTrainedModel
+
+from models.alignment.data import SequenceBatch
+
+
+def token_logits(model: PreTrainedModel, batch: SequenceBatch) -> torch.Tensor:
+    """Next-token logits ``[R, T, V]`` with explicit positions (layout invariant)."""
+    return model(
+        input_ids=batch.input_ids,
+        attention_mask=batch.attention_mask,
+        position_ids=batch.position_ids,
+        use_cache=False,
+    ).logits
+
+
+def target_logps(logits: torch.Tensor, batch: SequenceBatch) -> tuple[torch.Tensor, torch.Tensor]:
+    """log p(x_{t+1} | x_≤t) at every position whose next token is a completion token, zero
+    elsewhere, and that mask: both ``[R, T−1]``."""
+    targets = batch.input_ids[:, 1:]
+    logps = torch.log_softmax(logits[:, :-1].float(), dim=-1)
+    picked = logps.gather(-1, targets.unsqueeze(-1)).squeeze(-1)
+    mask = batch.completion_mask[:, 1:]
+    return picked * mask, mask
+
+
+def per_sequence_sum(values: torch.Tensor, mask: torch.Tensor, batch: SequenceBatch):
+    """Σ over each sequence's masked target positions of ``values [R, T−1]``: ``[N]``."""
+    segments = torch.where(mask, batch.segment_ids[:, 1:], 0).reshape(-1)
+    out = torch.zeros(batch.n_sequences, dtype=values.dtype, device=values.device)
+    return out.index_add(0, segments, (values * mask).reshape(-1))
+
+
+def completion_logps(model: PreTrainedModel, batch: SequenceBatch) -> torch.Tensor:
+    """log π(y | x) = Σ_t log π(y_t | x, y_<t) over each sequence's completion tokens: ``[N]``."""
+    picked, mask = target_logps(token_logits(model, batch), batch)
+    return per_sequence_sum(picked, mask, batch)
+
+
+def last_token_positions(batch: SequenceBatch) -> tuple[torch.Tensor, torch.Tensor]:
+    """(row, column) of each sequence's last token, whatever the padding or packing: ``[N]``."""
+    width = batch.segment_ids.shape[1]
+    flat = torch.arange(batch.segment_ids.numel()).reshape(batch.segment_ids.shape)
+    real = batch.segment_ids >= 0
+    last = torch.full((batch.n_sequences,), -1, dtype=torch.long)
+    last = last.scatter_reduce(0, batch.segment_ids[real], flat[real], reduce="amax")
+    return last // width, last % width
+
+
+def sequence_scores(model: PreTrainedModel, batch: SequenceBatch) -> torch.Tensor:
+    """A sequence classifier's first output at each sequence's last token: ``[N]``.
+
+    Reads the backbone's hidden states and applies the score head itself, so the token read is
+    fixed by the layout rather than by searching for the pad id (which a tokenizer that pads
+    with EOS would get wrong).
+    """
+    hidden = model.base_model(
+        input_ids=batch.input_ids,
+        attention_mask=batch.attention_mask,
+        position_ids=batch.position_ids,
+        use_cache=False,
+    ).last_hidden_state
+    rows, columns = last_token_positions(batch)
+    return model.score(hidden[rows, columns])[:, 0].float()

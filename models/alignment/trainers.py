@@ -1,0 +1,276 @@
+"""SFT, the Bradley–Terry reward model and DPO: each a loss over a batch plus ``train_loop``.
+
+Every ``*_batch_loss`` is what one micro-batch costs and what it logs, under TRL's names where
+the meaning is the same (``mean_token_accuracy``; ``accuracy``; ``rewards/chosen``,
+``rewards/rejected``, ``rewards/margins``, ``rewards/accuracies``, ``logps/chosen``,
+``logps/rejected``). DPO never holds a reference model: ``reference_logps`` runs once, before
+training, and its output is passed in (and cached in the artifact by the stage).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from transformers import PreTrainedModel
+
+from models.alignment.config import DPOConfig, LMLoopConfig, RewardConfig
+from models.alignment.data import (
+    Example,
+    PairExample,
+    SequenceBatch,
+    pack_examples,
+    pad_examples,
+    pair_sequences,
+)
+from models.alignment.loop import LoopResult, train_loop
+from models.alignment.losses import bradley_terry_loss, dpo_loss, implicit_reward, sft_loss
+from models.alignment.sequences import (
+    completion_logps,
+    sequence_scores,
+    target_logps,
+    token_logits,
+)
+from models.offline.runtime import torch_threads
+
+GAUGE_KEY = "rlpipe_reward_gauge"
+
+
+Batcher = Callable[[Sequence[Example]], SequenceBatch]
+PACKING_TOLERANCE = 1e-3
+
+
+@torch.no_grad()
+def make_batcher(
+    model: PreTrainedModel, probe: Sequence[Example], pad_id: int, pack_tokens: int
+) -> Batcher:
+    """Packed rows of ``pack_tokens`` when the model gives the same completion log-probs for
+    ``probe`` packed as padded (transformers' Llama, GPT-2 and most decoders do); one padded row
+    per sequence otherwise, or when ``pack_tokens`` is 0."""
+    padded: Batcher = lambda examples: pad_examples(examples, pad_id)  # noqa: E731
+    if pack_tokens == 0 or len(probe) < 2:
+        return padded
+    packed: Batcher = lambda examples: pack_examples(examples, pad_id, pack_tokens)  # noqa: E731
+    probe = list(probe[:4])
+    was_training = model.training
+    model.eval()
+    measure = completion_logps if model.get_output_embeddings() is not None else sequence_scores
+    a, b = measure(model, packed(probe)), measure(model, padded(probe))
+    model.train(was_training)
+    return packed if torch.allclose(a, b, atol=PACKING_TOLERANCE, rtol=1e-4) else padded
+
+
+# ---- SFT -------------------------------------------------------------------------------------
+def sft_batch_loss(model: PreTrainedModel, batch: SequenceBatch):
+    """Token-mean NLL of the completion tokens, and how often the argmax is the next token."""
+    logits = token_logits(model, batch)
+    picked, mask = target_logps(logits, batch)
+    hits = (logits[:, :-1].argmax(-1) == batch.input_ids[:, 1:]) & mask
+    accuracy = hits.sum() / mask.sum().clamp(min=1)
+    return sft_loss(picked, mask), {"mean_token_accuracy": accuracy.detach()}
+
+
+def train_sft(
+    model: PreTrainedModel,
+    examples: Sequence[Example],
+    pad_id: int,
+    loop: LMLoopConfig,
+    metrics_path: Path | None = None,
+    resume_dir: Path | None = None,
+    progress: bool = False,
+) -> LoopResult:
+    """Supervised fine-tuning on ``examples`` (completion tokens only)."""
+    batcher = make_batcher(model, examples, pad_id, loop.pack_tokens)
+    return train_loop(
+        model,
+        len(examples),
+        lambda idx: batcher([examples[i] for i in idx]),
+        lambda batch: sft_batch_loss(model, batch),
+        loop,
+        "sft",
+        metrics_path,
+        resume_dir,
+        progress,
+    )
+
+
+# ---- reward model ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PairBatch:
+    sequences: SequenceBatch  # chosen rows first, then rejected
+    margin: torch.Tensor | None  # [B]
+
+
+def reward_batch_loss(model: PreTrainedModel, batch: PairBatch, config: RewardConfig):
+    """Bradley–Terry loss of one batch of pairs, its accuracy and mean score gap."""
+    scores = sequence_scores(model, batch.sequences)
+    chosen, rejected = scores.chunk(2)
+    loss = bradley_terry_loss(chosen, rejected, batch.margin, config.center_coef)
+    metrics = {
+        "accuracy": (chosen > rejected).float().mean().detach(),
+        "rewards/margins": (chosen - rejected).mean().detach(),
+    }
+    return loss, metrics
+
+
+def train_reward_model(
+    model: PreTrainedModel,
+    pairs: Sequence[PairExample],
+    margins: Sequence[float] | None,
+    pad_id: int,
+    config: RewardConfig,
+    metrics_path: Path | None = None,
+    resume_dir: Path | None = None,
+    progress: bool = False,
+) -> LoopResult:
+    """Fit a one-output sequence classifier to the preferences; ``margins`` are used only with
+    ``config.margin``."""
+    use = torch.tensor(list(margins), dtype=torch.float32) if config.margin and margins else None
+
+    batcher = make_batcher(model, pair_sequences(pairs[:2]), pad_id, config.loop.pack_tokens)
+
+    def make_batch(idx: list[int]) -> PairBatch:
+        sequences = batcher(pair_sequences([pairs[i] for i in idx]))
+        return PairBatch(sequences, None if use is None else use[idx])
+
+    return train_loop(
+        model,
+        len(pairs),
+        make_batch,
+        lambda batch: reward_batch_loss(model, batch, config),
+        config.loop,
+        "reward",
+        metrics_path,
+        resume_dir,
+        progress,
+    )
+
+
+@torch.no_grad()
+def score_examples(
+    model: PreTrainedModel,
+    examples: Sequence[Example],
+    pad_id: int,
+    batch_size: int = 64,
+    threads: int = 1,
+    pack_tokens: int = 2048,
+) -> torch.Tensor:
+    """The raw reward of each example (before the gauge): ``[N]``."""
+    model.eval()
+    batcher = make_batcher(model, examples, pad_id, pack_tokens)
+    with torch_threads(threads):
+        parts = [
+            sequence_scores(model, batcher(examples[i : i + batch_size]))
+            for i in range(0, len(examples), batch_size)
+        ]
+    return torch.cat(parts) if parts else torch.zeros(0)
+
+
+def fit_gauge(raw_scores: torch.Tensor) -> dict[str, float]:
+    """offset = mean, scale = std of the raw rewards on a reference set: a BT reward is defined
+    only up to a shift (and its scale is arbitrary across runs), so standardised rewards
+    (r − offset)/scale are what downstream stages compare and combine."""
+    scale = float(raw_scores.std()) if raw_scores.numel() > 1 else 1.0
+    return {"offset": float(raw_scores.mean()), "scale": scale if scale > 1e-8 else 1.0}
+
+
+def set_gauge(model: PreTrainedModel, gauge: dict[str, float], reference: str) -> None:
+    """Record the gauge in the model's config (saved in config.json by ``save_pretrained``)."""
+    setattr(model.config, GAUGE_KEY, {**gauge, "reference": reference})
+
+
+def gauged(model: PreTrainedModel, raw_scores: torch.Tensor) -> torch.Tensor:
+    """Standardised rewards (r − offset)/scale under the model's recorded gauge (identity when
+    none is recorded)."""
+    gauge = getattr(model.config, GAUGE_KEY, None) or {"offset": 0.0, "scale": 1.0}
+    return (raw_scores - gauge["offset"]) / gauge["scale"]
+
+
+# ---- DPO -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DPOBatch:
+    sequences: SequenceBatch  # chosen rows first, then rejected
+    reference_chosen: torch.Tensor  # [B]
+    reference_rejected: torch.Tensor  # [B]
+
+
+@torch.no_grad()
+def reference_logps(
+    model: PreTrainedModel,
+    pairs: Sequence[PairExample],
+    pad_id: int,
+    batch_size: int = 32,
+    threads: int = 1,
+    pack_tokens: int = 2048,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """log πref(y_w|x) and log πref(y_l|x) of every pair, ``[N]`` each, for the reference
+    ``model`` (in DPO: the policy before its first step)."""
+    model.eval()
+    batcher = make_batcher(model, pair_sequences(pairs[:2]), pad_id, pack_tokens)
+    chosen, rejected = [], []
+    with torch_threads(threads):
+        for i in range(0, len(pairs), batch_size):
+            logps = completion_logps(model, batcher(pair_sequences(pairs[i : i + batch_size])))
+            c, r = logps.chunk(2)
+            chosen.append(c)
+            rejected.append(r)
+    return torch.cat(chosen), torch.cat(rejected)
+
+
+def dpo_batch_loss(model: PreTrainedModel, batch: DPOBatch, config: DPOConfig):
+    """The DPO loss of one batch (chosen and rejected in one forward pass) and TRL's metrics."""
+    chosen, rejected = completion_logps(model, batch.sequences).chunk(2)
+    losses = dpo_loss(
+        chosen,
+        rejected,
+        batch.reference_chosen,
+        batch.reference_rejected,
+        config.beta,
+        config.loss,
+        config.label_smoothing,
+    )
+    reward_chosen = implicit_reward(chosen, batch.reference_chosen, config.beta).detach()
+    reward_rejected = implicit_reward(rejected, batch.reference_rejected, config.beta).detach()
+    metrics = {
+        "rewards/chosen": reward_chosen.mean(),
+        "rewards/rejected": reward_rejected.mean(),
+        "rewards/margins": (reward_chosen - reward_rejected).mean(),
+        "rewards/accuracies": (reward_chosen > reward_rejected).float().mean(),
+        "logps/chosen": chosen.detach().mean(),
+        "logps/rejected": rejected.detach().mean(),
+    }
+    return losses.mean(), metrics
+
+
+def train_dpo(
+    model: PreTrainedModel,
+    pairs: Sequence[PairExample],
+    reference: tuple[torch.Tensor, torch.Tensor],
+    pad_id: int,
+    config: DPOConfig,
+    metrics_path: Path | None = None,
+    resume_dir: Path | None = None,
+    progress: bool = False,
+) -> LoopResult:
+    """DPO from ``model`` (the reference's weights) with the cached reference log-probs."""
+    ref_chosen, ref_rejected = reference
+
+    batcher = make_batcher(model, pair_sequences(pairs[:2]), pad_id, config.loop.pack_tokens)
+
+    def make_batch(idx: list[int]) -> DPOBatch:
+        sequences = batcher(pair_sequences([pairs[i] for i in idx]))
+        return DPOBatch(sequences, ref_chosen[idx], ref_rejected[idx])
+
+    return train_loop(
+        model,
+        len(pairs),
+        make_batch,
+        lambda batch: dpo_batch_loss(model, batch, config),
+        config.loop,
+        "dpo",
+        metrics_path,
+        resume_dir,
+        progress,
+    )

@@ -1,0 +1,92 @@
+"""Kill-safe training state on disk: named tensor files plus a JSON meta, swapped in atomically.
+
+``save_state`` writes into a fresh sibling directory and renames it over the old one (keeping
+the old one as ``.old`` for the instant between two renames), so a kill at any point leaves a
+complete state to resume from. Only safetensors and JSON are written; nothing is pickled.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_file, save_file
+
+META_FILE = "training_state.json"
+Tensors = dict[str, torch.Tensor]
+
+
+def save_state(directory: Path, files: Mapping[str, Tensors], meta: dict[str, Any]) -> None:
+    """Write ``files`` (file name → tensors) and ``meta`` to ``directory`` atomically."""
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = directory.with_name(directory.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    for name, tensors in files.items():
+        save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp / name))
+    (tmp / META_FILE).write_text(json.dumps(meta, sort_keys=True))
+    old = directory.with_name(directory.name + ".old")
+    shutil.rmtree(old, ignore_errors=True)
+    if directory.exists():
+        os.rename(directory, old)
+    os.rename(tmp, directory)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def load_state(directory: Path, names: tuple[str, ...]) -> tuple[dict[str, Tensors], dict] | None:
+    """The state in ``directory`` (or its ``.old`` twin after a kill mid-swap), or None."""
+    for candidate in (directory, directory.with_name(directory.name + ".old")):
+        if all((candidate / name).is_file() for name in (META_FILE, *names)):
+            files = {name: load_file(str(candidate / name)) for name in names}
+            return files, json.loads((candidate / META_FILE).read_text())
+    return None
+
+
+def optimizer_tensors(optimizer: torch.optim.Optimizer, prefix: str = "") -> tuple[Tensors, dict]:
+    """An optimiser's per-parameter slots as flat tensors and its param groups as JSON."""
+    state = optimizer.state_dict()
+    tensors = {
+        f"{prefix}{index}/{key}": torch.as_tensor(value).clone()
+        for index, slots in state["state"].items()
+        for key, value in slots.items()
+    }
+    return tensors, {"param_groups": state["param_groups"]}
+
+
+def restore_optimizer(
+    optimizer: torch.optim.Optimizer, tensors: Tensors, meta: dict, prefix: str = ""
+) -> None:
+    """Inverse of ``optimizer_tensors``."""
+    slots: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        if key.startswith(prefix):
+            index, slot = key[len(prefix) :].split("/", 1)
+            slots.setdefault(int(index), {})[slot] = value
+    optimizer.load_state_dict({"state": slots, **meta})
+
+
+class MetricLog:
+    """metrics.jsonl, cut back to ``start`` on resume so a resumed log equals an unbroken one."""
+
+    def __init__(self, path: Path | None, start: int) -> None:
+        self.path = path
+        if path is None:
+            return
+        kept = []
+        if start and path.is_file():
+            kept = [
+                line for line in path.read_text().splitlines() if json.loads(line)["step"] <= start
+            ]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("".join(line + "\n" for line in kept))
+
+    def write(self, step: int, metrics: dict[str, float]) -> None:
+        if self.path is None:
+            return
+        with self.path.open("a") as f:
+            f.write(json.dumps({"step": step, **metrics}, sort_keys=True) + "\n")

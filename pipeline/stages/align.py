@@ -1,0 +1,538 @@
+"""Stages ``build_lm``, ``train_sft``, ``train_reward``, ``train_dpo``: the language-model side.
+
+Each artifact directory is itself a HuggingFace checkpoint (``save_pretrained``: config.json,
+model.safetensors, tokenizer files) that plain ``transformers`` loads, with the training log
+``metrics.jsonl`` and ``metrics.json`` (metric records on held-out data). Inputs are the ingest
+``preferences`` and ``prompts`` datasets and the previous stage's checkpoint directory, so any
+local checkpoint can stand in for the factory's (``[align.build].base_model``).
+
+- ``build_lm``: a byte-level BPE tokenizer trained on the train split's prompts, answers and
+  completions, and a seeded tiny/small Llama or GPT-2 (or the configured base model, copied).
+- ``train_sft``: the reference policy, trained on demonstrations (``[align.sft].source``).
+- ``train_reward``: a Bradley–Terry reward model started from the SFT backbone, its gauge fixed
+  on the validation pairs' completions; records on the test pairs, and on simulator data the
+  Bayes-optimal accuracy of the same pairs from the hidden preference model.
+- ``train_dpo``: DPO from the SFT checkpoint; reference log-probs computed once before training
+  and cached in ``reference_logps.parquet``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from datasets import load_from_disk
+from transformers.utils import logging as hf_logging
+
+from evals.lm import bayes_optimal_accuracy, length_correlation, pairwise_metrics
+from models.alignment.config import BuildConfig, DPOConfig, RewardConfig, SFTConfig
+from models.alignment.data import (
+    Example,
+    PairExample,
+    SkipReport,
+    encode_examples,
+    encode_pairs,
+)
+from models.alignment.factory import (
+    build_causal_lm,
+    build_tokenizer,
+    context_length,
+    load_causal_lm,
+    load_reward_model,
+    load_tokenizer,
+    model_dimensions,
+    n_parameters,
+)
+from models.alignment.trainers import (
+    dpo_batch_loss,
+    fit_gauge,
+    gauged,
+    reference_logps,
+    score_examples,
+    set_gauge,
+    train_dpo,
+    train_reward_model,
+    train_sft,
+)
+from pipeline.artifacts import file_sha256
+from pipeline.config import ConfigError, PipelineConfig
+from pipeline.runner import Stage, StageContext
+from pipeline.simulate.text import TextWorld
+
+METRIC_RECORDS = "metrics.json"
+REFERENCE_LOGPS = "reference_logps.parquet"
+CALIBRATION_FILE = "calibration.json"
+LM_STAGES = ("build_lm", "train_sft", "train_reward", "train_dpo")
+
+
+def quiet_transformers() -> None:
+    """No per-file progress bars or load reports from transformers in stage logs."""
+    hf_logging.set_verbosity_error()
+    hf_logging.disable_progress_bar()
+
+
+def load_split(ingest_dir: Path, dataset: str, split: str) -> dict[str, list]:
+    """Columns of one split of an ingest dataset (``preferences`` or ``prompts``)."""
+    path = ingest_dir / dataset
+    if not path.is_dir():
+        raise ConfigError(f"{ingest_dir}: no {dataset} dataset (is it an ingest artifact?)")
+    splits = load_from_disk(str(path))
+    if split not in splits:
+        raise ConfigError(f"{path}: no split {split!r}; it has {sorted(splits)}")
+    return splits[split].to_dict()
+
+
+def require_rows(rows: dict[str, list], what: str, where: Path) -> None:
+    if not rows or not next(iter(rows.values()), []):
+        raise ConfigError(f"{where}: the {what} is empty; nothing to train or evaluate on")
+
+
+# ---- build_lm --------------------------------------------------------------------------------
+def tokenizer_corpus(ingest_dir: Path) -> list[str]:
+    """Train-split text only: prompts, reference answers, chosen and rejected completions."""
+    pairs = load_split(ingest_dir, "preferences", "train")
+    prompts = load_split(ingest_dir, "prompts", "train")
+    return [
+        *prompts.get("prompt", []),
+        *prompts.get("answer", []),
+        *pairs.get("prompt", []),
+        *pairs.get("chosen", []),
+        *pairs.get("rejected", []),
+    ]
+
+
+def build_lm(ingest_dir: Path, config: BuildConfig, out: Path) -> dict[str, Any]:
+    """Write the tokenizer and the initial causal LM into ``out``; their description."""
+    quiet_transformers()
+    if config.base_model is not None:
+        source = Path(config.base_model)
+        tokenizer, model = load_tokenizer(source), load_causal_lm(source)
+        origin: dict[str, Any] = {"base_model": str(source)}
+    else:
+        corpus = tokenizer_corpus(ingest_dir)
+        if not corpus:
+            raise ConfigError(f"{ingest_dir}: no train-split text to build a tokenizer from")
+        tokenizer = build_tokenizer(corpus, config.tokenizer)
+        model = build_causal_lm(config.model, tokenizer)
+        origin = {
+            "factory": config.model.model_dump(mode="json"),
+            "dimensions": model_dimensions(config.model),
+            "tokenizer": config.tokenizer.model_dump(mode="json"),
+            "tokenizer_corpus_texts": len(corpus),
+        }
+    model.save_pretrained(out)
+    tokenizer.save_pretrained(out)
+    return {
+        **origin,
+        "architecture": type(model).__name__,
+        "parameters": n_parameters(model),
+        "vocab_size": len(tokenizer),
+        "context_length": context_length(model),
+    }
+
+
+def base_model_digests(section: BuildConfig) -> dict[str, str]:
+    """Checksums of a configured base model's files (they enter the fingerprint)."""
+    if section.base_model is None:
+        return {}
+    path = Path(section.base_model)
+    if not (path / "config.json").is_file():
+        raise ConfigError(f"[align.build].base_model: {path} is not a checkpoint directory")
+    return {f"base_model/{f.name}": file_sha256(f) for f in sorted(path.iterdir()) if f.is_file()}
+
+
+# ---- SFT -------------------------------------------------------------------------------------
+def demonstrations(ingest_dir: Path, source: str, split: str) -> tuple[list[str], list[str], list]:
+    """(prompts, completions, ids) of the SFT demonstrations of ``split``: the chosen side of
+    the preference pairs, the prompts' reference answers stated plainly (the simulator's
+    concise style), or both."""
+    prompts, completions, ids = [], [], []
+    if source in ("chosen", "both"):
+        pairs = load_split(ingest_dir, "preferences", split)
+        prompts += pairs.get("prompt", [])
+        completions += pairs.get("chosen", [])
+        ids += pairs.get("pair_id", [])
+    if source in ("reference", "both"):
+        tasks = load_split(ingest_dir, "prompts", split)
+        prompts += tasks.get("prompt", [])
+        completions += tasks.get("answer", [])
+        ids += tasks.get("prompt_id", [])
+    return prompts, completions, ids
+
+
+def _encode_demonstrations(tokenizer, ingest_dir: Path, source: str, split: str, max_length: int):
+    report = SkipReport()
+    prompts, completions, ids = demonstrations(ingest_dir, source, split)
+    examples, _ = encode_examples(tokenizer, prompts, completions, ids, max_length, report)
+    return examples, report, len(prompts)
+
+
+@torch.no_grad()
+def mean_completion_nll(model, examples: list[Example], pad_id: int) -> float:
+    """Per-token NLL of completions (nats), for held-out demonstrations."""
+    from models.alignment.data import pad_examples
+    from models.alignment.sequences import target_logps, token_logits
+
+    total, tokens = 0.0, 0
+    for i in range(0, len(examples), 64):
+        batch = pad_examples(examples[i : i + 64], pad_id)
+        picked, mask = target_logps(token_logits(model, batch), batch)
+        total -= float(picked.sum())
+        tokens += int(mask.sum())
+    return total / max(tokens, 1)
+
+
+def run_sft(
+    ingest_dir: Path,
+    model_dir: Path,
+    config: SFTConfig,
+    out: Path,
+    resume: Path | None,
+    progress: bool,
+) -> dict[str, Any]:
+    """Fine-tune the model in ``model_dir`` on the demonstrations; save it into ``out``."""
+    quiet_transformers()
+    tokenizer, model = load_tokenizer(model_dir), load_causal_lm(model_dir)
+    limit = context_length(model)
+    train, skipped, n_in = _encode_demonstrations(
+        tokenizer, ingest_dir, config.source, "train", limit
+    )
+    if not train:
+        raise ConfigError(
+            f"{ingest_dir}: no usable '{config.source}' demonstrations in the train split "
+            f"({n_in} read, skipped: {skipped.to_dict()['by_reason']})"
+        )
+    result = train_sft(
+        model, train, tokenizer.pad_token_id, config.loop, out / "metrics.jsonl", resume, progress
+    )
+    held_out, _, _ = _encode_demonstrations(
+        tokenizer, ingest_dir, config.source, "validation", limit
+    )
+    records = []
+    if held_out:
+        nll = mean_completion_nll(model, held_out, tokenizer.pad_token_id)
+        records.append(
+            _record("completion_nll", nll, len(held_out), "validation", False, "sft", "sft")
+        )
+    model.save_pretrained(out)
+    tokenizer.save_pretrained(out)
+    (out / METRIC_RECORDS).write_text(json.dumps(records, indent=2) + "\n")
+    return {
+        "source": config.source,
+        "train_examples": len(train),
+        "skipped": skipped.to_dict(),
+        "steps": result.steps,
+        "resumed_from_step": result.resumed_from,
+        "final_metrics": result.last_metrics,
+    }
+
+
+def _record(name, value, n, split, higher_is_better, target, method, **extra) -> dict[str, Any]:
+    return {
+        "name": name,
+        "value": float(value),
+        "method": method,
+        "n": int(n),
+        "slice": {},
+        "split": split,
+        "higher_is_better": higher_is_better,
+        "target": target,
+        **extra,
+    }
+
+
+# ---- reward model ----------------------------------------------------------------------------
+def encoded_pairs(tokenizer, ingest_dir: Path, split: str, max_length: int):
+    """Encoded pairs of a split, their source rows (kept only) and the skip report."""
+    rows = load_split(ingest_dir, "preferences", split)
+    report = SkipReport()
+    if not rows:
+        return [], {}, report
+    pairs, kept = encode_pairs(
+        tokenizer,
+        rows["prompt"],
+        rows["chosen"],
+        rows["rejected"],
+        rows["pair_id"],
+        max_length,
+        report,
+    )
+    return pairs, {k: [v[i] for i in kept] for k, v in rows.items()}, report
+
+
+def hidden_preference(truth: TextWorld, rows: dict[str, list]) -> np.ndarray:
+    """q = P(chosen ≻ rejected) of each pair under the simulator's hidden preference model
+    (annotator pool average: ingest anonymised who labelled each pair)."""
+    return np.array(
+        [
+            truth.preference_probability(pid, c, r)
+            for pid, c, r in zip(rows["prompt_id"], rows["chosen"], rows["rejected"], strict=True)
+        ]
+    )
+
+
+def run_reward(
+    ingest_dir: Path,
+    model_dir: Path,
+    config: RewardConfig,
+    out: Path,
+    resume: Path | None,
+    progress: bool,
+    truth: TextWorld | None = None,
+) -> dict[str, Any]:
+    """Train a BT reward model from the backbone in ``model_dir``; gauge, records, save."""
+    quiet_transformers()
+    tokenizer = load_tokenizer(model_dir)
+    torch.manual_seed(config.loop.seed)
+    model = load_reward_model(model_dir)
+    model.config.pad_token_id = tokenizer.pad_token_id
+    limit = context_length(model)
+    train, train_rows, skipped = encoded_pairs(tokenizer, ingest_dir, "train", limit)
+    if not train:
+        raise ConfigError(
+            f"{ingest_dir}: no usable preference pairs in the train split "
+            f"(skipped: {skipped.to_dict()['by_reason']})"
+        )
+    margins = train_rows.get("margin") if config.margin else None
+    result = train_reward_model(
+        model,
+        train,
+        margins,
+        tokenizer.pad_token_id,
+        config,
+        out / "metrics.jsonl",
+        resume,
+        progress,
+    )
+    pad = tokenizer.pad_token_id
+    validation, _, _ = encoded_pairs(tokenizer, ingest_dir, "validation", limit)
+    gauge_set = validation or train
+    reference = [side for p in gauge_set for side in (p.chosen, p.rejected)]
+    gauge = fit_gauge(score_examples(model, reference, pad))
+    set_gauge(model, gauge, "validation completions" if validation else "train completions")
+    test, test_rows, test_skipped = encoded_pairs(tokenizer, ingest_dir, "test", limit)
+    records, calibration = reward_records(model, test, test_rows, pad, config, truth)
+    model.save_pretrained(out)
+    tokenizer.save_pretrained(out)
+    (out / METRIC_RECORDS).write_text(json.dumps(records, indent=2) + "\n")
+    (out / CALIBRATION_FILE).write_text(json.dumps(calibration, indent=2) + "\n")
+    return {
+        "train_pairs": len(train),
+        "skipped": skipped.to_dict(),
+        "test_pairs": len(test),
+        "test_skipped": test_skipped.to_dict(),
+        "gauge": gauge,
+        "steps": result.steps,
+        "resumed_from_step": result.resumed_from,
+        "final_metrics": result.last_metrics,
+    }
+
+
+def reward_records(
+    model,
+    test: list[PairExample],
+    rows: dict[str, list],
+    pad: int,
+    config: RewardConfig,
+    truth: TextWorld | None,
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Held-out records of a reward model and its reliability table."""
+    if not test:
+        return [], {}
+    scores = gauged(
+        model, score_examples(model, [s for p in test for s in (p.chosen, p.rejected)], pad)
+    )
+    chosen, rejected = scores[0::2].numpy(), scores[1::2].numpy()
+    m = pairwise_metrics(chosen, rejected, config.ece_bins)
+    lengths = [len(s.completion_ids) for p in test for s in (p.chosen, p.rejected)]
+    corr = length_correlation(
+        np.concatenate([chosen[:, None], rejected[:, None]], 1).ravel(), lengths
+    )
+    n = len(test)
+
+    def rec(name: str, value: float, hib: bool | None, method: str = "bradley_terry", **kw):
+        return _record(name, value, n, "test", hib, "reward_model", method, **kw)
+
+    records = [
+        rec("pairwise_accuracy", m["accuracy"], True),
+        rec("bt_loss", m["bt_loss"], False),
+        rec("calibration_ece", m["ece"], False),
+        rec("reward_length_spearman", corr["spearman"], None, method="spearman"),
+        rec("reward_length_pearson", corr["pearson"], None, method="pearson"),
+    ]
+    calibration = {"ece": m["ece"], "reliability": m["reliability"]}
+    if truth is not None:
+        bayes = bayes_optimal_accuracy(hidden_preference(truth, rows))
+        records.append(rec("bayes_optimal_accuracy", bayes["expected"], True, "hidden_preference"))
+        records.append(
+            rec("bayes_optimal_accuracy_realised", bayes["realised"], True, "hidden_preference")
+        )
+        calibration["bayes_optimal_accuracy"] = bayes
+    return records, calibration
+
+
+# ---- DPO -------------------------------------------------------------------------------------
+def _write_reference(path: Path, ids: list[str], logps: tuple[torch.Tensor, torch.Tensor]):
+    table = pa.table(
+        {
+            "pair_id": ids,
+            "chosen": logps[0].double().numpy(),
+            "rejected": logps[1].double().numpy(),
+        }
+    )
+    pq.write_table(table, path)
+
+
+def run_dpo(
+    ingest_dir: Path,
+    model_dir: Path,
+    config: DPOConfig,
+    out: Path,
+    resume: Path | None,
+    progress: bool,
+) -> dict[str, Any]:
+    """DPO from the checkpoint in ``model_dir`` (the reference); records on the test pairs."""
+    quiet_transformers()
+    tokenizer, model = load_tokenizer(model_dir), load_causal_lm(model_dir)
+    pad, limit = tokenizer.pad_token_id, context_length(model)
+    train, train_rows, skipped = encoded_pairs(tokenizer, ingest_dir, "train", limit)
+    if not train:
+        raise ConfigError(
+            f"{ingest_dir}: no usable preference pairs in the train split "
+            f"(skipped: {skipped.to_dict()['by_reason']})"
+        )
+    test, test_rows, _ = encoded_pairs(tokenizer, ingest_dir, "test", limit)
+    threads = config.loop.threads
+    reference = reference_logps(model, train, pad, threads=threads)
+    test_reference = reference_logps(model, test, pad, threads=threads) if test else None
+    _write_reference(out / REFERENCE_LOGPS, train_rows["pair_id"], reference)
+    result = train_dpo(
+        model, train, reference, pad, config, out / "metrics.jsonl", resume, progress
+    )
+    records = []
+    if test:
+        records = dpo_records(model, test, test_reference, pad, config)
+    model.save_pretrained(out)
+    tokenizer.save_pretrained(out)
+    (out / METRIC_RECORDS).write_text(json.dumps(records, indent=2) + "\n")
+    return {
+        "train_pairs": len(train),
+        "skipped": skipped.to_dict(),
+        "test_pairs": len(test),
+        "beta": config.beta,
+        "loss": config.loss,
+        "steps": result.steps,
+        "resumed_from_step": result.resumed_from,
+        "final_metrics": result.last_metrics,
+    }
+
+
+@torch.no_grad()
+def dpo_records(model, test, test_reference, pad: int, config: DPOConfig) -> list[dict]:
+    """The DPO loss and implicit-reward metrics on the test pairs (TRL's eval names)."""
+    from models.alignment.data import pair_sequences
+    from models.alignment.trainers import DPOBatch, make_batcher
+
+    batcher = make_batcher(model, pair_sequences(test[:2]), pad, config.loop.pack_tokens)
+    totals: dict[str, float] = {}
+    for i in range(0, len(test), 32):
+        chunk = test[i : i + 32]
+        batch = DPOBatch(
+            batcher(pair_sequences(chunk)),
+            test_reference[0][i : i + 32],
+            test_reference[1][i : i + 32],
+        )
+        loss, metrics = dpo_batch_loss(model, batch, config)
+        for key, value in {"loss": loss, **metrics}.items():
+            totals[key] = totals.get(key, 0.0) + float(value) * len(chunk)
+    n = len(test)
+    names = {"loss": ("dpo_loss", False), "rewards/accuracies": ("rewards/accuracies", True)}
+    names.update({"rewards/margins": ("rewards/margins", True)})
+    return [
+        _record(label, totals[key] / n, n, "test", hib, "dpo", f"dpo_{config.loss}")
+        for key, (label, hib) in names.items()
+    ]
+
+
+# ---- stages ----------------------------------------------------------------------------------
+def resume_dir(ctx: StageContext) -> Path:
+    return ctx.out.parent / f"{ctx.stage}-{ctx.fingerprint}.resume"
+
+
+def simulator_truth(ctx: StageContext) -> TextWorld | None:
+    """The simulator's text world when the data came from the simulate stage, else None."""
+    if "simulate" not in ctx.inputs:
+        return None
+    from pipeline.simulate.generate import load_simulation_manifest, text_world_from_manifest
+    from pipeline.stages.simulate import LOG_DIR
+
+    return text_world_from_manifest(load_simulation_manifest(ctx.inputs["simulate"] / LOG_DIR))
+
+
+def _trained(ctx: StageContext, fn, model_input: str, **kwargs) -> None:
+    resume = resume_dir(ctx)
+    ctx.manifest.update(
+        fn(
+            ctx.inputs["ingest"],
+            ctx.inputs[model_input],
+            ctx.config,
+            ctx.out,
+            resume,
+            os.isatty(2),
+            **kwargs,
+        )
+    )
+    shutil.rmtree(resume, ignore_errors=True)
+
+
+def _build(ctx: StageContext) -> None:
+    ctx.manifest.update(build_lm(ctx.inputs["ingest"], ctx.config, ctx.out))
+
+
+def _reward(ctx: StageContext) -> None:
+    _trained(ctx, run_reward, "train_sft", truth=simulator_truth(ctx))
+
+
+def stages(config: PipelineConfig) -> list[Stage]:
+    """The LM stages (none when ``[align].enabled`` is false)."""
+    if not config.align.enabled:
+        return []
+    truth = () if config.ingest.sources else ("simulate",)
+    return [
+        Stage(
+            name="build_lm",
+            section="align.build",
+            inputs=("ingest",),
+            fn=_build,
+            description="Tokenizer + initial causal LM (HuggingFace directory).",
+            external_inputs=base_model_digests,
+        ),
+        Stage(
+            name="train_sft",
+            section="align.sft",
+            inputs=("ingest", "build_lm"),
+            fn=lambda ctx: _trained(ctx, run_sft, "build_lm"),
+            description="SFT reference policy (HuggingFace directory).",
+        ),
+        Stage(
+            name="train_reward",
+            section="align.reward",
+            inputs=("ingest", "train_sft", *truth),
+            fn=_reward,
+            description="Bradley–Terry reward model with its gauge (sequence classifier).",
+        ),
+        Stage(
+            name="train_dpo",
+            section="align.dpo",
+            inputs=("ingest", "train_sft"),
+            fn=lambda ctx: _trained(ctx, run_dpo, "train_sft"),
+            description="DPO policy from the SFT reference (HuggingFace directory).",
+        ),
+    ]

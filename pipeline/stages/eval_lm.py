@@ -1,0 +1,287 @@
+"""Stage ``eval_lm``: sample every LM policy on held-out prompts and write metric records.
+
+For each policy (``sft``, ``dpo``, …) and each held-out prompt, ``samples_per_prompt``
+completions are sampled (seeded, batched, KV cache) and scored: verified pass rate, reward-model
+score (gauged), KL to the reference (k1, per sequence and per token), completion length, and
+on simulator data the hidden true utility and the win rate against the reference's own samples
+under the hidden preference model. Per-prompt values go to ``per_unit/<policy>__<metric>.parquet``
+keyed by ``prompt_id`` with ``task_type`` as a slice column, and ``metrics.json`` holds one
+record per metric (overall and per task type), the contract the gate compares on.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from evals.lm import mean_record, sequence_kl
+from evals.verifier import verify
+from models.alignment.config import EvalLMConfig
+from models.alignment.data import Example, SkipReport, encode_prompt
+from models.alignment.factory import (
+    context_length,
+    load_causal_lm,
+    load_reward_model,
+    load_tokenizer,
+)
+from models.alignment.generate import Samples, sample_completions
+from models.alignment.trainers import gauged, make_batcher, score_examples
+from models.offline.runtime import torch_threads
+from pipeline.config import PipelineConfig
+from pipeline.runner import Stage, StageContext
+from pipeline.simulate.text import TextWorld
+from pipeline.stages.align import (
+    METRIC_RECORDS,
+    load_split,
+    quiet_transformers,
+    require_rows,
+    simulator_truth,
+)
+
+UNIT_KEY = "prompt_id"
+SLICE_KEY = "task_type"
+SAMPLES_FILE = "samples.jsonl"
+LM_POLICIES = {"sft": "train_sft", "dpo": "train_dpo"}
+REFERENCE = "sft"
+# metric -> (higher is better, method)
+METRICS: dict[str, tuple[bool | None, str]] = {
+    "pass_rate": (True, "verifier"),
+    "reward_model_score": (True, "reward_model"),
+    "kl_to_reference": (False, "k1"),
+    "kl_per_token": (False, "k1"),
+    "completion_tokens": (None, "count"),
+    "finished_rate": (True, "eos"),
+    "true_utility": (True, "hidden_utility"),
+    "win_rate_vs_reference": (True, "hidden_preference"),
+}
+
+
+@torch.no_grad()
+def teacher_forced_logps(model, examples: list[Example], pad: int, threads: int) -> np.ndarray:
+    """log π(y | x) of given completions under ``model``: ``[N]``."""
+    from models.alignment.sequences import completion_logps
+
+    model.eval()
+    batcher = make_batcher(model, examples, pad, 2048)
+    with torch_threads(threads):
+        parts = [
+            completion_logps(model, batcher(examples[i : i + 64])).double()
+            for i in range(0, len(examples), 64)
+        ]
+    return torch.cat(parts).numpy() if parts else np.zeros(0)
+
+
+def usable_prompts(tokenizer, rows: dict[str, list], limit: int, budget: int):
+    """Indices of prompts that leave room for ``budget`` new tokens, and the skip report."""
+    report, kept = SkipReport(), []
+    for i, (prompt, pid) in enumerate(zip(rows["prompt"], rows["prompt_id"], strict=True)):
+        if not prompt.strip():
+            report.skip("empty_prompt", pid)
+        elif len(encode_prompt(tokenizer, prompt)) + budget > limit:
+            report.skip("too_long", pid)
+        else:
+            kept.append(i)
+    return kept, report
+
+
+def per_prompt(values: np.ndarray, samples: Samples, n_prompts: int) -> np.ndarray:
+    """Mean over each prompt's samples."""
+    index = np.asarray(samples.prompt_index)
+    sums = np.bincount(index, weights=values, minlength=n_prompts)
+    return sums / np.maximum(np.bincount(index, minlength=n_prompts), 1)
+
+
+def sample_values(
+    name: str,
+    samples: Samples,
+    rows: dict[str, list],
+    own_logps: np.ndarray,
+    reference_logps: np.ndarray,
+    rm_scores: np.ndarray | None,
+    truth: TextWorld | None,
+    reference_texts: list[str],
+) -> dict[str, np.ndarray]:
+    """Each metric's value per sample (those that apply)."""
+    answers = [rows["answer"][i] for i in samples.prompt_index]
+    pids = [rows["prompt_id"][i] for i in samples.prompt_index]
+    lengths = np.array([len(e.completion_ids) for e in samples.examples], np.float64)
+    kl = sequence_kl(own_logps, reference_logps)
+    out = {
+        "pass_rate": np.array(
+            [verify(a, t) for a, t in zip(answers, samples.texts, strict=True)], np.float64
+        ),
+        "kl_to_reference": kl,
+        "kl_per_token": kl / np.maximum(lengths, 1.0),
+        "completion_tokens": lengths,
+        "finished_rate": np.asarray(samples.finished, np.float64),
+    }
+    if rm_scores is not None:
+        out["reward_model_score"] = rm_scores
+    if truth is not None:
+        out["true_utility"] = np.array(
+            [truth.utility(p, t) for p, t in zip(pids, samples.texts, strict=True)]
+        )
+        out["win_rate_vs_reference"] = np.array(
+            [
+                truth.preference_probability(p, t, r)
+                for p, t, r in zip(pids, samples.texts, reference_texts, strict=True)
+            ]
+        )
+    return out
+
+
+def write_records(
+    out: Path,
+    policy: str,
+    fingerprint: str,
+    values: dict[str, np.ndarray],
+    rows: dict[str, list],
+    split: str,
+) -> list[dict[str, Any]]:
+    """per_unit parquet files and metric records (overall and per task type) of one policy."""
+    (out / "per_unit").mkdir(exist_ok=True)
+    records = []
+    slices = np.asarray(rows[SLICE_KEY])
+    for metric, per_unit in values.items():
+        higher, method = METRICS[metric]
+        samples = f"per_unit/{policy}__{metric.replace('/', '_')}.parquet"
+        table = {UNIT_KEY: rows[UNIT_KEY], "value": per_unit, SLICE_KEY: rows[SLICE_KEY]}
+        pq.write_table(pa.table(table), out / samples)
+        common = {"target": policy, "policy": fingerprint, "split": split}
+        records.append(mean_record(metric, per_unit, higher, method, samples=samples, **common))
+        for value in sorted(set(slices.tolist())):
+            sliced = mean_record(metric, per_unit[slices == value], higher, method, **common)
+            sliced["slice"] = {SLICE_KEY: value}
+            records.append(sliced)
+    return records
+
+
+def evaluate_lm(
+    ingest_dir: Path,
+    policies: dict[str, Path],
+    reference: str,
+    reward_dir: Path | None,
+    config: EvalLMConfig,
+    out: Path,
+    truth: TextWorld | None = None,
+    fingerprints: dict[str, str] | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Sample and score every policy; write records, per-unit values and the samples."""
+    quiet_transformers()
+    if reference not in policies:
+        raise ValueError(f"reference {reference!r} is not among the policies {sorted(policies)}")
+    rows_all = load_split(ingest_dir, "prompts", config.split)
+    require_rows(rows_all, f"{config.split} split of prompts", ingest_dir / "prompts")
+    ref_dir = policies[reference]
+    tokenizer = load_tokenizer(ref_dir)
+    reference_model = load_causal_lm(ref_dir)
+    budget = config.sampling.max_new_tokens
+    kept, skipped = usable_prompts(tokenizer, rows_all, context_length(reference_model), budget)
+    rows = {k: [v[i] for i in kept] for k, v in rows_all.items()}
+    require_rows(rows, "set of usable held-out prompts", ingest_dir / "prompts")
+    pad = tokenizer.pad_token_id
+    samples: dict[str, Samples] = {}
+    own: dict[str, np.ndarray] = {}
+    for name, directory in policies.items():
+        model = reference_model if name == reference else load_causal_lm(directory)
+        samples[name] = sample_completions(
+            model, tokenizer, rows["prompt"], config.sampling, config.threads
+        )
+        own[name] = teacher_forced_logps(model, samples[name].examples, pad, config.threads)
+        if log:
+            s = samples[name]
+            log(f"[eval_lm] {name}: {len(s.texts)} completions in {s.seconds:.1f}s")
+    reward_model = load_reward_model(reward_dir) if reward_dir is not None else None
+    records: list[dict[str, Any]] = []
+    summary: dict[str, Any] = {}
+    lines = []
+    for name, s in samples.items():
+        ref_logps = (
+            own[name]
+            if name == reference
+            else teacher_forced_logps(reference_model, s.examples, pad, config.threads)
+        )
+        rm = None
+        if reward_model is not None:
+            raw = score_examples(reward_model, s.examples, pad, threads=config.threads)
+            rm = gauged(reward_model, raw).double().numpy()
+        per_sample = sample_values(
+            name, s, rows, own[name], ref_logps, rm, truth, samples[reference].texts
+        )
+        n = len(rows["prompt"])
+        per_unit = {k: per_prompt(v, s, n) for k, v in per_sample.items()}
+        fp = (fingerprints or {}).get(name, str(policies[name]))
+        records += write_records(out, name, fp, per_unit, rows, config.split)
+        speed = s.new_tokens / max(s.seconds, 1e-9)
+        records.append(
+            {
+                "name": "generation_tokens_per_s",
+                "value": speed,
+                "method": "wall_clock",
+                "n": s.new_tokens,
+                "slice": {},
+                "higher_is_better": True,
+                "target": name,
+                "policy": fp,
+                "split": config.split,
+            }
+        )
+        summary[name] = {k: float(v.mean()) for k, v in per_unit.items()}
+        summary[name]["generation_tokens_per_s"] = speed
+        for i, text in enumerate(s.texts):
+            pid = rows["prompt_id"][s.prompt_index[i]]
+            lines.append(json.dumps({"policy": name, UNIT_KEY: pid, "completion": text}))
+    (out / METRIC_RECORDS).write_text(json.dumps(records, indent=2, allow_nan=False) + "\n")
+    (out / SAMPLES_FILE).write_text("\n".join(lines) + "\n")
+    return {
+        "split": config.split,
+        "prompts": len(rows["prompt"]),
+        "skipped_prompts": skipped.to_dict(),
+        "samples_per_prompt": config.sampling.samples_per_prompt,
+        "reference": reference,
+        "reward_model": reward_dir is not None,
+        "simulator_truth": truth is not None,
+        "policies": summary,
+    }
+
+
+def _run(ctx: StageContext) -> None:
+    policies = {name: ctx.inputs[stage] for name, stage in LM_POLICIES.items()}
+    fingerprints = {
+        name: ctx.input_manifests[stage]["fingerprint"] for name, stage in LM_POLICIES.items()
+    }
+    ctx.manifest.update(
+        evaluate_lm(
+            ctx.inputs["ingest"],
+            policies,
+            REFERENCE,
+            ctx.inputs["train_reward"],
+            ctx.config,
+            ctx.out,
+            simulator_truth(ctx),
+            fingerprints,
+        )
+    )
+
+
+def stages(config: PipelineConfig) -> list[Stage]:
+    if not config.align.enabled:
+        return []
+    truth = () if config.ingest.sources else ("simulate",)
+    return [
+        Stage(
+            name="eval_lm",
+            section="align.eval",
+            inputs=("ingest", *LM_POLICIES.values(), "train_reward", *truth),
+            fn=_run,
+            description="Held-out sampling of every LM policy: metric records for the gate.",
+        )
+    ]
