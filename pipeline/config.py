@@ -370,6 +370,17 @@ class GateConfig(Section):
         [], description="Candidate targets; empty: every trained policy except BC."
     )
     junit: bool = Field(True, description="Also write a JUnit XML file per candidate.")
+    lm_policy: str | None = Field(
+        None,
+        description="Gate policy for the language-model policies; unset: the shipped default "
+        "pipeline/gates/lm.toml (true utility, pass rate, KL, length).",
+    )
+    lm_baseline: str = Field(
+        "sft", min_length=1, description="Baseline LM policy (eval_lm target): the SFT reference."
+    )
+    lm_candidates: list[str] = Field(
+        [], description="LM candidates; empty: every eval_lm policy except the baseline."
+    )
 
 
 class RunConfig(Section):

@@ -10,3 +10,7 @@ from __future__ import annotations
 
 class ExpectedError(Exception):
     """A documented failure whose message is the whole story (no traceback needed)."""
+
+
+class TrainingFailed(ExpectedError, RuntimeError):
+    """Training stopped on purpose (a diverging loss); the message says where and what to try."""

@@ -11,8 +11,20 @@ import pytest
 
 from pipeline.cli import build_parser, main
 from pipeline.config import PipelineConfig, SimulateConfig
+from tests._lm import TINY_ALIGN
 
-COMMANDS = ("simulate", "run", "demo", "inspect", "config", "ingest", "train", "ope")
+COMMANDS = (
+    "simulate",
+    "run",
+    "demo",
+    "inspect",
+    "config",
+    "ingest",
+    "train",
+    "build",
+    "eval",
+    "ope",
+)
 
 
 def _help(*argv: str) -> str:
@@ -89,8 +101,10 @@ def test_simulate_writes_logs_and_summary(tmp_path, capsys):
 def test_run_then_rerun_skips(tmp_path, capsys):
     config = tmp_path / "pipeline.toml"
     config.write_text(
-        f'[run]\nroot = "{tmp_path / "store"}"\n[simulate]\nsessions = 30\nprompts = 3\npairs = 6\n'
-        "[offline.loop]\nsteps = 20\nlog_every = 10\ncheckpoint_every = 10\n"
+        f'[run]\nroot = "{tmp_path / "store"}"\n'
+        "[simulate]\nsessions = 30\nprompts = 40\npairs = 60\n"
+        + TINY_ALIGN
+        + "[offline.loop]\nsteps = 20\nlog_every = 10\ncheckpoint_every = 10\n"
         + "".join(f"[offline.{a}]\nhidden_sizes = [16]\n" for a in ("bc", "cql", "iql"))
         + "[ope]\nresamples = 50\nclone_steps = 50\n"
         + "[ope.fqe]\nhidden_sizes = [16]\nsteps = 50\nmin_steps = 0\n"

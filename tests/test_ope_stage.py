@@ -15,7 +15,7 @@ from pipeline.stages.ope import current_checkpoint
 from pipeline.transitions import load_transitions
 
 SMALL = (
-    "[simulate]\nsessions = 300\nprompts = 3\npairs = 6\n"
+    "[simulate]\nsessions = 300\nprompts = 3\npairs = 6\n[align]\nenabled = false\n"
     '[offline]\nalgos = ["bc", "iql"]\n'
     "[offline.loop]\nsteps = 40\nlog_every = 10\ncheckpoint_every = 20\n"
     + "".join(f"[offline.{a}]\nhidden_sizes = [16]\n" for a in ("bc", "cql", "iql"))

@@ -31,6 +31,7 @@ from models.alignment.config import ModelConfig, TokenizerConfig
 PAD, BOS, EOS = "<pad>", "<s>", "</s>"
 SPECIAL_TOKENS = (PAD, BOS, EOS)
 BYTE_ALPHABET_SIZE = 256
+TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "vocab.json", "tokenizer.model")
 
 # width, layers, heads, MLP width: tiny ≈ 1M and small ≈ 10M parameters with a 1k vocabulary.
 PRESETS: dict[str, dict[str, int]] = {
@@ -145,6 +146,8 @@ def context_length(model: PreTrainedModel) -> int:
 
 def _check_dir(path: str | Path, what: str) -> Path:
     path = Path(path)
+    if not path.is_dir():
+        raise ModelLoadError(f"{path}: no such {what} directory (expected config.json)")
     if not (path / "config.json").is_file():
         raise ModelLoadError(f"{path}: not a {what} directory (no config.json)")
     return path
@@ -153,6 +156,12 @@ def _check_dir(path: str | Path, what: str) -> Path:
 def load_tokenizer(path: str | Path) -> PreTrainedTokenizerBase:
     """The tokenizer saved in ``path``; one without a pad token pads with its EOS token."""
     path = Path(path)
+    if not path.is_dir():
+        raise ModelLoadError(
+            f"{path}: no such model directory (expected config.json and tokenizer)"
+        )
+    if not any((path / f).is_file() for f in TOKENIZER_FILES):
+        raise ModelLoadError(f"{path}: no tokenizer files ({', '.join(TOKENIZER_FILES)})")
     try:
         tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
     except (OSError, ValueError) as exc:

@@ -99,10 +99,9 @@ def _train(
     optimizer = torch.optim.AdamW(
         params, lr=config.learning_rate, weight_decay=config.weight_decay, foreach=False
     )
-    start = _resume(resume_dir, model, optimizer) if resume_dir else 0
+    start, window = _resume(resume_dir, model, optimizer) if resume_dir else (0, {})
     log = MetricLog(metrics_path, start)
     micro = config.batch_size // config.grad_accum
-    window: dict[str, list[float]] = {}
     last: dict[str, float] = {}
     model.train()
     bar = tqdm(total=config.steps, initial=start, desc=name, disable=not progress)
@@ -135,7 +134,7 @@ def _train(
             log.write(step, last)
             bar.set_postfix(loss=f"{last['loss']:.4g}")
         if resume_dir and step % config.checkpoint_every == 0 and step < config.steps:
-            _save(resume_dir, model, optimizer, step)
+            _save(resume_dir, model, optimizer, step, window)
         bar.update(1)
     bar.close()
     model.eval()
@@ -150,14 +149,16 @@ def _check_divergence(name: str, step: int, loss: float, limit: float) -> None:
         )
 
 
-def _save(directory: Path, model: torch.nn.Module, optimizer, step: int) -> None:
+def _save(directory: Path, model: torch.nn.Module, optimizer, step: int, window) -> None:
     weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
     moments, meta = optimizer_tensors(optimizer)
     moments["rng"] = torch.get_rng_state()
     save_state(
         directory,
         {MODEL_FILE: _untied(weights), OPTIMIZER_FILE: moments},
-        {"step": step, "optimizer": meta},
+        # the metrics of the steps since the last metrics.jsonl line, so a resumed run logs
+        # the same window means as an unbroken one (JSON round-trips floats exactly)
+        {"step": step, "optimizer": meta, "window": window},
     )
 
 
@@ -172,13 +173,13 @@ def _untied(weights: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return out
 
 
-def _resume(directory: Path, model: torch.nn.Module, optimizer) -> int:
+def _resume(directory: Path, model: torch.nn.Module, optimizer) -> tuple[int, dict]:
     state = load_state(directory, (MODEL_FILE, OPTIMIZER_FILE))
     if state is None:
-        return 0
+        return 0, {}
     files, meta = state
     model.load_state_dict(files[MODEL_FILE])
     moments = files[OPTIMIZER_FILE]
     torch.set_rng_state(moments.pop("rng"))
     restore_optimizer(optimizer, moments, meta["optimizer"])
-    return int(meta["step"])
+    return int(meta["step"]), meta.get("window", {})

@@ -11,14 +11,14 @@ import sys
 import traceback
 from collections.abc import Sequence
 
-from pipeline.cli import data, gate, ope, run, train
+from pipeline.cli import align, data, gate, ope, run, train
 from pipeline.cli.common import EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED
 from pipeline.config import ConfigError
 from pipeline.errors import ExpectedError
 
 __all__ = ["EXIT_CONFIG", "EXIT_FAILED", "EXIT_INTERRUPTED", "build_parser", "main"]
 
-COMMAND_GROUPS = (data, run, train, ope, gate)
+COMMAND_GROUPS = (data, run, train, align, ope, gate)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -23,7 +23,11 @@ def print_gate_summary(summary: dict[str, Any], out: Path, file=None) -> None:
     w = (file or sys.stdout).write
     w(f"gate decisions (policy {summary['policy']}, baseline {summary['baseline']}):\n")
     for candidate, result in summary["candidates"].items():
-        w(f"  {candidate:<16} {result['verdict'].upper():<13} (exit {result['exit_code']})\n")
+        against = ""
+        if result.get("baseline", summary["baseline"]) != summary["baseline"]:
+            against = f" vs {result['baseline']} [{result['policy']}]"
+        verdict = result["verdict"].upper()
+        w(f"  {candidate:<16} {verdict:<13} (exit {result['exit_code']}){against}\n")
         for reason in result["reasons"]:
             w(f"      {reason}\n")
         w(f"      scorecard: {out / result['scorecard']}\n")

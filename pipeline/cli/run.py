@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from pipeline.cli.align import LM_KINDS, print_align_summary
 from pipeline.cli.common import EXIT_FAILED, add_command, config_opt, load, runner_for
 from pipeline.cli.data import print_ingest_summary, print_simulation_summary
 from pipeline.cli.gate import print_gate_summary
@@ -32,6 +33,7 @@ DEMO_KEY = "rlpipe-demo-key-not-for-production"
 
 
 DEMO_STEPS = 2000
+DEMO_LM_THREADS = 2  # the demo's stages run one at a time, so the LM trainers may use both cores
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -42,6 +44,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         overrides["simulate.sessions"] = args.sessions
     if args.config is None or args.steps is not None:
         overrides["offline.loop.steps"] = args.steps or DEMO_STEPS
+    if args.config is None:
+        overrides.update({f"align.{kind}.loop.threads": DEMO_LM_THREADS for kind in LM_KINDS})
+        overrides["align.eval.threads"] = DEMO_LM_THREADS
     cfg = load(args, overrides)
     env = cfg.ingest.anonymise_key_env
     if cfg.ingest.anonymise and not os.environ.get(env):
@@ -49,7 +54,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"[demo] {env} is not set: using a fixed demo anonymisation key", file=sys.stderr)
     runner = runner_for(cfg, None, args.debug)
     train = [stage_name(algo) for algo in cfg.offline.algos]
-    record = runner.run(["simulate", "ingest", *train, "ope", "gate"])
+    lm = ["build_lm", "train_sft", "train_reward", "train_dpo", "eval_lm"]
+    record = runner.run(
+        ["simulate", "ingest", *train, "ope", *(lm if cfg.align.enabled else []), "gate"]
+    )
     if not record.ok:
         failed = next(s for s in record.stages if s.status == "failed")
         print(f"rlpipe demo: stage {failed.name} failed: {failed.error}", file=sys.stderr)
@@ -73,6 +81,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         sim, paths["ope"], {algo: paths[stage_name(algo)] for algo in cfg.offline.algos}
     )
     print()
+    if cfg.align.enabled:
+        print_align_summary(paths)
+        print()
     summary = json.loads((paths["gate"] / "decision.json").read_text())
     print_gate_summary(summary, paths["gate"])
     print(f"run record: {runner.store.runs_dir / (record.run_id + '.json')}")
@@ -101,8 +112,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "demo",
         "run the whole product on the simulated coding assistant and print a summary",
         "Simulate a coding-assistant log directory, ingest it, train the [offline].algos "
-        "policies (BC, CQL, IQL) on it, and print what was written and each policy's exact "
-        "true value next to the logged checkpoints' and the optimum.",
+        "policies (BC, CQL, IQL) and estimate them off-policy; build a tiny language model, "
+        "fine-tune it (SFT), train a Bradley–Terry reward model and DPO on the simulated "
+        "preferences and evaluate them on held-out prompts; gate every candidate against its "
+        "baseline; print each estimate next to the simulator's exact truth.",
     )
     config_opt(p)
     p.add_argument("--root", default="demo-out", help="artifact store root (default: demo-out)")

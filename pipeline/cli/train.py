@@ -38,7 +38,15 @@ def print_training_summary(algo: str, manifest: dict[str, Any], path: Path, file
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from pipeline.cli.align import cmd_train_lm
     from pipeline.stages.offline import stage_name, train_offline
+
+    if args.kind != "offline":
+        if args.algo is not None:
+            raise ConfigError(f"train {args.kind}: --algo is only for 'train offline'")
+        return cmd_train_lm(args)
+    if args.algo is None:
+        raise ConfigError("train offline: --algo bc|cql|iql is required")
 
     overrides: dict[str, Any] = {}
     for name in ("steps", "seed"):
@@ -82,22 +90,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = add_command(
         sub,
         "train",
-        "train a policy offline (bc, cql, iql) from an ingest transitions dataset",
-        "Train BC, CQL or IQL on the train split of an ingest `transitions` dataset and write a "
-        "policy checkpoint (config.json + model.safetensors, metrics.jsonl, metrics.json). "
-        "With --data/--out it trains on that ingest artifact into DIR; without, it runs the "
-        "pipeline stage train_<algo> (and whatever it depends on) in the artifact store. "
-        "Hyperparameters come from [offline.<algo>] and [offline.loop] of --config. Training "
-        "checkpoints every [offline.loop].checkpoint_every steps and a re-run after a kill "
-        "resumes from the last one.",
+        "train an offline-RL policy (bc, cql, iql) or a language model (sft, reward, dpo)",
+        "offline: train BC, CQL or IQL on the train split of an ingest `transitions` dataset "
+        "and write a policy checkpoint (config.json + model.safetensors, metrics.jsonl, "
+        "metrics.json); hyperparameters from [offline.<algo>] and [offline.loop]. "
+        "sft | reward | dpo: fine-tune the causal LM in --model on demonstrations, train a "
+        "Bradley–Terry reward model from its backbone, or run DPO from it (the reference), "
+        "on the ingest `preferences`/`prompts` datasets; hyperparameters from [align.<kind>]; "
+        "the output is a save_pretrained directory. With --data/--out it trains on that "
+        "ingest artifact into DIR; without, it runs the pipeline stage (train_<algo>, "
+        "train_sft, train_reward, train_dpo) and whatever it depends on in the artifact "
+        "store. Training checkpoints periodically and a re-run after a kill resumes from the "
+        "last checkpoint, ending with the same weights.",
     )
-    p.add_argument("kind", choices=["offline"], help="what to train (offline RL)")
-    p.add_argument("--algo", required=True, choices=["bc", "cql", "iql"], help="algorithm")
+    p.add_argument("kind", choices=["offline", "sft", "reward", "dpo"], help="what to train")
+    p.add_argument("--algo", choices=["bc", "cql", "iql"], help="offline algorithm")
     config_opt(p)
     p.add_argument("--data", metavar="ARTIFACT", help="an ingest artifact directory")
+    p.add_argument(
+        "--model", metavar="DIR", help="starting checkpoint for sft/reward/dpo (with --data)"
+    )
     p.add_argument("--out", "-o", metavar="DIR", help="checkpoint directory (with --data)")
-    p.add_argument("--steps", type=int, default=None, help="gradient steps ([offline.loop].steps)")
-    p.add_argument("--seed", type=int, default=None, help="training seed ([offline.loop].seed)")
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps (the loop's steps)")
+    p.add_argument("--seed", type=int, default=None, help="training seed (the loop's seed)")
     p.add_argument("--root", default=None, help="artifact store root (default: [run].root)")
     p.add_argument("--force", action="store_true", help="retrain / overwrite existing output")
     p.set_defaults(func=cmd_train)

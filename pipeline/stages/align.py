@@ -18,11 +18,13 @@ local checkpoint can stand in for the factory's (``[align.build].base_model``).
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, ParamSpec, TypeVar
 
 import numpy as np
 import pyarrow as pa
@@ -41,6 +43,7 @@ from models.alignment.data import (
     encode_pairs,
 )
 from models.alignment.factory import (
+    ModelLoadError,
     build_causal_lm,
     build_tokenizer,
     context_length,
@@ -50,6 +53,7 @@ from models.alignment.factory import (
     model_dimensions,
     n_parameters,
 )
+from models.alignment.loop import DivergenceError
 from models.alignment.trainers import (
     dpo_batch_loss,
     fit_gauge,
@@ -63,6 +67,7 @@ from models.alignment.trainers import (
 )
 from pipeline.artifacts import file_sha256
 from pipeline.config import ConfigError, PipelineConfig
+from pipeline.errors import TrainingFailed
 from pipeline.runner import Stage, StageContext
 from pipeline.simulate.text import TextWorld
 
@@ -70,12 +75,31 @@ METRIC_RECORDS = "metrics.json"
 REFERENCE_LOGPS = "reference_logps.parquet"
 CALIBRATION_FILE = "calibration.json"
 LM_STAGES = ("build_lm", "train_sft", "train_reward", "train_dpo")
+P = ParamSpec("P")
+R = TypeVar("R")
 
 
 def quiet_transformers() -> None:
     """No per-file progress bars or load reports from transformers in stage logs."""
     hf_logging.set_verbosity_error()
     hf_logging.disable_progress_bar()
+
+
+def user_errors(fn: Callable[P, R]) -> Callable[P, R]:
+    """Failures a user can act on (an unloadable model directory, a diverging loss) become
+    one-line expected errors instead of tracebacks."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
+        quiet_transformers()
+        try:
+            return fn(*args, **kwargs)
+        except ModelLoadError as exc:
+            raise ConfigError(str(exc)) from None
+        except DivergenceError as exc:
+            raise TrainingFailed(str(exc)) from None
+
+    return wrapper
 
 
 def load_split(ingest_dir: Path, dataset: str, split: str) -> dict[str, list]:
@@ -108,9 +132,9 @@ def tokenizer_corpus(ingest_dir: Path) -> list[str]:
     ]
 
 
+@user_errors
 def build_lm(ingest_dir: Path, config: BuildConfig, out: Path) -> dict[str, Any]:
     """Write the tokenizer and the initial causal LM into ``out``; their description."""
-    quiet_transformers()
     if config.base_model is not None:
         source = Path(config.base_model)
         tokenizer, model = load_tokenizer(source), load_causal_lm(source)
@@ -189,6 +213,7 @@ def mean_completion_nll(model, examples: list[Example], pad_id: int) -> float:
     return total / max(tokens, 1)
 
 
+@user_errors
 def run_sft(
     ingest_dir: Path,
     model_dir: Path,
@@ -198,7 +223,6 @@ def run_sft(
     progress: bool,
 ) -> dict[str, Any]:
     """Fine-tune the model in ``model_dir`` on the demonstrations; save it into ``out``."""
-    quiet_transformers()
     tokenizer, model = load_tokenizer(model_dir), load_causal_lm(model_dir)
     limit = context_length(model)
     train, skipped, n_in = _encode_demonstrations(
@@ -278,6 +302,7 @@ def hidden_preference(truth: TextWorld, rows: dict[str, list]) -> np.ndarray:
     )
 
 
+@user_errors
 def run_reward(
     ingest_dir: Path,
     model_dir: Path,
@@ -288,7 +313,6 @@ def run_reward(
     truth: TextWorld | None = None,
 ) -> dict[str, Any]:
     """Train a BT reward model from the backbone in ``model_dir``; gauge, records, save."""
-    quiet_transformers()
     tokenizer = load_tokenizer(model_dir)
     torch.manual_seed(config.loop.seed)
     model = load_reward_model(model_dir)
@@ -390,6 +414,7 @@ def _write_reference(path: Path, ids: list[str], logps: tuple[torch.Tensor, torc
     pq.write_table(table, path)
 
 
+@user_errors
 def run_dpo(
     ingest_dir: Path,
     model_dir: Path,
@@ -399,7 +424,6 @@ def run_dpo(
     progress: bool,
 ) -> dict[str, Any]:
     """DPO from the checkpoint in ``model_dir`` (the reference); records on the test pairs."""
-    quiet_transformers()
     tokenizer, model = load_tokenizer(model_dir), load_causal_lm(model_dir)
     pad, limit = tokenizer.pad_token_id, context_length(model)
     train, train_rows, skipped = encoded_pairs(tokenizer, ingest_dir, "train", limit)

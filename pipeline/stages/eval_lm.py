@@ -40,9 +40,9 @@ from pipeline.simulate.text import TextWorld
 from pipeline.stages.align import (
     METRIC_RECORDS,
     load_split,
-    quiet_transformers,
     require_rows,
     simulator_truth,
+    user_errors,
 )
 
 UNIT_KEY = "prompt_id"
@@ -163,6 +163,7 @@ def write_records(
     return records
 
 
+@user_errors
 def evaluate_lm(
     ingest_dir: Path,
     policies: dict[str, Path],
@@ -175,7 +176,6 @@ def evaluate_lm(
     log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Sample and score every policy; write records, per-unit values and the samples."""
-    quiet_transformers()
     if reference not in policies:
         raise ValueError(f"reference {reference!r} is not among the policies {sorted(policies)}")
     rows_all = load_split(ingest_dir, "prompts", config.split)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 from xml.sax.saxutils import escape, quoteattr
@@ -42,6 +43,7 @@ from pipeline.config import (
 from pipeline.runner import Stage, StageContext
 
 DEFAULT_POLICY = Path(__file__).resolve().parents[1] / "gates" / "assistant.toml"
+DEFAULT_LM_POLICY = DEFAULT_POLICY.with_name("lm.toml")
 UNIT_KEYS = ("episode_id", "prompt_id", "unit_id")
 RECORDS_FILE = "metrics.json"
 CURRENT_PREFIX = "current:"
@@ -249,6 +251,49 @@ def safe_name(target: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in target)
 
 
+@dataclass(frozen=True)
+class GateGroup:
+    """Candidates decided against one baseline under one gate policy."""
+
+    policy_file: str | Path | None
+    baseline: str
+    candidates: tuple[str, ...]
+
+
+def run_gates(
+    record_dirs: Sequence[Path],
+    inputs: dict[str, str],
+    groups: Sequence[GateGroup],
+    out: Path,
+    junit: bool = True,
+) -> dict[str, Any]:
+    """Decide every group's candidates and write the outputs into ``out``; ``decision.json``
+    lists every candidate with its baseline and policy (the first group's at the top level)."""
+    index = RecordIndex(record_dirs)
+    policies = [load_gate_policy(g.policy_file) for g in groups]
+    summary: dict[str, Any] = {
+        "baseline": groups[0].baseline,
+        "policy": policies[0].name,
+        "policy_digest": policies[0].digest(),
+        "candidates": {},
+    }
+    for group, policy in zip(groups, policies, strict=True):
+        for candidate in group.candidates:
+            decision = gate_one(policy, index, candidate, group.baseline)
+            record = decision_record(decision, index, inputs, policy_path(group.policy_file))
+            paths = write_decision(out, safe_name(candidate), record, junit)
+            summary["candidates"][candidate] = {
+                "verdict": decision.verdict,
+                "exit_code": decision.exit_code,
+                "reasons": decision.reasons,
+                "baseline": group.baseline,
+                "policy": policy.name,
+                **paths,
+            }
+    (out / "decision.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
 def run_gate(
     record_dirs: Sequence[Path],
     inputs: dict[str, str],
@@ -259,26 +304,8 @@ def run_gate(
     junit: bool = True,
 ) -> dict[str, Any]:
     """Decide every candidate against the baseline and write the outputs into ``out``."""
-    policy = load_gate_policy(policy_file)
-    index = RecordIndex(record_dirs)
-    summary: dict[str, Any] = {
-        "baseline": baseline,
-        "policy": policy.name,
-        "policy_digest": policy.digest(),
-        "candidates": {},
-    }
-    for candidate in candidates:
-        decision = gate_one(policy, index, candidate, baseline)
-        record = decision_record(decision, index, inputs, policy_path(policy_file))
-        paths = write_decision(out, safe_name(candidate), record, junit)
-        summary["candidates"][candidate] = {
-            "verdict": decision.verdict,
-            "exit_code": decision.exit_code,
-            "reasons": decision.reasons,
-            **paths,
-        }
-    (out / "decision.json").write_text(json.dumps(summary, indent=2) + "\n")
-    return summary
+    group = GateGroup(policy_file, baseline, tuple(candidates))
+    return run_gates(record_dirs, inputs, [group], out, junit)
 
 
 def resolve_baseline(baseline: str, targets: Sequence[str]) -> str:
@@ -306,25 +333,39 @@ def combined_exit_code(verdicts: Iterable[str]) -> int:
     return EXIT_CODES["ship"]
 
 
+def lm_group(config: GateConfig, targets: Sequence[str]) -> GateGroup:
+    """The language-model policies against their reference (``eval_lm`` targets)."""
+    candidates = config.lm_candidates or [t for t in targets if t != config.lm_baseline]
+    return GateGroup(config.lm_policy or DEFAULT_LM_POLICY, config.lm_baseline, tuple(candidates))
+
+
 def _run(ctx: StageContext) -> None:
     config: GateConfig = ctx.config
-    index = RecordIndex([ctx.inputs["ope"]])
-    baseline = resolve_baseline(config.baseline, index.targets)
-    candidates = config.candidates or default_candidates(index.targets, baseline)
-    inputs = {"ope": ctx.input_manifests["ope"]["fingerprint"]}
-    ctx.manifest.update(
-        run_gate(
-            [ctx.inputs["ope"]], inputs, candidates, baseline, config.policy, ctx.out, config.junit
-        )
-    )
+    groups, dirs, inputs = [], [], {}
+    if "ope" in ctx.inputs:
+        index = RecordIndex([ctx.inputs["ope"]])
+        baseline = resolve_baseline(config.baseline, index.targets)
+        candidates = config.candidates or default_candidates(index.targets, baseline)
+        groups.append(GateGroup(config.policy, baseline, tuple(candidates)))
+    if "eval_lm" in ctx.inputs:
+        groups.append(lm_group(config, RecordIndex([ctx.inputs["eval_lm"]]).targets))
+    for name in ("ope", "eval_lm"):
+        if name in ctx.inputs:
+            dirs.append(ctx.inputs[name])
+            inputs[name] = ctx.input_manifests[name]["fingerprint"]
+    ctx.manifest.update(run_gates(dirs, inputs, groups, ctx.out, config.junit))
 
 
 def stage(config: PipelineConfig) -> Stage:
+    lm = ("eval_lm",) if config.align.enabled else ()
     return Stage(
         name="gate",
         section="gate",
-        inputs=("ope",),
+        inputs=("ope", *lm),
         fn=_run,
-        description="Ship/block/inconclusive per candidate against the current checkpoint.",
-        external_inputs=lambda section: {"gate_policy": policy_file_digest(section.policy)},
+        description="Ship/block/inconclusive per candidate against its baseline.",
+        external_inputs=lambda section: {
+            "gate_policy": policy_file_digest(section.policy),
+            "lm_gate_policy": policy_file_digest(section.lm_policy or DEFAULT_LM_POLICY),
+        },
     )

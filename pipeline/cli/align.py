@@ -1,0 +1,228 @@
+"""``rlpipe build lm``, ``rlpipe train sft|reward|dpo``, ``rlpipe eval lm``: the language-model
+side, on an ingest artifact and model directories, or as pipeline stages in the store."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+from pipeline.cli.common import (
+    EXIT_FAILED,
+    add_command,
+    config_opt,
+    load,
+    run_one_stage,
+    write_atomically,
+)
+from pipeline.config import ConfigError
+
+LM_KINDS = ("sft", "reward", "dpo")
+STAGE_OF = {"sft": "train_sft", "reward": "train_reward", "dpo": "train_dpo"}
+
+
+def ingest_dir(path: str) -> Path:
+    """An ingest artifact with preference and prompt datasets; a ConfigError otherwise."""
+    data = Path(path)
+    if not (data / "manifest.json").is_file() or not (data / "preferences").is_dir():
+        raise ConfigError(f"{data}: not an ingest artifact (needs manifest.json and preferences/)")
+    return data
+
+
+def print_lm_summary(kind: str, manifest: dict[str, Any], path: Path, file=None) -> None:
+    """One block per LM artifact: what it was trained on, its last metrics, its records."""
+    w = (file or sys.stdout).write
+    w(f"{kind}: {path}\n")
+    if "parameters" in manifest:
+        w(f"  {manifest['architecture']}: {manifest['parameters']:,} parameters, vocabulary ")
+        w(f"{manifest['vocab_size']}, context {manifest['context_length']}\n")
+    count = manifest.get("train_examples", manifest.get("train_pairs"))
+    if count is not None:
+        skipped = manifest.get("skipped", {}).get("by_reason", {})
+        w(f"  trained on {count} examples for {manifest['steps']} steps")
+        w(f"; skipped {skipped}\n" if skipped else "\n")
+    final = manifest.get("final_metrics")
+    if final:
+        shown = ", ".join(f"{k}={v:.4g}" for k, v in final.items() if k != "epoch")
+        w(f"  last metrics: {shown}\n")
+    records = path / "metrics.json"
+    if records.exists():
+        for r in json.loads(records.read_text()):
+            if not r.get("slice"):
+                w(f"  {r.get('split', '')} {r['name']} [{r['method']}]: {r['value']:.4f}\n")
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    from pipeline.stages.align import build_lm
+
+    cfg = load(args)
+    if args.data is None:
+        path = run_one_stage(cfg, args, "build_lm")
+        if path is None:
+            return EXIT_FAILED
+        manifest = json.loads((path / "manifest.json").read_text())
+    else:
+        if args.out is None:
+            raise ConfigError("build lm: --out DIR is required with --data")
+        path = Path(args.out)
+        data = ingest_dir(args.data)
+        manifest = write_atomically(
+            path, args.force, lambda tmp: build_lm(data, cfg.align.build, tmp)
+        )
+    print_lm_summary("initial model", manifest, path)
+    return 0
+
+
+def cmd_train_lm(args: argparse.Namespace) -> int:
+    from pipeline.stages.align import run_dpo, run_reward, run_sft
+
+    kind = args.kind
+    overrides: dict[str, Any] = {}
+    for name in ("steps", "seed"):
+        if getattr(args, name) is not None:
+            overrides[f"align.{kind}.loop.{name}"] = getattr(args, name)
+    cfg = load(args, overrides)
+    section = getattr(cfg.align, kind)
+    if args.data is None:
+        path = run_one_stage(cfg, args, STAGE_OF[kind])
+        if path is None:
+            return EXIT_FAILED
+        print_lm_summary(kind, json.loads((path / "manifest.json").read_text()), path)
+        return 0
+    if args.out is None or args.model is None:
+        raise ConfigError(f"train {kind}: --model DIR and --out DIR are required with --data")
+    data, model, out = ingest_dir(args.data), Path(args.model), Path(args.out)
+    fn = {"sft": run_sft, "reward": run_reward, "dpo": run_dpo}[kind]
+    resume = out.with_name(out.name + ".resume")
+    progress = sys.stderr.isatty()
+    summary = write_atomically(
+        out, args.force, lambda tmp: fn(data, model, section, tmp, resume, progress)
+    )
+    shutil.rmtree(resume, ignore_errors=True)
+    print_lm_summary(kind, summary, out)
+    return 0
+
+
+def print_eval_summary(manifest: dict[str, Any], path: Path, file=None) -> None:
+    """Each policy's headline numbers on the held-out prompts."""
+    w = (file or sys.stdout).write
+    w(f"LM evaluation on {manifest['prompts']} {manifest['split']} prompts ")
+    w(f"({manifest['samples_per_prompt']} samples each): {path}\n")
+    for name, m in manifest["policies"].items():
+        parts = [f"pass rate {m['pass_rate']:.3f}"]
+        if "true_utility" in m:
+            parts.append(f"true utility {m['true_utility']:.3f}")
+        if name != manifest["reference"] and "win_rate_vs_reference" in m:
+            parts.append(f"win rate vs {manifest['reference']} {m['win_rate_vs_reference']:.3f}")
+        if "reward_model_score" in m:
+            parts.append(f"RM score {m['reward_model_score']:.3f}")
+        parts.append(f"KL {m['kl_to_reference']:.2f} nats ({m['kl_per_token']:.3f}/token)")
+        parts.append(f"{m['completion_tokens']:.1f} tokens")
+        parts.append(f"{m['generation_tokens_per_s']:.0f} tokens/s")
+        w(f"  {name:<6} " + ", ".join(parts) + "\n")
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from pipeline.stages.eval_lm import evaluate_lm
+
+    cfg = load(args)
+    if args.policy is None:
+        path = run_one_stage(cfg, args, "eval_lm")
+        if path is None:
+            return EXIT_FAILED
+        print_eval_summary(json.loads((path / "manifest.json").read_text()), path)
+        return 0
+    if args.data is None or args.out is None:
+        raise ConfigError("eval lm: --data ARTIFACT and --out DIR are required with --policy")
+    data, out = ingest_dir(args.data), Path(args.out)
+    policies = {args.name: Path(args.policy)}
+    reference = args.name
+    if args.reference is not None:
+        policies["reference"] = Path(args.reference)
+        reference = "reference"
+    truth = None
+    if args.simulation is not None:
+        from pipeline.simulate.generate import load_simulation_manifest, text_world_from_manifest
+
+        try:
+            truth = text_world_from_manifest(load_simulation_manifest(args.simulation))
+        except FileNotFoundError:
+            raise ConfigError(
+                f"{args.simulation}: no simulation.json (not a simulated log directory)"
+            ) from None
+    reward = Path(args.reward_model) if args.reward_model else None
+    manifest = write_atomically(
+        out,
+        args.force,
+        lambda tmp: evaluate_lm(data, policies, reference, reward, cfg.align.eval, tmp, truth),
+    )
+    print_eval_summary(manifest, out)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add this module's commands to the ``rlpipe`` parser (``train`` lives in train.py)."""
+    p = add_command(
+        sub,
+        "build",
+        "build the tokenizer and initial language model ([align.build])",
+        "Train a byte-level BPE tokenizer on the train split's prompts and completions and "
+        "build a tiny (~1M) or small (~10M) Llama/GPT-2 from it, saved with save_pretrained; "
+        "or take [align.build].base_model, any local HuggingFace checkpoint directory. With "
+        "--data/--out it builds from that ingest artifact into DIR; without, it runs the "
+        "pipeline stage build_lm.",
+    )
+    p.add_argument("kind", choices=["lm"], help="what to build")
+    config_opt(p)
+    p.add_argument("--data", metavar="ARTIFACT", help="an ingest artifact directory")
+    p.add_argument("--out", "-o", metavar="DIR", help="model directory (with --data)")
+    p.add_argument("--root", default=None, help="artifact store root (default: [run].root)")
+    p.add_argument("--force", action="store_true", help="rebuild / overwrite existing output")
+    p.set_defaults(func=cmd_build)
+
+    p = add_command(
+        sub,
+        "eval",
+        "evaluate language-model policies on held-out prompts ([align.eval])",
+        "Sample completions of the held-out prompts (seeded, batched, KV cache, temperature "
+        "and top-p, stop at EOS) from --policy (and --reference) and write metric records: "
+        "verified pass rate, reward-model score, KL to the reference per sequence and per "
+        "token, completion length, generation tokens/s; with --simulation, the hidden true "
+        "utility and the win rate against the reference. Per-prompt values go to "
+        "per_unit/*.parquet keyed by prompt_id, for `rlpipe gate --records`. Without --policy "
+        "it runs the pipeline stage eval_lm (SFT and DPO).",
+    )
+    p.add_argument("kind", choices=["lm"], help="what to evaluate")
+    config_opt(p)
+    p.add_argument("--policy", metavar="DIR", help="policy checkpoint directory")
+    p.add_argument("--name", default="policy", help="target name of --policy in the records")
+    p.add_argument("--reference", metavar="DIR", help="reference policy (KL, win rate)")
+    p.add_argument("--reward-model", metavar="DIR", help="reward model directory (scores)")
+    p.add_argument("--data", metavar="ARTIFACT", help="an ingest artifact directory")
+    p.add_argument("--simulation", metavar="LOGDIR", help="simulated log dir (hidden truth)")
+    p.add_argument("--out", "-o", metavar="DIR", help="output directory (with --policy)")
+    p.add_argument("--root", default=None, help="artifact store root (default: [run].root)")
+    p.add_argument("--force", action="store_true", help="re-run / overwrite existing output")
+    p.set_defaults(func=cmd_eval)
+
+
+def print_align_summary(paths: dict[str, Path], file=None) -> None:
+    """The demo's LM headline: reward-model accuracy beside the Bayes-optimal accuracy of the
+    same pairs, then each policy's held-out numbers (win rate vs SFT, KL, pass rate)."""
+    w = (file or sys.stdout).write
+    records = {
+        r["name"]: r for r in json.loads((paths["train_reward"] / "metrics.json").read_text())
+    }
+    if "pairwise_accuracy" in records:
+        acc = records["pairwise_accuracy"]
+        line = f"reward model: test accuracy {acc['value']:.3f} on {acc['n']} pairs"
+        if "bayes_optimal_accuracy" in records:
+            line += f" (Bayes-optimal {records['bayes_optimal_accuracy']['value']:.3f})"
+        ece = records["calibration_ece"]["value"]
+        rho = records["reward_length_spearman"]["value"]
+        w(line + f", ECE {ece:.3f}, length Spearman {rho:+.2f}\n")
+    manifest = json.loads((paths["eval_lm"] / "manifest.json").read_text())
+    print_eval_summary(manifest, paths["eval_lm"], file)

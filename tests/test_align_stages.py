@@ -1,0 +1,238 @@
+"""The language-model stages end to end on a small simulated world: build_lm → train_sft →
+train_reward / train_dpo → eval_lm → the gate, checked against the simulator's hidden truth and
+independent recomputation."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+from datasets import load_from_disk
+
+from evals.verifier import verify
+from models.alignment.data import SkipReport, encode_pairs, pad_examples, pair_sequences
+from models.alignment.factory import load_causal_lm, load_tokenizer
+from models.alignment.sequences import completion_logps
+from pipeline.cli import main
+from pipeline.simulate.generate import load_simulation_manifest, text_world_from_manifest
+from pipeline.stages.gate import DEFAULT_LM_POLICY, GateGroup, run_gates
+from tests._lm import TINY_ALIGN
+
+SMALL = (
+    "[simulate]\nsessions = 30\nprompts = 300\npairs = 300\nannotators = 5\n"
+    '[offline]\nalgos = ["bc"]\n' + TINY_ALIGN
+)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("lm-store")
+    config = root / "pipeline.toml"
+    config.write_text(f'[run]\nroot = "{root / "store"}"\n' + SMALL)
+    assert main(["run", "--config", str(config), "eval_lm"]) == 0
+    return root / "store"
+
+
+def artifact(store: Path, stage: str) -> Path:
+    (path,) = list((store / stage).iterdir())
+    return path
+
+
+def world(store: Path):
+    return text_world_from_manifest(load_simulation_manifest(artifact(store, "simulate") / "logs"))
+
+
+def split(store: Path, dataset: str, name: str) -> dict[str, list]:
+    return load_from_disk(str(artifact(store, "ingest") / dataset))[name].to_dict()
+
+
+def test_every_lm_artifact_loads_with_plain_transformers(store):
+    """A fresh interpreter that never imports rlpipe loads each checkpoint with the Auto
+    classes; the reward model keeps its gauge in config.json."""
+    dirs = {s: artifact(store, s) for s in ("build_lm", "train_sft", "train_dpo", "train_reward")}
+    script = (
+        "import sys, json\n"
+        "from transformers import AutoModelForCausalLM, AutoModelForSequenceClassification, "
+        "AutoTokenizer\n"
+        "d = json.loads(sys.argv[1])\n"
+        "assert not any(m.startswith(('pipeline', 'models', 'evals')) for m in sys.modules)\n"
+        "for s in ('build_lm', 'train_sft', 'train_dpo'):\n"
+        "    AutoModelForCausalLM.from_pretrained(d[s], local_files_only=True)\n"
+        "    AutoTokenizer.from_pretrained(d[s], local_files_only=True)\n"
+        "rm = AutoModelForSequenceClassification.from_pretrained(d['train_reward'], "
+        "local_files_only=True)\n"
+        "print(json.dumps(rm.config.rlpipe_reward_gauge))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", script, json.dumps({k: str(v) for k, v in dirs.items()})],
+        capture_output=True,
+        text=True,
+        cwd="/",
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    gauge = json.loads(out.stdout.strip().splitlines()[-1])
+    manifest = json.loads((dirs["train_reward"] / "manifest.json").read_text())
+    assert gauge["offset"] == manifest["gauge"]["offset"]
+    assert gauge["scale"] == manifest["gauge"]["scale"] > 0
+
+
+def test_bayes_optimal_accuracy_is_that_of_the_hidden_preference_model(store):
+    """The reward model's ceiling record equals mean max(q, 1 − q) over the test pairs, q the
+    pool-average hidden preference probability, computed here from the text world."""
+    truth, test = world(store), split(store, "preferences", "test")
+    reward = artifact(store, "train_reward")
+    args = (test["prompt"], test["chosen"], test["rejected"], test["pair_id"])
+    _, kept = encode_pairs(load_tokenizer(reward), *args, 160, SkipReport())
+    test = {k: [v[i] for i in kept] for k, v in test.items()}
+    q = np.array(
+        [
+            truth.preference_probability(p, c, r)
+            for p, c, r in zip(test["prompt_id"], test["chosen"], test["rejected"], strict=True)
+        ]
+    )
+    records = {r["name"]: r for r in json.loads((reward / "metrics.json").read_text())}
+    assert records["bayes_optimal_accuracy"]["value"] == pytest.approx(np.maximum(q, 1 - q).mean())
+    assert records["bayes_optimal_accuracy"]["n"] == len(q)
+    assert 0.0 <= records["pairwise_accuracy"]["value"] <= 1.0
+    calibration = json.loads((reward / "calibration.json").read_text())
+    assert sum(calibration["reliability"]["count"]) == 2 * len(q)  # both sides of every pair
+
+
+def test_dpo_caches_the_reference_log_probs_of_the_sft_model(store):
+    """reference_logps.parquet holds log πref(y|x) of every train pair under the SFT
+    checkpoint, recomputed here with one padded row per sequence (no packing)."""
+    sft = artifact(store, "train_sft")
+    tokenizer, model = load_tokenizer(sft), load_causal_lm(sft)
+    rows = split(store, "preferences", "train")
+    pairs, kept = encode_pairs(
+        tokenizer,
+        rows["prompt"],
+        rows["chosen"],
+        rows["rejected"],
+        rows["pair_id"],
+        160,
+        SkipReport(),
+    )
+    cached = pq.read_table(artifact(store, "train_dpo") / "reference_logps.parquet").to_pydict()
+    assert cached["pair_id"] == [rows["pair_id"][i] for i in kept]
+    with torch.no_grad():
+        logps = completion_logps(model, pad_examples(pair_sequences(pairs[:8]), 0)).numpy()
+    np.testing.assert_allclose(cached["chosen"][:8], logps[:8], atol=1e-4)
+    np.testing.assert_allclose(cached["rejected"][:8], logps[8:], atol=1e-4)
+
+
+def _records(store: Path) -> list[dict]:
+    return json.loads((artifact(store, "eval_lm") / "metrics.json").read_text())
+
+
+def test_eval_records_are_the_means_of_their_per_prompt_values(store):
+    """Every overall record is the mean of its per-unit parquet (one row per held-out prompt,
+    keyed by prompt_id, with task_type), and a slice record exists per task type."""
+    out = artifact(store, "eval_lm")
+    prompts = split(store, "prompts", "test")
+    overall = [r for r in _records(store) if not r["slice"] and "samples" in r]
+    assert {r["target"] for r in overall} == {"sft", "dpo"}
+    for record in overall:
+        table = pq.read_table(out / record["samples"]).to_pydict()
+        assert sorted(table["prompt_id"]) == sorted(prompts["prompt_id"])
+        assert record["value"] == pytest.approx(np.mean(table["value"]))
+        assert record["n"] == len(prompts["prompt_id"])
+        assert record["ci_low"] <= record["value"] <= record["ci_high"]
+    sliced = {
+        (r["target"], r["name"], r["slice"]["task_type"]) for r in _records(store) if r["slice"]
+    }
+    assert ("dpo", "pass_rate", "arithmetic") in sliced
+
+
+def test_pass_rate_is_the_verifier_on_the_sampled_completions(store):
+    """Recompute each policy's pass rate from samples.jsonl with the verifier."""
+    out = artifact(store, "eval_lm")
+    rows = split(store, "prompts", "test")
+    answers = dict(zip(rows["prompt_id"], rows["answer"], strict=True))
+    samples = [json.loads(line) for line in (out / "samples.jsonl").read_text().splitlines()]
+    for policy in ("sft", "dpo"):
+        mine = [s for s in samples if s["policy"] == policy]
+        assert len(mine) == 2 * len(answers)
+        passed = np.mean([verify(answers[s["prompt_id"]], s["completion"]) for s in mine])
+        (record,) = [
+            r
+            for r in _records(store)
+            if r["target"] == policy and r["name"] == "pass_rate" and not r["slice"]
+        ]
+        assert record["value"] == pytest.approx(passed)
+
+
+def test_the_reference_has_zero_kl_and_an_even_win_rate_against_itself(store):
+    """KL(πref‖πref) is exactly 0 per sample, and the hidden preference between a completion
+    and itself is exactly ½."""
+    by_name = {
+        r["name"]: r["value"] for r in _records(store) if r["target"] == "sft" and not r["slice"]
+    }
+    assert by_name["kl_to_reference"] == 0.0
+    assert by_name["kl_per_token"] == 0.0
+    assert by_name["win_rate_vs_reference"] == 0.5
+    truth = world(store)
+    out = artifact(store, "eval_lm")
+    samples = [json.loads(line) for line in (out / "samples.jsonl").read_text().splitlines()]
+    utilities = [
+        truth.utility(s["prompt_id"], s["completion"]) for s in samples if s["policy"] == "sft"
+    ]
+    assert by_name["true_utility"] == pytest.approx(np.mean(utilities))
+
+
+def test_the_gate_decides_dpo_against_the_sft_reference(store, tmp_path):
+    """With the default LM policy the gate pairs DPO and SFT on the same prompts: the KL check's
+    Δ is DPO's mean per-prompt KL (SFT's is 0)."""
+    out = artifact(store, "eval_lm")
+    inputs = {"eval_lm": out.name}
+    group = GateGroup(DEFAULT_LM_POLICY, "sft", ("dpo",))
+    summary = run_gates([out], inputs, [group], tmp_path)
+    assert summary["candidates"]["dpo"]["baseline"] == "sft"
+    decision = json.loads((tmp_path / "decisions" / "dpo.json").read_text())
+    (kl,) = [c for c in decision["checks"] if c["metric"] == "kl_to_reference"]
+    per_unit = pq.read_table(out / "per_unit" / "dpo__kl_to_reference.parquet").to_pydict()
+    assert kl["comparison"]["paired"]
+    assert kl["comparison"]["delta"] == pytest.approx(np.mean(per_unit["value"]), abs=1e-9)
+    assert kl["comparison"]["n_candidate"] == len(per_unit["value"])
+    assert (tmp_path / "scorecards" / "dpo.html").is_file()
+
+
+def test_cli_trains_sft_from_a_built_model_and_rejects_bad_paths(store, tmp_path, capsys):
+    """`rlpipe train sft --data --model --out` writes a loadable checkpoint; a missing model
+    directory or a missing --algo is one clear line and exit 2."""
+    ingest, built = artifact(store, "ingest"), artifact(store, "build_lm")
+    config = tmp_path / "c.toml"
+    config.write_text(TINY_ALIGN)
+    out = tmp_path / "sft"
+    argv = ["train", "sft", "-c", str(config), "--data", str(ingest), "--model", str(built)]
+    assert main([*argv, "--out", str(out), "--steps", "2"]) == 0
+    assert "sft:" in capsys.readouterr().out
+    load_causal_lm(out)
+    assert json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])["step"] == 2
+    missing = ["train", "dpo", "--data", str(ingest), "--model", str(tmp_path / "nope")]
+    assert main([*missing, "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nope" in err[0] and "config.json" in err[0]
+    assert main(["train", "offline", "--data", str(ingest), "--out", str(tmp_path / "y")]) == 2
+    assert "--algo" in capsys.readouterr().err
+
+
+def test_an_empty_preference_split_is_a_clear_error(tmp_path, capsys):
+    """No preference pairs at all: SFT on the chosen side says the split is empty (exit 1 from
+    the failed stage, one line naming it), never a traceback."""
+    config = tmp_path / "pipeline.toml"
+    config.write_text(
+        f'[run]\nroot = "{tmp_path / "store"}"\n'
+        "[simulate]\nsessions = 20\nprompts = 20\npairs = 0\n" + TINY_ALIGN
+    )
+    assert main(["run", "--config", str(config), "train_sft"]) == 1
+    err = capsys.readouterr().err
+    assert "no usable 'chosen' demonstrations in the train split" in err
+    assert "Traceback" not in err
