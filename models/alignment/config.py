@@ -17,6 +17,10 @@ TokenizerKind = Literal["bpe", "char"]
 Schedule = Literal["cosine", "linear", "constant"]
 DPOLoss = Literal["sigmoid", "ipo", "hinge"]
 SFTSource = Literal["chosen", "reference", "both"]
+# Packed-row length: attention on CPU is dense within a row, so short rows keep its quadratic
+# cost small while packing still removes most padding (measured: 256 is ~3x faster per DPO
+# step than 1,024 and ~2.5x faster than one padded row per sequence on the simulator's pairs).
+PACK_TOKENS = 256
 
 
 class _Config(BaseModel):
@@ -75,7 +79,7 @@ class LMLoopConfig(_Config):
     schedule: Schedule = Field("cosine", description="Decay after warm-up (to 0 at `steps`).")
     max_grad_norm: float = Field(1.0, gt=0.0, description="Gradient clipping norm.")
     pack_tokens: int = Field(
-        1024,
+        PACK_TOKENS,
         ge=0,
         le=1 << 20,
         description="Pack sequences into rows of this many tokens (no compute on padding); "
@@ -132,6 +136,12 @@ class DPOConfig(_Config):
     loss: DPOLoss = Field("sigmoid", description="sigmoid (DPO), ipo, or hinge (SLiC).")
     label_smoothing: float = Field(
         0.0, ge=0.0, lt=0.5, description="Conservative DPO: assumed label flip rate."
+    )
+    rpo_alpha: float = Field(
+        0.0,
+        ge=0.0,
+        description="Weight of the chosen completions' NLL added to the loss (RPO; TRL "
+        "rpo_alpha); 0 is plain DPO.",
     )
     loop: LMLoopConfig = Field(default_factory=lambda: LMLoopConfig(steps=300, learning_rate=5e-4))
 

@@ -45,11 +45,12 @@ class LoopResult:
 
 def learning_rate_at(step: int, config: LMLoopConfig) -> float:
     """η(s) for step s = 1..S: η·s/W during warm-up, then cosine (½(1 + cos πp)), linear
-    (1 − p) or constant decay with p = (s − W)/(S − W)."""
+    (1 − p) or constant decay with p = (s − W − 1)/(S − W): the first step after warm-up runs
+    at η and every step, the last included, moves the weights."""
     if config.warmup_steps and step <= config.warmup_steps:
         return config.learning_rate * step / config.warmup_steps
     span = max(1, config.steps - config.warmup_steps)
-    progress = min(1.0, (step - config.warmup_steps) / span)
+    progress = min(1.0, (step - config.warmup_steps - 1) / span)
     if config.schedule == "cosine":
         return config.learning_rate * 0.5 * (1.0 + math.cos(math.pi * progress))
     if config.schedule == "linear":
@@ -99,7 +100,8 @@ def _train(
     optimizer = torch.optim.AdamW(
         params, lr=config.learning_rate, weight_decay=config.weight_decay, foreach=False
     )
-    start, window = _resume(resume_dir, model, optimizer) if resume_dir else (0, {})
+    identity = config.model_dump(mode="json")
+    start, window = _resume(resume_dir, model, optimizer, identity) if resume_dir else (0, {})
     log = MetricLog(metrics_path, start)
     micro = config.batch_size // config.grad_accum
     last: dict[str, float] = {}
@@ -134,7 +136,7 @@ def _train(
             log.write(step, last)
             bar.set_postfix(loss=f"{last['loss']:.4g}")
         if resume_dir and step % config.checkpoint_every == 0 and step < config.steps:
-            _save(resume_dir, model, optimizer, step, window)
+            _save(resume_dir, model, optimizer, step, window, identity)
         bar.update(1)
     bar.close()
     model.eval()
@@ -149,7 +151,7 @@ def _check_divergence(name: str, step: int, loss: float, limit: float) -> None:
         )
 
 
-def _save(directory: Path, model: torch.nn.Module, optimizer, step: int, window) -> None:
+def _save(directory: Path, model: torch.nn.Module, optimizer, step: int, window, config) -> None:
     weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
     moments, meta = optimizer_tensors(optimizer)
     moments["rng"] = torch.get_rng_state()
@@ -158,7 +160,7 @@ def _save(directory: Path, model: torch.nn.Module, optimizer, step: int, window)
         {MODEL_FILE: _untied(weights), OPTIMIZER_FILE: moments},
         # the metrics of the steps since the last metrics.jsonl line, so a resumed run logs
         # the same window means as an unbroken one (JSON round-trips floats exactly)
-        {"step": step, "optimizer": meta, "window": window},
+        {"step": step, "optimizer": meta, "window": window, "config": config},
     )
 
 
@@ -173,9 +175,11 @@ def _untied(weights: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return out
 
 
-def _resume(directory: Path, model: torch.nn.Module, optimizer) -> tuple[int, dict]:
+def _resume(directory: Path, model: torch.nn.Module, optimizer, config) -> tuple[int, dict]:
+    """The step and logging window to continue from; 0 (a fresh start) when there is no
+    checkpoint or it was written under another loop configuration."""
     state = load_state(directory, (MODEL_FILE, OPTIMIZER_FILE))
-    if state is None:
+    if state is None or state[1].get("config") != config:
         return 0, {}
     files, meta = state
     model.load_state_dict(files[MODEL_FILE])

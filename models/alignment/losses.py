@@ -82,3 +82,10 @@ def implicit_reward(policy_logps: torch.Tensor, reference_logps: torch.Tensor, b
     """r̂(x, y) = β·(log πθ(y|x) − log πref(y|x)): DPO's implicit reward (TRL
     ``rewards/chosen``, ``rewards/rejected``). [B]"""
     return beta * (policy_logps - reference_logps)
+
+
+def rpo_nll(chosen_logps: torch.Tensor, chosen_tokens: torch.Tensor) -> torch.Tensor:
+    """−Σ_b log πθ(y_w,b|x_b) / Σ_b |y_w,b|: the token-mean NLL of the chosen completions that
+    RPO adds to DPO (Pang et al. 2024, eq. 3; TRL ``rpo_alpha``) so that raising the margin
+    cannot be done by lowering the chosen likelihood too. [B], [B] → scalar"""
+    return -chosen_logps.sum() / chosen_tokens.sum().clamp(min=1.0)

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 from transformers import PreTrainedModel
 
-from models.alignment.config import DPOConfig, LMLoopConfig, RewardConfig
+from models.alignment.config import PACK_TOKENS, DPOConfig, LMLoopConfig, RewardConfig
 from models.alignment.data import (
     Example,
     PairExample,
@@ -26,9 +26,16 @@ from models.alignment.data import (
     pair_sequences,
 )
 from models.alignment.loop import LoopResult, train_loop
-from models.alignment.losses import bradley_terry_loss, dpo_loss, implicit_reward, sft_loss
+from models.alignment.losses import (
+    bradley_terry_loss,
+    dpo_loss,
+    implicit_reward,
+    rpo_nll,
+    sft_loss,
+)
 from models.alignment.sequences import (
     completion_logps,
+    per_sequence_sum,
     sequence_scores,
     target_logps,
     token_logits,
@@ -155,7 +162,7 @@ def score_examples(
     pad_id: int,
     batch_size: int = 64,
     threads: int = 1,
-    pack_tokens: int = 2048,
+    pack_tokens: int = PACK_TOKENS,
 ) -> torch.Tensor:
     """The raw reward of each example (before the gauge): ``[N]``."""
     model.eval()
@@ -203,7 +210,7 @@ def reference_logps(
     pad_id: int,
     batch_size: int = 32,
     threads: int = 1,
-    pack_tokens: int = 2048,
+    pack_tokens: int = PACK_TOKENS,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """log πref(y_w|x) and log πref(y_l|x) of every pair, ``[N]`` each, for the reference
     ``model`` (in DPO: the policy before its first step)."""
@@ -220,8 +227,10 @@ def reference_logps(
 
 
 def dpo_batch_loss(model: PreTrainedModel, batch: DPOBatch, config: DPOConfig):
-    """The DPO loss of one batch (chosen and rejected in one forward pass) and TRL's metrics."""
-    chosen, rejected = completion_logps(model, batch.sequences).chunk(2)
+    """The DPO loss of one batch (chosen and rejected in one forward pass) and TRL's metrics;
+    with ``rpo_alpha`` > 0 plus α times the token-mean NLL of the chosen completions (RPO)."""
+    picked, mask = target_logps(token_logits(model, batch.sequences), batch.sequences)
+    chosen, rejected = per_sequence_sum(picked, mask, batch.sequences).chunk(2)
     losses = dpo_loss(
         chosen,
         rejected,
@@ -241,7 +250,13 @@ def dpo_batch_loss(model: PreTrainedModel, batch: DPOBatch, config: DPOConfig):
         "logps/chosen": chosen.detach().mean(),
         "logps/rejected": rejected.detach().mean(),
     }
-    return losses.mean(), metrics
+    loss = losses.mean()
+    if config.rpo_alpha:
+        chosen_tokens = per_sequence_sum(mask.float(), mask, batch.sequences).chunk(2)[0]
+        nll = rpo_nll(chosen, chosen_tokens)
+        metrics["nll_loss"] = nll.detach()
+        loss = loss + config.rpo_alpha * nll
+    return loss, metrics
 
 
 def train_dpo(

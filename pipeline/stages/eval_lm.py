@@ -23,7 +23,7 @@ import torch
 
 from evals.lm import mean_record, sequence_kl
 from evals.verifier import verify
-from models.alignment.config import EvalLMConfig
+from models.alignment.config import PACK_TOKENS, EvalLMConfig
 from models.alignment.data import Example, SkipReport, encode_prompt
 from models.alignment.factory import (
     context_length,
@@ -69,7 +69,7 @@ def teacher_forced_logps(model, examples: list[Example], pad: int, threads: int)
     from models.alignment.sequences import completion_logps
 
     model.eval()
-    batcher = make_batcher(model, examples, pad, 2048)
+    batcher = make_batcher(model, examples, pad, PACK_TOKENS)
     with torch_threads(threads):
         parts = [
             completion_logps(model, batcher(examples[i : i + 64])).double()
