@@ -32,6 +32,15 @@ def ingest_dir(path: str) -> Path:
     return data
 
 
+def run_and_print(cfg, args: argparse.Namespace, stage: str, show) -> int:
+    """Run one pipeline stage (and what it needs) and print its summary from its manifest."""
+    path = run_one_stage(cfg, args, stage)
+    if path is None:
+        return EXIT_FAILED
+    show(json.loads((path / "manifest.json").read_text()), path)
+    return 0
+
+
 def print_lm_summary(kind: str, manifest: dict[str, Any], path: Path, file=None) -> None:
     """One block per LM artifact: what it was trained on, its last metrics, its records."""
     w = (file or sys.stdout).write
@@ -60,19 +69,13 @@ def cmd_build(args: argparse.Namespace) -> int:
 
     cfg = load(args)
     if args.data is None:
-        path = run_one_stage(cfg, args, "build_lm")
-        if path is None:
-            return EXIT_FAILED
-        manifest = json.loads((path / "manifest.json").read_text())
-    else:
-        if args.out is None:
-            raise ConfigError("build lm: --out DIR is required with --data")
-        path = Path(args.out)
-        data = ingest_dir(args.data)
-        manifest = write_atomically(
-            path, args.force, lambda tmp: build_lm(data, cfg.align.build, tmp)
-        )
-    print_lm_summary("initial model", manifest, path)
+        return run_and_print(cfg, args, "build_lm", lambda m, p: print_lm_summary("model", m, p))
+    if args.out is None:
+        raise ConfigError("build lm: --out DIR is required with --data")
+    path = Path(args.out)
+    data = ingest_dir(args.data)
+    manifest = write_atomically(path, args.force, lambda tmp: build_lm(data, cfg.align.build, tmp))
+    print_lm_summary("model", manifest, path)
     return 0
 
 
@@ -87,11 +90,7 @@ def cmd_train_lm(args: argparse.Namespace) -> int:
     cfg = load(args, overrides)
     section = getattr(cfg.align, kind)
     if args.data is None:
-        path = run_one_stage(cfg, args, STAGE_OF[kind])
-        if path is None:
-            return EXIT_FAILED
-        print_lm_summary(kind, json.loads((path / "manifest.json").read_text()), path)
-        return 0
+        return run_and_print(cfg, args, STAGE_OF[kind], lambda m, p: print_lm_summary(kind, m, p))
     if args.out is None or args.model is None:
         raise ConfigError(f"train {kind}: --model DIR and --out DIR are required with --data")
     data, model, out = ingest_dir(args.data), Path(args.model), Path(args.out)
@@ -130,11 +129,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     cfg = load(args)
     if args.policy is None:
-        path = run_one_stage(cfg, args, "eval_lm")
-        if path is None:
-            return EXIT_FAILED
-        print_eval_summary(json.loads((path / "manifest.json").read_text()), path)
-        return 0
+        return run_and_print(cfg, args, "eval_lm", print_eval_summary)
     if args.data is None or args.out is None:
         raise ConfigError("eval lm: --data ARTIFACT and --out DIR are required with --policy")
     data, out = ingest_dir(args.data), Path(args.out)

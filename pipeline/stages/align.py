@@ -524,11 +524,17 @@ def _reward(ctx: StageContext) -> None:
     _trained(ctx, run_reward, "train_sft", truth=simulator_truth(ctx))
 
 
+def truth_inputs(config: PipelineConfig) -> tuple[str, ...]:
+    """``("simulate",)`` when the data comes from the simulator (no ingest sources configured):
+    the stages that print metrics beside their hidden truth take its artifact as an input."""
+    return () if config.ingest.sources else ("simulate",)
+
+
 def stages(config: PipelineConfig) -> list[Stage]:
     """The LM stages (none when ``[align].enabled`` is false)."""
     if not config.align.enabled:
         return []
-    truth = () if config.ingest.sources else ("simulate",)
+    truth = truth_inputs(config)
     return [
         Stage(
             name="build_lm",

@@ -42,6 +42,7 @@ from pipeline.stages.align import (
     load_split,
     require_rows,
     simulator_truth,
+    truth_inputs,
     user_errors,
 )
 
@@ -275,12 +276,11 @@ def _run(ctx: StageContext) -> None:
 def stages(config: PipelineConfig) -> list[Stage]:
     if not config.align.enabled:
         return []
-    truth = () if config.ingest.sources else ("simulate",)
     return [
         Stage(
             name="eval_lm",
             section="align.eval",
-            inputs=("ingest", *LM_POLICIES.values(), "train_reward", *truth),
+            inputs=("ingest", *LM_POLICIES.values(), "train_reward", *truth_inputs(config)),
             fn=_run,
             description="Held-out sampling of every LM policy: metric records for the gate.",
         )
