@@ -769,12 +769,19 @@ def test_dpo_starts_at_log_two_and_its_training_raises_the_implicit_margin(token
     assert torch.allclose(ref_r, naive_r, atol=1e-4)
     config = DPOConfig(
         beta=0.1,
+        rpo_alpha=0.0,
         loop=LMLoopConfig(steps=8, batch_size=4, learning_rate=5e-3, warmup_steps=0),
     )
     batch = DPOBatch(pad_examples(pair_sequences(pairs), pad), ref_c, ref_r)
     with torch.no_grad():
         loss, metrics = dpo_batch_loss(model, batch, config)
+        rpo, rpo_metrics = dpo_batch_loss(model, batch, DPOConfig(beta=0.1))
     assert loss.item() == pytest.approx(math.log(2), abs=1e-4)
+    # the default adds α = 1 times the token-mean NLL of the chosen completions (RPO)
+    chosen_tokens = sum(len(p.chosen.completion_ids) for p in pairs)
+    nll = -naive_c.sum().item() / chosen_tokens
+    assert rpo_metrics["nll_loss"].item() == pytest.approx(nll, rel=1e-5)
+    assert rpo.item() == pytest.approx(math.log(2) + nll, rel=1e-5)
     assert metrics["rewards/margins"].item() == pytest.approx(0.0, abs=1e-4)
     train_dpo(model, pairs, (ref_c, ref_r), pad, config)
     with torch.no_grad():

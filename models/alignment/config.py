@@ -2,6 +2,11 @@
 
 Defaults are the published ones where there is one: DPO β 0.1 (Rafailov et al. 2023, TRL),
 AdamW with linear warm-up and cosine decay, gradient clipping at 1.0 (TRL's ``max_grad_norm``).
+One default is measured here instead: DPO carries the RPO term with α = 1 (Pang et al. 2024's
+value; TRL's default is plain DPO). On the simulator plain DPO from the tiny SFT model lowered
+both sides' likelihood and drifted into long, garbled text (win rate 0.40 against SFT at
+temperature 1, 0.38 at 0.7); with the chosen side's NLL kept in the loss it stayed closer (KL
+15 vs 37 nats) and lost less (0.44 and 0.49), with a higher pass rate.
 Sizes are chosen for a 2-core CPU: ``tiny`` ≈ 1M and ``small`` ≈ 10M parameters.
 """
 
@@ -138,10 +143,10 @@ class DPOConfig(_Config):
         0.0, ge=0.0, lt=0.5, description="Conservative DPO: assumed label flip rate."
     )
     rpo_alpha: float = Field(
-        0.0,
+        1.0,
         ge=0.0,
-        description="Weight of the chosen completions' NLL added to the loss (RPO; TRL "
-        "rpo_alpha); 0 is plain DPO.",
+        description="Weight of the chosen completions' token-mean NLL added to the loss (RPO, "
+        "Pang et al. 2024; TRL rpo_alpha); 0 is plain DPO.",
     )
     loop: LMLoopConfig = Field(default_factory=lambda: LMLoopConfig(steps=300, learning_rate=5e-4))
 

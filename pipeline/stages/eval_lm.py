@@ -188,6 +188,8 @@ def evaluate_lm(
     kept, skipped = usable_prompts(tokenizer, rows_all, context_length(reference_model), budget)
     rows = {k: [v[i] for i in kept] for k, v in rows_all.items()}
     require_rows(rows, "set of usable held-out prompts", ingest_dir / "prompts")
+    seen = set(load_split(ingest_dir, "preferences", "train").get("prompt", []))
+    overlap = sum(prompt in seen for prompt in rows["prompt"])
     pad = tokenizer.pad_token_id
     samples: dict[str, Samples] = {}
     own: dict[str, np.ndarray] = {}
@@ -246,6 +248,9 @@ def evaluate_lm(
         "split": config.split,
         "prompts": len(rows["prompt"]),
         "skipped_prompts": skipped.to_dict(),
+        # pairs are split by pair_id and prompts by prompt_id, so a held-out prompt may still
+        # have been seen (with other completions) in a train-split preference pair
+        "prompts_in_train_pairs": overlap,
         "samples_per_prompt": config.sampling.samples_per_prompt,
         "reference": reference,
         "reward_model": reward_dir is not None,
