@@ -236,3 +236,23 @@ def test_an_empty_preference_split_is_a_clear_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no usable 'chosen' demonstrations in the train split" in err
     assert "Traceback" not in err
+
+
+def test_a_local_checkpoint_stands_in_for_the_factory(store, tmp_path, capsys):
+    """[align.build].base_model = a local checkpoint directory: build_lm takes its tokenizer and
+    weights as they are (identical logits), and a missing directory is one clear line."""
+    ingest, built = artifact(store, "ingest"), artifact(store, "build_lm")
+    config = tmp_path / "c.toml"
+    config.write_text(f'[align.build]\nbase_model = "{built}"\n')
+    out = tmp_path / "lm"
+    assert main(["build", "lm", "-c", str(config), "--data", str(ingest), "--out", str(out)]) == 0
+    assert json.loads((out / "config.json").read_text())["vocab_size"] == len(load_tokenizer(built))
+    ids = torch.tensor([load_tokenizer(out)("Compute 2 + 3.\n")["input_ids"]])
+    with torch.no_grad():
+        assert torch.equal(load_causal_lm(out)(ids).logits, load_causal_lm(built)(ids).logits)
+    assert "model:" in capsys.readouterr().out
+    config.write_text(f'[align.build]\nbase_model = "{tmp_path / "absent"}"\n')
+    argv = ["build", "lm", "-c", str(config), "--data", str(ingest), "--out", str(tmp_path / "x")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "absent" in err[0]
