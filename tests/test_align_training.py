@@ -788,3 +788,20 @@ def test_dpo_starts_at_log_two_and_its_training_raises_the_implicit_margin(token
         after, metrics = dpo_batch_loss(model, batch, config)
     assert after.item() < math.log(2) - 0.01
     assert metrics["rewards/margins"].item() > 0.1
+
+
+def test_the_cheaper_layout_is_chosen_per_batch():
+    """32 sequences of 30 tokens pad into 32×30 slots (cost 32·30·(1 + 30/256) ≈ 1,073) while
+    packing into 256-token rows costs 4·256·2 = 2,048: padded. 31 sequences of 10 tokens and one
+    of 200 pad into 32×200 slots (≈ 11,400) but pack into 2 rows of ≤ 256 (≤ 2,048): packed."""
+    from models.alignment.data import cheapest_layout, layout_cost
+
+    def examples(lengths):
+        return [Example([1] * 2, [5] * (n - 2)) for n in lengths]
+
+    alike = cheapest_layout(examples([30] * 32), 0, 256)
+    assert alike.attention_mask is not None and alike.input_ids.shape == (32, 30)
+    assert layout_cost(32, 30) < layout_cost(4, 256)
+    skewed = cheapest_layout(examples([10] * 31 + [200]), 0, 256)
+    assert skewed.attention_mask is None and skewed.input_ids.shape[0] == 2
+    assert skewed.n_sequences == 32 and int((skewed.segment_ids >= 0).sum()) == 510

@@ -19,6 +19,7 @@ from transformers import PreTrainedTokenizerBase
 
 PROMPT_SEPARATOR = "\n"
 PaddingSide = Literal["left", "right"]
+ATTENTION_WIDTH = 256
 
 
 def prompt_text(prompt: str) -> str:
@@ -190,23 +191,48 @@ def pad_examples(
     return _layout([[(i, e)] for i, e in enumerate(examples)], pad_id, side, packed=False)
 
 
-def pack_examples(examples: Sequence[Example], pad_id: int, row_tokens: int) -> SequenceBatch:
-    """Examples packed first-fit-decreasing into rows of at most ``row_tokens`` tokens (a
-    longer example gets a row of its own): no compute spent on padding, and attention cost
-    bounded by the row length."""
-    order = sorted(range(len(examples)), key=lambda i: (-len(examples[i]), i))
-    rows: list[list[tuple[int, Example]]] = []
+def pack_rows(lengths: Sequence[int], row_tokens: int) -> list[list[int]]:
+    """Indices packed first-fit-decreasing into rows of at most ``row_tokens`` tokens (a longer
+    sequence gets a row of its own)."""
+    order = sorted(range(len(lengths)), key=lambda i: (-lengths[i], i))
+    rows: list[list[int]] = []
     fill: list[int] = []
     for i in order:
-        n = len(examples[i])
-        r = next((r for r, used in enumerate(fill) if used + n <= row_tokens), None)
+        r = next((r for r, used in enumerate(fill) if used + lengths[i] <= row_tokens), None)
         if r is None:
             rows.append([])
             fill.append(0)
             r = len(rows) - 1
-        rows[r].append((i, examples[i]))
-        fill[r] += n
-    return _layout(rows, pad_id, "right", packed=True)
+        rows[r].append(i)
+        fill[r] += lengths[i]
+    return rows
+
+
+def pack_examples(examples: Sequence[Example], pad_id: int, row_tokens: int) -> SequenceBatch:
+    """Examples packed into rows of at most ``row_tokens`` tokens (``pack_rows``): no compute
+    spent on padding, and attention cost bounded by the row length."""
+    rows = pack_rows([len(e) for e in examples], row_tokens)
+    return _layout([[(i, examples[i]) for i in row] for row in rows], pad_id, "right", True)
+
+
+def layout_cost(rows: int, width: int, attention_width: int = ATTENTION_WIDTH) -> float:
+    """Relative cost of a forward/backward over ``rows`` × ``width`` token slots: linear in the
+    slots for the matmuls plus the dense attention within a row, rows·width²/w; w ≈ 256 is
+    where attention costs as much as the rest for the presets on CPU (measured, see
+    bench/align_speed.py)."""
+    return rows * width * (1.0 + width / attention_width)
+
+
+def cheapest_layout(examples: Sequence[Example], pad_id: int, row_tokens: int) -> SequenceBatch:
+    """Padded rows or packed rows, whichever ``layout_cost`` says is cheaper for this batch:
+    packing wins when lengths vary (a few long sequences pad every row), padding when they are
+    short and alike."""
+    lengths = [len(e) for e in examples]
+    rows = pack_rows(lengths, row_tokens)
+    packed_width = max(sum(lengths[i] for i in row) for row in rows)
+    if layout_cost(len(rows), packed_width) < layout_cost(len(examples), max(lengths)):
+        return _layout([[(i, examples[i]) for i in row] for row in rows], pad_id, "right", True)
+    return pad_examples(examples, pad_id)
 
 
 def pair_sequences(pairs: Sequence[PairExample]) -> list[Example]:

@@ -22,7 +22,7 @@ import torch
 from tqdm import tqdm
 
 from models.alignment.config import LMLoopConfig
-from models.offline.runtime import torch_threads
+from models.offline.runtime import keep_large_allocations, torch_threads
 from models.state import MetricLog, load_state, optimizer_tensors, restore_optimizer, save_state
 
 MODEL_FILE = "model.safetensors"
@@ -86,6 +86,7 @@ def train_loop(
     """Train ``model`` in place; see the module docstring."""
     if n_examples == 0:
         raise ValueError(f"{name}: no training examples")
+    keep_large_allocations()
     with torch_threads(config.threads):
         return _train(
             model, n_examples, make_batch, loss_fn, config, name, metrics_path, resume_dir, progress

@@ -21,6 +21,7 @@ from models.alignment.data import (
     Example,
     PairExample,
     SequenceBatch,
+    cheapest_layout,
     pack_examples,
     pad_examples,
     pair_sequences,
@@ -53,20 +54,22 @@ PACKING_TOLERANCE = 1e-3
 def make_batcher(
     model: PreTrainedModel, probe: Sequence[Example], pad_id: int, pack_tokens: int
 ) -> Batcher:
-    """Packed rows of ``pack_tokens`` when the model gives the same completion log-probs for
-    ``probe`` packed as padded (transformers' Llama, GPT-2 and most decoders do); one padded row
-    per sequence otherwise, or when ``pack_tokens`` is 0."""
+    """Per batch the cheaper of packed rows of ``pack_tokens`` and padded rows
+    (``cheapest_layout``) when the model gives the same completion log-probs for ``probe``
+    packed as padded (transformers' Llama, GPT-2 and most decoders do); one padded row per
+    sequence otherwise, or when ``pack_tokens`` is 0."""
     padded: Batcher = lambda examples: pad_examples(examples, pad_id)  # noqa: E731
     if pack_tokens == 0 or len(probe) < 2:
         return padded
     packed: Batcher = lambda examples: pack_examples(examples, pad_id, pack_tokens)  # noqa: E731
+    cheapest: Batcher = lambda examples: cheapest_layout(examples, pad_id, pack_tokens)  # noqa: E731
     probe = list(probe[:4])
     was_training = model.training
     model.eval()
     measure = completion_logps if model.get_output_embeddings() is not None else sequence_scores
     a, b = measure(model, packed(probe)), measure(model, padded(probe))
     model.train(was_training)
-    return packed if torch.allclose(a, b, atol=PACKING_TOLERANCE, rtol=1e-4) else padded
+    return cheapest if torch.allclose(a, b, atol=PACKING_TOLERANCE, rtol=1e-4) else padded
 
 
 # ---- SFT -------------------------------------------------------------------------------------
