@@ -803,5 +803,5 @@ def test_the_cheaper_layout_is_chosen_per_batch():
     assert alike.attention_mask is not None and alike.input_ids.shape == (32, 30)
     assert layout_cost(32, 30) < layout_cost(4, 256)
     skewed = cheapest_layout(examples([10] * 31 + [200]), 0, 256)
-    assert skewed.attention_mask is None and skewed.input_ids.shape[0] == 2
+    assert skewed.attention_mask is None and skewed.input_ids.shape == (3, 250)
     assert skewed.n_sequences == 32 and int((skewed.segment_ids >= 0).sum()) == 510
