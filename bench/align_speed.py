@@ -56,11 +56,13 @@ from typing import IO, Any
 
 # Only the standard library at module level: the TRL venv runs this same file as its worker,
 # and it has neither the project nor its dependencies.
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from peers import Worker, ensure_venv  # noqa: E402
 
 TRL_VERSION = "1.20.0"
-TRL_REQUIREMENTS = ("torch==2.13.0", f"trl=={TRL_VERSION}")
+TRL_REQUIREMENTS = ("torch==2.13.0", f"trl=={TRL_VERSION}")  # torch first, then pinned
 DEFAULT_VENV = Path.home() / ".cache" / "rlpipe-bench" / "trl-venv"
-REPO_ROOT = Path(__file__).resolve().parent.parent
 MIN_RATIO = 1.5
 TOLERANCE = 1e-5
 
@@ -543,75 +545,15 @@ def serve(args: argparse.Namespace) -> None:
 
 
 # ---- parent ----------------------------------------------------------------------------------
-class Worker:
-    """A long-lived worker process (``python`` runs this file with ``--worker``)."""
-
-    def __init__(self, python: Path, name: str, extra: list[str], args, log: IO):
-        env = {
-            **os.environ,
-            "OMP_NUM_THREADS": str(args.threads),
-            "MKL_NUM_THREADS": str(args.threads),
-            "HF_HUB_OFFLINE": "1",
-            "HF_DATASETS_OFFLINE": "1",
-            "TOKENIZERS_PARALLELISM": "false",
-        }
-        command = [str(python), str(Path(__file__).resolve()), *extra]
-        command += ["--threads", str(args.threads), "--seed", str(args.seed)]
-        self.name, self.log = name, log
-        self.proc = subprocess.Popen(
-            command,
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=log,
-            text=True,
-            cwd=REPO_ROOT,
-            env=env,
-        )
-
-    def _readline(self) -> dict:
-        line = self.proc.stdout.readline()
-        if not line:
-            self.proc.wait()
-            self.log.flush()
-            self.log.seek(0)
-            tail = "\n".join(self.log.read().strip().splitlines()[-15:])
-            raise RuntimeError(f"{self.name} worker exited {self.proc.returncode}:\n{tail}")
-        return json.loads(line)
-
-    def wait_ready(self) -> dict:
-        return self._readline()
-
-    def run(self, steps: int) -> dict:
-        self.proc.stdin.write(f"{steps}\n")
-        self.proc.stdin.flush()
-        return self._readline()
-
-    def close(self) -> None:
-        if self.proc.stdin:
-            self.proc.stdin.close()
-        self.proc.wait()
+WORKER_ENV = {"HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
 
 
 def ensure_trl_venv(venv: Path) -> tuple[Path, float | None]:
     """The venv's python, after creating ``venv`` with TRL when it lacks it; install seconds.
     torch is installed first and pinned by a constraint, so pip never replaces the local CPU
     wheel with another build."""
-    python = venv / "bin" / "python"
-    check = [str(python), "-c", "import trl; print(trl.__version__)"]
-    if python.exists():
-        found = subprocess.run(check, capture_output=True, text=True)
-        if found.returncode == 0 and found.stdout.strip() == TRL_VERSION:
-            return python, None
-    _say(f"installing {' '.join(TRL_REQUIREMENTS)} into {venv} (a minute or two)")
-    start = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
-    pip = [str(python), "-m", "pip", "install", "--quiet"]
-    subprocess.run([*pip, TRL_REQUIREMENTS[0]], check=True)
-    constraint = venv / "torch-constraint.txt"
-    constraint.write_text(TRL_REQUIREMENTS[0] + "\n")
-    subprocess.run([*pip, "-c", str(constraint), *TRL_REQUIREMENTS[1:]], check=True)
-    subprocess.run(check, check=True, capture_output=True)
-    return python, time.perf_counter() - start
+    torch, *rest = TRL_REQUIREMENTS
+    return ensure_venv(venv, rest, "trl", TRL_VERSION, torch, say=_say, expect="a minute or two")
 
 
 def bench_task(task: str, trl_python: Path | None, args, scratch: Path) -> dict[str, Any]:
@@ -627,10 +569,13 @@ def bench_task(task: str, trl_python: Path | None, args, scratch: Path) -> dict[
             if variant is not None:
                 pack = {"shipped": -1, "padded": 0}.get(variant, variant)
                 extra += ["--pack-tokens", str(pack)]
+            # A long-lived worker process: ``python`` runs this file with ``--worker``.
+            command = [str(python), str(Path(__file__).resolve()), *extra]
+            command += ["--threads", str(args.threads), "--seed", str(args.seed)]
             log = open(scratch / f"{task}-{name}.log", "w+")  # noqa: SIM115
-            workers.append(Worker(python, name, extra, args, log))
+            workers.append(Worker(command, name, args.threads, log, WORKER_ENV))
         for worker in workers:
-            result["ready"][worker.name] = worker.wait_ready()
+            result["ready"][worker.name] = json.loads(worker.wait_ready())
             worker.run(args.warmup)
         for repeat in range(args.repeats):
             for worker in workers:

@@ -36,15 +36,17 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 # Only the standard library at module level: the d3rlpy venv runs this same file as its
 # worker, and it has neither the project nor its dependencies.
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-D3RLPY_REQUIREMENTS = ("torch==2.13.0", "d3rlpy==2.8.1")
+from peers import Worker, ensure_venv  # noqa: E402
+
+D3RLPY_REQUIREMENTS = ("torch==2.13.0", "d3rlpy==2.8.1")  # torch first, then pinned
 D3RLPY_VERSION = "2.8.1"
 DEFAULT_VENV = Path.home() / ".cache" / "rlpipe-bench" / "d3rlpy-venv"
-REPO_ROOT = Path(__file__).resolve().parent.parent
 MIN_RATIO = 1.2
 
 HIDDEN = [256, 256]
@@ -221,83 +223,20 @@ def serve(args: argparse.Namespace) -> None:
 
 
 # ---- parent ----------------------------------------------------------------------------------
-class Worker:
+def start_worker(python: Path, side: str, algo: str, kind: str, data: Path, args, log) -> Worker:
     """A long-lived worker process of one side (``python`` runs this file with ``--worker``)."""
-
-    def __init__(self, python: Path, side: str, algo: str, kind: str, data: Path, args, log: IO):
-        env = {
-            **os.environ,
-            "OMP_NUM_THREADS": str(args.threads),
-            "MKL_NUM_THREADS": str(args.threads),
-        }
-        command = [
-            str(python),
-            str(Path(__file__).resolve()),
-            "--worker",
-            side,
-            "--algo",
-            algo,
-            "--action",
-            kind,
-            "--data",
-            str(data),
-            "--threads",
-            str(args.threads),
-            "--seed",
-            str(args.seed),
-        ]
-        self.side = side
-        self.log = log
-        self.proc = subprocess.Popen(
-            command,
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=log,
-            text=True,
-            cwd=REPO_ROOT,
-            env=env,
-        )
-
-    def _readline(self) -> str:
-        line = self.proc.stdout.readline()
-        if not line:
-            self.proc.wait()
-            self.log.flush()
-            self.log.seek(0)
-            tail = "\n".join(self.log.read().strip().splitlines()[-15:])
-            raise RuntimeError(f"{self.side} worker exited {self.proc.returncode}:\n{tail}")
-        return line
-
-    def wait_ready(self) -> None:
-        self._readline()
-
-    def run(self, steps: int) -> Timing:
-        self.proc.stdin.write(f"{steps}\n")
-        self.proc.stdin.flush()
-        return Timing(**json.loads(self._readline()))
-
-    def close(self) -> None:
-        if self.proc.stdin:
-            self.proc.stdin.close()
-        self.proc.wait()
+    command = [str(python), str(Path(__file__).resolve()), "--worker", side]
+    command += ["--algo", algo, "--action", kind, "--data", str(data)]
+    command += ["--threads", str(args.threads), "--seed", str(args.seed)]
+    return Worker(command, side, args.threads, log)
 
 
 def ensure_d3rlpy_venv(venv: Path) -> tuple[Path, float | None]:
     """The venv's python, after creating ``venv`` with d3rlpy when it lacks it; install seconds."""
-    python = venv / "bin" / "python"
-    check = [str(python), "-c", "import d3rlpy; print(d3rlpy.__version__)"]
-    if python.exists():
-        found = subprocess.run(check, capture_output=True, text=True)
-        if found.returncode == 0 and found.stdout.strip() == D3RLPY_VERSION:
-            return python, None
-    _say(f"installing {' '.join(D3RLPY_REQUIREMENTS)} into {venv} (about a minute)")
-    start = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
-    subprocess.run(
-        [str(python), "-m", "pip", "install", "--quiet", *D3RLPY_REQUIREMENTS], check=True
+    torch, *rest = D3RLPY_REQUIREMENTS
+    return ensure_venv(
+        venv, rest, "d3rlpy", D3RLPY_VERSION, torch, say=_say, expect="about a minute"
     )
-    subprocess.run(check, check=True, capture_output=True)
-    return python, time.perf_counter() - start
 
 
 @dataclass
@@ -322,16 +261,16 @@ def bench_case(algo: str, kind: str, d3rlpy_python: Path | None, args, scratch: 
     try:
         for side, python in sides:
             log = open(scratch / f"{algo}-{kind}-{side}.log", "w+")  # noqa: SIM115
-            workers.append(Worker(python, side, algo, kind, data, args, log))
+            workers.append(start_worker(python, side, algo, kind, data, args, log))
         for worker in workers:
             worker.wait_ready()
             worker.run(args.warmup)
         for repeat in range(args.repeats):
             for worker in workers:
-                timing = worker.run(args.steps)
-                (result.ours if worker.side == "ours" else result.theirs).append(timing)
+                timing = Timing(**worker.run(args.steps))
+                (result.ours if worker.name == "ours" else result.theirs).append(timing)
                 _say(
-                    f"{algo} {kind} {worker.side} {repeat + 1}/{args.repeats}: "
+                    f"{algo} {kind} {worker.name} {repeat + 1}/{args.repeats}: "
                     f"{timing.steps_per_s:.1f} steps/s"
                 )
     except RuntimeError as exc:

@@ -34,7 +34,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 # Only the standard library at module level: the d3rlpy venv runs this same file as its worker.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -42,6 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import offline_speed  # noqa: E402
 from offline_speed import BATCH_SIZE, HIDDEN, N_ACTIONS, OBS_DIM, Timing  # noqa: E402
+from peers import Worker  # noqa: E402
 
 MAX_RATIO = 10.0
 MAX_HORIZON = 20
@@ -251,23 +252,11 @@ def serve(args: argparse.Namespace) -> None:
         proto.write(json.dumps({"steps": steps, "seconds": seconds, "sample_s": sample_s}) + "\n")
 
 
-class FQEWorker(offline_speed.Worker):
+def start_fqe_worker(python: Path, side: str, data: Path, args: argparse.Namespace, log) -> Worker:
     """An FQE worker: this file run with ``--worker`` by the side's python."""
-
-    def __init__(self, python: Path, side: str, data: Path, args: argparse.Namespace, log: IO):
-        threads = str(args.threads)
-        command = [str(python), str(Path(__file__).resolve()), "--worker", side]
-        command += ["--data", str(data), "--threads", threads, "--seed", str(args.seed)]
-        self.side, self.log = side, log
-        self.proc = subprocess.Popen(
-            command,
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=log,
-            text=True,
-            cwd=offline_speed.REPO_ROOT,
-            env={**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads},
-        )
+    command = [str(python), str(Path(__file__).resolve()), "--worker", side]
+    command += ["--data", str(data), "--threads", str(args.threads), "--seed", str(args.seed)]
+    return Worker(command, side, args.threads, log)
 
 
 def bench_fqe(args: argparse.Namespace, scratch: Path) -> dict[str, Any]:
@@ -284,19 +273,19 @@ def bench_fqe(args: argparse.Namespace, scratch: Path) -> dict[str, Any]:
     except (subprocess.CalledProcessError, OSError) as exc:
         error = f"no d3rlpy baseline (venv {args.d3rlpy_venv} could not be set up: {exc})"
     timings: dict[str, list[Timing]] = {side: [] for side, _ in sides}
-    workers: list[FQEWorker] = []
+    workers: list[Worker] = []
     try:
         for side, python in sides:
             log = open(scratch / f"fqe-{side}.log", "w+")  # noqa: SIM115
-            workers.append(FQEWorker(python, side, data, args, log))
+            workers.append(start_fqe_worker(python, side, data, args, log))
         for worker in workers:
             worker.wait_ready()
             worker.run(args.warmup)
         for repeat in range(args.repeats):
             for worker in workers:
-                timings[worker.side].append(worker.run(args.fqe_steps))
-                rate = timings[worker.side][-1].steps_per_s
-                _say(f"fqe {worker.side} {repeat + 1}/{args.repeats}: {rate:.1f} steps/s")
+                timings[worker.name].append(Timing(**worker.run(args.fqe_steps)))
+                rate = timings[worker.name][-1].steps_per_s
+                _say(f"fqe {worker.name} {repeat + 1}/{args.repeats}: {rate:.1f} steps/s")
     except RuntimeError as exc:
         error = str(exc)
     finally:
