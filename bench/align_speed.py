@@ -15,7 +15,8 @@ Ours: ``train_reward_model`` with ``RewardConfig(center_coef=0.0)`` and ``train_
 ``DPOConfig(beta=0.1, rpo_alpha=0.0)`` (plain DPO, TRL's default; our default adds RPO's NLL
 term, checked against TRL's ``loss_type=["sigmoid", "sft"]`` in the agreement lines), and
 ``LMLoopConfig(batch_size=16, warmup_steps=0, schedule="constant")``,
-as shipped (sequences packed into rows of ``pack_tokens``) and with ``pack_tokens=0`` (one
+as shipped (per batch the cheapest of shared-prompt pair rows, packed rows of ``pack_tokens``
+and padded rows) and with ``pack_tokens=0`` (one
 padded row per sequence). Our DPO caches the reference log-probs (``reference_logps``, run once
 before training, as the ``train_dpo`` stage does); it is timed with and without that pass over
 the pairs it trains on. TRL 1.20.0 runs in its own venv, which this script creates when it is
@@ -256,7 +257,7 @@ def serve_ours(args: argparse.Namespace, data: dict, proto: IO) -> None:
     import transformers
 
     from models.alignment.config import DPOConfig, LMLoopConfig, RewardConfig
-    from models.alignment.data import Example, PairExample, pair_sequences
+    from models.alignment.data import Example, PairExample
     from models.alignment.factory import load_causal_lm, load_reward_model
     from models.alignment.loop import batch_indices
     from models.alignment.sequences import completion_logps, sequence_scores
@@ -264,7 +265,7 @@ def serve_ours(args: argparse.Namespace, data: dict, proto: IO) -> None:
         DPOBatch,
         PairBatch,
         dpo_batch_loss,
-        make_batcher,
+        make_pair_batcher,
         reference_logps,
         reward_batch_loss,
         train_dpo,
@@ -288,8 +289,7 @@ def serve_ours(args: argparse.Namespace, data: dict, proto: IO) -> None:
     with torch.no_grad():
         if args.task == "reward":
             model = load_reward_model(scratch / "rm")
-            batcher = make_batcher(model, pair_sequences(pairs[:2]), pad, pack)
-            sequences = batcher(pair_sequences(fixed))
+            sequences = make_pair_batcher(model, pairs, pad, pack)(fixed)
             loss, _ = reward_batch_loss(model, PairBatch(sequences, None), RewardConfig())
             loss_no_centre, _ = reward_batch_loss(
                 model, PairBatch(sequences, None), RewardConfig(center_coef=0.0)
@@ -301,9 +301,7 @@ def serve_ours(args: argparse.Namespace, data: dict, proto: IO) -> None:
             model = load_causal_lm(scratch / "lm")
             policy = load_causal_lm(scratch / "policy")
             ref = reference_logps(model, fixed, pad, threads=args.threads, **ref_pack)
-            sequences = make_batcher(policy, pair_sequences(pairs[:2]), pad, pack)(
-                pair_sequences(fixed)
-            )
+            sequences = make_pair_batcher(policy, pairs, pad, pack)(fixed)
             batch = DPOBatch(sequences, *ref)
             loss, _ = dpo_batch_loss(policy, batch, DPOConfig(beta=BETA, rpo_alpha=0.0))
             agreement["loss"] = float(loss)
@@ -312,15 +310,15 @@ def serve_ours(args: argparse.Namespace, data: dict, proto: IO) -> None:
             agreement["values"] = completion_logps(policy, sequences).tolist()
             agreement["reference"] = torch.cat(ref).tolist()
             del policy
-        layout = make_batcher(model, pair_sequences(pairs[:2]), pad, pack)
-        packed = layout(pair_sequences(fixed)).attention_mask is None
+        mask = make_pair_batcher(model, pairs, pad, pack)(fixed).attention_mask
+        layout = "packed" if mask is None else "shared prompt" if mask.dim() == 4 else "padded"
         reference = (
             reference_logps(model, pairs, pad, threads=args.threads, **ref_pack)
             if args.task == "dpo"
             else None
         )
     events = _events(model)
-    ready = {"agreement": agreement, "packed": packed, "pack_tokens": pack}
+    ready = {"agreement": agreement, "layout": layout, "pack_tokens": pack}
     proto.write(json.dumps({**ready, "rpo_alpha": data["rpo_alpha"]}) + "\n")
 
     for line in sys.stdin:
@@ -711,7 +709,8 @@ def report(info: dict, results: dict[str, dict], peak: float, args) -> list[str]
             if not timings:
                 continue
             ready = r["ready"][f"ours-{variant}"]
-            layout = f"packed {ready['pack_tokens']}" if ready["packed"] else "padded"
+            layout = ready["layout"]
+            layout = f"packed {ready['pack_tokens']}" if layout == "packed" else layout
             cells = [
                 _median(timings, lambda t, p=p: 1e3 * t["phases"][p] / t["steps"]) for p in PHASES
             ]

@@ -41,6 +41,7 @@ from models.alignment.data import (
     encode_prompt,
     pack_examples,
     pad_examples,
+    pair_rows,
     pair_sequences,
 )
 from models.alignment.factory import (
@@ -171,6 +172,7 @@ def with_padding(batch: SequenceBatch, pad_id: int, rows: int, columns: int) -> 
         completion_mask=grow(batch.completion_mask, False),
         position_ids=grow(batch.position_ids, 0),
         segment_ids=grow(batch.segment_ids, -1),
+        predictors=grow(batch.predictors, -1),
     )
 
 
@@ -805,3 +807,49 @@ def test_the_cheaper_layout_is_chosen_per_batch():
     skewed = cheapest_layout(examples([10] * 31 + [200]), 0, 256)
     assert skewed.attention_mask is None and skewed.input_ids.shape == (3, 250)
     assert skewed.n_sequences == 32 and int((skewed.segment_ids >= 0).sum()) == 510
+
+
+@pytest.mark.parametrize("family", ["llama", "gpt2"])
+def test_shared_prompt_rows_score_both_sides_as_their_own_sequences(
+    family, tokenizer, pairs, tmp_path
+):
+    """pair_rows holds each prompt once (prompt, chosen, rejected; the rejected side attends to
+    the prompt and itself only, its positions continuing from the prompt): completion log-probs
+    and reward-model scores equal those of one padded row per sequence, with fewer tokens."""
+    model = build_causal_lm(model_config(family), tokenizer)
+    pad = tokenizer.pad_token_id
+    shared, padded = pair_rows(pairs, pad), pad_examples(pair_sequences(pairs), pad)
+    assert int((shared.segment_ids >= 0).sum()) < int((padded.segment_ids >= 0).sum())
+    with torch.no_grad():
+        assert torch.allclose(
+            completion_logps(model, shared), completion_logps(model, padded), atol=1e-4
+        )
+    directory = tmp_path / "lm"
+    model.save_pretrained(directory)
+    tokenizer.save_pretrained(directory)
+    torch.manual_seed(0)
+    scorer = load_reward_model(directory)
+    with torch.no_grad():
+        assert torch.allclose(
+            sequence_scores(scorer, shared), sequence_scores(scorer, padded), atol=1e-4
+        )
+
+
+def test_the_pair_batcher_shares_prompts_when_that_is_cheapest(tokenizer, pairs):
+    """Prompt-heavy pairs: the shared-prompt layout costs less than padding or packing both
+    sides, so the pair batcher picks it (a 4-d attention mask), and the DPO loss on it equals
+    the loss on padded rows."""
+    from models.alignment.trainers import make_pair_batcher
+
+    model = build_causal_lm(model_config(), tokenizer)
+    pad = tokenizer.pad_token_id
+    batch = make_pair_batcher(model, pairs, pad, 256)(pairs)
+    assert batch.attention_mask is not None and batch.attention_mask.dim() == 4
+    ref = reference_logps(model, pairs, pad)
+    config = DPOConfig(beta=0.1)
+    with torch.no_grad():
+        shared, _ = dpo_batch_loss(model, DPOBatch(batch, *ref), config)
+        plain, _ = dpo_batch_loss(
+            model, DPOBatch(pad_examples(pair_sequences(pairs), pad), *ref), config
+        )
+    assert shared.item() == pytest.approx(plain.item(), abs=1e-5)

@@ -136,21 +136,24 @@ def encode_pairs(
 
 @dataclass(frozen=True)
 class SequenceBatch:
-    """N sequences laid out in R rows of T tokens, padded (one sequence a row) or packed
-    (several a row, each restarting its positions at 0).
+    """N sequences laid out in R rows of T tokens: padded (one sequence a row), packed (several
+    a row, each restarting its positions at 0) or shared-prompt pairs (``pair_rows``).
 
     ``segment_ids[r, t]`` is the sequence a token belongs to (−1 for padding);
     ``completion_mask[r, t]`` is True where token t is a completion token (a prediction
-    target); ``position_ids`` count each sequence's own tokens, so left padding, right padding
-    and packing give the same outputs. Packed rows have no ``attention_mask``: transformers
-    reads the sequence boundaries from the position resets and masks attention across them.
+    target); ``predictors[r, t]`` is the column whose logits predict token t (t − 1 except
+    where a layout says otherwise; −1 for a sequence's first token); ``position_ids`` count
+    each sequence's own tokens, so every layout gives the same outputs. ``attention_mask`` is
+    [R, T] for padded rows, None for packed rows (transformers reads the sequence boundaries
+    from the position resets) and a boolean [R, 1, T, T] for shared-prompt rows.
     """
 
     input_ids: torch.Tensor  # [R, T] int64
-    attention_mask: torch.Tensor | None  # [R, T] int64; None when packed
+    attention_mask: torch.Tensor | None  # [R, T] int64, [R, 1, T, T] bool, or None when packed
     completion_mask: torch.Tensor  # [R, T] bool
     position_ids: torch.Tensor  # [R, T] int64
     segment_ids: torch.Tensor  # [R, T] int64
+    predictors: torch.Tensor  # [R, T] int64
     n_sequences: int
 
     def __len__(self) -> int:
@@ -167,6 +170,7 @@ def _layout(
     completion = torch.zeros(shape, dtype=torch.bool)
     positions = torch.zeros(shape, dtype=torch.long)
     segments = torch.full(shape, -1, dtype=torch.long)
+    predictors = torch.full(shape, -1, dtype=torch.long)
     for r, row in enumerate(rows):
         used = sum(len(e) for _, e in row)
         t = 0 if side == "right" else width - used
@@ -177,11 +181,53 @@ def _layout(
             completion[r, t + len(e.prompt_ids) : t + n] = True
             positions[r, t : t + n] = torch.arange(n)
             segments[r, t : t + n] = index
+            predictors[r, t + 1 : t + n] = torch.arange(t, t + n - 1)
             t += n
     n_sequences = sum(len(row) for row in rows)
-    return SequenceBatch(
-        ids, None if packed else attention, completion, positions, segments, n_sequences
-    )
+    mask = None if packed else attention
+    return SequenceBatch(ids, mask, completion, positions, segments, predictors, n_sequences)
+
+
+def pair_rows(pairs: Sequence[PairExample], pad_id: int) -> SequenceBatch:
+    """One row per pair holding the prompt once: prompt, chosen completion, rejected completion.
+
+    The rejected completion's positions continue from the prompt (as the chosen one's do) and
+    it attends to the prompt and to itself, never to the chosen completion, so both are scored
+    exactly as in their own sequences while the shared prompt is computed once (on the
+    simulator's pairs the prompt is most of each sequence). Sequence b is the chosen side of
+    pair b (its prompt tokens included) and sequence B + b its rejected side, as in
+    ``pair_sequences``. Requires both sides of a pair to share their prompt tokens.
+    """
+    lengths = [len(p.chosen) + len(p.rejected.completion_ids) for p in pairs]
+    width, n = max(lengths), len(pairs)
+    ids = torch.full((n, width), pad_id, dtype=torch.long)
+    completion = torch.zeros((n, width), dtype=torch.bool)
+    positions = torch.zeros((n, width), dtype=torch.long)
+    segments = torch.full((n, width), -1, dtype=torch.long)
+    predictors = torch.full((n, width), -1, dtype=torch.long)
+    attention = torch.eye(width, dtype=torch.bool).repeat(n, 1, 1, 1)  # pads see themselves
+    for b, pair in enumerate(pairs):
+        if pair.chosen.prompt_ids != pair.rejected.prompt_ids:
+            raise ValueError("pair_rows needs both sides of a pair to share the prompt tokens")
+        prompt, c, r = (
+            pair.chosen.prompt_ids,
+            pair.chosen.completion_ids,
+            pair.rejected.completion_ids,
+        )
+        p, end_c, end = len(prompt), len(prompt) + len(c), len(prompt) + len(c) + len(r)
+        ids[b, :end] = torch.tensor(prompt + c + r)
+        completion[b, p:end] = True
+        positions[b, :end_c] = torch.arange(end_c)
+        positions[b, end_c:end] = torch.arange(p, p + len(r))
+        segments[b, :end_c] = b
+        segments[b, end_c:end] = n + b
+        predictors[b, 1:end_c] = torch.arange(end_c - 1)
+        predictors[b, end_c] = p - 1
+        predictors[b, end_c + 1 : end] = torch.arange(end_c, end - 1)
+        causal = torch.tril(torch.ones(end, end, dtype=torch.bool))
+        causal[end_c:, p:end_c] = False
+        attention[b, 0, :end, :end] = causal
+    return SequenceBatch(ids, attention, completion, positions, segments, predictors, 2 * n)
 
 
 def pad_examples(
@@ -223,16 +269,38 @@ def layout_cost(rows: int, width: int, attention_width: int = ATTENTION_WIDTH) -
     return rows * width * (1.0 + width / attention_width)
 
 
-def cheapest_layout(examples: Sequence[Example], pad_id: int, row_tokens: int) -> SequenceBatch:
-    """Padded rows or packed rows, whichever ``layout_cost`` says is cheaper for this batch:
-    packing wins when lengths vary (a few long sequences pad every row), padding when they are
-    short and alike."""
-    lengths = [len(e) for e in examples]
+def _sequence_plan(lengths: Sequence[int], row_tokens: int) -> tuple[float, list | None]:
+    """The cost of the cheaper of padded and packed rows, and the packed rows if those."""
+    padded = layout_cost(len(lengths), max(lengths))
+    if row_tokens <= 0:
+        return padded, None
     rows = pack_rows(lengths, row_tokens)
-    packed_width = max(sum(lengths[i] for i in row) for row in rows)
-    if layout_cost(len(rows), packed_width) < layout_cost(len(examples), max(lengths)):
-        return _layout([[(i, examples[i]) for i in row] for row in rows], pad_id, "right", True)
-    return pad_examples(examples, pad_id)
+    packed = layout_cost(len(rows), max(sum(lengths[i] for i in row) for row in rows))
+    return (packed, rows) if packed < padded else (padded, None)
+
+
+def cheapest_layout(examples: Sequence[Example], pad_id: int, row_tokens: int) -> SequenceBatch:
+    """Padded rows or packed rows (``row_tokens`` > 0), whichever ``layout_cost`` says is
+    cheaper for this batch: packing wins when lengths vary (a few long sequences pad every
+    row), padding when they are short and alike."""
+    _, rows = _sequence_plan([len(e) for e in examples], row_tokens)
+    if rows is None:
+        return pad_examples(examples, pad_id)
+    return _layout([[(i, examples[i]) for i in row] for row in rows], pad_id, "right", True)
+
+
+def cheapest_pair_layout(
+    pairs: Sequence[PairExample], pad_id: int, row_tokens: int, shared_prompt: bool
+) -> SequenceBatch:
+    """Shared-prompt rows (``pair_rows``, when allowed) or the cheapest layout of the pairs'
+    sequences, by ``layout_cost``; chosen sides are sequences 0..B−1 either way."""
+    sequences = pair_sequences(pairs)
+    cost, _ = _sequence_plan([len(e) for e in sequences], row_tokens)
+    if shared_prompt:
+        width = max(len(p.chosen) + len(p.rejected.completion_ids) for p in pairs)
+        if layout_cost(len(pairs), width) <= cost:
+            return pair_rows(pairs, pad_id)
+    return cheapest_layout(sequences, pad_id, row_tokens)
 
 
 def pair_sequences(pairs: Sequence[PairExample]) -> list[Example]:

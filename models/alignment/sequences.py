@@ -20,18 +20,25 @@ def token_logits(model: PreTrainedModel, batch: SequenceBatch) -> torch.Tensor:
 
 
 def target_logps(logits: torch.Tensor, batch: SequenceBatch) -> tuple[torch.Tensor, torch.Tensor]:
-    """log p(x_{t+1} | x_≤t) at every position whose next token is a completion token, zero
-    elsewhere, and that mask: both ``[R, T−1]``."""
-    targets = batch.input_ids[:, 1:]
-    logps = torch.log_softmax(logits[:, :-1].float(), dim=-1)
-    picked = logps.gather(-1, targets.unsqueeze(-1)).squeeze(-1)
-    mask = batch.completion_mask[:, 1:]
+    """log p(x_t | its prefix) of every completion token t, read from the logits of the
+    position that predicts it (``batch.predictors``), zero elsewhere, and the completion mask:
+    both ``[R, T]``."""
+    logps = torch.log_softmax(logits.float(), dim=-1)
+    rows = torch.arange(logits.shape[0]).unsqueeze(1)
+    picked = logps[rows, batch.predictors.clamp(min=0), batch.input_ids]
+    mask = batch.completion_mask
     return picked * mask, mask
 
 
+def predicted_tokens(logits: torch.Tensor, batch: SequenceBatch) -> torch.Tensor:
+    """The argmax token each position's predictor proposes for it: ``[R, T]``."""
+    rows = torch.arange(logits.shape[0]).unsqueeze(1)
+    return logits.argmax(-1)[rows, batch.predictors.clamp(min=0)]
+
+
 def per_sequence_sum(values: torch.Tensor, mask: torch.Tensor, batch: SequenceBatch):
-    """Σ over each sequence's masked target positions of ``values [R, T−1]``: ``[N]``."""
-    segments = torch.where(mask, batch.segment_ids[:, 1:], 0).reshape(-1)
+    """Σ over each sequence's masked positions of ``values [R, T]``: ``[N]``."""
+    segments = torch.where(mask, batch.segment_ids, 0).reshape(-1)
     out = torch.zeros(batch.n_sequences, dtype=values.dtype, device=values.device)
     return out.index_add(0, segments, (values * mask).reshape(-1))
 

@@ -22,8 +22,10 @@ from models.alignment.data import (
     PairExample,
     SequenceBatch,
     cheapest_layout,
+    cheapest_pair_layout,
     pack_examples,
     pad_examples,
+    pair_rows,
     pair_sequences,
 )
 from models.alignment.loop import LoopResult, train_loop
@@ -37,6 +39,7 @@ from models.alignment.losses import (
 from models.alignment.sequences import (
     completion_logps,
     per_sequence_sum,
+    predicted_tokens,
     sequence_scores,
     target_logps,
     token_logits,
@@ -47,29 +50,54 @@ GAUGE_KEY = "rlpipe_reward_gauge"
 
 
 Batcher = Callable[[Sequence[Example]], SequenceBatch]
-PACKING_TOLERANCE = 1e-3
+PairBatcher = Callable[[Sequence[PairExample]], SequenceBatch]
+LAYOUT_TOLERANCE = 1e-3
 
 
 @torch.no_grad()
+def _same_outputs(model: PreTrainedModel, a: SequenceBatch, b: SequenceBatch) -> bool:
+    """Does ``model`` give the same completion log-probs (or scores) for two layouts?"""
+    was_training = model.training
+    model.eval()
+    measure = completion_logps if model.get_output_embeddings() is not None else sequence_scores
+    same = torch.allclose(measure(model, a), measure(model, b), atol=LAYOUT_TOLERANCE, rtol=1e-4)
+    model.train(was_training)
+    return same
+
+
 def make_batcher(
     model: PreTrainedModel, probe: Sequence[Example], pad_id: int, pack_tokens: int
 ) -> Batcher:
     """Per batch the cheaper of packed rows of ``pack_tokens`` and padded rows
-    (``cheapest_layout``) when the model gives the same completion log-probs for ``probe``
-    packed as padded (transformers' Llama, GPT-2 and most decoders do); one padded row per
-    sequence otherwise, or when ``pack_tokens`` is 0."""
-    padded: Batcher = lambda examples: pad_examples(examples, pad_id)  # noqa: E731
-    if pack_tokens == 0 or len(probe) < 2:
-        return padded
-    packed: Batcher = lambda examples: pack_examples(examples, pad_id, pack_tokens)  # noqa: E731
-    cheapest: Batcher = lambda examples: cheapest_layout(examples, pad_id, pack_tokens)  # noqa: E731
+    (``cheapest_layout``) when the model gives the same outputs for ``probe`` packed as padded
+    (transformers' Llama, GPT-2 and most decoders do); one padded row per sequence otherwise,
+    or when ``pack_tokens`` is 0."""
     probe = list(probe[:4])
-    was_training = model.training
-    model.eval()
-    measure = completion_logps if model.get_output_embeddings() is not None else sequence_scores
-    a, b = measure(model, packed(probe)), measure(model, padded(probe))
-    model.train(was_training)
-    return cheapest if torch.allclose(a, b, atol=PACKING_TOLERANCE, rtol=1e-4) else padded
+    packs = pack_tokens > 0 and len(probe) >= 2
+    if packs and not _same_outputs(
+        model, pack_examples(probe, pad_id, pack_tokens), pad_examples(probe, pad_id)
+    ):
+        packs = False
+    row_tokens = pack_tokens if packs else 0
+    return lambda examples: cheapest_layout(examples, pad_id, row_tokens)
+
+
+def make_pair_batcher(
+    model: PreTrainedModel, probe: Sequence[PairExample], pad_id: int, pack_tokens: int
+) -> PairBatcher:
+    """Like ``make_batcher`` for preference pairs, with shared-prompt rows (``pair_rows``) as a
+    third layout, used when the model gives the same outputs for them as for padded rows and
+    ``layout_cost`` says they are cheaper."""
+    probe = list(probe[:2])
+    sequences = pair_sequences(probe)
+    packs = pack_tokens > 0 and _same_outputs(
+        model, pack_examples(sequences, pad_id, pack_tokens), pad_examples(sequences, pad_id)
+    )
+    shared = bool(probe) and _same_outputs(
+        model, pair_rows(probe, pad_id), pad_examples(sequences, pad_id)
+    )
+    row_tokens = pack_tokens if packs else 0
+    return lambda pairs: cheapest_pair_layout(pairs, pad_id, row_tokens, shared)
 
 
 # ---- SFT -------------------------------------------------------------------------------------
@@ -77,7 +105,7 @@ def sft_batch_loss(model: PreTrainedModel, batch: SequenceBatch):
     """Token-mean NLL of the completion tokens, and how often the argmax is the next token."""
     logits = token_logits(model, batch)
     picked, mask = target_logps(logits, batch)
-    hits = (logits[:, :-1].argmax(-1) == batch.input_ids[:, 1:]) & mask
+    hits = (predicted_tokens(logits, batch) == batch.input_ids) & mask
     accuracy = hits.sum() / mask.sum().clamp(min=1)
     return sft_loss(picked, mask), {"mean_token_accuracy": accuracy.detach()}
 
@@ -139,10 +167,10 @@ def train_reward_model(
     ``config.margin``."""
     use = torch.tensor(list(margins), dtype=torch.float32) if config.margin and margins else None
 
-    batcher = make_batcher(model, pair_sequences(pairs[:2]), pad_id, config.loop.pack_tokens)
+    batcher = make_pair_batcher(model, pairs, pad_id, config.loop.pack_tokens)
 
     def make_batch(idx: list[int]) -> PairBatch:
-        sequences = batcher(pair_sequences([pairs[i] for i in idx]))
+        sequences = batcher([pairs[i] for i in idx])
         return PairBatch(sequences, None if use is None else use[idx])
 
     return train_loop(
@@ -218,11 +246,11 @@ def reference_logps(
     """log πref(y_w|x) and log πref(y_l|x) of every pair, ``[N]`` each, for the reference
     ``model`` (in DPO: the policy before its first step)."""
     model.eval()
-    batcher = make_batcher(model, pair_sequences(pairs[:2]), pad_id, pack_tokens)
+    batcher = make_pair_batcher(model, pairs, pad_id, pack_tokens)
     chosen, rejected = [], []
     with torch_threads(threads):
         for i in range(0, len(pairs), batch_size):
-            logps = completion_logps(model, batcher(pair_sequences(pairs[i : i + batch_size])))
+            logps = completion_logps(model, batcher(pairs[i : i + batch_size]))
             c, r = logps.chunk(2)
             chosen.append(c)
             rejected.append(r)
@@ -275,10 +303,10 @@ def train_dpo(
     """DPO from ``model`` (the reference's weights) with the cached reference log-probs."""
     ref_chosen, ref_rejected = reference
 
-    batcher = make_batcher(model, pair_sequences(pairs[:2]), pad_id, config.loop.pack_tokens)
+    batcher = make_pair_batcher(model, pairs, pad_id, config.loop.pack_tokens)
 
     def make_batch(idx: list[int]) -> DPOBatch:
-        sequences = batcher(pair_sequences([pairs[i] for i in idx]))
+        sequences = batcher([pairs[i] for i in idx])
         return DPOBatch(sequences, ref_chosen[idx], ref_rejected[idx])
 
     return train_loop(

@@ -461,15 +461,14 @@ def run_dpo(
 @torch.no_grad()
 def dpo_records(model, test, test_reference, pad: int, config: DPOConfig) -> list[dict]:
     """The DPO loss and implicit-reward metrics on the test pairs (TRL's eval names)."""
-    from models.alignment.data import pair_sequences
-    from models.alignment.trainers import DPOBatch, make_batcher
+    from models.alignment.trainers import DPOBatch, make_pair_batcher
 
-    batcher = make_batcher(model, pair_sequences(test[:2]), pad, config.loop.pack_tokens)
+    batcher = make_pair_batcher(model, test, pad, config.loop.pack_tokens)
     totals: dict[str, float] = {}
     for i in range(0, len(test), 32):
         chunk = test[i : i + 32]
         batch = DPOBatch(
-            batcher(pair_sequences(chunk)),
+            batcher(chunk),
             test_reference[0][i : i + 32],
             test_reference[1][i : i + 32],
         )
