@@ -90,7 +90,8 @@ def make_pair_batcher(
     ``layout_cost`` says they are cheaper."""
     probe = list(probe[:2])
     sequences = pair_sequences(probe)
-    packs = pack_tokens > 0 and _same_outputs(
+    packs = bool(probe) and pack_tokens > 0
+    packs = packs and _same_outputs(
         model, pack_examples(sequences, pad_id, pack_tokens), pad_examples(sequences, pad_id)
     )
     shared = bool(probe) and _same_outputs(
