@@ -35,13 +35,13 @@ LM_TARGETS = ["build_lm", "train_sft", "train_reward", "train_dpo", "eval_lm"]
 READ = ["simulate", "ingest", *LM_TARGETS]
 
 
-def run_stages(root: Path, threads: int, seed: int) -> dict[str, Path]:
+def run_stages(root: Path, threads: int, seed: int, config: Path | None) -> dict[str, Path]:
     from pipeline.cli.common import runner_for
     from pipeline.config import load_config
 
     overrides = {"run.root": str(root), "run.seed": seed, "align.eval.threads": threads}
     overrides.update({f"align.{k}.loop.threads": threads for k in ("sft", "reward", "dpo")})
-    cfg = load_config(None, overrides)
+    cfg = load_config(config, overrides)
     record = runner_for(cfg, None).run(LM_TARGETS)
     if not record.ok:
         failed = next(s for s in record.stages if s.status == "failed")
@@ -125,12 +125,13 @@ def main() -> None:
     parser.add_argument("--root", type=Path, help="read this artifact store instead of running")
     parser.add_argument("--threads", type=int, default=2, help="torch threads of the LM stages")
     parser.add_argument("--seed", type=int, default=0, help="run seed")
+    parser.add_argument("--config", type=Path, help="pipeline TOML (e.g. [align.build.model])")
     args = parser.parse_args()
     start = time.perf_counter()
     if args.root is None:
         root = Path(tempfile.mkdtemp(prefix="rlpipe-align-quality-"))
         print(f"running the LM stages with default sizes in {root}")
-        paths = run_stages(root, args.threads, args.seed)
+        paths = run_stages(root, args.threads, args.seed, args.config)
     else:
         paths = latest(args.root)
     rm = records(paths["train_reward"])
