@@ -368,3 +368,19 @@ def test_the_decision_record_is_json_with_every_check():
     assert record["verdict"] == "block" and record["exit_code"] == 1
     assert [c["name"] for c in record["checks"]] == ["reward", "latency", "clarification"]
     assert record["policy_digest"] == policy(REWARD, LATENCY, CLARIFY).digest()
+
+
+def test_no_sample_size_is_projected_when_the_normal_test_would_already_decide():
+    """Δ̂ = 5 with ŝe = 1 on 34 pairs: the normal one-sided test would decide at n = 4, but the
+    bootstrap-t statistics are skewed (T* up to 12), so the lower bound 5 − 11.4 is below 0 and
+    the check stays inconclusive. Saying "about 4 units would decide it" with 34 in hand would
+    be wrong, so no count is given."""
+    from evals.gates.decide import compare
+    from evals.gates.stats import DeltaEstimate, units_to_decide
+
+    t_star = np.sort(np.linspace(-0.5, 12.0, 2000))
+    estimate = DeltaEstimate(5.0, 1.0, np.sqrt(34.0), 34, 34, True, "bootstrap-t", t_star)
+    assert units_to_decide(estimate, 0.0, 0.05) == 4
+    comparison = compare(estimate, 1.0, 0.0, 0.05)
+    assert comparison.outcome == "inconclusive"
+    assert comparison.units_needed is None

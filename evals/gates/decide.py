@@ -202,6 +202,9 @@ def compare(
     needed = None
     if outcome == "inconclusive" and not heavy:
         needed = units_to_decide(estimate, threshold, alpha)
+        if needed is not None and needed <= min(estimate.n_candidate, estimate.n_baseline):
+            needed = None  # the normal projection would have decided already: the skewed
+            # bootstrap-t interval is what keeps it open, and no sample size follows from sd
     ci = sorted((sign * low, sign * high))
     return Comparison(
         outcome=outcome,
