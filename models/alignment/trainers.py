@@ -188,6 +188,26 @@ def train_reward_model(
 
 
 @torch.no_grad()
+def _per_sequence(
+    measure: Callable[[PreTrainedModel, SequenceBatch], torch.Tensor],
+    model: PreTrainedModel,
+    examples: Sequence[Example],
+    pad_id: int,
+    batch_size: int,
+    threads: int,
+    pack_tokens: int,
+) -> torch.Tensor:
+    """``measure`` of every example, ``batch_size`` at a time in the cheapest layout: ``[N]``."""
+    model.eval()
+    batcher = make_batcher(model, examples, pad_id, pack_tokens)
+    with torch_threads(threads):
+        parts = [
+            measure(model, batcher(examples[i : i + batch_size]))
+            for i in range(0, len(examples), batch_size)
+        ]
+    return torch.cat(parts) if parts else torch.zeros(0)
+
+
 def score_examples(
     model: PreTrainedModel,
     examples: Sequence[Example],
@@ -197,14 +217,28 @@ def score_examples(
     pack_tokens: int = PACK_TOKENS,
 ) -> torch.Tensor:
     """The raw reward of each example (before the gauge): ``[N]``."""
-    model.eval()
-    batcher = make_batcher(model, examples, pad_id, pack_tokens)
-    with torch_threads(threads):
-        parts = [
-            sequence_scores(model, batcher(examples[i : i + batch_size]))
-            for i in range(0, len(examples), batch_size)
-        ]
-    return torch.cat(parts) if parts else torch.zeros(0)
+    return _per_sequence(sequence_scores, model, examples, pad_id, batch_size, threads, pack_tokens)
+
+
+def sequence_logps(
+    model: PreTrainedModel,
+    examples: Sequence[Example],
+    pad_id: int,
+    batch_size: int = 64,
+    threads: int = 1,
+    pack_tokens: int = PACK_TOKENS,
+) -> torch.Tensor:
+    """log π(y | x) of each example's completion under ``model``: ``[N]``."""
+    return _per_sequence(
+        completion_logps, model, examples, pad_id, batch_size, threads, pack_tokens
+    )
+
+
+@torch.no_grad()
+def completion_nll(model: PreTrainedModel, examples: Sequence[Example], pad_id: int) -> float:
+    """−Σ log π(y_t | x, y_<t) / Σ |y| over all completion tokens (nats per token)."""
+    tokens = sum(len(e.completion_ids) for e in examples)
+    return float(-sequence_logps(model, examples, pad_id).double().sum()) / max(tokens, 1)
 
 
 def fit_gauge(raw_scores: torch.Tensor) -> dict[str, float]:

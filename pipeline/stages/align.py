@@ -36,7 +36,6 @@ from transformers.utils import logging as hf_logging
 from evals.lm import bayes_optimal_accuracy, length_correlation, pairwise_metrics
 from models.alignment.config import BuildConfig, DPOConfig, RewardConfig, SFTConfig
 from models.alignment.data import (
-    Example,
     PairExample,
     SkipReport,
     encode_examples,
@@ -55,6 +54,7 @@ from models.alignment.factory import (
 )
 from models.alignment.loop import DivergenceError
 from models.alignment.trainers import (
+    completion_nll,
     dpo_batch_loss,
     fit_gauge,
     gauged,
@@ -198,21 +198,6 @@ def _encode_demonstrations(tokenizer, ingest_dir: Path, source: str, split: str,
     return examples, report, len(prompts)
 
 
-@torch.no_grad()
-def mean_completion_nll(model, examples: list[Example], pad_id: int) -> float:
-    """Per-token NLL of completions (nats), for held-out demonstrations."""
-    from models.alignment.data import pad_examples
-    from models.alignment.sequences import target_logps, token_logits
-
-    total, tokens = 0.0, 0
-    for i in range(0, len(examples), 64):
-        batch = pad_examples(examples[i : i + 64], pad_id)
-        picked, mask = target_logps(token_logits(model, batch), batch)
-        total -= float(picked.sum())
-        tokens += int(mask.sum())
-    return total / max(tokens, 1)
-
-
 @user_errors
 def run_sft(
     ingest_dir: Path,
@@ -241,7 +226,7 @@ def run_sft(
     )
     records = []
     if held_out:
-        nll = mean_completion_nll(model, held_out, tokenizer.pad_token_id)
+        nll = completion_nll(model, held_out, tokenizer.pad_token_id)
         records.append(
             _record("completion_nll", nll, len(held_out), "validation", False, "sft", "sft")
         )

@@ -19,12 +19,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-import torch
 
 from evals.lm import mean_record, sequence_kl
 from evals.verifier import verify
-from models.alignment.config import PACK_TOKENS, EvalLMConfig
-from models.alignment.data import Example, SkipReport, encode_prompt
+from models.alignment.config import EvalLMConfig
+from models.alignment.data import SkipReport, encode_prompt
 from models.alignment.factory import (
     context_length,
     load_causal_lm,
@@ -32,8 +31,7 @@ from models.alignment.factory import (
     load_tokenizer,
 )
 from models.alignment.generate import Samples, sample_completions
-from models.alignment.trainers import gauged, make_batcher, score_examples
-from models.offline.runtime import torch_threads
+from models.alignment.trainers import gauged, score_examples, sequence_logps
 from pipeline.config import PipelineConfig
 from pipeline.runner import Stage, StageContext
 from pipeline.simulate.text import TextWorld
@@ -62,21 +60,6 @@ METRICS: dict[str, tuple[bool | None, str]] = {
     "true_utility": (True, "hidden_utility"),
     "win_rate_vs_reference": (True, "hidden_preference"),
 }
-
-
-@torch.no_grad()
-def teacher_forced_logps(model, examples: list[Example], pad: int, threads: int) -> np.ndarray:
-    """log π(y | x) of given completions under ``model``: ``[N]``."""
-    from models.alignment.sequences import completion_logps
-
-    model.eval()
-    batcher = make_batcher(model, examples, pad, PACK_TOKENS)
-    with torch_threads(threads):
-        parts = [
-            completion_logps(model, batcher(examples[i : i + 64])).double()
-            for i in range(0, len(examples), 64)
-        ]
-    return torch.cat(parts).numpy() if parts else np.zeros(0)
 
 
 def usable_prompts(tokenizer, rows: dict[str, list], limit: int, budget: int):
@@ -198,7 +181,11 @@ def evaluate_lm(
         samples[name] = sample_completions(
             model, tokenizer, rows["prompt"], config.sampling, config.threads
         )
-        own[name] = teacher_forced_logps(model, samples[name].examples, pad, config.threads)
+        own[name] = (
+            sequence_logps(model, samples[name].examples, pad, threads=config.threads)
+            .double()
+            .numpy()
+        )
         if log:
             s = samples[name]
             log(f"[eval_lm] {name}: {len(s.texts)} completions in {s.seconds:.1f}s")
@@ -210,7 +197,9 @@ def evaluate_lm(
         ref_logps = (
             own[name]
             if name == reference
-            else teacher_forced_logps(reference_model, s.examples, pad, config.threads)
+            else sequence_logps(reference_model, s.examples, pad, threads=config.threads)
+            .double()
+            .numpy()
         )
         rm = None
         if reward_model is not None:
