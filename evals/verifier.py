@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import re
 
-_ANSWER_MARKER = re.compile(r"answer is\s*:?\s*", re.IGNORECASE)
+ANSWER_MARKER = re.compile(r"answer is\s*:?\s*", re.IGNORECASE)
 
 
 def normalise(text: str) -> str:
@@ -25,7 +25,7 @@ def extract_final_answer(completion: str) -> str | None:
     text = completion.strip()
     if not text:
         return None
-    markers = list(_ANSWER_MARKER.finditer(text))
+    markers = list(ANSWER_MARKER.finditer(text))
     if markers:
         tail = text[markers[-1].end() :]
         candidate = re.split(r"\.\s|\n", tail, maxsplit=1)[0]

@@ -21,6 +21,11 @@ ModelSize = Literal["tiny", "small"]
 TokenizerKind = Literal["bpe", "char"]
 Schedule = Literal["cosine", "linear", "constant"]
 DPOLoss = Literal["sigmoid", "ipo", "hinge"]
+KLEstimator = Literal["k1", "k3"]
+RewardScaling = Literal["group", "batch", "none"]
+LossAggregation = Literal["sequence_mean", "token_mean", "constant_length"]
+ValueInit = Literal["reward_model", "policy"]
+BUILTIN_REWARDS = ("reward_model", "verifier", "format", "overlong")
 SFTSource = Literal["chosen", "reference", "both"]
 # Packed-row length: attention on CPU is dense within a row, so short rows keep its quadratic
 # cost small while packing still removes most padding (measured: 256 is ~3x faster per DPO
@@ -162,6 +167,162 @@ class SamplingConfig(_Config):
     seed: int = Field(0, ge=0, description="Sampling seed.")
 
 
+class RewardsConfig(_Config):
+    """``[align.rewards]``: the reward functions the RL trainers (PPO, GRPO) can combine.
+
+    Built in: ``reward_model`` (the Bradley–Terry model's gauged score), ``verifier`` (1 when
+    the completion commits to the ``task.prompt`` answer, 0 otherwise, None without one),
+    ``format`` (1 when the verifier can read a final answer, 0 otherwise) and ``overlong``
+    (DAPO's soft overlong penalty: 0 up to ``overlong_tokens − overlong_window`` completion
+    tokens, falling linearly to −1 at ``overlong_tokens``, −1 beyond). ``custom`` adds
+    functions ``(prompts, completions, **columns) -> list[float | None]`` by name. Each
+    trainer's ``rewards`` table weights them.
+    """
+
+    overlong_tokens: int = Field(
+        64, ge=1, description="Completion tokens at which the overlong penalty reaches −1."
+    )
+    overlong_window: int = Field(
+        16, ge=1, description="Tokens before overlong_tokens over which the penalty ramps in."
+    )
+    custom: dict[str, str] = Field(
+        default_factory=dict,
+        description="Extra reward functions: name -> 'module:function' (importable).",
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> RewardsConfig:
+        for name, target in self.custom.items():
+            if name in BUILTIN_REWARDS:
+                raise ValueError(f"custom reward {name!r} shadows a built-in reward")
+            module, _, function = target.partition(":")
+            if not module or not function:
+                raise ValueError(f"custom reward {name!r}: {target!r} is not 'module:function'")
+        return self
+
+
+class MonitorConfig(_Config):
+    """The over-optimisation monitor: held-out prompts scored every ``eval_every`` steps."""
+
+    eval_every: int = Field(10, ge=1, description="RL steps between monitor evaluations.")
+    prompts: int = Field(32, ge=1, le=100_000, description="Held-out prompts per evaluation.")
+    split: Literal["validation", "test"] = Field("validation", description="Their split.")
+    seed: int = Field(1, ge=0, description="Sampling seed (the same prompts and seed each time).")
+
+
+def _rl_sampling() -> SamplingConfig:
+    return SamplingConfig(max_new_tokens=32, samples_per_prompt=1, batch_size=64)
+
+
+class PPOConfig(_Config):
+    """Stage ``train_ppo``: PPO-RLHF from the SFT reference (Ouyang et al. 2022; Huang et al.
+    2024 "The N+ implementation details of RLHF with PPO"; TRL ``PPOTrainer`` defaults).
+
+    Per step: ``loop.batch_size`` prompts, one completion each; token rewards are
+    −β·KL_t plus the combined reward at the last completion token; GAE(γ, λ) advantages,
+    whitened; ``epochs`` passes of ``minibatches`` optimiser steps with the clipped surrogate
+    and the clipped value loss, stopped early when the approximate KL passes
+    ``approx_kl_limit``.
+    """
+
+    rewards: dict[str, float] = Field(
+        default_factory=lambda: {"reward_model": 1.0},
+        description="Weights of the reward functions ([align.rewards]).",
+    )
+    kl_coef: float = Field(0.05, ge=0.0, description="β of the per-token KL penalty (TRL 0.05).")
+    kl_estimator: KLEstimator = Field("k1", description="Per-token KL penalty estimator.")
+    target_kl: float | None = Field(
+        None,
+        gt=0.0,
+        description="Adaptive KL controller target (nats per sequence, Ziegler et al. 2019); "
+        "unset: β fixed.",
+    )
+    kl_horizon: int = Field(10_000, ge=1, description="Adaptive controller horizon (samples).")
+    gamma: float = Field(1.0, ge=0.0, le=1.0, description="Discount γ of GAE.")
+    lam: float = Field(0.95, ge=0.0, le=1.0, description="λ of GAE.")
+    clip_range: float = Field(0.2, gt=0.0, le=1.0, description="ε of the clipped surrogate.")
+    clip_range_value: float = Field(0.2, gt=0.0, description="ε of the clipped value loss.")
+    vf_coef: float = Field(0.1, ge=0.0, description="Weight of the value loss (TRL 0.1).")
+    epochs: int = Field(4, ge=1, le=64, description="Passes over each rollout batch.")
+    minibatches: int = Field(1, ge=1, le=1024, description="Optimiser steps per pass.")
+    approx_kl_limit: float | None = Field(
+        0.1,
+        gt=0.0,
+        description="Stop a step's passes once the approximate KL to the rollout policy "
+        "(mean over tokens) passes this; unset: never.",
+    )
+    missing_eos_penalty: float | None = Field(
+        None, ge=0.0, description="Subtracted from the reward of a completion without EOS."
+    )
+    value_init: ValueInit = Field(
+        "reward_model",
+        description="Value model's start: the reward model (TRL) or the SFT policy with a "
+        "new value head.",
+    )
+    sampling: SamplingConfig = Field(default_factory=_rl_sampling)
+    monitor: MonitorConfig = Field(default_factory=MonitorConfig)
+    loop: LMLoopConfig = Field(
+        default_factory=lambda: LMLoopConfig(
+            steps=60,
+            batch_size=32,
+            learning_rate=3e-5,
+            warmup_steps=0,
+            log_every=5,
+            checkpoint_every=10,
+        )
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> PPOConfig:
+        if self.loop.batch_size % self.minibatches:
+            raise ValueError(
+                f"batch_size {self.loop.batch_size} is not a multiple of minibatches "
+                f"{self.minibatches}"
+            )
+        return self
+
+
+class GRPOConfig(_Config):
+    """Stage ``train_grpo``: group relative policy optimisation (Shao et al. 2024,
+    DeepSeekMath §4; TRL ``GRPOTrainer``).
+
+    Per step: ``loop.batch_size`` prompts, ``group_size`` completions each; advantages
+    (r − mean_group)/(std + ε) (``scale_rewards``); ``iterations`` optimiser passes over the
+    batch with the clipped ratio (ε_low, ε_high) against the stored rollout log-probs and β·k3
+    to the reference. β = 0.04 is DeepSeekMath's value (TRL's default is 0, no reference).
+    """
+
+    rewards: dict[str, float] = Field(
+        default_factory=lambda: {"verifier": 1.0, "format": 0.1},
+        description="Weights of the reward functions ([align.rewards]).",
+    )
+    group_size: int = Field(8, ge=2, le=1024, description="K completions per prompt.")
+    beta: float = Field(0.04, ge=0.0, description="β of the k3 KL to the reference (0: none).")
+    epsilon_low: float = Field(0.2, gt=0.0, lt=1.0, description="Lower clip ε (ratio ≥ 1 − ε).")
+    epsilon_high: float = Field(0.2, gt=0.0, description="Upper clip ε (ratio ≤ 1 + ε).")
+    scale_rewards: RewardScaling = Field(
+        "group", description="Divide by the group's std, the batch's std, or not at all."
+    )
+    loss_aggregation: LossAggregation = Field(
+        "token_mean",
+        description="sequence_mean (GRPO paper), token_mean over the batch (TRL bnpo/dapo), "
+        "or constant_length: Σ / (N · max_new_tokens) (Dr. GRPO).",
+    )
+    iterations: int = Field(1, ge=1, le=64, description="μ: optimiser passes per batch.")
+    sampling: SamplingConfig = Field(default_factory=_rl_sampling)
+    monitor: MonitorConfig = Field(default_factory=MonitorConfig)
+    loop: LMLoopConfig = Field(
+        default_factory=lambda: LMLoopConfig(
+            steps=60,
+            batch_size=8,
+            learning_rate=1e-4,
+            warmup_steps=0,
+            log_every=5,
+            checkpoint_every=10,
+        )
+    )
+
+
 class EvalLMConfig(_Config):
     """Stage ``eval_lm``: held-out sampling and the records the gate compares."""
 
@@ -171,11 +332,26 @@ class EvalLMConfig(_Config):
 
 
 class AlignConfig(_Config):
-    """The language-model side: build_lm → train_sft → train_reward / train_dpo → eval_lm."""
+    """The language-model side: build_lm → train_sft → train_reward → DPO / PPO / GRPO → eval_lm."""
 
     enabled: bool = Field(True, description="Run the language-model stages in a full run.")
     build: BuildConfig = Field(default_factory=BuildConfig)
     sft: SFTConfig = Field(default_factory=SFTConfig)
     reward: RewardConfig = Field(default_factory=RewardConfig)
     dpo: DPOConfig = Field(default_factory=DPOConfig)
+    rewards: RewardsConfig = Field(default_factory=RewardsConfig)
+    ppo: PPOConfig = Field(default_factory=PPOConfig)
+    grpo: GRPOConfig = Field(default_factory=GRPOConfig)
     eval: EvalLMConfig = Field(default_factory=EvalLMConfig)
+
+    @model_validator(mode="after")
+    def _check(self) -> AlignConfig:
+        known = set(BUILTIN_REWARDS) | set(self.rewards.custom)
+        for trainer in ("ppo", "grpo"):
+            for name in getattr(self, trainer).rewards:
+                if name not in known:
+                    raise ValueError(
+                        f"[align.{trainer}].rewards: unknown reward {name!r}; known: "
+                        f"{sorted(known)} (add custom ones under [align.rewards].custom)"
+                    )
+        return self

@@ -25,8 +25,7 @@ from models.alignment.config import LMLoopConfig
 from models.offline.runtime import keep_large_allocations, torch_threads
 from models.state import MetricLog, load_state, optimizer_tensors, restore_optimizer, save_state
 
-MODEL_FILE = "model.safetensors"
-OPTIMIZER_FILE = "optimizer.safetensors"
+RNG_FILE = "rng.safetensors"
 METRICS_FILE = "metrics.jsonl"
 
 LossFn = Callable[[Any], tuple[torch.Tensor, dict[str, torch.Tensor]]]
@@ -102,7 +101,11 @@ def _train(
         params, lr=config.learning_rate, weight_decay=config.weight_decay, foreach=False
     )
     identity = config.model_dump(mode="json")
-    start, window = _resume(resume_dir, model, optimizer, identity) if resume_dir else (0, {})
+    start, window, _ = (
+        load_checkpoint(resume_dir, {"model": model}, {"optimizer": optimizer}, identity)
+        if resume_dir
+        else (0, {}, {})
+    )
     log = MetricLog(metrics_path, start)
     micro = config.batch_size // config.grad_accum
     last: dict[str, float] = {}
@@ -119,7 +122,7 @@ def _train(
             (loss / config.grad_accum).backward()
             for key, value in {"loss": loss, **metrics}.items():
                 totals[key] = totals.get(key, 0.0) + float(value.detach()) / config.grad_accum
-        _check_divergence(name, step, totals["loss"], config.loss_limit)
+        check_divergence(name, step, totals["loss"], config.loss_limit)
         grad_norm = torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
@@ -137,14 +140,16 @@ def _train(
             log.write(step, last)
             bar.set_postfix(loss=f"{last['loss']:.4g}")
         if resume_dir and step % config.checkpoint_every == 0 and step < config.steps:
-            _save(resume_dir, model, optimizer, step, window, identity)
+            save_checkpoint(
+                resume_dir, {"model": model}, {"optimizer": optimizer}, step, window, identity
+            )
         bar.update(1)
     bar.close()
     model.eval()
     return LoopResult(config.steps, start, last)
 
 
-def _check_divergence(name: str, step: int, loss: float, limit: float) -> None:
+def check_divergence(name: str, step: int, loss: float, limit: float) -> None:
     if not math.isfinite(loss) or abs(loss) > limit:
         raise DivergenceError(
             f"{name} diverged at step {step}: loss={loss:.4g} (limit {limit:g}); training "
@@ -152,17 +157,52 @@ def _check_divergence(name: str, step: int, loss: float, limit: float) -> None:
         )
 
 
-def _save(directory: Path, model: torch.nn.Module, optimizer, step: int, window, config) -> None:
-    weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
-    moments, meta = optimizer_tensors(optimizer)
-    moments["rng"] = torch.get_rng_state()
-    save_state(
-        directory,
-        {MODEL_FILE: _untied(weights), OPTIMIZER_FILE: moments},
-        # the metrics of the steps since the last metrics.jsonl line, so a resumed run logs
-        # the same window means as an unbroken one (JSON round-trips floats exactly)
-        {"step": step, "optimizer": meta, "window": window, "config": config},
-    )
+def save_checkpoint(
+    directory: Path,
+    modules: dict[str, torch.nn.Module],
+    optimizers: dict[str, torch.optim.Optimizer],
+    step: int,
+    window: dict,
+    identity: dict,
+    extra: dict | None = None,
+) -> None:
+    """Weights (``<name>.safetensors``), AdamW moments and the torch RNG state, and in the
+    metadata the step, the open logging window (the metrics of the steps since the last
+    metrics.jsonl line, so a resumed run logs the same window means as an unbroken one; JSON
+    round-trips floats exactly), the loop identity and any trainer ``extra`` state."""
+    files: dict[str, dict[str, torch.Tensor]] = {}
+    metas = {}
+    for name, module in modules.items():
+        weights = {k: v.detach().clone() for k, v in module.state_dict().items()}
+        files[f"{name}.safetensors"] = _untied(weights)
+    for name, optimizer in optimizers.items():
+        moments, metas[name] = optimizer_tensors(optimizer)
+        files[f"{name}.safetensors"] = moments
+    files[RNG_FILE] = {"rng": torch.get_rng_state()}
+    meta = {"step": step, "optimizers": metas, "window": window, "config": identity}
+    save_state(directory, files, {**meta, "extra": extra or {}})
+
+
+def load_checkpoint(
+    directory: Path,
+    modules: dict[str, torch.nn.Module],
+    optimizers: dict[str, torch.optim.Optimizer],
+    identity: dict,
+) -> tuple[int, dict, dict]:
+    """(step, logging window, extra state) to continue from, the modules and optimizers
+    restored; (0, {}, {}) — a fresh start — when there is no checkpoint or it was written under
+    another configuration."""
+    names = (*(f"{n}.safetensors" for n in (*modules, *optimizers)), RNG_FILE)
+    state = load_state(directory, names)
+    if state is None or state[1].get("config") != identity:
+        return 0, {}, {}
+    files, meta = state
+    for name, module in modules.items():
+        module.load_state_dict(files[f"{name}.safetensors"])
+    torch.set_rng_state(files[RNG_FILE]["rng"])
+    for name, optimizer in optimizers.items():
+        restore_optimizer(optimizer, files[f"{name}.safetensors"], meta["optimizers"][name])
+    return int(meta["step"]), meta.get("window", {}), meta.get("extra", {})
 
 
 def _untied(weights: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -174,17 +214,3 @@ def _untied(weights: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         out[key] = value.clone() if ptr in seen else value
         seen.add(ptr)
     return out
-
-
-def _resume(directory: Path, model: torch.nn.Module, optimizer, config) -> tuple[int, dict]:
-    """The step and logging window to continue from; 0 (a fresh start) when there is no
-    checkpoint or it was written under another loop configuration."""
-    state = load_state(directory, (MODEL_FILE, OPTIMIZER_FILE))
-    if state is None or state[1].get("config") != config:
-        return 0, {}
-    files, meta = state
-    model.load_state_dict(files[MODEL_FILE])
-    moments = files[OPTIMIZER_FILE]
-    torch.set_rng_state(moments.pop("rng"))
-    restore_optimizer(optimizer, moments, meta["optimizer"])
-    return int(meta["step"]), meta.get("window", {})

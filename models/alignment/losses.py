@@ -1,4 +1,4 @@
-"""The losses of SFT, the Bradley–Terry reward model and DPO, one small function each.
+"""The losses of SFT, the Bradley–Terry reward model, DPO, PPO and GRPO, one small function each.
 
 Shapes: B pairs (or sequences), T tokens. Log-probs are summed over completion tokens.
 """
@@ -89,3 +89,115 @@ def rpo_nll(chosen_logps: torch.Tensor, chosen_tokens: torch.Tensor) -> torch.Te
     RPO adds to DPO (Pang et al. 2024, eq. 3; TRL ``rpo_alpha``) so that raising the margin
     cannot be done by lowering the chosen likelihood too. [B], [B] → scalar"""
     return -chosen_logps.sum() / chosen_tokens.sum().clamp(min=1.0)
+
+
+# ---- policy-gradient RL (PPO, GRPO) -----------------------------------------------------------
+def clipped_surrogate(
+    logps: torch.Tensor,
+    old_logps: torch.Tensor,
+    advantages: torch.Tensor,
+    epsilon_low: float,
+    epsilon_high: float | None = None,
+) -> torch.Tensor:
+    """min(ρ·Â, clip(ρ, 1 − ε_low, 1 + ε_high)·Â) with ρ = exp(log πθ − log π_old): PPO's
+    clipped objective per token, to be maximised (Schulman et al. 2017, eq. 7; separate ε_high
+    is DAPO's clip-higher). Where the clip binds, the objective is flat in θ. [B, T] → [B, T]"""
+    ratio = torch.exp(logps - old_logps)
+    high = epsilon_low if epsilon_high is None else epsilon_high
+    return torch.minimum(ratio * advantages, ratio.clamp(1 - epsilon_low, 1 + high) * advantages)
+
+
+def clipped_value_loss(
+    values: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor, epsilon: float
+) -> torch.Tensor:
+    """½·max((V − R)², (V_old + clip(V − V_old, −ε, ε) − R)²): PPO's clipped value loss
+    (OpenAI baselines ppo2; TRL ``cliprange_value``). [B, T] → [B, T]"""
+    clipped = old_values + (values - old_values).clamp(-epsilon, epsilon)
+    return 0.5 * torch.maximum((values - returns).pow(2), (clipped - returns).pow(2))
+
+
+def generalized_advantages(
+    rewards: torch.Tensor, values: torch.Tensor, mask: torch.Tensor, gamma: float, lam: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """GAE (Schulman et al. 2016, eq. 16): δ_t = r_t + γ·V_{t+1} − V_t with V = 0 after the last
+    real token, Â_t = Σ_l (γλ)^l·δ_{t+l}; returns R_t = Â_t + V_t. λ = 0 gives δ_t, λ = 1 gives
+    G_t − V_t. Positions outside ``mask`` are 0. [B, T] each → ([B, T], [B, T])"""
+    m = mask.to(rewards.dtype)
+    values = values * m
+    advantages = torch.zeros_like(rewards)
+    running = torch.zeros_like(rewards[:, 0])
+    for t in reversed(range(rewards.shape[1])):
+        next_value = values[:, t + 1] if t + 1 < rewards.shape[1] else torch.zeros_like(running)
+        delta = rewards[:, t] + gamma * next_value - values[:, t]
+        running = (delta + gamma * lam * running) * m[:, t]
+        advantages[:, t] = running
+    return advantages, (advantages + values) * m
+
+
+def whiten(values: torch.Tensor, mask: torch.Tensor, shift_mean: bool = True) -> torch.Tensor:
+    """(x − mean)/std over the masked entries (TRL ``masked_whiten``; unbiased variance),
+    0 outside the mask. [B, T] → [B, T]"""
+    m = mask.to(values.dtype)
+    n = m.sum().clamp(min=1.0)
+    mean = (values * m).sum() / n
+    var = ((values - mean).pow(2) * m).sum() / (n - 1).clamp(min=1.0)
+    out = (values - mean) * torch.rsqrt(var + 1e-8)
+    return (out if shift_mean else out + mean) * m
+
+
+def group_advantages(
+    rewards: torch.Tensor, group_size: int, scaling: str = "group", eps: float = 1e-4
+) -> torch.Tensor:
+    """GRPO's Â_i = (r_i − mean(r_group))/(std(r_group) + ε) for K = ``group_size`` consecutive
+    completions of one prompt (Shao et al. 2024, §4.1.2); ``scaling`` "batch" divides by the
+    batch's std instead (Liu et al. 2025 discuss the bias of per-group scaling), "none" not at
+    all. NaN rewards (no reward function applied) are left out of the group's statistics and
+    get Â = 0; a group of equal rewards gets Â = 0 (no signal, no NaN). [N] → [N]"""
+    grouped = rewards.reshape(-1, group_size)
+    valid = ~torch.isnan(grouped)
+    r = torch.where(valid, grouped, 0.0)
+    count = valid.sum(1, keepdim=True)
+    mean = r.sum(1, keepdim=True) / count.clamp(min=1)
+    centred = torch.where(valid, grouped - mean, 0.0)
+    if scaling == "group":
+        var = centred.pow(2).sum(1, keepdim=True) / (count - 1).clamp(min=1)
+        centred = centred / (var.sqrt() + eps)
+    elif scaling == "batch":
+        flat = rewards[~torch.isnan(rewards)]
+        centred = centred / ((flat.std() if flat.numel() > 1 else flat.new_tensor(0.0)) + eps)
+    elif scaling != "none":
+        raise ValueError(f"unknown reward scaling {scaling!r}; choose group, batch or none")
+    return centred.reshape(-1)
+
+
+def kl_k1(logps: torch.Tensor, ref_logps: torch.Tensor) -> torch.Tensor:
+    """k1 = log π(y) − log πref(y) for y ~ π: unbiased for KL(π‖πref), can be negative
+    (Schulman 2020, "Approximating KL divergence"). Elementwise."""
+    return logps - ref_logps
+
+
+def kl_k3(logps: torch.Tensor, ref_logps: torch.Tensor) -> torch.Tensor:
+    """k3 = exp(log πref − log π) − (log πref − log π) − 1 for y ~ π: unbiased for KL(π‖πref)
+    and ≥ 0 (Schulman 2020; GRPO's KL term). Elementwise."""
+    log_ratio = ref_logps - logps
+    return torch.exp(log_ratio) - log_ratio - 1
+
+
+def aggregate_token_loss(
+    per_token: torch.Tensor, mask: torch.Tensor, how: str, max_tokens: int | None = None
+) -> torch.Tensor:
+    """Reduce a per-token loss to a scalar: ``sequence_mean`` = mean_i (Σ_t ℓ_it m_it / |y_i|)
+    (GRPO paper), ``token_mean`` = Σ ℓ·m / Σ m over the batch (TRL bnpo/DAPO), or
+    ``constant_length`` = Σ ℓ·m / (N·max_tokens) (Dr. GRPO, Liu et al. 2025). [N, T] → scalar"""
+    m = mask.to(per_token.dtype)
+    if how == "sequence_mean":
+        return ((per_token * m).sum(1) / m.sum(1).clamp(min=1.0)).mean()
+    if how == "token_mean":
+        return (per_token * m).sum() / m.sum().clamp(min=1.0)
+    if how == "constant_length":
+        if not max_tokens:
+            raise ValueError("constant_length aggregation needs max_tokens")
+        return (per_token * m).sum() / (per_token.shape[0] * max_tokens)
+    raise ValueError(
+        f"unknown loss aggregation {how!r}; choose sequence_mean, token_mean or constant_length"
+    )

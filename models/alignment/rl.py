@@ -1,0 +1,630 @@
+"""On-policy RL for language models: GRPO and PPO-RLHF, with the over-optimisation monitor.
+
+Both trainers run ``rl_loop``: per step one rollout batch from the current policy
+(``generate_rollout``: KV cache, temperature/top-p, EOS), rewards from the configured reward
+functions, then one or more AdamW updates on that batch. The prompt order and every sampling
+seed are pure functions of (seed, step), and every ``checkpoint_every`` steps the weights, the
+AdamW moments, the adaptive KL coefficient and the monitor's table are written atomically, so
+a run killed at any point and started again ends with the same weights. Logged names follow
+TRL where the meaning is the same (GRPO: ``reward``, ``reward_std``, ``rewards/<fn>/mean``,
+``frac_reward_zero_std``, ``completions/*``, ``kl``, ``clip_ratio/*``, ``entropy``; PPO:
+``objective/kl``, ``objective/scores``, ``objective/rlhf_reward``, ``policy/*``, ``val/*``),
+with ``timing/generation_s`` and ``timing/update_s`` per step.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+from transformers import PreTrainedModel, PreTrainedTokenizerBase
+
+from evals.verifier import verify
+from models.alignment.config import GRPOConfig, LMLoopConfig, PPOConfig, SamplingConfig
+from models.alignment.data import encode_prompt
+from models.alignment.loop import (
+    LoopResult,
+    batch_indices,
+    check_divergence,
+    learning_rate_at,
+    load_checkpoint,
+    save_checkpoint,
+)
+from models.alignment.losses import (
+    aggregate_token_loss,
+    clipped_surrogate,
+    clipped_value_loss,
+    generalized_advantages,
+    group_advantages,
+    kl_k1,
+    kl_k3,
+    whiten,
+)
+from models.alignment.rewards import RewardFunction, combine_rewards
+from models.alignment.rollout import (
+    PromptSet,
+    Rollout,
+    generate_rollout,
+    policy_logps,
+    token_values,
+)
+from models.offline.runtime import keep_large_allocations, torch_threads
+from models.state import MetricLog
+
+StepFn = Callable[[int], dict[str, float]]
+Utility = Callable[[str, str], float]  # (prompt_id, completion) -> hidden true utility
+
+
+# ---- the shared loop --------------------------------------------------------------------------
+@dataclass
+class RLResult(LoopResult):
+    monitor: list[dict[str, float]]
+    state: dict[str, Any]
+
+
+def apply_gradients(
+    params: Sequence[torch.nn.Parameter], optimizer: torch.optim.Optimizer, max_norm: float
+) -> float:
+    """Clip the gradient norm, take one AdamW step, clear the gradients; the pre-clip norm."""
+    norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+    optimizer.step()
+    optimizer.zero_grad(set_to_none=True)
+    return float(norm)
+
+
+def rl_loop(
+    trainable: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    step_fn: StepFn,
+    loop: LMLoopConfig,
+    identity: dict[str, Any],
+    name: str,
+    state: dict[str, Any],
+    monitor: Callable[[int], dict[str, float]] | None = None,
+    eval_every: int = 10,
+    metrics_path: Path | None = None,
+    resume_dir: Path | None = None,
+    progress: bool = False,
+) -> RLResult:
+    """Run ``step_fn(step)`` for steps 1..S (it samples, scores and updates, and returns its
+    metrics, ``loss`` among them); log window means every ``log_every`` steps; run ``monitor``
+    before step 1, every ``eval_every`` steps and after the last; checkpoint ``trainable``,
+    ``optimizer`` and ``state`` (JSON: the trainer's mutable scalars and the monitor table)."""
+    keep_large_allocations()
+    with torch_threads(loop.threads):
+        start, window, saved = (
+            load_checkpoint(resume_dir, {"model": trainable}, {"optimizer": optimizer}, identity)
+            if resume_dir
+            else (0, {}, {})
+        )
+        state.update(saved)
+        rows: list[dict[str, float]] = state.setdefault("monitor", [])
+        if monitor is not None and start == 0:
+            rows.append(monitor(0))
+        log = MetricLog(metrics_path, start)
+        last: dict[str, float] = {}
+        bar = tqdm(total=loop.steps, initial=start, desc=name, disable=not progress)
+        for step in range(start + 1, loop.steps + 1):
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate_at(step, loop)
+            metrics = step_fn(step)
+            check_divergence(name, step, metrics["loss"], loop.loss_limit)
+            metrics["learning_rate"] = optimizer.param_groups[0]["lr"]
+            for key, value in metrics.items():
+                window.setdefault(key, []).append(value)
+            if monitor is not None and (step % eval_every == 0 or step == loop.steps):
+                rows.append(monitor(step))
+            if step % loop.log_every == 0 or step == loop.steps:
+                last = {k: sum(v) / len(v) for k, v in window.items()}
+                window.clear()
+                log.write(step, last)
+                bar.set_postfix(loss=f"{last['loss']:.4g}")
+            if resume_dir and step % loop.checkpoint_every == 0 and step < loop.steps:
+                save_checkpoint(
+                    resume_dir,
+                    {"model": trainable},
+                    {"optimizer": optimizer},
+                    step,
+                    window,
+                    identity,
+                    state,
+                )
+            bar.update(1)
+        bar.close()
+    trainable.eval()
+    return RLResult(loop.steps, start, last, rows, state)
+
+
+def make_optimizer(params: Sequence[torch.nn.Parameter], loop: LMLoopConfig):
+    return torch.optim.AdamW(
+        params, lr=loop.learning_rate, weight_decay=loop.weight_decay, foreach=False
+    )
+
+
+def step_seed(seed: int, step: int) -> int:
+    """The sampling seed of RL step ``step``: distinct per step, a pure function of both."""
+    return seed * 1_000_003 + step
+
+
+def reward_columns(tasks: PromptSet, rollout: Rollout) -> dict[str, list]:
+    """The reward functions' columns, one entry per completion: the prompt's columns, the
+    completion's token ids and whether it ended with EOS."""
+    columns = {k: [v[i] for i in rollout.prompt_index] for k, v in tasks.columns.items()}
+    return {**columns, "completion_ids": rollout.completion_ids, "finished": rollout.finished}
+
+
+def score_rollout(
+    tasks: PromptSet,
+    rollout: Rollout,
+    functions: dict[str, RewardFunction],
+    weights: dict[str, float],
+):
+    prompts = [tasks.prompts[i] for i in rollout.prompt_index]
+    return combine_rewards(
+        functions, weights, prompts, rollout.texts, reward_columns(tasks, rollout)
+    )
+
+
+def encode_prompts(tokenizer: PreTrainedTokenizerBase, tasks: PromptSet) -> list[list[int]]:
+    return [encode_prompt(tokenizer, p) for p in tasks.prompts]
+
+
+def completion_stats(rollout: Rollout) -> dict[str, float]:
+    lengths = rollout.lengths.float()
+    return {
+        "completions/mean_length": float(lengths.mean()),
+        "completions/min_length": float(lengths.min()),
+        "completions/max_length": float(lengths.max()),
+        "completions/clipped_ratio": 1.0 - float(np.mean(rollout.finished)),
+    }
+
+
+def _chunks(n: int, parts: int) -> list[torch.Tensor]:
+    return [c for c in torch.arange(n).chunk(parts) if c.numel()]
+
+
+# ---- GRPO -------------------------------------------------------------------------------------
+def grpo_token_loss(
+    logps: torch.Tensor,
+    old_logps: torch.Tensor,
+    ref_logps: torch.Tensor | None,
+    advantages: torch.Tensor,
+    beta: float,
+    epsilon_low: float,
+    epsilon_high: float,
+) -> torch.Tensor:
+    """ℓ_t = −min(ρ_t·Â, clip(ρ_t, 1 − ε_low, 1 + ε_high)·Â) + β·k3_t with ρ_t = π/π_old and
+    one advantage per completion (Shao et al. 2024, eq. 3). [N, T], Â [N] → [N, T]"""
+    loss = -clipped_surrogate(logps, old_logps, advantages[:, None], epsilon_low, epsilon_high)
+    if beta and ref_logps is not None:
+        loss = loss + beta * kl_k3(logps, ref_logps)
+    return loss
+
+
+def _loss_share(how: str, chunk: torch.Tensor, full: torch.Tensor) -> float:
+    """The weight of one micro-batch's aggregate in the whole batch's: its share of the
+    completions (sequence_mean, constant_length) or of the tokens (token_mean)."""
+    if how == "token_mean":
+        return float(chunk.sum()) / max(float(full.sum()), 1.0)
+    return chunk.shape[0] / full.shape[0]
+
+
+def train_grpo(
+    policy: PreTrainedModel,
+    reference: PreTrainedModel | None,
+    tokenizer: PreTrainedTokenizerBase,
+    tasks: PromptSet,
+    rewards: dict[str, RewardFunction],
+    weights: dict[str, float],
+    config: GRPOConfig,
+    metrics_path: Path | None = None,
+    resume_dir: Path | None = None,
+    progress: bool = False,
+    monitor: Callable[[int], dict[str, float]] | None = None,
+) -> RLResult:
+    """GRPO from ``policy`` (updated in place); ``reference`` is needed when β > 0."""
+    if not len(tasks):
+        raise ValueError("grpo: no prompts to train on")
+    if config.beta and reference is None:
+        raise ValueError("grpo: β > 0 needs a reference model")
+    loop, k = config.loop, config.group_size
+    prompt_ids = encode_prompts(tokenizer, tasks)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    optimizer = make_optimizer(params, loop)
+    sampling = config.sampling
+
+    def step_fn(step: int) -> dict[str, float]:
+        indices = batch_indices(step, len(tasks), loop.batch_size, loop.seed)
+        rollout = generate_rollout(
+            policy,
+            tokenizer,
+            [prompt_ids[i] for i in indices],
+            k,
+            sampling,
+            step_seed(loop.seed, step),
+        )
+        batch = tasks.take(indices)
+        start = time.perf_counter()
+        scored = score_rollout(batch, rollout, rewards, weights)
+        reward_s = time.perf_counter() - start
+        total = torch.tensor(scored.total, dtype=torch.float32)
+        advantages = group_advantages(total, k, config.scale_rewards)
+        start = time.perf_counter()
+        ref_logps = None
+        if config.beta:
+            with torch.no_grad():
+                ref_logps = policy_logps(reference, rollout)[0]
+        reference_s = time.perf_counter() - start
+        start = time.perf_counter()
+        policy.train()
+        totals: dict[str, float] = {}
+        mask = rollout.completion_mask
+        for _ in range(config.iterations):
+            for chunk in _chunks(rollout.n, loop.grad_accum):
+                part = rollout.rows(chunk)
+                logps, entropy = policy_logps(policy, part, entropy=True)
+                ref = None if ref_logps is None else ref_logps[chunk, : part.logps.shape[1]]
+                per_token = grpo_token_loss(
+                    logps,
+                    part.logps,
+                    ref,
+                    advantages[chunk],
+                    config.beta,
+                    config.epsilon_low,
+                    config.epsilon_high,
+                )
+                share = _loss_share(config.loss_aggregation, part.completion_mask, mask)
+                loss = (
+                    aggregate_token_loss(
+                        per_token,
+                        part.completion_mask,
+                        config.loss_aggregation,
+                        sampling.max_new_tokens,
+                    )
+                    * share
+                )
+                loss.backward()
+                stats = _grpo_stats(logps, part, ref, entropy, advantages[chunk], config)
+                for key, value in {"loss": float(loss.detach()) / share, **stats}.items():
+                    totals[key] = totals.get(key, 0.0) + value * share / config.iterations
+            totals["grad_norm"] = (
+                totals.get("grad_norm", 0.0)
+                + apply_gradients(params, optimizer, loop.max_grad_norm) / config.iterations
+            )
+        update_s = time.perf_counter() - start
+        grouped = total.reshape(-1, k)
+        group_std = torch.nan_to_num(grouped, nan=0.0).std(1)
+        metrics = {
+            **totals,
+            "reward": float(np.nanmean(scored.total)) if np.isfinite(scored.total).any() else 0.0,
+            "reward_std": float(group_std.mean()),
+            "frac_reward_zero_std": float((group_std < 1e-8).float().mean()),
+            **{
+                f"rewards/{name}/mean": float(np.nanmean(v)) if np.isfinite(v).any() else 0.0
+                for name, v in scored.per_function.items()
+            },
+            **completion_stats(rollout),
+            "timing/generation_s": rollout.seconds,
+            "timing/reward_s": reward_s,
+            "timing/reference_s": reference_s,
+            "timing/update_s": update_s,
+        }
+        return metrics
+
+    identity = {"trainer": "grpo", **config.model_dump(mode="json"), "weights": weights}
+    return rl_loop(
+        policy,
+        optimizer,
+        step_fn,
+        loop,
+        identity,
+        "grpo",
+        {},
+        monitor,
+        config.monitor.eval_every,
+        metrics_path,
+        resume_dir,
+        progress,
+    )
+
+
+@torch.no_grad()
+def _grpo_stats(logps, part: Rollout, ref, entropy, advantages, config: GRPOConfig):
+    """TRL's GRPO diagnostics for one micro-batch (token means)."""
+    mask = part.completion_mask.float()
+    n = mask.sum().clamp(min=1.0)
+    ratio = torch.exp(logps.detach() - part.logps)
+    a = advantages[:, None]
+    low = ((ratio < 1 - config.epsilon_low) & (a < 0)).float()
+    high = ((ratio > 1 + config.epsilon_high) & (a > 0)).float()
+    out = {
+        "clip_ratio/low_mean": float((low * mask).sum() / n),
+        "clip_ratio/high_mean": float((high * mask).sum() / n),
+        "clip_ratio/region_mean": float(((low + high) * mask).sum() / n),
+        "entropy": float((entropy * mask).sum() / n),
+    }
+    if ref is not None:
+        out["kl"] = float((kl_k3(logps.detach(), ref) * mask).sum() / n)
+    return out
+
+
+# ---- PPO --------------------------------------------------------------------------------------
+class PolicyAndValue(torch.nn.Module):
+    """The policy and the value model as one module: one AdamW, one clipped gradient norm and
+    one checkpoint for both (TRL's ``PolicyAndValueWrapper``)."""
+
+    def __init__(self, policy: PreTrainedModel, value: PreTrainedModel) -> None:
+        super().__init__()
+        self.policy = policy
+        self.value = value
+
+
+def ppo_token_rewards(
+    scores: torch.Tensor, kl: torch.Tensor, mask: torch.Tensor, kl_coef: float
+) -> torch.Tensor:
+    """r_t = −β·KL_t on every completion token plus the sequence's score on its last token
+    (Ziegler et al. 2019; Ouyang et al. 2022 eq. 2). scores [N], kl and mask [N, T] → [N, T]"""
+    rewards = -kl_coef * kl * mask
+    last = (mask.sum(1) - 1).clamp(min=0).long()
+    return rewards.index_put((torch.arange(len(scores)), last), scores, accumulate=True)
+
+
+def adaptive_kl_coef(kl_coef: float, kl: float, target: float, n: int, horizon: int) -> float:
+    """β ← β·(1 + clip(KL/target − 1, −0.2, 0.2)·n/horizon) (Ziegler et al. 2019, §2.2)."""
+    error = min(max(kl / target - 1.0, -0.2), 0.2)
+    return kl_coef * (1.0 + error * n / horizon)
+
+
+def explained_variance(values: torch.Tensor, returns: torch.Tensor, mask: torch.Tensor) -> float:
+    """1 − Var(R − V)/Var(R) over the masked tokens (1: a perfect value model, 0: a constant)."""
+    m = mask.bool()
+    r, v = returns[m].double(), values[m].double()
+    var = float(r.var()) if r.numel() > 1 else 0.0
+    return float("nan") if var == 0.0 else 1.0 - float((r - v).var()) / var
+
+
+def train_ppo(
+    policy: PreTrainedModel,
+    value_model: PreTrainedModel,
+    reference: PreTrainedModel,
+    tokenizer: PreTrainedTokenizerBase,
+    tasks: PromptSet,
+    rewards: dict[str, RewardFunction],
+    weights: dict[str, float],
+    config: PPOConfig,
+    metrics_path: Path | None = None,
+    resume_dir: Path | None = None,
+    progress: bool = False,
+    monitor: Callable[[int], dict[str, float]] | None = None,
+) -> RLResult:
+    """PPO-RLHF from ``policy`` with ``value_model`` (both updated in place)."""
+    if not len(tasks):
+        raise ValueError("ppo: no prompts to train on")
+    loop = config.loop
+    prompt_ids = encode_prompts(tokenizer, tasks)
+    trainable = PolicyAndValue(policy, value_model)
+    params = [p for p in trainable.parameters() if p.requires_grad]
+    optimizer = make_optimizer(params, loop)
+    state: dict[str, Any] = {"kl_coef": config.kl_coef}
+    kl_fn = kl_k1 if config.kl_estimator == "k1" else kl_k3
+
+    def step_fn(step: int) -> dict[str, float]:
+        indices = batch_indices(step, len(tasks), loop.batch_size, loop.seed)
+        rollout = generate_rollout(
+            policy,
+            tokenizer,
+            [prompt_ids[i] for i in indices],
+            1,
+            config.sampling,
+            step_seed(loop.seed, step),
+        )
+        batch = tasks.take(indices)
+        start = time.perf_counter()
+        scored = score_rollout(batch, rollout, rewards, weights)
+        scores = torch.tensor(np.nan_to_num(scored.total, nan=0.0), dtype=torch.float32)
+        if config.missing_eos_penalty is not None:
+            scores -= config.missing_eos_penalty * (~torch.tensor(rollout.finished)).float()
+        reward_s = time.perf_counter() - start
+        mask = rollout.completion_mask
+        start = time.perf_counter()
+        with torch.no_grad():
+            ref_logps = policy_logps(reference, rollout)[0]
+            old_values = token_values(value_model, rollout)
+        reference_s = time.perf_counter() - start
+        kl = kl_fn(rollout.logps, ref_logps) * mask
+        beta = state["kl_coef"]
+        token_rewards = ppo_token_rewards(scores, kl, mask.float(), beta)
+        advantages, returns = generalized_advantages(
+            token_rewards, old_values, mask, config.gamma, config.lam
+        )
+        advantages = whiten(advantages, mask)
+        start = time.perf_counter()
+        trainable.train()
+        stats, epochs_run = _ppo_epochs(
+            trainable, optimizer, params, rollout, advantages, returns, old_values, config, step
+        )
+        update_s = time.perf_counter() - start
+        sequence_kl = float(kl.sum(1).mean())
+        if config.target_kl is not None:
+            state["kl_coef"] = adaptive_kl_coef(
+                beta, sequence_kl, config.target_kl, rollout.n, config.kl_horizon
+            )
+        non_score = float((-beta * kl).sum(1).mean())
+        return {
+            **stats,
+            "objective/kl": sequence_kl,
+            "objective/kl_coef": beta,
+            "objective/scores": float(scores.mean()),
+            "objective/non_score_reward": non_score,
+            "objective/rlhf_reward": float(scores.mean()) + non_score,
+            "val/explained_variance": explained_variance(old_values, returns, mask),
+            "val/num_eos_tokens": float(np.sum(rollout.finished)),
+            "policy/epochs": float(epochs_run),
+            **{
+                f"rewards/{name}/mean": float(np.nanmean(v)) if np.isfinite(v).any() else 0.0
+                for name, v in scored.per_function.items()
+            },
+            **completion_stats(rollout),
+            "timing/generation_s": rollout.seconds,
+            "timing/reward_s": reward_s,
+            "timing/reference_s": reference_s,
+            "timing/update_s": update_s,
+        }
+
+    identity = {"trainer": "ppo", **config.model_dump(mode="json"), "weights": weights}
+    return rl_loop(
+        trainable,
+        optimizer,
+        step_fn,
+        loop,
+        identity,
+        "ppo",
+        state,
+        monitor,
+        config.monitor.eval_every,
+        metrics_path,
+        resume_dir,
+        progress,
+    )
+
+
+def _ppo_epochs(
+    trainable, optimizer, params, rollout, advantages, returns, old_values, config, step
+):
+    """``epochs`` passes of ``minibatches`` optimiser steps over one rollout batch, stopped
+    early once a minibatch's approximate KL ½·E[(log π − log π_old)²] passes the limit."""
+    loop = config.loop
+    generator = torch.Generator().manual_seed(step_seed(loop.seed, step))
+    sums: dict[str, float] = {}
+    updates = epochs = 0
+    for _ in range(config.epochs):
+        epochs += 1
+        order = torch.randperm(rollout.n, generator=generator)
+        stop = False
+        for minibatch in order.chunk(config.minibatches):
+            mb_mask = rollout.completion_mask[minibatch]
+            stats: dict[str, float] = {}
+            for micro in _chunks(len(minibatch), loop.grad_accum):
+                rows = minibatch[micro]
+                part = rollout.rows(rows)
+                width = part.completion_mask.shape[1]
+                share = float(part.completion_mask.sum()) / max(float(mb_mask.sum()), 1.0)
+                loss, micro_stats = ppo_minibatch_loss(
+                    trainable,
+                    part,
+                    advantages[rows, :width],
+                    returns[rows, :width],
+                    old_values[rows, :width],
+                    config,
+                )
+                (loss * share).backward()
+                for key, value in {"loss": float(loss.detach()), **micro_stats}.items():
+                    stats[key] = stats.get(key, 0.0) + value * share
+            stats["grad_norm"] = apply_gradients(params, optimizer, loop.max_grad_norm)
+            for key, value in stats.items():
+                sums[key] = sums.get(key, 0.0) + value
+            updates += 1
+            if config.approx_kl_limit is not None and stats["policy/approxkl_avg"] > (
+                config.approx_kl_limit
+            ):
+                stop = True
+                break
+        if stop:
+            break
+    return {k: v / updates for k, v in sums.items()}, epochs
+
+
+def ppo_minibatch_loss(
+    trainable: PolicyAndValue, part: Rollout, advantages, returns, old_values, config: PPOConfig
+):
+    """Clipped surrogate + vf_coef·clipped value loss (token means) and PPO's health stats."""
+    mask = part.completion_mask.float()
+    logps, entropy = policy_logps(trainable.policy, part, entropy=True)
+    values = token_values(trainable.value, part)
+    objective = clipped_surrogate(logps, part.logps, advantages, config.clip_range)
+    value_loss = clipped_value_loss(values, old_values, returns, config.clip_range_value)
+    n = mask.sum().clamp(min=1.0)
+    pg_loss = -(objective * mask).sum() / n
+    vf_loss = (value_loss * mask).sum() / n
+    loss = pg_loss + config.vf_coef * vf_loss
+    with torch.no_grad():
+        log_ratio = logps.detach() - part.logps
+        ratio = log_ratio.exp()
+        real = mask.bool()
+        clipped = ((ratio - 1).abs() > config.clip_range).float()
+        v_clipped = ((values.detach() - old_values).abs() > config.clip_range_value).float()
+        stats = {
+            "loss/policy_avg": float(pg_loss.detach()),
+            "loss/value_avg": float(vf_loss.detach()),
+            "policy/approxkl_avg": float(0.5 * (log_ratio.pow(2) * mask).sum() / n),
+            "policy/clipfrac_avg": float((clipped * mask).sum() / n),
+            "policy/entropy_avg": float((entropy * mask).sum() / n),
+            "val/clipfrac_avg": float((v_clipped * mask).sum() / n),
+            "val/ratio": float(ratio[real].mean()),
+            "val/ratio_var": float(ratio[real].var()) if int(real.sum()) > 1 else 0.0,
+        }
+    return loss, stats
+
+
+# ---- over-optimisation monitor ---------------------------------------------------------------
+@dataclass
+class Monitor:
+    """Scores the current policy on fixed held-out prompts (the same seed every time): mean KL
+    from the reference (k1 on the policy's own samples, nats per completion), reward-model
+    score, pass rate and, on simulator data, the hidden true utility. Rows over training show
+    where the reward model stops tracking the truth (Gao et al. 2023)."""
+
+    tokenizer: PreTrainedTokenizerBase
+    reference: PreTrainedModel
+    tasks: PromptSet
+    sampling: SamplingConfig
+    seed: int
+    policy: PreTrainedModel | None = None
+    reward_model: RewardFunction | None = None
+    truth: Utility | None = None
+
+    def __call__(self, step: int) -> dict[str, float]:
+        prompt_ids = encode_prompts(self.tokenizer, self.tasks)
+        sampling = self.sampling.model_copy(update={"samples_per_prompt": 1})
+        rollout = generate_rollout(self.policy, self.tokenizer, prompt_ids, 1, sampling, self.seed)
+        with torch.no_grad():
+            ref = policy_logps(self.reference, rollout)[0]
+        row = {
+            "step": float(step),
+            "kl": float(kl_k1(rollout.logps, ref).sum(1).mean()),
+            "completion_tokens": float(rollout.lengths.float().mean()),
+        }
+        answers = self.tasks.columns.get("answer")
+        if answers is not None:
+            row["pass_rate"] = float(
+                np.mean(
+                    [
+                        verify(answers[i] or "", t)
+                        for i, t in zip(rollout.prompt_index, rollout.texts, strict=True)
+                    ]
+                )
+            )
+        if self.reward_model is not None:
+            values = self.reward_model(
+                [self.tasks.prompts[i] for i in rollout.prompt_index], rollout.texts
+            )
+            kept = [v for v in values if v is not None]
+            row["reward_model_score"] = float(np.mean(kept)) if kept else math.nan
+        if self.truth is not None:
+            ids = self.tasks.columns["prompt_id"]
+            row["true_utility"] = float(
+                np.mean(
+                    [
+                        self.truth(ids[i], t)
+                        for i, t in zip(rollout.prompt_index, rollout.texts, strict=True)
+                    ]
+                )
+            )
+        return row

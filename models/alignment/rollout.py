@@ -1,0 +1,250 @@
+"""Rollouts for on-policy RL (PPO, GRPO): sampled completions with their token log-probs.
+
+A rollout is one left-padded block ``[pad … | prompt | completion | pad …]`` of N rows (width
+P for prompts, T for completions). Sampling uses ``generate`` with the KV cache, temperature,
+top-p and EOS; the log-probs of the sampled tokens under the sampling policy come from the
+logits ``generate`` already computed (no second forward pass). The policy is the model's softmax
+at the sampling temperature, π(y_t) = softmax(z_t / τ)[y_t], before top-p truncation (as TRL
+does), so the same function of the logits serves the rollout, the training forward pass and the
+reference.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+from transformers import PreTrainedModel, PreTrainedTokenizerBase
+
+from models.alignment.config import SamplingConfig
+
+
+@dataclass
+class PromptSet:
+    """Prompts to roll out and their columns for the reward functions (``answer``,
+    ``task_type``, ``prompt_id``, …), one entry per prompt."""
+
+    prompts: list[str]
+    columns: dict[str, list] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.prompts)
+
+    def take(self, indices: Sequence[int]) -> PromptSet:
+        return PromptSet(
+            [self.prompts[i] for i in indices],
+            {k: [v[i] for i in indices] for k, v in self.columns.items()},
+        )
+
+
+@dataclass
+class Rollout:
+    """N sampled completions (K consecutive rows per prompt) in one left-padded block."""
+
+    input_ids: torch.Tensor  # [N, P + T]
+    attention_mask: torch.Tensor  # [N, P + T]
+    prompt_width: int  # P
+    completion_mask: torch.Tensor  # [N, T] bool: sampled tokens up to and including EOS
+    logps: torch.Tensor  # [N, T] log π_old(y_t | x, y_<t) at the sampling temperature
+    prompt_index: list[int]  # prompt of each row
+    completion_ids: list[list[int]]
+    texts: list[str]
+    finished: list[bool]  # ended with EOS within the budget
+    temperature: float
+    seconds: float = 0.0
+
+    @property
+    def n(self) -> int:
+        return self.input_ids.shape[0]
+
+    @property
+    def completion_ids_tensor(self) -> torch.Tensor:
+        return self.input_ids[:, self.prompt_width :]
+
+    @property
+    def lengths(self) -> torch.Tensor:
+        return self.completion_mask.sum(1)
+
+    def rows(self, index: torch.Tensor | Sequence[int]) -> Rollout:
+        """The sub-rollout of some rows (minibatches), trimmed of all-pad columns."""
+        index = torch.as_tensor(index, dtype=torch.long)
+        mask = self.completion_mask[index]
+        width = int(mask.sum(1).max()) if mask.numel() else 0
+        keep = self.prompt_width + width
+        rows = index.tolist()
+        return Rollout(
+            self.input_ids[index, :keep],
+            self.attention_mask[index, :keep],
+            self.prompt_width,
+            mask[:, :width],
+            self.logps[index, :width],
+            [self.prompt_index[i] for i in rows],
+            [self.completion_ids[i] for i in rows],
+            [self.texts[i] for i in rows],
+            [self.finished[i] for i in rows],
+            self.temperature,
+        )
+
+
+def left_padded(prompt_ids: Sequence[Sequence[int]], pad_id: int):
+    """Prompts right-aligned in one ``[B, P]`` block and its attention mask."""
+    width = max(len(ids) for ids in prompt_ids)
+    input_ids = torch.full((len(prompt_ids), width), pad_id, dtype=torch.long)
+    attention = torch.zeros_like(input_ids)
+    for row, ids in enumerate(prompt_ids):
+        input_ids[row, width - len(ids) :] = torch.tensor(ids, dtype=torch.long)
+        attention[row, width - len(ids) :] = 1
+    return input_ids, attention
+
+
+def sampled_logps(logits: torch.Tensor, tokens: torch.Tensor, temperature: float) -> torch.Tensor:
+    """log softmax(z / τ)[y] of each sampled token: logits ``[N, T, V]``, tokens ``[N, T]``."""
+    logps = torch.log_softmax(logits.float() / temperature, dim=-1)
+    return logps.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
+
+
+def token_entropy(logits: torch.Tensor, temperature: float) -> torch.Tensor:
+    """H(π(· | x, y_<t)) of each position's softmax(z / τ): ``[N, T, V]`` → ``[N, T]``."""
+    logps = torch.log_softmax(logits.float() / temperature, dim=-1)
+    return -(logps.exp() * logps).sum(-1)
+
+
+@torch.no_grad()
+def generate_rollout(
+    model: PreTrainedModel,
+    tokenizer: PreTrainedTokenizerBase,
+    prompt_ids: Sequence[Sequence[int]],
+    samples_per_prompt: int,
+    sampling: SamplingConfig,
+    seed: int,
+) -> Rollout:
+    """``samples_per_prompt`` completions of each prompt, in batches of ``sampling.batch_size``
+    rows, seeded with ``seed`` (a pure function of its inputs), with their log-probs."""
+    was_training = model.training
+    model.eval()
+    start = time.perf_counter()
+    eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
+    k = samples_per_prompt
+    per_batch = max(1, sampling.batch_size // k)
+    parts = []
+    torch.manual_seed(seed)
+    for first in range(0, len(prompt_ids), per_batch):
+        input_ids, attention = left_padded(prompt_ids[first : first + per_batch], pad)
+        out = model.generate(
+            input_ids=input_ids,
+            attention_mask=attention,
+            do_sample=True,
+            temperature=sampling.temperature,
+            top_p=sampling.top_p,
+            top_k=0,
+            max_new_tokens=sampling.max_new_tokens,
+            num_return_sequences=k,
+            eos_token_id=eos,
+            pad_token_id=pad,
+            use_cache=True,
+            output_logits=True,
+            return_dict_in_generate=True,
+        )
+        width = input_ids.shape[1]
+        tokens = out.sequences[:, width:]
+        logits = torch.stack(out.logits, dim=1)
+        parts.append((out.sequences, attention.repeat_interleave(k, 0), width, tokens, logits))
+    model.train(was_training)
+    rollout = _assemble(parts, tokenizer, eos, pad, k, sampling.temperature)
+    rollout.seconds = time.perf_counter() - start
+    return rollout
+
+
+def _assemble(parts, tokenizer, eos: int, pad: int, k: int, temperature: float) -> Rollout:
+    """One block from the generation batches (prompts re-aligned to the widest batch)."""
+    prompt_width = max(p[2] for p in parts)
+    new = max(p[3].shape[1] for p in parts)
+    n = sum(p[0].shape[0] for p in parts)
+    input_ids = torch.full((n, prompt_width + new), pad, dtype=torch.long)
+    attention = torch.zeros_like(input_ids)
+    completion_mask = torch.zeros((n, new), dtype=torch.bool)
+    logps = torch.zeros((n, new))
+    ids, texts, finished = [], [], []
+    row = 0
+    for sequences, prompt_attention, width, tokens, logits in parts:
+        b, t = tokens.shape
+        shift = prompt_width - width
+        input_ids[row : row + b, shift:prompt_width] = sequences[:, :width]
+        attention[row : row + b, shift:prompt_width] = prompt_attention
+        input_ids[row : row + b, prompt_width : prompt_width + t] = tokens
+        step_logps = sampled_logps(logits, tokens, temperature)
+        for i, seq in enumerate(tokens.tolist()):
+            length = seq.index(eos) + 1 if eos in seq else t
+            completion_mask[row + i, :length] = True
+            attention[row + i, prompt_width : prompt_width + length] = 1
+            logps[row + i, :length] = step_logps[i, :length]
+            ids.append(seq[:length])
+            texts.append(tokenizer.decode(seq[:length], skip_special_tokens=True))
+            finished.append(eos in seq)
+        input_ids[row : row + b, prompt_width:] = torch.where(
+            completion_mask[row : row + b], input_ids[row : row + b, prompt_width:], pad
+        )
+        row += b
+    prompt_index = [i // k for i in range(n)]
+    return Rollout(
+        input_ids,
+        attention,
+        prompt_width,
+        completion_mask,
+        logps * completion_mask,
+        prompt_index,
+        ids,
+        texts,
+        finished,
+        temperature,
+    )
+
+
+def _positions(attention: torch.Tensor) -> torch.Tensor:
+    """Position ids of a left-padded block: 0 at each row's first real token."""
+    return (attention.cumsum(1) - 1).clamp(min=0)
+
+
+def completion_hidden_logits(model: PreTrainedModel, rollout: Rollout) -> torch.Tensor:
+    """The logits that predict each completion token (positions P − 1 … P + T − 2): ``[N, T, V]``.
+    Only those T positions go through the LM head (``logits_to_keep``)."""
+    width = rollout.completion_mask.shape[1]
+    logits = model(
+        input_ids=rollout.input_ids,
+        attention_mask=rollout.attention_mask,
+        position_ids=_positions(rollout.attention_mask),
+        use_cache=False,
+        logits_to_keep=width + 1,
+    ).logits
+    return logits[:, :-1]
+
+
+def policy_logps(
+    model: PreTrainedModel, rollout: Rollout, entropy: bool = False
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """log π(y_t | x, y_<t) of every completion token (0 on padding) under ``model`` at the
+    rollout's temperature, and optionally each position's entropy: ``[N, T]`` each."""
+    logits = completion_hidden_logits(model, rollout)
+    tokens = rollout.completion_ids_tensor
+    mask = rollout.completion_mask
+    logps = sampled_logps(logits, tokens, rollout.temperature) * mask
+    if not entropy:
+        return logps, None
+    return logps, token_entropy(logits.detach(), rollout.temperature) * mask
+
+
+def token_values(value_model: PreTrainedModel, rollout: Rollout) -> torch.Tensor:
+    """V(x, y_<t): a one-output token scorer (a sequence classifier's backbone and score
+    head) read at the position before each completion token: ``[N, T]``, 0 on padding."""
+    width = rollout.completion_mask.shape[1]
+    hidden = value_model.base_model(
+        input_ids=rollout.input_ids,
+        attention_mask=rollout.attention_mask,
+        position_ids=_positions(rollout.attention_mask),
+        use_cache=False,
+    ).last_hidden_state
+    start = rollout.prompt_width - 1
+    values = value_model.score(hidden[:, start : start + width])[..., 0].float()
+    return values * rollout.completion_mask
