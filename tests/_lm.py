@@ -8,5 +8,12 @@ TINY_ALIGN = (
         "checkpoint_every = 2\n"
         for kind in ("sft", "reward", "dpo")
     )
+    + "".join(
+        f"[align.{kind}.loop]\nsteps = 2\nbatch_size = 4\nlog_every = 1\ncheckpoint_every = 1\n"
+        f"[align.{kind}.sampling]\nmax_new_tokens = 8\n"
+        f"[align.{kind}.monitor]\neval_every = 1\nprompts = 4\n"
+        for kind in ("ppo", "grpo")
+    )
+    + "[align.ppo]\nepochs = 1\n[align.grpo]\ngroup_size = 2\n"
     + "[align.eval.sampling]\nmax_new_tokens = 8\nsamples_per_prompt = 2\n"
 )

@@ -89,3 +89,31 @@ def _save(fig, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=DPI, metadata={"Software": None})
     plt.close(fig)
+
+
+def overoptimisation_plot(rows: list[dict[str, float]], path: Path, title: str) -> None:
+    """Reward-model score and hidden true utility against the KL from the reference, one point
+    per monitor evaluation (labelled by step). Where the RM score keeps rising while the true
+    utility falls, the policy is exploiting the reward model (Gao et al. 2023)."""
+    kl = np.array([r["kl"] for r in rows])
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    series = [("reward_model_score", "reward-model score (gauged)", "C0", ax)]
+    twin = ax.twinx() if any("true_utility" in r for r in rows) else None
+    if twin is not None:
+        series.append(("true_utility", "hidden true utility", "C3", twin))
+    elif any("pass_rate" in r for r in rows):
+        twin = ax.twinx()
+        series.append(("pass_rate", "pass rate", "C2", twin))
+    for key, label, colour, axis in series:
+        values = np.array([r.get(key, np.nan) for r in rows], dtype=float)
+        if np.isnan(values).all():
+            continue
+        axis.plot(kl, values, "o-", ms=3, color=colour, label=label)
+        axis.set_ylabel(label, color=colour)
+    for r in rows[:: max(1, len(rows) // 6)]:
+        ax.annotate(f"{int(r['step'])}", (r["kl"], r.get("reward_model_score", np.nan)),
+                    fontsize=7, xytext=(2, 2), textcoords="offset points")  # fmt: skip
+    ax.set_xlabel("KL from the reference (nats per completion)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    _save(fig, path)

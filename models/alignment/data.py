@@ -101,6 +101,21 @@ def encode_examples(
     return examples, kept
 
 
+def usable_prompts(
+    tokenizer: PreTrainedTokenizerBase, rows: dict[str, list], limit: int, budget: int
+) -> tuple[list[int], SkipReport]:
+    """Indices of prompts that leave room for ``budget`` new tokens, and the skip report."""
+    report, kept = SkipReport(), []
+    for i, (prompt, pid) in enumerate(zip(rows["prompt"], rows["prompt_id"], strict=True)):
+        if not prompt.strip():
+            report.skip("empty_prompt", pid)
+        elif len(encode_prompt(tokenizer, prompt)) + budget > limit:
+            report.skip("too_long", pid)
+        else:
+            kept.append(i)
+    return kept, report
+
+
 @dataclass(frozen=True)
 class PairExample:
     chosen: Example

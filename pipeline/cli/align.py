@@ -20,8 +20,9 @@ from pipeline.cli.common import (
 )
 from pipeline.config import ConfigError
 
-LM_KINDS = ("sft", "reward", "dpo")
-STAGE_OF = {"sft": "train_sft", "reward": "train_reward", "dpo": "train_dpo"}
+LM_KINDS = ("sft", "reward", "dpo", "ppo", "grpo")
+RL_KINDS = ("ppo", "grpo")
+STAGE_OF = {kind: f"train_{kind}" for kind in LM_KINDS}
 
 
 def ingest_dir(path: str) -> Path:
@@ -48,7 +49,10 @@ def print_lm_summary(kind: str, manifest: dict[str, Any], path: Path, file=None)
     if "parameters" in manifest:
         w(f"  {manifest['architecture']}: {manifest['parameters']:,} parameters, vocabulary ")
         w(f"{manifest['vocab_size']}, context {manifest['context_length']}\n")
-    count = manifest.get("train_examples", manifest.get("train_pairs"))
+    count = next(
+        (manifest[k] for k in ("train_examples", "train_pairs", "train_prompts") if k in manifest),
+        None,
+    )
     if count is not None:
         skipped = manifest.get("skipped", {}).get("by_reason", {})
         w(f"  trained on {count} examples for {manifest['steps']} steps")
@@ -94,15 +98,40 @@ def cmd_train_lm(args: argparse.Namespace) -> int:
     if args.out is None or args.model is None:
         raise ConfigError(f"train {kind}: --model DIR and --out DIR are required with --data")
     data, model, out = ingest_dir(args.data), Path(args.model), Path(args.out)
-    fn = {"sft": run_sft, "reward": run_reward, "dpo": run_dpo}[kind]
     resume = out.with_name(out.name + ".resume")
     progress = sys.stderr.isatty()
-    summary = write_atomically(
-        out, args.force, lambda tmp: fn(data, model, section, tmp, resume, progress)
-    )
+    if kind in RL_KINDS:
+        from pipeline.stages.rl import run_grpo, run_ppo
+
+        rl = run_ppo if kind == "ppo" else run_grpo
+        reward = Path(args.reward_model) if args.reward_model else None
+        truth = simulation_truth(args.simulation)
+
+        def train(tmp: Path) -> dict[str, Any]:
+            return rl(data, model, reward, section, cfg.align.rewards, tmp, resume, progress, truth)
+    else:
+        fn = {"sft": run_sft, "reward": run_reward, "dpo": run_dpo}[kind]
+
+        def train(tmp: Path) -> dict[str, Any]:
+            return fn(data, model, section, tmp, resume, progress)
+
+    summary = write_atomically(out, args.force, train)
     shutil.rmtree(resume, ignore_errors=True)
     print_lm_summary(kind, summary, out)
     return 0
+
+
+def simulation_truth(log_dir: str | None):
+    """The hidden text world of a simulated log directory (None without one)."""
+    if log_dir is None:
+        return None
+    from pipeline.simulate.generate import load_simulation_manifest, text_world_from_manifest
+
+    try:
+        return text_world_from_manifest(load_simulation_manifest(log_dir))
+    except FileNotFoundError:
+        message = f"{log_dir}: no simulation.json (not a simulated log directory)"
+        raise ConfigError(message) from None
 
 
 def print_eval_summary(manifest: dict[str, Any], path: Path, file=None) -> None:
@@ -138,16 +167,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.reference is not None:
         policies["reference"] = Path(args.reference)
         reference = "reference"
-    truth = None
-    if args.simulation is not None:
-        from pipeline.simulate.generate import load_simulation_manifest, text_world_from_manifest
-
-        try:
-            truth = text_world_from_manifest(load_simulation_manifest(args.simulation))
-        except FileNotFoundError:
-            raise ConfigError(
-                f"{args.simulation}: no simulation.json (not a simulated log directory)"
-            ) from None
+    truth = simulation_truth(args.simulation)
     reward = Path(args.reward_model) if args.reward_model else None
     manifest = write_atomically(
         out,

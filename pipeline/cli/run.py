@@ -54,7 +54,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"[demo] {env} is not set: using a fixed demo anonymisation key", file=sys.stderr)
     runner = runner_for(cfg, None, args.debug)
     train = [stage_name(algo) for algo in cfg.offline.algos]
-    lm = ["build_lm", "train_sft", "train_reward", "train_dpo", "eval_lm"]
+    lm = [
+        "build_lm", "train_sft", "train_reward", "train_dpo", "train_ppo", "train_grpo",
+        "eval_lm",
+    ]  # fmt: skip
     record = runner.run(
         ["simulate", "ingest", *train, "ope", *(lm if cfg.align.enabled else []), "gate"]
     )

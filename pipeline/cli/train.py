@@ -90,27 +90,40 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = add_command(
         sub,
         "train",
-        "train an offline-RL policy (bc, cql, iql) or a language model (sft, reward, dpo)",
+        "train an offline-RL policy (bc, cql, iql) or a language model (sft … grpo)",
         "offline: train BC, CQL or IQL on the train split of an ingest `transitions` dataset "
         "and write a policy checkpoint (config.json + model.safetensors, metrics.jsonl, "
         "metrics.json); hyperparameters from [offline.<algo>] and [offline.loop]. "
         "sft | reward | dpo: fine-tune the causal LM in --model on demonstrations, train a "
         "Bradley–Terry reward model from its backbone, or run DPO from it (the reference), "
         "on the ingest `preferences`/`prompts` datasets; hyperparameters from [align.<kind>]; "
-        "the output is a save_pretrained directory. With --data/--out it trains on that "
+        "ppo | grpo: on-policy RL from the SFT checkpoint in --model on the `prompts` train "
+        "split, with rewards weighted in [align.<kind>].rewards ([align.rewards]: reward model "
+        "from --reward-model, verifier, format, overlong penalty, custom callables), and the "
+        "over-optimisation monitor (RM score, pass rate, KL and, with --simulation, the hidden "
+        "true utility) in monitor.parquet and overoptimisation.png. "
+        "The output is a save_pretrained directory. With --data/--out it trains on that "
         "ingest artifact into DIR; without, it runs the pipeline stage (train_<algo>, "
-        "train_sft, train_reward, train_dpo) and whatever it depends on in the artifact "
+        "train_sft … train_grpo) and whatever it depends on in the artifact "
         "store. Training checkpoints periodically and a re-run after a kill resumes from the "
         "last checkpoint, ending with the same weights.",
     )
-    p.add_argument("kind", choices=["offline", "sft", "reward", "dpo"], help="what to train")
+    p.add_argument(
+        "kind",
+        choices=["offline", "sft", "reward", "dpo", "ppo", "grpo"],
+        help="what to train",
+    )
     p.add_argument("--algo", choices=["bc", "cql", "iql"], help="offline algorithm")
     config_opt(p)
     p.add_argument("--data", metavar="ARTIFACT", help="an ingest artifact directory")
-    p.add_argument(
-        "--model", metavar="DIR", help="starting checkpoint for sft/reward/dpo (with --data)"
-    )
+    p.add_argument("--model", metavar="DIR", help="starting checkpoint for sft/reward/dpo/ppo/grpo")
     p.add_argument("--out", "-o", metavar="DIR", help="checkpoint directory (with --data)")
+    p.add_argument(
+        "--reward-model", metavar="DIR", help="ppo/grpo: reward model directory (with --data)"
+    )
+    p.add_argument(
+        "--simulation", metavar="LOGDIR", help="ppo/grpo: simulated log dir (monitor truth)"
+    )
     p.add_argument("--steps", type=int, default=None, help="optimiser steps (the loop's steps)")
     p.add_argument("--seed", type=int, default=None, help="training seed (the loop's seed)")
     p.add_argument("--root", default=None, help="artifact store root (default: [run].root)")

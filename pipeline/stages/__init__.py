@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pipeline.config import PipelineConfig
 from pipeline.runner import Stage
-from pipeline.stages import align, eval_lm, gate, ingest, offline, ope, simulate
+from pipeline.stages import align, eval_lm, gate, ingest, offline, ope, rl, simulate
 
 
 def build_stages(config: PipelineConfig) -> list[Stage]:
@@ -15,6 +15,7 @@ def build_stages(config: PipelineConfig) -> list[Stage]:
         *offline.stages(config),
         ope.stage(config),
         *align.stages(config),
+        *rl.stages(config),
         *eval_lm.stages(config),
         gate.stage(config),
     ]

@@ -23,7 +23,7 @@ import pyarrow.parquet as pq
 from evals.lm import mean_record, sequence_kl
 from evals.verifier import verify
 from models.alignment.config import EvalLMConfig
-from models.alignment.data import SkipReport, encode_prompt
+from models.alignment.data import usable_prompts
 from models.alignment.factory import (
     context_length,
     load_causal_lm,
@@ -47,7 +47,12 @@ from pipeline.stages.align import (
 UNIT_KEY = "prompt_id"
 SLICE_KEY = "task_type"
 SAMPLES_FILE = "samples.jsonl"
-LM_POLICIES = {"sft": "train_sft", "dpo": "train_dpo"}
+LM_POLICIES = {
+    "sft": "train_sft",
+    "dpo": "train_dpo",
+    "ppo": "train_ppo",
+    "grpo": "train_grpo",
+}
 REFERENCE = "sft"
 # metric -> (higher is better, method)
 METRICS: dict[str, tuple[bool | None, str]] = {
@@ -60,19 +65,6 @@ METRICS: dict[str, tuple[bool | None, str]] = {
     "true_utility": (True, "hidden_utility"),
     "win_rate_vs_reference": (True, "hidden_preference"),
 }
-
-
-def usable_prompts(tokenizer, rows: dict[str, list], limit: int, budget: int):
-    """Indices of prompts that leave room for ``budget`` new tokens, and the skip report."""
-    report, kept = SkipReport(), []
-    for i, (prompt, pid) in enumerate(zip(rows["prompt"], rows["prompt_id"], strict=True)):
-        if not prompt.strip():
-            report.skip("empty_prompt", pid)
-        elif len(encode_prompt(tokenizer, prompt)) + budget > limit:
-            report.skip("too_long", pid)
-        else:
-            kept.append(i)
-    return kept, report
 
 
 def per_prompt(values: np.ndarray, samples: Samples, n_prompts: int) -> np.ndarray:

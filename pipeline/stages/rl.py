@@ -1,0 +1,250 @@
+"""Stages ``train_ppo`` and ``train_grpo``: on-policy RL from the SFT reference.
+
+Inputs: the ingest ``prompts`` dataset (train split: the RL prompts with their answers; the
+monitor's held-out split), the SFT checkpoint (the starting policy and the frozen reference) and
+the reward model (a reward function when weighted, the value model's start in PPO, and the
+monitor's RM score). On simulator data the monitor also scores the hidden true utility. Each
+artifact is a HuggingFace checkpoint of the final policy with ``metrics.jsonl`` (per-step
+training metrics), ``monitor.parquet`` / ``monitor.json`` (RM score, true utility, pass rate
+and KL from the reference at every evaluation step), ``overoptimisation.png`` and
+``metrics.json`` (the last monitor row as metric records).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from evals.report.plots import overoptimisation_plot
+from models.alignment.config import GRPOConfig, PPOConfig, RewardsConfig
+from models.alignment.data import usable_prompts
+from models.alignment.factory import (
+    context_length,
+    load_causal_lm,
+    load_reward_model,
+    load_tokenizer,
+)
+from models.alignment.rewards import RewardLoadError, RewardModelReward, build_reward_functions
+from models.alignment.rl import Monitor, PromptSet, train_grpo, train_ppo
+from pipeline.config import ConfigError, PipelineConfig
+from pipeline.runner import Stage, StageContext
+from pipeline.simulate.text import TextWorld
+from pipeline.stages.align import (
+    METRIC_RECORDS,
+    _record,
+    load_split,
+    resume_dir,
+    simulator_truth,
+    truth_inputs,
+    user_errors,
+)
+
+MONITOR_TABLE = "monitor.parquet"
+MONITOR_JSON = "monitor.json"
+MONITOR_PLOT = "overoptimisation.png"
+PROMPT_COLUMNS = ("answer", "task_type", "prompt_id")
+RL_STAGES = {"ppo": "train_ppo", "grpo": "train_grpo"}
+MONITOR_METRICS: dict[str, tuple[bool | None, str]] = {
+    "kl": (False, "k1"),
+    "reward_model_score": (True, "reward_model"),
+    "true_utility": (True, "hidden_utility"),
+    "pass_rate": (True, "verifier"),
+    "completion_tokens": (None, "count"),
+}
+
+
+def prompt_set(ingest_dir: Path, split: str, tokenizer, limit: int, budget: int, first=None):
+    """The usable prompts of a split (room for ``budget`` new tokens) and the skip report."""
+    rows = load_split(ingest_dir, "prompts", split)
+    if not rows or not rows.get("prompt"):
+        return PromptSet([]), None
+    kept, report = usable_prompts(tokenizer, rows, limit, budget)
+    kept = kept[:first] if first else kept
+    columns = {k: [rows[k][i] for i in kept] for k in PROMPT_COLUMNS if k in rows}
+    return PromptSet([rows["prompt"][i] for i in kept], columns), report
+
+
+def _setup(ingest_dir, sft_dir, reward_dir, section, rewards: RewardsConfig, truth):
+    """Tokenizer, policy, reference, reward functions, train prompts and the monitor."""
+    tokenizer = load_tokenizer(sft_dir)
+    policy, reference = load_causal_lm(sft_dir), load_causal_lm(sft_dir)
+    reference.requires_grad_(False)
+    limit, budget = context_length(policy), section.sampling.max_new_tokens
+    tasks, skipped = prompt_set(ingest_dir, "train", tokenizer, limit, budget)
+    if not len(tasks):
+        raise ConfigError(
+            f"{ingest_dir / 'prompts'}: no usable train-split prompts with room for {budget} "
+            f"new tokens (skipped: {skipped.to_dict()['by_reason'] if skipped else 'none'})"
+        )
+    reward_model = load_reward_model(reward_dir) if reward_dir is not None else None
+    if reward_model is not None:
+        reward_model.requires_grad_(False)
+    threads = section.loop.threads
+    if "reward_model" in section.rewards and reward_model is None:
+        raise ConfigError("rewards: 'reward_model' is weighted but no reward model was given")
+    try:
+        functions = build_reward_functions(
+            section.rewards, rewards, reward_model, tokenizer, threads
+        )
+    except RewardLoadError as exc:
+        raise ConfigError(f"[align.rewards].custom: {exc}") from None
+    held_out, _ = prompt_set(
+        ingest_dir, section.monitor.split, tokenizer, limit, budget, section.monitor.prompts
+    )
+    monitor = None
+    if len(held_out):
+        monitor = Monitor(
+            tokenizer,
+            reference,
+            held_out,
+            section.sampling,
+            section.monitor.seed,
+            policy,
+            RewardModelReward(reward_model, tokenizer, threads=threads) if reward_model else None,
+            truth.utility if truth is not None else None,
+        )
+    return tokenizer, policy, reference, reward_model, functions, tasks, skipped, monitor
+
+
+def _publish(out: Path, kind: str, policy, tokenizer, result, section, tasks, skipped, split):
+    """Save the policy, the monitor table and plot, and the last monitor row as records."""
+    policy.save_pretrained(out)
+    tokenizer.save_pretrained(out)
+    rows = result.monitor
+    records: list[dict[str, Any]] = []
+    if rows:
+        pq.write_table(pa.Table.from_pylist(rows), out / MONITOR_TABLE)
+        (out / MONITOR_JSON).write_text(json.dumps(rows, indent=2) + "\n")
+        title = f"{kind.upper()}: reward-model score and true utility against KL"
+        overoptimisation_plot(rows, out / MONITOR_PLOT, title)
+        n = section.monitor.prompts
+        for name, value in rows[-1].items():
+            if name in MONITOR_METRICS:
+                hib, method = MONITOR_METRICS[name]
+                records.append(_record(name, value, n, split, hib, kind, f"monitor_{method}"))
+    (out / METRIC_RECORDS).write_text(json.dumps(records, indent=2, allow_nan=False) + "\n")
+    return {
+        "train_prompts": len(tasks),
+        "skipped": skipped.to_dict() if skipped else {},
+        "rewards": dict(section.rewards),
+        "steps": result.steps,
+        "resumed_from_step": result.resumed_from,
+        "final_metrics": result.last_metrics,
+        "monitor": {"first": rows[0], "last": rows[-1]} if rows else None,
+        "trainer_state": {k: v for k, v in result.state.items() if k != "monitor"},
+    }
+
+
+@user_errors
+def run_grpo(
+    ingest_dir: Path,
+    sft_dir: Path,
+    reward_dir: Path | None,
+    config: GRPOConfig,
+    rewards: RewardsConfig,
+    out: Path,
+    resume: Path | None,
+    progress: bool,
+    truth: TextWorld | None = None,
+) -> dict[str, Any]:
+    """GRPO from the SFT checkpoint; save the policy and the monitor into ``out``."""
+    tokenizer, policy, reference, _, functions, tasks, skipped, monitor = _setup(
+        ingest_dir, sft_dir, reward_dir, config, rewards, truth
+    )
+    result = train_grpo(
+        policy,
+        reference if config.beta else None,
+        tokenizer,
+        tasks,
+        functions,
+        dict(config.rewards),
+        config,
+        out / "metrics.jsonl",
+        resume,
+        progress,
+        monitor,
+    )
+    split = config.monitor.split
+    return _publish(out, "grpo", policy, tokenizer, result, config, tasks, skipped, split)
+
+
+@user_errors
+def run_ppo(
+    ingest_dir: Path,
+    sft_dir: Path,
+    reward_dir: Path | None,
+    config: PPOConfig,
+    rewards: RewardsConfig,
+    out: Path,
+    resume: Path | None,
+    progress: bool,
+    truth: TextWorld | None = None,
+) -> dict[str, Any]:
+    """PPO from the SFT checkpoint with a value model; save the policy and the monitor."""
+    tokenizer, policy, reference, _, functions, tasks, skipped, monitor = _setup(
+        ingest_dir, sft_dir, reward_dir, config, rewards, truth
+    )
+    if config.value_init == "reward_model" and reward_dir is None:
+        raise ConfigError("[align.ppo].value_init = 'reward_model' needs a reward model")
+    value_model = load_reward_model(reward_dir if config.value_init == "reward_model" else sft_dir)
+    value_model.config.pad_token_id = tokenizer.pad_token_id
+    result = train_ppo(
+        policy,
+        value_model,
+        reference,
+        tokenizer,
+        tasks,
+        functions,
+        dict(config.rewards),
+        config,
+        out / "metrics.jsonl",
+        resume,
+        progress,
+        monitor,
+    )
+    split = config.monitor.split
+    return _publish(out, "ppo", policy, tokenizer, result, config, tasks, skipped, split)
+
+
+def _run(ctx: StageContext, kind: str) -> None:
+    fn = run_ppo if kind == "ppo" else run_grpo
+    resume = resume_dir(ctx)
+    sections = ctx.config
+    ctx.manifest.update(
+        fn(
+            ctx.inputs["ingest"],
+            ctx.inputs["train_sft"],
+            ctx.inputs["train_reward"],
+            sections[f"align.{kind}"],
+            sections["align.rewards"],
+            ctx.out,
+            resume,
+            os.isatty(2),
+            simulator_truth(ctx),
+        )
+    )
+    shutil.rmtree(resume, ignore_errors=True)
+
+
+def stages(config: PipelineConfig) -> list[Stage]:
+    """``train_ppo`` and ``train_grpo`` (none when ``[align].enabled`` is false)."""
+    if not config.align.enabled:
+        return []
+    truth = truth_inputs(config)
+    return [
+        Stage(
+            name=RL_STAGES[kind],
+            section=(f"align.{kind}", "align.rewards"),
+            inputs=("ingest", "train_sft", "train_reward", *truth),
+            fn=lambda ctx, kind=kind: _run(ctx, kind),
+            description=f"{kind.upper()} policy from the SFT reference (HuggingFace directory), "
+            "with the over-optimisation monitor.",
+        )
+        for kind in ("ppo", "grpo")
+    ]

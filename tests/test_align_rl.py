@@ -1,0 +1,353 @@
+"""PPO and GRPO: the losses against hand-worked values, rollouts against a fresh forward pass,
+and the trainers against the closed-form optimum of a one-token language.
+
+The one-token language: vocabulary {<pad>, <s>, </s>, q, a, b, c, d}, one prompt "q", one new
+token per completion, and a known reward r(a) = 1, r(b) = 0.5, 0 otherwise. The optimum of
+E_π[r] − β·KL(π‖πref) is π* ∝ πref·exp(r/β) (e.g. Rafailov et al. 2023, eq. 4), which the
+reference's logits give exactly.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from tokenizers import Tokenizer
+from tokenizers.models import WordLevel
+from tokenizers.pre_tokenizers import Whitespace
+from transformers import (
+    LlamaConfig,
+    LlamaForCausalLM,
+    LlamaForSequenceClassification,
+    PreTrainedTokenizerFast,
+)
+
+from models.alignment.config import GRPOConfig, LMLoopConfig, PPOConfig, SamplingConfig
+from models.alignment.data import encode_prompt
+from models.alignment.losses import (
+    aggregate_token_loss,
+    clipped_surrogate,
+    clipped_value_loss,
+    generalized_advantages,
+    group_advantages,
+    kl_k1,
+    kl_k3,
+    whiten,
+)
+from models.alignment.rl import (
+    adaptive_kl_coef,
+    explained_variance,
+    ppo_token_rewards,
+    train_grpo,
+    train_ppo,
+)
+from models.alignment.rollout import PromptSet, generate_rollout, policy_logps
+
+VOCAB = ["<pad>", "<s>", "</s>", "q", "a", "b", "c", "d"]
+REWARD = {"a": 1.0, "b": 0.5}
+
+
+# ---- losses: hand-worked values ---------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("advantage", "objective", "gradient"),
+    [(0.8, 0.96, 0.0), (-0.8, -1.28, -1.28)],
+)
+def test_the_seeds_clipped_ratio_example(advantage, objective, gradient):
+    """π_old = 0.20, πθ = 0.32: ρ = 1.6 > 1 + ε. With Â > 0 the clipped term 1.2·Â = 0.96 is
+    the minimum and flat in θ; with Â < 0 the unclipped ρ·Â = −1.28 is, and its gradient with
+    respect to log πθ is ρ·Â."""
+    logp = torch.tensor(math.log(0.32), requires_grad=True)
+    value = clipped_surrogate(logp, torch.tensor(math.log(0.20)), torch.tensor(advantage), 0.2)
+    value.backward()
+    assert float(value.detach()) == pytest.approx(objective, abs=1e-6)
+    assert float(logp.grad) == pytest.approx(gradient, abs=1e-6)
+
+
+def test_clip_higher_moves_only_the_upper_bound():
+    ratio_logp = torch.tensor([math.log(1.25), math.log(0.7)])
+    a = torch.tensor([1.0, -1.0])
+    symmetric = clipped_surrogate(ratio_logp, torch.zeros(2), a, 0.2)
+    higher = clipped_surrogate(ratio_logp, torch.zeros(2), a, 0.2, 0.28)
+    assert symmetric.tolist() == pytest.approx([1.2, -0.8])
+    assert higher.tolist() == pytest.approx([1.25, -0.8])  # 1.25 < 1.28: unclipped
+
+
+def test_clipped_value_loss_takes_the_larger_error():
+    """V_old = 0, V = 1, R = 1, ε = 0.2: the clipped value 0.2 misses by 0.8, so ½·0.64."""
+    loss = clipped_value_loss(torch.tensor([1.0]), torch.tensor([0.0]), torch.tensor([1.0]), 0.2)
+    assert float(loss) == pytest.approx(0.32)
+
+
+def test_gae_by_hand_on_three_steps():
+    """r = (0, 0, 1), V = (0.5, 0.6, 0.7), γ = 1, λ = 0.95: δ = (0.1, 0.1, 0.3), so
+    Â₂ = 0.3, Â₁ = 0.1 + 0.95·0.3 = 0.385, Â₀ = 0.1 + 0.95·0.385 = 0.46575; a second row of
+    two real tokens and one pad shows V = 0 after the last token."""
+    rewards = torch.tensor([[0.0, 0.0, 1.0], [0.0, 2.0, 9.0]])
+    values = torch.tensor([[0.5, 0.6, 0.7], [1.0, 1.5, 7.0]])
+    mask = torch.tensor([[1, 1, 1], [1, 1, 0]], dtype=torch.bool)
+    adv, returns = generalized_advantages(rewards, values, mask, 1.0, 0.95)
+    assert adv[0].tolist() == pytest.approx([0.46575, 0.385, 0.3])
+    # row 2: δ₁ = 2 − 1.5 = 0.5, δ₀ = 0 + 1.5 − 1 = 0.5; Â₀ = 0.5 + 0.95·0.5
+    assert adv[1].tolist() == pytest.approx([0.975, 0.5, 0.0])
+    assert returns[0].tolist() == pytest.approx([0.96575, 0.985, 1.0])
+
+
+def test_gae_limits_are_the_td_error_and_the_monte_carlo_advantage():
+    torch.manual_seed(0)
+    rewards, values = torch.randn(3, 5), torch.randn(3, 5)
+    mask = torch.ones(3, 5, dtype=torch.bool)
+    gamma = 0.9
+    td, _ = generalized_advantages(rewards, values, mask, gamma, 0.0)
+    next_values = torch.cat([values[:, 1:], torch.zeros(3, 1)], 1)
+    assert torch.allclose(td, rewards + gamma * next_values - values, atol=1e-6)
+    mc, returns = generalized_advantages(rewards, values, mask, gamma, 1.0)
+    discounts = gamma ** torch.arange(5.0)
+    g = torch.stack([(rewards[:, t:] * discounts[: 5 - t]).sum(1) for t in range(5)], 1)
+    assert torch.allclose(mc, g - values, atol=1e-5)
+    assert torch.allclose(returns, g, atol=1e-5)
+
+
+def test_group_advantages_on_hand_built_groups():
+    """Group 1: (1, 0, 0, 1): mean ½, sample std √(1/3). Group 2: all equal → 0, no NaN.
+    Group 3: (1, None, 0, 0): the None is left out (mean ⅓, std √(1/3)) and gets 0."""
+    nan = float("nan")
+    rewards = torch.tensor([1.0, 0.0, 0.0, 1.0, 0.3, 0.3, 0.3, 0.3, 1.0, nan, 0.0, 0.0])
+    adv = group_advantages(rewards, 4)
+    s = math.sqrt(1 / 3) + 1e-4
+    expected = [0.5 / s, -0.5 / s, -0.5 / s, 0.5 / s, 0, 0, 0, 0, (2 / 3) / s, 0, -1 / 3 / s]
+    assert adv.tolist() == pytest.approx([*expected, -1 / 3 / s], abs=1e-6)
+    assert not torch.isnan(adv).any()
+    assert group_advantages(rewards, 4, "none")[:4].tolist() == pytest.approx([0.5, -0.5, -0.5, 0.5])
+
+
+def test_k1_and_k3_are_unbiased_for_the_exact_kl_and_k3_is_non_negative():
+    """Under y ~ p: E[k1] = E[k3] = KL(p‖q) = Σ p log(p/q) exactly, and every k3 term ≥ 0."""
+    p = torch.tensor([0.5, 0.25, 0.125, 0.125], dtype=torch.float64)
+    q = torch.tensor([0.1, 0.2, 0.3, 0.4], dtype=torch.float64)
+    exact = float((p * (p / q).log()).sum())
+    k1, k3 = kl_k1(p.log(), q.log()), kl_k3(p.log(), q.log())
+    assert float((p * k1).sum()) == pytest.approx(exact, rel=1e-12)
+    assert float((p * k3).sum()) == pytest.approx(exact, rel=1e-12)
+    assert (k3 >= 0).all() and (k1 < 0).any()
+
+
+def test_loss_aggregations_by_hand():
+    """Rows with 1 and 3 real tokens of loss 1 and 2: sequence mean (1 + 2)/2, token mean
+    (1 + 6)/4, constant length (1 + 6)/(2·4)."""
+    loss = torch.tensor([[1.0, 9.0, 9.0], [2.0, 2.0, 2.0]])
+    mask = torch.tensor([[1, 0, 0], [1, 1, 1]], dtype=torch.bool)
+    assert float(aggregate_token_loss(loss, mask, "sequence_mean")) == pytest.approx(1.5)
+    assert float(aggregate_token_loss(loss, mask, "token_mean")) == pytest.approx(1.75)
+    assert float(aggregate_token_loss(loss, mask, "constant_length", 4)) == pytest.approx(0.875)
+
+
+def test_whiten_and_explained_variance():
+    x = torch.tensor([[1.0, 2.0, 3.0], [4.0, 0.0, 0.0]])
+    mask = torch.tensor([[1, 1, 1], [1, 0, 0]], dtype=torch.bool)
+    w = whiten(x, mask)
+    real = w[mask]
+    assert float(real.mean()) == pytest.approx(0.0, abs=1e-6)
+    assert float(real.std()) == pytest.approx(1.0, abs=1e-4)
+    assert w[1, 1] == 0
+    assert explained_variance(x, x, mask) == pytest.approx(1.0)
+    constant = torch.full_like(x, 2.5)
+    assert explained_variance(constant, x, mask) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_ppo_token_rewards_put_the_score_on_the_last_token():
+    kl = torch.tensor([[0.1, 0.2, 0.3], [0.5, 0.0, 0.0]])
+    mask = torch.tensor([[1.0, 1.0, 1.0], [1.0, 0.0, 0.0]])
+    rewards = ppo_token_rewards(torch.tensor([2.0, -1.0]), kl, mask, 0.5)
+    assert rewards[0].tolist() == pytest.approx([-0.05, -0.1, 1.85])
+    assert rewards[1].tolist() == pytest.approx([-1.25, 0.0, 0.0])
+
+
+def test_adaptive_kl_controller_moves_beta_toward_the_target():
+    """KL twice the target: error 1 clipped to 0.2, β·(1 + 0.2·n/H); half: −0.5 clipped to
+    −0.2."""
+    assert adaptive_kl_coef(0.1, 12.0, 6.0, 100, 1000) == pytest.approx(0.1 * 1.02)
+    assert adaptive_kl_coef(0.1, 3.0, 6.0, 100, 1000) == pytest.approx(0.1 * (1 - 0.02))
+
+
+# ---- the one-token language ------------------------------------------------------------------
+def one_token_tokenizer() -> PreTrainedTokenizerFast:
+    core = Tokenizer(WordLevel({t: i for i, t in enumerate(VOCAB)}, unk_token="<pad>"))
+    core.pre_tokenizer = Whitespace()
+    return PreTrainedTokenizerFast(
+        tokenizer_object=core, bos_token="<s>", eos_token="</s>", pad_token="<pad>"
+    )
+
+
+def one_token_config() -> LlamaConfig:
+    return LlamaConfig(
+        vocab_size=len(VOCAB), hidden_size=16, intermediate_size=32, num_hidden_layers=1,
+        num_attention_heads=2, num_key_value_heads=2, max_position_embeddings=16,
+        pad_token_id=0, bos_token_id=1, eos_token_id=2, tie_word_embeddings=False,
+    )  # fmt: skip
+
+
+def one_token_reward(prompts, completions, *, completion_ids, **_):
+    return [REWARD.get(VOCAB[ids[0]], 0.0) for ids in completion_ids]
+
+
+@pytest.fixture
+def world():
+    torch.manual_seed(0)
+    policy = LlamaForCausalLM(one_token_config())
+    tokenizer = one_token_tokenizer()
+    assert encode_prompt(tokenizer, "q") == [1, 3]
+    return policy, tokenizer, PromptSet(["q"] * 4, {"prompt_id": ["q"] * 4})
+
+
+@torch.no_grad()
+def next_token_distribution(model, tokenizer) -> torch.Tensor:
+    ids = torch.tensor([encode_prompt(tokenizer, "q")])
+    return torch.softmax(model(ids).logits[0, -1].double(), -1)
+
+
+def optimum(reference: torch.Tensor, beta: float, scale: float = 1.0) -> torch.Tensor:
+    r = torch.tensor([REWARD.get(t, 0.0) for t in VOCAB], dtype=torch.float64) * scale
+    target = reference * torch.exp(r / beta)
+    return target / target.sum()
+
+
+def kl(p: torch.Tensor, q: torch.Tensor) -> float:
+    return float((p * (p / q).log()).sum())
+
+
+ONE_TOKEN = SamplingConfig(max_new_tokens=1, samples_per_prompt=1, batch_size=64)
+
+
+def test_ppo_with_a_kl_penalty_reaches_pi_ref_times_exp_r_over_beta(world):
+    """The k1 penalty in the reward makes PPO's fixed point exactly π* = πref·exp(r/β)/Z."""
+    policy, tokenizer, tasks = world
+    reference = copy.deepcopy(policy)
+    torch.manual_seed(1)
+    value = LlamaForSequenceClassification(one_token_config().__class__(
+        **{**one_token_config().to_dict(), "num_labels": 1}))  # fmt: skip
+    beta = 0.5
+    config = PPOConfig(
+        rewards={"r": 1.0}, kl_coef=beta, epochs=1, approx_kl_limit=None, sampling=ONE_TOKEN,
+        loop=LMLoopConfig(steps=150, batch_size=16, learning_rate=0.03, warmup_steps=0,
+                          schedule="constant", log_every=50),
+    )  # fmt: skip
+    pi_ref = next_token_distribution(reference, tokenizer)
+    target = optimum(pi_ref, beta)
+    tasks = PromptSet(["q"] * 16, {"prompt_id": ["q"] * 16})
+    train_ppo(policy, value, reference, tokenizer, tasks, {"r": one_token_reward}, {"r": 1.0},
+              config)  # fmt: skip
+    pi = next_token_distribution(policy, tokenizer)
+    assert kl(pi_ref, target) > 0.15
+    assert kl(pi, target) < 0.1 * kl(pi_ref, target)
+    assert abs(float(pi[4]) - float(target[4])) < 0.05  # "a", the best token
+
+
+def test_grpo_with_a_kl_penalty_moves_toward_pi_ref_times_exp_r_over_beta(world):
+    """GRPO puts β·k3 in the loss, whose gradient is that of KL(πref‖π), not KL(π‖πref); its
+    fixed point solves π_y·(r_y − r̄)·(K−1)/K = β·(π_y − πref_y) — close to π* when r − r̄ ≪ β —
+    and without the penalty the policy would go greedy on "a"."""
+    policy, tokenizer, tasks = world
+    reference = copy.deepcopy(policy)
+    beta, k = 2.0, 16
+    config = GRPOConfig(
+        rewards={"r": 1.0}, beta=beta, group_size=k, scale_rewards="none", sampling=ONE_TOKEN,
+        loop=LMLoopConfig(steps=150, batch_size=4, learning_rate=0.03, warmup_steps=0,
+                          schedule="constant", log_every=50),
+    )  # fmt: skip
+    pi_ref = next_token_distribution(reference, tokenizer)
+    target = optimum(pi_ref, beta, (k - 1) / k)
+    train_grpo(policy, reference, tokenizer, tasks, {"r": one_token_reward}, {"r": 1.0}, config)
+    pi = next_token_distribution(policy, tokenizer)
+    assert kl(pi, target) < 0.1 * kl(pi_ref, target)
+    assert float(pi[4]) < 0.9  # the KL term holds it back from the greedy policy
+
+
+# ---- rollouts ----------------------------------------------------------------------------------
+def test_rollout_log_probs_equal_a_fresh_forward_pass(world):
+    """Left-padded prompts of different lengths, KV-cached sampling at τ = 0.7: the log-probs
+    kept from ``generate`` equal those of one unpadded sequence at a time through the model,
+    and ``policy_logps`` on the padded block agrees too."""
+    _, tokenizer, _ = world
+    torch.manual_seed(0)
+    config = one_token_config()
+    config.max_position_embeddings = 32
+    model = LlamaForCausalLM(config)
+    prompts = [[1, 3], [1, 3, 4, 5, 6], [1, 7, 7]]
+    sampling = SamplingConfig(max_new_tokens=6, temperature=0.7, batch_size=4)
+    rollout = generate_rollout(model, tokenizer, prompts, 3, sampling, seed=5)
+    assert rollout.n == 9 and rollout.prompt_index == [0, 0, 0, 1, 1, 1, 2, 2, 2]
+    assert any(not f for f in rollout.finished) and any(rollout.finished)
+    with torch.no_grad():
+        fresh, _ = policy_logps(model, rollout)
+        for i in range(rollout.n):
+            prompt, completion = prompts[rollout.prompt_index[i]], rollout.completion_ids[i]
+            logits = model(torch.tensor([prompt + completion])).logits[0]
+            logps = torch.log_softmax(logits[len(prompt) - 1 : -1] / 0.7, -1)
+            expected = logps.gather(1, torch.tensor(completion)[:, None])[:, 0]
+            assert torch.allclose(rollout.logps[i, : len(completion)], expected, atol=1e-5)
+            assert rollout.completion_mask[i].sum() == len(completion)
+    assert torch.allclose(fresh, rollout.logps, atol=1e-5)
+
+
+# ---- kill and resume ---------------------------------------------------------------------------
+class Killed(Exception):
+    pass
+
+
+def killing_reward(after_calls: int):
+    calls = {"n": 0}
+
+    def reward(prompts, completions, **columns):
+        calls["n"] += 1
+        if calls["n"] > after_calls:
+            raise Killed
+        return one_token_reward(prompts, completions, **columns)
+
+    return reward
+
+
+@pytest.mark.parametrize("kind", ["ppo", "grpo"])
+def test_a_killed_rl_run_resumes_to_identical_weights(world, tmp_path: Path, kind):
+    policy, tokenizer, tasks = world
+    loop = LMLoopConfig(steps=5, batch_size=4, learning_rate=0.01, warmup_steps=1,
+                        log_every=2, checkpoint_every=2)  # fmt: skip
+    common = {"rewards": {"r": 1.0}, "sampling": ONE_TOKEN, "loop": loop}
+    if kind == "ppo":
+        config = PPOConfig(kl_coef=0.1, target_kl=0.5, epochs=2, minibatches=2, **common)
+    else:
+        config = GRPOConfig(group_size=4, iterations=2, **common)
+
+    def run(model, reward, resume, metrics):
+        value = None
+        if kind == "ppo":
+            torch.manual_seed(3)
+            cfg = LlamaConfig(**{**one_token_config().to_dict(), "num_labels": 1})
+            value = LlamaForSequenceClassification(cfg)
+        reference = copy.deepcopy(world[0])
+        args = (tokenizer, tasks, {"r": reward}, {"r": 1.0}, config, metrics, resume)
+        if kind == "ppo":
+            return train_ppo(model, value, reference, *args)
+        return train_grpo(model, reference, *args)
+
+    unbroken = copy.deepcopy(policy)
+    run(unbroken, one_token_reward, None, tmp_path / "a.jsonl")
+    resumed = copy.deepcopy(policy)
+    with pytest.raises(Killed):
+        run(resumed, killing_reward(3), tmp_path / "resume", tmp_path / "b.jsonl")
+    fresh = copy.deepcopy(policy)  # a new process: the starting weights again
+    result = run(fresh, one_token_reward, tmp_path / "resume", tmp_path / "b.jsonl")
+    assert result.resumed_from == 2
+    for (name, a), b in zip(unbroken.state_dict().items(), fresh.state_dict().values(),
+                            strict=True):  # fmt: skip
+        assert torch.equal(a, b), name
+    assert untimed(tmp_path / "a.jsonl") == untimed(tmp_path / "b.jsonl")
+
+
+def untimed(path: Path) -> list[dict]:
+    """The metric lines without the wall-clock timings (the only values a resume changes)."""
+    lines = [json.loads(line) for line in path.read_text().splitlines()]
+    return [{k: v for k, v in line.items() if not k.startswith("timing/")} for line in lines]
