@@ -121,7 +121,9 @@ def test_group_advantages_on_hand_built_groups():
     expected = [0.5 / s, -0.5 / s, -0.5 / s, 0.5 / s, 0, 0, 0, 0, (2 / 3) / s, 0, -1 / 3 / s]
     assert adv.tolist() == pytest.approx([*expected, -1 / 3 / s], abs=1e-6)
     assert not torch.isnan(adv).any()
-    assert group_advantages(rewards, 4, "none")[:4].tolist() == pytest.approx([0.5, -0.5, -0.5, 0.5])
+    assert group_advantages(rewards, 4, "none")[:4].tolist() == pytest.approx(
+        [0.5, -0.5, -0.5, 0.5]
+    )
 
 
 def test_k1_and_k3_are_unbiased_for_the_exact_kl_and_k3_is_non_negative():
