@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,13 @@ import torch
 from datasets import load_from_disk
 
 from evals.verifier import verify
-from models.alignment.data import SkipReport, encode_pairs, pad_examples, pair_sequences
+from models.alignment.data import (
+    SkipReport,
+    encode_pairs,
+    encode_prompt,
+    pad_examples,
+    pair_sequences,
+)
 from models.alignment.factory import load_causal_lm, load_tokenizer
 from models.alignment.sequences import completion_logps
 from pipeline.cli import main
@@ -256,3 +263,82 @@ def test_a_local_checkpoint_stands_in_for_the_factory(store, tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "absent" in err[0]
+
+
+@pytest.mark.parametrize("stage", ["train_ppo", "train_grpo"])
+def test_rl_monitor_rows_are_the_hidden_truth_of_the_policys_samples(store, stage):
+    """At step 0 the policy is the SFT reference: its monitor row has KL 0 and the true utility
+    and pass rate of the reference's own samples of the held-out prompts (regenerated here with
+    the monitor's seed and scored by the simulator); later rows exist for every step, the last
+    is published as metric records, and the plot is a PNG."""
+    from models.alignment.config import AlignConfig
+    from models.alignment.rollout import generate_rollout
+
+    out, sft = artifact(store, stage), artifact(store, "train_sft")
+    rows = pq.read_table(out / "monitor.parquet").to_pylist()
+    assert [r["step"] for r in rows] == [0, 1, 2]
+    assert rows[0]["kl"] == pytest.approx(0.0, abs=1e-5)
+    kind = stage.removeprefix("train_")
+    section = getattr(AlignConfig.model_validate(tomllib.loads(TINY_ALIGN)["align"]), kind)
+    prompts = split(store, "prompts", section.monitor.split)
+    tokenizer, model = load_tokenizer(sft), load_causal_lm(sft)
+    ids = [encode_prompt(tokenizer, p) for p in prompts["prompt"][: section.monitor.prompts]]
+    rollout = generate_rollout(model, tokenizer, ids, 1, section.sampling, section.monitor.seed)
+    truth = world(store)
+    pids, answers = prompts["prompt_id"], prompts["answer"]
+    samples = list(zip(rollout.prompt_index, rollout.texts, strict=True))
+    utility = [truth.utility(pids[i], t) for i, t in samples]
+    passed = [verify(answers[i], t) for i, t in samples]
+    assert rows[0]["true_utility"] == pytest.approx(np.mean(utility), abs=1e-9)
+    assert rows[0]["pass_rate"] == pytest.approx(np.mean(passed), abs=1e-9)
+    assert {"reward_model_score", "completion_tokens"} <= set(rows[0])
+    records = {r["name"]: r for r in json.loads((out / "metrics.json").read_text())}
+    assert records["true_utility"]["value"] == pytest.approx(rows[-1]["true_utility"])
+    assert (out / "overoptimisation.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [1, 2]
+
+
+@pytest.mark.parametrize("candidate", ["ppo", "grpo"])
+def test_the_gate_decides_each_rl_policy_against_the_sft_reference(store, tmp_path, candidate):
+    out = artifact(store, "eval_lm")
+    group = GateGroup(DEFAULT_LM_POLICY, "sft", (candidate,))
+    summary = run_gates([out], {"eval_lm": out.name}, [group], tmp_path)
+    assert summary["candidates"][candidate]["baseline"] == "sft"
+    decision = json.loads((tmp_path / "decisions" / f"{candidate}.json").read_text())
+    (kl,) = [c for c in decision["checks"] if c["metric"] == "kl_to_reference"]
+    per_unit = pq.read_table(out / "per_unit" / f"{candidate}__kl_to_reference.parquet")
+    assert kl["comparison"]["delta"] == pytest.approx(np.mean(per_unit["value"]), abs=1e-9)
+
+
+def test_cli_trains_grpo_on_explicit_artifacts_and_rejects_a_bad_custom_reward(
+    store, tmp_path, capsys
+):
+    """`rlpipe train grpo --data --model --reward-model --out` with a custom reward function
+    ('module:function') writes a loadable policy; an unimportable one is one line, exit 2."""
+    ingest, sft, rm = (artifact(store, s) for s in ("ingest", "train_sft", "train_reward"))
+    module = tmp_path / "my_rewards.py"
+    module.write_text(
+        "def brevity(prompts, completions, **_):\n    return [-len(c) / 100 for c in completions]\n"
+    )
+    sys.path.insert(0, str(tmp_path))
+    try:
+        config = tmp_path / "c.toml"
+        custom = '[align.rewards.custom]\nbrevity = "my_rewards:brevity"\n'
+        weights = "[align.grpo.rewards]\nverifier = 1.0\nbrevity = 0.5\n"
+        config.write_text(TINY_ALIGN + custom + weights)
+        out = tmp_path / "grpo"
+        argv = ["train", "grpo", "-c", str(config), "--data", str(ingest), "--model", str(sft)]
+        argv += ["--reward-model", str(rm), "--steps", "1"]
+        assert main([*argv, "--out", str(out)]) == 0
+        assert "grpo:" in capsys.readouterr().out
+        load_causal_lm(out)
+        line = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+        assert {"rewards/verifier/mean", "rewards/brevity/mean", "reward", "kl"} <= set(line)
+        assert "true_utility" not in pq.read_table(out / "monitor.parquet").column_names
+        config.write_text(TINY_ALIGN + custom.replace("my_rewards", "no_such_module") + weights)
+        assert main([*argv, "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "no_such_module:brevity" in err[0]
+    finally:
+        sys.path.remove(str(tmp_path))
