@@ -239,5 +239,32 @@ def print_align_summary(paths: dict[str, Path], file=None) -> None:
         ece = records["calibration_ece"]["value"]
         rho = records["reward_length_spearman"]["value"]
         w(line + f", ECE {ece:.3f}, length Spearman {rho:+.2f}\n")
+    for kind in RL_KINDS:
+        if STAGE_OF[kind] in paths:
+            print_monitor_summary(kind, paths[STAGE_OF[kind]], file)
     manifest = json.loads((paths["eval_lm"] / "manifest.json").read_text())
     print_eval_summary(manifest, paths["eval_lm"], file)
+
+
+MONITOR_LABELS = {
+    "pass_rate": ("pass rate", ".3f"),
+    "true_utility": ("true utility", ".3f"),
+    "reward_model_score": ("RM score", ".2f"),
+    "kl": ("KL", ".2f"),
+}
+
+
+def print_monitor_summary(kind: str, path: Path, file=None) -> None:
+    """Before → after of an RL run on the monitor's held-out prompts, and the curve's file."""
+    w = (file or sys.stdout).write
+    monitor = json.loads((path / "manifest.json").read_text()).get("monitor")
+    if not monitor:
+        return
+    first, last = monitor["first"], monitor["last"]
+    parts = [
+        f"{label} {first[key]:{spec}} → {last[key]:{spec}}"
+        for key, (label, spec) in MONITOR_LABELS.items()
+        if key in first and key in last
+    ]
+    w(f"{kind} (monitor, step 0 → {int(last['step'])}): " + ", ".join(parts) + "\n")
+    w(f"  curve: {path / 'overoptimisation.png'}\n")
