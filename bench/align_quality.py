@@ -9,7 +9,13 @@ and prints, with ``TARGET MISSED`` where missed:
   not positively correlated with completion length; the simulator makes the longest
   completion the worst);
 - DPO's win rate against the SFT reference under the hidden preference model (target ≥ 60%),
-  with its KL from the reference, pass rates and true utilities.
+  with its KL from the reference, pass rates and true utilities;
+- GRPO with the verifier reward: the held-out pass rate against SFT's (target: ≥ 15 points
+  more, within 15 minutes of CPU time);
+- PPO with the reward model: the hidden true utility against SFT's with the KL from the
+  reference within the LM gate's KL budget, and the monitor's table (RM score and true utility
+  against KL at every evaluation step) with the step where the reward model stops tracking the
+  truth; the curves are the ``overoptimisation.png`` files of the two artifacts.
 
     .venv/bin/python bench/align_quality.py                 # fresh run in a temp store
     .venv/bin/python bench/align_quality.py --root demo-out # read the demo's artifacts
@@ -31,7 +37,12 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("RLPIPE_ANON_KEY", "rlpipe-bench-key")
 
-LM_TARGETS = ["build_lm", "train_sft", "train_reward", "train_dpo", "eval_lm"]
+LM_TARGETS = [
+    "build_lm", "train_sft", "train_reward", "train_dpo", "train_ppo", "train_grpo", "eval_lm",
+]  # fmt: skip
+KL_BUDGET = 20.0  # nats per completion: the guardrail of pipeline/gates/lm.toml
+MIN_PASS_GAIN = 0.15
+CPU_BUDGET_S = 15 * 60
 READ = ["simulate", "ingest", *LM_TARGETS]
 
 
@@ -40,7 +51,8 @@ def run_stages(root: Path, threads: int, seed: int, config: Path | None) -> dict
     from pipeline.config import load_config
 
     overrides = {"run.root": str(root), "run.seed": seed, "align.eval.threads": threads}
-    overrides.update({f"align.{k}.loop.threads": threads for k in ("sft", "reward", "dpo")})
+    kinds = ("sft", "reward", "dpo", "ppo", "grpo")
+    overrides.update({f"align.{k}.loop.threads": threads for k in kinds})
     cfg = load_config(config, overrides)
     record = runner_for(cfg, None).run(LM_TARGETS)
     if not record.ok:
@@ -48,7 +60,11 @@ def run_stages(root: Path, threads: int, seed: int, config: Path | None) -> dict
         raise SystemExit(f"stage {failed.name} failed: {failed.error}")
     for s in record.stages:
         print(f"  {s.name:<13} {s.status:<9} {s.duration_s:7.1f} s")
+        DURATIONS[s.name] = s.duration_s
     return {s.name: Path(s.path) for s in record.stages}
+
+
+DURATIONS: dict[str, float] = {}
 
 
 def latest(root: Path) -> dict[str, Path]:
@@ -116,6 +132,55 @@ def accuracy_by_kind(paths: dict[str, Path]) -> dict[str, tuple[float, float, in
     }
 
 
+def rl_report(paths: dict[str, Path], policies: dict[str, dict], threads: int) -> None:
+    """GRPO's pass-rate gain and PPO's true-utility gain over SFT, and each monitor table."""
+    sft = policies["sft"]
+    if "grpo" in policies:
+        gain = policies["grpo"]["pass_rate"] - sft["pass_rate"]
+        print(f"\nGRPO: held-out pass rate {sft['pass_rate']:.3f} (SFT) -> "
+              f"{policies['grpo']['pass_rate']:.3f}, {100 * gain:+.1f} points")  # fmt: skip
+        print(f"    target: >= +{100 * MIN_PASS_GAIN:.0f} points ......................... "
+              f"{check(gain >= MIN_PASS_GAIN)}")  # fmt: skip
+        if "train_grpo" in DURATIONS:
+            cpu = DURATIONS["train_grpo"] * threads
+            wall = DURATIONS["train_grpo"]
+            verdict = check(cpu <= CPU_BUDGET_S)
+            print(f"    train_grpo {wall:.0f} s wall x {threads} threads = {cpu:.0f} CPU-s "
+                  f"(budget {CPU_BUDGET_S}) .... {verdict}")  # fmt: skip
+        monitor_table(paths["train_grpo"])
+    if "ppo" in policies:
+        ppo = policies["ppo"]
+        gain = ppo["true_utility"] - sft["true_utility"]
+        kl = ppo["kl_to_reference"]
+        print(f"\nPPO: held-out true utility {sft['true_utility']:+.3f} (SFT) -> "
+              f"{ppo['true_utility']:+.3f} ({gain:+.3f}), KL {kl:.2f} nats")  # fmt: skip
+        ok = gain > 0 and ppo["kl_to_reference"] <= KL_BUDGET
+        print(f"    target: true utility up, KL <= {KL_BUDGET:.0f} nats .......... {check(ok)}")
+        monitor_table(paths["train_ppo"])
+
+
+def monitor_table(artifact: Path) -> None:
+    """The monitor's rows, and the first evaluation after which the RM score rose while the
+    true utility fell (the reward model no longer tracking the truth), if any."""
+    rows = json.loads((artifact / "monitor.json").read_text())
+    keys = [k for k in ("kl", "reward_model_score", "true_utility", "pass_rate") if k in rows[0]]
+    print("    " + "  ".join(f"{k:>18}" for k in ["step", *keys]))
+    for r in rows:
+        print("    " + "  ".join(f"{r[k]:18.3f}" for k in ["step", *keys]))
+    split = next(
+        (
+            b["step"]
+            for a, b in zip(rows, rows[1:], strict=False)
+            if b.get("reward_model_score", 0) > a.get("reward_model_score", 0)
+            and b.get("true_utility", 0) < a.get("true_utility", 0)
+        ),
+        None,
+    )
+    where = f"from step {split:.0f}" if split is not None else "not within this run"
+    print(f"    reward model stops tracking the truth: {where}")
+    print(f"    curve: {artifact / 'overoptimisation.png'}")
+
+
 def check(ok: bool) -> str:
     return "ok" if ok else "TARGET MISSED"
 
@@ -159,6 +224,7 @@ def main() -> None:
         )
     win = policies["dpo"]["win_rate_vs_reference"]
     print(f"    target: DPO wins >= 60% against SFT .............. {check(win >= 0.6)}")
+    rl_report(paths, policies, args.threads)
     print(f"\n{time.perf_counter() - start:.0f} s")
 
 

@@ -471,10 +471,29 @@ def format_validation_error(
     return f"invalid {title}:\n  " + "\n  ".join(lines)
 
 
+def with_section_defaults(default: BaseModel, data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` with every key it leaves out of a sub-section filled from ``default``'s value of
+    that section, so a partial ``[align.ppo.loop]`` keeps PPO's own loop defaults (steps 60,
+    learning rate 3e-5, …) rather than the generic loop's. Only sections (models) are merged
+    key by key; any other value the user gives, a table of weights included, replaces the
+    default whole."""
+    out = dict(data)
+    for name, value in data.items():
+        current = getattr(default, name, None) if name in type(default).model_fields else None
+        if isinstance(current, BaseModel) and isinstance(value, dict):
+            filled = with_section_defaults(current, value)
+            for key in type(current).model_fields:
+                if key not in filled:
+                    filled[key] = getattr(current, key)
+            out[name] = filled
+    return out
+
+
 def parse_config(data: dict[str, Any], source: str = "<config>") -> PipelineConfig:
-    """Validate a mapping (as read from TOML) into a :class:`PipelineConfig`."""
+    """Validate a mapping (as read from TOML) into a :class:`PipelineConfig`; a section given
+    in part keeps its own defaults for the rest (``with_section_defaults``)."""
     try:
-        return PipelineConfig.model_validate(data)
+        return PipelineConfig.model_validate(with_section_defaults(PipelineConfig(), data))
     except ValidationError as exc:
         raise ConfigError(format_validation_error(exc, source, PipelineConfig)) from None
 

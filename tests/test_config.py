@@ -119,3 +119,22 @@ def test_cli_reports_config_error_before_work(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "simulate.sessions" in err and str(path) in err
     assert not out.exists()
+
+
+def test_a_partial_section_keeps_that_sections_own_defaults(tmp_path):
+    """`[align.ppo.loop] threads = 2` changes the threads only: PPO's loop keeps its own
+    defaults (60 steps, learning rate 3e-5, batch 32), not the generic loop's (300, 1e-3, 16);
+    an override behaves the same; a table of weights given by the user replaces the default
+    table whole instead of being merged with it."""
+    path = tmp_path / "c.toml"
+    path.write_text("[align.ppo.loop]\nthreads = 2\n[align.grpo.rewards]\nverifier = 2.0\n")
+    config = load_config(path, {"align.dpo.loop.threads": 2})
+    default = load_config(None)
+    for kind in ("ppo", "dpo"):
+        loop = getattr(config.align, kind).loop
+        assert loop.threads == 2
+        assert loop.model_dump(exclude={"threads"}) == getattr(default.align, kind).loop.model_dump(
+            exclude={"threads"}
+        )
+    assert (config.align.ppo.loop.steps, config.align.ppo.loop.learning_rate) == (60, 3e-5)
+    assert config.align.grpo.rewards == {"verifier": 2.0}
