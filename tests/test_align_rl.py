@@ -45,7 +45,7 @@ from models.alignment.rl import (
     train_grpo,
     train_ppo,
 )
-from models.alignment.rollout import PromptSet, generate_rollout, policy_logps
+from models.alignment.rollout import PromptSet, generate_rollout, grouped_logps, policy_logps
 
 VOCAB = ["<pad>", "<s>", "</s>", "q", "a", "b", "c", "d"]
 REWARD = {"a": 1.0, "b": 0.5}
@@ -272,7 +272,8 @@ def test_grpo_with_a_kl_penalty_moves_toward_pi_ref_times_exp_r_over_beta(world)
 def test_rollout_log_probs_equal_a_fresh_forward_pass(world):
     """Left-padded prompts of different lengths, KV-cached sampling at τ = 0.7: the log-probs
     kept from ``generate`` equal those of one unpadded sequence at a time through the model,
-    and ``policy_logps`` on the padded block agrees too."""
+    and ``policy_logps`` on the padded block and ``grouped_logps`` (each prompt once, then its
+    three completions) agree too."""
     _, tokenizer, _ = world
     torch.manual_seed(0)
     config = one_token_config()
@@ -293,6 +294,11 @@ def test_rollout_log_probs_equal_a_fresh_forward_pass(world):
             assert torch.allclose(rollout.logps[i, : len(completion)], expected, atol=1e-5)
             assert rollout.completion_mask[i].sum() == len(completion)
     assert torch.allclose(fresh, rollout.logps, atol=1e-5)
+    with torch.no_grad():
+        shared, entropy = grouped_logps(model, rollout, 3, tokenizer.pad_token_id, entropy=True)
+        _, block_entropy = policy_logps(model, rollout, entropy=True)
+    assert torch.allclose(shared, rollout.logps, atol=1e-5)  # each prompt computed once
+    assert torch.allclose(entropy, block_entropy, atol=1e-5)
 
 
 # ---- kill and resume ---------------------------------------------------------------------------

@@ -203,46 +203,62 @@ def _layout(
     return SequenceBatch(ids, mask, completion, positions, segments, predictors, n_sequences)
 
 
-def pair_rows(pairs: Sequence[PairExample], pad_id: int) -> SequenceBatch:
-    """One row per pair holding the prompt once: prompt, chosen completion, rejected completion.
+def shared_prompt_rows(
+    groups: Sequence[tuple[Sequence[int], Sequence[Sequence[int]]]], pad_id: int
+) -> SequenceBatch:
+    """One row per prompt holding it once, then its K completions: prompt, c₁, …, c_K.
 
-    The rejected completion's positions continue from the prompt (as the chosen one's do) and
-    it attends to the prompt and to itself, never to the chosen completion, so both are scored
-    exactly as in their own sequences while the shared prompt is computed once (on the
-    simulator's pairs the prompt is most of each sequence). Sequence b is the chosen side of
-    pair b (its prompt tokens included) and sequence B + b its rejected side, as in
-    ``pair_sequences``. Requires both sides of a pair to share their prompt tokens.
+    Every completion's positions continue from the prompt and it attends to the prompt and to
+    itself only, never to the other completions, so each is scored exactly as in its own
+    sequence while the shared prompt is computed once (on the simulator's pairs and GRPO groups
+    the prompt is most of each sequence). With G groups of K completions, sequence j·G + g is
+    completion j of group g (its prompt tokens included): for preference pairs (K = 2) that
+    is the chosen sides first, then the rejected ones, as in ``pair_sequences``.
     """
-    lengths = [len(p.chosen) + len(p.rejected.completion_ids) for p in pairs]
-    width, n = max(lengths), len(pairs)
+    k = len(groups[0][1])
+    if any(len(c) != k for _, c in groups):
+        raise ValueError("shared_prompt_rows needs the same number of completions per prompt")
+    n = len(groups)
+    width = max(len(p) + sum(len(c) for c in cs) for p, cs in groups)
     ids = torch.full((n, width), pad_id, dtype=torch.long)
     completion = torch.zeros((n, width), dtype=torch.bool)
     positions = torch.zeros((n, width), dtype=torch.long)
     segments = torch.full((n, width), -1, dtype=torch.long)
     predictors = torch.full((n, width), -1, dtype=torch.long)
     attention = torch.eye(width, dtype=torch.bool).repeat(n, 1, 1, 1)  # pads see themselves
-    for b, pair in enumerate(pairs):
-        if pair.chosen.prompt_ids != pair.rejected.prompt_ids:
-            raise ValueError("pair_rows needs both sides of a pair to share the prompt tokens")
-        prompt, c, r = (
-            pair.chosen.prompt_ids,
-            pair.chosen.completion_ids,
-            pair.rejected.completion_ids,
-        )
-        p, end_c, end = len(prompt), len(prompt) + len(c), len(prompt) + len(c) + len(r)
-        ids[b, :end] = torch.tensor(prompt + c + r)
-        completion[b, p:end] = True
-        positions[b, :end_c] = torch.arange(end_c)
-        positions[b, end_c:end] = torch.arange(p, p + len(r))
-        segments[b, :end_c] = b
-        segments[b, end_c:end] = n + b
-        predictors[b, 1:end_c] = torch.arange(end_c - 1)
-        predictors[b, end_c] = p - 1
-        predictors[b, end_c + 1 : end] = torch.arange(end_c, end - 1)
-        causal = torch.tril(torch.ones(end, end, dtype=torch.bool))
-        causal[end_c:, p:end_c] = False
-        attention[b, 0, :end, :end] = causal
-    return SequenceBatch(ids, attention, completion, positions, segments, predictors, 2 * n)
+    for g, (prompt, completions) in enumerate(groups):
+        p = len(prompt)
+        ids[g, :p] = torch.tensor(list(prompt), dtype=torch.long)
+        positions[g, :p] = torch.arange(p)
+        segments[g, :p] = g
+        predictors[g, 1:p] = torch.arange(p - 1)
+        attention[g, 0, :p, :p] = torch.tril(torch.ones(p, p, dtype=torch.bool))
+        start = p
+        for j, tokens in enumerate(completions):
+            end = start + len(tokens)
+            ids[g, start:end] = torch.tensor(list(tokens), dtype=torch.long)
+            completion[g, start:end] = True
+            positions[g, start:end] = torch.arange(p, p + len(tokens))
+            segments[g, start:end] = j * n + g
+            predictors[g, start] = p - 1
+            predictors[g, start + 1 : end] = torch.arange(start, end - 1)
+            attention[g, 0, start:end, :p] = True
+            attention[g, 0, start:end, start:end] = torch.tril(
+                torch.ones(end - start, end - start, dtype=torch.bool)
+            )
+            start = end
+    return SequenceBatch(ids, attention, completion, positions, segments, predictors, k * n)
+
+
+def pair_rows(pairs: Sequence[PairExample], pad_id: int) -> SequenceBatch:
+    """``shared_prompt_rows`` of preference pairs: prompt, chosen, rejected. Requires both
+    sides of a pair to share their prompt tokens."""
+    if any(p.chosen.prompt_ids != p.rejected.prompt_ids for p in pairs):
+        raise ValueError("pair_rows needs both sides of a pair to share the prompt tokens")
+    groups = [
+        (p.chosen.prompt_ids, [p.chosen.completion_ids, p.rejected.completion_ids]) for p in pairs
+    ]
+    return shared_prompt_rows(groups, pad_id)
 
 
 def pad_examples(

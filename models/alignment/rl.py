@@ -52,9 +52,12 @@ from models.alignment.rollout import (
     PromptSet,
     Rollout,
     generate_rollout,
+    grouped_is_cheaper,
+    grouped_logps,
     policy_logps,
     token_values,
 )
+from models.alignment.trainers import LAYOUT_TOLERANCE
 from models.offline.runtime import keep_large_allocations, torch_threads
 from models.state import MetricLog
 
@@ -191,6 +194,26 @@ def _chunks(n: int, parts: int) -> list[torch.Tensor]:
 
 
 # ---- GRPO -------------------------------------------------------------------------------------
+class RolloutScorer:
+    """Token log-probs of a GRPO rollout under a model, each group's prompt computed once
+    (``grouped_logps``) where ``layout_cost`` says that is cheaper and the model gives the same
+    values that way as on the padded block (checked on the first rollout; padded otherwise)."""
+
+    def __init__(self, k: int, pad_id: int) -> None:
+        self.k, self.pad_id = k, pad_id
+        self.shared_ok: bool | None = None
+
+    def __call__(self, model: PreTrainedModel, rollout: Rollout, entropy: bool = False):
+        if self.shared_ok is None:
+            with torch.no_grad():
+                block = policy_logps(model, rollout)[0]
+                shared = grouped_logps(model, rollout, self.k, self.pad_id)[0]
+            self.shared_ok = self.k > 1 and torch.allclose(block, shared, atol=LAYOUT_TOLERANCE)
+        if self.shared_ok and grouped_is_cheaper(rollout, self.k):
+            return grouped_logps(model, rollout, self.k, self.pad_id, entropy)
+        return policy_logps(model, rollout, entropy)
+
+
 def grpo_token_loss(
     logps: torch.Tensor,
     old_logps: torch.Tensor,
@@ -239,6 +262,7 @@ def train_grpo(
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = make_optimizer(params, loop)
     sampling = config.sampling
+    scorer = RolloutScorer(k, tokenizer.pad_token_id)
 
     def step_fn(step: int) -> dict[str, float]:
         indices = batch_indices(step, len(tasks), loop.batch_size, loop.seed)
@@ -260,16 +284,17 @@ def train_grpo(
         ref_logps = None
         if config.beta:
             with torch.no_grad():
-                ref_logps = policy_logps(reference, rollout)[0]
+                ref_logps = scorer(reference, rollout)[0]
         reference_s = time.perf_counter() - start
         start = time.perf_counter()
         policy.train()
         totals: dict[str, float] = {}
         mask = rollout.completion_mask
         for _ in range(config.iterations):
-            for chunk in _chunks(rollout.n, loop.grad_accum):
+            for groups in _chunks(rollout.n // k, loop.grad_accum):
+                chunk = (groups[:, None] * k + torch.arange(k)).reshape(-1)
                 part = rollout.rows(chunk)
-                logps, entropy = policy_logps(policy, part, entropy=True)
+                logps, entropy = scorer(policy, part, entropy=True)
                 ref = None if ref_logps is None else ref_logps[chunk, : part.logps.shape[1]]
                 per_token = grpo_token_loss(
                     logps,

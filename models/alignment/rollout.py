@@ -19,6 +19,8 @@ import torch
 from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
 from models.alignment.config import SamplingConfig
+from models.alignment.data import layout_cost, shared_prompt_rows
+from models.alignment.sequences import token_logits
 
 
 @dataclass
@@ -233,6 +235,55 @@ def policy_logps(
     if not entropy:
         return logps, None
     return logps, token_entropy(logits.detach(), rollout.temperature) * mask
+
+
+def prompt_tokens(rollout: Rollout, row: int) -> list[int]:
+    """The unpadded prompt of one row of the block."""
+    ids = rollout.input_ids[row, : rollout.prompt_width]
+    return ids[rollout.attention_mask[row, : rollout.prompt_width].bool()].tolist()
+
+
+def grouped_logps(
+    model: PreTrainedModel, rollout: Rollout, k: int, pad_id: int, entropy: bool = False
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``policy_logps`` computed with each group's prompt once (``shared_prompt_rows``: one row
+    per prompt followed by its k completions) instead of k times: the same ``[N, T]`` values,
+    on the GRPO shape (k = 8 completions of prompts longer than them) a fraction of the
+    token slots. Rows g·k … g·k + k − 1 must be the completions of one prompt."""
+    n_groups = rollout.n // k
+    groups = [
+        (prompt_tokens(rollout, g * k), [rollout.completion_ids[g * k + j] for j in range(k)])
+        for g in range(n_groups)
+    ]
+    batch = shared_prompt_rows(groups, pad_id)
+    logits = token_logits(model, batch)
+    real = batch.completion_mask
+    rows = torch.arange(real.shape[0]).unsqueeze(1).expand_as(real)[real]
+    scores = logits[rows, batch.predictors[real]].float() / rollout.temperature
+    logps_all = torch.log_softmax(scores, dim=-1)
+    picked = logps_all.gather(-1, batch.input_ids[real].unsqueeze(-1)).squeeze(-1)
+    segments = batch.segment_ids[real]
+    target_rows = (segments % n_groups) * k + segments // n_groups
+    prompt_lengths = torch.tensor([len(p) for p, _ in groups])
+    steps = batch.position_ids[real] - prompt_lengths[rows]
+    shape = rollout.completion_mask.shape
+    out = torch.zeros(shape, dtype=picked.dtype).index_put((target_rows, steps), picked)
+    if not entropy:
+        return out, None
+    h = -(logps_all.detach().exp() * logps_all.detach()).sum(-1)
+    return out, torch.zeros(shape, dtype=h.dtype).index_put((target_rows, steps), h)
+
+
+def grouped_is_cheaper(rollout: Rollout, k: int) -> bool:
+    """Does ``layout_cost`` favour one shared-prompt row per group over the padded block?"""
+    if k < 2:
+        return False
+    block = layout_cost(rollout.n, rollout.input_ids.shape[1])
+    lengths = (
+        rollout.lengths.reshape(-1, k).sum(1)
+        + rollout.attention_mask[:, : rollout.prompt_width].sum(1)[::k]
+    )
+    return layout_cost(len(lengths), int(lengths.max())) < block
 
 
 def token_values(value_model: PreTrainedModel, rollout: Rollout) -> torch.Tensor:
