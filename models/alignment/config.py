@@ -315,7 +315,7 @@ class GRPOConfig(_Config):
         default_factory=lambda: LMLoopConfig(
             steps=60,
             batch_size=8,
-            learning_rate=1e-4,
+            learning_rate=2e-4,
             warmup_steps=0,
             log_every=5,
             checkpoint_every=10,
