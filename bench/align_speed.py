@@ -59,7 +59,7 @@ from typing import IO, Any
 # and it has neither the project nor its dependencies.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from peers import Worker, ensure_venv  # noqa: E402
+from peers import Worker, ensure_venv, fmt, table  # noqa: E402
 
 TRL_VERSION = "1.20.0"
 TRL_REQUIREMENTS = ("torch==2.13.0", f"trl=={TRL_VERSION}")  # torch first, then pinned
@@ -591,20 +591,6 @@ def bench_task(task: str, trl_python: Path | None, args, scratch: Path) -> dict[
     return result
 
 
-def _fmt(value: float | None, spec: str = ".1f") -> str:
-    return "n/a" if value is None else format(value, spec)
-
-
-def _table(rows: list[list[str]]) -> None:
-    widths = [max(len(row[c]) for row in rows) for c in range(len(rows[0]))]
-    for row in rows:
-        cells = [
-            cell.ljust(w) if c == 0 else cell.rjust(w)
-            for c, (cell, w) in enumerate(zip(row, widths, strict=True))
-        ]
-        print("  ".join(cells).rstrip())
-
-
 def _median(timings: list[dict], value) -> float | None:
     return statistics.median(value(t) for t in timings) if timings else None
 
@@ -662,7 +648,7 @@ def report(info: dict, results: dict[str, dict], peak: float, args) -> list[str]
             rows.append(_row(name, trl, None, "baseline", train_flops + ref_flops, peak))
         if "error" in r:
             missed.append(f"{task}: {r['error'].splitlines()[0]}")
-    _table(rows)
+    table(rows)
     d = info["dims"]
     trl_ready = results.get("dpo", {}).get("ready", {}).get("trl", {})
     every_step = trl_ready.get("agreement", {}).get("reference_model_each_step", True)
@@ -720,9 +706,9 @@ def report(info: dict, results: dict[str, dict], peak: float, args) -> list[str]
                 _median(timings, lambda t: 1e3 * t["ref_s"] / t["steps"]) if task == "dpo" else None
             )
             rows.append(
-                [f"{task} {_label(variant)}", layout, *map(_fmt, cells), _fmt(ref) if ref else ""]
+                [f"{task} {_label(variant)}", layout, *map(fmt, cells), fmt(ref) if ref else ""]
             )
-    _table(rows)
+    table(rows)
     _note(
         "(forward, backward: the backbone's; head+loss: score or LM head, log-softmax and loss, "
         "forward and backward; clip: grad-norm clipping; other: metrics, zero_grad and the next "
@@ -739,12 +725,12 @@ def _row(name: str, rate, ratio, verdict: str, flops: float, peak: float) -> lis
     achieved = flops * rate if rate else None
     return [
         name,
-        _fmt(rate),
-        _fmt(1e3 * BATCH_SIZE / rate if rate else None),
-        _fmt(ratio, ".2f"),
+        fmt(rate),
+        fmt(1e3 * BATCH_SIZE / rate if rate else None),
+        fmt(ratio, ".2f"),
         verdict,
-        _fmt(flops / 1e9, ".4f"),
-        _fmt(achieved / 1e9 if achieved else None, ".2f"),
+        fmt(flops / 1e9, ".4f"),
+        fmt(achieved / 1e9 if achieved else None, ".2f"),
         f"{100 * achieved / peak:.1f}%" if achieved else "n/a",
     ]
 

@@ -87,7 +87,7 @@ from align_speed import (  # noqa: E402
     TRL_REQUIREMENTS,
     TRL_VERSION,
 )
-from peers import Worker, ensure_venv  # noqa: E402
+from peers import Worker, ensure_venv, fmt, table  # noqa: E402
 
 MIN_RATIO = 1.5
 GROUP = 8  # completions per prompt (our group_size, TRL's num_generations)
@@ -680,20 +680,6 @@ def bench(trl_python: Path | None, args, scratch: Path) -> dict[str, Any]:
     return result
 
 
-def _fmt(value: float | None, spec: str = ".1f") -> str:
-    return "n/a" if value is None else format(value, spec)
-
-
-def _table(rows: list[list[str]]) -> None:
-    widths = [max(len(row[c]) for row in rows) for c in range(len(rows[0]))]
-    for row in rows:
-        cells = [
-            cell.ljust(w) if c == 0 else cell.rjust(w)
-            for c, (cell, w) in enumerate(zip(row, widths, strict=True))
-        ]
-        print("  ".join(cells).rstrip())
-
-
 def _median(values: list) -> float | None:
     values = [v for v in values if v is not None]
     return statistics.median(values) if values else None
@@ -730,13 +716,13 @@ def report(info: dict, result: dict, args) -> list[str]:
         rows.append(
             [
                 LABELS[side],
-                _fmt(rate),
-                _fmt(ms),
-                _fmt(ratio, ".2f") if side == "ours" else "",
+                fmt(rate),
+                fmt(ms),
+                fmt(ratio, ".2f") if side == "ours" else "",
                 verdict,
             ]
         )
-    _table(rows)
+    table(rows)
     trl_ready = result["ready"].get("trl", {})
     _note(
         f"(medians of {args.repeats} alternating repeats of {args.steps} timed steps, each "
@@ -766,9 +752,9 @@ def report(info: dict, result: dict, args) -> list[str]:
         cells.append(_median([1e3 * t["seconds"] / t["steps"] for t in ts]))
         cells.append(_median([per_step(t, "generate()") for t in ts]))
         lengths = [(t.get("generate") or {}).get("mean_length") for t in ts]
-        row = [LABELS[side], *map(_fmt, cells), _fmt(_median(lengths), ".2f")]
+        row = [LABELS[side], *map(fmt, cells), fmt(_median(lengths), ".2f")]
         rows.append(row)
-    _table(rows)
+    table(rows)
     sources = {side: timings[side][-1]["step_source"] for side in SIDES if timings.get(side)}
     _note(
         "(generation: ours timing/generation_s; TRL its _generate: tokenizing the prompts, "
@@ -822,7 +808,7 @@ def report(info: dict, result: dict, args) -> list[str]:
         groups = sum(c["groups"] for c in checks)
         reward = _median([c["mean_reward"] for c in checks])
         print(
-            f"    timed steps: mean verifier reward {_fmt(reward, '.3f')}; {flat} of {groups} "
+            f"    timed steps: mean verifier reward {fmt(reward, '.3f')}; {flat} of {groups} "
             "prompt groups with all rewards equal (zero advantages)"
         )
         if groups and flat == groups:

@@ -119,3 +119,19 @@ def ensure_venv(
         subprocess.run([*pip, *requirements], check=True)
     subprocess.run(check, check=True, capture_output=True)
     return python, time.perf_counter() - start
+
+
+def fmt(value: float | None, spec: str = ".1f") -> str:
+    """A number for a table, "n/a" when missing."""
+    return "n/a" if value is None else format(value, spec)
+
+
+def table(rows: list[list[str]]) -> None:
+    """Print rows as columns: the first left-aligned, the rest right-aligned."""
+    widths = [max(len(row[c]) for row in rows) for c in range(len(rows[0]))]
+    for row in rows:
+        cells = [
+            cell.ljust(w) if c == 0 else cell.rjust(w)
+            for c, (cell, w) in enumerate(zip(row, widths, strict=True))
+        ]
+        print("  ".join(cells).rstrip())

@@ -211,7 +211,7 @@ class MonitorConfig(_Config):
 
 
 def _rl_sampling() -> SamplingConfig:
-    return SamplingConfig(max_new_tokens=32, samples_per_prompt=1, batch_size=64)
+    return SamplingConfig(max_new_tokens=32, samples_per_prompt=1, batch_size=32)
 
 
 class PPOConfig(_Config):

@@ -122,14 +122,15 @@ def generate_rollout(
     sampling: SamplingConfig,
     seed: int,
 ) -> Rollout:
-    """``samples_per_prompt`` completions of each prompt, in batches of ``sampling.batch_size``
-    rows, seeded with ``seed`` (a pure function of its inputs), with their log-probs."""
+    """``samples_per_prompt`` completions of each prompt, ``sampling.batch_size`` prompts per
+    generation batch, seeded with ``seed`` (a pure function of its inputs), with their
+    log-probs."""
     was_training = model.training
     model.eval()
     start = time.perf_counter()
     eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
     k = samples_per_prompt
-    per_batch = max(1, sampling.batch_size // k)
+    per_batch = sampling.batch_size
     parts = []
     torch.manual_seed(seed)
     for first in range(0, len(prompt_ids), per_batch):
