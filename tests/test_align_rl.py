@@ -302,8 +302,8 @@ def test_rollout_log_probs_equal_a_fresh_forward_pass(world):
 
 
 # ---- kill and resume ---------------------------------------------------------------------------
-class Killed(Exception):
-    pass
+class Killed(BaseException):
+    """Stands for SIGKILL: not an Exception, so nothing on the way may turn it into an error."""
 
 
 def killing_reward(after_calls: int):

@@ -315,11 +315,14 @@ def test_cli_trains_grpo_on_explicit_artifacts_and_rejects_a_bad_custom_reward(
     store, tmp_path, capsys
 ):
     """`rlpipe train grpo --data --model --reward-model --out` with a custom reward function
-    ('module:function') writes a loadable policy; an unimportable one is one line, exit 2."""
+    ('module:function') writes a loadable policy; an unimportable one is one line, exit 2; one
+    returning the wrong number of values stops training with one line naming it, exit 1, and
+    no output directory."""
     ingest, sft, rm = (artifact(store, s) for s in ("ingest", "train_sft", "train_reward"))
     module = tmp_path / "my_rewards.py"
     module.write_text(
         "def brevity(prompts, completions, **_):\n    return [-len(c) / 100 for c in completions]\n"
+        "def short(prompts, completions, **_):\n    return [1.0]\n"
     )
     sys.path.insert(0, str(tmp_path))
     try:
@@ -340,5 +343,10 @@ def test_cli_trains_grpo_on_explicit_artifacts_and_rejects_a_bad_custom_reward(
         assert main([*argv, "--out", str(tmp_path / "bad")]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "no_such_module:brevity" in err[0]
+        config.write_text(TINY_ALIGN + custom.replace(":brevity", ":short") + weights)
+        assert main([*argv, "--out", str(tmp_path / "short")]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "brevity" in err[0] and "Traceback" not in err[0]
+        assert not (tmp_path / "short").exists()
     finally:
         sys.path.remove(str(tmp_path))

@@ -30,6 +30,10 @@ RewardFunction = Callable[..., list[float | None]]
 QUOTE_PAIRS = {"'": "'", '"': '"', "`": "`", "‘": "’", "“": "”"}
 
 
+class RewardFunctionError(ValueError):
+    """A reward function failed or returned something unusable while training."""
+
+
 class RewardLoadError(ValueError):
     """A custom reward target that cannot be imported or called; the message names it."""
 

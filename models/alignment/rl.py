@@ -14,7 +14,6 @@ with ``timing/generation_s`` and ``timing/update_s`` per step.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -47,7 +46,7 @@ from models.alignment.losses import (
     kl_k3,
     whiten,
 )
-from models.alignment.rewards import RewardFunction, combine_rewards
+from models.alignment.rewards import RewardFunction, RewardFunctionError, combine_rewards
 from models.alignment.rollout import (
     PromptSet,
     Rollout,
@@ -169,10 +168,15 @@ def score_rollout(
     functions: dict[str, RewardFunction],
     weights: dict[str, float],
 ):
+    """The weighted rewards of a rollout's completions; a reward function that raises or returns
+    something unusable stops training with a ``RewardFunctionError`` saying which and why."""
     prompts = [tasks.prompts[i] for i in rollout.prompt_index]
-    return combine_rewards(
-        functions, weights, prompts, rollout.texts, reward_columns(tasks, rollout)
-    )
+    try:
+        return combine_rewards(
+            functions, weights, prompts, rollout.texts, reward_columns(tasks, rollout)
+        )
+    except Exception as exc:
+        raise RewardFunctionError(f"reward functions failed: {type(exc).__name__}: {exc}") from exc
 
 
 def encode_prompts(tokenizer: PreTrainedTokenizerBase, tasks: PromptSet) -> list[list[int]]:
@@ -641,7 +645,8 @@ class Monitor:
                 [self.tasks.prompts[i] for i in rollout.prompt_index], rollout.texts
             )
             kept = [v for v in values if v is not None]
-            row["reward_model_score"] = float(np.mean(kept)) if kept else math.nan
+            if kept:
+                row["reward_model_score"] = float(np.mean(kept))
         if self.truth is not None:
             ids = self.tasks.columns["prompt_id"]
             row["true_utility"] = float(

@@ -53,6 +53,7 @@ from models.alignment.factory import (
     n_parameters,
 )
 from models.alignment.loop import DivergenceError
+from models.alignment.rewards import RewardFunctionError
 from models.alignment.trainers import (
     completion_nll,
     dpo_batch_loss,
@@ -96,7 +97,7 @@ def user_errors(fn: Callable[P, R]) -> Callable[P, R]:
             return fn(*args, **kwargs)
         except ModelLoadError as exc:
             raise ConfigError(str(exc)) from None
-        except DivergenceError as exc:
+        except (DivergenceError, RewardFunctionError) as exc:
             raise TrainingFailed(str(exc)) from None
 
     return wrapper
