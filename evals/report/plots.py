@@ -92,28 +92,32 @@ def _save(fig, path: Path) -> None:
 
 
 def overoptimisation_plot(rows: list[dict[str, float]], path: Path, title: str) -> None:
-    """Reward-model score and hidden true utility against the KL from the reference, one point
-    per monitor evaluation (labelled by step). Where the RM score keeps rising while the true
-    utility falls, the policy is exploiting the reward model (Gao et al. 2023)."""
+    """Left: reward-model score and hidden true utility (or pass rate without truth) over
+    training steps. Right: the same against the KL from the reference, one marker per monitor
+    evaluation labelled by its step. Where the RM score keeps rising while the true utility
+    falls, the policy is exploiting the reward model (Gao et al. 2023)."""
+    steps = np.array([r["step"] for r in rows])
     kl = np.array([r["kl"] for r in rows])
-    fig, ax = plt.subplots(figsize=(6.5, 3.8))
-    series = [("reward_model_score", "reward-model score (gauged)", "C0", ax)]
-    twin = ax.twinx() if any("true_utility" in r for r in rows) else None
-    if twin is not None:
-        series.append(("true_utility", "hidden true utility", "C3", twin))
-    elif any("pass_rate" in r for r in rows):
-        twin = ax.twinx()
-        series.append(("pass_rate", "pass rate", "C2", twin))
-    for key, label, colour, axis in series:
-        values = np.array([r.get(key, np.nan) for r in rows], dtype=float)
-        if np.isnan(values).all():
-            continue
-        axis.plot(kl, values, "o-", ms=3, color=colour, label=label)
-        axis.set_ylabel(label, color=colour)
-    for r in rows[:: max(1, len(rows) // 6)]:
-        ax.annotate(f"{int(r['step'])}", (r["kl"], r.get("reward_model_score", np.nan)),
-                    fontsize=7, xytext=(2, 2), textcoords="offset points")  # fmt: skip
-    ax.set_xlabel("KL from the reference (nats per completion)")
-    ax.set_title(title, fontsize=10)
-    ax.grid(alpha=0.3)
+    second = "true_utility" if any("true_utility" in r for r in rows) else "pass_rate"
+    labels = {"true_utility": "hidden true utility", "pass_rate": "pass rate"}
+    series = [("reward_model_score", "reward-model score (gauged)", "C0", "o"),
+              (second, labels[second], "C3", "s")]  # fmt: skip
+    fig, (by_step, by_kl) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for axis, x, xlabel, style in (
+        (by_step, steps, "training step", "-"),
+        (by_kl, kl, "KL from the reference (nats per completion)", ""),
+    ):
+        twin = axis.twinx()
+        for (key, label, colour, marker), ax in zip(series, (axis, twin), strict=True):
+            values = np.array([r.get(key, np.nan) for r in rows], dtype=float)
+            if np.isnan(values).all():
+                continue
+            ax.plot(x, values, marker + style, ms=4, color=colour, label=label)
+            ax.set_ylabel(label, color=colour)
+        axis.set_xlabel(xlabel)
+        axis.grid(alpha=0.3)
+    for r in rows[:: max(1, len(rows) // 8)]:
+        by_kl.annotate(f"{int(r['step'])}", (r["kl"], r.get("reward_model_score", np.nan)),
+                       fontsize=7, xytext=(3, 3), textcoords="offset points")  # fmt: skip
+    fig.suptitle(title, fontsize=10)
     _save(fig, path)
