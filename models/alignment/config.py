@@ -222,7 +222,8 @@ class PPOConfig(_Config):
     −β·KL_t plus the combined reward at the last completion token; GAE(γ, λ) advantages,
     whitened; ``epochs`` passes of ``minibatches`` optimiser steps with the clipped surrogate
     and the clipped value loss, stopped early when the approximate KL passes
-    ``approx_kl_limit``.
+    ``approx_kl_limit``. The learning rate is measured here, not TRL's 3e-5 (sized for large
+    models): on the tiny model 3e-5 moved the RM score by 0.07 in 60 steps, 3e-4 by 0.7.
     """
 
     rewards: dict[str, float] = Field(
@@ -265,7 +266,7 @@ class PPOConfig(_Config):
         default_factory=lambda: LMLoopConfig(
             steps=60,
             batch_size=32,
-            learning_rate=3e-5,
+            learning_rate=3e-4,
             warmup_steps=0,
             log_every=5,
             checkpoint_every=10,
@@ -289,7 +290,8 @@ class GRPOConfig(_Config):
     Per step: ``loop.batch_size`` prompts, ``group_size`` completions each; advantages
     (r − mean_group)/(std + ε) (``scale_rewards``); ``iterations`` optimiser passes over the
     batch with the clipped ratio (ε_low, ε_high) against the stored rollout log-probs and β·k3
-    to the reference. β = 0.04 is DeepSeekMath's value (TRL's default is 0, no reference).
+    to the reference. β = 0.04 is DeepSeekMath's value (TRL's default is 0, no reference);
+    the learning rate 2e-4 is measured on the tiny model.
     """
 
     rewards: dict[str, float] = Field(
