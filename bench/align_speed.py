@@ -37,7 +37,8 @@ pass), and |ours − TRL| ≤ 1e-5 for both losses.
     .venv/bin/python bench/align_speed.py [--quick] [--steps 30] [--repeats 7] [--threads 1]
                                           [--tasks reward dpo] [--keep DIR] [--trl-venv DIR]
 
-Always exits 0; a missed target prints a ``TARGET MISSED: ...`` line.
+Always exits 0; a missed target prints a ``TARGET MISSED: ...`` line. GRPO's completions/s
+against TRL's ``GRPOTrainer`` is ``bench/grpo_speed.py`` (same venv, same worker pattern).
 """
 
 from __future__ import annotations
