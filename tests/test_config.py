@@ -6,6 +6,7 @@ import tomllib
 
 import pytest
 
+from models.alignment.config import LMLoopConfig, PPOConfig
 from pipeline.cli import main
 from pipeline.config import (
     ConfigError,
@@ -123,7 +124,7 @@ def test_cli_reports_config_error_before_work(tmp_path, capsys):
 
 def test_a_partial_section_keeps_that_sections_own_defaults(tmp_path):
     """`[align.ppo.loop] threads = 2` changes the threads only: PPO's loop keeps its own
-    defaults (60 steps, learning rate 3e-5, batch 32), not the generic loop's (300, 1e-3, 16);
+    defaults (60 steps, batch 32, its learning rate), not the generic loop's (300, 16, 1e-3);
     an override behaves the same; a table of weights given by the user replaces the default
     table whole instead of being merged with it."""
     path = tmp_path / "c.toml"
@@ -136,5 +137,6 @@ def test_a_partial_section_keeps_that_sections_own_defaults(tmp_path):
         assert loop.model_dump(exclude={"threads"}) == getattr(default.align, kind).loop.model_dump(
             exclude={"threads"}
         )
-    assert (config.align.ppo.loop.steps, config.align.ppo.loop.learning_rate) == (60, 3e-5)
+    generic = LMLoopConfig(threads=2)
+    assert config.align.ppo.loop == PPOConfig().loop.model_copy(update={"threads": 2}) != generic
     assert config.align.grpo.rewards == {"verifier": 2.0}
