@@ -84,10 +84,9 @@ from align_speed import (  # noqa: E402
     HEADS,
     HIDDEN,
     LAYERS,
-    TRL_REQUIREMENTS,
-    TRL_VERSION,
+    ensure_trl_venv,
 )
-from peers import Worker, ensure_venv, fmt, table  # noqa: E402
+from peers import Worker, fmt, table  # noqa: E402
 
 MIN_RATIO = 1.5
 GROUP = 8  # completions per prompt (our group_size, TRL's num_generations)
@@ -624,14 +623,6 @@ def serve(args: argparse.Namespace) -> None:
 
 # ---- parent ----------------------------------------------------------------------------------
 WORKER_ENV = {"HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
-
-
-def ensure_trl_venv(venv: Path) -> tuple[Path, float | None]:
-    """The venv's python, after creating ``venv`` with TRL when it lacks it; install seconds.
-    torch is installed first and pinned by a constraint, so pip never replaces the local CPU
-    wheel with another build."""
-    torch, *rest = TRL_REQUIREMENTS
-    return ensure_venv(venv, rest, "trl", TRL_VERSION, torch, say=_say, expect="a minute or two")
 
 
 def bench(trl_python: Path | None, args, scratch: Path) -> dict[str, Any]:
