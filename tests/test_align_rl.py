@@ -359,3 +359,21 @@ def untimed(path: Path) -> list[dict]:
     """The metric lines without the wall-clock timings (the only values a resume changes)."""
     lines = [json.loads(line) for line in path.read_text().splitlines()]
     return [{k: v for k, v in line.items() if not k.startswith("timing/")} for line in lines]
+
+
+def test_dropout_is_off_in_rl_updates(tmp_path: Path):
+    """A checkpoint with dropout (attention_dropout 0.5): PPO's first pass over a fresh rollout
+    sees ratio π/π_old = 1 exactly as TRL's ``disable_dropout`` makes it, not dropout noise."""
+    torch.manual_seed(0)
+    config = LlamaConfig(**{**one_token_config().to_dict(), "attention_dropout": 0.5})
+    policy, tokenizer = LlamaForCausalLM(config), one_token_tokenizer()
+    value = LlamaForSequenceClassification(LlamaConfig(**{**config.to_dict(), "num_labels": 1}))
+    loop = LMLoopConfig(steps=1, batch_size=8, warmup_steps=0, log_every=1)
+    sampling = SamplingConfig(max_new_tokens=4, samples_per_prompt=1, batch_size=8)
+    ppo = PPOConfig(rewards={"r": 1.0}, epochs=1, sampling=sampling, loop=loop)
+    tasks = PromptSet(["q"] * 8, {"prompt_id": ["q"] * 8})
+    train_ppo(policy, value, copy.deepcopy(policy), tokenizer, tasks, {"r": one_token_reward},
+              {"r": 1.0}, ppo, tmp_path / "m.jsonl")  # fmt: skip
+    line = json.loads((tmp_path / "m.jsonl").read_text())
+    assert line["val/ratio"] == pytest.approx(1.0, abs=1e-5)
+    assert line["val/ratio_var"] == pytest.approx(0.0, abs=1e-8)

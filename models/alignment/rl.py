@@ -100,6 +100,7 @@ def rl_loop(
     before step 1, every ``eval_every`` steps and after the last; checkpoint ``trainable``,
     ``optimizer`` and ``state`` (JSON: the trainer's mutable scalars and the monitor table)."""
     keep_large_allocations()
+    trainable.eval()  # dropout off throughout (TRL's disable_dropout): π_old and πθ must agree
     with torch_threads(loop.threads):
         start, window, saved = (
             load_checkpoint(resume_dir, {"model": trainable}, {"optimizer": optimizer}, identity)
@@ -291,7 +292,6 @@ def train_grpo(
                 ref_logps = scorer(reference, rollout)[0]
         reference_s = time.perf_counter() - start
         start = time.perf_counter()
-        policy.train()
         totals: dict[str, float] = {}
         mask = rollout.completion_mask
         for _ in range(config.iterations):
@@ -475,7 +475,6 @@ def train_ppo(
         )
         advantages = whiten(advantages, mask)
         start = time.perf_counter()
-        trainable.train()
         stats, epochs_run = _ppo_epochs(
             trainable, optimizer, params, rollout, advantages, returns, old_values, config, step
         )
