@@ -168,7 +168,7 @@ class SamplingConfig(_Config):
 
 
 class RewardsConfig(_Config):
-    """``[align.rewards]``: the reward functions the RL trainers (PPO, GRPO) can combine.
+    """The reward functions the RL trainers (PPO, GRPO) can combine, and their parameters.
 
     Built in: ``reward_model`` (the Bradley–Terry model's gauged score), ``verifier`` (1 when
     the completion commits to the ``task.prompt`` answer, 0 otherwise, None without one),
@@ -215,8 +215,10 @@ def _rl_sampling() -> SamplingConfig:
 
 
 class PPOConfig(_Config):
-    """Stage ``train_ppo``: PPO-RLHF from the SFT reference (Ouyang et al. 2022; Huang et al.
-    2024 "The N+ implementation details of RLHF with PPO"; TRL ``PPOTrainer`` defaults).
+    """Stage ``train_ppo``: PPO-RLHF from the SFT reference, with a value model.
+
+    Ouyang et al. 2022; Huang et al. 2024 "The N+ implementation details of RLHF with PPO";
+    TRL ``PPOTrainer`` defaults.
 
     Per step: ``loop.batch_size`` prompts, one completion each; token rewards are
     −β·KL_t plus the combined reward at the last completion token; GAE(γ, λ) advantages,
@@ -284,8 +286,9 @@ class PPOConfig(_Config):
 
 
 class GRPOConfig(_Config):
-    """Stage ``train_grpo``: group relative policy optimisation (Shao et al. 2024,
-    DeepSeekMath §4; TRL ``GRPOTrainer``).
+    """Stage ``train_grpo``: group relative policy optimisation from the SFT reference.
+
+    Shao et al. 2024 (DeepSeekMath §4); TRL ``GRPOTrainer``.
 
     Per step: ``loop.batch_size`` prompts, ``group_size`` completions each; advantages
     (r − mean_group)/(std + ε) (``scale_rewards``); ``iterations`` optimiser passes over the
