@@ -140,3 +140,10 @@ def test_a_partial_section_keeps_that_sections_own_defaults(tmp_path):
     generic = LMLoopConfig(threads=2)
     assert config.align.ppo.loop == PPOConfig().loop.model_copy(update={"threads": 2}) != generic
     assert config.align.grpo.rewards == {"verifier": 2.0}
+
+
+def test_rl_reward_weights_name_known_functions_and_one_is_non_zero(tmp_path):
+    assert "unknown reward 'brevity'" in _error(tmp_path, "[align.grpo.rewards]\nbrevity = 1.0\n")
+    assert "no reward function has a non-zero weight" in _error(
+        tmp_path, "[align.ppo.rewards]\nreward_model = 0.0\n"
+    )

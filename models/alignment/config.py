@@ -353,6 +353,10 @@ class AlignConfig(_Config):
     def _check(self) -> AlignConfig:
         known = set(BUILTIN_REWARDS) | set(self.rewards.custom)
         for trainer in ("ppo", "grpo"):
+            if not any(getattr(self, trainer).rewards.values()):
+                raise ValueError(
+                    f"[align.{trainer}].rewards: no reward function has a non-zero weight"
+                )
             for name in getattr(self, trainer).rewards:
                 if name not in known:
                     raise ValueError(
