@@ -34,6 +34,9 @@ DEMO_KEY = "rlpipe-demo-key-not-for-production"
 
 DEMO_STEPS = 2000
 DEMO_LM_THREADS = 2  # the demo's stages run one at a time, so the LM trainers may use both cores
+# A short PPO: 30 of its 60 default steps already show the reward model's score rising while the
+# hidden true utility falls (the demo's point), at half the cost.
+DEMO_PPO_STEPS = 30
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -47,6 +50,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.config is None:
         overrides.update({f"align.{kind}.loop.threads": DEMO_LM_THREADS for kind in LM_KINDS})
         overrides["align.eval.threads"] = DEMO_LM_THREADS
+        overrides["align.ppo.loop.steps"] = DEMO_PPO_STEPS
     cfg = load(args, overrides)
     env = cfg.ingest.anonymise_key_env
     if cfg.ingest.anonymise and not os.environ.get(env):
