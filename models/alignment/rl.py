@@ -184,13 +184,25 @@ def encode_prompts(tokenizer: PreTrainedTokenizerBase, tasks: PromptSet) -> list
     return [encode_prompt(tokenizer, p) for p in tasks.prompts]
 
 
-def completion_stats(rollout: Rollout) -> dict[str, float]:
+def rollout_metrics(
+    scored, rollout: Rollout, reward_s: float, reference_s: float, update_s: float
+) -> dict[str, float]:
+    """What both trainers log of a step's rollout: each reward function's mean, completion
+    lengths (and the share cut at the budget), and where the step's time went."""
     lengths = rollout.lengths.float()
     return {
+        **{
+            f"rewards/{name}/mean": float(np.nanmean(v)) if np.isfinite(v).any() else 0.0
+            for name, v in scored.per_function.items()
+        },
         "completions/mean_length": float(lengths.mean()),
         "completions/min_length": float(lengths.min()),
         "completions/max_length": float(lengths.max()),
         "completions/clipped_ratio": 1.0 - float(np.mean(rollout.finished)),
+        "timing/generation_s": rollout.seconds,
+        "timing/reward_s": reward_s,
+        "timing/reference_s": reference_s,
+        "timing/update_s": update_s,
     }
 
 
@@ -335,15 +347,7 @@ def train_grpo(
             "reward": float(np.nanmean(scored.total)) if np.isfinite(scored.total).any() else 0.0,
             "reward_std": float(group_std.mean()),
             "frac_reward_zero_std": float((group_std < 1e-8).float().mean()),
-            **{
-                f"rewards/{name}/mean": float(np.nanmean(v)) if np.isfinite(v).any() else 0.0
-                for name, v in scored.per_function.items()
-            },
-            **completion_stats(rollout),
-            "timing/generation_s": rollout.seconds,
-            "timing/reward_s": reward_s,
-            "timing/reference_s": reference_s,
-            "timing/update_s": update_s,
+            **rollout_metrics(scored, rollout, reward_s, reference_s, update_s),
         }
         return metrics
 
@@ -495,15 +499,7 @@ def train_ppo(
             "val/explained_variance": explained_variance(old_values, returns, mask),
             "val/num_eos_tokens": float(np.sum(rollout.finished)),
             "policy/epochs": float(epochs_run),
-            **{
-                f"rewards/{name}/mean": float(np.nanmean(v)) if np.isfinite(v).any() else 0.0
-                for name, v in scored.per_function.items()
-            },
-            **completion_stats(rollout),
-            "timing/generation_s": rollout.seconds,
-            "timing/reward_s": reward_s,
-            "timing/reference_s": reference_s,
-            "timing/update_s": update_s,
+            **rollout_metrics(scored, rollout, reward_s, reference_s, update_s),
         }
 
     identity = {"trainer": "ppo", **config.model_dump(mode="json"), "weights": weights}
