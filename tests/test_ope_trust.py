@@ -17,10 +17,16 @@ from evals.ope.diagnostics import (
 )
 from evals.ope.evaluate import ends_at_cut_off, evaluate_target
 from evals.ope.fqe import FQEResult
-from evals.ope.intervals import Interval, tuned_dr_interval
+from evals.ope.intervals import (
+    Interval,
+    ReturnBoundError,
+    truncated_is_lower_bound,
+    tuned_dr_interval,
+)
 from models.offline.data import ActionSpace, Transitions
 from models.offline.replay import ObsNormaliser
-from pipeline.stages.ope import metric_records
+from pipeline.config import ConfigError
+from pipeline.stages.ope import metric_records, stated_bounds_checked
 
 N_ACTIONS = 3
 GAMMA = 0.9
@@ -298,3 +304,76 @@ def test_dm_with_a_wrong_fixed_model_misses_the_truth_and_its_record_says_so(mon
         "base",
     )
     assert decision.verdict == "inconclusive" and "not reliable" in decision.reasons[0]
+
+
+# ---- a lower bound that holds at any ESS -----------------------------------------------------
+
+
+def test_is_lower_bound_holds_at_tiny_ess_where_the_bootstrap_interval_does_not():
+    """A deterministic target over 3 uniform actions and 5 steps keeps weight 3⁵ = 243 in 1 of
+    243 sessions: about 1.2 of 300. Rewards are −1 or 0 (a cost), so J = −0.5·Σγ^t < 0, and a
+    draw with no matching session has IS = 0 with a zero-width bootstrap interval above the
+    truth (about e^−1.2 ≈ 30% of draws). The bound on w·(G − G_lo) with G_lo = −Σγ^t
+    stays at or below J in at least 95% of draws."""
+    horizon, n, draws = 5, 300, 400
+    discounts = GAMMA ** np.arange(horizon)
+    g_lo, truth = -discounts.sum(), -0.5 * discounts.sum()
+    rng = np.random.default_rng(11)
+    bound_misses = interval_misses = 0
+    for _ in range(draws):
+        matched = (rng.integers(N_ACTIONS, size=(n, horizon)) == 0).all(axis=1)
+        weights = np.where(matched, float(N_ACTIONS**horizon), 0.0)
+        returns = -(rng.random((n, horizon)) < 0.5).astype(float) @ discounts
+        choose = rng.random(n) < 0.2
+        bound = truncated_is_lower_bound(weights, returns, g_lo, 0.95, choose)
+        assert g_lo <= bound
+        bound_misses += bound > truth
+        x = weights * returns
+        interval_misses += x.mean() - 1.96 * x.std(ddof=1) / np.sqrt(n) > truth
+    assert bound_misses / draws <= 0.05
+    assert interval_misses / draws >= 0.2
+
+
+def test_is_lower_bound_is_close_on_policy_and_refuses_a_false_stated_bound():
+    """On-policy (every weight 1) over 2,000 sessions the bound sits a little below the mean
+    return; a stated G_lo above some return is refused, and too few sessions on either side of
+    the split give the trivial bound G_lo."""
+    rng = np.random.default_rng(5)
+    returns = rng.uniform(-1.0, 1.0, 2000)  # J = 0
+    choose = rng.random(2000) < 0.2
+    bound = truncated_is_lower_bound(np.ones(2000), returns, -1.0, 0.95, choose)
+    assert -0.15 < bound < returns[~choose].mean()
+    with pytest.raises(ReturnBoundError, match="below the stated lower bound -0.5"):
+        truncated_is_lower_bound(np.ones(2000), returns, -0.5, 0.95, choose)
+    one = np.zeros(2000, bool)
+    one[0] = True
+    assert truncated_is_lower_bound(np.ones(2000), returns, -1.0, 0.95, one) == -1.0
+
+
+def test_the_is_record_carries_the_lower_bound_when_returns_are_bounded(monkeypatch):
+    """The tiny-ESS target of the chain (rewards 1 per step, so G ≥ 0 is a true bound and
+    J = Σ_{t<6} γ^t): the IS record is unreliable, yet carries a lower bound below J at 95%;
+    without a stated bound the record has none, and a false one is a config error."""
+    data = chain(2000, 6, seed=3)
+    fit, _ = exact_fqe(6)
+    monkeypatch.setattr(evaluate_module, "fit_fqe", fit)
+    monkeypatch.setattr(evaluate_module, "fit_state_ratio", unit_state_ratio)
+    config = CONFIG.model_copy(update={"time_limit_is_terminal": True, "return_lower_bound": 0.0})
+    target, rows = Policy([1.0, 0.0, 0.0]), np.ones(len(data), bool)
+    result = evaluate_target(target, data, rows, config)
+    records = {r["method"].split("+")[0]: r for r in metric_records("greedy", "fp", result, 0.95)}
+    truth = (1 - GAMMA**6) / (1 - GAMMA)
+    assert records["is"]["reliable"] is False
+    assert 0.0 <= records["is"]["lower_bound"] <= truth
+    assert records["is"]["lower_bound_confidence"] == 0.95
+    assert records["is"]["lower_bound_method"] == "is+truncated_empirical_bernstein"
+    assert all("lower_bound" not in r for m, r in records.items() if m != "is")
+    plain = evaluate_target(target, data, rows, CONFIG.model_copy(update={"workers": 1}))
+    assert "lower_bound" not in plain.estimates["is"]
+    too_high = config.model_copy(update={"return_lower_bound": 5.0})
+    with pytest.raises(ConfigError, match=r"\[ope\].return_lower_bound = 5.0: an episode's"):
+        list(stated_bounds_checked(iter_evaluations(target, data, rows, too_high), too_high))
+
+
+def iter_evaluations(target, data, rows, config):
+    yield evaluate_target(target, data, rows, config)

@@ -143,6 +143,14 @@ class OPEConfig(BaseModel):
         "decisions); leave it false when the cut is a time limit of a longer task, whose value "
         "DM/DR/WDR/MDR complete with V̂(s′).",
     )
+    return_lower_bound: float | None = Field(
+        None,
+        description="A stated lower bound of every episode's discounted return (for example "
+        "the smallest per-step reward times Σγ^t over the longest session). When set, the IS "
+        "record also carries `lower_bound`: a one-sided high-confidence bound at `level` "
+        "(Thomas et al. 2015) that needs no weight bound and holds at any ESS, where the "
+        "bootstrap interval does not.",
+    )
     fqe: FQEConfig = Field(default_factory=FQEConfig)
     state_ratio: StateRatioConfig = Field(default_factory=StateRatioConfig)
     trust: TrustConfig = Field(default_factory=TrustConfig)

@@ -35,6 +35,7 @@ from evals.ope.estimators import (
     is_estimate,
     marginal_dr_estimate,
     pdis_estimate,
+    returns,
     tuned_dr_estimate,
     wdr_estimate,
     wis_estimate,
@@ -46,6 +47,7 @@ from evals.ope.intervals import (
     bootstrap_values,
     normal_interval,
     percentile_interval,
+    truncated_is_lower_bound,
     tuned_dr_interval,
 )
 from evals.ope.marginal import StateRatioModel, fit_state_ratio, step_positions
@@ -54,6 +56,8 @@ from models.offline.replay import to_unit_box
 
 PROB_FLOOR = 1e-12
 FQE_STOPPING_FRACTION = 0.1
+THRESHOLD_FRACTION = 0.2  # episodes that choose the truncation of the IS lower bound
+LOWER_BOUND_METHOD = "is+truncated_empirical_bernstein"
 
 
 ESTIMATORS = ("dm", "is", "wis", "pdis", "wpdis", "dr", "wdr", "dr_tuned", "mdr")
@@ -314,6 +318,9 @@ def evaluate_target(
     # clipping caps path weights; MDR has none, and its per-step ratios must stay unclipped
     computed["mdr"] = marginal_dr_estimate(unclipped, config.fqe.gamma)
     estimates, per_episode = estimate_summaries(computed, diagnostics, config)
+    if config.return_lower_bound is not None:
+        first = np.flatnonzero(np.r_[True, test.episode[1:] != test.episode[:-1]])
+        estimates["is"].update(is_lower_bound(ep, episode_keys(test)[first], config))
     components, component_per_episode = {}, {}
     if component_rewards:
         names = list(component_rewards)
@@ -359,6 +366,25 @@ def evaluate_target(
         components,
         component_per_episode,
     )
+
+
+def is_lower_bound(ep: Episodes, keys: np.ndarray, config: OPEConfig) -> dict[str, Any]:
+    """The IS record's high-confidence lower bound (``truncated_is_lower_bound``): a hashed
+    fifth of the episodes (``keys``: one identity per episode of ``ep``) chooses the
+    truncation, the rest bound the value, one-sided at ``config.level``."""
+    choose = unit_hash(keys, "ope-lower-bound") < THRESHOLD_FRACTION
+    bound = truncated_is_lower_bound(
+        ep.cumulative_weights()[:, -1],
+        returns(ep, config.fqe.gamma),
+        config.return_lower_bound,
+        config.level,
+        choose,
+    )
+    return {
+        "lower_bound": bound,
+        "lower_bound_confidence": config.level,
+        "lower_bound_method": LOWER_BOUND_METHOD,
+    }
 
 
 def estimate_summaries(

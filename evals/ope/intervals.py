@@ -21,6 +21,10 @@ CHUNK_ELEMENTS = 1 << 22  # resampled indices held in memory at once (B_chunk ×
 GATHER_MAX_COLUMNS = 4  # above this many varying columns, counts × columns is faster
 
 
+class ReturnBoundError(ValueError):
+    """A stated bound of the returns does not hold for the data."""
+
+
 @dataclass(frozen=True)
 class Interval:
     low: float
@@ -173,6 +177,40 @@ def best_truncation(values: np.ndarray, delta: float, n_final: int) -> float:
         )
 
     return float(max(candidates, key=predicted))
+
+
+def truncated_is_lower_bound(
+    weights: np.ndarray,
+    returns: np.ndarray,
+    return_low: float,
+    confidence: float,
+    choose: np.ndarray,
+) -> float:
+    """High-confidence lower bound on J(π) by trajectory importance sampling (Thomas,
+    Theocharous & Ghavamzadeh 2015, "High confidence off-policy evaluation"):
+
+        X_i = w_i·(G_i − G_lo) ≥ 0,   E_μ[X] ≤ J(π) − G_lo   (equality under full support),
+
+    so G_lo + ``truncated_lower_bound`` of the X outside ``choose`` (episode mask [n]), its
+    threshold c chosen on the X inside it, holds with probability ≥ ``confidence``. It needs a
+    stated lower bound G_lo of every discounted return and no bound on the weights, and stays
+    valid at any effective sample size (a support gap only makes it more conservative). It is
+    never below the trivial bound G_lo (E[X] ≥ 0), which is what fewer than two episodes on
+    either side of the split give.
+    """
+    weights, returns = np.asarray(weights, np.float64), np.asarray(returns, np.float64)
+    if returns.min(initial=np.inf) < return_low:
+        raise ReturnBoundError(
+            f"an episode's discounted return {returns.min():.6g} is below the stated lower "
+            f"bound {return_low:.6g}: the bound must hold for every episode"
+        )
+    x = weights * (returns - return_low)
+    delta = 1.0 - confidence
+    pre, post = x[choose], x[~choose]
+    if len(pre) < 2 or len(post) < 2:
+        return float(return_low)
+    threshold = best_truncation(pre, delta, len(post))
+    return float(return_low + max(0.0, truncated_lower_bound(post, delta, threshold)))
 
 
 def _check_range(values: np.ndarray, low: float, high: float) -> None:

@@ -41,17 +41,19 @@ from evals.ope.evaluate import (
     estimate_summaries,
     evaluate_target,
 )
+from evals.ope.intervals import ReturnBoundError
 from evals.report.plots import estimates_plot, reliability_plot, weights_plot
 from models.offline.config import BCConfig, LoopConfig
 from models.offline.data import Transitions
 from models.offline.policy import OfflinePolicy
 from models.offline.train import fit
-from pipeline.config import PipelineConfig
+from pipeline.config import ConfigError, PipelineConfig
 from pipeline.io.pool import ordered_map
 from pipeline.runner import Stage, StageContext
 from pipeline.stages.offline import ALGORITHMS, stage_name
 from pipeline.transitions import COMPONENT_PREFIX, SLICE_PREFIX, load_transitions
 
+LOWER_BOUND_FIELDS = ("lower_bound", "lower_bound_confidence", "lower_bound_method")
 REPORT_ESTIMATORS = ("dm", "wis", "dr", "wdr", "dr_tuned", "mdr")
 EVALUATION_SPLITS = ("validation", "test")
 INTERVAL_TEXT = {
@@ -124,6 +126,7 @@ def value_records(
                 "n": est["n"],
                 "reliable": est["reliable"],
                 "reason": est["reason"],
+                **{k: est[k] for k in LOWER_BOUND_FIELDS if k in est},
                 "slice": {},
                 "higher_is_better": True,
                 "policy": fingerprint,
@@ -311,6 +314,21 @@ def write_report(
             f"| {target} | " + " | ".join(cells) + f" | {diag['ess']:.0f}/{diag['episodes']} | "
             f"{len(r['warnings'])} |"
         )
+    bounds = {t: r["estimates"]["is"] for t, r in results.items()}
+    if any("lower_bound" in e for e in bounds.values()):
+        lines += [
+            "",
+            "High-confidence lower bounds (IS of returns shifted by the stated lower bound, "
+            "truncated weights, empirical Bernstein; Thomas et al. 2015). They hold at any "
+            "ESS, so they stand where the IS family's intervals are marked unreliable:",
+            "",
+            *(
+                f"- {t}: J ≥ {e['lower_bound']:+.3f} with confidence "
+                f"{e['lower_bound_confidence']:.0%}"
+                for t, e in bounds.items()
+                if "lower_bound" in e
+            ),
+        ]
     lines += [
         "",
         "\\* `reliable = false` in the metric record: the estimator's own diagnostics (ESS, "
@@ -393,6 +411,16 @@ def evaluate_targets(
             pool.join()
 
 
+def stated_bounds_checked(
+    evaluations: Iterator[PolicyEvaluation], config: OPEConfig
+) -> Iterator[PolicyEvaluation]:
+    """``evaluations``, with a stated return bound the data breaks turned into a config error."""
+    try:
+        yield from evaluations
+    except ReturnBoundError as exc:
+        raise ConfigError(f"[ope].return_lower_bound = {config.return_lower_bound}: {exc}") from exc
+
+
 def run_ope(
     dataset_dir: Path,
     action_space: dict[str, Any],
@@ -436,7 +464,9 @@ def run_ope(
     silent = spec.get("silent_action")
     (out / "per_unit").mkdir(parents=True, exist_ok=True)
     records, results, evaluations = [], {}, {}
-    evaluated = evaluate_targets(targets, data, evaluate, config, behaviour, components or None)
+    evaluated = stated_bounds_checked(
+        evaluate_targets(targets, data, evaluate, config, behaviour, components or None), config
+    )
     for (name, (policy, fingerprint)), evaluation in zip(targets.items(), evaluated, strict=True):
         evaluations[name] = evaluation
         records += metric_records(name, fingerprint, evaluation, config.level, directions)
