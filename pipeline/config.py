@@ -18,10 +18,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from evals.ope.config import OPEConfig
 from models.alignment.config import AlignConfig
 from models.offline.config import Algorithm, BCConfig, CQLConfig, IQLConfig, LoopConfig
-from pipeline.errors import ExpectedError
+from pipeline.errors import UsageError
 
 
-class ConfigError(ExpectedError, ValueError):
+class ConfigError(UsageError):
     """A configuration file or value that cannot be used; the message says where and why."""
 
 

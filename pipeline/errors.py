@@ -14,3 +14,7 @@ class ExpectedError(Exception):
 
 class TrainingFailed(ExpectedError, RuntimeError):
     """Training stopped on purpose (a diverging loss); the message says where and what to try."""
+
+
+class UsageError(ExpectedError, ValueError):
+    """Bad arguments or configuration (exit 2): an unknown stage, a key that cannot be used."""

@@ -9,6 +9,7 @@ so a killed run leaves no partial artifact and the next run resumes at the first
 from __future__ import annotations
 
 import hashlib
+import json
 import secrets
 import sys
 import time
@@ -20,7 +21,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from pipeline.artifacts import ArtifactStore, canonical_json, fingerprint
-from pipeline.errors import ExpectedError
+from pipeline.errors import ExpectedError, UsageError
 from pipeline.version import code_version as current_code_version
 
 Status = Literal["completed", "skipped", "failed", "not_run"]
@@ -95,6 +96,43 @@ class StageFailed(RuntimeError):
         self.record = record
 
 
+class UnknownStage(UsageError):
+    """A stage named on the command line is not in the DAG (or not among the run's stages)."""
+
+
+class MissingArtifact(ExpectedError, FileNotFoundError):
+    """A stage run alone needs an upstream artifact that is not published."""
+
+
+@dataclass(frozen=True)
+class PlanEntry:
+    """One line of a dry run: the stage, its fingerprint, whether its artifact exists, the
+    fingerprint it is compared with (its artifact of the last run), and why it would run."""
+
+    stage: Stage
+    fingerprint: str
+    exists: bool
+    previous: str | None
+    reasons: tuple[str, ...]
+
+
+def changed_keys(old: Any, new: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """``(dotted key, old, new)`` for every leaf that differs between two JSON-like trees;
+    a key present on one side only shows as missing (None) on the other."""
+    if isinstance(old, Mapping) and isinstance(new, Mapping):
+        out = []
+        for key in sorted(set(old) | set(new), key=str):
+            path = f"{prefix}.{key}" if prefix else str(key)
+            out += changed_keys(old.get(key), new.get(key), path)
+        return out
+    return [] if old == new else [(prefix, old, new)]
+
+
+def _shown(value: Any) -> str:
+    text = json.dumps(value, sort_keys=True, default=str)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 def _print_to_stderr(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
@@ -165,7 +203,7 @@ class Runner:
         """Targets plus dependencies, inputs first; ValueError naming unknown stages or a cycle."""
         unknown = [name for name in targets if name not in self.stages]
         if unknown:
-            raise ValueError(
+            raise UnknownStage(
                 f"unknown stage(s): {', '.join(unknown)}; known: {', '.join(self.stages)}"
             )
         ordered: list[Stage] = []
@@ -226,21 +264,113 @@ class Runner:
             for stage in order
         ]
 
+    def explain(self, targets: Sequence[str] | None = None) -> list[PlanEntry]:
+        """Dry run with reasons: for each stage in execution order, whether its artifact exists
+        and, if not, why its fingerprint differs from the artifact it had in the last run that
+        had it (which config keys, inputs, seed or code version changed)."""
+        order = self._order(list(targets) if targets is not None else list(self.stages))
+        fingerprints = self._fingerprints(order)
+        entries = []
+        for stage in order:
+            fp = fingerprints[stage.name]
+            if self.store.exists(stage.name, fp):
+                entries.append(PlanEntry(stage, fp, True, None, ()))
+                continue
+            previous = self._previous_fingerprint(stage.name)
+            if previous is None:
+                entries.append(PlanEntry(stage, fp, False, None, ("no earlier artifact",)))
+                continue
+            manifest = self.store.read_manifest(stage.name, previous)
+            entries.append(
+                PlanEntry(stage, fp, False, previous, self._reasons(stage, manifest, fingerprints))
+            )
+        return entries
+
+    def _previous_fingerprint(self, stage: str) -> str | None:
+        """The stage's artifact in the newest run record that has a published one for it; else
+        its most recently published artifact; None when it has none."""
+        runs = sorted(self.store.runs_dir.glob("*.json")) if self.store.runs_dir.is_dir() else []
+        for path in reversed(runs):
+            try:
+                record = json.loads(path.read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue
+            for result in record.get("stages", []):
+                fp = result.get("fingerprint", "")
+                if (
+                    result.get("name") == stage
+                    and result.get("status") in ("completed", "skipped")
+                    and self.store.exists(stage, fp)
+                ):
+                    return fp
+        published = [fp for _, fp in self.store.list(stage)]
+        if not published:
+            return None
+        return max(
+            published, key=lambda fp: (self.store.path(stage, fp) / "manifest.json").stat().st_mtime
+        )
+
+    def _reasons(
+        self, stage: Stage, manifest: Mapping[str, Any], fingerprints: Mapping[str, str]
+    ) -> tuple[str, ...]:
+        section = json.loads(canonical_json(self._section(stage)))
+        names = (stage.section,) if isinstance(stage.section, str) else stage.section
+        old_section = manifest.get("config", {})
+        if isinstance(stage.section, str):
+            section, old_section = {stage.section: section}, {stage.section: old_section}
+        reasons = [
+            f"config {key}: {_shown(old)} -> {_shown(new)}"
+            for key, old, new in changed_keys(old_section, section)
+            if key.split(".", 1)[0] in names
+        ]
+        old_inputs = manifest.get("inputs", {})
+        reasons += [
+            f"input {name} changed"
+            for name in stage.inputs
+            if old_inputs.get(name) != fingerprints[name]
+        ]
+        if stage.external_inputs is not None:
+            old_external = manifest.get("external_inputs")
+            new_external = stage.external_inputs(self._section(stage))
+            if old_external is None:
+                reasons.append("external input files unknown to the earlier artifact")
+            else:
+                reasons += [
+                    f"external input {key} changed"
+                    for key in sorted(set(old_external) | set(new_external))
+                    if old_external.get(key) != new_external.get(key)
+                ]
+        if manifest.get("seed") != self.seed:
+            reasons.append(f"seed: {manifest.get('seed')} -> {self.seed}")
+        if manifest.get("code_version") != self.code_version:
+            reasons.append(f"code version: {manifest.get('code_version')} -> {self.code_version}")
+        return tuple(reasons) or ("fingerprint changed (no recorded difference)",)
+
     def run(
         self,
         targets: Sequence[str] | None = None,
         force: bool = False,
         *,
         raise_on_failure: bool = False,
+        only: str | None = None,
+        start: str | None = None,
     ) -> RunRecord:
         """Run ``targets`` (default: all stages) and their dependencies; write and return a record.
 
         Stops at the first failure; later stages are marked ``not_run``. ``force`` re-runs stages
-        whose artifact exists and replaces it. With ``raise_on_failure`` a failure raises
-        ``StageFailed`` (after the record is written) instead of only being recorded.
+        whose artifact exists and replaces it. ``only`` runs that one stage on the published
+        artifacts of its inputs (nothing upstream runs); ``start`` re-runs that stage and every
+        stage downstream of it (replacing their artifacts) on the published artifacts upstream.
+        A missing upstream artifact is a :class:`~pipeline.errors.ExpectedError` naming it.
+        With ``raise_on_failure`` a failure raises ``StageFailed`` (after the record is
+        written) instead of only being recorded.
         """
         order = self._order(list(targets) if targets is not None else list(self.stages))
         fingerprints = self._fingerprints(order)
+        selected = self._selected(order, only, start)
+        self._require_inputs(order, fingerprints, selected, only or start)
+        if start is not None:
+            force = True
         started = _utc_now()
         run_id = f"{started.strftime('%Y%m%dT%H%M%S')}-{secrets.token_hex(3)}"
         results: list[StageResult] = []
@@ -248,6 +378,11 @@ class Runner:
         for stage in order:
             fp = fingerprints[stage.name]
             path = str(self.store.path(stage.name, fp))
+            if stage.name not in selected:
+                published = self.store.exists(stage.name, fp)
+                status: Status = "skipped" if published else "not_run"
+                results.append(StageResult(stage.name, fp, status, 0.0, path))
+                continue
             if failed:
                 results.append(StageResult(stage.name, fp, "not_run", 0.0, path))
                 continue
@@ -270,6 +405,49 @@ class Runner:
             raise StageFailed(record)
         return record
 
+    def _selected(self, order: Sequence[Stage], only: str | None, start: str | None) -> set[str]:
+        """The stages of ``order`` this run may execute (see :meth:`run`)."""
+        if only is not None and start is not None:
+            raise ValueError("give only one of 'only' and 'start'")
+        names = [stage.name for stage in order]
+        chosen = only if only is not None else start
+        if chosen is None:
+            return set(names)
+        if chosen not in self.stages:
+            raise UnknownStage(f"unknown stage {chosen!r}; known: {', '.join(self.stages)}")
+        if chosen not in names:
+            raise UnknownStage(
+                f"stage {chosen!r} is not among the stages to run ({', '.join(names)})"
+            )
+        if only is not None:
+            return {only}
+        downstream = {start}
+        for stage in order:
+            if any(name in downstream for name in stage.inputs):
+                downstream.add(stage.name)
+        return downstream
+
+    def _require_inputs(
+        self,
+        order: Sequence[Stage],
+        fingerprints: Mapping[str, str],
+        selected: set[str],
+        chosen: str | None,
+    ) -> None:
+        """Every stage upstream of ``selected`` that will not run must be published."""
+        needed = {name for stage in order if stage.name in selected for name in stage.inputs}
+        for stage in reversed(order):
+            if stage.name in needed:
+                needed.update(stage.inputs)
+        for stage in order:
+            fp = fingerprints[stage.name]
+            if stage.name in needed - selected and not self.store.exists(stage.name, fp):
+                raise MissingArtifact(
+                    f"stage {chosen} needs the {stage.name} artifact "
+                    f"{self.store.path(stage.name, fp)}, which is not published: run "
+                    f"{stage.name} first (without --only/--from)"
+                )
+
     def _run_stage(
         self, stage: Stage, fingerprints: Mapping[str, str], replace: bool
     ) -> StageResult:
@@ -283,6 +461,8 @@ class Runner:
             "inputs": {name: fingerprints[name] for name in stage.inputs},
             "seed": self.seed,
         }
+        if stage.external_inputs is not None:
+            manifest["external_inputs"] = stage.external_inputs(section)
         start = time.perf_counter()
         try:
             input_manifests = {

@@ -113,10 +113,21 @@ def test_run_then_rerun_skips(tmp_path, capsys):
     assert main(["run", "--config", str(config)]) == 0
     capsys.readouterr()
     assert main(["run", "--config", str(config), "--dry-run"]) == 0
-    assert "exists, would skip" in capsys.readouterr().out
+    plan = capsys.readouterr().out.splitlines()
+    assert len(plan) == 14 and all(line.endswith("up to date") for line in plan)
     assert main(["run", "--config", str(config)]) == 0
     records = sorted((tmp_path / "store" / "runs").glob("*.json"))
     assert len(records) == 2
+    changed = tmp_path / "changed.toml"
+    changed.write_text(config.read_text().replace("resamples = 50", "resamples = 60"))
+    assert main(["run", "--config", str(changed), "--dry-run"]) == 0
+    plan = dict(line.split(None, 1) for line in capsys.readouterr().out.splitlines())
+    assert plan["ope"].split(": ", 1)[1] == "config ope.resamples: 50 -> 60"
+    assert plan["gate"].split(": ", 1)[1] == "input ope changed"
+    downstream = ("ope", "gate")
+    assert all(v.endswith("up to date") for k, v in plan.items() if k not in downstream)
+    assert main(["run", "--config", str(changed), "--only", "gate"]) == 1
+    assert "stage gate needs the ope artifact" in capsys.readouterr().err
     statuses = [json.loads(p.read_text())["stages"][0]["status"] for p in records]
     assert sorted(statuses) == ["completed", "skipped"]
     artifact = next((tmp_path / "store" / "simulate").iterdir())

@@ -64,7 +64,7 @@ def test_pipeline_stage_writes_a_loadable_policy_and_is_skipped_when_rerun(store
     assert not list((store / "store" / ".staging").glob("*.resume"))
     assert main(["run", "--config", str(config), "train_cql", "--dry-run"]) == 0
     plan = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()}
-    assert "exists, would skip" in plan["train_cql"]
+    assert plan["train_cql"].endswith("up to date")
 
 
 def test_train_offline_on_an_ingest_artifact_into_a_directory(store, tmp_path, capsys):

@@ -17,7 +17,7 @@ import pytest
 from pydantic import BaseModel
 
 from pipeline.artifacts import ArtifactStore
-from pipeline.runner import Runner, Stage, StageContext, StageFailed
+from pipeline.runner import MissingArtifact, Runner, Stage, StageContext, StageFailed, UnknownStage
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SLOW_RUN = REPO_ROOT / "tests" / "_artifact_helpers" / "slow_run.py"
@@ -157,6 +157,85 @@ def test_force_reruns_existing_stages_with_the_same_result(tmp_path):
     assert fingerprints(forced) == fingerprints(first)
     assert pipe.calls == {"a": 2, "b": 2}
     assert ArtifactStore(tmp_path).list() == sorted(fingerprints(first).items())
+
+
+class Wide(Pipeline):
+    """a → b → c, and d on its own (it reads the seed only)."""
+
+    def c(self, ctx: StageContext) -> None:
+        self.calls["c"] += 1
+        (ctx.out / "c.txt").write_text((ctx.inputs["b"] / "b.txt").read_text() + "!")
+
+    def d(self, ctx: StageContext) -> None:
+        self.calls["d"] += 1
+        (ctx.out / "d.txt").write_text(str(ctx.seed))
+
+    def runner(self, root: Path, config: Config | None = None, **kwargs) -> Runner:
+        kwargs.setdefault("code_version", "0.1.0+test")
+        return super().runner(root, config, **kwargs)
+
+    def stages(self) -> list[Stage]:
+        return [
+            *super().stages(),
+            Stage("c", "b", ("b",), self.c),
+            Stage("d", "a", (), self.d),
+        ]
+
+
+def plan_lines(runner: Runner) -> dict[str, tuple[bool, tuple[str, ...]]]:
+    return {e.stage.name: (e.exists, e.reasons) for e in runner.explain()}
+
+
+def test_dry_run_names_the_changed_key_and_only_the_stages_downstream_of_it(tmp_path):
+    pipe = Wide()
+    pipe.runner(tmp_path).run()
+    assert plan_lines(pipe.runner(tmp_path)) == {n: (True, ()) for n in "abcd"}
+    changed = pipe.runner(tmp_path, Config(b=BSection(offset=5)))
+    assert plan_lines(changed) == {
+        "a": (True, ()),
+        "b": (False, ("config b.offset: 1 -> 5",)),
+        "c": (False, ("config b.offset: 1 -> 5", "input b changed")),
+        "d": (True, ()),
+    }
+    reseeded = plan_lines(pipe.runner(tmp_path, Config(seed=8), code_version="0.1.0+other"))
+    assert reseeded["a"] == (False, ("seed: 7 -> 8", "code version: 0.1.0+test -> 0.1.0+other"))
+    assert reseeded["b"][1][0] == "input a changed"
+    assert plan_lines(pipe.runner(tmp_path / "empty"))["a"] == (False, ("no earlier artifact",))
+    assert pipe.calls == {n: 1 for n in "abcd"}
+
+
+def test_dry_run_compares_with_the_last_run_not_an_older_artifact(tmp_path):
+    pipe = Wide()
+    pipe.runner(tmp_path).run()
+    pipe.runner(tmp_path, Config(b=BSection(offset=5))).run()
+    back = pipe.runner(tmp_path, Config(b=BSection(offset=9)))
+    assert plan_lines(back)["b"] == (False, ("config b.offset: 5 -> 9",))
+
+
+def test_only_runs_one_stage_on_published_inputs_and_names_a_missing_one(tmp_path):
+    pipe = Wide()
+    with pytest.raises(MissingArtifact, match=r"stage c needs the a artifact .*run a first"):
+        pipe.runner(tmp_path).run(only="c")
+    assert pipe.calls == {}
+    pipe.runner(tmp_path).run(["b"])
+    record = pipe.runner(tmp_path).run(only="c")
+    assert statuses(record) == {"a": "skipped", "b": "skipped", "c": "completed", "d": "not_run"}
+    assert pipe.calls == {"a": 1, "b": 1, "c": 1}
+    with pytest.raises(UnknownStage, match="unknown stage 'e'"):
+        pipe.runner(tmp_path).run(only="e")
+    with pytest.raises(UnknownStage, match="stage 'd' is not among the stages to run"):
+        pipe.runner(tmp_path).run(["c"], only="d")
+
+
+def test_from_reruns_the_stage_and_everything_downstream_with_identical_artifacts(tmp_path):
+    pipe = Wide()
+    first = pipe.runner(tmp_path).run()
+    before = {name: tree_sha256(Path(r.path)) for name, r in zip("abcd", first.stages)}
+    record = pipe.runner(tmp_path).run(start="b")
+    assert statuses(record) == {"a": "skipped", "b": "completed", "c": "completed", "d": "skipped"}
+    assert pipe.calls == {"a": 1, "b": 2, "c": 2, "d": 1}
+    assert fingerprints(record) == fingerprints(first)
+    assert {name: tree_sha256(Path(r.path)) for name, r in zip("abcd", record.stages)} == before
 
 
 def test_unknown_target_is_named(tmp_path):

@@ -13,8 +13,7 @@ from collections.abc import Sequence
 
 from pipeline.cli import align, data, gate, ope, run, train
 from pipeline.cli.common import EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED
-from pipeline.config import ConfigError
-from pipeline.errors import ExpectedError
+from pipeline.errors import ExpectedError, UsageError
 
 __all__ = ["EXIT_CONFIG", "EXIT_FAILED", "EXIT_INTERRUPTED", "build_parser", "main"]
 
@@ -55,7 +54,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             traceback.print_exc()
         print(f"rlpipe: {exc}", file=sys.stderr)
-        return EXIT_CONFIG if isinstance(exc, ConfigError) else EXIT_FAILED
+        return EXIT_CONFIG if isinstance(exc, UsageError) else EXIT_FAILED
     except KeyboardInterrupt:
         if args.debug:
             traceback.print_exc()

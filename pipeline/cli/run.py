@@ -15,18 +15,31 @@ from pipeline.cli.data import print_ingest_summary, print_simulation_summary
 from pipeline.cli.gate import print_gate_summary
 from pipeline.cli.ope import print_ope_summary, print_policy_truth
 from pipeline.cli.train import print_training_summary
+from pipeline.runner import PlanEntry
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     cfg = load(args)
     runner = runner_for(cfg, args.root, args.debug)
     if args.dry_run:
-        for stage, fp, exists in runner.plan(args.stages or None):
-            state = "exists, would skip" if exists else "would run"
-            print(f"{stage.name:<12} {fp}  {state}")
+        print_plan(runner.explain(args.stages or None), args.force)
         return 0
-    record = runner.run(args.stages or None, force=args.force)
+    record = runner.run(args.stages or None, force=args.force, only=args.only, start=args.start)
     return 0 if record.ok else EXIT_FAILED
+
+
+def print_plan(entries: list[PlanEntry], force: bool) -> None:
+    """One line per stage: its fingerprint, and skip, or run with every reason why."""
+    width = max((len(e.stage.name) for e in entries), default=0)
+    for entry in entries:
+        head = f"{entry.stage.name:<{width}}  {entry.fingerprint}"
+        if entry.exists and not force:
+            print(f"{head}  up to date")
+        elif entry.exists:
+            print(f"{head}  would re-run (--force)")
+        else:
+            since = f" (since {entry.previous[:8]}…)" if entry.previous else ""
+            print(f"{head}  would run{since}: " + "; ".join(entry.reasons))
 
 
 DEMO_KEY = "rlpipe-demo-key-not-for-production"
@@ -111,7 +124,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("stages", nargs="*", metavar="STAGE", help="stages to run (default: all)")
     p.add_argument("--root", default=None, help="artifact store root (default: [run].root)")
     p.add_argument("--force", action="store_true", help="re-run stages even if artifacts exist")
-    p.add_argument("--dry-run", action="store_true", help="print the plan and fingerprints only")
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="print what would run and why (the config keys, inputs, seed or code version that "
+        "changed since the stage's artifact of the last run); run nothing",
+    )
+    chosen = p.add_mutually_exclusive_group()
+    chosen.add_argument(
+        "--only",
+        metavar="STAGE",
+        default=None,
+        help="run only STAGE, on the published artifacts of its inputs (nothing upstream runs)",
+    )
+    chosen.add_argument(
+        "--from",
+        dest="start",
+        metavar="STAGE",
+        default=None,
+        help="re-run STAGE and every stage downstream of it, replacing their artifacts, on the "
+        "published artifacts upstream",
+    )
     p.set_defaults(func=cmd_run)
 
     p = add_command(
