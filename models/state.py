@@ -71,22 +71,46 @@ def restore_optimizer(
 
 
 class MetricLog:
-    """metrics.jsonl, cut back to ``start`` on resume so a resumed log equals an unbroken one."""
+    """metrics.jsonl, cut back to ``start`` on resume so a resumed log equals an unbroken one.
 
-    def __init__(self, path: Path | None, start: int) -> None:
+    With a ``resume_dir`` the lines go to a file beside it while training (the output directory
+    may be a staging directory a kill throws away; the checkpoint survives it, and so must the
+    lines up to it) and ``finish`` moves them to ``path``.
+    """
+
+    def __init__(self, path: Path | None, start: int, resume_dir: Path | None = None) -> None:
         self.path = path
         if path is None:
+            self.working = None
             return
+        self.working = (
+            path if resume_dir is None else resume_dir.with_name(resume_dir.name + ".metrics.jsonl")
+        )
         kept = []
-        if start and path.is_file():
+        if start and self.working.is_file():
             kept = [
-                line for line in path.read_text().splitlines() if json.loads(line)["step"] <= start
+                line
+                for line in self.working.read_text().splitlines()
+                if json.loads(line)["step"] <= start
             ]
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text("".join(line + "\n" for line in kept))
+        self.working.parent.mkdir(parents=True, exist_ok=True)
+        self.working.write_text("".join(line + "\n" for line in kept))
 
     def write(self, step: int, metrics: dict[str, float]) -> None:
-        if self.path is None:
+        if self.working is None:
             return
-        with self.path.open("a") as f:
+        with self.working.open("a") as f:
             f.write(json.dumps({"step": step, **metrics}, sort_keys=True) + "\n")
+
+    def finish(self) -> None:
+        """Copy the lines to ``path`` (training is over; the working copy stays with the
+        checkpoint until ``discard_resume``, as work after training may still be killed)."""
+        if self.working is not None and self.working != self.path:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(self.working, self.path)
+
+
+def discard_resume(resume_dir: Path) -> None:
+    """Remove a finished run's checkpoint directory and the metric lines kept beside it."""
+    shutil.rmtree(resume_dir, ignore_errors=True)
+    resume_dir.with_name(resume_dir.name + ".metrics.jsonl").unlink(missing_ok=True)

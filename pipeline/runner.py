@@ -15,7 +15,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
@@ -25,6 +25,10 @@ from pipeline.errors import ExpectedError, UsageError
 from pipeline.version import code_version as current_code_version
 
 Status = Literal["completed", "skipped", "failed", "not_run"]
+# A stage's manifest key for facts about this execution (wall-clock figures, the step a resume
+# started from): the runner moves it into the run record, so an artifact's bytes depend only
+# on its inputs, config, seed and code, and a resumed run publishes what an unbroken one does.
+RUNTIME_KEY = "runtime"
 
 
 @dataclass
@@ -65,6 +69,7 @@ class StageResult:
     duration_s: float
     path: str
     error: str | None = None
+    runtime: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -469,18 +474,18 @@ class Runner:
                 name: self.store.read_manifest(name, fingerprints[name]) for name in stage.inputs
             }
             with self.store.publish(stage.name, fp, manifest=manifest, replace=replace) as staging:
-                stage.fn(
-                    StageContext(
-                        stage=stage.name,
-                        config=section,
-                        inputs=inputs,
-                        input_manifests=input_manifests,
-                        out=staging.path,
-                        manifest=staging.manifest,
-                        fingerprint=fp,
-                        seed=self.seed,
-                    )
+                ctx = StageContext(
+                    stage=stage.name,
+                    config=section,
+                    inputs=inputs,
+                    input_manifests=input_manifests,
+                    out=staging.path,
+                    manifest=staging.manifest,
+                    fingerprint=fp,
+                    seed=self.seed,
                 )
+                stage.fn(ctx)
+                runtime = staging.manifest.pop(RUNTIME_KEY, {})
         except Exception as error:
             duration_s = time.perf_counter() - start
             expected = isinstance(error, ExpectedError)
@@ -494,5 +499,10 @@ class Runner:
         duration_s = time.perf_counter() - start
         self.log(f"[run] {stage.name} {fp[:8]}…  completed in {duration_s:.1f}s")
         return StageResult(
-            stage.name, fp, "completed", duration_s, str(self.store.path(stage.name, fp))
+            stage.name,
+            fp,
+            "completed",
+            duration_s,
+            str(self.store.path(stage.name, fp)),
+            runtime=runtime,
         )

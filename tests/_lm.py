@@ -1,4 +1,4 @@
-"""A tiny language-model configuration for tests that run the LM stages (seconds, not minutes)."""
+"""Tiny configurations for tests that run the LM stages or the whole DAG (seconds, not minutes)."""
 
 TINY_ALIGN = (
     "[align.build.tokenizer]\nvocab_size = 300\n"
@@ -17,3 +17,17 @@ TINY_ALIGN = (
     + "[align.ppo]\nepochs = 1\n[align.grpo]\ngroup_size = 2\n"
     + "[align.eval.sampling]\nmax_new_tokens = 8\nsamples_per_prompt = 2\n"
 )
+
+
+def tiny_pipeline_toml(root) -> str:
+    """The whole DAG at test size (about 30 s on one core): tiny logs, networks and LMs."""
+    return (
+        f'[run]\nroot = "{root}"\n'
+        "[simulate]\nsessions = 30\nprompts = 40\npairs = 60\n"
+        + TINY_ALIGN
+        + "[offline.loop]\nsteps = 20\nlog_every = 10\ncheckpoint_every = 10\n"
+        + "".join(f"[offline.{a}]\nhidden_sizes = [16]\n" for a in ("bc", "cql", "iql"))
+        + "[ope]\nresamples = 50\nclone_steps = 50\n"
+        + "[ope.fqe]\nhidden_sizes = [16]\nsteps = 50\nmin_steps = 0\n"
+        + "[ope.state_ratio]\nhidden_sizes = [16]\nsteps = 200\n"
+    )

@@ -352,13 +352,10 @@ def test_a_killed_rl_run_resumes_to_identical_weights(world, tmp_path: Path, kin
     for (name, a), b in zip(unbroken.state_dict().items(), fresh.state_dict().values(),
                             strict=True):  # fmt: skip
         assert torch.equal(a, b), name
-    assert untimed(tmp_path / "a.jsonl") == untimed(tmp_path / "b.jsonl")
-
-
-def untimed(path: Path) -> list[dict]:
-    """The metric lines without the wall-clock timings (the only values a resume changes)."""
-    lines = [json.loads(line) for line in path.read_text().splitlines()]
-    return [{k: v for k, v in line.items() if not k.startswith("timing/")} for line in lines]
+    assert (tmp_path / "a.jsonl").read_bytes() == (tmp_path / "b.jsonl").read_bytes()
+    phases = ("generation", "reward", "reference", "update")
+    assert set(result.timings) == {f"timing/{p}_s" for p in phases}
+    assert not any("timing/" in line for line in (tmp_path / "a.jsonl").read_text().splitlines())
 
 
 def test_dropout_is_off_in_rl_updates(tmp_path: Path):

@@ -627,7 +627,9 @@ def test_killed_and_resumed_sft_ends_bit_identical_to_an_unbroken_run(
     with pytest.raises(Killed):
         sft_run(tokenizer, examples, loop, state, metrics, kill_at=4)
     assert step_of() == 2
-    assert [json.loads(x)["step"] for x in metrics.read_text().splitlines()] == [3]
+    working = state.with_name(state.name + ".metrics.jsonl")  # kept with the checkpoint
+    assert [json.loads(x)["step"] for x in working.read_text().splitlines()] == [3]
+    assert not metrics.exists()  # written when training ends
     with pytest.raises(Killed):
         sft_run(tokenizer, examples, loop, state, metrics, kill_at=4)  # resumed at 2 → step 6
     assert step_of() == 4

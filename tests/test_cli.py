@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.cli import build_parser, main
 from pipeline.config import PipelineConfig, SimulateConfig
-from tests._lm import TINY_ALIGN
+from tests._lm import tiny_pipeline_toml
 
 COMMANDS = (
     "simulate",
@@ -100,16 +100,7 @@ def test_simulate_writes_logs_and_summary(tmp_path, capsys):
 
 def test_run_then_rerun_skips(tmp_path, capsys):
     config = tmp_path / "pipeline.toml"
-    config.write_text(
-        f'[run]\nroot = "{tmp_path / "store"}"\n'
-        "[simulate]\nsessions = 30\nprompts = 40\npairs = 60\n"
-        + TINY_ALIGN
-        + "[offline.loop]\nsteps = 20\nlog_every = 10\ncheckpoint_every = 10\n"
-        + "".join(f"[offline.{a}]\nhidden_sizes = [16]\n" for a in ("bc", "cql", "iql"))
-        + "[ope]\nresamples = 50\nclone_steps = 50\n"
-        + "[ope.fqe]\nhidden_sizes = [16]\nsteps = 50\nmin_steps = 0\n"
-        + "[ope.state_ratio]\nhidden_sizes = [16]\nsteps = 200\n"
-    )
+    config.write_text(tiny_pipeline_toml(tmp_path / "store"))
     assert main(["run", "--config", str(config)]) == 0
     capsys.readouterr()
     assert main(["run", "--config", str(config), "--dry-run"]) == 0

@@ -230,12 +230,12 @@ def test_only_runs_one_stage_on_published_inputs_and_names_a_missing_one(tmp_pat
 def test_from_reruns_the_stage_and_everything_downstream_with_identical_artifacts(tmp_path):
     pipe = Wide()
     first = pipe.runner(tmp_path).run()
-    before = {name: tree_sha256(Path(r.path)) for name, r in zip("abcd", first.stages)}
+    before = {r.name: tree_sha256(Path(r.path)) for r in first.stages}
     record = pipe.runner(tmp_path).run(start="b")
     assert statuses(record) == {"a": "skipped", "b": "completed", "c": "completed", "d": "skipped"}
     assert pipe.calls == {"a": 1, "b": 2, "c": 2, "d": 1}
     assert fingerprints(record) == fingerprints(first)
-    assert {name: tree_sha256(Path(r.path)) for name, r in zip("abcd", record.stages)} == before
+    assert {r.name: tree_sha256(Path(r.path)) for r in record.stages} == before
 
 
 def test_unknown_target_is_named(tmp_path):

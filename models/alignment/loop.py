@@ -106,7 +106,7 @@ def _train(
         if resume_dir
         else (0, {}, {})
     )
-    log = MetricLog(metrics_path, start)
+    log = MetricLog(metrics_path, start, resume_dir)
     micro = config.batch_size // config.grad_accum
     last: dict[str, float] = {}
     model.train()
@@ -145,6 +145,7 @@ def _train(
             )
         bar.update(1)
     bar.close()
+    log.finish()
     model.eval()
     return LoopResult(config.steps, start, last)
 

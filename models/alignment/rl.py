@@ -9,7 +9,9 @@ a run killed at any point and started again ends with the same weights. Logged n
 TRL where the meaning is the same (GRPO: ``reward``, ``reward_std``, ``rewards/<fn>/mean``,
 ``frac_reward_zero_std``, ``completions/*``, ``kl``, ``clip_ratio/*``, ``entropy``; PPO:
 ``objective/kl``, ``objective/scores``, ``objective/rlhf_reward``, ``policy/*``, ``val/*``),
-with ``timing/generation_s`` and ``timing/update_s`` per step.
+with ``timing/generation_s``, ``timing/reward_s``, ``timing/reference_s`` and
+``timing/update_s`` per step. Those wall-clock figures are summed into ``RLResult.timings``
+instead of ``metrics.jsonl``, so a resumed run writes the same bytes as an unbroken one.
 """
 
 from __future__ import annotations
@@ -65,10 +67,14 @@ Utility = Callable[[str, str], float]  # (prompt_id, completion) -> hidden true 
 
 
 # ---- the shared loop --------------------------------------------------------------------------
+TIMING_PREFIX = "timing/"
+
+
 @dataclass
 class RLResult(LoopResult):
     monitor: list[dict[str, float]]
     state: dict[str, Any]
+    timings: dict[str, float]  # seconds summed over this process's steps, by phase
 
 
 def apply_gradients(
@@ -111,13 +117,16 @@ def rl_loop(
         rows: list[dict[str, float]] = state.setdefault("monitor", [])
         if monitor is not None and start == 0:
             rows.append(monitor(0))
-        log = MetricLog(metrics_path, start)
+        log = MetricLog(metrics_path, start, resume_dir)
         last: dict[str, float] = {}
+        timings: dict[str, float] = {}
         bar = tqdm(total=loop.steps, initial=start, desc=name, disable=not progress)
         for step in range(start + 1, loop.steps + 1):
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate_at(step, loop)
             metrics = step_fn(step)
+            for key in [k for k in metrics if k.startswith(TIMING_PREFIX)]:
+                timings[key] = timings.get(key, 0.0) + metrics.pop(key)
             check_divergence(name, step, metrics["loss"], loop.loss_limit)
             metrics["learning_rate"] = optimizer.param_groups[0]["lr"]
             for key, value in metrics.items():
@@ -141,8 +150,9 @@ def rl_loop(
                 )
             bar.update(1)
         bar.close()
+        log.finish()
     trainable.eval()
-    return RLResult(loop.steps, start, last, rows, state)
+    return RLResult(loop.steps, start, last, rows, state, timings)
 
 
 def make_optimizer(params: Sequence[torch.nn.Parameter], loop: LMLoopConfig):

@@ -150,7 +150,7 @@ def _fit(
     algorithm = make_algorithm(algo, data.obs_dim, data.action_space, config, generator)
 
     start, snapshots = _load_state(resume_dir, algorithm) if resume_dir else (0, {})
-    log = MetricLog(metrics_path, start)
+    log = MetricLog(metrics_path, start, resume_dir)
     window: list[torch.Tensor] = []
     names: list[str] = []
     last: dict[str, float] = {}
@@ -174,6 +174,7 @@ def _fit(
             _save_state(resume_dir, algorithm, step, snapshots)
         bar.update(1)
     bar.close()
+    log.finish()
     policy = export_policy(algo, algorithm, config, normaliser, loop)
     return TrainResult(policy, algorithm, loop.steps, start, last, snapshots)
 

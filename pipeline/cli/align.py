@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -116,7 +115,9 @@ def cmd_train_lm(args: argparse.Namespace) -> int:
             return fn(data, model, section, tmp, resume, progress)
 
     summary = write_atomically(out, args.force, train)
-    shutil.rmtree(resume, ignore_errors=True)
+    from models.state import discard_resume
+
+    discard_resume(resume)
     print_lm_summary(kind, summary, out)
     return 0
 
@@ -134,9 +135,14 @@ def simulation_truth(log_dir: str | None):
         raise ConfigError(message) from None
 
 
-def print_eval_summary(manifest: dict[str, Any], path: Path, file=None) -> None:
-    """Each policy's headline numbers on the held-out prompts."""
+def print_eval_summary(
+    manifest: dict[str, Any], path: Path, file=None, runtime: dict[str, Any] | None = None
+) -> None:
+    """Each policy's headline numbers on the held-out prompts; generation speed from
+    ``runtime`` (the run record's, for a store artifact) or the manifest's own."""
     w = (file or sys.stdout).write
+    runtime = runtime if runtime is not None else manifest.get("runtime", {})
+    speed = runtime.get("generation_tokens_per_s", {})
     w(f"LM evaluation on {manifest['prompts']} {manifest['split']} prompts ")
     w(f"({manifest['samples_per_prompt']} samples each): {path}\n")
     for name, m in manifest["policies"].items():
@@ -149,7 +155,8 @@ def print_eval_summary(manifest: dict[str, Any], path: Path, file=None) -> None:
             parts.append(f"RM score {m['reward_model_score']:.3f}")
         parts.append(f"KL {m['kl_to_reference']:.2f} nats ({m['kl_per_token']:.3f}/token)")
         parts.append(f"{m['completion_tokens']:.1f} tokens")
-        parts.append(f"{m['generation_tokens_per_s']:.0f} tokens/s")
+        if name in speed:
+            parts.append(f"{speed[name]:.0f} tokens/s")
         w(f"  {name:<6} " + ", ".join(parts) + "\n")
 
 
@@ -224,9 +231,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_eval)
 
 
-def print_align_summary(paths: dict[str, Path], file=None) -> None:
+def print_align_summary(
+    paths: dict[str, Path], file=None, runtime: dict[str, dict[str, Any]] | None = None
+) -> None:
     """The demo's LM headline: reward-model accuracy beside the Bayes-optimal accuracy of the
-    same pairs, then each policy's held-out numbers (win rate vs SFT, KL, pass rate)."""
+    same pairs, then each policy's held-out numbers (win rate vs SFT, KL, pass rate);
+    ``runtime`` is the run record's, by stage."""
     w = (file or sys.stdout).write
     records = {
         r["name"]: r for r in json.loads((paths["train_reward"] / "metrics.json").read_text())
@@ -243,7 +253,7 @@ def print_align_summary(paths: dict[str, Path], file=None) -> None:
         if STAGE_OF[kind] in paths:
             print_monitor_summary(kind, paths[STAGE_OF[kind]], file)
     manifest = json.loads((paths["eval_lm"] / "manifest.json").read_text())
-    print_eval_summary(manifest, paths["eval_lm"], file)
+    print_eval_summary(manifest, paths["eval_lm"], file, (runtime or {}).get("eval_lm"))
 
 
 MONITOR_LABELS = {

@@ -102,7 +102,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     )
     print()
     if cfg.align.enabled:
-        print_align_summary(paths)
+        print_align_summary(paths, runtime={s.name: s.runtime for s in record.stages})
         print()
     summary = json.loads((paths["gate"] / "decision.json").read_text())
     print_gate_summary(summary, paths["gate"])

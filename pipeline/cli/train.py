@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -80,7 +79,9 @@ def cmd_train(args: argparse.Namespace) -> int:
             progress=sys.stderr.isatty(),
         ),
     )
-    shutil.rmtree(resume, ignore_errors=True)
+    from models.state import discard_resume
+
+    discard_resume(resume)
     print_training_summary(algo, summary, out)
     return 0
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 import functools
 import json
 import os
-import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ParamSpec, TypeVar
@@ -66,6 +65,7 @@ from models.alignment.trainers import (
     train_reward_model,
     train_sft,
 )
+from models.state import discard_resume
 from pipeline.artifacts import file_sha256
 from pipeline.config import ConfigError, PipelineConfig
 from pipeline.errors import TrainingFailed
@@ -239,7 +239,7 @@ def run_sft(
         "train_examples": len(train),
         "skipped": skipped.to_dict(),
         "steps": result.steps,
-        "resumed_from_step": result.resumed_from,
+        "runtime": {"resumed_from_step": result.resumed_from},
         "final_metrics": result.last_metrics,
     }
 
@@ -340,7 +340,7 @@ def run_reward(
         "test_skipped": test_skipped.to_dict(),
         "gauge": gauge,
         "steps": result.steps,
-        "resumed_from_step": result.resumed_from,
+        "runtime": {"resumed_from_step": result.resumed_from},
         "final_metrics": result.last_metrics,
     }
 
@@ -439,7 +439,7 @@ def run_dpo(
         "beta": config.beta,
         "loss": config.loss,
         "steps": result.steps,
-        "resumed_from_step": result.resumed_from,
+        "runtime": {"resumed_from_step": result.resumed_from},
         "final_metrics": result.last_metrics,
     }
 
@@ -498,7 +498,7 @@ def _trained(ctx: StageContext, fn, model_input: str, **kwargs) -> None:
             **kwargs,
         )
     )
-    shutil.rmtree(resume, ignore_errors=True)
+    discard_resume(resume)
 
 
 def _build(ctx: StageContext) -> None:

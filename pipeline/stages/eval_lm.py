@@ -184,6 +184,7 @@ def evaluate_lm(
     reward_model = load_reward_model(reward_dir) if reward_dir is not None else None
     records: list[dict[str, Any]] = []
     summary: dict[str, Any] = {}
+    speed: dict[str, float] = {}
     lines = []
     for name, s in samples.items():
         ref_logps = (
@@ -204,22 +205,8 @@ def evaluate_lm(
         per_unit = {k: per_prompt(v, s, n) for k, v in per_sample.items()}
         fp = (fingerprints or {}).get(name, str(policies[name]))
         records += write_records(out, name, fp, per_unit, rows, config.split)
-        speed = s.new_tokens / max(s.seconds, 1e-9)
-        records.append(
-            {
-                "name": "generation_tokens_per_s",
-                "value": speed,
-                "method": "wall_clock",
-                "n": s.new_tokens,
-                "slice": {},
-                "higher_is_better": True,
-                "target": name,
-                "policy": fp,
-                "split": config.split,
-            }
-        )
+        speed[name] = s.new_tokens / max(s.seconds, 1e-9)
         summary[name] = {k: float(v.mean()) for k, v in per_unit.items()}
-        summary[name]["generation_tokens_per_s"] = speed
         for i, text in enumerate(s.texts):
             pid = rows["prompt_id"][s.prompt_index[i]]
             lines.append(json.dumps({"policy": name, UNIT_KEY: pid, "completion": text}))
@@ -237,6 +224,7 @@ def evaluate_lm(
         "reward_model": reward_dir is not None,
         "simulator_truth": truth is not None,
         "policies": summary,
+        "runtime": {"generation_tokens_per_s": speed},
     }
 
 

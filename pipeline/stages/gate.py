@@ -187,6 +187,12 @@ def gate_one(policy: GatePolicy, index: RecordIndex, candidate: str, baseline: s
     return decide(policy, index.lookup, candidate, baseline, warnings=warnings)
 
 
+def shown_path(path: Path, name: str, fp: str) -> str:
+    """``<stage>/<fingerprint>`` for an artifact of the store (so a decision does not depend on
+    where the store lives); any other directory as given."""
+    return f"{name}/{fp}" if path.parts[-2:] == (name, fp) else str(path)
+
+
 def decision_record(
     decision: Decision, index: RecordIndex, inputs: dict[str, str], policy_file: Path
 ) -> dict[str, Any]:
@@ -194,7 +200,7 @@ def decision_record(
     (the warnings of the records the checks used)."""
     record = decision.to_dict()
     record["inputs"] = [
-        {"name": name, "fingerprint": fp, "path": str(path)}
+        {"name": name, "fingerprint": fp, "path": shown_path(Path(path), name, fp)}
         for (name, fp), path in zip(inputs.items(), index.directories, strict=False)
     ]
     record["policy_file"] = str(policy_file)

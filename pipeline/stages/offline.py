@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +31,7 @@ from models.offline.config import CommonConfig, LoopConfig
 from models.offline.data import Transitions
 from models.offline.policy import OfflinePolicy
 from models.offline.train import METRICS_FILE, TrainResult, fit
+from models.state import discard_resume
 from pipeline.config import PipelineConfig
 from pipeline.runner import Stage, StageContext
 from pipeline.transitions import load_transitions
@@ -96,7 +96,7 @@ def train_offline(
         "action_space": data.action_space.to_dict(),
         "final_metrics": result.last_metrics,
         "temperature": policy.temperature,
-        "resumed_from_step": result.resumed_from,
+        "runtime": {"resumed_from_step": result.resumed_from},
         "selection": "last" if selection is None else loop.selection,
         "selected_step": result.steps if selection is None else selection.selected,
     }
@@ -218,7 +218,7 @@ def _run(ctx: StageContext, algo: str) -> None:
             progress=os.isatty(2),
         )
     )
-    shutil.rmtree(resume, ignore_errors=True)
+    discard_resume(resume)
 
 
 def stage(algo: str) -> Stage:

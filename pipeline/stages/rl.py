@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +31,7 @@ from models.alignment.factory import (
 )
 from models.alignment.rewards import RewardLoadError, RewardModelReward, build_reward_functions
 from models.alignment.rl import Monitor, PromptSet, train_grpo, train_ppo
+from models.state import discard_resume
 from pipeline.config import ConfigError, PipelineConfig
 from pipeline.runner import Stage, StageContext
 from pipeline.simulate.text import TextWorld
@@ -134,7 +134,7 @@ def _publish(out: Path, kind: str, policy, tokenizer, result, section, tasks, sk
         "skipped": skipped.to_dict() if skipped else {},
         "rewards": dict(section.rewards),
         "steps": result.steps,
-        "resumed_from_step": result.resumed_from,
+        "runtime": {"resumed_from_step": result.resumed_from, **result.timings},
         "final_metrics": result.last_metrics,
         "monitor": {"first": rows[0], "last": rows[-1]} if rows else None,
         "trainer_state": {k: v for k, v in result.state.items() if k != "monitor"},
@@ -229,7 +229,7 @@ def _run(ctx: StageContext, kind: str) -> None:
             simulator_truth(ctx),
         )
     )
-    shutil.rmtree(resume, ignore_errors=True)
+    discard_resume(resume)
 
 
 def stages(config: PipelineConfig) -> list[Stage]:
