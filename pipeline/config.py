@@ -383,12 +383,28 @@ class GateConfig(Section):
     )
 
 
+class TrackingConfig(Section):
+    """Experiment tracking of every completed stage (extra ``rlpipe[tracking]``); it reads
+    the published artifacts only, so it changes no fingerprint."""
+
+    tensorboard: bool = Field(
+        False, description="Write TensorBoard event files under <root>/tracking/tensorboard/."
+    )
+    mlflow_uri: str | None = Field(
+        None,
+        description="MLflow tracking URI (http://host:5000, sqlite:///mlflow.db, file:...); "
+        "one MLflow run per completed stage.",
+    )
+    mlflow_experiment: str = Field("rlpipe", description="MLflow experiment name.")
+
+
 class RunConfig(Section):
     """Where artifacts go and how stages run."""
 
     root: str = Field("artifacts", description="Artifact store root (a directory).")
     seed: int = Field(0, ge=0, description="Global seed passed to every stage.")
     engine: Literal["local"] = Field("local", description="Execution engine.")
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
 
 
 class PipelineConfig(Section):

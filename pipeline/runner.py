@@ -180,9 +180,11 @@ class Runner:
         code_version: str | None = None,
         seed: int | None = None,
         debug: bool = False,
+        trackers: Sequence[Any] = (),
     ) -> None:
         self.store = store
         self.debug = debug
+        self.trackers = list(trackers)
         self.stages: dict[str, Stage] = {}
         for stage in stages:
             if stage.name in self.stages:
@@ -398,6 +400,8 @@ class Runner:
             result = self._run_stage(stage, fingerprints, replace=force)
             results.append(result)
             failed = result.status == "failed"
+            if not failed:
+                self._track(stage, fp, run_id)
         record = RunRecord(
             run_id=run_id,
             started_at=started.isoformat(timespec="milliseconds"),
@@ -409,6 +413,19 @@ class Runner:
         if raise_on_failure and failed:
             raise StageFailed(record)
         return record
+
+    def _track(self, stage: Stage, fp: str, run_id: str) -> None:
+        """Hand the published artifact to every tracker; a tracker's failure is one warning."""
+        for tracker in self.trackers:
+            try:
+                tracker.log_stage(
+                    stage.name, fp, self._section(stage), self.store.path(stage.name, fp), run_id
+                )
+            except Exception as error:  # tracking must never fail a run
+                self.log(
+                    f"[run] {stage.name} {fp[:8]}…  warning: {type(tracker).__name__} failed: "
+                    f"{type(error).__name__}: {error}"
+                )
 
     def _selected(self, order: Sequence[Stage], only: str | None, start: str | None) -> set[str]:
         """The stages of ``order`` this run may execute (see :meth:`run`)."""

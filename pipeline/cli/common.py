@@ -100,9 +100,11 @@ def write_atomically(out: Path, overwrite: bool, write) -> Any:
 def runner_for(cfg: PipelineConfig, root: str | None, debug: bool = False) -> Runner:
     """A runner over every stage; with ``debug`` it logs the traceback of any failure."""
     from pipeline.stages import build_stages
+    from pipeline.tracking import trackers_for
 
     store = ArtifactStore(root or cfg.run.root)
-    return Runner(store, build_stages(cfg), cfg, seed=cfg.run.seed, debug=debug)
+    trackers = trackers_for(cfg.run.tracking, store.root)
+    return Runner(store, build_stages(cfg), cfg, seed=cfg.run.seed, debug=debug, trackers=trackers)
 
 
 def run_one_stage(cfg: PipelineConfig, args: argparse.Namespace, name: str) -> Path | None:
