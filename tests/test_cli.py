@@ -6,6 +6,8 @@ import json
 import subprocess
 import sys
 import tomllib
+from html.parser import HTMLParser
+from pathlib import Path
 
 import pytest
 
@@ -103,6 +105,7 @@ def test_run_then_rerun_skips(tmp_path, capsys):
     config.write_text(tiny_pipeline_toml(tmp_path / "store"))
     assert main(["run", "--config", str(config)]) == 0
     capsys.readouterr()
+    assert_run_report(tmp_path / "store")
     assert main(["run", "--config", str(config), "--dry-run"]) == 0
     plan = capsys.readouterr().out.splitlines()
     assert len(plan) == 14 and all(line.endswith("up to date") for line in plan)
@@ -143,3 +146,41 @@ def test_config_command_prints_valid_defaults(tmp_path, capsys):
     path = tmp_path / "c.toml"
     path.write_text(text)
     assert main(["config", "--config", str(path)]) == 0
+
+
+class Links(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.links, self.images, self.ids = [], [], []
+
+    def handle_starttag(self, tag, attrs):
+        attrs = dict(attrs)
+        if tag == "a" and "href" in attrs:
+            self.links.append(attrs["href"])
+        if tag == "img":
+            self.images.append(attrs["src"])
+        if "id" in attrs:
+            self.ids.append(attrs["id"])
+
+
+def assert_run_report(root: Path) -> None:
+    """One self-contained page per run: a section per stage, every decision, the plots inline,
+    and every link pointing at a file or directory that exists (or at a section of the page)."""
+    (record_path,) = (root / "runs").glob("*.json")
+    record = json.loads(record_path.read_text())
+    page = record_path.with_suffix(".html")
+    parser = Links()
+    parser.feed(page.read_text())
+    assert parser.ids == [s["name"] for s in record["stages"]]
+    assert parser.images and all(src.startswith("data:image/png;base64,") for src in parser.images)
+    for href in parser.links:
+        assert not href.startswith(("http:", "https:", "//")), href
+        if href.startswith("#"):
+            assert href[1:] in parser.ids
+        else:
+            assert (page.parent / href).exists(), href
+    decisions = json.loads(next((root / "gate").glob("*/decision.json")).read_text())
+    text = page.read_text()
+    for candidate, d in decisions["candidates"].items():
+        assert f"<td>{candidate}</td><td><span class='badge" in text
+        assert any(link.endswith(d["scorecard"]) for link in parser.links)

@@ -15,6 +15,7 @@ from pipeline.cli.data import print_ingest_summary, print_simulation_summary
 from pipeline.cli.gate import print_gate_summary
 from pipeline.cli.ope import print_ope_summary, print_policy_truth
 from pipeline.cli.train import print_training_summary
+from pipeline.run_report import write_run_report
 from pipeline.runner import PlanEntry
 
 
@@ -25,6 +26,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         print_plan(runner.explain(args.stages or None), args.force)
         return 0
     record = runner.run(args.stages or None, force=args.force, only=args.only, start=args.start)
+    print(f"run report: {write_run_report(runner.store, record.run_id)}", file=sys.stderr)
     return 0 if record.ok else EXIT_FAILED
 
 
@@ -107,6 +109,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     summary = json.loads((paths["gate"] / "decision.json").read_text())
     print_gate_summary(summary, paths["gate"])
     print(f"run record: {runner.store.runs_dir / (record.run_id + '.json')}")
+    print(f"run report: {write_run_report(runner.store, record.run_id)}")
     return 0
 
 
