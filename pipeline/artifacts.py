@@ -151,6 +151,10 @@ class ArtifactStore:
             raise FileNotFoundError(f"no published artifact: {manifest_path} does not exist")
         return json.loads(manifest_path.read_text(encoding="utf-8"))
 
+    def materialise(self, stage: str, fp: str) -> Path:
+        """The directory of a published artifact on this machine (here: where it is)."""
+        return self.path(stage, fp)
+
     def list(self, stage: str | None = None) -> list[tuple[str, str]]:
         """Sorted ``(stage, fingerprint)`` pairs of published artifacts, optionally of one stage."""
         if not self.root.is_dir():
@@ -277,3 +281,117 @@ class ArtifactStore:
         _write_json(temporary, record)
         os.replace(temporary, path)
         return path
+
+
+def is_url(root: str | Path) -> bool:
+    """True for an fsspec URL (``s3://…``, ``memory://…``, ``file://…``), not a plain path."""
+    return "://" in str(root)
+
+
+def default_cache_dir(url: str) -> Path:
+    """Where a store at ``url`` keeps its local copies: one directory per URL."""
+    base = Path(os.environ.get("RLPIPE_CACHE", Path.home() / ".cache" / "rlpipe"))
+    return base / hashlib.sha256(url.encode()).hexdigest()[:16]
+
+
+class MirroredStore(ArtifactStore):
+    """An artifact store at an fsspec URL, worked on through a local copy.
+
+    Stages read and write local directories (checkpoints, Arrow datasets, plots need real
+    paths), so each artifact is built in the local cache exactly as in :class:`ArtifactStore`
+    and then uploaded: every file first, ``manifest.json`` last. An artifact is published on
+    the remote when its manifest is there, which is what :meth:`exists` asks, so no reader ever
+    takes a partial upload for an artifact. What an object store weakens: there is no atomic
+    rename of a directory, so a kill during an upload leaves manifest-less files under the final
+    prefix (invisible to :meth:`exists`, overwritten by the next publish of the same content);
+    and a ``replace`` removes the remote manifest before uploading, so the artifact is briefly
+    unpublished instead of switching in one step. Input artifacts are downloaded into the cache
+    on first use (they are immutable: a fingerprint names one content). Run records are
+    uploaded beside the artifacts.
+    """
+
+    def __init__(self, url: str, cache_dir: str | Path | None = None) -> None:
+        import fsspec
+
+        super().__init__(cache_dir or default_cache_dir(url))
+        self.url = url.rstrip("/")
+        self.fs, self.base = fsspec.core.url_to_fs(self.url)
+
+    def _remote(self, *parts: str) -> str:
+        return "/".join([self.base.rstrip("/"), *parts])
+
+    def exists(self, stage: str, fp: str) -> bool:
+        return super().exists(stage, fp) or self.fs.exists(self._remote(stage, fp, MANIFEST))
+
+    def read_manifest(self, stage: str, fp: str) -> dict[str, Any]:
+        if super().exists(stage, fp):
+            return super().read_manifest(stage, fp)
+        remote = self._remote(stage, fp, MANIFEST)
+        if not self.fs.exists(remote):
+            raise FileNotFoundError(f"no published artifact: {self.url}/{stage}/{fp}/{MANIFEST}")
+        return json.loads(self.fs.cat_file(remote).decode("utf-8"))
+
+    def list(self, stage: str | None = None) -> list[tuple[str, str]]:
+        found = set(super().list(stage))
+        for manifest in self.fs.glob(self._remote(stage or "*", "*", MANIFEST)):
+            *_, name, fp, _ = manifest.split("/")
+            if not name.startswith(".") and name != RUNS_DIR:
+                found.add((name, fp))
+        return sorted(found)
+
+    def materialise(self, stage: str, fp: str) -> Path:
+        """The local copy of a published artifact, downloaded (manifest last) if missing."""
+        local = self.path(stage, fp)
+        if super().exists(stage, fp):
+            return local
+        manifest = self.read_manifest(stage, fp)
+        staging = self._new_staging_dir(stage, fp)
+        try:
+            for relative in manifest.get("files", {}):
+                target = staging / relative
+                target.parent.mkdir(parents=True, exist_ok=True)
+                self.fs.get_file(self._remote(stage, fp, relative), str(target))
+            _write_json(staging / MANIFEST, manifest)
+            self._rename_into_place(staging, local, stage, fp, replace=False)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        return local
+
+    @contextmanager
+    def publish(
+        self,
+        stage: str,
+        fp: str,
+        *,
+        manifest: Mapping[str, Any] | None = None,
+        replace: bool = False,
+    ) -> Iterator[Staging]:
+        with super().publish(stage, fp, manifest=manifest, replace=replace) as staging:
+            yield staging
+        self._upload(stage, fp, replace)
+
+    def _upload(self, stage: str, fp: str, replace: bool) -> None:
+        local = self.path(stage, fp)
+        remote_manifest = self._remote(stage, fp, MANIFEST)
+        if self.fs.exists(remote_manifest):
+            if not replace:
+                return
+            self.fs.rm_file(remote_manifest)
+        manifest = json.loads((local / MANIFEST).read_text(encoding="utf-8"))
+        for relative in manifest["files"]:
+            remote = self._remote(stage, fp, relative)
+            self.fs.makedirs(remote.rsplit("/", 1)[0], exist_ok=True)
+            self.fs.put_file(str(local / relative), remote)
+        self.fs.put_file(str(local / MANIFEST), remote_manifest)
+
+    def write_run_record(self, run_id: str, record: Mapping[str, Any]) -> Path:
+        path = super().write_run_record(run_id, record)
+        self.fs.makedirs(self._remote(RUNS_DIR), exist_ok=True)
+        self.fs.put_file(str(path), self._remote(RUNS_DIR, path.name))
+        return path
+
+
+def open_store(root: str | Path, cache_dir: str | Path | None = None) -> ArtifactStore:
+    """A local :class:`ArtifactStore` for a path, a :class:`MirroredStore` for an fsspec URL."""
+    return MirroredStore(str(root), cache_dir) if is_url(root) else ArtifactStore(root)

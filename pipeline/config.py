@@ -401,7 +401,17 @@ class TrackingConfig(Section):
 class RunConfig(Section):
     """Where artifacts go and how stages run."""
 
-    root: str = Field("artifacts", description="Artifact store root (a directory).")
+    root: str = Field(
+        "artifacts",
+        description="Artifact store root: a directory, or an fsspec URL (s3://bucket/rlpipe, "
+        "gs://…, memory://…, file:///…) whose artifacts are built and read through a local "
+        "copy in cache_dir.",
+    )
+    cache_dir: str | None = Field(
+        None,
+        description="Local copies of a URL store's artifacts (default: "
+        "$RLPIPE_CACHE or ~/.cache/rlpipe, one directory per URL).",
+    )
     seed: int = Field(0, ge=0, description="Global seed passed to every stage.")
     engine: Literal["local"] = Field("local", description="Execution engine.")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)

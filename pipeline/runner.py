@@ -313,9 +313,14 @@ class Runner:
         published = [fp for _, fp in self.store.list(stage)]
         if not published:
             return None
-        return max(
-            published, key=lambda fp: (self.store.path(stage, fp) / "manifest.json").stat().st_mtime
-        )
+
+        def published_at(fp: str) -> float:
+            try:
+                return (self.store.path(stage, fp) / "manifest.json").stat().st_mtime
+            except OSError:  # only on the remote of a mirrored store
+                return 0.0
+
+        return max(published, key=published_at)
 
     def _reasons(
         self, stage: Stage, manifest: Mapping[str, Any], fingerprints: Mapping[str, str]
@@ -475,7 +480,6 @@ class Runner:
     ) -> StageResult:
         fp = fingerprints[stage.name]
         section = self._section(stage)
-        inputs = {name: self.store.path(name, fingerprints[name]) for name in stage.inputs}
         manifest = {
             "code_version": self.code_version,
             "config": section,
@@ -487,6 +491,9 @@ class Runner:
             manifest["external_inputs"] = stage.external_inputs(section)
         start = time.perf_counter()
         try:
+            inputs = {
+                name: self.store.materialise(name, fingerprints[name]) for name in stage.inputs
+            }
             input_manifests = {
                 name: self.store.read_manifest(name, fingerprints[name]) for name in stage.inputs
             }

@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel
 
-from pipeline.artifacts import ArtifactStore
+from pipeline.artifacts import open_store
 from pipeline.config import ConfigError, PipelineConfig, load_config
 from pipeline.runner import Runner
 
@@ -102,19 +102,21 @@ def runner_for(cfg: PipelineConfig, root: str | None, debug: bool = False) -> Ru
     from pipeline.stages import build_stages
     from pipeline.tracking import trackers_for
 
-    store = ArtifactStore(root or cfg.run.root)
+    store = open_store(root or cfg.run.root, cfg.run.cache_dir)
     trackers = trackers_for(cfg.run.tracking, store.root)
     return Runner(store, build_stages(cfg), cfg, seed=cfg.run.seed, debug=debug, trackers=trackers)
 
 
 def run_one_stage(cfg: PipelineConfig, args: argparse.Namespace, name: str) -> Path | None:
     """Run stage ``name`` (and what it needs); its artifact path, or None after printing why."""
-    record = runner_for(cfg, args.root, args.debug).run([name], force=args.force)
+    runner = runner_for(cfg, args.root, args.debug)
+    record = runner.run([name], force=args.force)
     if not record.ok:
         failed = next(s for s in record.stages if s.status == "failed")
         print(f"rlpipe {args.command}: stage {failed.name} failed: {failed.error}", file=sys.stderr)
         return None
-    return Path(next(s for s in record.stages if s.name == name).path)
+    result = next(s for s in record.stages if s.name == name)
+    return runner.store.materialise(name, result.fingerprint)
 
 
 def ingest_artifact(path: str) -> tuple[Path, dict[str, Any]]:

@@ -6,7 +6,6 @@ import argparse
 import json
 import os
 import sys
-from pathlib import Path
 from typing import Any
 
 from pipeline.cli.align import LM_KINDS, print_align_summary
@@ -84,7 +83,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         failed = next(s for s in record.stages if s.status == "failed")
         print(f"rlpipe demo: stage {failed.name} failed: {failed.error}", file=sys.stderr)
         return EXIT_FAILED
-    paths = {s.name: Path(s.path) for s in record.stages}
+    paths = {s.name: runner.store.materialise(s.name, s.fingerprint) for s in record.stages}
     log_dir = paths["simulate"] / "logs"
     with open(log_dir / "simulation.json", encoding="utf-8") as fh:
         sim = json.load(fh)
