@@ -14,7 +14,7 @@ import pytest
 
 from pipeline.artifacts import MANIFEST, MirroredStore, open_store
 from pipeline.cli.common import runner_for
-from pipeline.config import parse_config
+from pipeline.config import ConfigError, parse_config
 from pipeline.runner import Runner
 from tests.test_runner import BSection, Config, Wide
 
@@ -93,3 +93,38 @@ def test_real_stages_on_a_file_url_give_the_same_artifacts_as_a_directory(tmp_pa
     for a, b in zip(plain.stages, mirrored.stages, strict=True):
         assert a.fingerprint == b.fingerprint
         assert tree(Path(a.path)) == tree(tmp_path / "bucket" / b.name / b.fingerprint)
+
+
+def test_ingest_from_a_url_gives_the_datasets_it_gives_from_the_same_files_on_disk(tmp_path):
+    from pipeline.cli import main
+
+    logs = tmp_path / "logs"
+    argv = ["simulate", "--out", str(logs), "--sessions", "30", "--files", "2", "--quiet"]
+    assert main([*argv, "--format", "jsonl", "--prompts", "5", "--pairs", "5"]) == 0
+    url = f"memory://rlpipe-logs-{secrets.token_hex(4)}"
+    fs = fsspec.filesystem("memory")
+    for path in sorted(logs.glob("*.jsonl")):
+        fs.put_file(str(path), f"{url}/day-1/{path.name}")
+    manifests = []
+    for sources in ([str(logs)], [f"{url}/day-1/"]):
+        config = parse_config(
+            {
+                "run": {"root": str(tmp_path / f"store{len(manifests)}")},
+                "ingest": {"sources": sources},
+            }
+        )
+        (result,) = runner_for(config, None).run(["ingest"]).stages
+        assert result.status == "completed", result.error
+        manifests.append(json.loads((Path(result.path) / MANIFEST).read_text()))
+    on_disk, at_url = manifests
+    for name in ("transitions", "preferences", "prompts"):
+        assert at_url["datasets"][name] == on_disk["datasets"][name], name
+    assert [s["source"] for s in at_url["sources"]] == [
+        fs.unstrip_protocol(p) for p in sorted(fs.find(url))
+    ]
+    for ours, theirs in zip(at_url["sources"], on_disk["sources"], strict=True):
+        assert {**ours, "source": None} == {**theirs, "source": None}
+    assert at_url["totals"] == on_disk["totals"]
+    missing = parse_config({"ingest": {"sources": [f"{url}/day-2/"]}})
+    with pytest.raises(ConfigError, match=r"ingest: log source .*day-2/' matches no log file"):
+        runner_for(missing, str(tmp_path / "store")).plan()

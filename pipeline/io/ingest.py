@@ -50,6 +50,7 @@ from pipeline.io.privacy import (
     validate_drop_fields,
 )
 from pipeline.io.readers import discover_sources
+from pipeline.io.remote import download_log_files, is_url, remote_log_files
 from pipeline.io.scan import ScanResult, ScanSettings, scan_source
 from pipeline.io.validate import iso_to_ns
 from pipeline.reward import COMPONENTS
@@ -143,12 +144,23 @@ class IngestInputs:
     names: list[str]
 
     @staticmethod
-    def from_specs(specs: Sequence[str], root: Path | None = None) -> IngestInputs:
-        paths = discover_sources(list(specs))
+    def from_specs(
+        specs: Sequence[str], root: Path | None = None, download_dir: Path | None = None
+    ) -> IngestInputs:
+        """Local specs (files, directories, globs) and fsspec URLs; the files a URL names are
+        downloaded into ``download_dir`` and reported under their URLs."""
+        local = [s for s in specs if not is_url(s)]
+        urls = [u for s in specs if is_url(s) for u in remote_log_files(s)]
+        paths = discover_sources(local) if local else []
         root = root.resolve() if root is not None else None
         names = [
             str(p.relative_to(root)) if root and p.is_relative_to(root) else str(p) for p in paths
         ]
+        if urls:
+            if download_dir is None:
+                raise ValueError("log sources at URLs need a directory to download them into")
+            paths += download_log_files(urls, download_dir)
+            names += urls
         return IngestInputs(paths, names)
 
 

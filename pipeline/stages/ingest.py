@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import os
+import shutil
 
 from pipeline.artifacts import file_sha256
 from pipeline.config import ConfigError, PipelineConfig
 from pipeline.io.ingest import IngestInputs, check_usable, run_ingest
 from pipeline.io.privacy import anonymisation_key, key_fingerprint
 from pipeline.io.readers import discover_sources
+from pipeline.io.remote import is_url, remote_identity, remote_log_files
 from pipeline.runner import Stage, StageContext
 from pipeline.stages.simulate import LOG_DIR
 
@@ -16,13 +18,17 @@ from pipeline.stages.simulate import LOG_DIR
 def run(ctx: StageContext) -> None:
     """Ingest into the staging dir; fail (publishing nothing) when the input is unusable."""
     cfg, reward = ctx.config["ingest"], ctx.config["reward"]
-    if cfg.sources:
-        inputs = IngestInputs.from_specs(cfg.sources)
-    else:
-        logs = ctx.inputs["simulate"] / LOG_DIR
-        inputs = IngestInputs.from_specs([str(logs)], root=logs)
-    work = ctx.out.parent / f"{ctx.out.name}.work"
-    manifest = run_ingest(inputs, cfg, reward, ctx.out, work, progress=os.isatty(2))
+    downloads = ctx.out.parent / f"{ctx.out.name}.sources"
+    try:
+        if cfg.sources:
+            inputs = IngestInputs.from_specs(cfg.sources, download_dir=downloads)
+        else:
+            logs = ctx.inputs["simulate"] / LOG_DIR
+            inputs = IngestInputs.from_specs([str(logs)], root=logs)
+        work = ctx.out.parent / f"{ctx.out.name}.work"
+        manifest = run_ingest(inputs, cfg, reward, ctx.out, work, progress=os.isatty(2))
+    finally:
+        shutil.rmtree(downloads, ignore_errors=True)
     check_usable(manifest)
     ctx.manifest.update(manifest)
 
@@ -36,12 +42,16 @@ def external_inputs(section: dict) -> dict[str, str]:
     cfg = section["ingest"]
     out = {"anonymisation_key": key_fingerprint(_key_or_none(cfg))}
     if cfg.sources:
+        local = [s for s in cfg.sources if not is_url(s)]
         try:
-            paths = discover_sources(list(cfg.sources))
+            paths = discover_sources(local) if local else []
+            urls = [u for s in cfg.sources if is_url(s) for u in remote_log_files(s)]
         except (FileNotFoundError, ValueError) as exc:
             raise ConfigError(f"ingest: {exc}") from None
         for path in paths:
             out[str(path)] = file_sha256(path)
+        for url in urls:
+            out[url] = remote_identity(url)
     return out
 
 
