@@ -18,7 +18,7 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 	touch $@
 
 $(VENV)/.installed-dev: pyproject.toml $(VENV)/.installed
-	$(BIN)/python -m pip install -q -e '.[dev,tracking]'
+	$(BIN)/python -m pip install -q -e '.[dev,tracking,ray]'
 	touch $@
 
 demo: $(VENV)/.installed

@@ -413,7 +413,16 @@ class RunConfig(Section):
         "$RLPIPE_CACHE or ~/.cache/rlpipe, one directory per URL).",
     )
     seed: int = Field(0, ge=0, description="Global seed passed to every stage.")
-    engine: Literal["local"] = Field("local", description="Execution engine.")
+    engine: Literal["local", "ray"] = Field(
+        "local",
+        description="Where parallel work runs: 'local' processes, or 'ray' tasks (extra "
+        "rlpipe[ray]) on the cluster at ray_address. Artifacts and fingerprints are the same.",
+    )
+    ray_address: str | None = Field(
+        None,
+        description="Ray cluster address (e.g. ray://head:10001 or auto); unset: a local Ray "
+        "instance with as many CPUs as the stage's workers.",
+    )
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
 
 

@@ -43,6 +43,8 @@ class StageContext:
     manifest: dict[str, Any]
     fingerprint: str
     seed: int
+    engine: str = "local"  # where a stage's parallel work runs; never part of a fingerprint
+    ray_address: str | None = None
 
 
 @dataclass(frozen=True)
@@ -181,10 +183,13 @@ class Runner:
         seed: int | None = None,
         debug: bool = False,
         trackers: Sequence[Any] = (),
+        engine: str = "local",
+        ray_address: str | None = None,
     ) -> None:
         self.store = store
         self.debug = debug
         self.trackers = list(trackers)
+        self.engine, self.ray_address = engine, ray_address
         self.stages: dict[str, Stage] = {}
         for stage in stages:
             if stage.name in self.stages:
@@ -507,6 +512,8 @@ class Runner:
                     manifest=staging.manifest,
                     fingerprint=fp,
                     seed=self.seed,
+                    engine=self.engine,
+                    ray_address=self.ray_address,
                 )
                 stage.fn(ctx)
                 runtime = staging.manifest.pop(RUNTIME_KEY, {})

@@ -104,7 +104,16 @@ def runner_for(cfg: PipelineConfig, root: str | None, debug: bool = False) -> Ru
 
     store = open_store(root or cfg.run.root, cfg.run.cache_dir)
     trackers = trackers_for(cfg.run.tracking, store.root)
-    return Runner(store, build_stages(cfg), cfg, seed=cfg.run.seed, debug=debug, trackers=trackers)
+    return Runner(
+        store,
+        build_stages(cfg),
+        cfg,
+        seed=cfg.run.seed,
+        debug=debug,
+        trackers=trackers,
+        engine=cfg.run.engine,
+        ray_address=cfg.run.ray_address,
+    )
 
 
 def run_one_stage(cfg: PipelineConfig, args: argparse.Namespace, name: str) -> Path | None:

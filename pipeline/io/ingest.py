@@ -13,7 +13,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import multiprocessing
 import os
 import shutil
 from collections import Counter
@@ -41,7 +40,7 @@ from pipeline.io.assemble import (
     write_stream,
 )
 from pipeline.io.partitions import LATENCY_FIELDS, read_partition
-from pipeline.io.pool import ordered_map
+from pipeline.io.pool import ordered_map, worker_pool
 from pipeline.io.privacy import (
     QuarantineSanitiser,
     Scrubber,
@@ -220,11 +219,15 @@ def run_ingest(
     work: Path,
     *,
     progress: bool = False,
+    engine: str = "local",
+    ray_address: str | None = None,
 ) -> dict[str, Any]:
     """Ingest ``inputs`` into ``out`` (datasets) using ``work`` for partitions; the manifest.
 
     With ``config.workers`` > 1 the phases run in a ``spawn`` process pool, so a script that
-    calls this must guard its entry point with ``if __name__ == "__main__":``."""
+    calls this must guard its entry point with ``if __name__ == "__main__":``; with
+    ``engine = "ray"`` they run as Ray tasks (``pool.worker_pool``), which on several nodes
+    need ``work`` and ``out`` on a filesystem every node shares."""
     disable_progress_bars()
     if not inputs.paths:
         raise IngestError(
@@ -249,7 +252,7 @@ def run_ingest(
     )
     jobs = max(len(inputs.paths), n_parts)
     workers = min(config.workers, jobs)
-    pool = multiprocessing.get_context("spawn").Pool(workers) if workers > 1 else None
+    pool = worker_pool(engine, workers, ray_address)
     try:
         return _run_phases(
             inputs, config, reward, out, work, settings, key, n_parts, pool, progress

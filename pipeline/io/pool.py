@@ -26,3 +26,29 @@ def ordered_map(fn: Callable, items: Iterable[tuple], pool, desc: str, show: boo
         bar.update()
         yield result
     bar.close()
+
+
+def worker_pool(engine: str, workers: int, ray_address: str | None = None):
+    """A pool with an ordered ``imap`` for ``workers`` > 1 (None for one): local ``spawn``
+    processes, or Ray tasks (``ray.util.multiprocessing.Pool``) on the cluster at
+    ``ray_address``, or on a local Ray instance started with ``workers`` CPUs when none is
+    running. The jobs and their order are the same, so the results are too."""
+    if workers <= 1:
+        return None
+    if engine == "local":
+        import multiprocessing
+
+        return multiprocessing.get_context("spawn").Pool(workers)
+    try:
+        import ray
+        from ray.util.multiprocessing import Pool as RayPool
+    except ImportError as exc:
+        from pipeline.config import ConfigError
+
+        raise ConfigError("[run].engine = 'ray' needs Ray: pip install 'rlpipe[ray]'") from exc
+    if not ray.is_initialized():
+        if ray_address:
+            ray.init(address=ray_address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    return RayPool(processes=workers)

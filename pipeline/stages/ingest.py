@@ -26,7 +26,16 @@ def run(ctx: StageContext) -> None:
             logs = ctx.inputs["simulate"] / LOG_DIR
             inputs = IngestInputs.from_specs([str(logs)], root=logs)
         work = ctx.out.parent / f"{ctx.out.name}.work"
-        manifest = run_ingest(inputs, cfg, reward, ctx.out, work, progress=os.isatty(2))
+        manifest = run_ingest(
+            inputs,
+            cfg,
+            reward,
+            ctx.out,
+            work,
+            progress=os.isatty(2),
+            engine=ctx.engine,
+            ray_address=ctx.ray_address,
+        )
     finally:
         shutil.rmtree(downloads, ignore_errors=True)
     check_usable(manifest)
