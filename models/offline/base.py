@@ -19,11 +19,18 @@ class OfflineAlgorithm(ABC):
 
     ``modules`` and ``optimizers`` are the complete training state together with
     ``generator`` (batch sampling and policy noise), so a checkpoint of the three resumes
-    bit-for-bit. ``policy_module`` names the module the exported policy needs.
+    bit-for-bit. ``policy_module`` names the kind of network the exported policy is ('q' or
+    'actor'), and ``policy_source`` the module whose weights it takes (default: the module of
+    that name).
     """
 
     name: str = ""
     policy_module: str = ""
+    policy_source: str = ""
+
+    def exported_module(self) -> nn.Module:
+        """The module whose weights the exported policy and the snapshots copy."""
+        return self.modules[self.policy_source or self.policy_module]
 
     def __init__(self, obs_dim: int, space: ActionSpace, generator: torch.Generator) -> None:
         self.obs_dim = obs_dim

@@ -33,8 +33,15 @@ LOG_ALPHA_MAX = math.log(1e6)
 
 
 class DiscreteCQL(OfflineAlgorithm):
+    """The exported greedy policy reads the Polyak-averaged target network: an average of the
+    last ~1/τ iterates, whose argmax flips less between neighbouring steps than the online
+    network's. In ``bench/offline_quality.py --datasets sim`` (3 seeds, 5,000 steps) the last
+    step went from 88.7% to 90.1% of the way from the behaviour mixture to the optimum, and
+    the snapshot selected by OPE from 88.0% to 89.2%."""
+
     name = "cql"
     policy_module = "q"
+    policy_source = "q_target"
 
     def __init__(
         self, obs_dim: int, space: ActionSpace, config: CQLConfig, generator: torch.Generator

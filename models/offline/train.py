@@ -111,7 +111,7 @@ def with_weights(policy: OfflinePolicy, weights: Weights) -> OfflinePolicy:
 
 def policy_weights(algorithm: OfflineAlgorithm) -> Weights:
     """A detached copy of the weights of the module the exported policy is made of."""
-    module = algorithm.modules[algorithm.policy_module]
+    module = algorithm.exported_module()
     return {k: v.detach().clone().contiguous() for k, v in module.state_dict().items()}
 
 
@@ -189,7 +189,7 @@ def export_policy(
     """The deployable policy: a copy of the policy module with its normaliser and config."""
     kind = algorithm.policy_module
     network = policy_network(kind, algorithm.obs_dim, algorithm.space, tuple(config.hidden_sizes))
-    network.load_state_dict(algorithm.modules[kind].state_dict())
+    network.load_state_dict(algorithm.exported_module().state_dict())
     record = {
         "algorithm": algo,
         "hyperparameters": config.model_dump(mode="json"),
