@@ -224,6 +224,10 @@ class ArtifactStore:
         except BaseException:
             shutil.rmtree(staging.path, ignore_errors=True)
             raise
+        self._published(stage, fp, replace)
+
+    def _published(self, stage: str, fp: str, replace: bool) -> None:
+        """Called once an artifact is in place (a mirrored store uploads it here)."""
 
     def _write_manifest(self, staging: Staging, stage: str, fp: str) -> None:
         files: dict[str, dict[str, Any]] = {}
@@ -358,20 +362,8 @@ class MirroredStore(ArtifactStore):
             raise
         return local
 
-    @contextmanager
-    def publish(
-        self,
-        stage: str,
-        fp: str,
-        *,
-        manifest: Mapping[str, Any] | None = None,
-        replace: bool = False,
-    ) -> Iterator[Staging]:
-        with super().publish(stage, fp, manifest=manifest, replace=replace) as staging:
-            yield staging
-        self._upload(stage, fp, replace)
-
-    def _upload(self, stage: str, fp: str, replace: bool) -> None:
+    def _published(self, stage: str, fp: str, replace: bool) -> None:
+        """Upload the artifact just published locally: every file, then the manifest."""
         local = self.path(stage, fp)
         remote_manifest = self._remote(stage, fp, MANIFEST)
         if self.fs.exists(remote_manifest):
