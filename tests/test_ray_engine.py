@@ -1,16 +1,23 @@
-"""`[run].engine = "ray"`: ingest's phases as Ray tasks on a local Ray cluster started inside the
-test give the datasets, quarantine and accounting of the local process pool, on logs with
-record and file faults injected."""
+"""Ray, on a local cluster started inside the tests: ingest's phases as Ray tasks give the
+datasets, quarantine and accounting of the local process pool on logs with faults injected,
+and an offline learner trained by 2 Ray Train workers (DDP, gloo) follows the single process."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import ray
+import torch
 
 import pipeline.io.ingest as ingest_module
+from models.offline.config import CQLConfig, LoopConfig
+from models.offline.data import ActionSpace, Transitions
+from models.offline.distributed import fit_data_parallel, shard
+from models.offline.replay import Batch
+from models.offline.train import fit
 from pipeline.cli import main
 from pipeline.cli.common import runner_for
 from pipeline.config import parse_config
@@ -82,3 +89,55 @@ def test_the_ray_pool_runs_jobs_in_order_on_the_cluster(ray_cluster):
     finally:
         pool.terminate()
     assert worker_pool("ray", 1) is None
+
+
+def small_transitions(n: int = 2000, seed: int = 0) -> Transitions:
+    """Random 4-feature states, 3 actions, reward = feature 0 when action 1 is taken."""
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n, 4)).astype(np.float32)
+    action = rng.integers(3, size=n)
+    return Transitions(
+        obs=obs,
+        action=action,
+        reward=(obs[:, 0] * (action == 1)).astype(np.float32),
+        next_obs=np.roll(obs, -1, 0),
+        terminated=np.zeros(n, bool),
+        truncated=np.zeros(n, bool),
+        has_next_obs=np.ones(n, bool),
+        episode=np.arange(n) // 20,
+        action_space=ActionSpace("discrete", n=3),
+    )
+
+
+def test_cql_on_two_ray_train_workers_follows_the_single_process_run(ray_cluster, tmp_path):
+    """DDP (gloo) over 2 Ray Train workers, each on half of the same 64-row batches: the loss
+    curve and the final weights of a single process on the whole batches, to float32 rounding."""
+    data = small_transitions()
+    config = CQLConfig(hidden_sizes=[32, 32], batch_size=64)
+    loop = LoopConfig(steps=60, log_every=10, seed=3)
+    single = fit("cql", data, config, loop, metrics_path=tmp_path / "single.jsonl")
+    parallel = fit_data_parallel("cql", data, config, loop, 2, tmp_path / "ddp")
+    ours = [json.loads(x) for x in (tmp_path / "single.jsonl").read_text().splitlines()]
+    theirs = [json.loads(x) for x in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in theirs] == [10, 20, 30, 40, 50, 60]
+    for a, b in zip(ours, theirs, strict=True):
+        for key in ("losses/td", "losses/cql_penalty", "q/mean"):
+            assert b[key] == pytest.approx(a[key], rel=1e-5), (a["step"], key)
+    expected = single.policy.network.state_dict()
+    for name, value in parallel.network.state_dict().items():
+        assert torch.allclose(value, expected[name], atol=1e-6), name
+    assert not torch.equal(expected["net.members.0.0.weight"], fresh_weights(data, config))
+
+
+def fresh_weights(data: Transitions, config: CQLConfig) -> torch.Tensor:
+    return fit("cql", data, config, LoopConfig(steps=1, seed=3)).policy.network.state_dict()[
+        "net.members.0.0.weight"
+    ]
+
+
+def test_a_global_batch_is_split_evenly_or_refused():
+    batch = Batch(*(torch.arange(6.0) for _ in Batch.__dataclass_fields__))
+    assert shard(batch, 1, 3).reward.tolist() == [2.0, 3.0]
+    assert shard(batch, 0, 1) is batch
+    with pytest.raises(ValueError, match="batch_size 6 is not divisible by the 4"):
+        shard(batch, 0, 4)

@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 from models.offline.data import ActionSpace
+from models.offline.distributed import average
 from models.offline.replay import Batch
 
 
@@ -64,7 +65,8 @@ def optimise(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
     critic under an actor loss), which ``loss.backward()`` would compute and throw away.
     """
     params = [p for group in optimizer.param_groups for p in group["params"]]
-    grads = torch.autograd.grad(loss, params)
+    grads = list(torch.autograd.grad(loss, params))
+    average(grads)  # data-parallel workers: the gradient of the whole batch
     for p, g in zip(params, grads, strict=True):
         p.grad = g
     optimizer.step()

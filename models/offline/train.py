@@ -36,6 +36,7 @@ from models.offline.config import (
 )
 from models.offline.cql import ContinuousCQL, DiscreteCQL
 from models.offline.data import ActionSpace, Transitions
+from models.offline.distributed import average, shard, world
 from models.offline.iql import IQL
 from models.offline.policy import OfflinePolicy, policy_network
 from models.offline.replay import ObsNormaliser, ReplayTensors
@@ -149,6 +150,7 @@ def _fit(
     replay = ReplayTensors(data, normaliser, config.reward_scale)
     algorithm = make_algorithm(algo, data.obs_dim, data.action_space, config, generator)
 
+    ranks = world()
     start, snapshots = _load_state(resume_dir, algorithm) if resume_dir else (0, {})
     log = MetricLog(metrics_path, start, resume_dir)
     window: list[torch.Tensor] = []
@@ -156,11 +158,13 @@ def _fit(
     last: dict[str, float] = {}
     bar = tqdm(total=loop.steps, initial=start, desc=f"train {algo}", disable=not progress)
     for step in range(start + 1, loop.steps + 1):
-        metrics = algorithm.update(replay.sample(config.batch_size, generator))
+        metrics = algorithm.update(shard(replay.sample(config.batch_size, generator), *ranks))
         names = list(metrics)
         window.append(torch.stack(list(metrics.values())))
         if step % loop.log_every == 0 or step == loop.steps:
-            last = dict(zip(names, torch.stack(window).mean(0).tolist(), strict=True))
+            means = torch.stack(window).mean(0)
+            average([means])
+            last = dict(zip(names, means.tolist(), strict=True))
             window.clear()
             _check_divergence(step, last, loop.q_limit, algo)
             log.write(step, last)
