@@ -163,8 +163,9 @@ def measure_baseline(logdir: Path) -> None:
     _report(events, time.perf_counter() - start, _cpu_s() - cpu_start)
 
 
-def measure_ingest(logdir: Path, scratch: Path, workers: int) -> None:
-    """Child: the full ingest of ``logdir`` (datasets written under ``scratch``)."""
+def measure_ingest(logdir: Path, scratch: Path, workers: int, engine: str = "local") -> None:
+    """Child: the full ingest of ``logdir`` (datasets written under ``scratch``); with
+    ``engine = "ray"`` the time includes starting a local Ray instance."""
     from pipeline.config import IngestConfig, RewardSpec
     from pipeline.io.ingest import IngestInputs, run_ingest
 
@@ -178,6 +179,7 @@ def measure_ingest(logdir: Path, scratch: Path, workers: int) -> None:
         RewardSpec(),
         out=scratch / "out",
         work=scratch / "work",
+        engine=engine,
     )
     seconds, cpu_s = time.perf_counter() - start, _cpu_s() - cpu_start
     workers_hwm_mib = sampler.stop()
@@ -409,6 +411,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--logdir", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--scratch", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--engine", default="local", help=argparse.SUPPRESS)
     return parser.parse_args(argv)
 
 
@@ -428,7 +431,7 @@ def main(argv: list[str] | None = None) -> int:
         measure_baseline(args.logdir)
         return 0
     if args.child == "ingest":
-        measure_ingest(args.logdir, args.scratch, args.workers)
+        measure_ingest(args.logdir, args.scratch, args.workers, args.engine)
         return 0
     if args.keep is not None:
         args.keep.mkdir(parents=True, exist_ok=True)
