@@ -20,3 +20,16 @@ if str(REPO_ROOT) not in sys.path:
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return REPO_ROOT
+
+
+@pytest.fixture(scope="session")
+def tiny_dag(tmp_path_factory) -> Path:
+    """The whole DAG at test size, run once uninterrupted: its config file (the store is the
+    ``store`` directory beside it). Tests read it; one that writes must copy it first."""
+    from pipeline.cli import main
+    from tests._lm import tiny_pipeline_toml
+
+    config = tmp_path_factory.mktemp("tiny-dag") / "pipeline.toml"
+    config.write_text(tiny_pipeline_toml(config.parent / "store"))
+    assert main(["run", "--config", str(config)]) == 0
+    return config

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -100,11 +101,10 @@ def test_simulate_writes_logs_and_summary(tmp_path, capsys):
     assert not list(tmp_path.glob(".logs.partial-*"))
 
 
-def test_run_then_rerun_skips(tmp_path, capsys):
+def test_run_then_rerun_skips(tiny_dag, tmp_path, capsys):
+    shutil.copytree(tiny_dag.parent / "store", tmp_path / "store")
     config = tmp_path / "pipeline.toml"
     config.write_text(tiny_pipeline_toml(tmp_path / "store"))
-    assert main(["run", "--config", str(config)]) == 0
-    capsys.readouterr()
     assert_run_report(tmp_path / "store")
     assert main(["run", "--config", str(config), "--dry-run"]) == 0
     plan = capsys.readouterr().out.splitlines()

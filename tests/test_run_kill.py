@@ -4,11 +4,11 @@ included) and started again publishes the same bytes as a run that was never int
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +18,7 @@ from tests._lm import tiny_pipeline_toml
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 KILLS = 3
+STARTUP_S = 4.0  # a fresh `rlpipe run` process importing torch, transformers, datasets
 SEED = int(os.environ.get("RLPIPE_KILL_SEED", "20261218"))
 
 
@@ -43,12 +44,10 @@ def artifact_bytes(root: Path) -> dict[str, str]:
     return digests
 
 
-def test_killed_at_random_points_and_rerun_gives_byte_identical_artifacts(tmp_path):
-    reference = tmp_path / "reference.toml"
-    reference.write_text(tiny_pipeline_toml(tmp_path / "unbroken"))
-    start = time.perf_counter()
-    assert rlpipe_run(reference).wait(timeout=600) == 0
-    duration = time.perf_counter() - start
+def test_killed_at_random_points_and_rerun_gives_byte_identical_artifacts(tiny_dag, tmp_path):
+    unbroken = tiny_dag.parent / "store"
+    runs = [json.loads(p.read_text()) for p in sorted((unbroken / "runs").glob("*.json"))]
+    duration = sum(s["duration_s"] for s in runs[0]["stages"]) + STARTUP_S
 
     config = tmp_path / "killed.toml"
     config.write_text(tiny_pipeline_toml(tmp_path / "killed"))
@@ -64,7 +63,7 @@ def test_killed_at_random_points_and_rerun_gives_byte_identical_artifacts(tmp_pa
         process.wait()
     assert rlpipe_run(config).wait(timeout=600) == 0
 
-    expected = artifact_bytes(tmp_path / "unbroken")
+    expected = artifact_bytes(unbroken)
     got = artifact_bytes(tmp_path / "killed")
     where = f"killed after {', '.join(f'{s:.1f}' for s in kill_after)} s (seed {SEED})"
     assert sorted(got) == sorted(expected), where
