@@ -384,8 +384,10 @@ class GateConfig(Section):
 
 
 class TrackingConfig(Section):
-    """Experiment tracking of every completed stage (extra ``rlpipe[tracking]``); it reads
-    the published artifacts only, so it changes no fingerprint."""
+    """Experiment tracking: TensorBoard and MLflow logs of every completed stage.
+
+    Needs the extra ``rlpipe[tracking]``; it reads the published artifacts only, so it changes
+    no fingerprint."""
 
     tensorboard: bool = Field(
         False, description="Write TensorBoard event files under <root>/tracking/tensorboard/."
