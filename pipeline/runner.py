@@ -298,15 +298,25 @@ class Runner:
             )
         return entries
 
+    def _run_records(self) -> list[dict[str, Any]]:
+        """The store's run records, oldest first: by start time, then by when the record was
+        written (run ids order only to the second)."""
+        if not self.store.runs_dir.is_dir():
+            return []
+        found = []
+        for path in self.store.runs_dir.glob("*.json"):
+            try:
+                record = json.loads(path.read_text(encoding="utf-8"))
+                written = path.stat().st_mtime_ns
+            except (OSError, ValueError):
+                continue
+            found.append((str(record.get("started_at", "")), written, record))
+        return [record for *_, record in sorted(found, key=lambda item: item[:2])]
+
     def _previous_fingerprint(self, stage: str) -> str | None:
         """The stage's artifact in the newest run record that has a published one for it; else
         its most recently published artifact; None when it has none."""
-        runs = sorted(self.store.runs_dir.glob("*.json")) if self.store.runs_dir.is_dir() else []
-        for path in reversed(runs):
-            try:
-                record = json.loads(path.read_text(encoding="utf-8"))
-            except (OSError, ValueError):
-                continue
+        for record in reversed(self._run_records()):
             for result in record.get("stages", []):
                 fp = result.get("fingerprint", "")
                 if (
