@@ -17,6 +17,12 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 
+def pytest_collection_modifyitems(items) -> None:
+    """The clean-clone test (``make demo`` in a fresh clone: minutes) first, so one pytest-xdist
+    process starts on it while the other runs everything else."""
+    items.sort(key=lambda item: item.path.name != "test_clean_clone.py")
+
+
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return REPO_ROOT

@@ -12,6 +12,7 @@ import pytest
 INNER = "RLPIPE_INNER_CLONE"
 
 
+@pytest.mark.timeout(1800)  # make demo and make test in a fresh clone, beside the other tests
 @pytest.mark.skipif(os.environ.get(INNER) == "1", reason="already inside a clean clone")
 def test_readme_commands_from_clean_clone(repo_root, tmp_path):
     if not (repo_root / ".git").exists() or shutil.which("git") is None:
