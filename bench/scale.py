@@ -88,7 +88,8 @@ def training_table(steps: int) -> list[str]:
     torch.set_num_threads(1)
     data = small_transitions(20_000)
     config = CQLConfig(hidden_sizes=[256, 256], batch_size=512)
-    loop = LoopConfig(steps=steps, log_every=max(1, steps // 10), seed=0)
+    every = max(1, steps // 10)
+    loop = LoopConfig(steps=steps, log_every=every, checkpoint_every=every, seed=0)
     start = time.perf_counter()
     fit("cql", data, config, loop)
     single = time.perf_counter() - start
