@@ -60,7 +60,7 @@ from typing import IO, Any
 # and it has neither the project nor its dependencies.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from peers import Worker, ensure_venv, fmt, table  # noqa: E402
+from peers import Worker, ensure_venv, fmt, print_targets, table  # noqa: E402
 
 TRL_VERSION = "1.20.0"
 TRL_REQUIREMENTS = ("torch==2.13.0", f"trl=={TRL_VERSION}")  # torch first, then pinned
@@ -890,10 +890,7 @@ def main(argv: list[str] | None = None) -> int:
     missed = report(info, results, max(peaks), args)
     if trl_python is None:
         missed.append(f"no TRL baseline (venv {args.trl_venv} could not be set up)")
-    for line in missed:
-        print(f"TARGET MISSED: {line}")
-    if not missed:
-        print("all targets met")
+    print_targets(missed)
     return 0
 
 

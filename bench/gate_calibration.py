@@ -779,10 +779,9 @@ def main() -> None:
     print(f"repetitions: {time.perf_counter() - t0:.0f}s")
     missed += report(rows, setup.true_delta, setup.slice_share, args.estimator)
     print(f"\ntotal {time.perf_counter() - start:.0f}s")
-    for line in missed:
-        print(f"TARGET MISSED: {line}")
-    if not missed:
-        print("all targets met")
+    from peers import print_targets
+
+    print_targets(missed)
 
 
 if __name__ == "__main__":

@@ -375,10 +375,9 @@ def check_targets(small: SizeResult, large: SizeResult) -> list[str]:
         )
         if growth > MAX_RSS_GROWTH:
             missed.append(f"ingest RSS grows {growth:.2f}x > {MAX_RSS_GROWTH} from small to large")
-    for line in missed:
-        print(f"TARGET MISSED: {line}")
-    if not missed:
-        print("all targets met")
+    from peers import print_targets
+
+    print_targets(missed)
     return missed
 
 

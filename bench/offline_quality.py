@@ -361,10 +361,9 @@ def main() -> None:
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     missed = print_report(summarise(results), sim)
-    for line in missed:
-        print(f"TARGET MISSED: {line}")
-    if not missed:
-        print("all targets met")
+    from peers import print_targets
+
+    print_targets(missed)
 
 
 if __name__ == "__main__":

@@ -42,7 +42,7 @@ from typing import Any
 # worker, and it has neither the project nor its dependencies.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from peers import Worker, ensure_venv  # noqa: E402
+from peers import Worker, ensure_venv, print_targets  # noqa: E402
 
 D3RLPY_REQUIREMENTS = ("torch==2.13.0", "d3rlpy==2.8.1")  # torch first, then pinned
 D3RLPY_VERSION = "2.8.1"
@@ -342,10 +342,7 @@ def report(results: list[CaseResult]) -> list[str]:
         "(medians over the repeats; a step = one batch sampled + one update. upd/s excludes the\n"
         " sampling time. ratio = ours / d3rlpy; d3rlpy has no discrete IQL.)"
     )
-    for line in missed:
-        print(f"TARGET MISSED: {line}")
-    if not missed:
-        print("all targets met")
+    print_targets(missed)
     return missed
 
 

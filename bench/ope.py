@@ -42,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import offline_speed  # noqa: E402
 from offline_speed import BATCH_SIZE, HIDDEN, N_ACTIONS, OBS_DIM, Timing  # noqa: E402
-from peers import Worker  # noqa: E402
+from peers import Worker, print_targets  # noqa: E402
 
 MAX_RATIO = 10.0
 MAX_HORIZON = 20
@@ -351,10 +351,7 @@ def report(dr: dict[str, Any], fqe: dict[str, Any], args: argparse.Namespace) ->
     )
     if fqe["error"]:
         missed.append(f"FQE: {fqe['error'].splitlines()[0]}")
-    for line in missed:
-        print(f"TARGET MISSED: {line}")
-    if not missed:
-        print("all targets met")
+    print_targets(missed)
     return missed
 
 

@@ -764,10 +764,9 @@ def main() -> None:
             f"   (regret 0 in {100 * np.mean(np.array(regrets) == 0):.0f}%)"
         )
     print(f"\nexact optimum {world.optimal_value():.3f}; total {time.perf_counter() - start:.0f}s")
-    for line in missed:
-        print(f"TARGET MISSED: {line}")
-    if not missed:
-        print("all targets met")
+    from peers import print_targets
+
+    print_targets(missed)
 
 
 if __name__ == "__main__":

@@ -121,6 +121,14 @@ def ensure_venv(
     return python, time.perf_counter() - start
 
 
+def print_targets(missed: Sequence[str]) -> None:
+    """One ``TARGET MISSED: ...`` line per missed target, or ``all targets met``."""
+    for line in missed:
+        print(f"TARGET MISSED: {line}")
+    if not missed:
+        print("all targets met")
+
+
 def fmt(value: float | None, spec: str = ".1f") -> str:
     """A number for a table, "n/a" when missing."""
     return "n/a" if value is None else format(value, spec)

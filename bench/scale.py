@@ -123,10 +123,9 @@ def main() -> None:
     logdir = root / str(args.steps)
     ingest_bench.ensure_logs(logdir, args.steps, args.files)
     missed = ingest_table(logdir) + training_table(args.train_steps)
-    for line in missed:
-        print(f"TARGET MISSED: {line}")
-    if not missed:
-        print("all targets met")
+    from peers import print_targets
+
+    print_targets(missed)
 
 
 if __name__ == "__main__":
