@@ -9,6 +9,8 @@ import subprocess
 
 import pytest
 
+from tests._lm import tiny_pipeline_toml
+
 INNER = "RLPIPE_INNER_CLONE"
 
 
@@ -24,11 +26,19 @@ def test_readme_commands_from_clean_clone(repo_root, tmp_path):
     subprocess.run(["git", "clone", "-q", str(repo_root), str(clone)], check=True)
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
     env[INNER] = "1"
+    config = tmp_path / "tiny.toml"  # the default sizes take 7 minutes: measured by hand
+    config.write_text(tiny_pipeline_toml(clone / "demo-out"))
     demo = subprocess.run(
-        ["make", "demo"], cwd=clone, env=env, capture_output=True, text=True, timeout=1800
+        ["make", "demo", f"DEMO_ARGS=--config {config}"],
+        cwd=clone,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=1800,
     )
     assert demo.returncode == 0, demo.stdout[-3000:] + demo.stderr[-3000:]
-    assert "records per topic" in demo.stdout and "true value=" in demo.stdout
+    for shown in ("records per topic", "true value=", "decision", "run report:"):
+        assert shown in demo.stdout, f"make demo did not print {shown!r}"
     assert (clone / ".venv" / "bin" / "rlpipe").exists()
     test = subprocess.run(
         ["make", "test", "PYTEST_ARGS=-q tests/test_layout.py tests/test_config.py"],
