@@ -81,7 +81,7 @@ def training_table(steps: int) -> list[str]:
     import torch
 
     from models.offline.config import CQLConfig, LoopConfig
-    from models.offline.distributed import fit_data_parallel
+    from models.offline.distributed import fit_data_parallel, init_local_ray
     from models.offline.train import fit
     from tests.test_ray_engine import small_transitions
 
@@ -96,7 +96,7 @@ def training_table(steps: int) -> list[str]:
     import ray
 
     start = time.perf_counter()
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    init_local_ray(2)
     fit_data_parallel("cql", data, config, LoopConfig(steps=1, seed=0), 2, Path(tempfile.mkdtemp()))
     startup = time.perf_counter() - start
     start = time.perf_counter()

@@ -15,7 +15,7 @@ import torch
 import pipeline.io.ingest as ingest_module
 from models.offline.config import CQLConfig, LoopConfig
 from models.offline.data import ActionSpace, Transitions
-from models.offline.distributed import fit_data_parallel, shard
+from models.offline.distributed import fit_data_parallel, init_local_ray, shard
 from models.offline.replay import Batch
 from models.offline.train import fit
 from pipeline.cli import main
@@ -26,7 +26,7 @@ from pipeline.io.pool import worker_pool
 
 @pytest.fixture(scope="module")
 def ray_cluster():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    init_local_ray(2)
     yield
     ray.shutdown()
 

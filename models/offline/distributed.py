@@ -49,6 +49,20 @@ def average(tensors: list[torch.Tensor]) -> None:
         t.div_(size)
 
 
+def init_local_ray(num_cpus: int) -> None:
+    """Start a Ray instance on this machine with ``num_cpus`` CPUs, its workers at normal
+    priority: Ray's default (nice 15) lets any other busy process on the machine starve them
+    (a 30 s DDP run took 6 minutes beside two busy processes)."""
+    import ray
+
+    ray.init(
+        num_cpus=num_cpus,
+        include_dashboard=False,
+        log_to_driver=False,
+        _system_config={"worker_niceness": 0},
+    )
+
+
 def _train_worker(job: dict[str, Any]) -> None:
     """Ray Train's per-worker loop: the usual ``fit``, rank 0 writing the policy and log."""
     from models.offline.train import fit
@@ -74,7 +88,7 @@ def fit_data_parallel(
     from models.offline.policy import OfflinePolicy
 
     if not ray.is_initialized():
-        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        init_local_ray(workers)
     out.mkdir(parents=True, exist_ok=True)
     job = {"algo": algo, "data": data, "config": config, "loop": loop, "out": str(out)}
     trainer = TorchTrainer(

@@ -50,5 +50,7 @@ def worker_pool(engine: str, workers: int, ray_address: str | None = None):
         if ray_address:
             ray.init(address=ray_address, log_to_driver=False)
         else:
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+            from models.offline.distributed import init_local_ray
+
+            init_local_ray(workers)
     return RayPool(processes=workers)
