@@ -9,8 +9,9 @@ t(N) = serial + parallel/N (t1 = s + p, t2 = s + p/2), prints the per-worker rat
 fixed overhead (Ray's time minus the local pool's at 2 workers), and projects events/s to
 N workers. Target (issue 15): ingest with 2 workers ≥ 1.0× the single-process raw decode.
 
-Training: discrete CQL on the same random transitions and the same global batch, steps/s in
-one process and on 2 Ray Train workers (DDP, gloo; Ray Train's start-up reported apart).
+Training: discrete CQL on the same CartPole-v1 transitions (20,000 rows, mixed behaviour) and
+the same global batch, steps/s in one process and on 2 Ray Train workers (DDP, gloo), each
+timed around ``fit`` inside the process that trains (Ray Train's start-up reported apart).
 
     .venv/bin/python bench/scale.py [--steps 1000000] [--files 8] [--train-steps 2000]
 
@@ -83,10 +84,10 @@ def training_table(steps: int) -> list[str]:
     from models.offline.config import CQLConfig, LoopConfig
     from models.offline.distributed import fit_data_parallel, init_local_ray
     from models.offline.train import fit
-    from tests.test_ray_engine import small_transitions
+    from pipeline.simulate.control import make_control_dataset
 
     torch.set_num_threads(1)
-    data = small_transitions(20_000)
+    data = make_control_dataset("CartPole-v1", "mixed", 20_000, seed=0)
     config = CQLConfig(hidden_sizes=[256, 256], batch_size=512)
     every = max(1, steps // 10)
     loop = LoopConfig(steps=steps, log_every=every, checkpoint_every=every, seed=0)
@@ -95,19 +96,18 @@ def training_table(steps: int) -> list[str]:
     single = time.perf_counter() - start
     import ray
 
-    start = time.perf_counter()
     init_local_ray(2)
-    fit_data_parallel("cql", data, config, LoopConfig(steps=1, seed=0), 2, Path(tempfile.mkdtemp()))
-    startup = time.perf_counter() - start
     start = time.perf_counter()
-    fit_data_parallel("cql", data, config, loop, 2, Path(tempfile.mkdtemp()))
-    parallel = time.perf_counter() - start - startup
+    run = fit_data_parallel("cql", data, config, loop, 2, Path(tempfile.mkdtemp()))
+    startup = time.perf_counter() - start - run.train_seconds
+    parallel = run.train_seconds
     ray.shutdown()
     print(f"\ntraining: discrete CQL, 256x256, global batch 512, {steps} steps")
     print(f"  1 process:              {steps / single:8.1f} steps/s")
     print(
         f"  2 Ray Train workers:    {steps / max(parallel, 1e-9):8.1f} steps/s "
-        f"({single / max(parallel, 1e-9):.2f}x; Ray Train start-up {startup:.1f} s excluded)"
+        f"({single / max(parallel, 1e-9):.2f}x, timed inside the workers; Ray Train's start-up "
+        f"and shut-down took {startup:.1f} s more)"
     )
     return []
 

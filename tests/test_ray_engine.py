@@ -116,7 +116,8 @@ def test_cql_on_two_ray_train_workers_follows_the_single_process_run(ray_cluster
     config = CQLConfig(hidden_sizes=[32, 32], batch_size=64)
     loop = LoopConfig(steps=60, log_every=10, seed=3)
     single = fit("cql", data, config, loop, metrics_path=tmp_path / "single.jsonl")
-    parallel = fit_data_parallel("cql", data, config, loop, 2, tmp_path / "ddp")
+    run = fit_data_parallel("cql", data, config, loop, 2, tmp_path / "ddp")
+    parallel = run.policy
     ours = [json.loads(x) for x in (tmp_path / "single.jsonl").read_text().splitlines()]
     theirs = [json.loads(x) for x in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in theirs] == [10, 20, 30, 40, 50, 60]
@@ -127,6 +128,7 @@ def test_cql_on_two_ray_train_workers_follows_the_single_process_run(ray_cluster
     for name, value in parallel.network.state_dict().items():
         assert torch.allclose(value, expected[name], atol=1e-6), name
     assert not torch.equal(expected["net.members.0.0.weight"], fresh_weights(data, config))
+    assert 0 < run.train_seconds
 
 
 def fresh_weights(data: Transitions, config: CQLConfig) -> torch.Tensor:

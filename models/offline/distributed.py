@@ -12,6 +12,9 @@ shard, so shards with different numbers of masked rows weigh them slightly diffe
 
 from __future__ import annotations
 
+import json
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -63,24 +66,37 @@ def init_local_ray(num_cpus: int) -> None:
     )
 
 
+@dataclass(frozen=True)
+class DataParallelResult:
+    """The policy rank 0 saved, and the seconds ``fit`` took inside the workers (rank 0's
+    clock: the training alone, without Ray Train's start-up and shut-down)."""
+
+    policy: Any
+    train_seconds: float
+
+
 def _train_worker(job: dict[str, Any]) -> None:
-    """Ray Train's per-worker loop: the usual ``fit``, rank 0 writing the policy and log."""
+    """Ray Train's per-worker loop: the usual ``fit``, rank 0 writing the policy, its log and
+    how long ``fit`` took (``timing.json`` in Ray Train's run directory)."""
     from models.offline.train import fit
 
     rank, _ = world()
     out = Path(job["out"])
     metrics = out / "metrics.jsonl" if rank == 0 else None
+    start = time.perf_counter()
     result = fit(job["algo"], job["data"], job["config"], job["loop"], metrics_path=metrics)
+    seconds = time.perf_counter() - start
     if rank == 0:
         result.policy.save_pretrained(out)
+        Path(job["timing"]).write_text(json.dumps({"train_seconds": seconds}))
 
 
 def fit_data_parallel(
     algo: str, data, config, loop, workers: int, out: Path, storage: Path | None = None
-):
-    """Train ``algo`` with ``workers`` Ray Train workers (one CPU each) and return the policy
-    that rank 0 saved into ``out`` (with its ``metrics.jsonl``). ``out`` and ``storage`` (Ray
-    Train's run directory) must be on a filesystem every node sees."""
+) -> DataParallelResult:
+    """Train ``algo`` with ``workers`` Ray Train workers (one CPU each); the policy that rank 0
+    saved into ``out`` (with its ``metrics.jsonl``). ``out`` and ``storage`` (Ray Train's run
+    directory) must be on a filesystem every node sees."""
     import ray
     from ray.train import RunConfig, ScalingConfig
     from ray.train.torch import TorchConfig, TorchTrainer
@@ -90,13 +106,18 @@ def fit_data_parallel(
     if not ray.is_initialized():
         init_local_ray(workers)
     out.mkdir(parents=True, exist_ok=True)
+    run_dir = Path(storage or out / "ray")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    timing = run_dir / "timing.json"
     job = {"algo": algo, "data": data, "config": config, "loop": loop, "out": str(out)}
+    job["timing"] = str(timing)
     trainer = TorchTrainer(
         _train_worker,
         train_loop_config=job,
         torch_config=TorchConfig(backend="gloo"),
         scaling_config=ScalingConfig(num_workers=workers, use_gpu=False),
-        run_config=RunConfig(storage_path=str(storage or out / "ray"), name="train"),
+        run_config=RunConfig(storage_path=str(run_dir), name="train"),
     )
     trainer.fit()
-    return OfflinePolicy.from_pretrained(out)
+    seconds = json.loads(timing.read_text())["train_seconds"]
+    return DataParallelResult(OfflinePolicy.from_pretrained(out), seconds)
