@@ -86,8 +86,9 @@ class RunRecord:
 
     @property
     def ok(self) -> bool:
-        """True when every stage completed or was skipped."""
-        return all(result.status in ("completed", "skipped") for result in self.stages)
+        """True when no stage failed (``not_run`` stages are outside ``--only``/``--from`` or
+        after a failure, which is itself recorded as ``failed``)."""
+        return all(result.status != "failed" for result in self.stages)
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form of the record."""

@@ -5,6 +5,7 @@ and an offline learner trained by 2 Ray Train workers (DDP, gloo) follows the si
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ import pipeline.io.ingest as ingest_module
 from models.offline.config import CQLConfig, LoopConfig
 from models.offline.data import ActionSpace, Transitions
 from models.offline.distributed import fit_data_parallel, init_local_ray, shard
+from models.offline.policy import OfflinePolicy
 from models.offline.replay import Batch
 from models.offline.train import fit
 from pipeline.cli import main
@@ -143,3 +145,46 @@ def test_a_global_batch_is_split_evenly_or_refused():
     assert shard(batch, 0, 1) is batch
     with pytest.raises(ValueError, match="batch_size 6 is not divisible by the 4"):
         shard(batch, 0, 4)
+
+
+def test_the_cql_stage_on_two_ray_train_workers_publishes_what_one_process_does(
+    ray_cluster, tiny_dag, tmp_path
+):
+    """``[offline.loop].workers = 2`` on the Ray engine: the same selection curve, the same
+    published step, the same log and weights as the one-process artifact, to float rounding;
+    nothing of Ray Train's is left in the artifact or beside it."""
+    store = tmp_path / "store"
+    shutil.copytree(tiny_dag.parent / "store", store)
+    text = tiny_dag.read_text().replace(str(tiny_dag.parent / "store"), str(store))
+    text = text.replace("[run]\n", '[run]\nengine = "ray"\n', 1)
+    config = tmp_path / "pipeline.toml"
+    config.write_text(text.replace("[offline.loop]\n", "[offline.loop]\nworkers = 2\n", 1))
+    before = {p.name for p in (store / "train_cql").iterdir()}
+    assert main(["run", "--config", str(config), "--only", "train_cql"]) == 0
+    (single,) = [store / "train_cql" / name for name in before if not name.startswith(".")]
+    (parallel,) = [p for p in (store / "train_cql").iterdir() if p.name not in before]
+    assert sorted(p.name for p in parallel.iterdir()) == sorted(p.name for p in single.iterdir())
+    ours, theirs = (json.loads((d / "selection.json").read_text()) for d in (single, parallel))
+    assert theirs["selected_step"] == ours["selected_step"]
+    for a, b in zip(ours["curve"], theirs["curve"], strict=True):
+        assert b["value"] == pytest.approx(a["value"], rel=1e-4, abs=1e-5)
+    logs = [
+        [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
+        for d in (single, parallel)
+    ]
+    assert [x["step"] for x in logs[1]] == [x["step"] for x in logs[0]]
+    for a, b in zip(*logs, strict=True):
+        assert b["losses/td"] == pytest.approx(a["losses/td"], rel=1e-4)
+    one, two = (OfflinePolicy.from_pretrained(d).network.state_dict() for d in (single, parallel))
+    for name, value in two.items():
+        assert torch.allclose(value, one[name], atol=1e-5), name
+    assert not any(p.name.endswith((".ddp", ".resume")) for p in (store / "train_cql").iterdir())
+
+
+def test_data_parallel_workers_without_the_ray_engine_is_a_config_error(tiny_dag, tmp_path, capsys):
+    config = tmp_path / "pipeline.toml"
+    text = tiny_dag.read_text().replace(str(tiny_dag.parent / "store"), str(tmp_path / "store"))
+    config.write_text(text.replace("[offline.loop]\n", "[offline.loop]\nworkers = 2\n", 1))
+    shutil.copytree(tiny_dag.parent / "store", tmp_path / "store")
+    assert main(["run", "--config", str(config), "--only", "train_cql"]) != 0
+    assert "[offline.loop].workers = 2 trains on Ray Train" in capsys.readouterr().err

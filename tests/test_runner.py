@@ -220,6 +220,7 @@ def test_only_runs_one_stage_on_published_inputs_and_names_a_missing_one(tmp_pat
     pipe.runner(tmp_path).run(["b"])
     record = pipe.runner(tmp_path).run(only="c")
     assert statuses(record) == {"a": "skipped", "b": "skipped", "c": "completed", "d": "not_run"}
+    assert record.ok, "a stage left out by --only is not a failure"
     assert pipe.calls == {"a": 1, "b": 1, "c": 1}
     with pytest.raises(UnknownStage, match="unknown stage 'e'"):
         pipe.runner(tmp_path).run(only="e")

@@ -121,6 +121,15 @@ class LoopConfig(_Config):
         1e6, gt=0.0, description="Stop as diverged when |Q| or a loss exceeds this (or is NaN)."
     )
     seed: int = Field(0, ge=0, description="Seed of initialisation and batch sampling.")
+    workers: int = Field(
+        1,
+        ge=1,
+        le=1024,
+        description="Data-parallel training processes, on Ray Train (torch DDP over gloo; needs "
+        "[run].engine = 'ray'). Each computes the loss on batch_size / workers rows of every "
+        "global batch and the gradients are averaged, so training follows the one-process run "
+        "to float rounding.",
+    )
     threads: int = Field(
         1,
         ge=1,

@@ -66,51 +66,109 @@ def init_local_ray(num_cpus: int) -> None:
     )
 
 
+RESULT_FILE = "result.json"
+SNAPSHOTS_FILE = "snapshots.safetensors"
+
+
 @dataclass(frozen=True)
 class DataParallelResult:
-    """The policy rank 0 saved, and the seconds ``fit`` took inside the workers (rank 0's
-    clock: the training alone, without Ray Train's start-up and shut-down)."""
+    """What rank 0 trained (its policy, snapshots and last metrics, as ``fit`` returns them),
+    and the seconds ``fit`` took inside the workers (rank 0's clock: the training alone,
+    without Ray Train's start-up and shut-down)."""
 
-    policy: Any
+    result: Any  # models.offline.train.TrainResult, without the algorithm
     train_seconds: float
+
+    @property
+    def policy(self):
+        return self.result.policy
 
 
 def _train_worker(job: dict[str, Any]) -> None:
-    """Ray Train's per-worker loop: the usual ``fit``, rank 0 writing the policy, its log and
-    how long ``fit`` took (``timing.json`` in Ray Train's run directory)."""
+    """Ray Train's per-worker loop: the usual ``fit`` on every rank (each resuming from the
+    shared ``resume_dir``); rank 0 writes the checkpoints, the metric log, the policy into
+    ``out``, and its snapshots, last metrics and time into Ray Train's run directory."""
+    from safetensors.torch import save_file
+
     from models.offline.train import fit
 
     rank, _ = world()
-    out = Path(job["out"])
-    metrics = out / "metrics.jsonl" if rank == 0 else None
+    out, run_dir = Path(job["out"]), Path(job["run_dir"])
+    metrics = job["metrics_path"] if rank == 0 else None
     start = time.perf_counter()
-    result = fit(job["algo"], job["data"], job["config"], job["loop"], metrics_path=metrics)
+    result = fit(job["algo"], job["data"], job["config"], job["loop"], metrics, job["resume_dir"])
     seconds = time.perf_counter() - start
-    if rank == 0:
-        result.policy.save_pretrained(out)
-        Path(job["timing"]).write_text(json.dumps({"train_seconds": seconds}))
+    if rank != 0:
+        return
+    result.policy.save_pretrained(out)
+    flat = {f"{s}/{k}": v.contiguous() for s, w in result.snapshots.items() for k, v in w.items()}
+    save_file(flat, run_dir / SNAPSHOTS_FILE)
+    summary = {
+        "steps": result.steps,
+        "resumed_from": result.resumed_from,
+        "last_metrics": result.last_metrics,
+        "train_seconds": seconds,
+    }
+    (run_dir / RESULT_FILE).write_text(json.dumps(summary))
+
+
+def _load_result(out: Path, run_dir: Path):
+    from safetensors.torch import load_file
+
+    from models.offline.policy import OfflinePolicy
+    from models.offline.train import TrainResult
+
+    summary = json.loads((run_dir / RESULT_FILE).read_text())
+    snapshots: dict[int, dict[str, torch.Tensor]] = {}
+    for name, value in load_file(run_dir / SNAPSHOTS_FILE).items():
+        step, key = name.split("/", 1)
+        snapshots.setdefault(int(step), {})[key] = value
+    result = TrainResult(
+        OfflinePolicy.from_pretrained(out),
+        None,
+        summary["steps"],
+        summary["resumed_from"],
+        summary["last_metrics"],
+        dict(sorted(snapshots.items())),
+    )
+    return DataParallelResult(result, summary["train_seconds"])
 
 
 def fit_data_parallel(
-    algo: str, data, config, loop, workers: int, out: Path, storage: Path | None = None
+    algo: str,
+    data,
+    config,
+    loop,
+    workers: int,
+    out: Path,
+    storage: Path | None = None,
+    metrics_path: Path | None = None,
+    resume_dir: Path | None = None,
 ) -> DataParallelResult:
-    """Train ``algo`` with ``workers`` Ray Train workers (one CPU each); the policy that rank 0
-    saved into ``out`` (with its ``metrics.jsonl``). ``out`` and ``storage`` (Ray Train's run
-    directory) must be on a filesystem every node sees."""
+    """Train ``algo`` with ``workers`` Ray Train workers (one CPU each), as ``fit`` would in
+    one process: rank 0's policy is saved into ``out`` and its metric log is ``metrics_path``
+    (default ``out/metrics.jsonl``); with ``resume_dir`` training resumes from and
+    checkpoints into it. ``out``, ``storage`` (Ray Train's run directory, default ``out/ray``)
+    and ``resume_dir`` must be on a filesystem every node sees."""
     import ray
     from ray.train import RunConfig, ScalingConfig
     from ray.train.torch import TorchConfig, TorchTrainer
-
-    from models.offline.policy import OfflinePolicy
 
     if not ray.is_initialized():
         init_local_ray(workers)
     out.mkdir(parents=True, exist_ok=True)
     run_dir = Path(storage or out / "ray")
     run_dir.mkdir(parents=True, exist_ok=True)
-    timing = run_dir / "timing.json"
-    job = {"algo": algo, "data": data, "config": config, "loop": loop, "out": str(out)}
-    job["timing"] = str(timing)
+    job = {
+        "algo": algo,
+        "data": data,
+        "config": config,
+        "loop": loop,
+        "out": str(out),
+        "run_dir": str(run_dir),
+        "metrics_path": metrics_path or out / "metrics.jsonl",
+        "resume_dir": resume_dir,
+    }
     trainer = TorchTrainer(
         _train_worker,
         train_loop_config=job,
@@ -119,5 +177,4 @@ def fit_data_parallel(
         run_config=RunConfig(storage_path=str(run_dir), name="train"),
     )
     trainer.fit()
-    seconds = json.loads(timing.read_text())["train_seconds"]
-    return DataParallelResult(OfflinePolicy.from_pretrained(out), seconds)
+    return _load_result(out, run_dir)

@@ -82,7 +82,7 @@ class TrainResult:
     the policy network by step (every ``eval_every`` steps and the last)."""
 
     policy: OfflinePolicy
-    algorithm: OfflineAlgorithm
+    algorithm: OfflineAlgorithm | None  # None when trained in other processes (DDP)
     steps: int
     resumed_from: int
     last_metrics: dict[str, float]
@@ -173,7 +173,7 @@ def _fit(
             bar.set_postfix({k: f"{v:.3g}" for k, v in last.items() if k.startswith("losses/")})
         if step % loop.eval_every == 0 or step == loop.steps:
             snapshots[step] = policy_weights(algorithm)
-        if resume_dir and step % loop.checkpoint_every == 0 and step < loop.steps:
+        if resume_dir and ranks[0] == 0 and step % loop.checkpoint_every == 0 and step < loop.steps:
             _check_finite_state(step, algorithm, algo)
             _save_state(resume_dir, algorithm, step, snapshots)
         bar.update(1)

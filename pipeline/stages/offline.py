@@ -12,13 +12,16 @@ snapshot, and ``metrics.json`` the selected one's. BC is the behaviour estimate,
 likelihood rather than its value, and always publishes its last step.
 
 Resumable training state lives beside the staging area under a name fixed by the fingerprint,
-so a killed run continues where it stopped.
+so a killed run continues where it stopped. With ``[offline.loop].workers`` > 1 (and
+``[run].engine = "ray"``) training runs on that many Ray Train workers (torch DDP), resuming
+from and checkpointing into the same state.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +35,7 @@ from models.offline.data import Transitions
 from models.offline.policy import OfflinePolicy
 from models.offline.train import METRICS_FILE, TrainResult, fit
 from models.state import discard_resume
-from pipeline.config import PipelineConfig
+from pipeline.config import ConfigError, PipelineConfig
 from pipeline.runner import Stage, StageContext
 from pipeline.transitions import load_transitions
 
@@ -51,6 +54,48 @@ def resume_dir(ctx: StageContext) -> Path:
     return ctx.out.parent / f"{ctx.stage}-{ctx.fingerprint}.resume"
 
 
+def data_parallel_dir(ctx: StageContext) -> Path:
+    """Scratch space of a data-parallel run (Ray Train's run directory, rank 0's policy):
+    beside the staging dirs, never inside the artifact."""
+    return ctx.out.parent / f"{ctx.stage}-{ctx.fingerprint}.ddp"
+
+
+def train(
+    algo: str,
+    data: Transitions,
+    config: Any,
+    loop: LoopConfig,
+    metrics_path: Path,
+    resume: Path | None,
+    progress: bool,
+    engine: str = "local",
+    scratch: Path | None = None,
+) -> TrainResult:
+    """``fit`` in this process, or with ``loop.workers`` > 1 on that many Ray Train workers."""
+    if loop.workers == 1:
+        return fit(algo, data, config, loop, metrics_path, resume, progress)
+    if engine != "ray" or scratch is None:
+        raise ConfigError(
+            f"[offline.loop].workers = {loop.workers} trains on Ray Train: set [run].engine = "
+            "'ray' (or workers = 1)"
+        )
+    if config.batch_size % loop.workers:
+        raise ConfigError(
+            f"[offline.{algo}].batch_size = {config.batch_size} is not divisible by "
+            f"[offline.loop].workers = {loop.workers}"
+        )
+    from models.offline.distributed import fit_data_parallel
+
+    try:
+        run = fit_data_parallel(
+            algo, data, config, loop, loop.workers, scratch / "policy", scratch / "ray",
+            metrics_path, resume,
+        )  # fmt: skip
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return run.result
+
+
 def train_offline(
     algo: str,
     dataset_dir: Path,
@@ -60,6 +105,8 @@ def train_offline(
     out: Path,
     resume: Path | None,
     progress: bool,
+    engine: str = "local",
+    scratch: Path | None = None,
 ) -> dict[str, Any]:
     """Train on ``train``, choose the published snapshot on ``validation`` (see the module
     docstring), calibrate a discrete BC policy's temperature there, save the policy into ``out``
@@ -67,7 +114,7 @@ def train_offline(
     data = load_transitions(dataset_dir, "train", action_space)
     if len(data) == 0:
         raise ValueError(f"{dataset_dir}: the train split is empty; nothing to learn from")
-    result = fit(algo, data, config, loop, out / METRICS_FILE, resume, progress)
+    result = train(algo, data, config, loop, out / METRICS_FILE, resume, progress, engine, scratch)
     validation = load_transitions(dataset_dir, "validation", data.action_space)
     selection = None
     if algo != "bc" and loop.selection == "ope" and len(validation):
@@ -216,6 +263,8 @@ def _run(ctx: StageContext, algo: str) -> None:
             ctx.out,
             resume,
             progress=os.isatty(2),
+            engine=ctx.engine,
+            scratch=data_parallel_dir(ctx),
         )
     )
     discard_resume(resume)
