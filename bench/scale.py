@@ -81,8 +81,9 @@ def ingest_table(logdir: Path) -> list[str]:
 def training_table(steps: int) -> list[str]:
     import torch
 
+    from models.distributed import init_local_ray
     from models.offline.config import CQLConfig, LoopConfig
-    from models.offline.distributed import fit_data_parallel, init_local_ray
+    from models.offline.distributed import fit_data_parallel
     from models.offline.train import fit
     from pipeline.simulate.control import make_control_dataset
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,9 +15,10 @@ import ray
 import torch
 
 import pipeline.io.ingest as ingest_module
+from models.distributed import init_local_ray
 from models.offline.config import CQLConfig, LoopConfig
 from models.offline.data import ActionSpace, Transitions
-from models.offline.distributed import fit_data_parallel, init_local_ray, shard
+from models.offline.distributed import fit_data_parallel, shard
 from models.offline.policy import OfflinePolicy
 from models.offline.replay import Batch
 from models.offline.train import fit
@@ -188,3 +190,69 @@ def test_data_parallel_workers_without_the_ray_engine_is_a_config_error(tiny_dag
     shutil.copytree(tiny_dag.parent / "store", tmp_path / "store")
     assert main(["run", "--config", str(config), "--only", "train_cql"]) != 0
     assert "[offline.loop].workers = 2 trains on Ray Train" in capsys.readouterr().err
+
+
+def _reward_job(job: dict) -> None:
+    """One Ray Train worker: the reward model from the same causal checkpoint and seed, trained
+    on its share of every batch; rank 0 saves the weights."""
+    from safetensors.torch import save_file
+
+    from models.alignment.factory import load_reward_model
+    from models.alignment.trainers import train_reward_model
+    from models.distributed import world
+
+    torch.manual_seed(0)
+    model = load_reward_model(job["checkpoint"])
+    train_reward_model(model, job["pairs"], None, job["pad"], job["config"], job["metrics"])
+    if world()[0] == 0:
+        save_file({k: v.contiguous() for k, v in model.state_dict().items()}, job["weights"])
+
+
+def test_the_reward_model_on_two_ray_train_workers_follows_the_single_process_run(
+    ray_cluster, tmp_path
+):
+    """Bradley–Terry training, global batch 4 (2 pairs a worker) with 2 micro-batches of
+    accumulation: the loss curve, metrics and weights of one process, to float rounding."""
+    from safetensors.torch import load_file
+
+    from models.alignment.config import LMLoopConfig, RewardConfig, TokenizerConfig
+    from models.alignment.data import SkipReport, encode_pairs
+    from models.alignment.factory import build_causal_lm, build_tokenizer, load_reward_model
+    from models.alignment.trainers import train_reward_model
+    from models.distributed import run_data_parallel
+    from tests.test_align_training import CHOSEN, PROMPTS, REJECTED, model_config
+
+    tokenizer = build_tokenizer(PROMPTS + CHOSEN + REJECTED, TokenizerConfig(vocab_size=300))
+    ids = [f"p{i}" for i in range(len(PROMPTS))]
+    pairs, _ = encode_pairs(tokenizer, PROMPTS, CHOSEN, REJECTED, ids, 64, SkipReport())
+    build_causal_lm(model_config(), tokenizer).save_pretrained(tmp_path / "lm")
+    loop = LMLoopConfig(steps=6, batch_size=8, grad_accum=2, log_every=2, warmup_steps=1)
+    config = RewardConfig(loop=loop)
+    torch.manual_seed(0)
+    single = load_reward_model(tmp_path / "lm")
+    pad = tokenizer.pad_token_id
+    train_reward_model(single, pairs, None, pad, config, tmp_path / "single.jsonl")
+    job = {
+        "checkpoint": str(tmp_path / "lm"),
+        "pairs": pairs,
+        "pad": pad,
+        "config": config,
+        "metrics": tmp_path / "ddp.jsonl",
+        "weights": str(tmp_path / "ddp.safetensors"),
+    }
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # workers can't import tests
+    run_data_parallel(_reward_job, job, 2, tmp_path / "ray")
+    ours, theirs = (
+        [json.loads(x) for x in (tmp_path / f"{name}.jsonl").read_text().splitlines()]
+        for name in ("single", "ddp")
+    )
+    assert [x["step"] for x in theirs] == [2, 4, 6]
+    for a, b in zip(ours, theirs, strict=True):
+        for key in ("loss", "accuracy", "rewards/margins", "grad_norm"):
+            assert b[key] == pytest.approx(a[key], rel=1e-4, abs=1e-6), (a["step"], key)
+    expected = single.state_dict()
+    for name, value in load_file(tmp_path / "ddp.safetensors").items():
+        assert torch.allclose(value, expected[name], atol=1e-5), name
+    torch.manual_seed(0)
+    fresh = load_reward_model(tmp_path / "lm").state_dict()
+    assert not torch.allclose(fresh["score.weight"], expected["score.weight"], atol=1e-4)

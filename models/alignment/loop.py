@@ -8,6 +8,11 @@ every metric over each ``log_every`` window to ``metrics.jsonl`` (``loss``, ``le
 the seed and the step, and every ``checkpoint_every`` steps the weights, the AdamW moments and
 the RNG state are written atomically to ``resume_dir``: a run killed at any point and started
 again ends with the same weights, bit for bit, as one never interrupted.
+
+Inside a torch.distributed process group of W workers (Ray Train, ``run_data_parallel``) every
+worker draws the same indices, takes its W-th of each micro-batch, and the gradients and logged
+metrics are averaged over the workers before clipping, so every worker takes the update one
+process takes on the whole micro-batch; rank 0 alone writes the log and the checkpoints.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import torch
 from tqdm import tqdm
 
 from models.alignment.config import LMLoopConfig
+from models.distributed import average, world
 from models.offline.runtime import keep_large_allocations, torch_threads
 from models.state import MetricLog, load_state, optimizer_tensors, restore_optimizer, save_state
 
@@ -106,8 +112,14 @@ def _train(
         if resume_dir
         else (0, {}, {})
     )
-    log = MetricLog(metrics_path, start, resume_dir)
+    rank, size = world()
+    log = MetricLog(metrics_path if rank == 0 else None, start, resume_dir)
     micro = config.batch_size // config.grad_accum
+    if micro % size:
+        raise ValueError(
+            f"{name}: a micro-batch of {micro} examples (batch_size / grad_accum) is not "
+            f"divisible by the {size} data-parallel workers"
+        )
     last: dict[str, float] = {}
     model.train()
     bar = tqdm(total=config.steps, initial=start, desc=name, disable=not progress)
@@ -118,10 +130,16 @@ def _train(
         indices = batch_indices(step, n_examples, config.batch_size, config.seed)
         totals: dict[str, float] = {}
         for k in range(config.grad_accum):
-            loss, metrics = loss_fn(make_batch(indices[k * micro : (k + 1) * micro]))
+            shard = indices[k * micro : (k + 1) * micro][rank * micro // size :][: micro // size]
+            loss, metrics = loss_fn(make_batch(shard))
             (loss / config.grad_accum).backward()
             for key, value in {"loss": loss, **metrics}.items():
                 totals[key] = totals.get(key, 0.0) + float(value.detach()) / config.grad_accum
+        if size > 1:
+            average([p.grad for p in params if p.grad is not None])
+            means = torch.tensor(list(totals.values()), dtype=torch.float64)
+            average([means])
+            totals = dict(zip(totals, means.tolist(), strict=True))
         check_divergence(name, step, totals["loss"], config.loss_limit)
         grad_norm = torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
         optimizer.step()
@@ -139,7 +157,7 @@ def _train(
             window.clear()
             log.write(step, last)
             bar.set_postfix(loss=f"{last['loss']:.4g}")
-        if resume_dir and step % config.checkpoint_every == 0 and step < config.steps:
+        if rank == 0 and resume_dir and step % config.checkpoint_every == 0 and step < config.steps:
             save_checkpoint(
                 resume_dir, {"model": model}, {"optimizer": optimizer}, step, window, identity
             )

@@ -10,8 +10,8 @@ from collections.abc import Iterable
 import torch
 from torch import nn
 
+from models.distributed import average
 from models.offline.data import ActionSpace
-from models.offline.distributed import average
 from models.offline.replay import Batch
 
 

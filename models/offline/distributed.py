@@ -19,16 +19,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.distributed as dist
 
+from models.distributed import run_data_parallel, world
 from models.offline.replay import Batch
-
-
-def world() -> tuple[int, int]:
-    """``(rank, size)`` of the current process group; ``(0, 1)`` outside one."""
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
 
 
 def shard(batch: Batch, rank: int, size: int) -> Batch:
@@ -40,30 +33,6 @@ def shard(batch: Batch, rank: int, size: int) -> Batch:
         raise ValueError(f"batch_size {n} is not divisible by the {size} data-parallel workers")
     part = slice(rank * n // size, (rank + 1) * n // size)
     return Batch(*(getattr(batch, f)[part] for f in Batch.__dataclass_fields__))
-
-
-def average(tensors: list[torch.Tensor]) -> None:
-    """Replace each tensor by its mean over the workers, in place (no-op outside a group)."""
-    _, size = world()
-    if size == 1:
-        return
-    for t in tensors:
-        dist.all_reduce(t, op=dist.ReduceOp.SUM)
-        t.div_(size)
-
-
-def init_local_ray(num_cpus: int) -> None:
-    """Start a Ray instance on this machine with ``num_cpus`` CPUs, its workers at normal
-    priority: Ray's default (nice 15) lets any other busy process on the machine starve them
-    (a 30 s DDP run took 6 minutes beside two busy processes)."""
-    import ray
-
-    ray.init(
-        num_cpus=num_cpus,
-        include_dashboard=False,
-        log_to_driver=False,
-        _system_config={"worker_niceness": 0},
-    )
 
 
 RESULT_FILE = "result.json"
@@ -150,15 +119,8 @@ def fit_data_parallel(
     (default ``out/metrics.jsonl``); with ``resume_dir`` training resumes from and
     checkpoints into it. ``out``, ``storage`` (Ray Train's run directory, default ``out/ray``)
     and ``resume_dir`` must be on a filesystem every node sees."""
-    import ray
-    from ray.train import RunConfig, ScalingConfig
-    from ray.train.torch import TorchConfig, TorchTrainer
-
-    if not ray.is_initialized():
-        init_local_ray(workers)
     out.mkdir(parents=True, exist_ok=True)
     run_dir = Path(storage or out / "ray")
-    run_dir.mkdir(parents=True, exist_ok=True)
     job = {
         "algo": algo,
         "data": data,
@@ -169,12 +131,5 @@ def fit_data_parallel(
         "metrics_path": metrics_path or out / "metrics.jsonl",
         "resume_dir": resume_dir,
     }
-    trainer = TorchTrainer(
-        _train_worker,
-        train_loop_config=job,
-        torch_config=TorchConfig(backend="gloo"),
-        scaling_config=ScalingConfig(num_workers=workers, use_gpu=False),
-        run_config=RunConfig(storage_path=str(run_dir), name="train"),
-    )
-    trainer.fit()
+    run_data_parallel(_train_worker, job, workers, run_dir)
     return _load_result(out, run_dir)

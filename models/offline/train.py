@@ -26,6 +26,7 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
+from models.distributed import average, world
 from models.offline.base import OfflineAlgorithm
 from models.offline.bc import BC
 from models.offline.config import (
@@ -36,7 +37,7 @@ from models.offline.config import (
 )
 from models.offline.cql import ContinuousCQL, DiscreteCQL
 from models.offline.data import ActionSpace, Transitions
-from models.offline.distributed import average, shard, world
+from models.offline.distributed import shard
 from models.offline.iql import IQL
 from models.offline.policy import OfflinePolicy, policy_network
 from models.offline.replay import ObsNormaliser, ReplayTensors

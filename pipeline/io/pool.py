@@ -50,7 +50,7 @@ def worker_pool(engine: str, workers: int, ray_address: str | None = None):
         if ray_address:
             ray.init(address=ray_address, log_to_driver=False)
         else:
-            from models.offline.distributed import init_local_ray
+            from models.distributed import init_local_ray
 
             init_local_ray(workers)
     return RayPool(processes=workers)

@@ -1,0 +1,68 @@
+"""Data parallelism on CPU: torch.distributed process groups (gloo) launched by Ray Train.
+
+Every trainer here is written for one process; inside a process group of W workers each
+worker runs the same code on its share of every batch, and ``average`` makes the gradients and
+the logged metrics those of the whole batch. ``run_data_parallel`` starts such a group.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+
+
+def world() -> tuple[int, int]:
+    """``(rank, size)`` of the current process group; ``(0, 1)`` outside one."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def average(tensors: list[torch.Tensor]) -> None:
+    """Replace each tensor by its mean over the workers, in place (no-op outside a group)."""
+    _, size = world()
+    if size == 1:
+        return
+    for t in tensors:
+        dist.all_reduce(t, op=dist.ReduceOp.SUM)
+        t.div_(size)
+
+
+def init_local_ray(num_cpus: int) -> None:
+    """Start a Ray instance on this machine with ``num_cpus`` CPUs, its workers at normal
+    priority: Ray's default (nice 15) lets any other busy process on the machine starve them
+    (a 30 s DDP run took 6 minutes beside two busy processes)."""
+    import ray
+
+    ray.init(
+        num_cpus=num_cpus,
+        include_dashboard=False,
+        log_to_driver=False,
+        _system_config={"worker_niceness": 0},
+    )
+
+
+def run_data_parallel(
+    fn: Callable[[dict[str, Any]], None], job: dict[str, Any], workers: int, run_dir: Path
+) -> None:
+    """Call ``fn(job)`` on ``workers`` Ray Train workers (one CPU each, torch DDP over gloo),
+    starting a local Ray instance when none is running; ``run_dir`` is Ray Train's run
+    directory (on a filesystem every node sees)."""
+    import ray
+    from ray.train import RunConfig, ScalingConfig
+    from ray.train.torch import TorchConfig, TorchTrainer
+
+    if not ray.is_initialized():
+        init_local_ray(workers)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    TorchTrainer(
+        fn,
+        train_loop_config=job,
+        torch_config=TorchConfig(backend="gloo"),
+        scaling_config=ScalingConfig(num_workers=workers, use_gpu=False),
+        run_config=RunConfig(storage_path=str(run_dir), name="train"),
+    ).fit()
