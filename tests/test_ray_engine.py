@@ -256,3 +256,46 @@ def test_the_reward_model_on_two_ray_train_workers_follows_the_single_process_ru
     torch.manual_seed(0)
     fresh = load_reward_model(tmp_path / "lm").state_dict()
     assert not torch.allclose(fresh["score.weight"], expected["score.weight"], atol=1e-4)
+
+
+def test_the_dpo_stage_on_two_ray_train_workers_publishes_what_one_process_does(
+    ray_cluster, tiny_dag, tmp_path
+):
+    """``[align.dpo.loop].workers = 2``: the same log and weights as the one-process artifact
+    (plain DPO's loss is a mean over pairs, so sharding pairs changes only float rounding; RPO's
+    token-mean NLL would be a per-shard mean), the same files, and no scratch left beside the
+    store; PPO refuses workers > 1 in one line."""
+    from safetensors.torch import load_file
+
+    store = tmp_path / "store"
+    shutil.copytree(tiny_dag.parent / "store", store)
+    text = tiny_dag.read_text().replace(str(tiny_dag.parent / "store"), str(store))
+    text = text.replace("[run]\n", '[run]\nengine = "ray"\n', 1)
+    text = text.replace("[align.dpo.loop]\n", "[align.dpo]\nrpo_alpha = 0.0\n[align.dpo.loop]\n", 1)
+    config = tmp_path / "pipeline.toml"
+    config.write_text(text)
+
+    def published_by(argv: list[str]) -> Path:
+        before = set((store / "train_dpo").iterdir())
+        assert main(["run", "--config", str(config), *argv]) == 0
+        (new,) = set((store / "train_dpo").iterdir()) - before
+        return new
+
+    single = published_by(["--only", "train_dpo"])
+    config.write_text(text.replace("[align.dpo.loop]\n", "[align.dpo.loop]\nworkers = 2\n", 1))
+    parallel = published_by(["--only", "train_dpo"])
+    assert sorted(p.name for p in parallel.iterdir()) == sorted(p.name for p in single.iterdir())
+    logs = [
+        [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines()]
+        for d in (single, parallel)
+    ]
+    assert [x["step"] for x in logs[1]] == [x["step"] for x in logs[0]]
+    for a, b in zip(*logs, strict=True):
+        for key in ("loss", "rewards/margins", "grad_norm"):
+            assert b[key] == pytest.approx(a[key], rel=1e-4, abs=1e-6), (a["step"], key)
+    one, two = (load_file(d / "model.safetensors") for d in (single, parallel))
+    for name, value in two.items():
+        assert torch.allclose(value, one[name], atol=1e-5), name
+    assert not any(p.name.endswith((".ddp", ".resume")) for p in (store / "train_dpo").iterdir())
+    config.write_text(text.replace("[align.ppo.loop]\n", "[align.ppo.loop]\nworkers = 2\n", 1))
+    assert main(["run", "--config", str(config), "--only", "train_ppo"]) != 0

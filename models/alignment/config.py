@@ -102,6 +102,15 @@ class LMLoopConfig(_Config):
     )
     seed: int = Field(0, ge=0, description="Seed of the data order and of any dropout.")
     threads: int = Field(1, ge=1, le=256, description="torch intra-op threads.")
+    workers: int = Field(
+        1,
+        ge=1,
+        le=1024,
+        description="Data-parallel training processes for SFT, the reward model and DPO, on Ray "
+        "Train (torch DDP over gloo; needs [run].engine = 'ray'): each takes its share of every "
+        "micro-batch (batch_size / grad_accum must divide by it) and the gradients are "
+        "averaged. PPO and GRPO train in one process.",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> LMLoopConfig:

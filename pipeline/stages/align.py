@@ -21,6 +21,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ParamSpec, TypeVar
@@ -487,18 +488,49 @@ def simulator_truth(ctx: StageContext) -> TextWorld | None:
 
 def _trained(ctx: StageContext, fn, model_input: str, **kwargs) -> None:
     resume = resume_dir(ctx)
-    ctx.manifest.update(
-        fn(
-            ctx.inputs["ingest"],
-            ctx.inputs[model_input],
-            ctx.config,
-            ctx.out,
-            resume,
-            os.isatty(2),
-            **kwargs,
-        )
-    )
+    args = (ctx.inputs["ingest"], ctx.inputs[model_input], ctx.config, ctx.out, resume)
+    workers = ctx.config.loop.workers
+    if workers == 1:
+        manifest = fn(*args, os.isatty(2), **kwargs)
+    else:
+        manifest = on_ray_train(ctx, workers, fn, args, kwargs)
+    ctx.manifest.update(manifest)
     discard_resume(resume)
+
+
+def on_ray_train(ctx: StageContext, workers: int, fn, args: tuple, kwargs: dict) -> dict:
+    """Run the stage function ``fn(*args, False, **kwargs)`` on ``workers`` Ray Train workers:
+    each trains on its share of every micro-batch (``models.alignment.loop``), rank 0 writes
+    the artifact into ``ctx.out`` and the others into scratch beside the staging area; rank
+    0's manifest is returned."""
+    if ctx.engine != "ray":
+        raise ConfigError(
+            f"[{ctx.stage.replace('train_', 'align.')}.loop].workers = {workers} trains on Ray "
+            "Train: set [run].engine = 'ray' (or workers = 1)"
+        )
+    from models.distributed import run_data_parallel
+
+    scratch = ctx.out.parent / f"{ctx.stage}-{ctx.fingerprint}.ddp"
+    job = {"fn": fn, "args": args, "kwargs": kwargs, "scratch": str(scratch)}
+    try:
+        run_data_parallel(_stage_worker, job, workers, scratch / "ray")
+        return json.loads((scratch / "manifest.json").read_text())
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _stage_worker(job: dict[str, Any]) -> None:
+    from models.distributed import world
+
+    rank, _ = world()
+    scratch = Path(job["scratch"])
+    ingest, model, config, out, resume = job["args"]
+    if rank:
+        out = scratch / f"rank-{rank}"
+        out.mkdir(parents=True, exist_ok=True)
+    manifest = job["fn"](ingest, model, config, out, resume, False, **job["kwargs"])
+    if rank == 0:
+        (scratch / "manifest.json").write_text(json.dumps(manifest))
 
 
 def _build(ctx: StageContext) -> None:

@@ -216,6 +216,11 @@ def _run(ctx: StageContext, kind: str) -> None:
     fn = run_ppo if kind == "ppo" else run_grpo
     resume = resume_dir(ctx)
     sections = ctx.config
+    if sections[f"align.{kind}"].loop.workers > 1:
+        raise ConfigError(
+            f"[align.{kind}.loop].workers: {kind.upper()} trains in one process (data-parallel "
+            "training covers SFT, the reward model and DPO); set workers = 1"
+        )
     ctx.manifest.update(
         fn(
             ctx.inputs["ingest"],
