@@ -12,7 +12,9 @@ again ends with the same weights, bit for bit, as one never interrupted.
 Inside a torch.distributed process group of W workers (Ray Train, ``run_data_parallel``) every
 worker draws the same indices, takes its W-th of each micro-batch, and the gradients and logged
 metrics are averaged over the workers before clipping, so every worker takes the update one
-process takes on the whole micro-batch; rank 0 alone writes the log and the checkpoints.
+process takes on the whole micro-batch; rank 0 alone writes the log and the checkpoints. Exact
+(to float rounding) for losses that are means over examples (Bradley–Terry, DPO); a token mean
+(SFT, RPO's NLL term) becomes the mean of per-shard token means, as in DDP elsewhere.
 """
 
 from __future__ import annotations
