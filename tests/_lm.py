@@ -26,6 +26,7 @@ def tiny_pipeline_toml(root) -> str:
         "[simulate]\nsessions = 30\nprompts = 40\npairs = 60\n"
         + TINY_ALIGN
         + "[offline.loop]\nsteps = 20\nlog_every = 10\ncheckpoint_every = 10\n"
+        + "selection_fqe_steps = 100\n"
         + "".join(f"[offline.{a}]\nhidden_sizes = [16]\n" for a in ("bc", "cql", "iql"))
         + "[ope]\nresamples = 50\nclone_steps = 50\n"
         + "[ope.fqe]\nhidden_sizes = [16]\nsteps = 50\nmin_steps = 0\n"

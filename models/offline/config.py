@@ -107,12 +107,14 @@ class LoopConfig(_Config):
         "the behaviour estimate, always publishes its last step.",
     )
     selection_fqe_steps: int = Field(
-        1000,
+        3000,
         ge=1,
-        description="Gradient steps of each snapshot's FQE fit (selection = 'ope'). On the "
-        "simulator (20 snapshots of a 10,000-step CQL and IQL run), 500 steps under-propagate "
-        "values and favour early snapshots (rank correlation with the exact values 0.83 and "
-        "0.63); 1,000 steps gave 0.96 and 0.90 and chose the best snapshot of both.",
+        description="Gradient steps of each snapshot's FQE fit (selection = 'ope'). Too few "
+        "under-propagate values and favour early snapshots: on the simulator (4 seeds, 10 "
+        "snapshots of a 5,000-step CQL run, each valued exactly) 1,000 steps chose snapshots "
+        "89.4% of the way from the behaviour to the optimum, 3,000 steps 89.9%, against 90.3% "
+        "for the best snapshot of each seed (500 steps: rank correlation 0.83 with the exact "
+        "values).",
     )
     selection_fqe_hidden_sizes: list[int] = Field(
         [64, 64], description="Hidden widths of the selection FQE's Q network."
