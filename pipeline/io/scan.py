@@ -7,9 +7,12 @@ parallel; cross-record rules (duplicates, joins, episodes) come in later phases.
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -319,16 +322,33 @@ class _Scanner:
         )
 
 
+@contextmanager
+def fewer_gc_passes(young_objects: int = 100_000) -> Iterator[None]:
+    """Run Python's cyclic garbage collector less often inside a loop that makes few cycles.
+
+    A scan allocates a few dicts and lists per record and frees nearly all of them by
+    reference counting; at the default threshold (700 allocations) the collector's passes
+    found nothing and cost ~8% of the scan. Cycles, where a record makes one, are still
+    collected, so memory stays bounded."""
+    thresholds = gc.get_threshold()
+    gc.set_threshold(young_objects, *thresholds[1:])
+    try:
+        yield
+    finally:
+        gc.set_threshold(*thresholds)
+
+
 def scan_source(src: int, path: str, source_name: str, settings: ScanSettings) -> ScanResult:
     """Phase 1 for one file; never raises for damaged input (that becomes quarantine rows)."""
     scanner = _Scanner(src, settings)
     reader = SourceReader(Path(path), settings.topics, source_name=source_name)
     result = ScanResult(src=src, report=reader.report)
-    for item in reader:
-        if isinstance(item, SourceIssue):
-            scanner.issue(result, item)
-        else:
-            scanner.record(result, item)
+    with fewer_gc_passes():
+        for item in reader:
+            if isinstance(item, SourceIssue):
+                scanner.issue(result, item)
+            else:
+                scanner.record(result, item)
     scanner.out.close()
     for shape, steps in scanner.shapes.items():
         for dimension in shape:
