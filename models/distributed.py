@@ -32,6 +32,41 @@ def average(tensors: list[torch.Tensor]) -> None:
         t.div_(size)
 
 
+def total(tensors: list[torch.Tensor]) -> None:
+    """Replace each tensor by its sum over the workers, in place (no-op outside a group)."""
+    if world()[1] == 1:
+        return
+    for t in tensors:
+        dist.all_reduce(t, op=dist.ReduceOp.SUM)
+
+
+def gather(tensor: torch.Tensor) -> torch.Tensor:
+    """The workers' tensors (one shape on every worker) concatenated along dim 0 in rank
+    order; ``tensor`` itself outside a group."""
+    _, size = world()
+    if size == 1:
+        return tensor
+    parts = [torch.empty_like(tensor) for _ in range(size)]
+    dist.all_gather(parts, tensor.contiguous())
+    return torch.cat(parts)
+
+
+def sum_gradients(params: list[torch.nn.Parameter]) -> None:
+    """Replace each gradient by its sum over the workers, in place (no-op outside a group), for
+    losses each worker has already weighted by its share of the whole batch. A worker without a
+    gradient for a parameter (no rows of a minibatch) adds zeros; a parameter no worker has a
+    gradient for keeps none, so AdamW skips it as one process would."""
+    if world()[1] == 1:
+        return
+    present = torch.tensor([float(p.grad is not None) for p in params])
+    total([present])
+    for p, flag in zip(params, present.tolist(), strict=True):
+        if flag:
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+            dist.all_reduce(p.grad, op=dist.ReduceOp.SUM)
+
+
 def init_local_ray(num_cpus: int) -> None:
     """Start a Ray instance on this machine with ``num_cpus`` CPUs, its workers at normal
     priority: Ray's default (nice 15) lets any other busy process on the machine starve them

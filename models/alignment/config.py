@@ -106,10 +106,11 @@ class LMLoopConfig(_Config):
         1,
         ge=1,
         le=1024,
-        description="Data-parallel training processes for SFT, the reward model and DPO, on Ray "
-        "Train (torch DDP over gloo; needs [run].engine = 'ray'): each takes its share of every "
+        description="Data-parallel training processes on Ray Train (torch DDP over gloo; needs "
+        "[run].engine = 'ray'): in SFT, the reward model and DPO each takes its share of every "
         "micro-batch (batch_size / grad_accum must divide by it) and the gradients are "
-        "averaged. PPO and GRPO train in one process.",
+        "averaged; in PPO and GRPO each samples and trains on its share of every step's "
+        "prompts (batch_size must divide by it) and the gradients are summed.",
     )
 
     @model_validator(mode="after")

@@ -5,6 +5,8 @@ Shapes: B pairs (or sequences), T tokens. Log-probs are summed over completion t
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch.nn import functional as F
 
@@ -134,13 +136,19 @@ def generalized_advantages(
     return advantages, (advantages + values) * m
 
 
-def whiten(values: torch.Tensor, mask: torch.Tensor, shift_mean: bool = True) -> torch.Tensor:
+def whiten(
+    values: torch.Tensor,
+    mask: torch.Tensor,
+    shift_mean: bool = True,
+    total: Callable[[torch.Tensor], torch.Tensor] = torch.sum,
+) -> torch.Tensor:
     """(x − mean)/std over the masked entries (TRL ``masked_whiten``; unbiased variance),
-    0 outside the mask. [B, T] → [B, T]"""
+    0 outside the mask. ``total`` reduces a tensor to its sum; data-parallel workers pass one
+    that also sums over the workers, so the statistics are the whole batch's. [B, T] → [B, T]"""
     m = mask.to(values.dtype)
-    n = m.sum().clamp(min=1.0)
-    mean = (values * m).sum() / n
-    var = ((values - mean).pow(2) * m).sum() / (n - 1).clamp(min=1.0)
+    n = total(m).clamp(min=1.0)
+    mean = total(values * m) / n
+    var = total((values - mean).pow(2) * m) / (n - 1).clamp(min=1.0)
     out = (values - mean) * torch.rsqrt(var + 1e-8)
     return (out if shift_mean else out + mean) * m
 

@@ -12,6 +12,19 @@ TRL where the meaning is the same (GRPO: ``reward``, ``reward_std``, ``rewards/<
 with ``timing/generation_s``, ``timing/reward_s``, ``timing/reference_s`` and
 ``timing/update_s`` per step. Those wall-clock figures are summed into ``RLResult.timings``
 instead of ``metrics.jsonl``, so a resumed run writes the same bytes as an unbroken one.
+
+Inside a torch.distributed process group of W workers (Ray Train, ``run_data_parallel``) each
+worker samples, scores and trains on its W-th of every step's prompts (a contiguous block of
+the step's batch; in GRPO whole groups, as the group advantages need every completion of a
+prompt). The sampling seed of each prompt is a function of (seed, step, its position in the
+batch) (``generate_rollout`` with one seed per prompt), so the workers together sample what one
+process samples. Every statistic over the batch is the whole batch's: per-completion columns
+(rewards, lengths, sequence KL) are gathered before the advantages (GRPO's batch-scaled std),
+the adaptive KL controller and the logged means are computed; PPO's advantage whitening and
+explained variance sum over every worker's tokens. Each worker weights its loss by its rows'
+share of the whole (mini)batch and the gradients are summed, so every worker takes the update
+one process takes; rank 0 alone runs the monitor, logs and checkpoints. The two follow each other
+to float rounding (different padding and micro-batches), as long as no rounding flips a sample.
 """
 
 from __future__ import annotations
@@ -56,9 +69,11 @@ from models.alignment.rollout import (
     grouped_is_cheaper,
     grouped_logps,
     policy_logps,
+    prompt_seed,
     token_values,
 )
 from models.alignment.trainers import LAYOUT_TOLERANCE
+from models.distributed import gather, sum_gradients, total, world
 from models.offline.runtime import keep_large_allocations, torch_threads
 from models.state import MetricLog
 
@@ -104,8 +119,12 @@ def rl_loop(
     """Run ``step_fn(step)`` for steps 1..S (it samples, scores and updates, and returns its
     metrics, ``loss`` among them); log window means every ``log_every`` steps; run ``monitor``
     before step 1, every ``eval_every`` steps and after the last; checkpoint ``trainable``,
-    ``optimizer`` and ``state`` (JSON: the trainer's mutable scalars and the monitor table)."""
+    ``optimizer`` and ``state`` (JSON: the trainer's mutable scalars and the monitor table).
+    Among data-parallel workers rank 0 alone runs the monitor, logs and checkpoints."""
     keep_large_allocations()
+    rank, _ = world()
+    if rank:
+        monitor, metrics_path = None, None
     trainable.eval()  # dropout off throughout (TRL's disable_dropout): π_old and πθ must agree
     with torch_threads(loop.threads):
         start, window, saved = (
@@ -138,7 +157,7 @@ def rl_loop(
                 window.clear()
                 log.write(step, last)
                 bar.set_postfix(loss=f"{last['loss']:.4g}")
-            if resume_dir and step % loop.checkpoint_every == 0 and step < loop.steps:
+            if rank == 0 and resume_dir and step % loop.checkpoint_every == 0 and step < loop.steps:
                 save_checkpoint(
                     resume_dir,
                     {"model": trainable},
@@ -164,6 +183,52 @@ def make_optimizer(params: Sequence[torch.nn.Parameter], loop: LMLoopConfig):
 def step_seed(seed: int, step: int) -> int:
     """The sampling seed of RL step ``step``: distinct per step, a pure function of both."""
     return seed * 1_000_003 + step
+
+
+def worker_share(batch_size: int, name: str) -> range:
+    """This worker's positions in every step's batch of ``batch_size`` prompts: the rank-th of
+    W equal contiguous blocks (the whole batch in one process)."""
+    rank, size = world()
+    if batch_size % size:
+        raise ValueError(
+            f"{name}: a batch of {batch_size} prompts is not divisible by the {size} "
+            "data-parallel workers"
+        )
+    per = batch_size // size
+    return range(rank * per, (rank + 1) * per)
+
+
+def step_prompts(step: int, n_tasks: int, loop: LMLoopConfig, share: range):
+    """The task indices of this worker's prompts at ``step`` and their sampling seeds, one per
+    position in the step's batch (so a prompt samples the same on any worker)."""
+    indices = batch_indices(step, n_tasks, loop.batch_size, loop.seed)
+    seed = step_seed(loop.seed, step)
+    return [indices[p] for p in share], [prompt_seed(seed, p) for p in share]
+
+
+def summed(t: torch.Tensor) -> torch.Tensor:
+    """Σ of the entries of ``t`` over every worker (``t.sum()`` in one process)."""
+    out = t.sum()
+    total([out])
+    return out
+
+
+def summed_values(values: dict[str, float]) -> dict[str, float]:
+    """Each value summed over the workers (every worker passes the same keys, in order)."""
+    t = torch.tensor(list(values.values()), dtype=torch.float64)
+    total([t])
+    return dict(zip(values, t.tolist(), strict=True))
+
+
+def gathered(columns: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Per-completion columns of the whole batch (float64): every worker's rows in rank order,
+    which is the batch's order, so statistics of them are one process's."""
+    names = list(columns)
+    table = torch.stack(
+        [torch.as_tensor(np.asarray(columns[n], dtype=np.float64)) for n in names], 1
+    )
+    table = gather(table).numpy()
+    return {n: table[:, i] for i, n in enumerate(names)}
 
 
 def reward_columns(tasks: PromptSet, rollout: Rollout) -> dict[str, list]:
@@ -194,22 +259,38 @@ def encode_prompts(tokenizer: PreTrainedTokenizerBase, tasks: PromptSet) -> list
     return [encode_prompt(tokenizer, p) for p in tasks.prompts]
 
 
-def rollout_metrics(
-    scored, rollout: Rollout, reward_s: float, reference_s: float, update_s: float
-) -> dict[str, float]:
-    """What both trainers log of a step's rollout: each reward function's mean, completion
-    lengths (and the share cut at the budget), and where the step's time went."""
-    lengths = rollout.lengths.float()
+def rollout_columns(scored, rollout: Rollout) -> dict[str, Any]:
+    """The per-completion columns ``rollout_metrics`` reads: length, finished, each reward."""
     return {
-        **{
-            f"rewards/{name}/mean": float(np.nanmean(v)) if np.isfinite(v).any() else 0.0
-            for name, v in scored.per_function.items()
-        },
+        "length": rollout.lengths,
+        "finished": rollout.finished,
+        **{f"rewards/{name}": v for name, v in scored.per_function.items()},
+    }
+
+
+def rollout_metrics(
+    columns: dict[str, np.ndarray],
+    functions,
+    generation_s: float,
+    reward_s: float,
+    reference_s: float,
+    update_s: float,
+) -> dict[str, float]:
+    """What both trainers log of a step's rollout (the whole batch's ``gathered`` columns):
+    each reward function's mean, completion lengths (and the share cut at the budget), and
+    where this worker's step time went."""
+    lengths = columns["length"]
+    means = {}
+    for name in functions:
+        v = columns[f"rewards/{name}"]
+        means[f"rewards/{name}/mean"] = float(np.nanmean(v)) if np.isfinite(v).any() else 0.0
+    return {
+        **means,
         "completions/mean_length": float(lengths.mean()),
         "completions/min_length": float(lengths.min()),
         "completions/max_length": float(lengths.max()),
-        "completions/clipped_ratio": 1.0 - float(np.mean(rollout.finished)),
-        "timing/generation_s": rollout.seconds,
+        "completions/clipped_ratio": 1.0 - float(np.mean(columns["finished"])),
+        "timing/generation_s": generation_s,
         "timing/reward_s": reward_s,
         "timing/reference_s": reference_s,
         "timing/update_s": update_s,
@@ -258,12 +339,13 @@ def grpo_token_loss(
     return loss
 
 
-def _loss_share(how: str, chunk: torch.Tensor, full: torch.Tensor) -> float:
-    """The weight of one micro-batch's aggregate in the whole batch's: its share of the
-    completions (sequence_mean, constant_length) or of the tokens (token_mean)."""
+def _loss_share(how: str, chunk: torch.Tensor, rows: int, tokens: float) -> float:
+    """The weight of one micro-batch's aggregate in the whole batch's (``rows`` completions,
+    ``tokens`` completion tokens): its share of the completions (sequence_mean,
+    constant_length) or of the tokens (token_mean)."""
     if how == "token_mean":
-        return float(chunk.sum()) / max(float(full.sum()), 1.0)
-    return chunk.shape[0] / full.shape[0]
+        return float(chunk.sum()) / max(tokens, 1.0)
+    return chunk.shape[0] / rows
 
 
 def train_grpo(
@@ -290,23 +372,21 @@ def train_grpo(
     optimizer = make_optimizer(params, loop)
     sampling = config.sampling
     scorer = RolloutScorer(k, tokenizer.pad_token_id)
+    share = worker_share(loop.batch_size, "grpo")
+    own = slice(share.start * k, share.stop * k)
 
     def step_fn(step: int) -> dict[str, float]:
-        indices = batch_indices(step, len(tasks), loop.batch_size, loop.seed)
+        indices, seeds = step_prompts(step, len(tasks), loop, share)
         rollout = generate_rollout(
-            policy,
-            tokenizer,
-            [prompt_ids[i] for i in indices],
-            k,
-            sampling,
-            step_seed(loop.seed, step),
+            policy, tokenizer, [prompt_ids[i] for i in indices], k, sampling, seeds
         )
-        batch = tasks.take(indices)
         start = time.perf_counter()
-        scored = score_rollout(batch, rollout, rewards, weights)
+        scored = score_rollout(tasks.take(indices), rollout, rewards, weights)
         reward_s = time.perf_counter() - start
-        total = torch.tensor(scored.total, dtype=torch.float32)
-        advantages = group_advantages(total, k, config.scale_rewards)
+        columns = gathered({"reward": scored.total, **rollout_columns(scored, rollout)})
+        batch_rewards = torch.tensor(columns["reward"], dtype=torch.float32)
+        advantages = group_advantages(batch_rewards, k, config.scale_rewards)[own]
+        rows, tokens = len(batch_rewards), float(columns["length"].sum())
         start = time.perf_counter()
         ref_logps = None
         if config.beta:
@@ -315,8 +395,8 @@ def train_grpo(
         reference_s = time.perf_counter() - start
         start = time.perf_counter()
         totals: dict[str, float] = {}
-        mask = rollout.completion_mask
         for _ in range(config.iterations):
+            sums: dict[str, float] = {}
             for groups in _chunks(rollout.n // k, loop.grad_accum):
                 chunk = (groups[:, None] * k + torch.arange(k)).reshape(-1)
                 part = rollout.rows(chunk)
@@ -331,7 +411,7 @@ def train_grpo(
                     config.epsilon_low,
                     config.epsilon_high,
                 )
-                share = _loss_share(config.loss_aggregation, part.completion_mask, mask)
+                weight = _loss_share(config.loss_aggregation, part.completion_mask, rows, tokens)
                 loss = (
                     aggregate_token_loss(
                         per_token,
@@ -339,27 +419,34 @@ def train_grpo(
                         config.loss_aggregation,
                         sampling.max_new_tokens,
                     )
-                    * share
+                    * weight
                 )
                 loss.backward()
                 stats = _grpo_stats(logps, part, ref, entropy, advantages[chunk], config)
-                for key, value in {"loss": float(loss.detach()) / share, **stats}.items():
-                    totals[key] = totals.get(key, 0.0) + value * share / config.iterations
+                for key, value in {"loss": float(loss.detach()), **stats}.items():
+                    sums[key] = sums.get(key, 0.0) + value
+            sum_gradients(params)
+            sums = summed_values(sums)
+            n_tokens = sums.pop("tokens")
+            means = {"loss": sums.pop("loss"), **{name: v / n_tokens for name, v in sums.items()}}
+            for key, value in means.items():
+                totals[key] = totals.get(key, 0.0) + value / config.iterations
             totals["grad_norm"] = (
                 totals.get("grad_norm", 0.0)
                 + apply_gradients(params, optimizer, loop.max_grad_norm) / config.iterations
             )
         update_s = time.perf_counter() - start
-        grouped = total.reshape(-1, k)
-        group_std = torch.nan_to_num(grouped, nan=0.0).std(1)
-        metrics = {
+        group_std = torch.nan_to_num(batch_rewards.reshape(-1, k), nan=0.0).std(1)
+        finite = np.isfinite(columns["reward"]).any()
+        return {
             **totals,
-            "reward": float(np.nanmean(scored.total)) if np.isfinite(scored.total).any() else 0.0,
+            "reward": float(np.nanmean(columns["reward"])) if finite else 0.0,
             "reward_std": float(group_std.mean()),
             "frac_reward_zero_std": float((group_std < 1e-8).float().mean()),
-            **rollout_metrics(scored, rollout, reward_s, reference_s, update_s),
+            **rollout_metrics(
+                columns, scored.per_function, rollout.seconds, reward_s, reference_s, update_s
+            ),
         }
-        return metrics
 
     identity = {"trainer": "grpo", **config.model_dump(mode="json"), "weights": weights}
     return rl_loop(
@@ -380,21 +467,22 @@ def train_grpo(
 
 @torch.no_grad()
 def _grpo_stats(logps, part: Rollout, ref, entropy, advantages, config: GRPOConfig):
-    """TRL's GRPO diagnostics for one micro-batch (token means)."""
+    """TRL's GRPO diagnostics for one micro-batch as sums over its completion tokens (and
+    ``tokens``, their count): the step logs each sum over the batch over the batch's count."""
     mask = part.completion_mask.float()
-    n = mask.sum().clamp(min=1.0)
     ratio = torch.exp(logps.detach() - part.logps)
     a = advantages[:, None]
     low = ((ratio < 1 - config.epsilon_low) & (a < 0)).float()
     high = ((ratio > 1 + config.epsilon_high) & (a > 0)).float()
     out = {
-        "clip_ratio/low_mean": float((low * mask).sum() / n),
-        "clip_ratio/high_mean": float((high * mask).sum() / n),
-        "clip_ratio/region_mean": float(((low + high) * mask).sum() / n),
-        "entropy": float((entropy * mask).sum() / n),
+        "tokens": float(mask.sum()),
+        "clip_ratio/low_mean": float((low * mask).sum()),
+        "clip_ratio/high_mean": float((high * mask).sum()),
+        "clip_ratio/region_mean": float(((low + high) * mask).sum()),
+        "entropy": float((entropy * mask).sum()),
     }
     if ref is not None:
-        out["kl"] = float((kl_k3(logps.detach(), ref) * mask).sum() / n)
+        out["kl"] = float((kl_k3(logps.detach(), ref) * mask).sum())
     return out
 
 
@@ -425,12 +513,24 @@ def adaptive_kl_coef(kl_coef: float, kl: float, target: float, n: int, horizon: 
     return kl_coef * (1.0 + error * n / horizon)
 
 
-def explained_variance(values: torch.Tensor, returns: torch.Tensor, mask: torch.Tensor) -> float:
-    """1 − Var(R − V)/Var(R) over the masked tokens (1: a perfect value model, 0: a constant)."""
-    m = mask.bool()
-    r, v = returns[m].double(), values[m].double()
-    var = float(r.var()) if r.numel() > 1 else 0.0
-    return float("nan") if var == 0.0 else 1.0 - float((r - v).var()) / var
+def explained_variance(
+    values: torch.Tensor,
+    returns: torch.Tensor,
+    mask: torch.Tensor,
+    total: Callable[[torch.Tensor], torch.Tensor] = torch.sum,
+) -> float:
+    """1 − Var(R − V)/Var(R) over the masked tokens (1: a perfect value model, 0: a constant);
+    ``total`` reduces a tensor to its sum (over every worker's tokens too, see ``whiten``)."""
+    m = mask.double()
+    n = float(total(m))
+
+    def variance(x: torch.Tensor) -> float:
+        mean = total(x * m) / n
+        return float(total((x - mean).pow(2) * m)) / (n - 1)
+
+    r, v = returns.double(), values.double()
+    var = variance(r) if n > 1 else 0.0
+    return float("nan") if var == 0.0 else 1.0 - variance(r - v) / var
 
 
 def train_ppo(
@@ -457,20 +557,15 @@ def train_ppo(
     optimizer = make_optimizer(params, loop)
     state: dict[str, Any] = {"kl_coef": config.kl_coef}
     kl_fn = kl_k1 if config.kl_estimator == "k1" else kl_k3
+    share = worker_share(loop.batch_size, "ppo")
 
     def step_fn(step: int) -> dict[str, float]:
-        indices = batch_indices(step, len(tasks), loop.batch_size, loop.seed)
+        indices, seeds = step_prompts(step, len(tasks), loop, share)
         rollout = generate_rollout(
-            policy,
-            tokenizer,
-            [prompt_ids[i] for i in indices],
-            1,
-            config.sampling,
-            step_seed(loop.seed, step),
+            policy, tokenizer, [prompt_ids[i] for i in indices], 1, config.sampling, seeds
         )
-        batch = tasks.take(indices)
         start = time.perf_counter()
-        scored = score_rollout(batch, rollout, rewards, weights)
+        scored = score_rollout(tasks.take(indices), rollout, rewards, weights)
         scores = torch.tensor(np.nan_to_num(scored.total, nan=0.0), dtype=torch.float32)
         if config.missing_eos_penalty is not None:
             scores -= config.missing_eos_penalty * (~torch.tensor(rollout.finished)).float()
@@ -487,29 +582,42 @@ def train_ppo(
         advantages, returns = generalized_advantages(
             token_rewards, old_values, mask, config.gamma, config.lam
         )
-        advantages = whiten(advantages, mask)
+        advantages = whiten(advantages, mask, total=summed)
+        columns = gathered({"score": scores, "kl": kl.sum(1), **rollout_columns(scored, rollout)})
         start = time.perf_counter()
         stats, epochs_run = _ppo_epochs(
-            trainable, optimizer, params, rollout, advantages, returns, old_values, config, step
+            trainable,
+            optimizer,
+            params,
+            rollout,
+            (advantages, returns, old_values),
+            config,
+            step,
+            share.start,
+            torch.as_tensor(columns["length"]),
         )
         update_s = time.perf_counter() - start
-        sequence_kl = float(kl.sum(1).mean())
+        batch_kl = torch.tensor(columns["kl"], dtype=torch.float32)
+        batch_scores = torch.tensor(columns["score"], dtype=torch.float32)
+        sequence_kl = float(batch_kl.mean())
         if config.target_kl is not None:
             state["kl_coef"] = adaptive_kl_coef(
-                beta, sequence_kl, config.target_kl, rollout.n, config.kl_horizon
+                beta, sequence_kl, config.target_kl, len(batch_kl), config.kl_horizon
             )
-        non_score = float((-beta * kl).sum(1).mean())
+        non_score = float((-beta * batch_kl).mean())
         return {
             **stats,
             "objective/kl": sequence_kl,
             "objective/kl_coef": beta,
-            "objective/scores": float(scores.mean()),
+            "objective/scores": float(batch_scores.mean()),
             "objective/non_score_reward": non_score,
-            "objective/rlhf_reward": float(scores.mean()) + non_score,
-            "val/explained_variance": explained_variance(old_values, returns, mask),
-            "val/num_eos_tokens": float(np.sum(rollout.finished)),
+            "objective/rlhf_reward": float(batch_scores.mean()) + non_score,
+            "val/explained_variance": explained_variance(old_values, returns, mask, summed),
+            "val/num_eos_tokens": float(np.sum(columns["finished"])),
             "policy/epochs": float(epochs_run),
-            **rollout_metrics(scored, rollout, reward_s, reference_s, update_s),
+            **rollout_metrics(
+                columns, scored.per_function, rollout.seconds, reward_s, reference_s, update_s
+            ),
         }
 
     identity = {"trainer": "ppo", **config.model_dump(mode="json"), "weights": weights}
@@ -529,27 +637,47 @@ def train_ppo(
     )
 
 
-def _ppo_epochs(
-    trainable, optimizer, params, rollout, advantages, returns, old_values, config, step
-):
+RATIO_MOMENT = "val/ratio_second_moment"  # E[(ρ − 1)²], turned into val/ratio_var per minibatch
+PPO_STATS = (
+    "loss",
+    "loss/policy_avg",
+    "loss/value_avg",
+    "policy/approxkl_avg",
+    "policy/clipfrac_avg",
+    "policy/entropy_avg",
+    "val/clipfrac_avg",
+    "val/ratio",
+    RATIO_MOMENT,
+)
+
+
+def _ppo_epochs(trainable, optimizer, params, rollout, targets, config, step, first_row, lengths):
     """``epochs`` passes of ``minibatches`` optimiser steps over one rollout batch, stopped
-    early once a minibatch's approximate KL ½·E[(log π − log π_old)²] passes the limit."""
+    early once a minibatch's approximate KL ½·E[(log π − log π_old)²] passes the limit.
+
+    The minibatches are drawn over the whole batch (``lengths``: its N completion lengths);
+    this worker's rollout holds rows ``first_row`` … of it and trains on those of each
+    minibatch, each micro-batch weighted by its share of the minibatch's tokens, so the
+    summed gradients and stats are the minibatch's (a worker with no rows adds zeros)."""
     loop = config.loop
+    advantages, returns, old_values = targets
     generator = torch.Generator().manual_seed(step_seed(loop.seed, step))
+    last_row = first_row + rollout.n
     sums: dict[str, float] = {}
     updates = epochs = 0
     for _ in range(config.epochs):
         epochs += 1
-        order = torch.randperm(rollout.n, generator=generator)
+        order = torch.randperm(len(lengths), generator=generator)
         stop = False
         for minibatch in order.chunk(config.minibatches):
-            mb_mask = rollout.completion_mask[minibatch]
-            stats: dict[str, float] = {}
-            for micro in _chunks(len(minibatch), loop.grad_accum):
-                rows = minibatch[micro]
+            mb_tokens = max(float(lengths[minibatch].sum()), 1.0)
+            mine = minibatch[(minibatch >= first_row) & (minibatch < last_row)] - first_row
+            stats = dict.fromkeys(PPO_STATS, 0.0)
+            for micro in _chunks(len(mine), loop.grad_accum):
+                rows = mine[micro]
                 part = rollout.rows(rows)
                 width = part.completion_mask.shape[1]
-                share = float(part.completion_mask.sum()) / max(float(mb_mask.sum()), 1.0)
+                share = float(part.completion_mask.sum()) / mb_tokens
                 loss, micro_stats = ppo_minibatch_loss(
                     trainable,
                     part,
@@ -560,7 +688,12 @@ def _ppo_epochs(
                 )
                 (loss * share).backward()
                 for key, value in {"loss": float(loss.detach()), **micro_stats}.items():
-                    stats[key] = stats.get(key, 0.0) + value * share
+                    stats[key] += value * share
+            sum_gradients(params)
+            stats = summed_values(stats)
+            deviation = stats["val/ratio"] - 1.0
+            spread = max(stats.pop(RATIO_MOMENT) - deviation**2, 0.0)
+            stats["val/ratio_var"] = spread * mb_tokens / (mb_tokens - 1) if mb_tokens > 1 else 0.0
             stats["grad_norm"] = apply_gradients(params, optimizer, loop.max_grad_norm)
             for key, value in stats.items():
                 sums[key] = sums.get(key, 0.0) + value
@@ -578,7 +711,8 @@ def _ppo_epochs(
 def ppo_minibatch_loss(
     trainable: PolicyAndValue, part: Rollout, advantages, returns, old_values, config: PPOConfig
 ):
-    """Clipped surrogate + vf_coef·clipped value loss (token means) and PPO's health stats."""
+    """Clipped surrogate + vf_coef·clipped value loss (token means) and PPO's health stats,
+    token means too (``RATIO_MOMENT`` for the minibatch's ratio variance)."""
     mask = part.completion_mask.float()
     logps, entropy = policy_logps(trainable.policy, part, entropy=True)
     values = token_values(trainable.value, part)
@@ -591,7 +725,7 @@ def ppo_minibatch_loss(
     with torch.no_grad():
         log_ratio = logps.detach() - part.logps
         ratio = log_ratio.exp()
-        real = mask.bool()
+        deviation = ratio[mask.bool()].double() - 1.0
         clipped = ((ratio - 1).abs() > config.clip_range).float()
         v_clipped = ((values.detach() - old_values).abs() > config.clip_range_value).float()
         stats = {
@@ -601,8 +735,8 @@ def ppo_minibatch_loss(
             "policy/clipfrac_avg": float((clipped * mask).sum() / n),
             "policy/entropy_avg": float((entropy * mask).sum() / n),
             "val/clipfrac_avg": float((v_clipped * mask).sum() / n),
-            "val/ratio": float(ratio[real].mean()),
-            "val/ratio_var": float(ratio[real].var()) if int(real.sum()) > 1 else 0.0,
+            "val/ratio": 1.0 + float(deviation.mean()),
+            RATIO_MOMENT: float(deviation.pow(2).mean()),
         }
     return loss, stats
 

@@ -7,6 +7,13 @@ logits ``generate`` already computed (no second forward pass). The policy is the
 at the sampling temperature, π(y_t) = softmax(z_t / τ)[y_t], before top-p truncation (as TRL
 does), so the same function of the logits serves the rollout, the training forward pass and the
 reference.
+
+Sampling is seeded in one of two ways. One integer seed (evaluation, the RL monitor) seeds
+torch's global generator before ``generate`` samples, so a completion depends on the other
+prompts of its generation batch. One seed per prompt (RL training) gives each prompt its own
+generator and samples by the Gumbel-max trick (``SeededSampler``): a completion is then a pure
+function of its prompt, its seed and the weights, whichever prompts share its batch, which lets
+data-parallel workers each sample their share of a batch and get what one process samples.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ from dataclasses import dataclass, field
 
 import torch
 from transformers import PreTrainedModel, PreTrainedTokenizerBase
+from transformers.generation import LogitsProcessor, LogitsProcessorList, TopPLogitsWarper
 
 from models.alignment.config import SamplingConfig
 from models.alignment.data import layout_cost, shared_prompt_rows
@@ -113,6 +121,32 @@ def token_entropy(logits: torch.Tensor, temperature: float) -> torch.Tensor:
     return -(logps.exp() * logps).sum(-1)
 
 
+class SeededSampler(LogitsProcessor):
+    """Greedy decoding over Gumbel-perturbed scores: argmax_y(z_y/τ + G_y) over the top-p
+    nucleus, G_y ~ Gumbel(0, 1) i.i.d., is a draw from softmax(z/τ) truncated to the nucleus
+    (the Gumbel-max trick; Maddison et al. 2014). Each prompt's k rows draw their noise from the
+    prompt's own generator, one ``[k, V]`` block per new token, so a row's sample does not
+    depend on the rows beside it."""
+
+    def __init__(self, seeds: Sequence[int], k: int, temperature: float, top_p: float) -> None:
+        self.generators = [torch.Generator().manual_seed(s) for s in seeds]
+        self.k, self.temperature = k, temperature
+        self.top_p = TopPLogitsWarper(top_p) if top_p < 1.0 else None
+
+    def __call__(self, input_ids: torch.Tensor, scores: torch.Tensor) -> torch.Tensor:
+        scores = scores / self.temperature
+        if self.top_p is not None:
+            scores = self.top_p(input_ids, scores)
+        shape = (self.k, scores.shape[-1])
+        uniform = torch.cat([torch.rand(shape, generator=g) for g in self.generators])
+        return scores - torch.log(-torch.log(uniform))
+
+
+def prompt_seed(step_seed: int, position: int) -> int:
+    """The sampling seed of the prompt at ``position`` of a step's batch (64-bit)."""
+    return (step_seed * 100_003 + position) % 2**63
+
+
 @torch.no_grad()
 def generate_rollout(
     model: PreTrainedModel,
@@ -120,40 +154,59 @@ def generate_rollout(
     prompt_ids: Sequence[Sequence[int]],
     samples_per_prompt: int,
     sampling: SamplingConfig,
-    seed: int,
+    seed: int | Sequence[int],
 ) -> Rollout:
     """``samples_per_prompt`` completions of each prompt, ``sampling.batch_size`` prompts per
-    generation batch, seeded with ``seed`` (a pure function of its inputs), with their
-    log-probs."""
+    generation batch, with their log-probs; a pure function of its inputs. ``seed``: one seed
+    for torch's global generator, or one per prompt (``SeededSampler``: each prompt's
+    completions independent of the other prompts)."""
     was_training = model.training
     model.eval()
     start = time.perf_counter()
     eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
     k = samples_per_prompt
     per_batch = sampling.batch_size
+    per_prompt = not isinstance(seed, int)
+    if per_prompt and len(seed) != len(prompt_ids):
+        raise ValueError(f"{len(seed)} sampling seeds for {len(prompt_ids)} prompts")
     parts = []
-    torch.manual_seed(seed)
+    if not per_prompt:
+        torch.manual_seed(seed)
     for first in range(0, len(prompt_ids), per_batch):
         input_ids, attention = left_padded(prompt_ids[first : first + per_batch], pad)
+        if per_prompt:
+            input_ids, attention = (
+                input_ids.repeat_interleave(k, 0),
+                attention.repeat_interleave(k, 0),
+            )
+            sampler = SeededSampler(
+                seed[first : first + per_batch], k, sampling.temperature, sampling.top_p
+            )
+            how = {"do_sample": False, "logits_processor": LogitsProcessorList([sampler])}
+        else:
+            how = {
+                "do_sample": True,
+                "temperature": sampling.temperature,
+                "top_p": sampling.top_p,
+                "top_k": 0,
+                "num_return_sequences": k,
+            }
         out = model.generate(
             input_ids=input_ids,
             attention_mask=attention,
-            do_sample=True,
-            temperature=sampling.temperature,
-            top_p=sampling.top_p,
-            top_k=0,
             max_new_tokens=sampling.max_new_tokens,
-            num_return_sequences=k,
             eos_token_id=eos,
             pad_token_id=pad,
             use_cache=True,
             output_logits=True,
             return_dict_in_generate=True,
+            **how,
         )
         width = input_ids.shape[1]
         tokens = out.sequences[:, width:]
         logits = torch.stack(out.logits, dim=1)
-        parts.append((out.sequences, attention.repeat_interleave(k, 0), width, tokens, logits))
+        prompt_attention = attention if per_prompt else attention.repeat_interleave(k, 0)
+        parts.append((out.sequences, prompt_attention, width, tokens, logits))
     model.train(was_training)
     rollout = _assemble(parts, tokenizer, eos, pad, k, sampling.temperature)
     rollout.seconds = time.perf_counter() - start

@@ -8,6 +8,10 @@ artifact is a HuggingFace checkpoint of the final policy with ``metrics.jsonl`` 
 training metrics), ``monitor.parquet`` / ``monitor.json`` (RM score, true utility, pass rate
 and KL from the reference at every evaluation step), ``overoptimisation.png`` and
 ``metrics.json`` (the last monitor row as metric records).
+
+``[align.ppo.loop].workers`` / ``[align.grpo.loop].workers`` > 1 (with the Ray engine) trains
+on that many Ray Train workers (``models.alignment.rl``: each samples and trains on its share of
+every step's prompts); rank 0 runs the monitor and writes the artifact, the others scratch.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from pipeline.stages.align import (
     METRIC_RECORDS,
     _record,
     load_split,
+    on_ray_train,
     resume_dir,
     simulator_truth,
     truth_inputs,
@@ -212,28 +217,41 @@ def run_ppo(
     return _publish(out, "ppo", policy, tokenizer, result, config, tasks, skipped, split)
 
 
-def _run(ctx: StageContext, kind: str) -> None:
+def run_rl(
+    ingest_dir: Path,
+    sft_dir: Path,
+    config: GRPOConfig | PPOConfig,
+    out: Path,
+    resume: Path | None,
+    progress: bool,
+    *,
+    kind: str,
+    reward_dir: Path | None,
+    rewards: RewardsConfig,
+    truth: TextWorld | None = None,
+) -> dict[str, Any]:
+    """``run_ppo`` or ``run_grpo`` with the arguments in the order of the other LM stages'
+    functions, so that ``on_ray_train`` runs either on N data-parallel workers."""
     fn = run_ppo if kind == "ppo" else run_grpo
+    return fn(ingest_dir, sft_dir, reward_dir, config, rewards, out, resume, progress, truth)
+
+
+def _run(ctx: StageContext, kind: str) -> None:
     resume = resume_dir(ctx)
-    sections = ctx.config
-    if sections[f"align.{kind}"].loop.workers > 1:
-        raise ConfigError(
-            f"[align.{kind}.loop].workers: {kind.upper()} trains in one process (data-parallel "
-            "training covers SFT, the reward model and DPO); set workers = 1"
-        )
-    ctx.manifest.update(
-        fn(
-            ctx.inputs["ingest"],
-            ctx.inputs["train_sft"],
-            ctx.inputs["train_reward"],
-            sections[f"align.{kind}"],
-            sections["align.rewards"],
-            ctx.out,
-            resume,
-            os.isatty(2),
-            simulator_truth(ctx),
-        )
-    )
+    section = ctx.config[f"align.{kind}"]
+    args = (ctx.inputs["ingest"], ctx.inputs["train_sft"], section, ctx.out, resume)
+    kwargs = {
+        "kind": kind,
+        "reward_dir": ctx.inputs["train_reward"],
+        "rewards": ctx.config["align.rewards"],
+        "truth": simulator_truth(ctx),
+    }
+    workers = section.loop.workers
+    if workers == 1:
+        manifest = run_rl(*args, os.isatty(2), **kwargs)
+    else:
+        manifest = on_ray_train(ctx, workers, run_rl, args, kwargs)
+    ctx.manifest.update(manifest)
     discard_resume(resume)
 
 
