@@ -267,9 +267,10 @@ def test_ppo_on_two_ray_train_workers_follows_the_single_process_run(
 def test_the_grpo_stage_on_two_ray_train_workers_publishes_what_one_process_does(
     ray_cluster, tiny_dag, tmp_path, capsys
 ):
-    """``[align.grpo.loop].workers = 2``: without the Ray engine a one-line config error; with
-    it, the tiny DAG's one-process ``train_grpo`` artifact again (rank 0 writes it): the same
-    files, log, monitor rows and weights, and no scratch left beside the store."""
+    """``[align.grpo.loop].workers = 2``: without the Ray engine a one-line config error (and
+    so is a batch of 4 prompts on 3 workers); with it, the tiny DAG's one-process
+    ``train_grpo`` artifact again (rank 0 writes it): the same files, log, monitor rows and
+    weights, and nothing else (no scratch) left beside the store."""
     from safetensors.torch import load_file
 
     store = tmp_path / "store"
@@ -281,8 +282,14 @@ def test_the_grpo_stage_on_two_ray_train_workers_publishes_what_one_process_does
     argv = ["run", "--config", str(config), "--only", "train_grpo"]
     assert main(argv) == 1  # the stage failed, in one line
     assert "[align.grpo.loop].workers = 2 trains on Ray Train" in capsys.readouterr().err
+    text = text.replace("[run]\n", '[run]\nengine = "ray"\n', 1)
+    config.write_text(text.replace("workers = 2", "workers = 3"))
+    assert main(argv) == 1
+    assert "batch_size = 4 prompts do not split evenly among workers = 3" in (
+        capsys.readouterr().err
+    )
     (single,) = (store / "train_grpo").iterdir()
-    config.write_text(text.replace("[run]\n", '[run]\nengine = "ray"\n', 1))
+    config.write_text(text)
     assert main(argv) == 0
     (parallel,) = set((store / "train_grpo").iterdir()) - {single}
     assert sorted(p.name for p in parallel.iterdir()) == sorted(p.name for p in single.iterdir())

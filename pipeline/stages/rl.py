@@ -249,6 +249,11 @@ def _run(ctx: StageContext, kind: str) -> None:
     workers = section.loop.workers
     if workers == 1:
         manifest = run_rl(*args, os.isatty(2), **kwargs)
+    elif section.loop.batch_size % workers:
+        raise ConfigError(
+            f"[align.{kind}.loop].batch_size = {section.loop.batch_size} prompts do not split "
+            f"evenly among workers = {workers}"
+        )
     else:
         manifest = on_ray_train(ctx, workers, run_rl, args, kwargs)
     ctx.manifest.update(manifest)
