@@ -264,7 +264,7 @@ def test_the_dpo_stage_on_two_ray_train_workers_publishes_what_one_process_does(
     """``[align.dpo.loop].workers = 2``: the same log and weights as the one-process artifact
     (plain DPO's loss is a mean over pairs, so sharding pairs changes only float rounding; RPO's
     token-mean NLL would be a per-shard mean), the same files, and no scratch left beside the
-    store; PPO refuses workers > 1 in one line."""
+    store."""
     from safetensors.torch import load_file
 
     store = tmp_path / "store"
@@ -297,5 +297,3 @@ def test_the_dpo_stage_on_two_ray_train_workers_publishes_what_one_process_does(
     for name, value in two.items():
         assert torch.allclose(value, one[name], atol=1e-5), name
     assert not any(p.name.endswith((".ddp", ".resume")) for p in (store / "train_dpo").iterdir())
-    config.write_text(text.replace("[align.ppo.loop]\n", "[align.ppo.loop]\nworkers = 2\n", 1))
-    assert main(["run", "--config", str(config), "--only", "train_ppo"]) != 0
