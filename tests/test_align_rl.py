@@ -374,3 +374,20 @@ def test_dropout_is_off_in_rl_updates(tmp_path: Path):
     line = json.loads((tmp_path / "m.jsonl").read_text())
     assert line["val/ratio"] == pytest.approx(1.0, abs=1e-5)
     assert line["val/ratio_var"] == pytest.approx(0.0, abs=1e-8)
+
+
+def test_the_seeded_sampler_never_draws_infinite_or_nan_noise(monkeypatch):
+    """A uniform draw of exactly 0 (torch.rand's p = 2^-24) would give +inf Gumbel noise: the
+    token would win whatever its probability, and beside top-p's -inf the score would be NaN.
+    With every draw 0 the perturbed scores stay finite inside the nucleus and -inf outside, so
+    the argmax is still the nucleus's most likely token."""
+    from models.alignment.rollout import SeededSampler
+
+    monkeypatch.setattr(torch, "rand", lambda shape, generator=None: torch.zeros(shape))
+    scores = torch.tensor([[3.0, 2.0, -5.0, -6.0]])
+    out = SeededSampler([7], 1, temperature=1.0, top_p=0.9)(
+        torch.zeros(1, 1, dtype=torch.long), scores
+    )
+    assert not torch.isnan(out).any()
+    assert torch.isfinite(out[0, :2]).all() and torch.isneginf(out[0, 2:]).all()
+    assert int(out.argmax()) == 0

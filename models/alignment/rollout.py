@@ -139,6 +139,9 @@ class SeededSampler(LogitsProcessor):
             scores = self.top_p(input_ids, scores)
         shape = (self.k, scores.shape[-1])
         uniform = torch.cat([torch.rand(shape, generator=g) for g in self.generators])
+        # torch.rand can return 0 (p = 2^-24 a draw): its Gumbel noise would be +inf and pick
+        # the token whatever its probability, or NaN beside a top-p mask's -inf.
+        uniform = uniform.clamp_(min=torch.finfo(uniform.dtype).tiny)
         return scores - torch.log(-torch.log(uniform))
 
 
