@@ -1,4 +1,4 @@
-"""Ray, on a local cluster started inside the tests: ingest's phases as Ray tasks give the
+"""Ray, on a local cluster started inside the tests: ingest's phases on Ray Data give the
 datasets, quarantine and accounting of the local process pool on logs with faults injected,
 and an offline learner trained by 2 Ray Train workers (DDP, gloo) follows the single process."""
 
@@ -25,7 +25,7 @@ from models.offline.train import fit
 from pipeline.cli import main
 from pipeline.cli.common import runner_for
 from pipeline.config import parse_config
-from pipeline.io.pool import worker_pool
+from pipeline.io.pool import RayDataPool, ordered_map, worker_pool
 
 
 @pytest.fixture(scope="module")
@@ -61,19 +61,26 @@ def ingest_manifest(logs: Path, root: Path, engine: str) -> dict:
 def test_ray_ingest_matches_the_local_pool_on_faulty_logs(
     ray_cluster, faulty_logs, tmp_path, monkeypatch
 ):
-    pools = []
+    pools, ray_jobs = [], []
 
     def recorded(*args):
         pools.append(worker_pool(*args))
+        if isinstance(pools[-1], RayDataPool):
+            imap = pools[-1].imap
+
+            def counted(fn, jobs):
+                jobs = list(jobs)
+                ray_jobs.append(len(jobs))
+                return imap(fn, jobs)
+
+            pools[-1].imap = counted
         return pools[-1]
 
     monkeypatch.setattr(ingest_module, "worker_pool", recorded)
     local = ingest_manifest(faulty_logs, tmp_path / "local", "local")
     on_ray = ingest_manifest(faulty_logs, tmp_path / "ray", "ray")
-    assert [type(p).__module__ for p in pools] == [
-        "multiprocessing.pool",
-        "ray.util.multiprocessing.pool",
-    ]
+    assert [type(p).__name__ for p in pools] == ["Pool", "RayDataPool"]
+    assert ray_jobs[0] == 4  # the scan of every file was a Ray Data job
     assert on_ray["fingerprint"] == local["fingerprint"]  # the engine is not in the fingerprint
     assert on_ray["datasets"] == local["datasets"]  # every split's content fingerprint
     for key in ("totals", "sources", "quarantine", "file_issues", "episodes", "splits"):
@@ -84,15 +91,66 @@ def test_ray_ingest_matches_the_local_pool_on_faulty_logs(
     assert ray.is_initialized()
 
 
-def test_the_ray_pool_runs_jobs_in_order_on_the_cluster(ray_cluster):
+def test_ray_data_runs_the_jobs_in_job_order_on_the_cluster_and_reraises_a_failure(ray_cluster):
+    """Results come back in job order though they finish out of order; every job is a Ray
+    task on this cluster; a job that raises re-raises its own exception, in its turn, with the
+    worker's traceback as the cause."""
+    import os
+    import time
+
+    def sleep_then_say(seconds: float) -> tuple[float, float, int]:
+        time.sleep(seconds)
+        return seconds, time.monotonic(), os.getpid()
+
+    def fails_on_two(x: int) -> int:
+        if x == 2:
+            raise ValueError(f"job {x} is bad")
+        return 10 * x
+
     pool = worker_pool("ray", 2)
-    try:
-        assert list(pool.imap(abs, [-3, 1, -2, 5])) == [3, 1, 2, 5]
-        nodes = pool.map(lambda _: ray.get_runtime_context().get_node_id(), range(2))
-        assert set(nodes) == {ray.get_runtime_context().get_node_id()}
-    finally:
-        pool.terminate()
+    assert isinstance(pool, RayDataPool)
+    assert list(ordered_map(abs, [(-3,), (1,), (-2,), (5,)], pool, "abs", False)) == [3, 1, 2, 5]
+    durations = [1.5, 0.0, 0.0, 0.0, 0.0]
+    results = pool.map(sleep_then_say, durations)
+    assert [seconds for seconds, _, _ in results] == durations
+    assert results[0][1] > results[-1][1]  # the first job finished last
+    assert len({pid for _, _, pid in results}) == 2 and os.getpid() not in {r[2] for r in results}
+    nodes = pool.map(lambda _: ray.get_runtime_context().get_node_id(), range(2))
+    assert set(nodes) == {ray.get_runtime_context().get_node_id()}
+    failing = pool.imap(fails_on_two, range(4))
+    assert [next(failing), next(failing)] == [0, 10]
+    with pytest.raises(ValueError, match="^job 2 is bad$") as raised:
+        next(failing)
+    assert "in fails_on_two" in str(raised.value.__cause__)
+    assert pool.map(abs, []) == []
+    pool.terminate()
+    pool.join()
     assert worker_pool("ray", 1) is None
+
+
+def test_ray_data_runs_on_the_existing_cluster_at_ray_address(ray_cluster):
+    """Another driver given ``ray_address`` joins this cluster instead of starting its own Ray:
+    its jobs run on this cluster's node, in order."""
+    import subprocess
+
+    code = (
+        "import json, sys, ray\n"
+        "from pipeline.io.pool import worker_pool\n"
+        "pool = worker_pool('ray', 2, sys.argv[1])\n"
+        "node = lambda x: (abs(x), ray.get_runtime_context().get_node_id())\n"
+        "print(json.dumps(pool.map(node, [-1, -2, 3])))\n"
+    )
+    context = ray.get_runtime_context()
+    driver = subprocess.run(
+        [sys.executable, "-c", code, context.gcs_address],
+        cwd=Path(__file__).resolve().parents[1],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert driver.returncode == 0, driver.stderr
+    node = context.get_node_id()
+    assert json.loads(driver.stdout) == [[1, node], [2, node], [3, node]]
 
 
 def small_transitions(n: int = 2000, seed: int = 0) -> Transitions:
