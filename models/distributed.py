@@ -81,18 +81,33 @@ def init_local_ray(num_cpus: int) -> None:
     )
 
 
-def run_data_parallel(
-    fn: Callable[[dict[str, Any]], None], job: dict[str, Any], workers: int, run_dir: Path
-) -> None:
-    """Call ``fn(job)`` on ``workers`` Ray Train workers (one CPU each, torch DDP over gloo),
-    starting a local Ray instance when none is running; ``run_dir`` is Ray Train's run
-    directory (on a filesystem every node sees)."""
+def connect_ray(address: str | None, num_cpus: int) -> None:
+    """Join the Ray cluster at ``address``, or start a local instance with ``num_cpus`` CPUs
+    (``init_local_ray``) when there is no address; nothing when Ray is already up."""
     import ray
+
+    if ray.is_initialized():
+        return
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:
+        init_local_ray(num_cpus)
+
+
+def run_data_parallel(
+    fn: Callable[[dict[str, Any]], None],
+    job: dict[str, Any],
+    workers: int,
+    run_dir: Path,
+    address: str | None = None,
+) -> None:
+    """Call ``fn(job)`` on ``workers`` Ray Train workers (one CPU each, torch DDP over gloo) on
+    the cluster at ``address``, or on a local Ray instance (``connect_ray``); ``run_dir`` is
+    Ray Train's run directory (on a filesystem every node sees)."""
     from ray.train import RunConfig, ScalingConfig
     from ray.train.torch import TorchConfig, TorchTrainer
 
-    if not ray.is_initialized():
-        init_local_ray(workers)
+    connect_ray(address, workers)
     run_dir.mkdir(parents=True, exist_ok=True)
     TorchTrainer(
         fn,

@@ -417,8 +417,9 @@ class RunConfig(Section):
     seed: int = Field(0, ge=0, description="Global seed passed to every stage.")
     engine: Literal["local", "ray"] = Field(
         "local",
-        description="Where parallel work runs: 'local' processes, or 'ray' tasks (extra "
-        "rlpipe[ray]) on the cluster at ray_address. Artifacts and fingerprints are the same.",
+        description="Where parallel work runs: 'local' processes, or 'ray' (extra rlpipe[ray]) on "
+        "the cluster at ray_address: ingest on Ray Data, training with workers > 1 on Ray Train. "
+        "Artifacts and fingerprints are the same.",
     )
     ray_address: str | None = Field(
         None,

@@ -355,3 +355,21 @@ def test_the_dpo_stage_on_two_ray_train_workers_publishes_what_one_process_does(
     for name, value in two.items():
         assert torch.allclose(value, one[name], atol=1e-5), name
     assert not any(p.name.endswith((".ddp", ".resume")) for p in (store / "train_dpo").iterdir())
+
+
+def test_training_joins_the_cluster_at_ray_address_and_starts_a_local_one_without(monkeypatch):
+    """``connect_ray`` (ingest's Ray Data pool and every Ray Train run): ``[run].ray_address``
+    is joined as given; without it a local instance with the workers' CPUs is started; an
+    instance already up is used as it is."""
+    import models.distributed as distributed
+
+    calls: list[dict] = []
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", lambda **kw: calls.append(kw))
+    distributed.connect_ray("ray://head:10001", 2)
+    distributed.connect_ray(None, 3)
+    assert calls[0] == {"address": "ray://head:10001", "log_to_driver": False}
+    assert calls[1]["num_cpus"] == 3 and calls[1]["_system_config"] == {"worker_niceness": 0}
+    monkeypatch.setattr(ray, "is_initialized", lambda: True)
+    distributed.connect_ray("ray://head:10001", 2)
+    assert len(calls) == 2

@@ -177,13 +177,15 @@ def fit_data_parallel(
     storage: Path | None = None,
     metrics_path: Path | None = None,
     resume_dir: Path | None = None,
+    address: str | None = None,
 ) -> DataParallelResult:
     """Train ``algo`` with ``workers`` Ray Train workers (one CPU each), as ``fit`` would in
     one process: rank 0's policy is saved into ``out`` and its metric log is ``metrics_path``
     (default ``out/metrics.jsonl``); with ``resume_dir`` training resumes from and
     checkpoints into it. ``out``, ``storage`` (Ray Train's run directory, default ``out/ray``)
-    and ``resume_dir`` must be on a filesystem every node sees. Waits (up to
-    ``CLAIM_TIMEOUT_S``) for the workers of an earlier run on the same ``storage`` to exit."""
+    and ``resume_dir`` must be on a filesystem every node sees; ``address``: the Ray cluster's
+    (default: a local instance). Waits (up to ``CLAIM_TIMEOUT_S``) for the workers of an
+    earlier run on the same ``storage`` to exit."""
     out.mkdir(parents=True, exist_ok=True)
     run_dir = Path(storage or out / "ray")
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -200,7 +202,7 @@ def fit_data_parallel(
         "owner": token,
     }
     try:
-        run_data_parallel(_train_worker, job, workers, run_dir)
+        run_data_parallel(_train_worker, job, workers, run_dir, address)
         return _load_result(out, run_dir)
     finally:
         os.close(owner)

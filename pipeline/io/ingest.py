@@ -226,7 +226,7 @@ def run_ingest(
 
     With ``config.workers`` > 1 the phases run in a ``spawn`` process pool, so a script that
     calls this must guard its entry point with ``if __name__ == "__main__":``; with
-    ``engine = "ray"`` they run as Ray tasks (``pool.worker_pool``), which on several nodes
+    ``engine = "ray"`` they run on Ray Data (``pool.worker_pool``), which on several nodes
     need ``work`` and ``out`` on a filesystem every node shares."""
     disable_progress_bars()
     if not inputs.paths:

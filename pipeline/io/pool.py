@@ -155,17 +155,12 @@ def worker_pool(engine: str, workers: int, ray_address: str | None = None):
 
         return multiprocessing.get_context("spawn").Pool(workers)
     try:
-        import ray
         import ray.data  # noqa: F401
     except ImportError as exc:
         from pipeline.config import ConfigError
 
         raise ConfigError("[run].engine = 'ray' needs Ray: pip install 'rlpipe[ray]'") from exc
-    if not ray.is_initialized():
-        if ray_address:
-            ray.init(address=ray_address, log_to_driver=False)
-        else:
-            from models.distributed import init_local_ray
+    from models.distributed import connect_ray
 
-            init_local_ray(workers)
+    connect_ray(ray_address, workers)
     return RayDataPool(workers)

@@ -513,7 +513,7 @@ def on_ray_train(ctx: StageContext, workers: int, fn, args: tuple, kwargs: dict)
     scratch = ctx.out.parent / f"{ctx.stage}-{ctx.fingerprint}.ddp"
     job = {"fn": fn, "args": args, "kwargs": kwargs, "scratch": str(scratch)}
     try:
-        run_data_parallel(_stage_worker, job, workers, scratch / "ray")
+        run_data_parallel(_stage_worker, job, workers, scratch / "ray", ctx.ray_address)
         return json.loads((scratch / "manifest.json").read_text())
     finally:
         shutil.rmtree(scratch, ignore_errors=True)

@@ -70,6 +70,7 @@ def train(
     progress: bool,
     engine: str = "local",
     scratch: Path | None = None,
+    ray_address: str | None = None,
 ) -> TrainResult:
     """``fit`` in this process, or with ``loop.workers`` > 1 on that many Ray Train workers."""
     if loop.workers == 1:
@@ -89,7 +90,7 @@ def train(
     try:
         run = fit_data_parallel(
             algo, data, config, loop, loop.workers, scratch / "policy", scratch / "ray",
-            metrics_path, resume,
+            metrics_path, resume, ray_address,
         )  # fmt: skip
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
@@ -107,6 +108,7 @@ def train_offline(
     progress: bool,
     engine: str = "local",
     scratch: Path | None = None,
+    ray_address: str | None = None,
 ) -> dict[str, Any]:
     """Train on ``train``, choose the published snapshot on ``validation`` (see the module
     docstring), calibrate a discrete BC policy's temperature there, save the policy into ``out``
@@ -114,7 +116,9 @@ def train_offline(
     data = load_transitions(dataset_dir, "train", action_space)
     if len(data) == 0:
         raise ValueError(f"{dataset_dir}: the train split is empty; nothing to learn from")
-    result = train(algo, data, config, loop, out / METRICS_FILE, resume, progress, engine, scratch)
+    result = train(
+        algo, data, config, loop, out / METRICS_FILE, resume, progress, engine, scratch, ray_address
+    )
     validation = load_transitions(dataset_dir, "validation", data.action_space)
     selection = None
     if algo != "bc" and loop.selection == "ope" and len(validation):
@@ -265,6 +269,7 @@ def _run(ctx: StageContext, algo: str) -> None:
             progress=os.isatty(2),
             engine=ctx.engine,
             scratch=data_parallel_dir(ctx),
+            ray_address=ctx.ray_address,
         )
     )
     discard_resume(resume)
