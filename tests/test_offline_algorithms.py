@@ -314,3 +314,35 @@ def test_divergence_stops_with_a_clear_message_and_keeps_the_last_good_checkpoin
     diverged_at = int(err.value.args[0].split("step ")[1].split(":")[0])
     kept = json.loads((tmp_path / "resume" / META_FILE).read_text())["step"]
     assert 10 <= kept < diverged_at
+
+
+def test_discrete_cql_exports_its_own_polyak_average_of_the_q_network():
+    """``export_tau``: after each step θ_e ← (1 − τ_e)·θ_e + τ_e·θ. Replaying the online
+    network's iterates by hand gives the exported weights; τ_e = 1 exports the online network
+    itself, and without ``export_tau`` the policy is the target network's."""
+    data = small_chain("discrete", n=400)
+    loop = LoopConfig(steps=30, log_every=10, checkpoint_every=10, eval_every=10)
+    cfg = CQLConfig(hidden_sizes=[8], batch_size=32, alpha=0.5, export_tau=0.2)
+
+    normaliser = ObsNormaliser.fit(data.obs, cfg.normalise_obs)
+    replay = ReplayTensors(data, normaliser, cfg.reward_scale)
+    torch.manual_seed(loop.seed)
+    generator = torch.Generator().manual_seed(loop.seed)
+    algorithm = make_algorithm("cql", data.obs_dim, data.action_space, cfg, generator)
+    average = {k: v.clone() for k, v in algorithm.q.state_dict().items()}
+    for _ in range(loop.steps):
+        algorithm.update(replay.sample(cfg.batch_size, generator))
+        for k, v in algorithm.q.state_dict().items():
+            average[k] = 0.8 * average[k] + 0.2 * v
+    exported = fit("cql", data, cfg, loop).policy.network.state_dict()
+    for k, v in exported.items():
+        assert torch.allclose(v, average[k], atol=1e-6), k
+    online = algorithm.q.state_dict()
+    assert any(not torch.allclose(exported[k], online[k], atol=1e-4) for k in online)
+
+    copy_of_online = fit("cql", data, cfg.model_copy(update={"export_tau": 1.0}), loop)
+    for k, v in copy_of_online.policy.network.state_dict().items():
+        assert torch.allclose(v, online[k], atol=1e-6), k
+    target = fit("cql", data, cfg.model_copy(update={"export_tau": None}), loop)
+    for k, v in target.policy.network.state_dict().items():
+        assert torch.allclose(v, algorithm.q_target.state_dict()[k], atol=1e-6), k

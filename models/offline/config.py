@@ -70,6 +70,15 @@ class CQLConfig(CommonConfig):
     target_gap: float = Field(10.0, description="CQL-Lagrange target gap τ.")
     alpha_lr: float = Field(1e-4, gt=0.0, description="Learning rate of log α (Lagrangian).")
     tau: float = Field(0.005, gt=0.0, le=1.0, description="Polyak rate of the target network.")
+    export_tau: float | None = Field(
+        None,
+        gt=0.0,
+        le=1.0,
+        description="Discrete CQL: Polyak rate of a separate average of the Q network that the "
+        "policy and its snapshots are exported from, slower than the target network's (unset: "
+        "export the target network). It starts at the initial weights, so it needs runs of "
+        "several 1/export_tau steps.",
+    )
 
     def resolved_alpha(self, discrete: bool) -> float:
         return self.alpha if self.alpha is not None else (1.0 if discrete else 5.0)

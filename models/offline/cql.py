@@ -33,11 +33,12 @@ LOG_ALPHA_MAX = math.log(1e6)
 
 
 class DiscreteCQL(OfflineAlgorithm):
-    """The exported greedy policy reads the Polyak-averaged target network: an average of the
-    last ~1/τ iterates, whose argmax flips less between neighbouring steps than the online
-    network's. In ``bench/offline_quality.py --datasets sim`` (3 seeds, 5,000 steps) the last
-    step went from 88.7% to 90.1% of the way from the behaviour mixture to the optimum, and
-    the snapshot selected by OPE from 88.0% to 89.2%."""
+    """The exported greedy policy reads a Polyak average of the online network: the target
+    network (the last ~1/τ iterates), or with ``export_tau`` a slower average of its own, whose
+    argmax flips less between neighbouring steps than the online network's. In
+    ``bench/offline_quality.py --datasets sim`` (3 seeds, 5,000 steps) exporting the target
+    network took the last step from 88.7% to 90.1% of the way from the behaviour mixture to the
+    optimum, and the snapshot selected by OPE from 88.0% to 89.2%."""
 
     name = "cql"
     policy_module = "q"
@@ -51,6 +52,10 @@ class DiscreteCQL(OfflineAlgorithm):
         self.alpha = config.resolved_alpha(discrete=True)
         self.q = self.add_module("q", DiscreteQ(obs_dim, space.n, tuple(config.hidden_sizes)))
         self.q_target = self.add_target("q_target", self.q)
+        self.q_export = None
+        if config.export_tau is not None:
+            self.q_export = self.add_target("q_export", self.q)
+            self.policy_source = "q_export"
         self.add_optimizer("q", self.q.parameters(), config.critic_lr)
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
@@ -69,6 +74,8 @@ class DiscreteCQL(OfflineAlgorithm):
         penalty = discrete_cql_penalty(q_all, batch.action)
         optimise(self.optimizers["q"], td + self.alpha * penalty)
         polyak_update(self.q_target, self.q, cfg.tau)
+        if self.q_export is not None:
+            polyak_update(self.q_export, self.q, cfg.export_tau)
         return {
             "losses/td": td.detach(),
             "losses/cql_penalty": penalty.detach(),
