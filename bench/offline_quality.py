@@ -53,7 +53,7 @@ GYM_LEVELS = ("random", "medium", "expert", "mixed")
 # τ ∈ {0.8, 0.95} were no better). They are then fixed for every seed.
 OVERRIDES: dict[str, dict[str, dict[str, Any]]] = {
     "sim": {
-        "cql": {"alpha": 0.03, "critic_lr": 1e-4},
+        "cql": {"alpha": 0.03, "critic_lr": 1e-4, "export_tau": 0.001},
         "iql": {"beta": 20.0, "expectile": 0.9},
     },
     "CartPole-v1": {},
@@ -73,6 +73,7 @@ class Budget:
 FULL = Budget(steps=5000, sim_steps=5000, gym_rows=100_000, sim_sessions=10_000, eval_episodes=20)
 QUICK = Budget(steps=1000, sim_steps=2000, gym_rows=20_000, sim_sessions=3_000, eval_episodes=5)
 CONTINUOUS_CQL_STEPS = 0.4  # fraction of the budget: SAC-CQL costs ~15x a discrete step
+SIM_CQL_STEPS = 1.4  # CQL on sim exports an average with a ~1,000-step memory (export_tau)
 
 
 def gamma_of(family: str) -> float:
@@ -183,6 +184,8 @@ def jobs_for(datasets: list[str], seeds: int, budget: Budget, cache: Path):
                 steps = budget.sim_steps if family == "sim" else budget.steps
                 if algo == "cql" and not data.action_space.discrete:
                     steps = int(steps * CONTINUOUS_CQL_STEPS)
+                elif algo == "cql" and family == "sim":
+                    steps = int(steps * SIM_CQL_STEPS)
                 for seed in range(seeds):
                     yield {
                         "family": family,
