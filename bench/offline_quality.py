@@ -50,7 +50,13 @@ GYM_LEVELS = ("random", "medium", "expert", "mixed")
 # CQL from α = 0.1 (peak 86% of the way from the behaviour mixture to the optimum) to α = 0.03
 # with critic lr 1e-4 (90%; α ∈ {0, 0.01, 0.03, 0.1, 0.3}, lr ∈ {5e-5, 1e-4, 3e-4}, batch 512,
 # 512×512 and τ 0.01 were no better) and IQL from β = 10 (90%) to β = 20 (92%; β 30 and
-# τ ∈ {0.8, 0.95} were no better). They are then fixed for every seed.
+# τ ∈ {0.8, 0.95} were no better). They are then fixed for every seed. CQL then exports a
+# slower average of its Q network than the target network (export_tau 0.001, ~1,000 steps of
+# memory) and trains 7,000 steps: every snapshot of seeds 0-2 valued exactly, its curve stays
+# within 0.4 points of its peak from step 4,500 to 7,000 where the target network's falls by 0.6
+# to 1.0 after step 6,000 (peaks 90.54/90.59/89.85% against 90.57/90.53/89.78%), so the OPE
+# selection has a flat plateau to land on; τ 0.002 for the target network itself peaked lower
+# (89.6/89.9%) and export_tau 0.002 in between.
 OVERRIDES: dict[str, dict[str, dict[str, Any]]] = {
     "sim": {
         "cql": {"alpha": 0.03, "critic_lr": 1e-4, "export_tau": 0.001},
@@ -342,7 +348,8 @@ def main() -> None:
     jobs = list(jobs_for(args.datasets, seeds, budget, Path(args.cache)))
     sim = next((j["sim"] for j in jobs if j["family"] == "sim"), None)
     print(
-        f"{len(jobs)} runs: {budget.sim_steps} steps on sim, {budget.steps} on Gymnasium "
+        f"{len(jobs)} runs: {budget.sim_steps} steps on sim (CQL "
+        f"{int(budget.sim_steps * SIM_CQL_STEPS)}), {budget.steps} on Gymnasium "
         f"(continuous CQL {int(budget.steps * CONTINUOUS_CQL_STEPS)}), {args.workers} workers",
         flush=True,
     )
