@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models.offline.distributed import OWNER_FILE, OwnerError, claim, member
+from models.distributed import OWNER_FILE, OwnerError, claim, member
 from models.state import META_FILE
 from pipeline.artifacts import STAGING_DIR, ArtifactStore
 from pipeline.cli import main

@@ -9,22 +9,14 @@ logged metrics are averaged over the workers the same way. Equal up to the order
 additions, with one exception: a masked TD mean (rows without a next observation) is taken per
 shard, so shards with different numbers of masked rows weigh them slightly differently.
 
-Ray's worker processes are not in the driver's process group: a SIGKILLed run's workers go on
-training, checkpointing into the shared resume state, for the seconds Ray takes to notice. So a
-run first waits, on the owner lock in Ray Train's run directory, until no worker of an earlier
-run is alive, and writes its own token there; each worker holds the lock (shared) while it
-trains and refuses to start under another run's token.
+A SIGKILLed run's workers train on, checkpointing into the shared resume state, for the seconds
+Ray takes to notice; ``run_data_parallel``'s owner lock makes the next run wait for them.
 """
 
 from __future__ import annotations
 
-import fcntl
 import json
-import os
-import secrets
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,54 +40,6 @@ def shard(batch: Batch, rank: int, size: int) -> Batch:
 
 RESULT_FILE = "result.json"
 SNAPSHOTS_FILE = "snapshots.safetensors"
-OWNER_FILE = "owner.lock"
-CLAIM_TIMEOUT_S = 120.0
-
-
-class OwnerError(RuntimeError):
-    """Another run's training workers hold the run directory, or a later run took it over."""
-
-
-def claim(run_dir: Path, timeout: float = CLAIM_TIMEOUT_S) -> tuple[int, str]:
-    """Wait until no worker of an earlier run on ``run_dir`` holds its owner lock, then write a
-    fresh token into it; returns the lock's descriptor, held shared until the caller closes it,
-    and the token its workers must find there."""
-    path = run_dir / OWNER_FILE
-    deadline = time.monotonic() + timeout
-    while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            if time.monotonic() > deadline:
-                raise OwnerError(
-                    f"{path}: training workers of another run of this stage still hold it after "
-                    f"{timeout:g} s; is the stage training elsewhere?"
-                ) from None
-            time.sleep(0.1)
-            continue
-        if path.exists() and os.stat(path).st_ino == os.fstat(fd).st_ino:
-            break
-        os.close(fd)
-    token = secrets.token_hex(16)
-    os.ftruncate(fd, 0)
-    os.pwrite(fd, token.encode(), 0)
-    fcntl.flock(fd, fcntl.LOCK_SH)
-    return fd, token
-
-
-@contextmanager
-def member(run_dir: Path, token: str) -> Iterator[None]:
-    """Hold ``run_dir``'s owner lock (shared) while the block runs, if ``token`` still owns it."""
-    fd = os.open(run_dir / OWNER_FILE, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH)
-        if os.pread(fd, 64, 0).decode() != token:
-            raise OwnerError(f"{run_dir}: a later run of this stage owns it; this worker stops")
-        yield
-    finally:
-        os.close(fd)
 
 
 @dataclass(frozen=True)
@@ -123,26 +67,21 @@ def _train_worker(job: dict[str, Any]) -> None:
     rank, _ = world()
     out, run_dir = Path(job["out"]), Path(job["run_dir"])
     metrics = job["metrics_path"] if rank == 0 else None
-    with member(run_dir, job["owner"]):
-        start = time.perf_counter()
-        result = fit(
-            job["algo"], job["data"], job["config"], job["loop"], metrics, job["resume_dir"]
-        )
-        seconds = time.perf_counter() - start
-        if rank != 0:
-            return
-        result.policy.save_pretrained(out)
-        flat = {
-            f"{s}/{k}": v.contiguous() for s, w in result.snapshots.items() for k, v in w.items()
-        }
-        save_file(flat, run_dir / SNAPSHOTS_FILE)
-        summary = {
-            "steps": result.steps,
-            "resumed_from": result.resumed_from,
-            "last_metrics": result.last_metrics,
-            "train_seconds": seconds,
-        }
-        (run_dir / RESULT_FILE).write_text(json.dumps(summary))
+    start = time.perf_counter()
+    result = fit(job["algo"], job["data"], job["config"], job["loop"], metrics, job["resume_dir"])
+    seconds = time.perf_counter() - start
+    if rank != 0:
+        return
+    result.policy.save_pretrained(out)
+    flat = {f"{s}/{k}": v.contiguous() for s, w in result.snapshots.items() for k, v in w.items()}
+    save_file(flat, run_dir / SNAPSHOTS_FILE)
+    summary = {
+        "steps": result.steps,
+        "resumed_from": result.resumed_from,
+        "last_metrics": result.last_metrics,
+        "train_seconds": seconds,
+    }
+    (run_dir / RESULT_FILE).write_text(json.dumps(summary))
 
 
 def _load_result(out: Path, run_dir: Path):
@@ -188,8 +127,6 @@ def fit_data_parallel(
     earlier run on the same ``storage`` to exit."""
     out.mkdir(parents=True, exist_ok=True)
     run_dir = Path(storage or out / "ray")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    owner, token = claim(run_dir)
     job = {
         "algo": algo,
         "data": data,
@@ -199,10 +136,6 @@ def fit_data_parallel(
         "run_dir": str(run_dir),
         "metrics_path": metrics_path or out / "metrics.jsonl",
         "resume_dir": resume_dir,
-        "owner": token,
     }
-    try:
-        run_data_parallel(_train_worker, job, workers, run_dir, address)
-        return _load_result(out, run_dir)
-    finally:
-        os.close(owner)
+    run_data_parallel(_train_worker, job, workers, run_dir, address)
+    return _load_result(out, run_dir)
