@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import time
 from pathlib import Path
 
@@ -135,10 +136,10 @@ def test_any_exception_a_record_provokes_quarantines_only_that_record(
     victim = mcap_steps(next(iter(sorted(log_dir.glob("*.mcap")))))[0]["event_id"]
     original = scan.step_row
 
-    def fragile(record):
-        if record["event_id"] == victim:
+    def fragile(record, user_id):
+        if record.event_id == victim:
             raise KeyError("a field this code did not expect")
-        return original(record)
+        return original(record, user_id)
 
     monkeypatch.setattr(scan, "step_row", fragile)
     manifest, out = ingest(log_dir, tmp_path)
@@ -150,6 +151,43 @@ def test_any_exception_a_record_provokes_quarantines_only_that_record(
     assert row["record_id"] == victim and "KeyError" in row["message"]
     total = manifest["totals"]["interaction.step"]
     assert total["written"] == sim["counts"]["episodes"]["steps"] - 1
+    assert total["read"] == total["written"] + total["quarantined"]
+
+
+def test_integers_past_int64_and_lone_surrogates_quarantine_their_record_alone(
+    clean_logs, tmp_path
+):
+    """A step number past int64 (valid for a schema without a maximum) once crashed the whole
+    ingest when its batch became an Arrow column; an escaped lone surrogate in an id crashed
+    the quarantine (RE2, HMAC and Arrow take only UTF-8). Each now costs only its record."""
+    log_dir, sim = clean_logs
+    steps = mcap_steps(next(iter(sorted(log_dir.glob("*.mcap")))))
+    huge = dict(steps[0], event_id="e-huge", episode_id="ep-huge", step=2**63)
+    ok = dict(steps[0], event_id="e-ok", episode_id="ep-ok")
+    ok["observation"] = dict(
+        ok["observation"], features=[2**63] * len(ok["observation"]["features"])
+    )
+    lines = [
+        json.dumps(huge),
+        json.dumps(ok),
+        json.dumps(dict(steps[1], episode_id=None)).replace("null", '"ep-\\ud800"', 1),
+        json.dumps(dict(steps[2], event_id="e-\ud800")),
+    ]
+    extra = tmp_path / "logs"
+    shutil.copytree(log_dir, extra)
+    (extra / "extra.interaction.step.jsonl").write_text("\n".join(lines) + "\n")
+    manifest, out = ingest(extra, tmp_path)
+    rows = {r["position"]: r for r in quarantine_rows(out) if r["source"].startswith("extra")}
+    assert rows["line=1"]["reason"] == "schema_violation"
+    assert (
+        "9223372036854775808 is greater than the maximum of 9223372036854775807"
+        in (rows["line=1"]["message"])
+    )
+    assert "line=2" not in rows  # 2**63 as a feature is a valid number (float32 in the data)
+    assert rows["line=3"]["reason"] == rows["line=4"]["reason"] == "invalid_json"
+    assert rows["line=4"]["record_id"] == "e-\\ud800"
+    total = manifest["totals"]["interaction.step"]
+    assert total["written"] == sim["counts"]["episodes"]["steps"] + 1
     assert total["read"] == total["written"] + total["quarantined"]
 
 

@@ -574,3 +574,121 @@ def test_rejected_records_are_exactly_the_injected_faults(tmp_path, fmt):
     for key, code in rejected.items():
         assert code in EXPECTED_CODES[faults[key]], (key, code)
     assert accepted_steps
+
+
+# ---- the scan's typed fast path against the precise path, end to end ----------------------
+
+
+def _hostile_step_payloads() -> list[bytes]:
+    """JSON texts that the two decoders could read differently: duplicate keys, integers past
+    int64 and u64, integral floats, float32 midpoints, overflow, bad UTF-8 and surrogates."""
+    base = as_bytes(STEP)
+    swaps = [
+        (b'"step": 0', b'"step": 5, "step": 0'),
+        (b'"step": 0', b'"step": 0, "step": 5'),
+        (b'"step": 0', b'"step": 3.0'),
+        (b'"step": 0', b'"step": 3e0'),
+        (b'"step": 0', b'"step": -0'),
+        (b'"step": 0', b'"step": 9223372036854775807'),
+        (b'"step": 0', b'"step": 9223372036854775808'),
+        (b'"step": 0', b'"step": 18446744073709551616'),
+        (b'"step": 0', b'"step": true'),
+        (b'"features": [0.5, 1.0, 0.0]', b'"features": [9223372036854775808, 1]'),
+        (b'"features": [0.5, 1.0, 0.0]', b'"features": [18446744073709551616, 1]'),
+        (b'"features": [0.5, 1.0, 0.0]', b'"features": [-9223372036854775809, 1]'),
+        (b'"features": [0.5, 1.0, 0.0]', b'"features": [1.0000000596046448, 1E2, -0.0]'),
+        (b'"features": [0.5, 1.0, 0.0]', b'"features": [0.30000000000000004441, 5e-324]'),
+        (b'"features": [0.5, 1.0, 0.0]', b'"features": [1e400]'),
+        (b'"features": [0.5, 1.0, 0.0]', b'"features": [-1e400]'),
+        (b'"features": [0.5, 1.0, 0.0]', b'"features": [NaN]'),
+        (b'"features": [0.5, 1.0, 0.0]', b'"features": [Infinity]'),
+        (b'"features": [0.5, 1.0, 0.0]', b'"features": [1.7976931348623157e308, 1]'),
+        (b'"def f(x):"', b'"def f(\xff):"'),
+        (b'"def f(x):"', b'"def f(\\ud800):"'),
+        (b'"def f(x):"', b'"caf\\u00e9 \\ud83d\\ude00 \\u0000"'),
+        (b'"def f(x):"', b'"key=sk-live-ABCDEFGHIJKLMNOPQRSTUVWX mail a@b.com"'),
+        (b'"python"', b'"p\\u0079thon"'),
+        (b'"python"', b'{"deep": ["python"]}'),
+        (b'"terminal": false', b'"terminal": 0'),
+        (b'"propensity": 0.6', b'"propensity": 0.6000000000000001'),
+        (b'"propensity": 0.6', b'"propensity": 6e-1'),
+        (b'"propensity": 0.6', b'"propensity": null'),
+        (b'"def f(x):"', b'"' + b"x" * 1000 + b'"'),
+        (b'"def f(x):"', b'"' + b"x" * 1100 + b'"'),
+    ]
+    out = [base.replace(old, new, 1) for old, new in swaps]
+    assert all(payload != base for payload in out)
+    return [*out, b"\xef\xbb\xbf" + base, b"  " + base + b"  ", b"[" + base + b"]", b'"x"']
+
+
+def _scan_payloads(kind: str) -> list[bytes]:
+    """Every JSON-encodable validation variant of ``kind`` as JSON text, each step its own
+    event, and for steps the hostile texts."""
+    out = []
+    for i, record in enumerate(record_variants(kind)):
+        if kind == "interaction.step" and record.get("event_id") == STEP["event_id"]:
+            record = {**record, "event_id": f"ev-{i}", "episode_id": f"ep-{i}"}
+        if kind == "interaction.outcome" and record.get("event_id") == OUTCOME["event_id"]:
+            record = {**record, "event_id": f"ev-{i % 40}"}
+        try:
+            out.append(as_bytes(record))
+        except TypeError:
+            continue  # a typed source's value (numpy), not JSON
+    if kind == "interaction.step":
+        hostile = _hostile_step_payloads()
+        out += [p.replace(b'"ev-1"', f'"ev-h{i}"'.encode(), 1) for i, p in enumerate(hostile)]
+    return out
+
+
+def _ingested(log_dir: Path, out: Path, **config: Any) -> tuple[dict, dict]:
+    from datasets import load_from_disk
+
+    from pipeline.config import IngestConfig
+    from pipeline.io.ingest import IngestInputs, run_ingest
+
+    inputs = IngestInputs.from_specs([str(log_dir)], root=log_dir)
+    cfg = IngestConfig(workers=1, anonymise=False, max_quarantine_fraction=1.0, **config)
+    manifest = run_ingest(inputs, cfg, RewardSpec(), out / "data", out / "work")
+    rows = {}
+    for name in ("transitions", "quarantine"):
+        data = load_from_disk(str(out / "data" / name))
+        splits = {"all": data} if name == "quarantine" else data
+        rows[name] = {split: ds.to_list() for split, ds in splits.items()}
+    return manifest, rows
+
+
+@pytest.mark.parametrize("max_field_chars", [1_000_000, 1024])
+def test_the_scans_typed_fast_path_writes_what_the_precise_path_writes(
+    tmp_path, monkeypatch, max_field_chars
+):
+    """Ingest of ~1,000 valid and hostile steps and outcomes with the fast path (msgspec
+    decodes JSON straight into typed records) and with every record sent down the precise
+    path (orjson and the precise validator, then converted): the same manifest, rows, codes
+    and messages. With max_field_chars = 1024 the longer payloads take the precise path in
+    both runs."""
+    from pipeline.io import scan
+
+    log_dir = tmp_path / "logs"
+    log_dir.mkdir()
+    for kind in ("interaction.step", "interaction.outcome"):
+        lines = [p.replace(b"\n", b" ") for p in _scan_payloads(kind)]
+        (log_dir / f"{kind}.jsonl").write_bytes(b"\n".join(lines) + b"\n")
+    decoded = scan._Scanner._decoded
+    taken = []
+
+    def counted(self, raw):
+        record = decoded(self, raw)
+        taken.append(record is not None)
+        return record
+
+    monkeypatch.setattr(scan._Scanner, "_decoded", counted)
+    fast = _ingested(log_dir, tmp_path / "fast", max_field_chars=max_field_chars)
+    assert sum(taken) > 100
+    monkeypatch.setattr(scan._Scanner, "_decoded", lambda self, raw: None)
+    precise = _ingested(log_dir, tmp_path / "precise", max_field_chars=max_field_chars)
+    assert fast[0] == precise[0]
+    assert fast[1] == precise[1]
+    reasons = fast[0]["quarantine"]["by_reason"]
+    assert reasons["interaction.step:schema_violation"] > 100
+    assert reasons["interaction.step:invalid_utf8"] >= 1
+    assert fast[0]["totals"]["interaction.step"]["written"] > 100

@@ -106,22 +106,30 @@ def partition_of(key: str, n_partitions: int) -> int:
 
 
 class RowBuffer:
-    """Rows of one table for one partition; a missing column is null."""
+    """Rows of one table for one partition, each a tuple in schema order (None is null).
+
+    Tuples, not dicts: a batch is built by transposing them (``zip``, in C) and converting
+    each column once, which costs a fraction of ``RecordBatch.from_pylist`` on dicts."""
 
     def __init__(self, schema: pa.Schema) -> None:
         self.schema = schema
-        self.held: list[dict] = []
+        self.names = schema.names
+        self.held: list[tuple] = []
 
     @property
     def rows(self) -> int:
         return len(self.held)
 
     def append(self, row: dict) -> None:
-        self.held.append(row)
+        """A row by column name; a missing column is null."""
+        self.held.append(tuple(map(row.get, self.names)))
 
     def take(self) -> pa.RecordBatch:
+        """The rows held (at least one) as a batch; the buffer is left empty."""
         held, self.held = self.held, []
-        return pa.RecordBatch.from_pylist(held, schema=self.schema)
+        columns = zip(*held, strict=True)
+        arrays = [pa.array(c, type=f.type) for c, f in zip(columns, self.schema, strict=True)]
+        return pa.RecordBatch.from_arrays(arrays, schema=self.schema)
 
 
 class PartitionWriter:
@@ -143,15 +151,27 @@ class PartitionWriter:
     def path(self, table: str, partition: int) -> Path:
         return self.root / f"p{partition:05d}" / f"{table}-{self.tag}.arrow"
 
-    def append(self, table: str, partition: int, row: dict) -> None:
+    def _buffer(self, table: str, partition: int) -> RowBuffer:
         key = (table, partition)
         buf = self.buffers.get(key)
         if buf is None:
             buf = self.buffers[key] = RowBuffer(SCHEMAS[table])
-        buf.append(row)
+        return buf
+
+    def _appended(self) -> None:
         self.buffered += 1
         if self.buffered >= self.batch_size:
             self.flush()
+
+    def append(self, table: str, partition: int, row: dict) -> None:
+        """Append a row by column name (a missing column is null)."""
+        self._buffer(table, partition).append(row)
+        self._appended()
+
+    def append_values(self, table: str, partition: int, values: tuple) -> None:
+        """Append a row given as a tuple of every column's value in schema order."""
+        self._buffer(table, partition).held.append(values)
+        self._appended()
 
     def flush(self) -> None:
         """Write every non-empty buffer as one batch."""

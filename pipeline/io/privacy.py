@@ -131,6 +131,23 @@ class Scrubber:
 _DELETE = object()
 
 
+def without_surrogates(value: Any) -> Any:
+    """A decoded JSON value with every lone surrogate in its strings (keys included) written
+    as its escape (``\\ud800``). Only a lenient parser makes them (strict JSON decoders
+    refuse the record first), and no UTF-8 consumer (RE2, HMAC, Arrow) can take one."""
+    if isinstance(value, str):
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError:
+            return value.encode("utf-8", "backslashreplace").decode("utf-8")
+        return value
+    if isinstance(value, list):
+        return [without_surrogates(item) for item in value]
+    if isinstance(value, dict):
+        return {without_surrogates(k): without_surrogates(v) for k, v in value.items()}
+    return value
+
+
 def _holder(record: dict[str, Any], parts: Sequence[str]) -> dict[str, Any] | None:
     """The dict holding the leaf of a dotted path (split into ``parts``), or None if absent."""
     node: Any = record
@@ -205,6 +222,21 @@ def scrub_record(kind: str, record: dict[str, Any], scrubber: Scrubber) -> dict[
             if scrubbed != text:
                 out = _replaced(out, parts, scrubbed)
     return out
+
+
+def scrub_struct(kind: str, record: Any, scrubber: Scrubber) -> Any:
+    """``scrub_record`` for a record decoded as msgspec Structs, which it scrubs in place
+    (the scan owns the record); the same texts are scrubbed in the same order."""
+    for parts in _SCRUB_PARTS[kind]:
+        holder = record
+        for key in parts[:-1]:
+            holder = getattr(holder, key, None)
+        text = getattr(holder, parts[-1], None)
+        if isinstance(text, str):
+            scrubbed = scrubber.scrub(text)
+            if scrubbed != text:
+                setattr(holder, parts[-1], scrubbed)
+    return record
 
 
 ID_FIELDS = ("user_id", "annotator_id")
@@ -303,6 +335,9 @@ class QuarantineSanitiser:
                 value = json.loads(raw.decode("utf-8"))
             except (ValueError, UnicodeDecodeError, RecursionError):
                 return None
+            if nesting_depth(value, self.max_depth) > self.max_depth:
+                return None
+            return without_surrogates(value)
         return value if nesting_depth(value, self.max_depth) <= self.max_depth else None
 
     def _pseudonym(self, value: Any, ids: list[str]) -> Any:

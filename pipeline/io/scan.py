@@ -14,22 +14,36 @@ from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from operator import attrgetter
 from pathlib import Path
 from typing import Any
 
 import orjson
+from msgspec import UNSET
 
-from pipeline.io.partitions import LATENCY_FIELDS, PartitionWriter, partition_of
-from pipeline.io.privacy import Scrubber, anonymise, drop_fields, scrub_record
+from pipeline.io.partitions import LATENCY_FIELDS, PROVENANCE, PartitionWriter, partition_of
+from pipeline.io.privacy import (
+    Scrubber,
+    anonymise,
+    drop_fields,
+    scrub_record,
+    scrub_struct,
+    without_surrogates,
+)
 from pipeline.io.readers import SourceReader
 from pipeline.io.records import RawRecord, SourceIssue, SourceReport
 from pipeline.io.validate import (
     DEFAULT_MAX_DEPTH,
     DEFAULT_MAX_FIELD_CHARS,
+    OUTCOME,
+    PAIR,
     RECORD_ERROR,
+    STEP,
+    UNKNOWN_TOPIC,
     RecordValidator,
     Rejection,
     parse_payload,
+    record_type,
 )
 
 KIND_TABLE = {
@@ -38,6 +52,7 @@ KIND_TABLE = {
     "preference.pair": "pairs",
     "task.prompt": "prompts",
 }
+PROVENANCE_NAMES = tuple(name for name, _type in PROVENANCE)
 ID_FIELD = {
     "interaction.step": "event_id",
     "interaction.outcome": "event_id",
@@ -103,62 +118,73 @@ def _record_id(kind: str, parsed: dict | None, payload: bytes | dict) -> str | N
         except (ValueError, UnicodeDecodeError, RecursionError):
             return None
     rid = parsed.get(ID_FIELD[kind]) if isinstance(parsed, dict) else None
-    return rid if isinstance(rid, str) else None
+    return without_surrogates(rid) if isinstance(rid, str) else None
 
 
-def step_row(record: dict[str, Any]) -> dict[str, Any]:
-    """Scalar columns of one interaction.step plus its nested fields as JSON (``detail``).
+def _given(value: Any) -> Any:
+    """None for a field the record does not have."""
+    return None if value is UNSET else value
+
+
+_LATENCY_PARTS = attrgetter(*LATENCY_FIELDS)
+
+
+def step_row(record: Any, user_id: str) -> tuple:
+    """The columns of one valid interaction.step (decoded as :func:`record_type`), in
+    ``STEP_SCHEMA`` order up to ``detail``: scalars, and the nested fields as JSON.
 
     ``detail.obs`` is the observation's feature vector: the only input a policy may use.
     """
-    obs = record["observation"]
-    action = record["action"]
-    latency = record["latency_ms"]
-    latency_parts = [latency[k] for k in LATENCY_FIELDS]
-    features = obs.get("features")
-    probs = record.get("action_probs")
-    vector = action.get("vector")
+    obs = record.observation
+    action = record.action
+    latency_parts = _LATENCY_PARTS(record.latency_ms)
+    features = _given(obs.features)
+    probs = _given(record.action_probs)
+    vector = _given(action.vector)
     detail = {
         "obs": features,
-        "obs_text": obs.get("text"),
+        "obs_text": _given(obs.text),
         "action_vector": vector,
-        "action_text": action.get("text"),
-        "propensity": record.get("propensity"),
+        "action_text": _given(action.text),
+        "propensity": _given(record.propensity),
         "action_probs": probs,
         "latency_ms": dict(zip(LATENCY_FIELDS, latency_parts, strict=True)),
-        "slices": record["slices"],
+        "slices": record.slices,
     }
-    return {
-        "event_id": record["event_id"],
-        "episode_id": record["episode_id"],
-        "step": record["step"],
-        "user_id": record["user_id"],
-        "checkpoint": record["checkpoint"],
-        "timestamp_ns": record["timestamp_ns"],
-        "action": action.get("id"),
-        "obs_len": None if features is None else len(features),
-        "probs_len": None if probs is None else len(probs),
-        "vector_len": None if vector is None else len(vector),
-        "latency_total_ms": sum(latency_parts),
-        "terminal": record["terminal"],
-        "detail": orjson.dumps(detail),
-    }
+    return (
+        record.event_id,
+        record.episode_id,
+        record.step,
+        user_id,
+        record.checkpoint,
+        record.timestamp_ns,
+        _given(action.id),
+        None if features is None else len(features),
+        None if probs is None else len(probs),
+        None if vector is None else len(vector),
+        sum(latency_parts),
+        record.terminal,
+        orjson.dumps(detail),
+    )
 
 
-def _dims(record: dict[str, Any]) -> tuple[tuple[str, int], ...]:
+def outcome_row(record: Any) -> tuple:
+    """The columns of one valid interaction.outcome in ``OUTCOME_SCHEMA`` order."""
+    return record.event_id, record.kind, record.value, record.timestamp_ns
+
+
+def action_space_shape(record: Any) -> tuple[tuple[str, int], ...]:
     """The ``(dimension, value)`` pairs of a step's action space: its shape."""
-    out = []
-    features = record["observation"].get("features")
-    out.append(("feature_dim", -1 if features is None else len(features)))
-    action = record["action"]
-    if "vector" in action:
-        out.append(("vector_dim", len(action["vector"])))
-    probs = record.get("action_probs")
-    if probs is not None:
-        out.append(("n_actions", len(probs)))
-    if "id" in action:
-        out.append(("max_action_id", action["id"]))
-    out.append(("action_type", 0 if "id" in action else 1))
+    features = record.observation.features
+    action = record.action
+    out = [("feature_dim", -1 if features is UNSET else len(features))]
+    if action.vector is not UNSET:
+        out.append(("vector_dim", len(action.vector)))
+    if record.action_probs is not UNSET:
+        out.append(("n_actions", len(record.action_probs)))
+    if action.id is not UNSET:
+        out.append(("max_action_id", action.id))
+    out.append(("action_type", 0 if action.id is not UNSET else 1))
     return tuple(out)
 
 
@@ -183,6 +209,10 @@ class _Scanner:
             f"{src:05d}",
             settings.batch_size,
         )
+        # the fast path: JSON steps and outcomes within max_field_chars, no drop_fields
+        fast_kinds = () if settings.drop_fields else (STEP, OUTCOME)
+        self.fast = {kind: record_type(kind).decode for kind in fast_kinds}
+        self.max_chars = settings.max_field_chars
         self.seq = 0
         self.shapes: Counter[tuple[tuple[str, int], ...]] = Counter()  # steps per shape
         self._anonymised: dict[str, str] = {}
@@ -232,13 +262,71 @@ class _Scanner:
         result.read[kind] += 1
         self.seq += 1
         try:
-            self._record(result, raw)
+            record = self._decoded(raw)
+            if record is None:
+                record = self._validated(result, raw)
+            if record is not None:
+                self._spill(result, raw, record)
         except (OSError, MemoryError):
             raise  # the machine's trouble (disk, memory), not this record's
         except Exception as exc:
             self._reject(
                 result, raw, RECORD_ERROR, f"record could not be processed: {exc!r:.300}", None
             )
+
+    def _decoded(self, raw: RawRecord) -> Any | None:
+        """The fast path: a JSON step or outcome decoded and checked in one typed decode plus
+        its semantic rules. None sends the record down the precise path, which alone
+        rejects, so the fast path only has to be never more lenient than it."""
+        decode = self.fast.get(raw.kind)
+        payload = raw.payload
+        if decode is None or type(payload) is not bytes or len(payload) > self.max_chars:
+            return None
+        record = decode(payload)
+        if record is None:
+            return None
+        validator = self.validators[raw.kind]
+        try:
+            if raw.kind == STEP:
+                action = record.action
+                validator.check_step(
+                    _given(action.id),
+                    action.vector is not UNSET,
+                    _given(record.propensity),
+                    _given(record.action_probs),
+                    record.timestamp_ns,
+                )
+            else:
+                validator.check_outcome(record.value, record.timestamp_ns)
+        except Rejection:
+            return None
+        return record
+
+    def _validated(self, result: ScanResult, raw: RawRecord) -> Any | None:
+        """The precise path: the record parsed and validated, or None once quarantined.
+
+        Steps (after ``drop_fields``) and outcomes come back as the fast path's types."""
+        if raw.kind is None:
+            message = f"topic {raw.topic!r} maps to no record kind (see [ingest].topics)"
+            self._reject(result, raw, UNKNOWN_TOPIC, message, None)
+            return None
+        parsed: dict | None = None
+        json_bytes = type(raw.payload) is bytes
+        try:
+            parsed = parse_payload(raw.payload, self.settings.max_depth)
+            self.validators[raw.kind].validate(
+                parsed,
+                decoded_json=json_bytes,
+                size_bytes=len(raw.payload) if json_bytes else None,
+            )
+        except Rejection as rej:
+            self._reject(result, raw, rej.code, rej.message, parsed)
+            return None
+        if raw.kind == STEP and self.settings.drop_fields:
+            parsed = drop_fields(parsed, self.settings.drop_fields)
+        if raw.kind in (STEP, OUTCOME):
+            return record_type(raw.kind).convert(parsed)
+        return parsed
 
     def _reject(
         self, result: ScanResult, raw: RawRecord, code: str, message: str, parsed: dict | None
@@ -259,54 +347,42 @@ class _Scanner:
             record_id=record_id,
         )
 
-    def _record(self, result: ScanResult, raw: RawRecord) -> None:
-        if raw.kind is None:
-            message = f"topic {raw.topic!r} maps to no record kind (see [ingest].topics)"
-            self._reject(result, raw, "unknown_topic", message, None)
-            return
-        parsed: dict | None = None
-        json_bytes = type(raw.payload) is bytes
-        try:
-            parsed = parse_payload(raw.payload, self.settings.max_depth)
-            self.validators[raw.kind].validate(
-                parsed,
-                decoded_json=json_bytes,
-                size_bytes=len(raw.payload) if json_bytes else None,
-            )
-        except Rejection as rej:
-            self._reject(result, raw, rej.code, rej.message, parsed)
-            return
-        row, shape, slice_keys = self._row(raw.kind, parsed)
-        row.update(
-            src=self.src,
-            seq=self.seq,
-            position=raw.position,
-            content_hash=content_hash(raw.payload),
-            raw=_raw_bytes(raw.payload),
+    def _spill(self, result: ScanResult, raw: RawRecord, record: Any) -> None:
+        """Apply the privacy rules to a valid record and append its row to its partition."""
+        kind = raw.kind
+        provenance = (
+            self.src,
+            self.seq,
+            raw.position,
+            content_hash(raw.payload),
+            _raw_bytes(raw.payload),
         )
-        key = row[ID_FIELD[raw.kind]]
-        self.out.append(KIND_TABLE[raw.kind], partition_of(key, self.settings.n_partitions), row)
-        if shape is not None:
-            self.shapes[shape] += 1
-            result.slice_keys.update(slice_keys)
-
-    def _row(self, kind: str, record: dict) -> tuple[dict, tuple | None, list[str]]:
-        """The row of a valid record, and for a step its action-space shape and slice keys
-        (counted by the caller only once the row is written)."""
-        s = self.settings
-        if s.drop_fields and kind == "interaction.step":
-            record = drop_fields(record, s.drop_fields)
+        if kind == STEP:
+            if self.scrubber is not None:
+                record = scrub_struct(kind, record, self.scrubber)
+            user_id = record.user_id
+            if self.settings.anonymise_key is not None:
+                user_id = self._anonymise(user_id)
+            row = step_row(record, user_id)
+            self.out.append_values("steps", self._partition(record.event_id), row + provenance)
+            self.shapes[action_space_shape(record)] += 1
+            result.slice_keys.update(record.slices)
+            return
+        if kind == OUTCOME:
+            row = outcome_row(record)
+            self.out.append_values("outcomes", self._partition(record.event_id), row + provenance)
+            return
         if self.scrubber is not None:
             record = scrub_record(kind, record, self.scrubber)
-        if kind == "interaction.step":
-            row = step_row(record)
-            if s.anonymise_key is not None:
-                row["user_id"] = self._anonymise(row["user_id"])
-            return row, _dims(record), list(record["slices"])
         row = dict(record)
-        if kind == "preference.pair" and s.anonymise_key is not None:
+        if kind == PAIR and self.settings.anonymise_key is not None:
             row["annotator_id"] = self._anonymise(row["annotator_id"])
-        return row, None, []
+        row.update(zip(PROVENANCE_NAMES, provenance, strict=True))
+        key = row[ID_FIELD[kind]]
+        self.out.append(KIND_TABLE[kind], self._partition(key), row)
+
+    def _partition(self, key: str) -> int:
+        return partition_of(key, self.settings.n_partitions)
 
     def issue(self, result: ScanResult, issue: SourceIssue) -> None:
         self.seq += 1

@@ -4,9 +4,13 @@
 schema it was translated from: every keyword it does not translate exactly or more strictly
 makes the translation fail, and then the check answers False for every record. Stricter
 where it helps: an integral float is not an ``integer`` here, and a ``number`` must be finite,
-so a record it confirms holds no NaN or infinity (which a lenient JSON parser lets through).
+so a record it confirms holds no NaN or infinity (which a lenient JSON parser lets through),
+and an integer must fit int64, so that msgspec and orjson read every number of a record it
+confirms as the same Python value.
 False only means "not confirmed": the caller runs the precise validator, which alone decides
 and explains a rejection.
+
+:class:`RecordType` decodes JSON bytes straight into those types (the scan's fast path).
 """
 
 from __future__ import annotations
@@ -14,16 +18,21 @@ from __future__ import annotations
 import keyword
 import sys
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
 import msgspec
 import msgspec.inspect
+import msgspec.structs
 
 _ANNOTATIONS = frozenset({"$schema", "$id", "title", "description", "x-version"})
 _BOUNDS = {"minimum": "ge", "maximum": "le", "exclusiveMinimum": "gt", "exclusiveMaximum": "lt"}
 _LENGTHS = {"minLength": "min_length", "maxLength": "max_length"}
 _ITEMS = {"minItems": "min_length", "maxItems": "max_length"}
 _PROPERTIES = ("minProperties", "maxProperties")
+# orjson decodes integers up to 2**64 - 1 as int and larger ones as float; msgspec keeps every
+# integer an int, and bounds one only within int64. Inside int64 the two agree.
+_INT_MIN, _INT_MAX = -(2**63), 2**63 - 1
 
 # (object path, min properties, max properties): bounds msgspec cannot express on a Struct.
 PropertyBounds = list[tuple[tuple[str, ...], int, float]]
@@ -49,13 +58,27 @@ def _finite_float(schema: Mapping[str, Any]) -> Any:
     return _meta(bounds, _BOUNDS, float)
 
 
+def _bounded_int(schema: Mapping[str, Any], int64: bool) -> Any:
+    """``int`` within the schema's bounds (and within int64 when ``int64``)."""
+    if not int64:
+        return _meta(schema, _BOUNDS, int)
+    bounds = dict(schema)
+    if "minimum" not in bounds and "exclusiveMinimum" not in bounds:
+        bounds["minimum"] = _INT_MIN
+    if "maximum" not in bounds and "exclusiveMaximum" not in bounds:
+        bounds["maximum"] = _INT_MAX
+    return _meta(bounds, _BOUNDS, int)
+
+
 def _allow(schema: Mapping[str, Any], *keywords: str) -> None:
     unknown = set(schema) - _ANNOTATIONS - {"type", *keywords}
     if unknown:
         raise Untranslatable(f"keywords {sorted(unknown)} at {schema!r}")
 
 
-def _object_type(schema: Mapping[str, Any], path: tuple[str, ...], bounds: PropertyBounds) -> Any:
+def _object_type(
+    schema: Mapping[str, Any], path: tuple[str, ...], bounds: PropertyBounds, int64: bool
+) -> Any:
     _allow(schema, "properties", "required", "additionalProperties", *_PROPERTIES)
     if any(key in schema for key in _PROPERTIES):
         if "*" in path:
@@ -66,7 +89,7 @@ def _object_type(schema: Mapping[str, Any], path: tuple[str, ...], bounds: Prope
     properties = schema.get("properties", {})
     extra = schema.get("additionalProperties", True)
     if not properties and isinstance(extra, dict) and not schema.get("required"):
-        return dict[str, schema_type(extra, (*path, "*"), bounds)]
+        return dict[str, schema_type(extra, (*path, "*"), bounds, int64=int64)]
     if not isinstance(extra, bool):
         raise Untranslatable(f"additionalProperties with properties at {path}")
     required = set(schema.get("required", ()))
@@ -76,27 +99,33 @@ def _object_type(schema: Mapping[str, Any], path: tuple[str, ...], bounds: Prope
     for name, child in properties.items():
         if not name.isidentifier() or keyword.iskeyword(name) or name.startswith("_"):
             raise Untranslatable(f"property name {name!r} at {path}")
-        kind = schema_type(child, (*path, name), bounds)
+        kind = schema_type(child, (*path, name), bounds, int64=int64)
         fields.append((name, kind) if name in required else (name, kind, msgspec.UNSET))
     return msgspec.defstruct(
         "_".join(("Record", *path)),
         fields,
         kw_only=True,
         forbid_unknown_fields=not extra,
+        gc=False,  # decoded JSON holds no reference cycles
     )
 
 
 def schema_type(
-    schema: Mapping[str, Any], path: tuple[str, ...] = (), bounds: PropertyBounds | None = None
+    schema: Mapping[str, Any],
+    path: tuple[str, ...] = (),
+    bounds: PropertyBounds | None = None,
+    *,
+    int64: bool = True,
 ) -> Any:
     """The msgspec type of ``schema``; object property-count bounds are added to ``bounds``.
 
-    Raises :class:`Untranslatable` for anything outside the translated subset.
+    With ``int64`` every integer must also fit int64; without, integers are as unbounded as
+    the schema says. Raises :class:`Untranslatable` for anything outside the translated subset.
     """
     bounds = [] if bounds is None else bounds
     kind = schema.get("type")
     if kind == "object":
-        return _object_type(schema, path, bounds)
+        return _object_type(schema, path, bounds, int64)
     if kind == "string" and "enum" in schema:
         _allow(schema, "enum")
         if not all(isinstance(value, str) for value in schema["enum"]):
@@ -107,16 +136,20 @@ def schema_type(
         return _meta(schema, _LENGTHS, str)
     if kind == "integer":
         _allow(schema, *_BOUNDS)
-        return _meta(schema, _BOUNDS, int)
+        return _bounded_int(schema, int64)
     if kind == "number":
         _allow(schema, *_BOUNDS)
-        return _meta(schema, _BOUNDS, int) | _finite_float(schema)
+        return _bounded_int(schema, int64) | _finite_float(schema)
     if kind == "boolean":
         _allow(schema)
         return bool
     if kind == "array":
         _allow(schema, "items", *_ITEMS)
-        items = schema_type(schema["items"], (*path, "*"), bounds) if "items" in schema else Any
+        items = (
+            schema_type(schema["items"], (*path, "*"), bounds, int64=int64)
+            if "items" in schema
+            else Any
+        )
         return _meta(schema, _ITEMS, list[items])
     raise Untranslatable(f"type {kind!r} at {path}")
 
@@ -132,6 +165,56 @@ def _within(record: Mapping[str, Any], bounds: PropertyBounds) -> bool:
             if not low <= len(node) <= high:
                 return False
     return True
+
+
+def _properties(node: Any) -> int:
+    """Properties of a decoded object: a map's keys, or a Struct's fields that are set."""
+    if isinstance(node, dict):
+        return len(node)
+    values = msgspec.structs.astuple(node)
+    return len(values) - values.count(msgspec.UNSET)
+
+
+@dataclass(frozen=True)
+class RecordType:
+    """A schema's msgspec type, a JSON decoder into it, and its property-count bounds."""
+
+    type: Any
+    bounds: PropertyBounds
+    decoder: msgspec.json.Decoder = field(repr=False)
+    unbounded: Any = field(repr=False)  # the same without the int64 bound, for ``convert``
+
+    @staticmethod
+    def of(schema: Mapping[str, Any]) -> RecordType:
+        """Raises :class:`Untranslatable` for a schema outside the translated subset."""
+        bounds: PropertyBounds = []
+        record_type = schema_type(schema, (), bounds)
+        unbounded = schema_type(schema, (), [], int64=False)
+        return RecordType(record_type, bounds, msgspec.json.Decoder(record_type), unbounded)
+
+    def decode(self, payload: bytes) -> Any | None:
+        """The record in ``payload`` when it conforms (structure, bounds, finite numbers),
+        else None: then only the precise validator may say why."""
+        try:
+            record = self.decoder.decode(payload)
+        except (msgspec.ValidationError, msgspec.DecodeError):
+            return None
+        for path, low, high in self.bounds:
+            node: Any = record
+            for key in path:
+                node = getattr(node, key)
+                if node is msgspec.UNSET:
+                    break
+            else:
+                if not low <= _properties(node) <= high:
+                    return None
+        return record
+
+    def convert(self, record: Mapping[str, Any]) -> Any:
+        """A record the precise validator accepted, as these types (an integral float in an
+        integer field becomes an int; integers need not fit int64: the schema bounds those
+        that become int64 columns)."""
+        return msgspec.convert(record, self.unbounded, strict=False)
 
 
 def conformance_check(schema: Mapping[str, Any]) -> Callable[[Any], bool]:

@@ -29,7 +29,7 @@ from typing import Any
 import fastjsonschema
 import orjson
 
-from pipeline.io.schema_structs import conformance_check
+from pipeline.io.schema_structs import RecordType, conformance_check
 from pipeline.schemas import load_schema
 
 INVALID_UTF8 = "invalid_utf8"
@@ -317,6 +317,13 @@ def structural_check(kind: str) -> Callable[[Any], bool]:
     return conformance_check(structural_schema(kind))
 
 
+@cache
+def record_type(kind: str) -> RecordType:
+    """The kind's structural schema as msgspec types: the scan decodes JSON straight into
+    them (:meth:`RecordType.decode`) and converts records the precise path accepted."""
+    return RecordType.of(structural_schema(kind))
+
+
 def _brief_path(path: str) -> str:
     return path if len(path) <= _BRIEF_CHARS else path[: _BRIEF_CHARS - 3] + "..."
 
@@ -462,8 +469,9 @@ class RecordValidator:
         except fastjsonschema.JsonSchemaValueException as exc:
             raise Rejection(SCHEMA_VIOLATION, describe_schema_error(exc)) from None
 
-    def _check_timestamp(self, record: dict[str, Any]) -> None:
-        ts = record.get("timestamp_ns")
+    def check_timestamp(self, timestamp_ns: int | None) -> None:
+        """``timestamp_out_of_range`` unless ``timestamp_ns`` (None: not logged) is in range."""
+        ts = timestamp_ns
         if ts is not None and not self.timestamp_min_ns <= ts <= self.timestamp_max_ns:
             raise Rejection(
                 TIMESTAMP_OUT_OF_RANGE,
@@ -471,29 +479,48 @@ class RecordValidator:
                 f"{self.timestamp_max_ns}] ({_utc_text(ts)})",
             )
 
-    def _check_step(self, record: dict[str, Any]) -> None:
-        action = record["action"]
-        probs = record.get("action_probs")
-        propensity = record.get("propensity")
-        if "id" not in action and "vector" not in action:
+    def check_step(
+        self,
+        action_id: int | None,
+        has_vector: bool,
+        propensity: float | None,
+        probs: Sequence[float] | None,
+        timestamp_ns: int,
+    ) -> None:
+        """The semantic rules of an interaction.step whose structure is valid (None: absent)."""
+        if action_id is None and not has_vector:
             raise Rejection(MISSING_ACTION, "action: has neither id (discrete) nor vector")
         if propensity is not None:
-            _check_propensity(propensity, discrete="id" in action)
+            _check_propensity(propensity, discrete=action_id is not None)
         if probs is not None:
-            _check_action_probs(probs, action.get("id"), propensity)
-        self._check_timestamp(record)
+            _check_action_probs(probs, action_id, propensity)
+        self.check_timestamp(timestamp_ns)
+
+    def check_outcome(self, value: float, timestamp_ns: int) -> None:
+        """The semantic rules of an interaction.outcome whose structure is valid."""
+        _check_finite("value", value)
+        self.check_timestamp(timestamp_ns)
+
+    def _check_step(self, record: dict[str, Any]) -> None:
+        action = record["action"]
+        self.check_step(
+            action.get("id"),
+            "vector" in action,
+            record.get("propensity"),
+            record.get("action_probs"),
+            record["timestamp_ns"],
+        )
 
     def _check_outcome(self, record: dict[str, Any]) -> None:
-        _check_finite("value", record["value"])
-        self._check_timestamp(record)
+        self.check_outcome(record["value"], record["timestamp_ns"])
 
     def _check_pair(self, record: dict[str, Any]) -> None:
         if "margin" in record:
             _check_finite("margin", record["margin"])
-        self._check_timestamp(record)
+        self.check_timestamp(record.get("timestamp_ns"))
 
     def _check_prompt(self, record: dict[str, Any]) -> None:
-        self._check_timestamp(record)
+        self.check_timestamp(record.get("timestamp_ns"))
 
 
 def _check_finite(path: str, value: float) -> None:
