@@ -9,6 +9,7 @@ import shutil
 import time
 from pathlib import Path
 
+import numpy as np
 import orjson
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -56,6 +57,10 @@ def ingest(log_dir: Path, tmp: Path, **overrides) -> tuple[dict, Path]:
     cfg = IngestConfig(**{"workers": 1, **overrides})
     inputs = IngestInputs.from_specs([str(log_dir)], root=log_dir.resolve())
     return run_ingest(inputs, cfg, RewardSpec(), out, tmp / "work"), out
+
+
+def _transitions(out: Path) -> list[dict]:
+    return [row for split in load_from_disk(str(out / "transitions")).values() for row in split]
 
 
 def quarantine_rows(out: Path) -> list[dict]:
@@ -164,9 +169,8 @@ def test_integers_past_int64_and_lone_surrogates_quarantine_their_record_alone(
     steps = mcap_steps(next(iter(sorted(log_dir.glob("*.mcap")))))
     huge = dict(steps[0], event_id="e-huge", episode_id="ep-huge", step=2**63)
     ok = dict(steps[0], event_id="e-ok", episode_id="ep-ok")
-    ok["observation"] = dict(
-        ok["observation"], features=[2**63] * len(ok["observation"]["features"])
-    )
+    features = [2**63, 1 + 2**-24, 2**53 + 1, *ok["observation"]["features"][3:]]
+    ok["observation"] = dict(ok["observation"], features=features)
     lines = [
         json.dumps(huge),
         json.dumps(ok),
@@ -183,7 +187,9 @@ def test_integers_past_int64_and_lone_surrogates_quarantine_their_record_alone(
         "9223372036854775808 is greater than the maximum of 9223372036854775807"
         in (rows["line=1"]["message"])
     )
-    assert "line=2" not in rows  # 2**63 as a feature is a valid number (float32 in the data)
+    assert "line=2" not in rows  # a feature is any finite number; the data holds its float32
+    (obs,) = [r["obs"] for r in _transitions(out) if r["event_id"] == "e-ok"]
+    assert obs == [float(np.float32(float(x))) for x in features]  # IEEE rounding: 1 + 2**-24 -> 1
     assert rows["line=3"]["reason"] == rows["line=4"]["reason"] == "invalid_json"
     assert rows["line=4"]["record_id"] == "e-\\ud800"
     total = manifest["totals"]["interaction.step"]

@@ -9,7 +9,6 @@ by step, reports gaps and repeats, and builds transitions with ``next_obs``.
 from __future__ import annotations
 
 import hashlib
-import io
 from collections import Counter, defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -23,6 +22,7 @@ import pyarrow.json as pa_json
 
 from pipeline.config import RewardSpec
 from pipeline.io.partitions import (
+    LATENCY_FIELDS,
     STEP_SCHEMA,
     PartitionWriter,
     partition_of,
@@ -558,8 +558,8 @@ def assemble_partition(
     report["terminated_episodes"] += int((terminal & ~same_next).sum())
     report["truncated_episodes"] += int((~terminal & ~same_next).sum())
 
-    detail = decode_details(table["detail"], schemas.transitions)
-    obs = detail["obs"]
+    slices = decode_slices(table["slices"], schemas.transitions.field("slices").type)
+    obs = table["obs"]
     next_index = np.where(has_next, np.arange(n) + 1, np.arange(n))
     next_obs = obs.take(pa.array(next_index, type=pa.int64()))
     components = {name: table[f"c_{name}"] for name in COMPONENTS}
@@ -570,38 +570,42 @@ def assemble_partition(
         "obs": obs,
         "action": table["action"]
         if schemas.transitions.field("action").type == pa.int64()
-        else detail["action_vector"],
+        else table["action_vector"],
         "reward": table["reward"],
         "next_obs": next_obs,
         "terminated": pa.array(terminal),
         "truncated": pa.array(truncated),
         "has_next_obs": pa.array(has_next),
-        "propensity": detail["propensity"],
-        "action_probs": detail["action_probs"],
+        "propensity": table["propensity"],
+        "action_probs": table["action_probs"],
         "checkpoint": table["checkpoint"],
         "user_id": table["user_id"],
         "timestamp_ns": table["timestamp_ns"],
-        "slices": detail["slices"],
+        "slices": slices,
         "reward_components": pa.StructArray.from_arrays(
             [pa.array(components[k].to_numpy(), type=pa.float64()) for k in COMPONENTS],
             names=list(COMPONENTS),
         ),
-        "latency_ms": detail["latency_ms"],
-        "obs_text": detail["obs_text"],
-        "action_text": detail["action_text"],
+        "latency_ms": pa.StructArray.from_arrays(
+            [table[f"latency_{name}_ms"].combine_chunks() for name in LATENCY_FIELDS],
+            names=list(LATENCY_FIELDS),
+        ),
+        "obs_text": table["obs_text"],
+        "action_text": table["action_text"],
     }
     out = pa.table(
         {f.name: _cast(columns[f.name], f.type) for f in schemas.transitions},
         schema=schemas.transitions,
     )
-    split = np.array([split_of(e, fractions) for e in ep], dtype=object)
+    episode_split = np.array([split_of(e, fractions) for e in ep[starts]], dtype=object)
+    split = episode_split[np.cumsum(starts) - 1]  # one hash per episode, not per step
     for name in SPLITS:
         sub = out.filter(pa.array(split == name))
         counts.splits[("transitions", name)] += sub.num_rows
         write_stream(work / "final" / "transitions" / name / f"q{part:05d}.arrow", sub)
     for src in table["src"].to_pylist():
         counts.written[(src, "interaction.step")] += 1
-    _reward_stats(counts, table, detail["slices"])
+    _reward_stats(counts, table, slices)
 
     for table_name, dataset, id_column, schema in (
         ("pairs", "preferences", "pair_id", schemas.preferences),
@@ -631,27 +635,25 @@ def write_stream(path: Path, table: pa.Table) -> None:
         writer.write_table(table)
 
 
-def decode_details(details: pa.ChunkedArray, transitions: pa.Schema) -> pa.Table:
-    """The nested step fields, decoded from their JSON in bulk by Arrow's JSON reader."""
-    schema = pa.schema(
-        [
-            ("obs", pa.list_(pa.float32())),
-            ("obs_text", pa.string()),
-            ("action_vector", pa.list_(pa.float32())),
-            ("action_text", pa.string()),
-            ("propensity", pa.float64()),
-            ("action_probs", transitions.field("action_probs").type),
-            ("latency_ms", transitions.field("latency_ms").type),
-            ("slices", transitions.field("slices").type),
-        ]
-    )
-    if len(details) == 0:
-        return schema.empty_table()
-    data = b"\n".join(details.to_pylist()) + b"\n"
+def _lines(values: pa.ChunkedArray) -> pa.Buffer:
+    """A binary column's values as one newline-delimited buffer, assembled by Arrow."""
+    lines = pc.binary_join_element_wise(values, b"\n", b"").combine_chunks()
+    offsets = np.frombuffer(lines.buffers()[1], dtype=np.int32)
+    start, end = offsets[lines.offset], offsets[lines.offset + len(lines)]
+    return lines.buffers()[2][start:end]
+
+
+def decode_slices(column: pa.ChunkedArray, slices_type: pa.StructType) -> pa.ChunkedArray:
+    """The steps' slices (JSON objects) as the dataset's struct of slice keys, a key a step
+    lacks null, decoded in bulk by Arrow's JSON reader."""
+    if len(column) == 0 or slices_type.num_fields == 0:
+        return pa.chunked_array([pa.array([{}] * len(column), slices_type)])
+    data = _lines(column)
+    schema = pa.schema(list(slices_type))
     options = pa_json.ParseOptions(explicit_schema=schema, unexpected_field_behavior="ignore")
-    read = pa_json.ReadOptions(block_size=max(1 << 20, len(data) + 1))
-    table = pa_json.read_json(io.BytesIO(data), read_options=read, parse_options=options)
-    return table.select(schema.names)
+    read = pa_json.ReadOptions(block_size=max(1 << 20, data.size + 1))
+    table = pa_json.read_json(pa.BufferReader(data), read_options=read, parse_options=options)
+    return pa.chunked_array([table.select(schema.names).to_struct_array().combine_chunks()])
 
 
 def _reward_stats(counts: PhaseCounts, table: pa.Table, slices: pa.ChunkedArray) -> None:

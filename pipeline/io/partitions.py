@@ -36,9 +36,16 @@ STEP_SCHEMA = pa.schema(
         ("vector_len", pa.int64()),
         ("latency_total_ms", pa.float64()),
         ("terminal", pa.bool_()),
-        # the nested fields (features, texts, probabilities, latency parts, slices) after
-        # privacy rules, as one JSON object: Arrow's JSON reader decodes them in bulk later
-        ("detail", pa.binary()),
+        # the nested fields, after privacy rules
+        ("obs", pa.list_(pa.float32())),
+        ("action_vector", pa.list_(pa.float32())),
+        ("obs_text", pa.string()),
+        ("action_text", pa.string()),
+        ("propensity", pa.float64()),
+        ("action_probs", pa.list_(pa.float64())),
+        *[(f"latency_{name}_ms", pa.float64()) for name in LATENCY_FIELDS],
+        # a JSON object: the dataset's slice keys are known only once every file is scanned
+        ("slices", pa.binary()),
     ]
     + PROVENANCE
 )

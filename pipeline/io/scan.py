@@ -130,10 +130,11 @@ _LATENCY_PARTS = attrgetter(*LATENCY_FIELDS)
 
 
 def step_row(record: Any, user_id: str) -> tuple:
-    """The columns of one valid interaction.step (decoded as :func:`record_type`), in
-    ``STEP_SCHEMA`` order up to ``detail``: scalars, and the nested fields as JSON.
+    """The columns of one valid interaction.step (decoded as :func:`record_type`, so every
+    number is a float) in ``STEP_SCHEMA`` order, provenance aside.
 
-    ``detail.obs`` is the observation's feature vector: the only input a policy may use.
+    ``obs`` is the observation's feature vector: the only input a policy may use; float32
+    is the IEEE rounding of the logged number.
     """
     obs = record.observation
     action = record.action
@@ -141,16 +142,6 @@ def step_row(record: Any, user_id: str) -> tuple:
     features = _given(obs.features)
     probs = _given(record.action_probs)
     vector = _given(action.vector)
-    detail = {
-        "obs": features,
-        "obs_text": _given(obs.text),
-        "action_vector": vector,
-        "action_text": _given(action.text),
-        "propensity": _given(record.propensity),
-        "action_probs": probs,
-        "latency_ms": dict(zip(LATENCY_FIELDS, latency_parts, strict=True)),
-        "slices": record.slices,
-    }
     return (
         record.event_id,
         record.episode_id,
@@ -164,7 +155,14 @@ def step_row(record: Any, user_id: str) -> tuple:
         None if vector is None else len(vector),
         sum(latency_parts),
         record.terminal,
-        orjson.dumps(detail),
+        features,
+        vector,
+        _given(obs.text),
+        _given(action.text),
+        _given(record.propensity),
+        probs,
+        *latency_parts,
+        orjson.dumps(record.slices),
     )
 
 

@@ -5,8 +5,9 @@ schema it was translated from: every keyword it does not translate exactly or mo
 makes the translation fail, and then the check answers False for every record. Stricter
 where it helps: an integral float is not an ``integer`` here, and a ``number`` must be finite,
 so a record it confirms holds no NaN or infinity (which a lenient JSON parser lets through),
-and an integer must fit int64, so that msgspec and orjson read every number of a record it
-confirms as the same Python value.
+and an integer must fit int64 (the Arrow columns). A ``number`` is decoded as a float (an
+integer literal as the nearest float, as ``float(int)`` rounds it): every number a record
+holds becomes a float64 or float32 column, so nothing downstream needs its JSON type.
 False only means "not confirmed": the caller runs the precise validator, which alone decides
 and explains a rejection.
 
@@ -30,8 +31,7 @@ _BOUNDS = {"minimum": "ge", "maximum": "le", "exclusiveMinimum": "gt", "exclusiv
 _LENGTHS = {"minLength": "min_length", "maxLength": "max_length"}
 _ITEMS = {"minItems": "min_length", "maxItems": "max_length"}
 _PROPERTIES = ("minProperties", "maxProperties")
-# orjson decodes integers up to 2**64 - 1 as int and larger ones as float; msgspec keeps every
-# integer an int, and bounds one only within int64. Inside int64 the two agree.
+# msgspec bounds an integer only within int64
 _INT_MIN, _INT_MAX = -(2**63), 2**63 - 1
 
 # (object path, min properties, max properties): bounds msgspec cannot express on a Struct.
@@ -58,10 +58,8 @@ def _finite_float(schema: Mapping[str, Any]) -> Any:
     return _meta(bounds, _BOUNDS, float)
 
 
-def _bounded_int(schema: Mapping[str, Any], int64: bool) -> Any:
-    """``int`` within the schema's bounds (and within int64 when ``int64``)."""
-    if not int64:
-        return _meta(schema, _BOUNDS, int)
+def _bounded_int(schema: Mapping[str, Any]) -> Any:
+    """``int`` within the schema's bounds and within int64."""
     bounds = dict(schema)
     if "minimum" not in bounds and "exclusiveMinimum" not in bounds:
         bounds["minimum"] = _INT_MIN
@@ -76,9 +74,7 @@ def _allow(schema: Mapping[str, Any], *keywords: str) -> None:
         raise Untranslatable(f"keywords {sorted(unknown)} at {schema!r}")
 
 
-def _object_type(
-    schema: Mapping[str, Any], path: tuple[str, ...], bounds: PropertyBounds, int64: bool
-) -> Any:
+def _object_type(schema: Mapping[str, Any], path: tuple[str, ...], bounds: PropertyBounds) -> Any:
     _allow(schema, "properties", "required", "additionalProperties", *_PROPERTIES)
     if any(key in schema for key in _PROPERTIES):
         if "*" in path:
@@ -89,7 +85,7 @@ def _object_type(
     properties = schema.get("properties", {})
     extra = schema.get("additionalProperties", True)
     if not properties and isinstance(extra, dict) and not schema.get("required"):
-        return dict[str, schema_type(extra, (*path, "*"), bounds, int64=int64)]
+        return dict[str, schema_type(extra, (*path, "*"), bounds)]
     if not isinstance(extra, bool):
         raise Untranslatable(f"additionalProperties with properties at {path}")
     required = set(schema.get("required", ()))
@@ -99,7 +95,7 @@ def _object_type(
     for name, child in properties.items():
         if not name.isidentifier() or keyword.iskeyword(name) or name.startswith("_"):
             raise Untranslatable(f"property name {name!r} at {path}")
-        kind = schema_type(child, (*path, name), bounds, int64=int64)
+        kind = schema_type(child, (*path, name), bounds)
         fields.append((name, kind) if name in required else (name, kind, msgspec.UNSET))
     return msgspec.defstruct(
         "_".join(("Record", *path)),
@@ -111,21 +107,16 @@ def _object_type(
 
 
 def schema_type(
-    schema: Mapping[str, Any],
-    path: tuple[str, ...] = (),
-    bounds: PropertyBounds | None = None,
-    *,
-    int64: bool = True,
+    schema: Mapping[str, Any], path: tuple[str, ...] = (), bounds: PropertyBounds | None = None
 ) -> Any:
     """The msgspec type of ``schema``; object property-count bounds are added to ``bounds``.
 
-    With ``int64`` every integer must also fit int64; without, integers are as unbounded as
-    the schema says. Raises :class:`Untranslatable` for anything outside the translated subset.
+    Raises :class:`Untranslatable` for anything outside the translated subset.
     """
     bounds = [] if bounds is None else bounds
     kind = schema.get("type")
     if kind == "object":
-        return _object_type(schema, path, bounds, int64)
+        return _object_type(schema, path, bounds)
     if kind == "string" and "enum" in schema:
         _allow(schema, "enum")
         if not all(isinstance(value, str) for value in schema["enum"]):
@@ -136,20 +127,16 @@ def schema_type(
         return _meta(schema, _LENGTHS, str)
     if kind == "integer":
         _allow(schema, *_BOUNDS)
-        return _bounded_int(schema, int64)
+        return _bounded_int(schema)
     if kind == "number":
         _allow(schema, *_BOUNDS)
-        return _bounded_int(schema, int64) | _finite_float(schema)
+        return _finite_float(schema)
     if kind == "boolean":
         _allow(schema)
         return bool
     if kind == "array":
         _allow(schema, "items", *_ITEMS)
-        items = (
-            schema_type(schema["items"], (*path, "*"), bounds, int64=int64)
-            if "items" in schema
-            else Any
-        )
+        items = schema_type(schema["items"], (*path, "*"), bounds) if "items" in schema else Any
         return _meta(schema, _ITEMS, list[items])
     raise Untranslatable(f"type {kind!r} at {path}")
 
@@ -182,15 +169,13 @@ class RecordType:
     type: Any
     bounds: PropertyBounds
     decoder: msgspec.json.Decoder = field(repr=False)
-    unbounded: Any = field(repr=False)  # the same without the int64 bound, for ``convert``
 
     @staticmethod
     def of(schema: Mapping[str, Any]) -> RecordType:
         """Raises :class:`Untranslatable` for a schema outside the translated subset."""
         bounds: PropertyBounds = []
         record_type = schema_type(schema, (), bounds)
-        unbounded = schema_type(schema, (), [], int64=False)
-        return RecordType(record_type, bounds, msgspec.json.Decoder(record_type), unbounded)
+        return RecordType(record_type, bounds, msgspec.json.Decoder(record_type))
 
     def decode(self, payload: bytes) -> Any | None:
         """The record in ``payload`` when it conforms (structure, bounds, finite numbers),
@@ -212,9 +197,9 @@ class RecordType:
 
     def convert(self, record: Mapping[str, Any]) -> Any:
         """A record the precise validator accepted, as these types (an integral float in an
-        integer field becomes an int; integers need not fit int64: the schema bounds those
-        that become int64 columns)."""
-        return msgspec.convert(record, self.unbounded, strict=False)
+        integer field becomes an int); raises ``msgspec.ValidationError`` where they are
+        stricter than the schema (an integer past int64 where it sets no maximum)."""
+        return msgspec.convert(record, self.type, strict=False)
 
 
 def conformance_check(schema: Mapping[str, Any]) -> Callable[[Any], bool]:
