@@ -572,6 +572,9 @@ class _McapSource:
         self._rejected: _RejectedChunk | None = None
         self._chunks = 0
         self._messages = 0
+        # channel id -> (kind, topic) of a JSON channel whose messages decoded: their payload
+        # is the message's bytes, so the next ones need no lookups (cleared by any definition)
+        self._json_channels: dict[int, tuple[str | None, str]] = {}
 
     def items(self, raw: _HashingFile) -> Iterator[Item]:
         self._raw = raw
@@ -616,8 +619,10 @@ class _McapSource:
     def _record(self, record: McapRecord, start: int) -> Iterator[Item]:
         if isinstance(record, Schema):
             self.schemas[record.id] = record
+            self._json_channels.clear()
         elif isinstance(record, Channel):
             self.channels[record.id] = record
+            self._json_channels.clear()
         elif isinstance(record, Message):
             yield self._message(record)
         elif isinstance(record, Chunk):
@@ -636,10 +641,23 @@ class _McapSource:
             size = self._raw.count - start
             self._rejected = _RejectedChunk(exc.code, message, where, exc.counted, size)
             return
+        json_channels = self._json_channels
         for record in records:
             # Messages are the bulk of a chunk: no per-record generator for them.
             if isinstance(record, Message):
-                yield self._message(record)
+                known = json_channels.get(record.channel_id)
+                if known is None:
+                    yield self._message(record)
+                    continue
+                self._messages += 1
+                yield RawRecord(
+                    known[0],
+                    known[1],
+                    bytes(record.data),
+                    self.source,
+                    _message_position(record),
+                    record.log_time,
+                )
             else:
                 yield from self._record(record, start)
 
@@ -664,14 +682,10 @@ class _McapSource:
                 len(message.data),
             )
         self._messages += 1
-        return RawRecord(
-            self.topics.get(channel.topic),
-            channel.topic,
-            payload,
-            self.source,
-            position,
-            message.log_time,
-        )
+        kind = self.topics.get(channel.topic)
+        if channel.message_encoding == "json":
+            self._json_channels[message.channel_id] = (kind, channel.topic)
+        return RawRecord(kind, channel.topic, payload, self.source, position, message.log_time)
 
     def _summary_tables(self) -> tuple[dict[int, Schema], dict[int, Channel]]:
         """Schemas and channels of the summary section, for definitions lost with a chunk."""

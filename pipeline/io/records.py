@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 DEFAULT_TOPICS: dict[str, str] = {
     "interaction.step": "interaction.step",
@@ -13,8 +13,7 @@ DEFAULT_TOPICS: dict[str, str] = {
 }
 
 
-@dataclass(frozen=True, slots=True)
-class RawRecord:
+class RawRecord(NamedTuple):
     """One record as read, before parsing and validation.
 
     ``payload`` is the exact bytes for JSON sources (MCAP json, JSONL) and an already decoded
@@ -22,6 +21,7 @@ class RawRecord:
     record in its source: ``"log_time=<ns> sequence=<n> channel=<id>"`` for MCAP,
     ``"line=<n>"`` (1-based) for JSONL, ``"row=<n>"`` (0-based) for Parquet.
     ``kind`` is the record kind the topic maps to, or None for an unmapped topic.
+    A named tuple: ingest makes one per record, and a frozen dataclass costs 1 us to build.
     """
 
     kind: str | None
