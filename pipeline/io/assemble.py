@@ -159,29 +159,48 @@ def sort_light(table: pa.Table, keys: list[str]) -> pa.Table:
     return light.take(order).append_column("row", order)
 
 
-def dedupe(table: pa.Table, id_column: str) -> tuple[pa.Table, np.ndarray, np.ndarray, np.ndarray]:
-    """Sort by (id, src, seq) and classify rows: kept, exact duplicates, conflicts.
+def dedupe(table: pa.Table, id_column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Classify the rows of ``table`` (masks in its own row order): kept, exact duplicates,
+    conflicts.
 
     An id seen more than once with identical content keeps its first copy (by source order
     and position); an id whose copies differ in content is a conflict: every copy goes.
-    The returned table is :func:`sort_light`'s (no ``raw``; ``row`` indexes ``table``).
     """
-    table = sort_light(table, [id_column, "src", "seq"])
     n = table.num_rows
-    ids = np.asarray(table[id_column].to_pylist(), dtype=object)
-    hashes = np.asarray(table["content_hash"].to_pylist(), dtype=object)
     if n == 0:
         empty = np.zeros(0, dtype=bool)
-        return table, empty, empty, empty
+        return empty, empty, empty
+    keys = [(k, "ascending") for k in (id_column, "src", "seq")]
+    order = pc.sort_indices(table.select([id_column, "src", "seq"]), sort_keys=keys)
+    ids = np.asarray(table[id_column].take(order).to_pylist(), dtype=object)
+    hashes = np.asarray(table["content_hash"].take(order).to_pylist(), dtype=object)
     starts = np.r_[True, ids[1:] != ids[:-1]]
     group = np.cumsum(starts) - 1
     first_hash = hashes[np.flatnonzero(starts)][group]
     differs = hashes != first_hash
-    conflict_groups = np.unique(group[differs])
-    conflict = np.isin(group, conflict_groups)
-    duplicate = ~starts & ~conflict
-    kept = starts & ~conflict
-    return table, kept, duplicate, conflict
+    conflict = np.isin(group, np.unique(group[differs]))
+    return tuple(
+        _unsorted(mask, order) for mask in (starts & ~conflict, ~starts & ~conflict, conflict)
+    )
+
+
+def _unsorted(mask: np.ndarray, order: pa.Array) -> np.ndarray:
+    """A mask over rows in sorted ``order`` as a mask over the rows themselves."""
+    out = np.empty(len(mask), dtype=bool)
+    out[order.to_numpy()] = mask
+    return out
+
+
+def _only(table: pa.Table, mask: np.ndarray) -> pa.Table:
+    """The rows of ``table`` where ``mask`` holds (``table`` itself when it holds for all)."""
+    return table if mask.all() else table.filter(pa.array(mask))
+
+
+def _count_sources(counter: Counter, src: np.ndarray, kind: str) -> None:
+    """Add one to ``counter[(src, kind)]`` per entry of ``src``."""
+    values, n = np.unique(src, return_counts=True)
+    for value, count in zip(values.tolist(), n.tolist(), strict=True):
+        counter[(value, kind)] += count
 
 
 def _action_space_problems(table: pa.Table, space: ResolvedActionSpace) -> dict[int, str]:
@@ -267,10 +286,9 @@ def join_partition(
     quarantine = PartitionWriter(work / "quarantine2", 1, f"{part:05d}", batch_size)
     rejected = set(read_partition(scan, "rejected", part)["event_id"].to_pylist())
 
-    steps_raw = read_partition(scan, "steps", part)
-    steps, kept, dup, conflict = dedupe(steps_raw, "event_id")
-    for src in steps["src"].filter(pa.array(dup)).to_pylist():
-        counts.duplicates[(src, "interaction.step")] += 1
+    steps = read_partition(scan, "steps", part)
+    kept, dup, conflict = dedupe(steps, "event_id")
+    _count_sources(counts.duplicates, steps["src"].to_numpy()[dup], "interaction.step")
     conflict_rows = np.flatnonzero(conflict)
     _quarantine(
         quarantine,
@@ -282,10 +300,9 @@ def join_partition(
         "event_id appears more than once with different content; every copy quarantined",
         "event_id",
         sources,
-        steps_raw,
     )
     rejected.update(steps["event_id"].take(pa.array(conflict_rows, type=pa.int64())).to_pylist())
-    steps = steps.filter(pa.array(kept))
+    steps = _only(steps, kept)
     problems = _action_space_problems(steps, space)
     bad = sorted(problems)
     _quarantine(
@@ -298,13 +315,11 @@ def join_partition(
         lambda i: problems[bad[i]],
         "event_id",
         sources,
-        steps_raw,
     )
     rejected.update(steps["event_id"].take(pa.array(bad, type=pa.int64())).to_pylist())
-    if bad:
-        mask = np.ones(steps.num_rows, dtype=bool)
-        mask[bad] = False
-        steps = steps.filter(pa.array(mask))
+    fits = np.ones(steps.num_rows, dtype=bool)
+    fits[bad] = False
+    steps = _only(steps, fits)
 
     comps = _join_outcomes(
         steps, read_partition(scan, "outcomes", part), rejected, reward, counts, quarantine, sources
@@ -315,24 +330,27 @@ def join_partition(
     steps_out = steps_out.append_column(
         "reward", pa.array(np.asarray(reward_from_components(reward, comps), dtype=np.float64))
     )
-    steps_out = steps_out.append_column("raw", steps_raw["raw"].take(steps_out["row"]))
     steps_out = steps_out.select(JOINED_SCHEMA.names)
-    episode_part = np.array(
-        [partition_of(e, n_partitions) for e in steps_out["episode_id"].to_pylist()], dtype=np.int64
-    )
-    for q in np.unique(episode_part):
-        sub = steps_out.filter(pa.array(episode_part == q))
-        for batch in sub.to_batches(max_chunksize=batch_size):
-            out.append_batch("joined", int(q), batch)
+    episodes = steps_out["episode_id"]
+    distinct = pc.unique(episodes)
+    part_of = np.array([partition_of(e, n_partitions) for e in distinct.to_pylist()], np.int64)
+    episode_part = part_of[pc.index_in(episodes, value_set=distinct).to_numpy()]
+    order = np.argsort(episode_part, kind="stable")
+    by_part = steps_out.take(pa.array(order, type=pa.int64()))
+    bounds = np.searchsorted(episode_part[order], np.arange(n_partitions + 1))
+    for q in range(n_partitions):
+        if bounds[q + 1] > bounds[q]:
+            sub = by_part.slice(bounds[q], bounds[q + 1] - bounds[q])
+            for batch in sub.to_batches(max_chunksize=batch_size):
+                out.append_batch("joined", q, batch)
 
     for table_name, kind, id_column in (
         ("pairs", "preference.pair", "pair_id"),
         ("prompts", "task.prompt", "prompt_id"),
     ):
-        rows_raw = read_partition(scan, table_name, part)
-        rows, kept, dup, conflict = dedupe(rows_raw, id_column)
-        for src in rows["src"].filter(pa.array(dup)).to_pylist():
-            counts.duplicates[(src, kind)] += 1
+        rows = read_partition(scan, table_name, part)
+        kept, dup, conflict = dedupe(rows, id_column)
+        _count_sources(counts.duplicates, rows["src"].to_numpy()[dup], kind)
         _quarantine(
             quarantine,
             counts,
@@ -343,11 +361,9 @@ def join_partition(
             f"{id_column} appears more than once with different content; every copy quarantined",
             id_column,
             sources,
-            rows_raw,
         )
-        rows = rows.filter(pa.array(kept))
-        for src in rows["src"].to_pylist():
-            counts.written[(src, kind)] += 1
+        rows = _only(rows, kept).drop_columns(["raw"])
+        _count_sources(counts.written, rows["src"].to_numpy(), kind)
         for batch in rows.to_batches(max_chunksize=batch_size):
             out.append_batch(table_name, part, batch)
     out.close()
@@ -365,78 +381,52 @@ def _join_outcomes(
     sources: list[str],
 ) -> dict:
     """Reward components per step from its outcomes within the persistence window."""
-    n = steps.num_rows
-    comps = {name: np.zeros(n) for name in COMPONENTS}
-    index = {eid: i for i, eid in enumerate(steps["event_id"].to_pylist())}
-    step_time = steps["timestamp_ns"].to_numpy()
-    window_ns = int(reward.persistence_window_s * 1e9)
-    outcomes_raw = outcomes
-    outcomes, kept, dup = _dedupe_outcomes(outcomes)
-    for src in outcomes["src"].filter(pa.array(dup)).to_pylist():
-        counts.duplicates[(src, "interaction.outcome")] += 1
-    orphan, rejected_rows, before = [], [], []
-    for i, (ok, eid, kind, ts, src) in enumerate(
-        zip(
-            kept,
-            outcomes["event_id"].to_pylist(),
-            outcomes["kind"].to_pylist(),
-            outcomes["timestamp_ns"].to_pylist(),
-            outcomes["src"].to_pylist(),
-            strict=True,
-        )
-    ):
-        if not ok:
-            continue
-        j = index.get(eid)
-        if j is None:
-            (rejected_rows if eid in rejected else orphan).append(i)
-            continue
-        delay = ts - step_time[j]
-        if delay < 0:
-            before.append(i)
-        elif delay > window_ns:
-            counts.late[(src, "interaction.outcome")] += 1
-        else:
-            counts.written[(src, "interaction.outcome")] += 1
-            if kind in comps:
-                comps[kind][j] += 1.0
     kind = "interaction.outcome"
-    _quarantine(
-        quarantine,
-        counts,
-        outcomes,
-        orphan,
-        kind,
-        "orphan_outcome",
-        "outcome for an event_id that no step has",
-        "event_id",
-        sources,
-        outcomes_raw,
-    )
-    _quarantine(
-        quarantine,
-        counts,
-        outcomes,
-        rejected_rows,
-        kind,
-        "outcome_of_rejected_step",
-        "outcome of a step that was quarantined",
-        "event_id",
-        sources,
-        outcomes_raw,
-    )
-    _quarantine(
-        quarantine,
-        counts,
-        outcomes,
-        before,
-        kind,
-        "outcome_before_step",
-        "outcome timestamp is earlier than its step",
-        "event_id",
-        sources,
-        outcomes_raw,
-    )
+    comps = {name: np.zeros(steps.num_rows) for name in COMPONENTS}
+    kept, dup = _dedupe_outcomes(outcomes)
+    src = outcomes["src"].to_numpy()
+    _count_sources(counts.duplicates, src[dup], kind)
+    step_of = pc.index_in(outcomes["event_id"], value_set=steps["event_id"])
+    step_of = step_of.fill_null(-1).to_numpy().astype(np.int64)
+    found = step_of >= 0
+    of_rejected = pc.is_in(
+        outcomes["event_id"], value_set=pa.array(sorted(rejected), type=pa.string())
+    ).to_numpy(zero_copy_only=False)
+    step_time = np.r_[steps["timestamp_ns"].to_numpy(), 0]  # [-1]: no step (masked below)
+    delay = outcomes["timestamp_ns"].to_numpy() - step_time[step_of]
+    window_ns = int(reward.persistence_window_s * 1e9)
+    joined = kept & found
+    in_window = joined & (delay >= 0) & (delay <= window_ns)
+    _count_sources(counts.late, src[joined & (delay > window_ns)], kind)
+    _count_sources(counts.written, src[in_window], kind)
+    outcome_kind = np.asarray(outcomes["kind"].to_pylist(), dtype=object)
+    for name in np.unique(outcome_kind[in_window]).tolist():
+        if name in comps:
+            np.add.at(comps[name], step_of[in_window & (outcome_kind == name)], 1.0)
+    for rows, reason, message in (
+        (
+            kept & ~found & ~of_rejected,
+            "orphan_outcome",
+            "outcome for an event_id that no step has",
+        ),
+        (
+            kept & ~found & of_rejected,
+            "outcome_of_rejected_step",
+            "outcome of a step that was quarantined",
+        ),
+        (joined & (delay < 0), "outcome_before_step", "outcome timestamp is earlier than its step"),
+    ):
+        _quarantine(
+            quarantine,
+            counts,
+            outcomes,
+            np.flatnonzero(rows),
+            kind,
+            reason,
+            message,
+            "event_id",
+            sources,
+        )
     action = steps["action"].to_numpy(zero_copy_only=False)
     shown = np.where(
         np.isnan(action.astype(np.float64)), 1.0, (action != reward.silent_action).astype(float)
@@ -449,17 +439,17 @@ def _join_outcomes(
     return comps
 
 
-def _dedupe_outcomes(outcomes: pa.Table) -> tuple[pa.Table, np.ndarray, np.ndarray]:
-    """Outcomes have no id of their own: an exact repeat (same content) is a duplicate."""
-    outcomes = sort_light(outcomes, ["event_id", "src", "seq"])
-    hashes = outcomes["content_hash"].to_pylist()
-    seen: set[bytes] = set()
-    dup = np.zeros(outcomes.num_rows, dtype=bool)
-    for i, h in enumerate(hashes):
-        if h in seen:
-            dup[i] = True
-        seen.add(h)
-    return outcomes, ~dup, dup
+def _dedupe_outcomes(outcomes: pa.Table) -> tuple[np.ndarray, np.ndarray]:
+    """Outcomes have no id of their own: an exact repeat (same content) is a duplicate; the
+    first copy by (event id, source, position) is kept. Masks in the table's row order."""
+    keys = [(k, "ascending") for k in ("event_id", "src", "seq")]
+    order = pc.sort_indices(outcomes.select(["event_id", "src", "seq"]), sort_keys=keys)
+    # digests are all 16 bytes, so "S16" (which ignores trailing NULs) compares them exactly
+    hashes = np.asarray(outcomes["content_hash"].take(order).to_pylist(), dtype="S16")
+    dup = np.ones(len(hashes), dtype=bool)
+    dup[np.unique(hashes, return_index=True)[1]] = False
+    dup = _unsorted(dup, order)
+    return ~dup, dup
 
 
 def split_of(key: str, fractions: tuple[float, float, float]) -> str:
