@@ -9,6 +9,7 @@ import os
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from operator import attrgetter
 from typing import Any
 
 import orjson
@@ -224,18 +225,26 @@ def scrub_record(kind: str, record: dict[str, Any], scrubber: Scrubber) -> dict[
     return out
 
 
+# per kind, (getter of the object holding the field, the field's name) for each path
+_STRUCT_SCRUB = {
+    kind: [(attrgetter(".".join(parts[:-1])) if parts[:-1] else None, parts[-1]) for parts in paths]
+    for kind, paths in _SCRUB_PARTS.items()
+}
+
+
 def scrub_struct(kind: str, record: Any, scrubber: Scrubber) -> Any:
     """``scrub_record`` for a record decoded as msgspec Structs, which it scrubs in place
     (the scan owns the record); the same texts are scrubbed in the same order."""
-    for parts in _SCRUB_PARTS[kind]:
-        holder = record
-        for key in parts[:-1]:
-            holder = getattr(holder, key, None)
-        text = getattr(holder, parts[-1], None)
+    for holder_of, name in _STRUCT_SCRUB[kind]:
+        try:
+            holder = record if holder_of is None else holder_of(record)
+        except AttributeError:  # a parent the record does not have
+            continue
+        text = getattr(holder, name, None)
         if isinstance(text, str):
             scrubbed = scrubber.scrub(text)
             if scrubbed != text:
-                setattr(holder, parts[-1], scrubbed)
+                setattr(holder, name, scrubbed)
     return record
 
 

@@ -8,12 +8,12 @@ parallel; cross-record rules (duplicates, joins, episodes) come in later phases.
 from __future__ import annotations
 
 import gc
-import hashlib
 import json
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from hashlib import blake2b
 from operator import attrgetter
 from pathlib import Path
 from typing import Any
@@ -95,10 +95,8 @@ def content_hash(payload: bytes | dict[str, Any]) -> bytes:
     """Digest of a record as logged: its bytes (JSON sources), or its canonical JSON (decoded
     Parquet/protobuf rows). Two copies are exact duplicates when their digests agree."""
     if isinstance(payload, bytes):
-        return hashlib.blake2b(payload, digest_size=16).digest()
-    return hashlib.blake2b(
-        orjson.dumps(payload, option=orjson.OPT_SORT_KEYS), digest_size=16
-    ).digest()
+        return blake2b(payload, digest_size=16).digest()
+    return blake2b(orjson.dumps(payload, option=orjson.OPT_SORT_KEYS), digest_size=16).digest()
 
 
 def _raw_bytes(payload: bytes | dict) -> bytes:
@@ -171,18 +169,21 @@ def outcome_row(record: Any) -> tuple:
     return record.event_id, record.kind, record.value, record.timestamp_ns
 
 
-def action_space_shape(record: Any) -> tuple[tuple[str, int], ...]:
-    """The ``(dimension, value)`` pairs of a step's action space: its shape."""
-    features = record.observation.features
-    action = record.action
-    out = [("feature_dim", -1 if features is UNSET else len(features))]
-    if action.vector is not UNSET:
-        out.append(("vector_dim", len(action.vector)))
-    if record.action_probs is not UNSET:
-        out.append(("n_actions", len(record.action_probs)))
-    if action.id is not UNSET:
-        out.append(("max_action_id", action.id))
-    out.append(("action_type", 0 if action.id is not UNSET else 1))
+# where a step's row holds (action id, feature count, probability count, vector length)
+_SHAPE_COLUMNS = slice(6, 10)
+
+
+def action_space_shape(row: tuple) -> tuple[tuple[str, int], ...]:
+    """The ``(dimension, value)`` pairs of a step's action space (its shape), from its row."""
+    action_id, n_features, n_probs, n_vector = row[_SHAPE_COLUMNS]
+    out = [("feature_dim", -1 if n_features is None else n_features)]
+    if n_vector is not None:
+        out.append(("vector_dim", n_vector))
+    if n_probs is not None:
+        out.append(("n_actions", n_probs))
+    if action_id is not None:
+        out.append(("max_action_id", action_id))
+    out.append(("action_type", 0 if action_id is not None else 1))
     return tuple(out)
 
 
@@ -212,7 +213,7 @@ class _Scanner:
         self.fast = {kind: record_type(kind).decode for kind in fast_kinds}
         self.max_chars = settings.max_field_chars
         self.seq = 0
-        self.shapes: Counter[tuple[tuple[str, int], ...]] = Counter()  # steps per shape
+        self.shapes: Counter[tuple] = Counter()  # steps per row[_SHAPE_COLUMNS]
         self._anonymised: dict[str, str] = {}
 
     def _anonymise(self, value: str) -> str:
@@ -348,12 +349,13 @@ class _Scanner:
     def _spill(self, result: ScanResult, raw: RawRecord, record: Any) -> None:
         """Apply the privacy rules to a valid record and append its row to its partition."""
         kind = raw.kind
+        payload = raw.payload
         provenance = (
             self.src,
             self.seq,
             raw.position,
-            content_hash(raw.payload),
-            _raw_bytes(raw.payload),
+            content_hash(payload),
+            _raw_bytes(payload),
         )
         if kind == STEP:
             if self.scrubber is not None:
@@ -363,7 +365,7 @@ class _Scanner:
                 user_id = self._anonymise(user_id)
             row = step_row(record, user_id)
             self.out.append_values("steps", self._partition(record.event_id), row + provenance)
-            self.shapes[action_space_shape(record)] += 1
+            self.shapes[row[_SHAPE_COLUMNS]] += 1
             result.slice_keys.update(record.slices)
             return
         if kind == OUTCOME:
@@ -424,8 +426,8 @@ def scan_source(src: int, path: str, source_name: str, settings: ScanSettings) -
             else:
                 scanner.record(result, item)
     scanner.out.close()
-    for shape, steps in scanner.shapes.items():
-        for dimension in shape:
+    for columns, steps in scanner.shapes.items():
+        for dimension in action_space_shape((None,) * _SHAPE_COLUMNS.start + columns):
             result.dims[dimension] += steps
     result.report = reader.report
     if scanner.scrubber is not None:

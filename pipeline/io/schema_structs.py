@@ -20,6 +20,7 @@ import keyword
 import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from operator import attrgetter
 from typing import Annotated, Any, Literal
 
 import msgspec
@@ -169,13 +170,20 @@ class RecordType:
     type: Any
     bounds: PropertyBounds
     decoder: msgspec.json.Decoder = field(repr=False)
+    # (getter of the bounded object, low, high) per bound; a getter raises AttributeError
+    # where a parent is absent
+    _checks: list[tuple[Callable[[Any], Any], int, float]] = field(repr=False)
 
     @staticmethod
     def of(schema: Mapping[str, Any]) -> RecordType:
         """Raises :class:`Untranslatable` for a schema outside the translated subset."""
         bounds: PropertyBounds = []
         record_type = schema_type(schema, (), bounds)
-        return RecordType(record_type, bounds, msgspec.json.Decoder(record_type))
+        checks = [
+            ((lambda record: record) if not path else attrgetter(".".join(path)), low, high)
+            for path, low, high in bounds
+        ]
+        return RecordType(record_type, bounds, msgspec.json.Decoder(record_type), checks)
 
     def decode(self, payload: bytes) -> Any | None:
         """The record in ``payload`` when it conforms (structure, bounds, finite numbers),
@@ -184,15 +192,13 @@ class RecordType:
             record = self.decoder.decode(payload)
         except (msgspec.ValidationError, msgspec.DecodeError):
             return None
-        for path, low, high in self.bounds:
-            node: Any = record
-            for key in path:
-                node = getattr(node, key)
-                if node is msgspec.UNSET:
-                    break
-            else:
-                if not low <= _properties(node) <= high:
-                    return None
+        for node_of, low, high in self._checks:
+            try:
+                node = node_of(record)
+            except AttributeError:  # under an absent object
+                continue
+            if node is not msgspec.UNSET and not low <= _properties(node) <= high:
+                return None
         return record
 
     def convert(self, record: Mapping[str, Any]) -> Any:
