@@ -163,6 +163,22 @@ def _properties(node: Any) -> int:
     return len(values) - values.count(msgspec.UNSET)
 
 
+def _empty_struct(record_type: Any, path: tuple[str, ...]) -> Any:
+    """The Struct at ``path`` with no field set, or None where it is not a Struct whose
+    fields are all optional (then the bound is checked by counting)."""
+    kind = record_type
+    for name in path:
+        fields = {f.name: f for f in msgspec.inspect.type_info(kind).fields}
+        kind = fields[name].type
+        kind = getattr(kind, "cls", None)
+        if kind is None:
+            return None
+    info = msgspec.inspect.type_info(kind)
+    if not isinstance(info, msgspec.inspect.StructType) or any(f.required for f in info.fields):
+        return None
+    return kind()
+
+
 @dataclass(frozen=True)
 class RecordType:
     """A schema's msgspec type, a JSON decoder into it, and its property-count bounds."""
@@ -170,9 +186,9 @@ class RecordType:
     type: Any
     bounds: PropertyBounds
     decoder: msgspec.json.Decoder = field(repr=False)
-    # (getter of the bounded object, low, high) per bound; a getter raises AttributeError
-    # where a parent is absent
-    _checks: list[tuple[Callable[[Any], Any], int, float]] = field(repr=False)
+    # (getter of the bounded object, low, high, its empty Struct when the bound only asks
+    # for one property) per bound; a getter raises AttributeError where a parent is absent
+    _checks: list[tuple[Callable[[Any], Any], int, float, Any]] = field(repr=False)
 
     @staticmethod
     def of(schema: Mapping[str, Any]) -> RecordType:
@@ -180,7 +196,12 @@ class RecordType:
         bounds: PropertyBounds = []
         record_type = schema_type(schema, (), bounds)
         checks = [
-            ((lambda record: record) if not path else attrgetter(".".join(path)), low, high)
+            (
+                (lambda record: record) if not path else attrgetter(".".join(path)),
+                low,
+                high,
+                _empty_struct(record_type, path) if (low, high) == (1, float("inf")) else None,
+            )
             for path, low, high in bounds
         ]
         return RecordType(record_type, bounds, msgspec.json.Decoder(record_type), checks)
@@ -192,12 +213,17 @@ class RecordType:
             record = self.decoder.decode(payload)
         except (msgspec.ValidationError, msgspec.DecodeError):
             return None
-        for node_of, low, high in self._checks:
+        for node_of, low, high, empty in self._checks:
             try:
                 node = node_of(record)
             except AttributeError:  # under an absent object
                 continue
-            if node is not msgspec.UNSET and not low <= _properties(node) <= high:
+            if node is msgspec.UNSET:
+                continue
+            if empty is not None:  # "at least one property" of a Struct: one C comparison
+                if node == empty:
+                    return None
+            elif not low <= _properties(node) <= high:
                 return None
         return record
 
