@@ -207,10 +207,10 @@ def _action_space_problems(table: pa.Table, space: ResolvedActionSpace) -> dict[
     """Row index → what disagrees with the resolved action space (rows that fit are absent)."""
 
     def lengths(column: str) -> np.ndarray:
-        values = table[column].to_numpy(zero_copy_only=False)
+        values = pc.list_value_length(table[column]).to_numpy(zero_copy_only=False)
         return np.asarray(values, dtype=np.float64)  # NaN where the list is absent
 
-    obs_len, probs_len, vec_len = lengths("obs_len"), lengths("probs_len"), lengths("vector_len")
+    obs_len, probs_len, vec_len = lengths("obs"), lengths("action_probs"), lengths("action_vector")
     action = np.asarray(table["action"].to_numpy(zero_copy_only=False), dtype=np.float64)
     checks: list[tuple[np.ndarray, Callable[[int], str]]] = []
     if space.feature_dim is not None:
@@ -431,9 +431,9 @@ def _join_outcomes(
     shown = np.where(
         np.isnan(action.astype(np.float64)), 1.0, (action != reward.silent_action).astype(float)
     )
-    total_ms = np.asarray(
-        steps["latency_total_ms"].to_numpy(zero_copy_only=False), dtype=np.float64
-    )
+    total_ms = np.zeros(steps.num_rows)  # 0.0 + queue + ... + render, as Python's sum adds
+    for name in LATENCY_FIELDS:
+        total_ms = total_ms + steps[f"latency_{name}_ms"].to_numpy()
     comps["shown"] = shown
     comps["latency_s"] = shown * total_ms / 1e3
     return comps

@@ -31,10 +31,6 @@ STEP_SCHEMA = pa.schema(
         ("checkpoint", pa.string()),
         ("timestamp_ns", pa.int64()),
         ("action", pa.int64()),
-        ("obs_len", pa.int64()),
-        ("probs_len", pa.int64()),
-        ("vector_len", pa.int64()),
-        ("latency_total_ms", pa.float64()),
         ("terminal", pa.bool_()),
         # the nested fields, after privacy rules
         ("obs", pa.list_(pa.float32())),

@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any
 
 import orjson
-from msgspec import UNSET
 
 from pipeline.io.partitions import LATENCY_FIELDS, PROVENANCE, PartitionWriter, partition_of
 from pipeline.io.privacy import (
@@ -119,49 +118,47 @@ def _record_id(kind: str, parsed: dict | None, payload: bytes | dict) -> str | N
     return without_surrogates(rid) if isinstance(rid, str) else None
 
 
-def _given(value: Any) -> Any:
-    """None for a field the record does not have."""
-    return None if value is UNSET else value
-
-
 _LATENCY_PARTS = attrgetter(*LATENCY_FIELDS)
 
 
-def step_row(record: Any, user_id: str) -> tuple:
+def step_row(record: Any, user_id: str) -> tuple[tuple, tuple]:
     """The columns of one valid interaction.step (decoded as :func:`record_type`, so every
-    number is a float) in ``STEP_SCHEMA`` order, provenance aside.
+    number is a float) in ``STEP_SCHEMA`` order, provenance aside; and its shape: (action id,
+    feature count, probability count, vector length), None where absent.
 
     ``obs`` is the observation's feature vector: the only input a policy may use; float32
     is the IEEE rounding of the logged number.
     """
     obs = record.observation
     action = record.action
-    latency_parts = _LATENCY_PARTS(record.latency_ms)
-    features = _given(obs.features)
-    probs = _given(record.action_probs)
-    vector = _given(action.vector)
-    return (
+    features = obs.features
+    probs = record.action_probs
+    vector = action.vector
+    row = (
         record.event_id,
         record.episode_id,
         record.step,
         user_id,
         record.checkpoint,
         record.timestamp_ns,
-        _given(action.id),
-        None if features is None else len(features),
-        None if probs is None else len(probs),
-        None if vector is None else len(vector),
-        sum(latency_parts),
+        action.id,
         record.terminal,
         features,
         vector,
-        _given(obs.text),
-        _given(action.text),
-        _given(record.propensity),
+        obs.text,
+        action.text,
+        record.propensity,
         probs,
-        *latency_parts,
+        *_LATENCY_PARTS(record.latency_ms),
         orjson.dumps(record.slices),
     )
+    shape = (
+        action.id,
+        None if features is None else len(features),
+        None if probs is None else len(probs),
+        None if vector is None else len(vector),
+    )
+    return row, shape
 
 
 def outcome_row(record: Any) -> tuple:
@@ -169,13 +166,10 @@ def outcome_row(record: Any) -> tuple:
     return record.event_id, record.kind, record.value, record.timestamp_ns
 
 
-# where a step's row holds (action id, feature count, probability count, vector length)
-_SHAPE_COLUMNS = slice(6, 10)
-
-
-def action_space_shape(row: tuple) -> tuple[tuple[str, int], ...]:
-    """The ``(dimension, value)`` pairs of a step's action space (its shape), from its row."""
-    action_id, n_features, n_probs, n_vector = row[_SHAPE_COLUMNS]
+def action_space_shape(shape: tuple) -> tuple[tuple[str, int], ...]:
+    """The ``(dimension, value)`` pairs of a step's action space, from its shape
+    (:func:`step_row`)."""
+    action_id, n_features, n_probs, n_vector = shape
     out = [("feature_dim", -1 if n_features is None else n_features)]
     if n_vector is not None:
         out.append(("vector_dim", n_vector))
@@ -213,7 +207,7 @@ class _Scanner:
         self.fast = {kind: record_type(kind).decode for kind in fast_kinds}
         self.max_chars = settings.max_field_chars
         self.seq = 0
-        self.shapes: Counter[tuple] = Counter()  # steps per row[_SHAPE_COLUMNS]
+        self.shapes: Counter[tuple] = Counter()  # steps per shape (step_row)
         self._anonymised: dict[str, str] = {}
 
     def _anonymise(self, value: str) -> str:
@@ -289,10 +283,10 @@ class _Scanner:
             if raw.kind == STEP:
                 action = record.action
                 validator.check_step(
-                    _given(action.id),
-                    action.vector is not UNSET,
-                    _given(record.propensity),
-                    _given(record.action_probs),
+                    action.id,
+                    action.vector is not None,
+                    record.propensity,
+                    record.action_probs,
                     record.timestamp_ns,
                 )
             else:
@@ -363,9 +357,9 @@ class _Scanner:
             user_id = record.user_id
             if self.settings.anonymise_key is not None:
                 user_id = self._anonymise(user_id)
-            row = step_row(record, user_id)
+            row, shape = step_row(record, user_id)
             self.out.append_values("steps", self._partition(record.event_id), row + provenance)
-            self.shapes[row[_SHAPE_COLUMNS]] += 1
+            self.shapes[shape] += 1
             result.slice_keys.update(record.slices)
             return
         if kind == OUTCOME:
@@ -426,8 +420,8 @@ def scan_source(src: int, path: str, source_name: str, settings: ScanSettings) -
             else:
                 scanner.record(result, item)
     scanner.out.close()
-    for columns, steps in scanner.shapes.items():
-        for dimension in action_space_shape((None,) * _SHAPE_COLUMNS.start + columns):
+    for shape, steps in scanner.shapes.items():
+        for dimension in action_space_shape(shape):
             result.dims[dimension] += steps
     result.report = reader.report
     if scanner.scrubber is not None:

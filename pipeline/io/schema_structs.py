@@ -97,7 +97,9 @@ def _object_type(schema: Mapping[str, Any], path: tuple[str, ...], bounds: Prope
         if not name.isidentifier() or keyword.iskeyword(name) or name.startswith("_"):
             raise Untranslatable(f"property name {name!r} at {path}")
         kind = schema_type(child, (*path, name), bounds)
-        fields.append((name, kind) if name in required else (name, kind, msgspec.UNSET))
+        # an absent optional property reads None, which no translated type admits: a JSON
+        # null in the record is still refused
+        fields.append((name, kind) if name in required else (name, kind, None))
     return msgspec.defstruct(
         "_".join(("Record", *path)),
         fields,
@@ -160,7 +162,7 @@ def _properties(node: Any) -> int:
     if isinstance(node, dict):
         return len(node)
     values = msgspec.structs.astuple(node)
-    return len(values) - values.count(msgspec.UNSET)
+    return len(values) - values.count(None)
 
 
 def _empty_struct(record_type: Any, path: tuple[str, ...]) -> Any:
@@ -218,7 +220,7 @@ class RecordType:
                 node = node_of(record)
             except AttributeError:  # under an absent object
                 continue
-            if node is msgspec.UNSET:
+            if node is None:
                 continue
             if empty is not None:  # "at least one property" of a Struct: one C comparison
                 if node == empty:
