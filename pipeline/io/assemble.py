@@ -20,6 +20,7 @@ import pyarrow.compute as pc
 import pyarrow.ipc as ipc
 import pyarrow.json as pa_json
 
+from pipeline.artifacts import file_sha256
 from pipeline.config import RewardSpec
 from pipeline.io.partitions import (
     LATENCY_FIELDS,
@@ -90,10 +91,13 @@ class PhaseCounts:
     episodes: Counter = field(default_factory=Counter)
     reward_by: dict = field(default_factory=dict)  # (group, value) -> [n, reward sum, shown, acc]
     splits: Counter = field(default_factory=Counter)  # (dataset, split) -> rows
+    # final Arrow file written -> (rows, hex sha256), hashed by the worker that wrote it
+    files: dict[str, tuple[int, str]] = field(default_factory=dict)
 
     def merge(self, other: PhaseCounts) -> None:
         for name in ("written", "duplicates", "late", "quarantined", "episodes", "splits"):
             getattr(self, name).update(getattr(other, name))
+        self.files.update(other.files)
         for key, vals in other.reward_by.items():
             acc = self.reward_by.setdefault(key, [0, 0.0, 0, 0])
             for i, v in enumerate(vals):
@@ -592,7 +596,7 @@ def assemble_partition(
     for name in SPLITS:
         sub = out.filter(pa.array(split == name))
         counts.splits[("transitions", name)] += sub.num_rows
-        write_stream(work / "final" / "transitions" / name / f"q{part:05d}.arrow", sub)
+        _write_final(counts, work / "final" / "transitions" / name / f"q{part:05d}.arrow", sub)
     for src in table["src"].to_pylist():
         counts.written[(src, "interaction.step")] += 1
     _reward_stats(counts, table, slices)
@@ -609,13 +613,20 @@ def assemble_partition(
         for name in SPLITS:
             sub = rows.filter(pa.array(split == name))
             counts.splits[(dataset, name)] += sub.num_rows
-            write_stream(work / "final" / dataset / name / f"q{part:05d}.arrow", sub)
+            _write_final(counts, work / "final" / dataset / name / f"q{part:05d}.arrow", sub)
     quarantine.close()
     return counts, dict(report)
 
 
 def _cast(column, type_: pa.DataType):
     return column if column.type == type_ else column.cast(type_)
+
+
+def _write_final(counts: PhaseCounts, path: Path, table: pa.Table) -> None:
+    """Write a final dataset file and record its rows and sha256, so that publishing (one
+    process) need not read every file again."""
+    write_stream(path, table)
+    counts.files[str(path)] = (table.num_rows, file_sha256(path))
 
 
 def write_stream(path: Path, table: pa.Table) -> None:

@@ -16,7 +16,7 @@ import math
 import os
 import shutil
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -163,12 +163,19 @@ class IngestInputs:
         return IngestInputs(paths, names)
 
 
-def publish_dataset(path: Path, files: list[Path], features: Features) -> str:
+def publish_dataset(
+    path: Path,
+    files: list[Path],
+    features: Features,
+    known: Mapping[str, tuple[int, str]] | None = None,
+) -> str:
     """Move Arrow stream files (written with ``features.arrow_schema``) into place as the
     shards of an HF dataset, in the layout ``Dataset.save_to_disk`` writes, and return its
-    content fingerprint. No data is copied or read back into memory."""
+    content fingerprint. No data is copied or read back into memory; a file in ``known``
+    (path -> rows, hex sha256, as its writer recorded them) is not read at all."""
     path.mkdir(parents=True, exist_ok=True)
-    files = [f for f in files if _has_rows(f)]
+    known = known or {}
+    files = [f for f in files if (known[str(f)][0] if str(f) in known else _has_rows(f))]
     if not files:
         empty = path / "empty.arrow"
         write_stream(empty, features.arrow_schema.empty_table())
@@ -177,7 +184,7 @@ def publish_dataset(path: Path, files: list[Path], features: Features) -> str:
     names = []
     for k, src in enumerate(files):
         name = f"data-{k:05d}-of-{len(files):05d}.arrow"
-        digest.update(bytes.fromhex(file_sha256(src)))
+        digest.update(bytes.fromhex(known[str(src)][1] if str(src) in known else file_sha256(src)))
         os.replace(src, path / name)
         names.append({"filename": name})
     fingerprint = digest.hexdigest()[:32]
@@ -202,10 +209,15 @@ def _has_rows(path: Path) -> bool:
         return any(batch.num_rows for batch in ipc.open_stream(source))
 
 
-def publish_dataset_dict(path: Path, splits: dict[str, list[Path]], features: Features) -> dict:
+def publish_dataset_dict(
+    path: Path,
+    splits: dict[str, list[Path]],
+    features: Features,
+    known: Mapping[str, tuple[int, str]] | None = None,
+) -> dict:
     """``publish_dataset`` per split plus ``dataset_dict.json``: a ``DatasetDict`` on disk."""
     fingerprints = {
-        name: publish_dataset(path / name, files, features) for name, files in splits.items()
+        name: publish_dataset(path / name, files, features, known) for name, files in splits.items()
     }
     (path / "dataset_dict.json").write_text(json.dumps({"splits": list(splits)}), "utf-8")
     return fingerprints
@@ -329,7 +341,7 @@ def _run_phases(inputs, config, reward, out, work, settings, key, n_parts, pool,
         splits = {
             split: sorted((work / "final" / name / split).glob("*.arrow")) for split in SPLITS
         }
-        fingerprints[name] = publish_dataset_dict(out / name, splits, features[name])
+        fingerprints[name] = publish_dataset_dict(out / name, splits, features[name], counts.files)
     sanitiser = QuarantineSanitiser(
         key,
         Scrubber(config.scrub_patterns) if config.scrub else None,
