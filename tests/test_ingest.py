@@ -497,6 +497,38 @@ def test_gaps_and_repeated_steps_are_reported(tmp_path):
     assert "rep-1-again" not in rows and rows["rep-1"]["has_next_obs"]
 
 
+def test_steps_quarantined_in_assembly_keep_their_payloads_and_the_rest_is_untouched(tmp_path):
+    """Repeated steps and steps after an episode's terminal step are found in phase 3, whose
+    partitions carry no payloads: each quarantined row gets its bytes back from the scan
+    partition of its event id (several here), exactly as logged. A terminal step that is
+    itself repeated does not end its episode twice, and other episodes keep every step."""
+    records = []
+    for k in range(1200):
+        episode = _episode(f"e{k}", 4)
+        if k % 100 == 7:
+            episode.append(_step(f"again-{k}", f"e{k}", 1))  # repeats step 1
+        if k % 100 == 42:
+            episode.append(_step(f"after-{k}", f"e{k}", 4))  # after the terminal step 3
+        if k % 100 == 77:
+            episode.append(_step(f"end-again-{k}", f"e{k}", 3, terminal=True))
+        records += episode
+    lines = {r["event_id"]: json.dumps(r).encode() for r in records}
+    logs = _write_jsonl(tmp_path / "logs", list(lines.values()))
+    manifest, out = ingest(
+        logs, tmp_path, max_quarantine_fraction=1.0, quarantine_raw=True, partition_bytes=1 << 20
+    )
+    assert sum(f.stat().st_size for f in logs.iterdir()) > 1 << 20  # 2 event partitions
+    assert manifest["episodes"]["repeated_steps"] == 24
+    assert manifest["episodes"]["steps_after_terminal"] == 12
+    rows = load(out, "quarantine")
+    assert len(rows) == 36
+    assert {r["reason"] for r in rows} == {"repeated_step", "step_after_terminal"}
+    for row in rows:
+        assert row["raw"] == lines[row["record_id"]] and row["raw_kept"] == "exact"
+    kept = {r["event_id"] for r in all_rows(out, "transitions")}
+    assert kept == {f"e{k}-{i}" for k in range(1200) for i in range(4)}
+
+
 def test_late_orphan_and_early_outcomes(tmp_path):
     steps = _episode("e", 2)
     t0 = steps[0]["timestamp_ns"]

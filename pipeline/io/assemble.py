@@ -12,6 +12,7 @@ import hashlib
 from collections import Counter, defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +33,10 @@ from pipeline.io.partitions import (
 from pipeline.reward import COMPONENTS, reward_from_components
 
 OUTCOME_COMPONENTS = ("accepted", "persisted", "reverted", "dissatisfied_followup", "tool_error")
+# the steps as joined, without their payloads: the few that assemble quarantines have theirs
+# read back from the scan partitions (``_scanned_payloads``)
 JOINED_SCHEMA = pa.schema(
-    list(STEP_SCHEMA)
+    [f for f in STEP_SCHEMA if f.name != "raw"]
     + [(f"c_{name}", pa.float64()) for name in COMPONENTS]
     + [("reward", pa.float64())]
 )
@@ -114,18 +117,15 @@ def _quarantine(
     message,
     id_column: str,
     sources: list[str],
-    raw_from: pa.Table | None = None,
+    payloads: Callable[[pa.Table], pa.Array] | None = None,
 ) -> None:
-    """Send rows (indices into ``table``) to quarantine with their raw payloads.
-
-    A table sorted by :func:`sort_light` has no ``raw`` column: the payloads are taken
-    from ``raw_from`` (the unsorted table) through the ``row`` column.
-    """
+    """Send rows (indices into ``table``) to quarantine with their raw payloads: the
+    table's ``raw`` column, or where it has none, ``payloads(rows)``."""
     if len(rows) == 0:
         return
     sub = table.take(pa.array(rows, type=pa.int64()))
     if "raw" not in sub.column_names:
-        sub = sub.append_column("raw", raw_from["raw"].take(sub["row"]))
+        sub = sub.append_column("raw", payloads(sub))
     srcs = sub["src"].to_pylist()
     for i, (src, seq, pos, rid, raw) in enumerate(
         zip(
@@ -153,14 +153,6 @@ def _quarantine(
                 "seq": seq,
             },
         )
-
-
-def sort_light(table: pa.Table, keys: list[str]) -> pa.Table:
-    """``table`` sorted by ``keys`` without its ``raw`` column (payloads are large and rarely
-    needed), plus a ``row`` column giving each row's index in ``table``."""
-    order = pc.sort_indices(table.select(keys), sort_keys=[(k, "ascending") for k in keys])
-    light = table.drop_columns(["raw"]) if "raw" in table.column_names else table
-    return light.take(order).append_column("row", order)
 
 
 def dedupe(table: pa.Table, id_column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -476,9 +468,23 @@ class OutputSchemas:
     prompts: pa.Schema
 
 
+def _scanned_payloads(work: Path, n_partitions: int, rows: pa.Table) -> pa.Array:
+    """The raw payloads of joined steps, found by (source, record number) in the scan
+    partitions of their event ids."""
+    wanted = (rows["src"].to_numpy().astype(np.int64) << 40) | rows["seq"].to_numpy()
+    found: dict[int, bytes] = {}
+    for part in {partition_of(e, n_partitions) for e in rows["event_id"].to_pylist()}:
+        scanned = read_partition(work / "scan", "steps", part).select(["src", "seq", "raw"])
+        keys = (scanned["src"].to_numpy().astype(np.int64) << 40) | scanned["seq"].to_numpy()
+        hit = np.isin(keys, wanted)
+        found.update(zip(keys[hit].tolist(), scanned["raw"].filter(hit).to_pylist(), strict=True))
+    return pa.array([found[key] for key in wanted.tolist()], type=pa.binary())
+
+
 def assemble_partition(
     part: int,
     work: Path,
+    n_partitions: int,
     sources: list[str],
     schemas: OutputSchemas,
     slice_keys: list[str],
@@ -490,7 +496,8 @@ def assemble_partition(
     quarantine = PartitionWriter(work / "quarantine3", 1, f"{part:05d}", batch_size)
     report: dict = defaultdict(int)
     joined = read_partition(work / "joined", "joined", part, JOINED_SCHEMA)
-    table = sort_light(joined, ["episode_id", "step", "timestamp_ns", "src", "seq"])
+    order = ["episode_id", "step", "timestamp_ns", "src", "seq"]
+    table = joined.sort_by([(key, "ascending") for key in order])
     ep = np.asarray(table["episode_id"].to_pylist(), dtype=object)
     step = table["step"].to_numpy()
     terminal = table["terminal"].to_numpy(zero_copy_only=False)
@@ -498,15 +505,12 @@ def assemble_partition(
     same_prev = np.r_[False, ep[1:] == ep[:-1]] if n else np.zeros(0, dtype=bool)
     repeated = same_prev & np.r_[False, step[1:] == step[:-1]] if n else same_prev
     # a row after a terminal row of the same episode cannot belong to it
-    after_terminal = np.zeros(n, dtype=bool)
-    ended = False
-    for i in range(n):
-        if not same_prev[i]:
-            ended = False
-        elif ended and not repeated[i]:
-            after_terminal[i] = True
-        if terminal[i] and not repeated[i]:
-            ended = True
+    ends = terminal & ~repeated
+    ends_before = np.cumsum(ends) - ends  # terminal rows before each row
+    episode_start = np.maximum.accumulate(np.where(same_prev, 0, np.arange(n)))
+    ended = ends_before - ends_before[episode_start] > 0  # ... of its own episode
+    after_terminal = same_prev & ~repeated & ended
+    payloads = partial(_scanned_payloads, work, n_partitions)
     _quarantine(
         quarantine,
         counts,
@@ -517,7 +521,7 @@ def assemble_partition(
         "another event of this episode has the same step",
         "event_id",
         sources,
-        joined,
+        payloads,
     )
     _quarantine(
         quarantine,
@@ -529,7 +533,7 @@ def assemble_partition(
         "step logged after the episode's terminal step",
         "event_id",
         sources,
-        joined,
+        payloads,
     )
     table = table.filter(pa.array(~repeated & ~after_terminal))
     report["repeated_steps"] += int(repeated.sum())

@@ -321,7 +321,7 @@ def _run_phases(inputs, config, reward, out, work, settings, key, n_parts, pool,
     for c, report in ordered_map(
         assemble_partition,
         (
-            (p, work, inputs.names, schemas, keys, fractions, config.batch_size)
+            (p, work, n_parts, inputs.names, schemas, keys, fractions, config.batch_size)
             for p in range(n_parts)
         ),
         pool,
