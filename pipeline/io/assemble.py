@@ -29,6 +29,7 @@ from pipeline.io.partitions import (
     PartitionWriter,
     partition_of,
     read_partition,
+    remove_partition,
 )
 from pipeline.reward import COMPONENTS, reward_from_components
 
@@ -364,6 +365,8 @@ def join_partition(
             out.append_batch(table_name, part, batch)
     out.close()
     quarantine.close()
+    # the scanned steps stay: assembly reads the payloads of the steps it quarantines
+    remove_partition(scan, ("outcomes", "pairs", "prompts", "rejected"), part)
     return counts
 
 
@@ -619,6 +622,7 @@ def assemble_partition(
             counts.splits[(dataset, name)] += sub.num_rows
             _write_final(counts, work / "final" / dataset / name / f"q{part:05d}.arrow", sub)
     quarantine.close()
+    remove_partition(work / "joined", ("joined", "pairs", "prompts"), part)
     return counts, dict(report)
 
 

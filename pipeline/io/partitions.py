@@ -216,3 +216,12 @@ def read_partition(
     if not tables:
         return (schema or SCHEMAS[table]).empty_table()
     return pa.concat_tables(tables)
+
+
+def remove_partition(root: Path, tables: tuple[str, ...], partition: int) -> None:
+    """Delete the files of ``tables`` in one partition, once nothing will read them again:
+    the phase's own worker frees the disk while the others still compute, rather than one
+    deletion of everything at the end."""
+    for table in tables:
+        for path in (root / f"p{partition:05d}").glob(f"{table}-*.arrow"):
+            path.unlink()
