@@ -163,14 +163,16 @@ def test_integers_past_int64_and_lone_surrogates_quarantine_their_record_alone(
     clean_logs, tmp_path
 ):
     """A step number past int64 (valid for a schema without a maximum) once crashed the whole
-    ingest when its batch became an Arrow column; an escaped lone surrogate in an id crashed
-    the quarantine (RE2, HMAC and Arrow take only UTF-8). Each now costs only its record."""
+    ingest when its batch became an Arrow column, and so did integer latencies summing past
+    2**53 (Arrow refuses an inexact int -> float64); an escaped lone surrogate in an id crashed
+    the quarantine (RE2, HMAC and Arrow take only UTF-8). Each now costs at most its record."""
     log_dir, sim = clean_logs
     steps = mcap_steps(next(iter(sorted(log_dir.glob("*.mcap")))))
     huge = dict(steps[0], event_id="e-huge", episode_id="ep-huge", step=2**63)
     ok = dict(steps[0], event_id="e-ok", episode_id="ep-ok")
     features = [2**63, 1 + 2**-24, 2**53 + 1, *ok["observation"]["features"][3:]]
     ok["observation"] = dict(ok["observation"], features=features)
+    ok["latency_ms"] = {name: 2**53 + 1 for name in ok["latency_ms"]}  # an exact int sum
     lines = [
         json.dumps(huge),
         json.dumps(ok),
@@ -190,6 +192,8 @@ def test_integers_past_int64_and_lone_surrogates_quarantine_their_record_alone(
     assert "line=2" not in rows  # a feature is any finite number; the data holds its float32
     (obs,) = [r["obs"] for r in _transitions(out) if r["event_id"] == "e-ok"]
     assert obs == [float(np.float32(float(x))) for x in features]  # IEEE rounding: 1 + 2**-24 -> 1
+    (latency,) = [r["latency_ms"] for r in _transitions(out) if r["event_id"] == "e-ok"]
+    assert set(latency.values()) == {float(2**53 + 1)}
     assert rows["line=3"]["reason"] == rows["line=4"]["reason"] == "invalid_json"
     assert rows["line=4"]["record_id"] == "e-\\ud800"
     total = manifest["totals"]["interaction.step"]
