@@ -160,8 +160,9 @@ def dedupe(table: pa.Table, id_column: str) -> tuple[np.ndarray, np.ndarray, np.
     """Classify the rows of ``table`` (masks in its own row order): kept, exact duplicates,
     conflicts.
 
-    An id seen more than once with identical content keeps its first copy (by source order
-    and position); an id whose copies differ in content is a conflict: every copy goes.
+    An id seen more than once with identical content (payload bytes as logged, or a typed
+    row's canonical JSON) keeps its first copy (by source order and position); an id whose
+    copies differ in content is a conflict: every copy goes.
     """
     n = table.num_rows
     if n == 0:
@@ -170,11 +171,11 @@ def dedupe(table: pa.Table, id_column: str) -> tuple[np.ndarray, np.ndarray, np.
     keys = [(k, "ascending") for k in (id_column, "src", "seq")]
     order = pc.sort_indices(table.select([id_column, "src", "seq"]), sort_keys=keys)
     ids = np.asarray(table[id_column].take(order).to_pylist(), dtype=object)
-    hashes = np.asarray(table["content_hash"].take(order).to_pylist(), dtype=object)
     starts = np.r_[True, ids[1:] != ids[:-1]]
     group = np.cumsum(starts) - 1
-    first_hash = hashes[np.flatnonzero(starts)][group]
-    differs = hashes != first_hash
+    payloads = table["raw"].take(order).combine_chunks()
+    first = payloads.take(pa.array(np.flatnonzero(starts)[group], type=pa.int64()))
+    differs = ~pc.equal(payloads, first).to_numpy(zero_copy_only=False)
     conflict = np.isin(group, np.unique(group[differs]))
     return tuple(
         _unsorted(mask, order) for mask in (starts & ~conflict, ~starts & ~conflict, conflict)
@@ -443,10 +444,10 @@ def _dedupe_outcomes(outcomes: pa.Table) -> tuple[np.ndarray, np.ndarray]:
     first copy by (event id, source, position) is kept. Masks in the table's row order."""
     keys = [(k, "ascending") for k in ("event_id", "src", "seq")]
     order = pc.sort_indices(outcomes.select(["event_id", "src", "seq"]), sort_keys=keys)
-    # digests are all 16 bytes, so "S16" (which ignores trailing NULs) compares them exactly
-    hashes = np.asarray(outcomes["content_hash"].take(order).to_pylist(), dtype="S16")
-    dup = np.ones(len(hashes), dtype=bool)
-    dup[np.unique(hashes, return_index=True)[1]] = False
+    payloads = outcomes["raw"].take(order)
+    copy_of = pc.index_in(payloads, value_set=pc.unique(payloads)).to_numpy()
+    dup = np.ones(len(copy_of), dtype=bool)
+    dup[np.unique(copy_of, return_index=True)[1]] = False
     dup = _unsorted(dup, order)
     return ~dup, dup
 

@@ -19,7 +19,8 @@ PROVENANCE = [
     ("src", pa.int32()),
     ("seq", pa.int64()),
     ("position", pa.string()),
-    ("content_hash", pa.binary()),
+    # the payload as logged (JSON sources) or a typed row's canonical JSON: what duplicates
+    # are compared by, and what the quarantine keeps
     ("raw", pa.binary()),
 ]
 STEP_SCHEMA = pa.schema(

@@ -13,7 +13,6 @@ from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from hashlib import blake2b
 from operator import attrgetter
 from pathlib import Path
 from typing import Any
@@ -90,15 +89,9 @@ class ScanResult:
     slice_keys: set[str] = field(default_factory=set)
 
 
-def content_hash(payload: bytes | dict[str, Any]) -> bytes:
-    """Digest of a record as logged: its bytes (JSON sources), or its canonical JSON (decoded
-    Parquet/protobuf rows). Two copies are exact duplicates when their digests agree."""
-    if isinstance(payload, bytes):
-        return blake2b(payload, digest_size=16).digest()
-    return blake2b(orjson.dumps(payload, option=orjson.OPT_SORT_KEYS), digest_size=16).digest()
-
-
 def _raw_bytes(payload: bytes | dict) -> bytes:
+    """A record as logged: its bytes (JSON sources), or its canonical JSON (decoded Parquet or
+    protobuf rows, keys sorted). Two copies are exact duplicates when these agree."""
     if isinstance(payload, bytes):
         return payload
     try:
@@ -343,14 +336,7 @@ class _Scanner:
     def _spill(self, result: ScanResult, raw: RawRecord, record: Any) -> None:
         """Apply the privacy rules to a valid record and append its row to its partition."""
         kind = raw.kind
-        payload = raw.payload
-        provenance = (
-            self.src,
-            self.seq,
-            raw.position,
-            content_hash(payload),
-            _raw_bytes(payload),
-        )
+        provenance = (self.src, self.seq, raw.position, _raw_bytes(raw.payload))
         if kind == STEP:
             if self.scrubber is not None:
                 record = scrub_struct(kind, record, self.scrubber)
