@@ -134,19 +134,37 @@ def test_deep_record_beside_a_clean_mcap_is_quarantined_alone(clean_logs, tmp_pa
     ]
 
 
+@pytest.mark.parametrize("stage", ["columns", "batch"])
 def test_any_exception_a_record_provokes_quarantines_only_that_record(
-    clean_logs, tmp_path, monkeypatch
+    clean_logs, tmp_path, monkeypatch, stage
 ):
+    """Steps are written in batches; a record that makes its batch raise (while its columns
+    are built, or after the rule checks and privacy rules) is found by halving the batch,
+    and only it is quarantined."""
     log_dir, sim = clean_logs
     victim = mcap_steps(next(iter(sorted(log_dir.glob("*.mcap")))))[0]["event_id"]
-    original = scan.step_row
 
-    def fragile(record, user_id):
-        if record.event_id == victim:
+    def has_victim(records):
+        if any(record.event_id == victim for record in records):
             raise KeyError("a field this code did not expect")
-        return original(record, user_id)
 
-    monkeypatch.setattr(scan, "step_row", fragile)
+    if stage == "columns":
+        original = scan.COLUMNS["interaction.step"]
+
+        def fragile(records):
+            has_victim(records)
+            return original(records)
+
+        monkeypatch.setitem(scan.COLUMNS, "interaction.step", fragile)
+    else:
+        original_batch = scan._Scanner._batch
+
+        def fragile_batch(self, kind, rows, columns):
+            if kind == "interaction.step":
+                has_victim([row[0] for row in rows])
+            return original_batch(self, kind, rows, columns)
+
+        monkeypatch.setattr(scan._Scanner, "_batch", fragile_batch)
     manifest, out = ingest(log_dir, tmp_path)
     assert manifest["quarantine"]["by_reason"] == {
         "interaction.step:record_error": 1,

@@ -134,6 +134,45 @@ def test_a_recurring_text_is_scrubbed_and_counted_every_time(monkeypatch):
     assert scrubber.counts == {"email": 3 * (1 + 2 + long_text.count("@"))}
 
 
+COLUMN_TEXTS = [
+    SECRETS,
+    None,
+    "",
+    "clean code",
+    "mail a@b.io",
+    "é@ü.de and ä@b.io",  # the classes are ASCII: neither is an address
+    "x" * 5000 + " AKIAIOSFODNN7EXAMPLE " + "y" * 5000,
+    "xAKIAIOSFODNN7EXAMPLE",  # no word boundary before AKIA
+    "BEARER    abcdefghijklmnopqrstuvwxyz",
+    "bearer\tabcdefghijklmnop==",
+    "sk-live-ABCDEFGHIJKLMNOPQRSTUVWXé",
+    "line one\nghp_abcdefghijklmnopqrstuvwxyz0123\x00 after a NUL",
+    "😀 a@b.io 😀",
+]
+
+
+@pytest.mark.parametrize("arrow_screen", [True, False])
+def test_a_text_column_is_scrubbed_as_each_of_its_texts_is(arrow_screen):
+    """The scan scrubs a batch's text column at once: Arrow's RE2 screens the column, the
+    matched texts are scrubbed one by one (or, where Arrow cannot compile a pattern, every
+    text is screened here). Same texts, same counts as scrubbing each text; counts are left
+    for the caller to add."""
+    import pyarrow as pa
+
+    scrubber = Scrubber(DEFAULT_SCRUB_PATTERNS)
+    assert scrubber._arrow_screen
+    scrubber._arrow_screen = arrow_screen
+    one_by_one = Scrubber(DEFAULT_SCRUB_PATTERNS)
+    expected = [None if t is None else one_by_one.scrub(t) for t in COLUMN_TEXTS]
+    column, found = scrubber.scrub_array(pa.array(COLUMN_TEXTS, pa.string()))
+    assert column.to_pylist() == expected
+    assert found == one_by_one.counts
+    assert found["email"] == 2 + 1 + 1 and found["aws_access_key"] == 2
+    assert sum(scrubber.counts.values()) == 0
+    clean = pa.array(["a", None, "b"], pa.string())
+    assert scrubber.scrub_array(clean) == (clean, {})
+
+
 STEP = {
     "event_id": "ev-1",
     "observation": {"features": [0.5], "text": "mail bob@example.com"},

@@ -621,11 +621,42 @@ def _hostile_step_payloads() -> list[bytes]:
     return [*out, b"\xef\xbb\xbf" + base, b"  " + base + b"  ", b"[" + base + b"]", b'"x"']
 
 
+def _rule_edge_records(kind: str) -> list[dict]:
+    """Records that the schema accepts, on either side of each semantic rule (which the scan
+    checks on columns): the propensity's range, a missing action, the probabilities' sum,
+    the action's index into them, the propensity against them, the timestamp's range."""
+    if kind == "interaction.outcome":
+        return [dict(OUTCOME, timestamp_ns=ts) for ts in (TS_MIN - 1, TS_MIN, TS_MAX, TS_MAX + 1)]
+    bare = {k: v for k, v in STEP.items() if k not in ("propensity", "action_probs")}
+    probs = [0.25, 0.5, 0.25]
+    return [
+        dict(bare, propensity=1.0),
+        dict(bare, propensity=1.5),  # a discrete action's probability is at most 1
+        dict(CONTINUOUS_STEP, propensity=1.5),  # a density may exceed 1
+        dict(bare, action={"text": "x"}),  # neither id nor vector
+        dict(bare, action={"text": "x"}, propensity=0.5),
+        dict(bare, action_probs=[0.25, 0.5, 0.2]),
+        dict(bare, action_probs=[0.25, 0.5, 0.25 + 5e-7]),
+        dict(bare, action_probs=[0.25, 0.5, 0.25 + 1.05e-6]),
+        dict(bare, action_probs=[0.1] * 10),  # a sum that is not exactly 1 in floats
+        dict(bare, action={"id": 3}, action_probs=probs),
+        dict(bare, action={"id": 2}, action_probs=probs),
+        dict(bare, action={"id": 2}, propensity=0.25, action_probs=probs),
+        dict(bare, propensity=0.5, action_probs=probs),
+        dict(bare, propensity=0.5 + 2e-9, action_probs=probs),
+        dict(bare, propensity=0.5 + 5e-10, action_probs=probs),
+        dict(bare, propensity=0.5, action_probs=[0.5, 0.5 + 2e-9, 0.0]),
+        dict(CONTINUOUS_STEP, action_probs=probs),
+        dict(CONTINUOUS_STEP, action_probs=[0.5, 0.6]),
+        *[dict(STEP, timestamp_ns=ts) for ts in (TS_MIN - 1, TS_MIN, TS_MAX, TS_MAX + 1)],
+    ]
+
+
 def _scan_payloads(kind: str) -> list[bytes]:
     """Every JSON-encodable validation variant of ``kind`` as JSON text, each step its own
     event, and for steps the hostile texts."""
     out = []
-    for i, record in enumerate(record_variants(kind)):
+    for i, record in enumerate([*record_variants(kind), *_rule_edge_records(kind)]):
         if kind == "interaction.step" and record.get("event_id") == STEP["event_id"]:
             record = {**record, "event_id": f"ev-{i}", "episode_id": f"ep-{i}"}
         if kind == "interaction.outcome" and record.get("event_id") == OUTCOME["event_id"]:
@@ -691,4 +722,12 @@ def test_the_scans_typed_fast_path_writes_what_the_precise_path_writes(
     reasons = fast[0]["quarantine"]["by_reason"]
     assert reasons["interaction.step:schema_violation"] > 100
     assert reasons["interaction.step:invalid_utf8"] >= 1
+    for reason in (
+        "propensity_out_of_range",
+        "missing_action",
+        "action_probs_invalid",
+        "timestamp_out_of_range",
+    ):
+        assert reasons[f"interaction.step:{reason}"] >= 1, reason
+    assert reasons["interaction.outcome:timestamp_out_of_range"] >= 2
     assert fast[0]["totals"]["interaction.step"]["written"] > 100

@@ -7,8 +7,10 @@ buffers that are flushed every ``batch_size`` rows; later phases load one partit
 from __future__ import annotations
 
 import zlib
+from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.ipc as ipc
 
@@ -109,6 +111,15 @@ def partition_of(key: str, n_partitions: int) -> int:
     return zlib.crc32(key.encode("utf-8", "surrogatepass")) % n_partitions
 
 
+def partitions_of(keys: Sequence[str], n_partitions: int) -> np.ndarray:
+    """:func:`partition_of` of every key, as an int64 array."""
+    if n_partitions == 1:
+        return np.zeros(len(keys), dtype=np.int64)
+    crc32 = zlib.crc32
+    hashes = [crc32(key.encode("utf-8", "surrogatepass")) for key in keys]
+    return np.array(hashes, dtype=np.int64) % n_partitions
+
+
 class RowBuffer:
     """Rows of one table for one partition, each a tuple in schema order (None is null).
 
@@ -186,6 +197,22 @@ class PartitionWriter:
     def append_batch(self, table: str, partition: int, batch: pa.RecordBatch) -> None:
         """Write a ready batch (any schema, fixed per table) straight to the partition file."""
         self._writer((table, partition), batch.schema).write_batch(batch)
+
+    def append_partitioned(self, table: str, partitions: np.ndarray, batch: pa.RecordBatch) -> None:
+        """Write each row of ``batch`` to its partition (``partitions``, one per row), rows
+        of a partition in their order in the batch."""
+        if not batch.num_rows:
+            return
+        counts = np.bincount(partitions, minlength=self.n)
+        if np.count_nonzero(counts) == 1:
+            self.append_batch(table, int(partitions[0]), batch)
+            return
+        grouped = batch.take(pa.array(np.argsort(partitions, kind="stable")))
+        start = 0
+        for partition in np.flatnonzero(counts):
+            rows = int(counts[partition])
+            self.append_batch(table, int(partition), grouped.slice(start, rows))
+            start += rows
 
     def _writer(self, key: tuple[str, int], schema: pa.Schema) -> ipc.RecordBatchFileWriter:
         writer = self.writers.get(key)

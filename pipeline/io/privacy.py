@@ -9,10 +9,12 @@ import os
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from operator import attrgetter
 from typing import Any
 
+import numpy as np
 import orjson
+import pyarrow as pa
+import pyarrow.compute as pc
 import re2
 
 from pipeline.errors import ExpectedError
@@ -99,9 +101,11 @@ class Scrubber:
             (name, compile_linear(pattern), f"[{name.upper()}]".replace("\\", r"\\"))
             for name, pattern in patterns.items()
         ]
-        self._any = compile_linear("|".join(f"(?:{pattern})" for pattern in patterns.values()))
+        self._any_pattern = "|".join(f"(?:{pattern})" for pattern in patterns.values())
+        self._any = compile_linear(self._any_pattern)
         self.counts: Counter[str] = Counter()
         self._memo: dict[str, tuple[str, dict[str, int]]] = {}
+        self._arrow_screen = bool(self.patterns) and _arrow_compiles(self._any_pattern)
 
     def scrub(self, text: str) -> str:
         """``text`` with every match replaced by its pattern's tag."""
@@ -117,6 +121,31 @@ class Scrubber:
             self.counts.update(matches)
         return scrubbed
 
+    def scrub_array(self, texts: pa.Array) -> tuple[pa.Array, Counter[str]]:
+        """A string column with every match replaced, and the matches per pattern (not
+        added to ``counts``: the caller does, once the rows are kept).
+
+        One pass of Arrow's RE2 over the column (the same engine and combined pattern as
+        :meth:`scrub`'s screen) finds the texts with a match; only those are scrubbed one by
+        one. Where Arrow cannot compile a pattern, each text is screened here instead."""
+        found: Counter[str] = Counter()
+        if not self.patterns or len(texts) == 0 or texts.null_count == len(texts):
+            return texts, found
+        if self._arrow_screen:
+            hits = pc.match_substring_regex(texts, self._any_pattern).fill_null(False)
+        else:
+            found_any = self._any.search
+            hits = pa.array([t is not None and found_any(t) is not None for t in texts.to_pylist()])
+        rows = np.flatnonzero(hits.to_numpy(zero_copy_only=False))
+        if not len(rows):
+            return texts, found
+        scrubbed = []
+        for text in texts.take(rows).to_pylist():
+            clean, matches = self._scrubbed(text)
+            found.update(matches)
+            scrubbed.append(clean)
+        return pc.replace_with_mask(texts, hits, pa.array(scrubbed, pa.string())), found
+
     def _scrubbed(self, text: str) -> tuple[str, dict[str, int]]:
         """The scrubbed text and its matches per pattern."""
         matches: dict[str, int] = {}
@@ -127,6 +156,15 @@ class Scrubber:
             if n:
                 matches[name] = n
         return text, matches
+
+
+def _arrow_compiles(pattern: str) -> bool:
+    """Whether Arrow's RE2 takes ``pattern`` (its RE2 may be older than the re2 module's)."""
+    try:
+        pc.match_substring_regex(pa.array([""], pa.string()), pattern)
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+        return False
+    return True
 
 
 _DELETE = object()
@@ -223,29 +261,6 @@ def scrub_record(kind: str, record: dict[str, Any], scrubber: Scrubber) -> dict[
             if scrubbed != text:
                 out = _replaced(out, parts, scrubbed)
     return out
-
-
-# per kind, (getter of the object holding the field, the field's name) for each path
-_STRUCT_SCRUB = {
-    kind: [(attrgetter(".".join(parts[:-1])) if parts[:-1] else None, parts[-1]) for parts in paths]
-    for kind, paths in _SCRUB_PARTS.items()
-}
-
-
-def scrub_struct(kind: str, record: Any, scrubber: Scrubber) -> Any:
-    """``scrub_record`` for a record decoded as msgspec Structs, which it scrubs in place
-    (the scan owns the record); the same texts are scrubbed in the same order."""
-    for holder_of, name in _STRUCT_SCRUB[kind]:
-        try:
-            holder = record if holder_of is None else holder_of(record)
-        except AttributeError:  # a parent the record does not have
-            continue
-        text = getattr(holder, name, None)
-        if isinstance(text, str):
-            scrubbed = scrubber.scrub(text)
-            if scrubbed != text:
-                setattr(holder, name, scrubbed)
-    return record
 
 
 ID_FIELDS = ("user_id", "annotator_id")

@@ -10,22 +10,33 @@ from __future__ import annotations
 import gc
 import json
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from operator import attrgetter
+from operator import attrgetter, itemgetter
 from pathlib import Path
 from typing import Any
 
+import msgspec
+import numpy as np
 import orjson
+import pyarrow as pa
+import pyarrow.compute as pc
 
-from pipeline.io.partitions import LATENCY_FIELDS, PROVENANCE, PartitionWriter, partition_of
+from pipeline.io.partitions import (
+    LATENCY_FIELDS,
+    OUTCOME_SCHEMA,
+    PROVENANCE,
+    STEP_SCHEMA,
+    PartitionWriter,
+    partition_of,
+    partitions_of,
+)
 from pipeline.io.privacy import (
     Scrubber,
     anonymise,
     drop_fields,
     scrub_record,
-    scrub_struct,
     without_surrogates,
 )
 from pipeline.io.readers import SourceReader
@@ -111,57 +122,74 @@ def _record_id(kind: str, parsed: dict | None, payload: bytes | dict) -> str | N
     return without_surrogates(rid) if isinstance(rid, str) else None
 
 
-_LATENCY_PARTS = attrgetter(*LATENCY_FIELDS)
+# msgspec's encoder: 0.25 us for a slices object where orjson.dumps takes 3 us
+_encode_json = msgspec.json.Encoder().encode
 
 
-def step_row(record: Any, user_id: str) -> tuple[tuple, tuple]:
-    """The columns of one valid interaction.step (decoded as :func:`record_type`, so every
-    number is a float) in ``STEP_SCHEMA`` order, provenance aside; and its shape: (action id,
-    feature count, probability count, vector length), None where absent.
+def _values(name: str, items: Sequence[Any]) -> list[Any]:
+    return list(map(attrgetter(name), items))
+
+
+def step_columns(records: Sequence[Any]) -> dict[str, pa.Array]:
+    """The columns of valid interaction.steps (decoded as :func:`record_type`, so every number
+    is a float) by ``STEP_SCHEMA`` name, before the privacy rules, provenance aside.
 
     ``obs`` is the observation's feature vector: the only input a policy may use; float32
     is the IEEE rounding of the logged number.
     """
-    obs = record.observation
-    action = record.action
-    features = obs.features
-    probs = record.action_probs
-    vector = action.vector
-    row = (
-        record.event_id,
-        record.episode_id,
-        record.step,
-        user_id,
-        record.checkpoint,
-        record.timestamp_ns,
-        action.id,
-        record.terminal,
-        features,
-        vector,
-        obs.text,
-        action.text,
-        record.propensity,
-        probs,
-        *_LATENCY_PARTS(record.latency_ms),
-        orjson.dumps(record.slices),
-    )
-    shape = (
-        action.id,
-        None if features is None else len(features),
-        None if probs is None else len(probs),
-        None if vector is None else len(vector),
-    )
-    return row, shape
+    observations = _values("observation", records)
+    actions = _values("action", records)
+    latency = _values("latency_ms", records)
+    columns = {
+        "event_id": _values("event_id", records),
+        "episode_id": _values("episode_id", records),
+        "step": _values("step", records),
+        "user_id": _values("user_id", records),
+        "checkpoint": _values("checkpoint", records),
+        "timestamp_ns": _values("timestamp_ns", records),
+        "action": _values("id", actions),
+        "terminal": _values("terminal", records),
+        "obs": _values("features", observations),
+        "action_vector": _values("vector", actions),
+        "obs_text": _values("text", observations),
+        "action_text": _values("text", actions),
+        "propensity": _values("propensity", records),
+        "action_probs": _values("action_probs", records),
+        **{f"latency_{name}_ms": _values(name, latency) for name in LATENCY_FIELDS},
+        "slices": list(map(_encode_json, _values("slices", records))),
+    }
+    return {
+        name: pa.array(values, STEP_SCHEMA.field(name).type) for name, values in columns.items()
+    }
 
 
-def outcome_row(record: Any) -> tuple:
-    """The columns of one valid interaction.outcome in ``OUTCOME_SCHEMA`` order."""
-    return record.event_id, record.kind, record.value, record.timestamp_ns
+def outcome_columns(records: Sequence[Any]) -> dict[str, pa.Array]:
+    """The columns of valid interaction.outcomes by ``OUTCOME_SCHEMA`` name, provenance aside."""
+    names = ("event_id", "kind", "value", "timestamp_ns")
+    return {
+        name: pa.array(_values(name, records), OUTCOME_SCHEMA.field(name).type) for name in names
+    }
+
+
+def shape_counts(columns: Mapping[str, pa.Array]) -> Counter[tuple]:
+    """Steps per shape: (action id, feature count, probability count, vector length), None
+    where absent, from :func:`step_columns`."""
+    shapes = pa.table(
+        {
+            "action": columns["action"],
+            "features": pc.list_value_length(columns["obs"]),
+            "probs": pc.list_value_length(columns["action_probs"]),
+            "vector": pc.list_value_length(columns["action_vector"]),
+        }
+    )
+    grouped = shapes.group_by(shapes.column_names, use_threads=False).aggregate([([], "count_all")])
+    keys = zip(*(grouped[name].to_pylist() for name in shapes.column_names), strict=True)
+    return Counter(dict(zip(keys, grouped["count_all"].to_pylist(), strict=True)))
 
 
 def action_space_shape(shape: tuple) -> tuple[tuple[str, int], ...]:
     """The ``(dimension, value)`` pairs of a step's action space, from its shape
-    (:func:`step_row`)."""
+    (:func:`shape_counts`)."""
     action_id, n_features, n_probs, n_vector = shape
     out = [("feature_dim", -1 if n_features is None else n_features)]
     if n_vector is not None:
@@ -174,7 +202,16 @@ def action_space_shape(shape: tuple) -> tuple[tuple[str, int], ...]:
     return tuple(out)
 
 
+# A valid step or outcome waiting for its batch: (record, seq, raw, semantic rules checked).
+Pending = tuple[Any, int, RawRecord, bool]
+COLUMNS = {STEP: step_columns, OUTCOME: outcome_columns}
+
+
 class _Scanner:
+    """Scans one file's records in order. Steps and outcomes are decoded one by one and then
+    handled in batches of ``batch_size``: semantic rules as column checks, privacy rules on
+    columns, each batch split by partition in Arrow. Pairs and prompts go row by row."""
+
     def __init__(self, src: int, settings: ScanSettings) -> None:
         self.src = src
         self.settings = settings
@@ -200,7 +237,8 @@ class _Scanner:
         self.fast = {kind: record_type(kind).decode for kind in fast_kinds}
         self.max_chars = settings.max_field_chars
         self.seq = 0
-        self.shapes: Counter[tuple] = Counter()  # steps per shape (step_row)
+        self.pending: dict[str, list[Pending]] = {STEP: [], OUTCOME: []}
+        self.shapes: Counter[tuple] = Counter()  # steps per shape (shape_counts)
         self._anonymised: dict[str, str] = {}
 
     def _anonymise(self, value: str) -> str:
@@ -223,6 +261,7 @@ class _Scanner:
         position: str,
         raw: bytes | None,
         record_id: str | None,
+        seq: int,
     ) -> None:
         result.quarantined[(kind, reason)] += 1
         row = {
@@ -234,7 +273,7 @@ class _Scanner:
             "record_id": record_id,
             "raw": raw,
             "src": self.src,
-            "seq": self.seq,
+            "seq": seq,
         }
         self.out.append("quarantine", 0, row)
         if kind == "interaction.step" and record_id is not None:
@@ -242,59 +281,54 @@ class _Scanner:
             self.out.append("rejected", part, {"event_id": record_id})
 
     def record(self, result: ScanResult, raw: RawRecord) -> None:
-        """Validate one record and spill it as a row, or quarantine it; any exception the
-        record provokes quarantines that record alone (``record_error``)."""
+        """Validate one record and queue it for its batch (or spill its row), or quarantine
+        it; any exception the record provokes quarantines that record alone
+        (``record_error``)."""
         kind = raw.kind or "unknown"
         result.read[kind] += 1
         self.seq += 1
+        pending = self.pending.get(kind)
         try:
             record = self._decoded(raw)
-            if record is None:
-                record = self._validated(result, raw)
-            if record is not None:
-                self._spill(result, raw, record)
+            checked = record is None
+            if checked:
+                record = self._validated(result, raw, self.seq)
+                if record is None:
+                    return
+            if pending is None:
+                self._spill_row(raw, record)
+                return
+            pending.append((record, self.seq, raw, checked))
         except (OSError, MemoryError):
             raise  # the machine's trouble (disk, memory), not this record's
         except Exception as exc:
-            self._reject(
-                result, raw, RECORD_ERROR, f"record could not be processed: {exc!r:.300}", None
-            )
+            self._failed(result, raw, self.seq, exc)
+            return
+        if len(pending) >= self.settings.batch_size:
+            self.spill(result, kind)
+
+    def _failed(self, result: ScanResult, raw: RawRecord, seq: int, exc: Exception) -> None:
+        message = f"record could not be processed: {exc!r:.300}"
+        self._reject(result, raw, RECORD_ERROR, message, None, seq)
 
     def _decoded(self, raw: RawRecord) -> Any | None:
-        """The fast path: a JSON step or outcome decoded and checked in one typed decode plus
-        its semantic rules. None sends the record down the precise path, which alone
-        rejects, so the fast path only has to be never more lenient than it."""
+        """The fast path: a JSON step or outcome decoded and structurally checked in one typed
+        decode (its semantic rules follow as column checks). None sends the record down the
+        precise path, which alone rejects, so the fast path only has to be never more lenient
+        than it."""
         decode = self.fast.get(raw.kind)
         payload = raw.payload
         if decode is None or type(payload) is not bytes or len(payload) > self.max_chars:
             return None
-        record = decode(payload)
-        if record is None:
-            return None
-        validator = self.validators[raw.kind]
-        try:
-            if raw.kind == STEP:
-                action = record.action
-                validator.check_step(
-                    action.id,
-                    action.vector is not None,
-                    record.propensity,
-                    record.action_probs,
-                    record.timestamp_ns,
-                )
-            else:
-                validator.check_outcome(record.value, record.timestamp_ns)
-        except Rejection:
-            return None
-        return record
+        return decode(payload)
 
-    def _validated(self, result: ScanResult, raw: RawRecord) -> Any | None:
+    def _validated(self, result: ScanResult, raw: RawRecord, seq: int) -> Any | None:
         """The precise path: the record parsed and validated, or None once quarantined.
 
         Steps (after ``drop_fields``) and outcomes come back as the fast path's types."""
         if raw.kind is None:
             message = f"topic {raw.topic!r} maps to no record kind (see [ingest].topics)"
-            self._reject(result, raw, UNKNOWN_TOPIC, message, None)
+            self._reject(result, raw, UNKNOWN_TOPIC, message, None, seq)
             return None
         parsed: dict | None = None
         json_bytes = type(raw.payload) is bytes
@@ -306,7 +340,7 @@ class _Scanner:
                 size_bytes=len(raw.payload) if json_bytes else None,
             )
         except Rejection as rej:
-            self._reject(result, raw, rej.code, rej.message, parsed)
+            self._reject(result, raw, rej.code, rej.message, parsed, seq)
             return None
         if raw.kind == STEP and self.settings.drop_fields:
             parsed = drop_fields(parsed, self.settings.drop_fields)
@@ -315,7 +349,13 @@ class _Scanner:
         return parsed
 
     def _reject(
-        self, result: ScanResult, raw: RawRecord, code: str, message: str, parsed: dict | None
+        self,
+        result: ScanResult,
+        raw: RawRecord,
+        code: str,
+        message: str,
+        parsed: dict | None,
+        seq: int,
     ) -> None:
         kind = raw.kind or "unknown"
         try:
@@ -331,38 +371,137 @@ class _Scanner:
             position=raw.position,
             raw=_raw_bytes(raw.payload),
             record_id=record_id,
+            seq=seq,
         )
 
-    def _spill(self, result: ScanResult, raw: RawRecord, record: Any) -> None:
-        """Apply the privacy rules to a valid record and append its row to its partition."""
-        kind = raw.kind
-        provenance = (self.src, self.seq, raw.position, _raw_bytes(raw.payload))
+    def spill(self, result: ScanResult, kind: str) -> None:
+        """Write the pending steps or outcomes as one batch."""
+        rows, self.pending[kind] = self.pending[kind], []
+        if rows:
+            self._spill_rows(result, kind, rows)
+
+    def _spill_rows(self, result: ScanResult, kind: str, rows: list[Pending]) -> None:
+        """Check, privatise and write ``rows``. Where building the batch raises, its halves
+        are tried apart, down to the one record that provokes it (``record_error``)."""
+        records = list(map(itemgetter(0), rows))
+        try:
+            columns = COLUMNS[kind](records)
+        except (OSError, MemoryError):
+            raise
+        except Exception as exc:
+            self._split(result, kind, rows, exc)
+            return
+        kept = self._rules_kept(result, kind, rows, columns)
+        if kept is not None:
+            rows = [(rows[i][0], rows[i][1], rows[i][2], True) for i in kept]
+            records = list(map(itemgetter(0), rows))
+        try:
+            if kept is not None:
+                taken = pa.array(kept, pa.int64())
+                columns = {name: column.take(taken) for name, column in columns.items()}
+            found = self._private(kind, columns)
+            batch = self._batch(kind, rows, columns)
+            partitions = partitions_of(columns["event_id"].to_pylist(), self.out.n)
+        except (OSError, MemoryError):
+            raise
+        except Exception as exc:
+            self._split(result, kind, [(r, s, raw, True) for r, s, raw, _ in rows], exc)
+            return
+        if found:
+            self.scrubber.counts.update(found)
         if kind == STEP:
-            if self.scrubber is not None:
-                record = scrub_struct(kind, record, self.scrubber)
-            user_id = record.user_id
-            if self.settings.anonymise_key is not None:
-                user_id = self._anonymise(user_id)
-            row, shape = step_row(record, user_id)
-            self.out.append_values("steps", self._partition(record.event_id), row + provenance)
-            self.shapes[shape] += 1
-            result.slice_keys.update(record.slices)
+            self.shapes.update(shape_counts(columns))
+            result.slice_keys.update(*_values("slices", records))
+        self.out.append_partitioned(KIND_TABLE[kind], partitions, batch)
+
+    def _split(self, result: ScanResult, kind: str, rows: list[Pending], exc: Exception) -> None:
+        if len(rows) == 1:
+            _record, seq, raw, _checked = rows[0]
+            self._failed(result, raw, seq, exc)
             return
-        if kind == OUTCOME:
-            row = outcome_row(record)
-            self.out.append_values("outcomes", self._partition(record.event_id), row + provenance)
-            return
+        half = len(rows) // 2
+        self._spill_rows(result, kind, rows[:half])
+        self._spill_rows(result, kind, rows[half:])
+
+    def _rules_kept(
+        self, result: ScanResult, kind: str, rows: list[Pending], columns: dict[str, pa.Array]
+    ) -> list[int] | None:
+        """The semantic rules as column checks; each suspect not yet checked goes down the
+        precise path, which quarantines it or not. The rows kept, or None for all of them."""
+        validator = self.validators[kind]
+        try:
+            if kind == STEP:
+                suspects = validator.step_suspects(
+                    columns["action"],
+                    columns["action_vector"],
+                    columns["propensity"],
+                    columns["action_probs"],
+                    columns["timestamp_ns"],
+                )
+            else:
+                suspects = validator.outcome_suspects(columns["value"], columns["timestamp_ns"])
+        except Exception:  # a check that cannot run suspects every row
+            suspects = np.ones(len(rows), dtype=bool)
+        refused = set()
+        for i in np.flatnonzero(suspects).tolist():
+            _record, seq, raw, checked = rows[i]
+            if checked:
+                continue
+            try:
+                if self._validated(result, raw, seq) is None:
+                    refused.add(i)
+            except (OSError, MemoryError):
+                raise
+            except Exception as exc:
+                self._failed(result, raw, seq, exc)
+                refused.add(i)
+        if not refused:
+            return None
+        return [i for i in range(len(rows)) if i not in refused]
+
+    def _private(self, kind: str, columns: dict[str, pa.Array]) -> Counter[str]:
+        """Apply the privacy rules to a batch's columns in place: ids anonymised, free text
+        scrubbed; the scrubbed matches per pattern."""
+        found: Counter[str] = Counter()
+        if kind != STEP:
+            return found
+        if self.settings.anonymise_key is not None:
+            ids = columns["user_id"]
+            unique = pc.unique(ids)
+            pseudonyms = pa.array(list(map(self._anonymise, unique.to_pylist())), pa.string())
+            columns["user_id"] = pseudonyms.take(pc.index_in(ids, value_set=unique))
+        if self.scrubber is not None:
+            for name in ("obs_text", "action_text"):
+                columns[name], matches = self.scrubber.scrub_array(columns[name])
+                found.update(matches)
+        return found
+
+    def _batch(
+        self, kind: str, rows: list[Pending], columns: dict[str, pa.Array]
+    ) -> pa.RecordBatch:
+        raws = list(map(itemgetter(2), rows))
+        provenance = {
+            "src": pa.array(np.full(len(rows), self.src, dtype=np.int32)),
+            "seq": pa.array(list(map(itemgetter(1), rows)), pa.int64()),
+            "position": pa.array(_values("position", raws), pa.string()),
+            "raw": pa.array([_raw_bytes(raw.payload) for raw in raws], pa.binary()),
+        }
+        schema = STEP_SCHEMA if kind == STEP else OUTCOME_SCHEMA
+        arrays = {**columns, **provenance}
+        return pa.RecordBatch.from_arrays([arrays[name] for name in schema.names], schema=schema)
+
+    def _spill_row(self, raw: RawRecord, record: dict[str, Any]) -> None:
+        """Apply the privacy rules to a valid pair or prompt and append its row."""
+        kind = raw.kind
         if self.scrubber is not None:
             record = scrub_record(kind, record, self.scrubber)
         row = dict(record)
         if kind == PAIR and self.settings.anonymise_key is not None:
             row["annotator_id"] = self._anonymise(row["annotator_id"])
+        provenance = (self.src, self.seq, raw.position, _raw_bytes(raw.payload))
         row.update(zip(PROVENANCE_NAMES, provenance, strict=True))
         key = row[ID_FIELD[kind]]
-        self.out.append(KIND_TABLE[kind], self._partition(key), row)
-
-    def _partition(self, key: str) -> int:
-        return partition_of(key, self.settings.n_partitions)
+        self.out.append(KIND_TABLE[kind], partition_of(key, self.settings.n_partitions), row)
 
     def issue(self, result: ScanResult, issue: SourceIssue) -> None:
         self.seq += 1
@@ -375,7 +514,14 @@ class _Scanner:
             position=issue.position,
             raw=issue.raw,
             record_id=None,
+            seq=self.seq,
         )
+
+    def close(self, result: ScanResult) -> None:
+        """Write what is pending and close the partition files."""
+        for kind in self.pending:
+            self.spill(result, kind)
+        self.out.close()
 
 
 @contextmanager
@@ -405,7 +551,7 @@ def scan_source(src: int, path: str, source_name: str, settings: ScanSettings) -
                 scanner.issue(result, item)
             else:
                 scanner.record(result, item)
-    scanner.out.close()
+    scanner.close(result)
     for shape, steps in scanner.shapes.items():
         for dimension in action_space_shape(shape):
             result.dims[dimension] += steps

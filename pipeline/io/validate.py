@@ -27,7 +27,9 @@ from functools import cache
 from typing import Any
 
 import fastjsonschema
+import numpy as np
 import orjson
+import pyarrow as pa
 
 from pipeline.io.schema_structs import RecordType, conformance_check
 from pipeline.schemas import load_schema
@@ -500,6 +502,51 @@ class RecordValidator:
         """The semantic rules of an interaction.outcome whose structure is valid."""
         _check_finite("value", value)
         self.check_timestamp(timestamp_ns)
+
+    def timestamp_suspects(self, timestamp_ns: pa.Array) -> np.ndarray:
+        """Rows of a batch that :meth:`check_timestamp` refuses (a null is not logged)."""
+        ts = timestamp_ns.fill_null(self.timestamp_min_ns).to_numpy()
+        return (ts < self.timestamp_min_ns) | (ts > self.timestamp_max_ns)
+
+    def step_suspects(
+        self,
+        action_id: pa.Array,
+        action_vector: pa.Array,
+        propensity: pa.Array,
+        probs: pa.ListArray,
+        timestamp_ns: pa.Array,
+    ) -> np.ndarray:
+        """The rows of a batch of schema-conformant steps (columns as ``STEP_SCHEMA``) that
+        :meth:`check_step` might refuse: every row it refuses, and perhaps a few it accepts
+        (a sum taken in another order: rows within 1e-12 of a tolerance). The caller checks
+        each suspect with :meth:`check_step`, which alone refuses and says why. Bounds the
+        schema sets (a probability in [0, 1], a positive propensity) are not checked again."""
+        discrete = action_id.is_valid().to_numpy(zero_copy_only=False)
+        suspect = ~discrete & action_vector.is_null().to_numpy(zero_copy_only=False)
+        aid = action_id.fill_null(0).to_numpy()
+        has_p = propensity.is_valid().to_numpy(zero_copy_only=False)
+        p = propensity.fill_null(1.0).to_numpy()
+        suspect |= discrete & (p > 1)  # a discrete action's probability
+        suspect |= self.timestamp_suspects(timestamp_ns)
+        has_probs = probs.is_valid().to_numpy(zero_copy_only=False)
+        if not has_probs.any():
+            return suspect
+        n = len(probs)
+        offsets = probs.offsets.to_numpy()
+        values = probs.values.to_numpy()
+        length = np.diff(offsets)
+        total = np.bincount(np.repeat(np.arange(n), length), weights=values, minlength=n)
+        off_sum = np.abs(total - 1.0) > PROBS_SUM_TOLERANCE - 1e-12
+        beyond = discrete & (aid >= length)
+        picked = discrete & ~beyond & has_p
+        at = np.where(picked, offsets[:-1] + aid, 0)
+        expected = values[at]
+        differs = picked & (np.abs(p - expected) > PROPENSITY_TOLERANCE - 1e-12)
+        return suspect | (has_probs & (off_sum | beyond | differs))
+
+    def outcome_suspects(self, value: pa.Array, timestamp_ns: pa.Array) -> np.ndarray:
+        """The rows of a batch of conformant outcomes that :meth:`check_outcome` refuses."""
+        return ~np.isfinite(value.to_numpy()) | self.timestamp_suspects(timestamp_ns)
 
     def _check_step(self, record: dict[str, Any]) -> None:
         action = record["action"]
