@@ -262,10 +262,14 @@ def test_every_format_gives_identical_datasets(clean, tmp_path, fmt):
 
 
 def test_two_ingests_are_identical_and_workers_do_not_matter(clean, tmp_path):
+    """Nor do the partition count and batch size (100 rows: many batches, each split over
+    the partitions)."""
     log_dir, _, manifest, out = clean
     again, out2 = ingest(log_dir, tmp_path / "a")
     assert again == manifest
-    parallel, out3 = ingest(log_dir, tmp_path / "b", workers=2, partition_bytes=1 << 20)
+    parallel, out3 = ingest(
+        log_dir, tmp_path / "b", workers=2, partition_bytes=1 << 20, batch_size=100
+    )
     for name in ("transitions", "preferences", "prompts", "quarantine"):
         assert parallel["datasets"][name] == manifest["datasets"][name]
     for f in sorted((out / "transitions").rglob("*.arrow")):

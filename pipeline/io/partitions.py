@@ -161,6 +161,8 @@ class PartitionWriter:
         self.batch_size = batch_size
         self.buffers: dict[tuple[str, int], RowBuffer] = {}
         self.writers: dict[tuple[str, int], ipc.RecordBatchFileWriter] = {}
+        # per table, batches of rows with each row's partition (append_partitioned)
+        self.batches: dict[str, list[tuple[pa.RecordBatch, np.ndarray]]] = {}
         self.buffered = 0
 
     def path(self, table: str, partition: int) -> Path:
@@ -192,6 +194,9 @@ class PartitionWriter:
         """Write every non-empty buffer as one batch."""
         for key in self.buffers:
             self._flush(key)
+        batches, self.batches = self.batches, {}
+        for table, held in batches.items():
+            self._flush_partitioned(table, held)
         self.buffered = 0
 
     def append_batch(self, table: str, partition: int, batch: pa.RecordBatch) -> None:
@@ -199,19 +204,26 @@ class PartitionWriter:
         self._writer((table, partition), batch.schema).write_batch(batch)
 
     def append_partitioned(self, table: str, partitions: np.ndarray, batch: pa.RecordBatch) -> None:
-        """Write each row of ``batch`` to its partition (``partitions``, one per row), rows
-        of a partition in their order in the batch."""
-        if not batch.num_rows:
-            return
+        """Append each row of ``batch`` to its partition (``partitions``, one per row); it is
+        written with the buffered rows, rows of a partition in their order of appending."""
+        if batch.num_rows:
+            self.batches.setdefault(table, []).append((batch, partitions))
+            self.buffered += batch.num_rows
+            if self.buffered >= self.batch_size:
+                self.flush()
+
+    def _flush_partitioned(self, table: str, held: list[tuple[pa.RecordBatch, np.ndarray]]) -> None:
+        """One batch per partition from the batches held for ``table``."""
+        combined = pa.Table.from_batches([batch for batch, _ in held]).combine_chunks()
+        partitions = np.concatenate([partitions for _, partitions in held])
         counts = np.bincount(partitions, minlength=self.n)
-        if np.count_nonzero(counts) == 1:
-            self.append_batch(table, int(partitions[0]), batch)
-            return
-        grouped = batch.take(pa.array(np.argsort(partitions, kind="stable")))
+        if np.count_nonzero(counts) > 1:
+            combined = combined.take(pa.array(np.argsort(partitions, kind="stable")))
         start = 0
-        for partition in np.flatnonzero(counts):
+        for partition in np.flatnonzero(counts).tolist():
             rows = int(counts[partition])
-            self.append_batch(table, int(partition), grouped.slice(start, rows))
+            for batch in combined.slice(start, rows).to_batches():
+                self.append_batch(table, partition, batch)
             start += rows
 
     def _writer(self, key: tuple[str, int], schema: pa.Schema) -> ipc.RecordBatchFileWriter:
