@@ -213,7 +213,7 @@ COLUMNS = {STEP: step_columns, OUTCOME: outcome_columns}
 
 class _Scanner:
     """Scans one file's records in order. Steps and outcomes are decoded one by one and then
-    handled in batches of ``batch_size``: semantic rules as column checks, privacy rules on
+    handled ``CHECK_BATCH_ROWS`` at a time: semantic rules as column checks, privacy rules on
     columns, each batch split by partition in Arrow. Pairs and prompts go row by row."""
 
     def __init__(self, src: int, settings: ScanSettings) -> None:
@@ -407,6 +407,7 @@ class _Scanner:
             found = self._private(kind, columns)
             batch = self._batch(kind, rows, columns)
             partitions = partitions_of(columns["event_id"].to_pylist(), self.out.n)
+            shapes = shape_counts(columns) if kind == STEP else None
         except (OSError, MemoryError):
             raise
         except Exception as exc:
@@ -414,8 +415,8 @@ class _Scanner:
             return
         if found:
             self.scrubber.counts.update(found)
-        if kind == STEP:
-            self.shapes.update(shape_counts(columns))
+        if shapes is not None:
+            self.shapes.update(shapes)
             result.slice_keys.update(*_values("slices", records))
         self.out.append_partitioned(KIND_TABLE[kind], partitions, batch)
 
