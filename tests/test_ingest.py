@@ -276,6 +276,36 @@ def test_two_ingests_are_identical_and_workers_do_not_matter(clean, tmp_path):
         assert f.read_bytes() == (out2 / f.relative_to(out)).read_bytes()
 
 
+def test_batches_bounded_by_bytes_give_the_same_datasets(clean, tmp_path, monkeypatch):
+    """Long payloads make batches of fewer rows: the scan checks at most CHECK_BATCH_BYTES of
+    payloads at a time and a partition writer holds at most FLUSH_BYTES (an Arrow binary
+    column holds at most 2 GiB). With bounds of a few steps, the same datasets."""
+    from pipeline.io import partitions, scan
+
+    log_dir, _, manifest, out = clean
+    monkeypatch.setattr(scan, "CHECK_BATCH_BYTES", 5_000)
+    monkeypatch.setattr(partitions, "FLUSH_BYTES", 50_000)
+    checked, flushed = [], []
+    spill_rows = scan._Scanner._spill_rows
+    flush_partitioned = partitions.PartitionWriter._flush_partitioned
+
+    def counted_spill(self, result, kind, rows):
+        checked.append(len(rows))
+        return spill_rows(self, result, kind, rows)
+
+    def counted_flush(self, table, held):
+        flushed.append(sum(batch.num_rows for batch, _ in held))
+        return flush_partitioned(self, table, held)
+
+    monkeypatch.setattr(scan._Scanner, "_spill_rows", counted_spill)
+    monkeypatch.setattr(partitions.PartitionWriter, "_flush_partitioned", counted_flush)
+    bounded, _ = ingest(log_dir, tmp_path)
+    assert bounded["datasets"] == manifest["datasets"]
+    assert bounded["totals"] == manifest["totals"]
+    assert 1 < max(checked) <= 60 and len(checked) > 100  # outcomes are ~150 bytes
+    assert len(flushed) > 20 and max(flushed) < IngestConfig().batch_size
+
+
 def test_adding_a_file_changes_only_what_it_should(clean, tmp_path):
     log_dir, _, _, out = clean
     extra = tmp_path / "extra"

@@ -17,7 +17,12 @@ from mcap.reader import make_reader
 
 from pipeline.config import FaultsConfig, RewardSpec, SimulateConfig
 from pipeline.io import validate as validate_module
-from pipeline.io.schema_structs import Untranslatable, conformance_check, schema_type
+from pipeline.io.schema_structs import (
+    RecordType,
+    Untranslatable,
+    conformance_check,
+    schema_type,
+)
 from pipeline.io.validate import (
     ACTION_PROBS_INVALID,
     INVALID_JSON,
@@ -384,6 +389,27 @@ def test_an_untranslatable_schema_confirms_nothing():
     labels = {"type": "object", "additionalProperties": {"type": "string"}}
     assert conformance_check(labels)({"a": "x"})
     assert not conformance_check({**labels, "required": ["a"]})({"a": "x"})
+
+
+def test_property_counts_are_checked_only_where_they_can_be_counted():
+    """A Struct drops properties it does not declare, so it cannot count them: bounds on an
+    object with declared properties translate only when no other property is allowed
+    (counting a Struct's fields, maxProperties would let an undeclared property through).
+    An object without declared properties is a map, whose keys are counted."""
+    counted = {"type": "object", "properties": {"a": {"type": "integer"}}, "maxProperties": 1}
+    with pytest.raises(Untranslatable):
+        schema_type(counted)
+    assert not conformance_check(counted)({"a": 1})  # not confirmed: the precise path decides
+    closed = {**counted, "additionalProperties": False, "minProperties": 1}
+    assert conformance_check(closed)({"a": 1})
+    assert not conformance_check(closed)({})
+    assert RecordType.of(closed).decode(b'{"a": 1}') is not None
+    assert RecordType.of(closed).decode(b"{}") is None
+    assert RecordType.of(closed).decode(b'{"a": 1, "b": 2}') is None
+    free = {"type": "object", "maxProperties": 1}
+    assert conformance_check(free)({"b": [1]})
+    assert not conformance_check(free)({"a": 1, "b": 2})
+    assert RecordType.of(free).decode(b'{"a": 1, "b": 2}') is None
 
 
 def test_parse_problems_come_first():

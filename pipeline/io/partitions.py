@@ -147,11 +147,17 @@ class RowBuffer:
         return pa.RecordBatch.from_arrays(arrays, schema=self.schema)
 
 
+# Bytes of ready batches a writer holds at most: long texts make rows of any size, and one
+# Arrow binary or string column holds at most 2 GiB.
+FLUSH_BYTES = 256 << 20
+
+
 class PartitionWriter:
     """Append-only Arrow IPC files ``<dir>/p<k>/<table>-<tag>.arrow``.
 
-    Buffers are flushed when the rows held across *all* partitions reach ``batch_size``, so
-    memory is bounded by the batch size whatever the number of partitions.
+    Buffers are flushed when the rows held across *all* partitions reach ``batch_size`` (or
+    the batches held reach ``FLUSH_BYTES``), so memory is bounded whatever the number of
+    partitions.
     """
 
     def __init__(self, root: Path, n_partitions: int, tag: str, batch_size: int) -> None:
@@ -163,7 +169,7 @@ class PartitionWriter:
         self.writers: dict[tuple[str, int], ipc.RecordBatchFileWriter] = {}
         # per table, batches of rows with each row's partition (append_partitioned)
         self.batches: dict[str, list[tuple[pa.RecordBatch, np.ndarray]]] = {}
-        self.buffered = 0
+        self.buffered = self.buffered_bytes = 0
 
     def path(self, table: str, partition: int) -> Path:
         return self.root / f"p{partition:05d}" / f"{table}-{self.tag}.arrow"
@@ -197,7 +203,7 @@ class PartitionWriter:
         batches, self.batches = self.batches, {}
         for table, held in batches.items():
             self._flush_partitioned(table, held)
-        self.buffered = 0
+        self.buffered = self.buffered_bytes = 0
 
     def append_batch(self, table: str, partition: int, batch: pa.RecordBatch) -> None:
         """Write a ready batch (any schema, fixed per table) straight to the partition file."""
@@ -209,7 +215,8 @@ class PartitionWriter:
         if batch.num_rows:
             self.batches.setdefault(table, []).append((batch, partitions))
             self.buffered += batch.num_rows
-            if self.buffered >= self.batch_size:
+            self.buffered_bytes += batch.nbytes
+            if self.buffered >= self.batch_size or self.buffered_bytes >= FLUSH_BYTES:
                 self.flush()
 
     def _flush_partitioned(self, table: str, held: list[tuple[pa.RecordBatch, np.ndarray]]) -> None:

@@ -206,8 +206,10 @@ def action_space_shape(shape: tuple) -> tuple[tuple[str, int], ...]:
 Pending = tuple[Any, int, RawRecord, bool]
 # Records decoded and checked together: few enough to stay in the CPU's caches (2,048 steps
 # took 7.8 us each to decode, check and make columns of; 20,000 at once took 11.4 us each).
-# The partition writer still writes batch_size rows at a time.
+# The partition writer still writes batch_size rows at a time. Long payloads make a batch
+# of fewer rows (CHECK_BATCH_BYTES), far below Arrow's 2 GiB per binary column.
 CHECK_BATCH_ROWS = 2048
+CHECK_BATCH_BYTES = 64 << 20
 COLUMNS = {STEP: step_columns, OUTCOME: outcome_columns}
 
 
@@ -243,6 +245,7 @@ class _Scanner:
         self.check_rows = min(CHECK_BATCH_ROWS, settings.batch_size)
         self.seq = 0
         self.pending: dict[str, list[Pending]] = {STEP: [], OUTCOME: []}
+        self.pending_bytes = dict.fromkeys(self.pending, 0)  # of the JSON payloads pending
         self.shapes: Counter[tuple] = Counter()  # steps per shape (shape_counts)
         self._anonymised: dict[str, str] = {}
 
@@ -309,7 +312,9 @@ class _Scanner:
         except Exception as exc:
             self._failed(result, raw, self.seq, exc)
             return
-        if len(pending) >= self.check_rows:
+        if type(raw.payload) is bytes:
+            self.pending_bytes[kind] += len(raw.payload)
+        if len(pending) >= self.check_rows or self.pending_bytes[kind] >= CHECK_BATCH_BYTES:
             self.spill(result, kind)
 
     def _failed(self, result: ScanResult, raw: RawRecord, seq: int, exc: Exception) -> None:
@@ -382,6 +387,7 @@ class _Scanner:
     def spill(self, result: ScanResult, kind: str) -> None:
         """Write the pending steps or outcomes as one batch."""
         rows, self.pending[kind] = self.pending[kind], []
+        self.pending_bytes[kind] = 0
         if rows:
             self._spill_rows(result, kind, rows)
 

@@ -77,16 +77,19 @@ def _allow(schema: Mapping[str, Any], *keywords: str) -> None:
 
 def _object_type(schema: Mapping[str, Any], path: tuple[str, ...], bounds: PropertyBounds) -> Any:
     _allow(schema, "properties", "required", "additionalProperties", *_PROPERTIES)
+    properties = schema.get("properties", {})
+    extra = schema.get("additionalProperties", True)
     if any(key in schema for key in _PROPERTIES):
         if "*" in path:
             raise Untranslatable(f"property-count bounds inside an array or map at {path}")
+        if properties and extra is not False:
+            # a Struct drops the properties it does not declare, so it cannot count them
+            raise Untranslatable(f"property-count bounds with additionalProperties at {path}")
         bounds.append(
             (path, schema.get("minProperties", 0), schema.get("maxProperties", float("inf")))
         )
-    properties = schema.get("properties", {})
-    extra = schema.get("additionalProperties", True)
-    if not properties and isinstance(extra, dict) and not schema.get("required"):
-        return dict[str, schema_type(extra, (*path, "*"), bounds)]
+    if not properties and extra is not False and not schema.get("required"):
+        return dict[str, Any if extra is True else schema_type(extra, (*path, "*"), bounds)]
     if not isinstance(extra, bool):
         raise Untranslatable(f"additionalProperties with properties at {path}")
     required = set(schema.get("required", ()))
@@ -142,19 +145,6 @@ def schema_type(
         items = schema_type(schema["items"], (*path, "*"), bounds) if "items" in schema else Any
         return _meta(schema, _ITEMS, list[items])
     raise Untranslatable(f"type {kind!r} at {path}")
-
-
-def _within(record: Mapping[str, Any], bounds: PropertyBounds) -> bool:
-    for path, low, high in bounds:
-        node: Any = record
-        for key in path:
-            node = node.get(key)
-            if node is None:
-                break
-        else:
-            if not low <= len(node) <= high:
-                return False
-    return True
 
 
 def _properties(node: Any) -> int:
@@ -215,6 +205,18 @@ class RecordType:
             record = self.decoder.decode(payload)
         except (msgspec.ValidationError, msgspec.DecodeError):
             return None
+        return record if self._counted(record) else None
+
+    def accepts(self, record: Any) -> bool:
+        """Whether an already decoded record conforms (see :func:`conformance_check`)."""
+        try:
+            converted = msgspec.convert(record, self.type)
+        except msgspec.ValidationError:
+            return False
+        return self._counted(converted)
+
+    def _counted(self, record: Any) -> bool:
+        """The property-count bounds, on a record of these types."""
         for node_of, low, high, empty in self._checks:
             try:
                 node = node_of(record)
@@ -224,10 +226,10 @@ class RecordType:
                 continue
             if empty is not None:  # "at least one property" of a Struct: one C comparison
                 if node == empty:
-                    return None
+                    return False
             elif not low <= _properties(node) <= high:
-                return None
-        return record
+                return False
+        return True
 
     def convert(self, record: Mapping[str, Any]) -> Any:
         """A record the precise validator accepted, as these types (an integral float in an
@@ -242,18 +244,7 @@ def conformance_check(schema: Mapping[str, Any]) -> Callable[[Any], bool]:
     ``record`` must be decoded JSON (dicts, lists, strings, numbers, bools, None): msgspec
     takes any object with ``__getitem__`` (a numpy scalar, say) for a mapping.
     """
-    bounds: PropertyBounds = []
     try:
-        record_type = schema_type(schema, (), bounds)
-        msgspec.inspect.type_info(record_type)
+        return RecordType.of(schema).accepts
     except (Untranslatable, TypeError):
         return lambda record: False
-
-    def check(record: Any) -> bool:
-        try:
-            msgspec.convert(record, record_type)
-        except msgspec.ValidationError:
-            return False
-        return _within(record, bounds)
-
-    return check
