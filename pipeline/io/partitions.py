@@ -147,8 +147,8 @@ class RowBuffer:
         return pa.RecordBatch.from_arrays(arrays, schema=self.schema)
 
 
-# Bytes of ready batches a writer holds at most: long texts make rows of any size, and one
-# Arrow binary or string column holds at most 2 GiB.
+# Bytes a writer holds at most (of batches, and of payloads in rows): long texts make rows
+# of any size, and one Arrow binary or string column holds at most 2 GiB.
 FLUSH_BYTES = 256 << 20
 
 
@@ -181,20 +181,17 @@ class PartitionWriter:
             buf = self.buffers[key] = RowBuffer(SCHEMAS[table])
         return buf
 
-    def _appended(self) -> None:
-        self.buffered += 1
-        if self.buffered >= self.batch_size:
+    def _appended(self, rows: int, nbytes: int) -> None:
+        self.buffered += rows
+        self.buffered_bytes += nbytes
+        if self.buffered >= self.batch_size or self.buffered_bytes >= FLUSH_BYTES:
             self.flush()
 
-    def append(self, table: str, partition: int, row: dict) -> None:
-        """Append a row by column name (a missing column is null)."""
+    def append(self, table: str, partition: int, row: dict, nbytes: int = 0) -> None:
+        """Append a row by column name (a missing column is null); ``nbytes``: its size, where
+        it may be large (a payload)."""
         self._buffer(table, partition).append(row)
-        self._appended()
-
-    def append_values(self, table: str, partition: int, values: tuple) -> None:
-        """Append a row given as a tuple of every column's value in schema order."""
-        self._buffer(table, partition).held.append(values)
-        self._appended()
+        self._appended(1, nbytes)
 
     def flush(self) -> None:
         """Write every non-empty buffer as one batch."""
@@ -214,10 +211,7 @@ class PartitionWriter:
         written with the buffered rows, rows of a partition in their order of appending."""
         if batch.num_rows:
             self.batches.setdefault(table, []).append((batch, partitions))
-            self.buffered += batch.num_rows
-            self.buffered_bytes += batch.nbytes
-            if self.buffered >= self.batch_size or self.buffered_bytes >= FLUSH_BYTES:
-                self.flush()
+            self._appended(batch.num_rows, batch.nbytes)
 
     def _flush_partitioned(self, table: str, held: list[tuple[pa.RecordBatch, np.ndarray]]) -> None:
         """One batch per partition from the batches held for ``table``."""

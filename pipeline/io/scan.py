@@ -283,7 +283,7 @@ class _Scanner:
             "src": self.src,
             "seq": seq,
         }
-        self.out.append("quarantine", 0, row)
+        self.out.append("quarantine", 0, row, len(raw or b""))
         if kind == "interaction.step" and record_id is not None:
             part = partition_of(record_id, self.settings.n_partitions)
             self.out.append("rejected", part, {"event_id": record_id})
@@ -513,7 +513,8 @@ class _Scanner:
         provenance = (self.src, self.seq, raw.position, _raw_bytes(raw.payload))
         row.update(zip(PROVENANCE_NAMES, provenance, strict=True))
         key = row[ID_FIELD[kind]]
-        self.out.append(KIND_TABLE[kind], partition_of(key, self.settings.n_partitions), row)
+        part = partition_of(key, self.settings.n_partitions)
+        self.out.append(KIND_TABLE[kind], part, row, len(row["raw"]))
 
     def issue(self, result: ScanResult, issue: SourceIssue) -> None:
         self.seq += 1
