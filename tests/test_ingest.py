@@ -278,23 +278,16 @@ def test_two_ingests_are_identical_and_workers_do_not_matter(clean, tmp_path):
 
 def test_batches_bounded_by_bytes_give_the_same_datasets(clean, tmp_path, monkeypatch):
     """Long payloads make batches of fewer rows: the scan checks at most CHECK_BATCH_BYTES of
-    payloads at a time and a partition writer holds at most FLUSH_BYTES, of batches or of
-    rows' payloads (an Arrow binary column holds at most 2 GiB). With bounds of a few
-    records, the same datasets."""
+    payloads at a time and a partition writer holds at most FLUSH_BYTES (an Arrow binary
+    column holds at most 2 GiB). With bounds of a few records, the same datasets."""
     from pipeline.io import partitions, scan
 
     log_dir, _, manifest, out = clean
     monkeypatch.setattr(scan, "CHECK_BATCH_BYTES", 5_000)
     monkeypatch.setattr(partitions, "FLUSH_BYTES", 50_000)
-    checked, flushed, rows_flushed = [], [], []
+    checked, flushed = [], []
     spill_rows = scan._Scanner._spill_rows
     flush_partitioned = partitions.PartitionWriter._flush_partitioned
-    flush_rows = partitions.PartitionWriter._flush
-
-    def counted_rows(self, key):
-        if key[0] == "pairs":
-            rows_flushed.append(self.buffers[key].rows)
-        return flush_rows(self, key)
 
     def counted_spill(self, result, kind, rows):
         checked.append(len(rows))
@@ -306,14 +299,45 @@ def test_batches_bounded_by_bytes_give_the_same_datasets(clean, tmp_path, monkey
 
     monkeypatch.setattr(scan._Scanner, "_spill_rows", counted_spill)
     monkeypatch.setattr(partitions.PartitionWriter, "_flush_partitioned", counted_flush)
-    monkeypatch.setattr(partitions.PartitionWriter, "_flush", counted_rows)
     bounded, _ = ingest(log_dir, tmp_path)
     assert bounded["datasets"] == manifest["datasets"]
     assert bounded["totals"] == manifest["totals"]
     assert 1 < max(checked) <= 60 and len(checked) > 100  # outcomes are ~150 bytes
     assert len(flushed) > 20 and max(flushed) < IngestConfig().batch_size
-    assert sum(rows_flushed) == manifest["totals"]["preference.pair"]["read"]
-    assert 0 < max(rows_flushed) < 200  # rows of pairs (and quarantine) count their payloads
+
+
+def test_rows_of_long_payloads_are_flushed_by_bytes(tmp_path, monkeypatch):
+    """Pairs (like quarantined records) are buffered as rows; their payload bytes count
+    towards the writer's FLUSH_BYTES, not only their number."""
+    from pipeline.io import partitions
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    pairs = [
+        {
+            "pair_id": f"pair-{i}",
+            "prompt": "p" * 1000,
+            "chosen": "c",
+            "rejected": "r",
+            "annotator_id": "ann-1",
+            "timestamp_ns": 1_767_571_200_000_000_000,
+        }
+        for i in range(300)
+    ]
+    (logs / "preference.pair.jsonl").write_text("".join(json.dumps(p) + "\n" for p in pairs))
+    monkeypatch.setattr(partitions, "FLUSH_BYTES", 50_000)
+    flushed = []
+    flush_rows = partitions.PartitionWriter._flush
+
+    def counted_rows(self, key):
+        if key[0] == "pairs":
+            flushed.append(self.buffers[key].rows)
+        return flush_rows(self, key)
+
+    monkeypatch.setattr(partitions.PartitionWriter, "_flush", counted_rows)
+    manifest, out = ingest(logs, tmp_path, anonymise=False)
+    assert manifest["totals"]["preference.pair"]["written"] == 300
+    assert sum(flushed) == 300 and 0 < max(flushed) <= 50
 
 
 def test_adding_a_file_changes_only_what_it_should(clean, tmp_path):
