@@ -209,9 +209,13 @@ class SourceReader:
     def __iter__(self) -> Iterator[Item]:
         self.report = SourceReport(self.source, self.format, 0, "")
         self._file = _HashingFile(self.path)
+        records = self.report.records
         try:
             for item in self._items(self._file):
-                self._count(item)
+                if type(item) is SourceIssue:
+                    self.report.issues.append(item)
+                else:
+                    records[item.topic] = records.get(item.topic, 0) + 1
                 yield item
             self._file.drain()
             self.report.bytes, self.report.sha256 = self._file.count, self._file.hexdigest()
@@ -227,12 +231,6 @@ class SourceReader:
             return _jsonl_items(raw, self.path, self.source, topic, kind)
         raw.drain()  # pyarrow reads by random access: hash the file first
         return _parquet_items(self.path, self.source, topic, kind)
-
-    def _count(self, item: Item) -> None:
-        if isinstance(item, SourceIssue):
-            self.report.issues.append(item)
-        else:
-            self.report.records[item.topic] = self.report.records.get(item.topic, 0) + 1
 
 
 def read_source(
@@ -461,15 +459,21 @@ def _decompress(chunk: Chunk) -> bytes:
 def _parse_chunk(payload: bytes, chunk: Chunk) -> list[McapRecord]:
     messages = _messages_only(payload)
     if messages is not None:
-        return messages
+        return [
+            Message(c, log_time, data, publish, seq) for c, seq, log_time, publish, data in messages
+        ]
     return breakup_chunk(replace(chunk, compression="", data=payload))
 
 
-def _messages_only(payload: bytes) -> list[McapRecord] | None:
-    """The records of a chunk that holds only well-formed Message records, as ``mcap``'s
-    ``breakup_chunk`` reads them but with one ``struct`` call per record; None for any
-    other chunk (schemas, channels, odd lengths), which ``breakup_chunk`` itself reads."""
-    messages: list[McapRecord] = []
+# A Message record's fields as a tuple: channel id, sequence, log time, publish time, data.
+MessageFields = tuple[int, int, int, int, bytes]
+
+
+def _messages_only(payload: bytes) -> list[MessageFields] | None:
+    """The records of a chunk that holds only well-formed Message records, read with one
+    ``struct`` call per record (as tuples: a ``Message`` object costs more than the read);
+    None for any other chunk (schemas, channels, odd lengths), which ``breakup_chunk`` reads."""
+    messages: list[MessageFields] = []
     offset, end = 0, len(payload)
     while offset < end:
         if end - offset < _RECORD_HEADER.size + _MESSAGE_HEADER.size:
@@ -479,9 +483,8 @@ def _messages_only(payload: bytes) -> list[McapRecord] | None:
         offset = body + length
         if opcode != Opcode.MESSAGE or length < _MESSAGE_HEADER.size or offset > end:
             return None
-        channel_id, sequence, log_time, publish_time = _MESSAGE_HEADER.unpack_from(payload, body)
-        data = payload[body + _MESSAGE_HEADER.size : offset]
-        messages.append(Message(channel_id, log_time, data, publish_time, sequence))
+        header = _MESSAGE_HEADER.unpack_from(payload, body)
+        messages.append((*header, bytes(payload[body + _MESSAGE_HEADER.size : offset])))
     return messages
 
 
@@ -525,8 +528,8 @@ def _message_count(payload: bytes, chunk: Chunk) -> int | None:
         return None
 
 
-def _chunk_records(chunk: Chunk) -> list[McapRecord]:
-    """The records of a chunk, decompressed and CRC-checked; raises :class:`_Damage`."""
+def _chunk_payload(chunk: Chunk) -> bytes:
+    """A chunk's records, decompressed and CRC-checked; raises :class:`_Damage`."""
     try:
         payload = _decompress(chunk)
     except _Damage:
@@ -547,14 +550,19 @@ def _chunk_records(chunk: Chunk) -> list[McapRecord]:
             "decode_error",
             f"chunk decompresses to {len(payload)} bytes, header says {chunk.uncompressed_size}",
         )
+    return payload
+
+
+def _chunk_records(payload: bytes, chunk: Chunk) -> list[McapRecord]:
+    """The records of a chunk's ``payload`` (:func:`_chunk_payload`); raises :class:`_Damage`."""
     try:
-        return _parse_chunk(payload, chunk)
+        return breakup_chunk(replace(chunk, compression="", data=payload))
     except Exception as exc:
         raise _Damage("decode_error", f"chunk records do not parse: {exc!r}") from exc
 
 
-def _message_position(message: Message) -> str:
-    return f"log_time={message.log_time} sequence={message.sequence} channel={message.channel_id}"
+def _position(log_time: int, sequence: int, channel_id: int) -> str:
+    return f"log_time={log_time} sequence={sequence} channel={channel_id}"
 
 
 class _McapSource:
@@ -634,7 +642,9 @@ class _McapSource:
         index = self._chunks
         self._chunks += 1
         try:
-            records = _chunk_records(chunk)
+            payload = _chunk_payload(chunk)
+            messages = _messages_only(payload)
+            records = _chunk_records(payload, chunk) if messages is None else []
         except _Damage as exc:
             message = f"chunk {index} at byte {start}: {exc}; its messages are dropped"
             where = f"chunk={index} offset={start}"
@@ -642,24 +652,17 @@ class _McapSource:
             self._rejected = _RejectedChunk(exc.code, message, where, exc.counted, size)
             return
         json_channels = self._json_channels
+        # Messages are the bulk of a chunk: no per-record generator or object for them.
+        for channel_id, sequence, log_time, publish_time, data in messages or ():
+            known = json_channels.get(channel_id)
+            if known is None:
+                yield self._message(Message(channel_id, log_time, data, publish_time, sequence))
+                continue
+            self._messages += 1
+            position = _position(log_time, sequence, channel_id)
+            yield RawRecord(known[0], known[1], data, self.source, position, log_time)
         for record in records:
-            # Messages are the bulk of a chunk: no per-record generator for them.
-            if isinstance(record, Message):
-                known = json_channels.get(record.channel_id)
-                if known is None:
-                    yield self._message(record)
-                    continue
-                self._messages += 1
-                yield RawRecord(
-                    known[0],
-                    known[1],
-                    bytes(record.data),
-                    self.source,
-                    _message_position(record),
-                    record.log_time,
-                )
-            else:
-                yield from self._record(record, start)
+            yield from self._record(record, start)
 
     def _flush(self) -> Iterator[SourceIssue]:
         if self._rejected is not None:
@@ -667,7 +670,7 @@ class _McapSource:
             self._rejected = None
 
     def _message(self, message: Message) -> Item:
-        position = _message_position(message)
+        position = _position(message.log_time, message.sequence, message.channel_id)
         try:
             channel = self._channel(message.channel_id)
             payload = self._decode(channel, message)
