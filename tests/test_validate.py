@@ -658,7 +658,17 @@ def _rule_edge_records(kind: str) -> list[dict]:
     return [
         dict(bare, propensity=1.0),
         dict(bare, propensity=1.5),  # a discrete action's probability is at most 1
+        dict(bare, propensity=0.0),  # the structural schema leaves the range to the rules
+        dict(bare, propensity=-0.5),
+        dict(bare, propensity=5e-324),
         dict(CONTINUOUS_STEP, propensity=1.5),  # a density may exceed 1
+        dict(CONTINUOUS_STEP, propensity=0.0),
+        dict(CONTINUOUS_STEP, propensity=-2.0),
+        dict(CONTINUOUS_STEP, action_probs=[1.5, -0.5]),  # sums to 1, entries outside [0, 1]
+        dict(CONTINUOUS_STEP, action_probs=[0.6, 0.6, -0.2]),
+        dict(CONTINUOUS_STEP, action_probs=[1 + 5e-7]),  # a sum within tolerance, above 1
+        dict(bare, action={"id": 1}, action_probs=[1.5, -0.5]),
+        dict(bare, action={"id": 0}, action_probs=[1.0, 0.0, -0.0]),
         dict(bare, action={"text": "x"}),  # neither id nor vector
         dict(bare, action={"text": "x"}, propensity=0.5),
         dict(bare, action_probs=[0.25, 0.5, 0.2]),

@@ -519,14 +519,16 @@ class RecordValidator:
         """The rows of a batch of schema-conformant steps (columns as ``STEP_SCHEMA``) that
         :meth:`check_step` might refuse: every row it refuses, and perhaps a few it accepts
         (a sum taken in another order: rows within 1e-12 of a tolerance). The caller checks
-        each suspect with :meth:`check_step`, which alone refuses and says why. Bounds the
-        schema sets (a probability in [0, 1], a positive propensity) are not checked again."""
+        each suspect with :meth:`check_step`, which alone refuses and says why. The ranges
+        that the structural schema leaves to these rules (a positive propensity, at most 1
+        for a discrete action; probabilities in [0, 1]) are checked here."""
         discrete = action_id.is_valid().to_numpy(zero_copy_only=False)
         suspect = ~discrete & action_vector.is_null().to_numpy(zero_copy_only=False)
         aid = action_id.fill_null(0).to_numpy()
         has_p = propensity.is_valid().to_numpy(zero_copy_only=False)
         p = propensity.fill_null(1.0).to_numpy()
-        suspect |= discrete & (p > 1)  # a discrete action's probability
+        in_range = np.where(discrete, (p > 0) & (p <= 1), p > 0)
+        suspect |= has_p & ~in_range
         suspect |= self.timestamp_suspects(timestamp_ns)
         has_probs = probs.is_valid().to_numpy(zero_copy_only=False)
         if not has_probs.any():
@@ -535,14 +537,16 @@ class RecordValidator:
         offsets = probs.offsets.to_numpy()
         values = probs.values.to_numpy()
         length = np.diff(offsets)
-        total = np.bincount(np.repeat(np.arange(n), length), weights=values, minlength=n)
+        rows = np.repeat(np.arange(n), length)
+        outside = np.bincount(rows, weights=(values < 0) | (values > 1), minlength=n) > 0
+        total = np.bincount(rows, weights=values, minlength=n)
         off_sum = np.abs(total - 1.0) > PROBS_SUM_TOLERANCE - 1e-12
         beyond = discrete & (aid >= length)
         picked = discrete & ~beyond & has_p
         at = np.where(picked, offsets[:-1] + aid, 0)
         expected = values[at]
         differs = picked & (np.abs(p - expected) > PROPENSITY_TOLERANCE - 1e-12)
-        return suspect | (has_probs & (off_sum | beyond | differs))
+        return suspect | (has_probs & (outside | off_sum | beyond | differs))
 
     def outcome_suspects(self, value: pa.Array, timestamp_ns: pa.Array) -> np.ndarray:
         """The rows of a batch of conformant outcomes that :meth:`check_outcome` refuses."""
