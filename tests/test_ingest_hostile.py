@@ -183,7 +183,8 @@ def test_integers_past_int64_and_lone_surrogates_quarantine_their_record_alone(
     """A step number past int64 (valid for a schema without a maximum) once crashed the whole
     ingest when its batch became an Arrow column, and so did integer latencies summing past
     2**53 (Arrow refuses an inexact int -> float64); an escaped lone surrogate in an id crashed
-    the quarantine (RE2, HMAC and Arrow take only UTF-8). Each now costs at most its record."""
+    the quarantine (RE2, HMAC and Arrow take only UTF-8). Each now costs at most its record.
+    A feature float32 rounds to infinity (1e39) is refused rather than written as inf."""
     log_dir, sim = clean_logs
     steps = mcap_steps(next(iter(sorted(log_dir.glob("*.mcap")))))
     huge = dict(steps[0], event_id="e-huge", episode_id="ep-huge", step=2**63)
@@ -191,11 +192,14 @@ def test_integers_past_int64_and_lone_surrogates_quarantine_their_record_alone(
     features = [2**63, 1 + 2**-24, 2**53 + 1, *ok["observation"]["features"][3:]]
     ok["observation"] = dict(ok["observation"], features=features)
     ok["latency_ms"] = {name: 2**53 + 1 for name in ok["latency_ms"]}  # an exact int sum
+    beyond = dict(steps[3], event_id="e-beyond", episode_id="ep-beyond")
+    beyond["observation"] = dict(beyond["observation"], features=[1e39, *features[1:]])
     lines = [
         json.dumps(huge),
         json.dumps(ok),
         json.dumps(dict(steps[1], episode_id=None)).replace("null", '"ep-\\ud800"', 1),
         json.dumps(dict(steps[2], event_id="e-\ud800")),
+        json.dumps(beyond),
     ]
     extra = tmp_path / "logs"
     shutil.copytree(log_dir, extra)
@@ -207,12 +211,15 @@ def test_integers_past_int64_and_lone_surrogates_quarantine_their_record_alone(
         "9223372036854775808 is greater than the maximum of 9223372036854775807"
         in (rows["line=1"]["message"])
     )
-    assert "line=2" not in rows  # a feature is any finite number; the data holds its float32
+    assert "line=2" not in rows  # a feature is any number float32 holds; the data holds that
     (obs,) = [r["obs"] for r in _transitions(out) if r["event_id"] == "e-ok"]
     assert obs == [float(np.float32(float(x))) for x in features]  # IEEE rounding: 1 + 2**-24 -> 1
     (latency,) = [r["latency_ms"] for r in _transitions(out) if r["event_id"] == "e-ok"]
     assert set(latency.values()) == {float(2**53 + 1)}
     assert rows["line=3"]["reason"] == rows["line=4"]["reason"] == "invalid_json"
+    # a feature float32 rounds to infinity would be inf in obs
+    assert rows["line=5"]["reason"] == "float32_out_of_range"
+    assert rows["line=5"]["message"].startswith("observation.features[0]: 1e+39 is beyond")
     assert rows["line=4"]["record_id"] == "e-\\ud800"
     total = manifest["totals"]["interaction.step"]
     assert total["written"] == sim["counts"]["episodes"]["steps"] + 1

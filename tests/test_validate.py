@@ -25,6 +25,7 @@ from pipeline.io.schema_structs import (
 )
 from pipeline.io.validate import (
     ACTION_PROBS_INVALID,
+    FLOAT32_OUT_OF_RANGE,
     INVALID_JSON,
     INVALID_UTF8,
     MISSING_ACTION,
@@ -484,6 +485,16 @@ SEMANTIC_CASES = [
     ),
     (changed(STEP, "timestamp_ns", 0), TIMESTAMP_OUT_OF_RANGE, "timestamp_ns: 0 is outside"),
     (
+        changed(STEP, "observation.features", [0.5, 2.0**128 - 2.0**103]),
+        FLOAT32_OUT_OF_RANGE,
+        "observation.features[1]: 3.4028235677973366e+38 is beyond float32's range",
+    ),
+    (
+        changed(CONTINUOUS_STEP, "action.vector", [-1e300]),
+        FLOAT32_OUT_OF_RANGE,
+        "action.vector[0]: -1e+300 is beyond float32's range",
+    ),
+    (
         changed(STEP, "timestamp_ns", iso_to_ns("2200-01-01T00:00:00Z")),
         TIMESTAMP_OUT_OF_RANGE,
         "timestamp_ns: 7258118400000000000 is outside",
@@ -520,7 +531,7 @@ def test_rejection_carries_code_and_message_and_pickles():
     again = pickle.loads(pickle.dumps(error))
     assert (again.code, again.message) == (error.code, error.message)
     assert UNKNOWN_TOPIC == "unknown_topic" and UNKNOWN_TOPIC in REJECTION_CODES
-    assert len(set(REJECTION_CODES)) == len(REJECTION_CODES) == 13
+    assert len(set(REJECTION_CODES)) == len(REJECTION_CODES) == 14
 
 
 def test_bad_timestamp_bounds_are_refused():
@@ -647,6 +658,9 @@ def _hostile_step_payloads() -> list[bytes]:
     return [*out, b"\xef\xbb\xbf" + base, b"  " + base + b"  ", b"[" + base + b"]", b'"x"']
 
 
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
 def _rule_edge_records(kind: str) -> list[dict]:
     """Records that the schema accepts, on either side of each semantic rule (which the scan
     checks on columns): the propensity's range, a missing action, the probabilities' sum,
@@ -685,6 +699,12 @@ def _rule_edge_records(kind: str) -> list[dict]:
         dict(CONTINUOUS_STEP, action_probs=probs),
         dict(CONTINUOUS_STEP, action_probs=[0.5, 0.6]),
         *[dict(STEP, timestamp_ns=ts) for ts in (TS_MIN - 1, TS_MIN, TS_MAX, TS_MAX + 1)],
+        *[
+            dict(bare, observation={"features": [0.5, x]})
+            for x in (FLOAT32_MAX, 2.0**128 - 2.0**103 - 2.0**75, 2.0**128 - 2.0**103, -1e39)
+        ],
+        dict(CONTINUOUS_STEP, action={"vector": [0.1, 2.0**128]}),
+        dict(CONTINUOUS_STEP, action={"vector": [0.1, -FLOAT32_MAX]}),
     ]
 
 
@@ -763,6 +783,7 @@ def test_the_scans_typed_fast_path_writes_what_the_precise_path_writes(
         "missing_action",
         "action_probs_invalid",
         "timestamp_out_of_range",
+        "float32_out_of_range",
     ):
         assert reasons[f"interaction.step:{reason}"] >= 1, reason
     assert reasons["interaction.outcome:timestamp_out_of_range"] >= 2

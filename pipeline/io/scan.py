@@ -446,6 +446,7 @@ class _Scanner:
                 suspects = validator.step_suspects(
                     columns["action"],
                     columns["action_vector"],
+                    columns["obs"],
                     columns["propensity"],
                     columns["action_probs"],
                     columns["timestamp_ns"],

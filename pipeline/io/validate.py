@@ -5,8 +5,8 @@ order so that a record with several problems always gets the same code: parsing
 (``invalid_utf8``, ``invalid_json``; ``too_deep`` for JSON nested past what a parser takes), then
 ``too_deep`` (objects and arrays nested past ``max_depth``), then ``field_too_long`` (a string
 longer than ``max_field_chars``), then ``non_finite_number``, then ``schema_violation``,
-then the semantic rules of the kind (``missing_action``, ``propensity_out_of_range``,
-``action_probs_invalid``, ``timestamp_out_of_range``).
+then the semantic rules of the kind (``float32_out_of_range``, ``missing_action``,
+``propensity_out_of_range``, ``action_probs_invalid``, ``timestamp_out_of_range``).
 
 The structural schema is the kind's JSON Schema less the range rules that a more specific
 code owns (``propensity > 0`` and ``action_probs`` entries in [0, 1]), which the semantic
@@ -42,6 +42,7 @@ MISSING_ACTION = "missing_action"
 PROPENSITY_OUT_OF_RANGE = "propensity_out_of_range"
 ACTION_PROBS_INVALID = "action_probs_invalid"
 TIMESTAMP_OUT_OF_RANGE = "timestamp_out_of_range"
+FLOAT32_OUT_OF_RANGE = "float32_out_of_range"
 ACTION_SPACE_MISMATCH = "action_space_mismatch"
 UNKNOWN_TOPIC = "unknown_topic"
 TOO_DEEP = "too_deep"
@@ -54,6 +55,7 @@ REJECTION_CODES: tuple[str, ...] = (
     FIELD_TOO_LONG,
     NON_FINITE_NUMBER,
     SCHEMA_VIOLATION,
+    FLOAT32_OUT_OF_RANGE,
     MISSING_ACTION,
     PROPENSITY_OUT_OF_RANGE,
     ACTION_PROBS_INVALID,
@@ -67,6 +69,9 @@ DEFAULT_MAX_FIELD_CHARS = 1_000_000
 
 PROBS_SUM_TOLERANCE = 1e-6
 PROPENSITY_TOLERANCE = 1e-9
+# The least magnitude that float32 rounds to infinity: its largest finite value plus half a
+# unit in the last place (a tie rounds to even, which is up).
+FLOAT32_OVERFLOW = 2.0**128 - 2.0**103
 
 STEP = "interaction.step"
 OUTCOME = "interaction.outcome"
@@ -484,13 +489,16 @@ class RecordValidator:
     def check_step(
         self,
         action_id: int | None,
-        has_vector: bool,
+        vector: Sequence[float] | None,
+        features: Sequence[float] | None,
         propensity: float | None,
         probs: Sequence[float] | None,
         timestamp_ns: int,
     ) -> None:
         """The semantic rules of an interaction.step whose structure is valid (None: absent)."""
-        if action_id is None and not has_vector:
+        _check_float32("observation.features", features)
+        _check_float32("action.vector", vector)
+        if action_id is None and vector is None:
             raise Rejection(MISSING_ACTION, "action: has neither id (discrete) nor vector")
         if propensity is not None:
             _check_propensity(propensity, discrete=action_id is not None)
@@ -511,7 +519,8 @@ class RecordValidator:
     def step_suspects(
         self,
         action_id: pa.Array,
-        action_vector: pa.Array,
+        action_vector: pa.ListArray,
+        obs: pa.ListArray,
         propensity: pa.Array,
         probs: pa.ListArray,
         timestamp_ns: pa.Array,
@@ -524,6 +533,7 @@ class RecordValidator:
         for a discrete action; probabilities in [0, 1]) are checked here."""
         discrete = action_id.is_valid().to_numpy(zero_copy_only=False)
         suspect = ~discrete & action_vector.is_null().to_numpy(zero_copy_only=False)
+        suspect |= _rows_not_finite(obs) | _rows_not_finite(action_vector)
         aid = action_id.fill_null(0).to_numpy()
         has_p = propensity.is_valid().to_numpy(zero_copy_only=False)
         p = propensity.fill_null(1.0).to_numpy()
@@ -556,7 +566,8 @@ class RecordValidator:
         action = record["action"]
         self.check_step(
             action.get("id"),
-            "vector" in action,
+            action.get("vector"),
+            record["observation"].get("features"),
             record.get("propensity"),
             record.get("action_probs"),
             record["timestamp_ns"],
@@ -572,6 +583,26 @@ class RecordValidator:
 
     def _check_prompt(self, record: dict[str, Any]) -> None:
         self.check_timestamp(record.get("timestamp_ns"))
+
+
+def _rows_not_finite(lists: pa.ListArray) -> np.ndarray:
+    """Rows of a list column holding an infinity (a float32 column: a number it overflowed)."""
+    offsets = lists.offsets.to_numpy()
+    bad = ~np.isfinite(lists.values.to_numpy(zero_copy_only=False))
+    rows = np.repeat(np.arange(len(lists)), np.diff(offsets))
+    return np.bincount(rows, weights=bad, minlength=len(lists)) > 0
+
+
+def _check_float32(path: str, values: Sequence[float] | None) -> None:
+    """``float32_out_of_range`` for a number that float32 (the datasets' type for features
+    and action vectors) rounds to infinity."""
+    if not values or max(map(abs, values)) < FLOAT32_OVERFLOW:
+        return
+    i, x = next((i, x) for i, x in enumerate(values) if abs(x) >= FLOAT32_OVERFLOW)
+    raise Rejection(
+        FLOAT32_OUT_OF_RANGE,
+        f"{path}[{i}]: {_brief(x)} is beyond float32's range (the datasets store it as float32)",
+    )
 
 
 def _check_finite(path: str, value: float) -> None:
