@@ -156,7 +156,7 @@ class PartitionWriter:
     """Append-only Arrow IPC files ``<dir>/p<k>/<table>-<tag>.arrow``.
 
     Buffers are flushed when the rows held across *all* partitions reach ``batch_size`` (or
-    the batches held reach ``FLUSH_BYTES``), so memory is bounded whatever the number of
+    the bytes held reach ``FLUSH_BYTES``), so memory is bounded whatever the number of
     partitions.
     """
 

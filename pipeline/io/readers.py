@@ -529,7 +529,8 @@ def _message_count(payload: bytes, chunk: Chunk) -> int | None:
 
 
 def _chunk_payload(chunk: Chunk) -> bytes:
-    """A chunk's records, decompressed and CRC-checked; raises :class:`_Damage`."""
+    """The bytes of a chunk's records, decompressed and checked against its CRC and size;
+    raises :class:`_Damage`."""
     try:
         payload = _decompress(chunk)
     except _Damage:
