@@ -162,7 +162,7 @@ def _arrow_compiles(pattern: str) -> bool:
     """Whether Arrow's RE2 takes ``pattern`` (its RE2 may be older than the re2 module's)."""
     try:
         pc.match_substring_regex(pa.array([""], pa.string()), pattern)
-    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+    except pa.ArrowException:
         return False
     return True
 
