@@ -135,9 +135,9 @@ class FaultsConfig(Section):
         description="Fraction of step records made schema-invalid with an e-mail address, an API "
         "key and a GitHub token in their text (quarantined; must not leak there).",
     )
-    truncated_files: int = Field(0, ge=0, description="Number of log files cut short.")
+    truncated_files: int = Field(0, ge=0, le=10_000, description="Number of log files cut short.")
     bad_crc_files: int = Field(
-        0, ge=0, description="Number of MCAP files with a corrupted chunk CRC."
+        0, ge=0, le=10_000, description="Number of MCAP files with a corrupted chunk CRC."
     )
 
 
@@ -293,6 +293,7 @@ class IngestConfig(Section):
     max_field_chars: int = Field(
         1_000_000,
         ge=1024,
+        le=1 << 30,
         description="Quarantine records with a string field longer than this as field_too_long.",
     )
     quarantine_raw: bool = Field(
@@ -315,6 +316,7 @@ class IngestConfig(Section):
     partition_bytes: int = Field(
         16 << 20,
         ge=1 << 20,
+        le=1 << 36,
         description="Target bytes of input per partition; bounds memory of the join phase.",
     )
     export_parquet: bool = Field(False, description="Also write each dataset split as Parquet.")
@@ -443,39 +445,78 @@ class PipelineConfig(Section):
 
 
 def _model_at(model: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseModel] | None:
-    """The section model reached by following ``loc`` from ``model`` (None if not a model)."""
+    """The section model reached by following ``loc`` from ``model`` (None if not a model);
+    an integer part steps into a list's item type (``checks.1`` of a gate policy)."""
     current: Any = model
     for part in loc:
+        if isinstance(part, int):
+            current = _list_item(current)
+            continue
         if not (isinstance(current, type) and issubclass(current, BaseModel)):
             return None
         field = current.model_fields.get(str(part))
         if field is None:
             return None
-        current = field.annotation
+        current = _strip_optional(field.annotation)[0]
     return current if isinstance(current, type) and issubclass(current, BaseModel) else None
 
 
-def _allowed(model: type[BaseModel], loc: tuple[Any, ...]) -> str:
-    """Describe the allowed values of the field at ``loc``: literals, bounds or type."""
-    parent = _model_at(model, loc[:-1])
-    if parent is None:
-        return ""
-    field = parent.model_fields.get(str(loc[-1]))
-    if field is None:
-        return ""
-    annotation, optional = _strip_optional(field.annotation)
-    suffix = " or unset" if optional else ""
-    if typing.get_origin(annotation) is Literal:
-        values = ", ".join(repr(v) for v in typing.get_args(annotation))
-        return f"allowed values: {values}{suffix}"
+def _list_item(annotation: Any) -> Any:
+    """X of ``list[X]``; None for anything else."""
+    return typing.get_args(annotation)[0] if typing.get_origin(annotation) is list else None
+
+
+def _unannotated(annotation: Any) -> tuple[Any, list[Any]]:
+    """(X, constraints) of ``Annotated[X, Field(...)]``; (annotation, []) otherwise."""
+    if typing.get_origin(annotation) is not typing.Annotated:
+        return annotation, []
+    base, *extras = typing.get_args(annotation)
+    return base, [m for extra in extras for m in getattr(extra, "metadata", [extra])]
+
+
+def _describe(annotation: Any, metadata: list[Any]) -> str:
+    """A type and its bounds as a config error or the default TOML states them: ``int >= 1 and
+    <= 65536``, ``list of int >= 1 and <= 65536, at most 64 entries``."""
+    item = _list_item(annotation)
+    if item is not None:
+        text = "list of " + _describe(*_unannotated(item))
+        most = next((m.max_length for m in metadata if hasattr(m, "max_length")), None)
+        return text + (f", at most {most} entries" if most is not None else "")
     bounds = []
-    for meta in field.metadata:
+    for meta in metadata:
         for name, sym in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<")):
             value = getattr(meta, name, None)
             if value is not None:
                 bounds.append(f"{sym} {value}")
     ann = getattr(annotation, "__name__", str(annotation))
-    return f"expected {ann}" + (f" {' and '.join(bounds)}" if bounds else "") + suffix
+    return ann + (f" {' and '.join(bounds)}" if bounds else "")
+
+
+def _allowed(model: type[BaseModel], loc: tuple[Any, ...]) -> str:
+    """Describe the allowed values of the field (or list entry) at ``loc``: literals, bounds
+    or type."""
+    index = bool(loc) and isinstance(loc[-1], int)
+    field_loc = loc[:-1] if index else loc
+    if not field_loc:
+        return ""
+    parent = _model_at(model, field_loc[:-1])
+    if parent is None:
+        return ""
+    field = parent.model_fields.get(str(field_loc[-1]))
+    if field is None:
+        return ""
+    annotation, optional = _strip_optional(field.annotation)
+    metadata = list(field.metadata)
+    if index:
+        annotation, metadata = _unannotated(_list_item(annotation))
+        if annotation is None:
+            return ""
+        optional = False
+    suffix = " or unset" if optional else ""
+    if typing.get_origin(annotation) is Literal:
+        values = ", ".join(repr(v) for v in typing.get_args(annotation))
+        return f"allowed values: {values}{suffix}"
+    return f"expected {_describe(annotation, metadata)}{suffix}"
 
 
 def _strip_optional(annotation: Any) -> tuple[Any, bool]:
@@ -486,10 +527,16 @@ def _strip_optional(annotation: Any) -> tuple[Any, bool]:
     return annotation, False
 
 
+def _shortened(text: str, limit: int = 80) -> str:
+    """``text`` cut to ``limit`` characters with an ellipsis, so a long value stays one line."""
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
 def format_validation_error(
     exc: ValidationError, source: str, model: type[BaseModel], title: str = "configuration"
 ) -> str:
-    """One line per problem: ``source: key.path: message (allowed values)``."""
+    """``source: key.path: message; allowed values`` for each problem: one line after the title
+    when there is one problem, an indented line each under it when there are several."""
     lines = []
     for err in exc.errors():
         loc = tuple(err["loc"])
@@ -504,8 +551,10 @@ def format_validation_error(
             msg = msg.removeprefix("Value error, ")
         detail = _allowed(model, loc) if loc and _model_at(model, loc) is None else ""
         got = err.get("input")
-        got_s = f" (got {got!r})" if loc and not isinstance(got, dict) else ""
+        got_s = f" (got {_shortened(repr(got))})" if loc and not isinstance(got, dict) else ""
         lines.append(f"{source}: {key}: {msg}{got_s}" + (f"; {detail}" if detail else ""))
+    if len(lines) == 1:
+        return f"invalid {title}: {lines[0]}"
     return f"invalid {title}:\n  " + "\n  ".join(lines)
 
 

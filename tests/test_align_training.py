@@ -45,6 +45,7 @@ from models.alignment.data import (
     pair_sequences,
 )
 from models.alignment.factory import (
+    ModelLoadError,
     build_causal_lm,
     build_tokenizer,
     load_causal_lm,
@@ -433,6 +434,38 @@ def test_saved_model_loads_back_with_identical_logits(checkpoints, tokenizer):
         assert not loaded.training
         with torch.no_grad():
             assert torch.equal(original(input_ids=ids).logits, loaded(input_ids=ids).logits)
+
+
+def test_sharded_safetensors_load_and_pickled_weights_are_refused_unread(
+    checkpoints, tokenizer, tmp_path, monkeypatch
+):
+    """A checkpoint saved in shards (model.safetensors.index.json) loads with the same logits;
+    the same weights as a pickle (pytorch_model.bin) are refused by both loaders, naming the
+    directory, before torch.load could unpickle anything."""
+    ids = torch.tensor([tokenizer(TEXT)["input_ids"]])
+    original = load_causal_lm(checkpoints / "llama")
+    original.save_pretrained(tmp_path / "sharded", max_shard_size="20KB")
+    assert (tmp_path / "sharded" / "model.safetensors.index.json").is_file()
+    with torch.no_grad():
+        expected = original(input_ids=ids).logits
+        assert torch.equal(load_causal_lm(tmp_path / "sharded")(input_ids=ids).logits, expected)
+
+    pickled = tmp_path / "pickled"
+    original.config.save_pretrained(pickled)
+    torch.save(original.state_dict(), pickled / "pytorch_model.bin")
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a pickle was read")
+
+    monkeypatch.setattr(torch, "load", refuse)
+    for load, what in ((load_causal_lm, "causal LM"), (load_reward_model, "model")):
+        with pytest.raises(ModelLoadError) as exc:
+            load(pickled)
+        assert str(exc.value) == (
+            f"{pickled}: the {what} checkpoint has only pytorch_model.bin (a pickle); rlpipe "
+            "loads safetensors only: convert it with save_pretrained(..., "
+            "safe_serialization=True)"
+        )
 
 
 def test_checkpoints_load_in_plain_transformers_without_rlpipe(checkpoints, tokenizer, tmp_path):

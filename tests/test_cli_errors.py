@@ -177,9 +177,8 @@ def test_invalid_file_value_is_reported_even_when_a_flag_overrides_it(logs, tmp_
         argv = ["ingest", "--config", str(config), *flags, str(logs), "--root", str(root)]
         assert main(argv) == EXIT_CONFIG, flags
         assert _stderr_lines(capsys) == [
-            "rlpipe: invalid configuration:",
-            f"  {config}: ingest.workers: Input should be a valid integer (got 'two'); "
-            "expected int >= 1 and <= 256",
+            f"rlpipe: invalid configuration: {config}: ingest.workers: Input should be a valid "
+            "integer (got 'two'); expected int >= 1 and <= 256",
         ]
     assert not root.exists()
 
@@ -192,3 +191,78 @@ def test_overrides_still_replace_valid_file_values_and_are_validated(tmp_path):
     assert load_config(config).ingest.workers == 2
     with pytest.raises(ConfigError, match=r"pipeline.toml \+ overrides: ingest.workers"):
         load_config(config, {"ingest.workers": 0})
+
+
+# ---- model directories without safetensors (issue 27, item 9) ------------------------------
+PICKLE_ONLY = (
+    "has only pytorch_model.bin (a pickle); rlpipe loads safetensors only: convert it with "
+    "save_pretrained(..., safe_serialization=True)"
+)
+
+
+@pytest.fixture(scope="module")
+def unsafe_models(tmp_path_factory) -> dict[str, Path]:
+    """A tiny causal LM with its weights only as ``pytorch_model.bin`` (transformers 5 always
+    writes safetensors, ignoring ``safe_serialization=False``, so the pickle is written with
+    ``torch.save`` of the state dict, as transformers 4 did), one with no weights at all, and
+    a fake ingest artifact (the model is loaded before any data is read)."""
+    import torch
+
+    from models.alignment.config import ModelConfig, TokenizerConfig
+    from models.alignment.factory import build_causal_lm, build_tokenizer
+
+    root = tmp_path_factory.mktemp("unsafe")
+    tokenizer = build_tokenizer(["a tiny corpus"], TokenizerConfig(kind="char"))
+    model = build_causal_lm(
+        ModelConfig(hidden_size=16, layers=1, heads=2, context_length=32), tokenizer
+    )
+    for name in ("pickle", "no_weights"):
+        model.config.save_pretrained(root / name)
+        tokenizer.save_pretrained(root / name)
+    torch.save(model.state_dict(), root / "pickle" / "pytorch_model.bin")
+    (root / "data" / "preferences").mkdir(parents=True)
+    (root / "data" / "manifest.json").write_text("{}")
+    return {"root": root, "data": root / "data"}
+
+
+@pytest.fixture
+def nothing_loads(monkeypatch):
+    """Any attempt to load weights (transformers or torch.load) fails the test."""
+    import torch
+    from transformers import AutoModelForCausalLM, AutoModelForSequenceClassification
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("weights were loaded")
+
+    for cls in (AutoModelForCausalLM, AutoModelForSequenceClassification):
+        monkeypatch.setattr(cls, "from_pretrained", refuse)
+    monkeypatch.setattr(torch, "load", refuse)
+
+
+@pytest.mark.parametrize("weights", ["pickle", "no_weights"])
+@pytest.mark.parametrize("command", ["train sft", "train reward", "build lm", "run build_lm"])
+def test_a_model_dir_without_safetensors_is_refused_in_one_line_before_loading(
+    unsafe_models, nothing_loads, tmp_path, capsys, command, weights
+):
+    model = unsafe_models["root"] / weights
+    data, out, root = unsafe_models["data"], tmp_path / "out", tmp_path / "store"
+    config = tmp_path / "pipeline.toml"
+    config.write_text(f'[align.build]\nbase_model = "{model}"\n')
+    argv = {
+        "train sft": ["train", "sft", "--data", data, "--model", model, "--out", out],
+        "train reward": ["train", "reward", "--data", data, "--model", model, "--out", out],
+        "build lm": ["build", "lm", "--config", config, "--data", data, "--out", out],
+        "run build_lm": ["run", "--config", config, "--root", root, "build_lm"],
+    }[command]
+    assert main([str(a) for a in argv]) == EXIT_CONFIG
+    what = {
+        "train sft": "causal LM checkpoint",
+        "train reward": "model checkpoint",
+        "build lm": "causal LM checkpoint",
+        "run build_lm": "base model",
+    }[command]
+    problem = PICKLE_ONLY if weights == "pickle" else "has no weights (expected model.safetensors)"
+    prefix = "[align.build].base_model: " if command == "run build_lm" else ""
+    assert _stderr_lines(capsys) == [f"rlpipe: {prefix}{model}: the {what} {problem}"]
+    assert not out.exists() and not root.exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["pipeline.toml"]

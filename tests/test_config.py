@@ -80,6 +80,19 @@ def test_every_problem_is_reported_at_once(tmp_path):
     assert "simulate.sessions" in message and "simulate.files" in message
 
 
+def test_one_problem_is_one_line_and_several_are_one_line_each(tmp_path):
+    assert _error(tmp_path, "[ope.fqe]\nbatch_size = 2_000_000\n") == (
+        f"invalid configuration: {tmp_path / 'pipeline.toml'}: ope.fqe.batch_size: Input should "
+        "be less than or equal to 1048576 (got 2000000); expected int >= 1 and <= 1048576"
+    )
+    lines = _error(tmp_path, "[ope.fqe]\nbatch_size = 0\nhidden_sizes = [8, 0]\n").splitlines()
+    assert lines[0] == "invalid configuration:"
+    assert [line.split(": ")[1] for line in lines[1:]] == [
+        "ope.fqe.hidden_sizes.1",
+        "ope.fqe.batch_size",
+    ]
+
+
 def test_cross_field_check(tmp_path):
     message = _error(
         tmp_path, '[simulate]\nformat = "jsonl"\n[simulate.faults]\nbad_crc_files = 1\n'

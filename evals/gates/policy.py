@@ -21,6 +21,10 @@ Correction = Literal["holm", "bh"]
 MarginKind = Literal["absolute", "relative"]
 
 GATE_POLICY_VERSION = 1
+# A bootstrap costs resamples × units per Δ; at 100,000 resamples the Monte Carlo error of a 5%
+# tail is 0.07 percentage points, far below what moves a decision.
+MAX_RESAMPLES = 100_000
+MAX_UNITS = 10_000_000  # [simulate].sessions' bound: a threshold above it can never be met
 
 
 class _Strict(BaseModel):
@@ -66,11 +70,15 @@ class GateCheck(_Strict):
     require_reliable: bool = Field(
         True, description="A record marked reliable = false cannot decide (inconclusive)."
     )
-    min_units: int = Field(30, ge=2, description="Fewest units (episodes, prompts) to decide on.")
+    min_units: int = Field(
+        30, ge=2, le=MAX_UNITS, description="Fewest units (episodes, prompts) to decide on."
+    )
     slices: list[str] = Field(
         [], description="Slice keys checked value by value (columns of the per-unit samples)."
     )
-    slice_min_units: int = Field(30, ge=2, description="Fewest units of a slice value to check.")
+    slice_min_units: int = Field(
+        30, ge=2, le=MAX_UNITS, description="Fewest units of a slice value to check."
+    )
     warn_at: float = Field(0.1, ge=0.0, description="Drift: warn at or above this value.")
     fail_at: float = Field(0.25, ge=0.0, description="Drift: fail at or above this value.")
 
@@ -93,7 +101,9 @@ class GatePolicy(_Strict):
     slice_correction: Correction = Field(
         "holm", description="Multiplicity correction over a check's slices: 'holm' or 'bh'."
     )
-    resamples: int = Field(2000, ge=100, description="Bootstrap resamples of each Δ.")
+    resamples: int = Field(
+        2000, ge=100, le=MAX_RESAMPLES, description="Bootstrap resamples of each Δ."
+    )
     max_unit_share: float = Field(
         0.05,
         gt=0.0,

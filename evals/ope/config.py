@@ -6,18 +6,21 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from models.offline.config import MAX_BATCH, MAX_PATIENCE, MAX_STEPS, HiddenSizes
+
 
 class FQEConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     gamma: float = Field(0.95, gt=0.0, le=1.0, description="Discount of the evaluated value.")
-    hidden_sizes: list[int] = Field([256, 256], description="Q-network hidden widths.")
+    hidden_sizes: HiddenSizes = Field([256, 256], description="Q-network hidden widths.")
     learning_rate: float = Field(3e-4, gt=0.0, description="Adam learning rate.")
-    batch_size: int = Field(256, ge=1, description="Transitions per step.")
-    steps: int = Field(4000, ge=1, description="Maximum gradient steps.")
+    batch_size: int = Field(256, ge=1, le=MAX_BATCH, description="Transitions per step.")
+    steps: int = Field(4000, ge=1, le=MAX_STEPS, description="Maximum gradient steps.")
     min_steps: int = Field(
         1000,
         ge=0,
+        le=MAX_STEPS,
         description="Steps before early stopping may end the fit: values must first propagate "
         "over the horizon, while longer fits let greedy targets' rarely logged actions drift "
         "up (DM on the simulator: CQL +15% at 2000 steps, +24% at 6000, +7% at 1250).",
@@ -29,9 +32,13 @@ class FQEConfig(BaseModel):
         description="Polyak rate of the target network (0.005 propagates "
         "values too slowly for a few thousand steps).",
     )
-    eval_every: int = Field(250, ge=1, description="Steps between validation TD checks.")
-    patience: int = Field(4, ge=1, description="Checks without improvement before stopping.")
-    next_action_samples: int = Field(10, ge=1, description="Sampled a′ ∼ π (continuous).")
+    eval_every: int = Field(
+        250, ge=1, le=MAX_STEPS, description="Steps between validation TD checks."
+    )
+    patience: int = Field(
+        4, ge=1, le=MAX_PATIENCE, description="Checks without improvement before stopping."
+    )
+    next_action_samples: int = Field(10, ge=1, le=256, description="Sampled a′ ∼ π (continuous).")
     seed: int = Field(0, ge=0, description="Seed.")
     threads: int = Field(
         1,
@@ -48,21 +55,30 @@ class StateRatioConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
-    hidden_sizes: list[int] = Field([128, 128], description="MLP hidden widths.")
+    hidden_sizes: HiddenSizes = Field([128, 128], description="MLP hidden widths.")
     learning_rate: float = Field(1e-3, gt=0.0, description="Adam learning rate.")
-    batch_size: int = Field(1024, ge=1, description="Rows per step.")
+    batch_size: int = Field(1024, ge=1, le=MAX_BATCH, description="Rows per step.")
     steps: int = Field(
-        4000, ge=1, description="Gradient steps over all stages (one stage per step t ≥ 1)."
+        4000,
+        ge=1,
+        le=MAX_STEPS,
+        description="Gradient steps over all stages (one stage per step t ≥ 1).",
     )
     min_stage_steps: int = Field(
         100,
         ge=1,
+        le=MAX_STEPS,
         description="Most gradient steps of a stage are at least this, whatever the horizon.",
     )
     eval_every: int = Field(
-        25, ge=1, description="Steps between checks of a stage's held-out squared error."
+        25,
+        ge=1,
+        le=MAX_STEPS,
+        description="Steps between checks of a stage's held-out squared error.",
     )
-    patience: int = Field(4, ge=1, description="Checks without improvement before a stage stops.")
+    patience: int = Field(
+        4, ge=1, le=MAX_PATIENCE, description="Checks without improvement before a stage stops."
+    )
     seed: int = Field(0, ge=0, description="Seed.")
     threads: int = Field(1, ge=1, le=256, description="torch intra-op threads.")
 
@@ -119,7 +135,10 @@ class OPEConfig(BaseModel):
     )
     seed: int = Field(0, ge=0, description="Seed of FQE and the bootstrap.")
     clone_steps: int = Field(
-        2000, ge=1, description="BC steps to clone the current checkpoint from its own steps."
+        2000,
+        ge=1,
+        le=MAX_STEPS,
+        description="BC steps to clone the current checkpoint from its own steps.",
     )
     workers: int = Field(
         2,

@@ -31,6 +31,9 @@ SFTSource = Literal["chosen", "reference", "both"]
 # cost small while packing still removes most padding (measured: 256 is ~3x faster per DPO
 # step than 1,024 and ~2.5x faster than one padded row per sequence on the simulator's pairs).
 PACK_TOKENS = 256
+# Bound of steps and of every interval counted in steps: far above a CPU run, low enough that
+# a typo fails validation instead of training for ever.
+MAX_STEPS = 10_000_000
 
 
 class _Config(BaseModel):
@@ -78,14 +81,14 @@ class BuildConfig(_Config):
 class LMLoopConfig(_Config):
     """The training loop every LM trainer shares."""
 
-    steps: int = Field(300, ge=1, le=10_000_000, description="Optimiser steps.")
+    steps: int = Field(300, ge=1, le=MAX_STEPS, description="Optimiser steps.")
     batch_size: int = Field(16, ge=1, le=4096, description="Examples (pairs) per optimiser step.")
     grad_accum: int = Field(
         1, ge=1, le=1024, description="Micro-batches per step (batch_size must divide by it)."
     )
     learning_rate: float = Field(1e-3, gt=0.0, le=1.0, description="Peak AdamW learning rate.")
     weight_decay: float = Field(0.0, ge=0.0, description="AdamW weight decay.")
-    warmup_steps: int = Field(20, ge=0, description="Linear warm-up steps.")
+    warmup_steps: int = Field(20, ge=0, le=MAX_STEPS, description="Linear warm-up steps.")
     schedule: Schedule = Field("cosine", description="Decay after warm-up (to 0 at `steps`).")
     max_grad_norm: float = Field(1.0, gt=0.0, description="Gradient clipping norm.")
     pack_tokens: int = Field(
@@ -95,8 +98,10 @@ class LMLoopConfig(_Config):
         description="Pack sequences into rows of this many tokens (no compute on padding); "
         "0: one padded row per sequence. Models that cannot take packed rows fall back to 0.",
     )
-    log_every: int = Field(10, ge=1, description="Steps per metrics.jsonl line.")
-    checkpoint_every: int = Field(100, ge=1, description="Steps between resumable checkpoints.")
+    log_every: int = Field(10, ge=1, le=MAX_STEPS, description="Steps per metrics.jsonl line.")
+    checkpoint_every: int = Field(
+        100, ge=1, le=MAX_STEPS, description="Steps between resumable checkpoints."
+    )
     loss_limit: float = Field(
         1e4, gt=0.0, description="Stop with a clear message when a loss passes this or is NaN."
     )
@@ -190,10 +195,16 @@ class RewardsConfig(_Config):
     """
 
     overlong_tokens: int = Field(
-        64, ge=1, description="Completion tokens at which the overlong penalty reaches −1."
+        64,
+        ge=1,
+        le=8192,
+        description="Completion tokens at which the overlong penalty reaches −1.",
     )
     overlong_window: int = Field(
-        16, ge=1, description="Tokens before overlong_tokens over which the penalty ramps in."
+        16,
+        ge=1,
+        le=8192,
+        description="Tokens before overlong_tokens over which the penalty ramps in.",
     )
     custom: dict[str, str] = Field(
         default_factory=dict,
@@ -214,7 +225,9 @@ class RewardsConfig(_Config):
 class MonitorConfig(_Config):
     """The over-optimisation monitor: held-out prompts scored every ``eval_every`` steps."""
 
-    eval_every: int = Field(10, ge=1, description="RL steps between monitor evaluations.")
+    eval_every: int = Field(
+        10, ge=1, le=MAX_STEPS, description="RL steps between monitor evaluations."
+    )
     prompts: int = Field(32, ge=1, le=100_000, description="Held-out prompts per evaluation.")
     split: Literal["validation", "test"] = Field("validation", description="Their split.")
     seed: int = Field(1, ge=0, description="Sampling seed (the same prompts and seed each time).")
@@ -250,7 +263,9 @@ class PPOConfig(_Config):
         description="Adaptive KL controller target (nats per sequence, Ziegler et al. 2019); "
         "unset: β fixed.",
     )
-    kl_horizon: int = Field(10_000, ge=1, description="Adaptive controller horizon (samples).")
+    kl_horizon: int = Field(
+        10_000, ge=1, le=1_000_000_000, description="Adaptive controller horizon (samples)."
+    )
     gamma: float = Field(1.0, ge=0.0, le=1.0, description="Discount γ of GAE.")
     lam: float = Field(0.95, ge=0.0, le=1.0, description="λ of GAE.")
     clip_range: float = Field(0.2, gt=0.0, le=1.0, description="ε of the clipped surrogate.")

@@ -4,7 +4,9 @@
 no merges) with ``<pad>``, ``<s>`` and ``</s>`` and wraps it as a ``PreTrainedTokenizerFast``;
 ``build_causal_lm`` makes a Llama or GPT-2 model from a preset. Both are saved with
 ``save_pretrained`` (safetensors) and every stage reads them back with ``from_pretrained``
-(``local_files_only``), so a user's own checkpoint directory works the same way.
+(``local_files_only``), so a user's own checkpoint directory works the same way. Weights are
+read from safetensors only: a directory with pickled weights (``pytorch_model.bin``) is refused
+before anything is loaded, since unpickling runs code.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors import SafetensorError
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
 from transformers import (
     AutoModelForCausalLM,
@@ -32,6 +35,8 @@ PAD, BOS, EOS = "<pad>", "<s>", "</s>"
 SPECIAL_TOKENS = (PAD, BOS, EOS)
 BYTE_ALPHABET_SIZE = 256
 TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "vocab.json", "tokenizer.model")
+SAFETENSORS_FILES = ("model.safetensors", "model.safetensors.index.json")
+PICKLE_FILES = {"pytorch_model.bin": "a pickle", "pytorch_model.bin.index.json": "pickled shards"}
 
 # width, layers, heads, MLP width: tiny ≈ 1M and small ≈ 10M parameters with a 1k vocabulary.
 PRESETS: dict[str, dict[str, int]] = {
@@ -150,7 +155,23 @@ def _check_dir(path: str | Path, what: str) -> Path:
         raise ModelLoadError(f"{path}: no such {what} directory (expected config.json)")
     if not (path / "config.json").is_file():
         raise ModelLoadError(f"{path}: not a {what} directory (no config.json)")
+    require_safetensors(path, what)
     return path
+
+
+def require_safetensors(path: Path, what: str = "model checkpoint") -> None:
+    """Refuse a checkpoint directory whose weights are not safetensors, before any loading:
+    pickled weights (``pytorch_model.bin``) could run code when read, and no weights at all
+    would otherwise surface as a transformers traceback."""
+    if any((path / name).is_file() for name in SAFETENSORS_FILES):
+        return
+    for name, kind in PICKLE_FILES.items():
+        if (path / name).is_file():
+            raise ModelLoadError(
+                f"{path}: the {what} has only {name} ({kind}); rlpipe loads safetensors only: "
+                "convert it with save_pretrained(..., safe_serialization=True)"
+            )
+    raise ModelLoadError(f"{path}: the {what} has no weights (expected {SAFETENSORS_FILES[0]})")
 
 
 def load_tokenizer(path: str | Path) -> PreTrainedTokenizerBase:
@@ -178,9 +199,9 @@ def load_causal_lm(path: str | Path) -> PreTrainedModel:
     path = _check_dir(path, "causal LM checkpoint")
     try:
         model = AutoModelForCausalLM.from_pretrained(
-            path, local_files_only=True, dtype=torch.float32
+            path, local_files_only=True, use_safetensors=True, dtype=torch.float32
         )
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, SafetensorError) as exc:
         raise ModelLoadError(f"{path}: cannot load a causal LM: {exc}") from None
     return model.eval()
 
@@ -191,8 +212,12 @@ def load_reward_model(path: str | Path, num_labels: int = 1) -> PreTrainedModel:
     path = _check_dir(path, "model checkpoint")
     try:
         model = AutoModelForSequenceClassification.from_pretrained(
-            path, local_files_only=True, num_labels=num_labels, dtype=torch.float32
+            path,
+            local_files_only=True,
+            use_safetensors=True,
+            num_labels=num_labels,
+            dtype=torch.float32,
         )
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, SafetensorError) as exc:
         raise ModelLoadError(f"{path}: cannot load a sequence classifier: {exc}") from None
     return model.eval()

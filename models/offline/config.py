@@ -7,13 +7,23 @@ Defaults are the published ones: IQL expectile 0.7, β 3.0, weight cap 100 (Kost
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 Algorithm = Literal["bc", "cql", "iql"]
 PolicyMode = Literal["greedy", "stochastic"]
 Selection = Literal["ope", "last"]
+
+# Upper bounds of sizes and counts, shared with the OPE configs: far above any run this
+# package is meant for, low enough that a typo fails validation instead of hanging a stage.
+MAX_STEPS = 100_000_000
+MAX_WIDTH = 65_536
+MAX_LAYERS = 64
+MAX_BATCH = 1 << 20
+MAX_PATIENCE = 10_000
+Width = Annotated[int, Field(ge=1, le=MAX_WIDTH)]
+HiddenSizes = Annotated[list[Width], Field(max_length=MAX_LAYERS)]
 
 
 class _Config(BaseModel):
@@ -25,7 +35,7 @@ class CommonConfig(_Config):
 
     gamma: float = Field(0.99, gt=0.0, le=1.0, description="Discount factor.")
     batch_size: int = Field(256, ge=1, le=1 << 16, description="Transitions per gradient step.")
-    hidden_sizes: list[int] = Field(
+    hidden_sizes: HiddenSizes = Field(
         [256, 256], description="Hidden layer widths of every MLP (empty: linear/tabular)."
     )
     normalise_obs: bool = Field(
@@ -98,14 +108,15 @@ class IQLConfig(CommonConfig):
 class LoopConfig(_Config):
     """The training loop around any algorithm."""
 
-    steps: int = Field(20_000, ge=1, le=100_000_000, description="Gradient steps.")
-    log_every: int = Field(250, ge=1, description="Steps between metric records.")
+    steps: int = Field(20_000, ge=1, le=MAX_STEPS, description="Gradient steps.")
+    log_every: int = Field(250, ge=1, le=MAX_STEPS, description="Steps between metric records.")
     checkpoint_every: int = Field(
-        2_000, ge=1, description="Steps between resumable checkpoints (kill-safe)."
+        2_000, ge=1, le=MAX_STEPS, description="Steps between resumable checkpoints (kill-safe)."
     )
     eval_every: int = Field(
         500,
         ge=1,
+        le=MAX_STEPS,
         description="Steps between candidate snapshots of the policy network (the last step is "
         "always one); selection chooses among them.",
     )
@@ -118,6 +129,7 @@ class LoopConfig(_Config):
     selection_fqe_steps: int = Field(
         3000,
         ge=1,
+        le=MAX_STEPS,
         description="Gradient steps of each snapshot's FQE fit (selection = 'ope'). Too few "
         "under-propagate values and favour early snapshots: on the simulator (4 seeds, 10 "
         "snapshots of a 5,000-step CQL run, each valued exactly) 1,000 steps chose snapshots "
@@ -125,7 +137,7 @@ class LoopConfig(_Config):
         "for the best snapshot of each seed (500 steps: rank correlation 0.83 with the exact "
         "values).",
     )
-    selection_fqe_hidden_sizes: list[int] = Field(
+    selection_fqe_hidden_sizes: HiddenSizes = Field(
         [64, 64], description="Hidden widths of the selection FQE's Q network."
     )
     q_limit: float = Field(

@@ -51,6 +51,7 @@ from models.alignment.factory import (
     load_tokenizer,
     model_dimensions,
     n_parameters,
+    require_safetensors,
 )
 from models.alignment.loop import DivergenceError
 from models.alignment.rewards import RewardFunctionError
@@ -171,6 +172,10 @@ def base_model_digests(section: BuildConfig) -> dict[str, str]:
     path = Path(section.base_model)
     if not (path / "config.json").is_file():
         raise ConfigError(f"[align.build].base_model: {path} is not a checkpoint directory")
+    try:
+        require_safetensors(path, "base model")
+    except ModelLoadError as exc:
+        raise ConfigError(f"[align.build].base_model: {exc}") from None
     return {f"base_model/{f.name}": file_sha256(f) for f in sorted(path.iterdir()) if f.is_file()}
 
 
