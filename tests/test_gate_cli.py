@@ -4,6 +4,7 @@ input; the exit code is the decision (0 ship, 1 block, 2 inconclusive or a bad p
 from __future__ import annotations
 
 import json
+import xml.dom.minidom
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -12,21 +13,26 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from evals.names import file_slug, one_line
 from pipeline.cli import main
+from pipeline.stages.gate import junit_xml, xml_chars
 
 N = 300
 
 
-def write_records(directory: Path, metrics: dict[str, dict[str, np.ndarray]]) -> Path:
+def write_records(
+    directory: Path, metrics: dict[str, dict[str, np.ndarray]], tasks=("math", "code")
+) -> Path:
     """metrics.json + per_unit parquet for {target: {metric: per-prompt values}}, keyed by
-    prompt_id like an LM evaluation would be, with a task_type slice."""
+    prompt_id like an LM evaluation would be, with a task_type slice (every third prompt
+    ``tasks[0]``)."""
     directory.mkdir(parents=True, exist_ok=True)
     (directory / "per_unit").mkdir(exist_ok=True)
     records = []
-    task = np.where(np.arange(N) % 3 == 0, "math", "code")
+    task = np.where(np.arange(N) % 3 == 0, *tasks)
     for target, by_metric in metrics.items():
         for metric, values in by_metric.items():
-            path = f"per_unit/{target}__{metric}.parquet"
+            path = f"per_unit/{file_slug(target)}__{metric}.parquet"
             table = {"prompt_id": [f"p{i}" for i in range(N)], "value": values, "task_type": task}
             pq.write_table(pa.table(table), directory / path)
             records.append(
@@ -155,3 +161,90 @@ def test_unknown_targets_and_missing_records_are_one_line_errors(records, tmp_pa
     ]
     assert main(["gate", "--records", str(tmp_path / "nothing"), "--out", str(tmp_path / "y")]) == 2
     assert "no metrics.json" in capsys.readouterr().err
+
+
+# ---- hostile strings in the JUnit XML ----------------------------------------------------------
+HOSTILE = "a\x01b\x00c\x1bd\ud800e\udfff\ufffef\uffff \"q\" 'q' ]]> <x/> &amp; \t\r\n é 😀"
+STRIPPED = "abcdef \"q\" 'q' ]]> <x/> &amp; \t\r\n é 😀"
+
+
+def junit_record(text: str) -> dict:
+    checks = [
+        {"area": text, "name": text, "outcome": o, "severity": "fail", "sentence": text}
+        for o in ("fail", "inconclusive", "pass")
+    ]
+    return {"candidate": text, "baseline": text, "checks": checks}
+
+
+def test_xml_chars_strips_exactly_what_xml_1_0_forbids():
+    assert xml_chars(HOSTILE) == STRIPPED
+    allowed = "\t\n\r \ud7ff\ue000\ufffd\U00010000\U0010ffff\x7f\x85"
+    assert xml_chars(allowed) == allowed
+
+
+def test_junit_parses_strictly_and_every_string_round_trips_minus_forbidden_characters():
+    """Names and sentences with C0 controls, NUL, ESC, lone surrogates, U+FFFE/U+FFFF, quotes,
+    ``]]>``, markup and entities: the document is UTF-8 that expat and minidom accept, and
+    each attribute and text reads back as written, less the characters XML cannot carry."""
+    document = junit_xml(junit_record(HOSTILE)).encode("utf-8")
+    xml.dom.minidom.parseString(document)
+    suite = ET.fromstring(document)
+    assert suite.get("name") == f"gate {STRIPPED} vs {STRIPPED}"
+    assert (suite.get("tests"), suite.get("failures"), suite.get("skipped")) == ("3", "1", "1")
+    cases = suite.findall("testcase")
+    assert [(c.get("classname"), c.get("name")) for c in cases] == [(STRIPPED, STRIPPED)] * 3
+    assert cases[0].find("failure").get("message") == STRIPPED
+    assert cases[1].find("skipped").get("message") == STRIPPED
+    assert [c.find("system-out").text for c in cases] == [STRIPPED] * 3
+
+
+HOSTILE_POLICY = """
+version = 1
+name = "lm"
+[[checks]]
+name = "latency holds \\u0000\\u0001 \\u001b ]]> <&> \\"q\\" \\ufffe"
+metric = "latency_ms"
+role = "guardrail"
+area = "Systems"
+margin = 0.10
+margin_kind = "relative"
+slices = ["task_type"]
+"""
+
+
+def test_hostile_candidates_and_slice_values_give_files_and_xml_that_hold(tmp_path, capsys):
+    """A candidate slower only on the slice ``ma\\x01th…`` fails on it: its names, the slice
+    value and the sentence reach the decision exactly, the files are named by the slug, and
+    the JUnit XML parses."""
+    rng = np.random.default_rng(1)
+    latency = rng.lognormal(np.log(500), 0.3, N)
+    slow = np.where(np.arange(N) % 3 == 0, 1.2, 1.0)
+    tasks = ('ma\x01th\x1b]]><&"\ufffe', "code")
+    candidates = ["team/assist-v3", "team:assist-v3", "../../x", "<script>x</script>", "\udcff"]
+    metrics = {c: {"latency_ms": latency * slow} for c in candidates}
+    data = write_records(tmp_path / "eval", {"base": {"latency_ms": latency}, **metrics}, tasks)
+    policy = tmp_path / "policy.toml"
+    policy.write_text(HOSTILE_POLICY)
+    assert gate(data, policy, tmp_path / "out", *candidates) == 1
+    out = tmp_path / "out"
+    summary = json.loads((out / "decision.json").read_text())
+    assert list(summary["candidates"]) == candidates
+    assert len({r["junit"] for r in summary["candidates"].values()}) == len(candidates)
+    printed = capsys.readouterr().out
+    for name, result in summary["candidates"].items():
+        assert result["junit"] == f"junit/{file_slug(name)}.xml"
+        decision = json.loads((out / result["decision"]).read_text())
+        (check,) = decision["checks"]
+        assert decision["candidate"] == name and check["outcome"] == "fail"
+        failed = [s for s in check["slices"] if s["outcome"] == "fail"]
+        assert [s["value"] for s in failed] == [tasks[0]] and tasks[0] in check["sentence"]
+        suite = ET.fromstring((out / result["junit"]).read_bytes())
+        case = suite.find("testcase")
+        assert case.get("name") == xml_chars(check["name"]) == 'latency holds   ]]> <&> "q" '
+        assert case.get("classname") == "Systems"
+        assert case.find("failure").get("message") == xml_chars(check["sentence"])
+        assert f"  {one_line(name)}" in printed
+    assert sorted(p.name for p in out.rglob("*")) == sorted(
+        ["decision.json", "decisions", "junit", "scorecards"]
+        + [f"{file_slug(c)}.{ext}" for c in candidates for ext in ("json", "xml", "html")]
+    )

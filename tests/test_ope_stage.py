@@ -175,6 +175,19 @@ def test_ope_command_on_explicit_checkpoints(ope_artifact, tmp_path, capsys):
     assert "not a policy checkpoint" in capsys.readouterr().err
 
 
+def test_per_unit_files_are_named_by_the_target_slug(ope_artifact):
+    """A plain target keeps its name; ``current:assist-v3`` (a ``:`` no Windows path may hold)
+    becomes its slug and hash; every record's samples path names a file the stage wrote."""
+    records = json.loads((ope_artifact / "metrics.json").read_text())
+    samples = {r["samples"] for r in records if "samples" in r}
+    assert "per_unit/iql__dr.parquet" in samples
+    assert "per_unit/iql__accepted__wdr.parquet" in samples
+    assert "per_unit/current_assist-v3--833754178772__on_policy.parquet" in samples
+    assert samples == {
+        p.relative_to(ope_artifact).as_posix() for p in ope_artifact.glob("per_unit/*")
+    }
+
+
 def test_estimates_cover_exactly_the_held_out_episodes(ope_artifact):
     store = ope_artifact.parents[1]
     ingest = next((store / "ingest").iterdir())

@@ -197,6 +197,22 @@ def test_write_scorecard_writes_the_page_as_utf8(tmp_path, block):
     assert "→" in path.read_text(encoding="utf-8")
 
 
+@pytest.mark.parametrize(
+    "name",
+    ["team/assist-v3", "assist-$\\nope{$", "../../x", "a\x01b\x1b[31m", "助手", "v" * 300],
+)
+def test_checkpoint_names_from_the_logs_are_escaped_text(name):
+    page = render_scorecard(gate(1.3, candidate="current:" + name, baseline=name + "<b>"))
+    assert html.escape("current:" + name, quote=True) in page
+    assert html.escape(name + "<b>", quote=True) in page and name + "<b>" not in page
+
+
+def test_a_lone_surrogate_in_a_name_is_written_as_a_question_mark(tmp_path):
+    """UTF-8 cannot encode one (JSON and argv can carry one); the page is written all the same."""
+    path = write_scorecard(gate(1.3, candidate="cand\udcff"), tmp_path / "scorecard.html")
+    assert "<b>cand?</b>" in path.read_text(encoding="utf-8")
+
+
 # ---- in a real browser -------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def chromium() -> str:

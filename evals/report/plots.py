@@ -1,4 +1,9 @@
-"""Figures of the OPE report, written as PNG files (matplotlib, headless Agg backend)."""
+"""Figures of the OPE report, written as PNG files (matplotlib, headless Agg backend).
+
+A string from data (a target or checkpoint name) reaches a figure only through
+:func:`plot_label`: matplotlib would read ``$…$`` in any text as mathtext, and a malformed
+formula stops the figure (and the stage) with a parse error.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +15,22 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from evals.names import one_line  # noqa: E402
+
 DPI = 110
+LABEL_CHARS = 40
+
+
+def plot_label(name: str) -> str:
+    """``name`` as plain matplotlib text: on one line (:func:`evals.names.one_line`), cut to
+    40 characters, every ``$`` escaped (``\\$`` is matplotlib's literal dollar, so no mathtext
+    is parsed), and a leading ``_`` (which hides a legend entry) shifted by a space."""
+    text = one_line(name)
+    if len(text) > LABEL_CHARS:
+        text = text[: LABEL_CHARS - 1] + "…"
+    if text.startswith("_"):
+        text = " " + text
+    return text.replace("$", r"\$")
 
 
 def estimates_plot(
@@ -36,7 +56,7 @@ def estimates_plot(
             value, y, xerr=[value - low, high - value], fmt="o", ms=4, capsize=2,
             color=f"C{m}", label=method.upper(),
         )  # fmt: skip
-    ax.set_yticks(np.arange(len(targets)), targets)
+    ax.set_yticks(np.arange(len(targets)), [plot_label(t) for t in targets])
     ax.invert_yaxis()
     linear = max(2.0 * float(np.median(np.abs(points))) if points.size else 0.0, 1e-3)
     if np.abs(ends).max(initial=0.0) > 10 * linear:
@@ -57,7 +77,7 @@ def weights_plot(weights: dict[str, np.ndarray], path: Path) -> None:
     edges = np.linspace(lo, max(hi, lo + 1e-6), 41)
     for k, (name, w) in enumerate(weights.items()):
         ess = w.sum() ** 2 / (w**2).sum() if (w**2).sum() > 0 else 0.0
-        label = f"{name} (ESS {ess:.0f}/{len(w)}, {np.mean(w == 0):.0%} zero)"
+        label = f"{plot_label(name)} (ESS {ess:.0f}/{len(w)}, {np.mean(w == 0):.0%} zero)"
         if (w > 0).any():
             ax.hist(np.log10(w[w > 0]), bins=edges, histtype="step", color=f"C{k}", label=label)
     ax.axvline(0.0, color="grey", lw=0.8, ls="--")

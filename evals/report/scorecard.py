@@ -145,9 +145,10 @@ def render_scorecard(decision: Mapping[str, Any]) -> str:
 
 
 def write_scorecard(decision: Mapping[str, Any], path: Path) -> Path:
-    """Write :func:`render_scorecard` of ``decision`` to ``path`` (UTF-8) and return ``path``."""
+    """Write :func:`render_scorecard` of ``decision`` to ``path`` (UTF-8; a lone surrogate, which
+    UTF-8 cannot encode, as ``?``) and return ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(render_scorecard(decision), encoding="utf-8")
+    path.write_text(render_scorecard(decision), encoding="utf-8", errors="replace")
     return path
 
 

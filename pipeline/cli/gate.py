@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from evals.names import one_line
 from pipeline.cli.common import (
     EXIT_FAILED,
     add_command,
@@ -19,17 +20,19 @@ from pipeline.cli.common import (
 
 
 def print_gate_summary(summary: dict[str, Any], out: Path, file=None) -> None:
-    """One block per candidate: the verdict, why, and where the scorecard is."""
+    """One block per candidate: the verdict, why, and where the scorecard is; names from the
+    logs on one line each (:func:`one_line`)."""
     w = (file or sys.stdout).write
-    w(f"gate decisions (policy {summary['policy']}, baseline {summary['baseline']}):\n")
+    baseline = one_line(summary["baseline"])
+    w(f"gate decisions (policy {summary['policy']}, baseline {baseline}):\n")
     for candidate, result in summary["candidates"].items():
         against = ""
         if result.get("baseline", summary["baseline"]) != summary["baseline"]:
-            against = f" vs {result['baseline']} [{result['policy']}]"
+            against = f" vs {one_line(result['baseline'])} [{result['policy']}]"
         verdict = result["verdict"].upper()
-        w(f"  {candidate:<16} {verdict:<13} (exit {result['exit_code']}){against}\n")
+        w(f"  {one_line(candidate):<16} {verdict:<13} (exit {result['exit_code']}){against}\n")
         for reason in result["reasons"]:
-            w(f"      {reason}\n")
+            w(f"      {one_line(reason)}\n")
         w(f"      scorecard: {out / result['scorecard']}\n")
 
 
@@ -92,8 +95,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "decide whether candidates may replace the baseline (exit 0 ship, 1 block, 2 inconclusive)",
         "Apply a gate policy (TOML: success, guardrail, floor and drift checks with margins, "
         "levels, slices and severities) to the metric records of a candidate and a baseline, "
-        "on intervals of their paired per-unit differences. Writes decisions/<candidate>.json, "
-        "a self-contained HTML scorecard and JUnit XML per candidate, and decision.json. "
+        "on intervals of their paired per-unit differences. Writes decisions/<name>.json, "
+        "scorecards/<name>.html (self-contained) and junit/<name>.xml per candidate (<name>: "
+        "the candidate's name if plain lower-case ASCII, else a slug of it and a hash), and "
+        "decision.json with every verdict and those paths. "
         "With --records DIR... it decides on those artifacts' metrics.json into --out; "
         "without, it runs the pipeline stage gate on the ope stage's records. Exit code: 0 "
         "when every candidate ships, 1 when any is blocked, 2 when any is inconclusive (a "

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from evals.names import one_line
 from pipeline.cli.common import (
     EXIT_FAILED,
     add_command,
@@ -118,7 +119,7 @@ def print_ope_summary(
             e = r["estimates"][m]
             mark = "" if e["reliable"] else "*"
             cells.append(f"{e['value']:+.3f} [{e['ci_low']:+.3f},{e['ci_high']:+.3f}]{mark}")
-        w(f"  {target:<20} {true:>+8.3f}" + "".join(f"{c:>27}" for c in cells) + "\n")
+        w(f"  {one_line(target):<20} {true:>+8.3f}" + "".join(f"{c:>27}" for c in cells) + "\n")
         for warning in r["warnings"]:
             w(f"      warning: {warning}\n")
     w("  * reliable = false: the estimator's own diagnostics break its interval (see the record)\n")

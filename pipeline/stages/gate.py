@@ -4,16 +4,18 @@ metric records of the stages before it (``evals.gates.decide``).
 Inputs are any artifacts with a ``metrics.json`` of metric records (DESIGN.md "Estimates are
 records") whose ``samples`` point at per-unit parquet files (a unit key column ``episode_id``
 or ``prompt_id``, ``value``, and slice columns). Nothing here knows which stage wrote them.
-Written per candidate: ``decisions/<candidate>.json`` (the decision record, versioned),
-``scorecards/<candidate>.html`` (self-contained) and ``junit/<candidate>.xml``; and
-``decision.json`` with every candidate's verdict and exit code (0 ship, 1 block,
-2 inconclusive). A blocked candidate is a finished stage, not a failed one.
+Written per candidate: ``decisions/<slug>.json`` (the decision record, versioned),
+``scorecards/<slug>.html`` (self-contained) and ``junit/<slug>.xml``, the slug being the
+candidate's ``evals.names.file_slug`` (names come from the logs); and ``decision.json`` with
+every candidate's verdict, exit code (0 ship, 1 block, 2 inconclusive) and those paths. A
+blocked candidate is a finished stage, not a failed one.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +34,7 @@ from evals.gates.decide import (
     decide,
 )
 from evals.gates.policy import GateCheck, GatePolicy
+from evals.names import file_slug
 from evals.report.scorecard import write_scorecard
 from pipeline.config import (
     ConfigError,
@@ -47,6 +50,7 @@ DEFAULT_LM_POLICY = DEFAULT_POLICY.with_name("lm.toml")
 UNIT_KEYS = ("episode_id", "prompt_id", "unit_id")
 RECORDS_FILE = "metrics.json"
 CURRENT_PREFIX = "current:"
+XML_FORBIDDEN = re.compile("[^\t\n\r\x20-\ud7ff\ue000-\ufffd\U00010000-\U0010ffff]")
 
 
 def policy_path(path: str | Path | None) -> Path:
@@ -215,32 +219,52 @@ def decision_record(
     return record
 
 
+def xml_chars(text: str) -> str:
+    """``text`` without the characters XML 1.0 cannot hold (C0 controls other than tab,
+    newline and carriage return, lone surrogates, U+FFFE and U+FFFF): a strict parser rejects
+    a document with any of them, even escaped."""
+    return XML_FORBIDDEN.sub("", text)
+
+
+def _xml_attr(text: str) -> str:
+    return quoteattr(xml_chars(text))
+
+
+def _xml_text(text: str) -> str:
+    return escape(xml_chars(text), {"\r": "&#13;"})
+
+
 def junit_xml(record: dict[str, Any]) -> str:
     """The checks as one JUnit test suite: a failure per failing check, a skip per
-    inconclusive or skipped one, for CI systems that read JUnit."""
+    inconclusive or skipped one, for CI systems that read JUnit. Every string passes
+    :func:`xml_chars`, then XML escaping."""
     checks = record["checks"]
     suite = f"gate {record['candidate']} vs {record['baseline']}"
     failures = sum(c["outcome"] == "fail" and c["severity"] == "fail" for c in checks)
     skipped = sum(c["outcome"] in ("inconclusive", "skipped") for c in checks)
     lines = [
         '<?xml version="1.0" encoding="UTF-8"?>',
-        f'<testsuite name={quoteattr(suite)} tests="{len(checks)}" '
+        f'<testsuite name={_xml_attr(suite)} tests="{len(checks)}" '
         f'failures="{failures}" skipped="{skipped}">',
     ]
     for c in checks:
-        lines.append(f"  <testcase classname={quoteattr(c['area'])} name={quoteattr(c['name'])}>")
+        lines.append(f"  <testcase classname={_xml_attr(c['area'])} name={_xml_attr(c['name'])}>")
         if c["outcome"] == "fail" and c["severity"] == "fail":
-            lines.append(f"    <failure message={quoteattr(c['sentence'])}/>")
+            lines.append(f"    <failure message={_xml_attr(c['sentence'])}/>")
         elif c["outcome"] in ("inconclusive", "skipped"):
-            lines.append(f"    <skipped message={quoteattr(c['sentence'])}/>")
-        lines.append(f"    <system-out>{escape(c['sentence'])}</system-out>")
+            lines.append(f"    <skipped message={_xml_attr(c['sentence'])}/>")
+        lines.append(f"    <system-out>{_xml_text(c['sentence'])}</system-out>")
         lines.append("  </testcase>")
     lines.append("</testsuite>")
     return "\n".join(lines) + "\n"
 
 
-def write_decision(out: Path, name: str, record: dict[str, Any], junit: bool) -> dict[str, str]:
-    """decision, scorecard (and JUnit) files for one candidate; their paths relative to out."""
+def write_decision(
+    out: Path, candidate: str, record: dict[str, Any], junit: bool
+) -> dict[str, str]:
+    """decision, scorecard (and JUnit) files for one candidate, named by its
+    :func:`file_slug`; their paths relative to out."""
+    name = file_slug(candidate)
     paths = {"decision": f"decisions/{name}.json", "scorecard": f"scorecards/{name}.html"}
     (out / "decisions").mkdir(parents=True, exist_ok=True)
     (out / paths["decision"]).write_text(json.dumps(record, indent=2, allow_nan=False) + "\n")
@@ -250,11 +274,6 @@ def write_decision(out: Path, name: str, record: dict[str, Any], junit: bool) ->
         (out / "junit").mkdir(parents=True, exist_ok=True)
         (out / paths["junit"]).write_text(junit_xml(record))
     return paths
-
-
-def safe_name(target: str) -> str:
-    """A file name for a target name (``current:assist-v3`` → ``current_assist-v3``)."""
-    return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in target)
 
 
 @dataclass(frozen=True)
@@ -287,7 +306,7 @@ def run_gates(
         for candidate in group.candidates:
             decision = gate_one(policy, index, candidate, group.baseline)
             record = decision_record(decision, index, inputs, policy_path(group.policy_file))
-            paths = write_decision(out, safe_name(candidate), record, junit)
+            paths = write_decision(out, candidate, record, junit)
             summary["candidates"][candidate] = {
                 "verdict": decision.verdict,
                 "exit_code": decision.exit_code,

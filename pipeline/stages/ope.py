@@ -9,7 +9,8 @@ learns from the train split (``evals.ope.evaluate``). Written:
 - ``metrics.json``: one metric record per target × estimator (DESIGN.md "Estimates are
   records"), with the ``[ope].interval`` bootstrap interval and ``samples`` pointing at
   per-episode values;
-- ``per_unit/<target>__<estimator>.parquet``: episode_id and its value, for paired comparisons;
+- ``per_unit/<target slug>__<estimator>.parquet``: episode_id and its value, for paired
+  comparisons (the target's name through ``evals.names.file_slug``: names come from the logs);
 - ``ope_report.json`` (per target: estimates, diagnostics, warnings; the behaviour model's
   calibration when propensities were estimated) and ``report.md`` for people, with the
   figures under ``plots/`` (estimates with intervals, trajectory weights, BC calibration).
@@ -33,6 +34,7 @@ from evals.calibration import (
     mean_nll,
     reliability_bins,
 )
+from evals.names import file_slug, markdown_text
 from evals.ope.config import OPEConfig
 from evals.ope.estimators import Estimate
 from evals.ope.evaluate import (
@@ -79,6 +81,13 @@ def clone_checkpoint(data: Transitions, name: str, steps: int, seed: int) -> Off
     return fit("bc", data.subset(np.flatnonzero(rows)), config, loop).policy
 
 
+def per_unit_path(target: str, method: str, component: str | None = None) -> str:
+    """Where the per-episode values of ``target`` by ``method`` (of a reward component's sum,
+    if given) lie in the artifact: a relative path with the target's :func:`file_slug`."""
+    prefix = "" if component is None else f"{component}__"
+    return f"per_unit/{file_slug(target)}__{prefix}{method}.parquet"
+
+
 def episode_ids(data: Transitions) -> list[str]:
     """Episode ids in the order :func:`pad_episodes` lays the episodes out."""
     ids = data.info["episode_id"]
@@ -113,7 +122,6 @@ def value_records(
 ) -> list[dict[str, Any]]:
     records = []
     name = "policy_value" if component is None else f"{COMPONENT_METRIC}{component}"
-    prefix = "" if component is None else f"{component}__"
     for method, est in estimates.items():
         records.append(
             {
@@ -131,7 +139,7 @@ def value_records(
                 "higher_is_better": True,
                 "policy": fingerprint,
                 "target": target,
-                "samples": f"per_unit/{target}__{prefix}{method}.parquet",
+                "samples": per_unit_path(target, method, component),
             }
         )
     return records
@@ -172,7 +180,7 @@ def on_policy_record(
     est = Estimate("on_policy", returns[:, None].astype(np.float64), np.ones((len(returns), 1)))
     summary = estimate_summaries({"on_policy": est}, {}, config)[0]["on_policy"]
     target = f"current:{name}"
-    path = f"per_unit/{target}__on_policy.parquet"
+    path = per_unit_path(target, "on_policy")
     units = episode_ids(own)
     table = {"episode_id": units, "value": returns.astype(np.float64), **episode_slices(own)}
     pq.write_table(pa.table(table), out / path)
@@ -311,7 +319,9 @@ def write_report(
         ]
         diag = r["diagnostics"]
         lines.append(
-            f"| {target} | " + " | ".join(cells) + f" | {diag['ess']:.0f}/{diag['episodes']} | "
+            f"| {markdown_text(target)} | "
+            + " | ".join(cells)
+            + f" | {diag['ess']:.0f}/{diag['episodes']} | "
             f"{len(r['warnings'])} |"
         )
     bounds = {t: r["estimates"]["is"] for t, r in results.items()}
@@ -323,7 +333,7 @@ def write_report(
             "ESS, so they stand where the IS family's intervals are marked unreliable:",
             "",
             *(
-                f"- {t}: J ≥ {e['lower_bound']:+.3f} with confidence "
+                f"- {markdown_text(t)}: J ≥ {e['lower_bound']:+.3f} with confidence "
                 f"{e['lower_bound_confidence']:.0%}"
                 for t, e in bounds.items()
                 if "lower_bound" in e
@@ -355,7 +365,7 @@ def write_report(
             "",
         ]
     for target, r in results.items():
-        lines.append(f"## {target}")
+        lines.append(f"## {markdown_text(target)}")
         lines.append("")
         diag = r["diagnostics"]
         lines.append(
@@ -470,14 +480,13 @@ def run_ope(
     for (name, (policy, fingerprint)), evaluation in zip(targets.items(), evaluated, strict=True):
         evaluations[name] = evaluation
         records += metric_records(name, fingerprint, evaluation, config.level, directions)
-        per_unit = {"": evaluation.per_episode}
-        per_unit |= {f"{c}__": v for c, v in evaluation.component_per_episode.items()}
-        for prefix, values_by_method in per_unit.items():
+        per_unit = {None: evaluation.per_episode, **evaluation.component_per_episode}
+        for component, values_by_method in per_unit.items():
             for method, values in values_by_method.items():
                 table = pa.table(
                     {"episode_id": units, "value": values.astype(np.float64), **slices}
                 )
-                pq.write_table(table, out / "per_unit" / f"{name}__{prefix}{method}.parquet")
+                pq.write_table(table, out / per_unit_path(name, method, component))
         records += action_distribution_records(name, fingerprint, policy, held_out, silent)
         results[name] = {
             "policy": fingerprint,
