@@ -3,7 +3,9 @@
 Layout under the store root::
 
     <stage>/<fingerprint>/   published artifacts, each with manifest.json
-    .staging/                temporary directories, named <stage>-<fp>-<pid>-<random>
+    .staging/                temporary directories, named <stage>-<fp>-<pid>-<random>, and a
+                             stage's scratch (<stage>-<fp>.resume, .ddp) kept across kills
+    .locks/                  <stage>-<fp>.lock: who builds that artifact now (see ``lock``)
     runs/                    run records written by the runner
 
 A stage writes into a staging directory; ``manifest.json`` is written last and the directory is
@@ -14,23 +16,43 @@ process killed at any moment leaves only a staging directory that is cleaned up 
 from __future__ import annotations
 
 import errno
+import fcntl
 import hashlib
 import json
 import os
+import re
 import secrets
 import shutil
-from collections.abc import Iterator, Mapping
+import socket
+import time
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path, PurePath
 from typing import Any
 
+from pipeline.errors import ExpectedError
 from pipeline.version import code_version as current_code_version
 
 MANIFEST = "manifest.json"
 STAGING_DIR = ".staging"
+LOCKS_DIR = ".locks"
 RUNS_DIR = "runs"
 FINGERPRINT_CHARS = 20
+SHA256_HEX = re.compile(r"[0-9a-f]{64}")
+HOLDER_READ_TRIES = 20  # a holder writes its record right after locking: wait that long for it
+HOLDER_READ_PAUSE_S = 0.01
+KEY_SHOWN_CHARS = 200
+
+
+class ArtifactLocked(ExpectedError):
+    """Another process holds the lock of the artifact, and the caller asked not to wait."""
+
+
+class CorruptArtifact(ExpectedError):
+    """A manifest that is not of the store's shape, a file key that would leave the artifact
+    directory, or a file whose size or sha256 differs from its manifest entry."""
 
 
 def _json_default(obj: Any) -> Any:
@@ -80,6 +102,110 @@ def file_sha256(path: str | Path) -> str:
 def _check_component(kind: str, name: str) -> None:
     if not name or name.startswith(".") or "/" in name or "\\" in name or name == RUNS_DIR:
         raise ValueError(f"invalid {kind} name for an artifact directory: {name!r}")
+
+
+def _check_file_key(where: str, key: object) -> str:
+    """``key`` if it names a file strictly inside an artifact directory, else CorruptArtifact.
+
+    Refused: non-strings, absolute paths, backslashes, NUL, empty, ``.`` or ``..`` components,
+    and the manifest itself (the store writes it).
+    """
+    if (
+        not isinstance(key, str)
+        or key.startswith("/")
+        or "\\" in key
+        or "\0" in key
+        or any(part in ("", ".", "..") for part in key.split("/"))
+    ):
+        raise CorruptArtifact(f"{where}: file key {key!r} does not name a file inside the artifact")
+    if key == MANIFEST:
+        raise CorruptArtifact(f"{where}: file key {key!r} is the manifest itself")
+    return key
+
+
+def checked_manifest(where: str, text: str | bytes) -> dict[str, Any]:
+    """The manifest parsed from ``text``; CorruptArtifact naming ``where`` unless it is a JSON
+    object whose ``files`` maps safe relative keys to ``{"sha256": 64 hex, "bytes": int >= 0}``
+    and no key is also the directory of another."""
+    try:
+        manifest = json.loads(text)
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise CorruptArtifact(f"{where}: {MANIFEST} is not valid JSON ({error})") from None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("files"), dict):
+        raise CorruptArtifact(f"{where}: {MANIFEST} is not a JSON object with a 'files' mapping")
+    for key, entry in manifest["files"].items():
+        _check_file_key(where, key)
+        if (
+            not isinstance(entry, dict)
+            or not isinstance(entry.get("sha256"), str)
+            or not SHA256_HEX.fullmatch(entry["sha256"])
+            or type(entry.get("bytes")) is not int
+            or entry["bytes"] < 0
+        ):
+            raise CorruptArtifact(
+                f"{where}: {_printable(key, KEY_SHOWN_CHARS)}: manifest entry is not "
+                "{'sha256': 64 hex, 'bytes': int >= 0}"
+            )
+    directories = {
+        key.rsplit("/", i)[0] for key in manifest["files"] for i in range(1, key.count("/") + 1)
+    }
+    clash = sorted(directories & set(manifest["files"]))
+    if clash:
+        shown = _printable(clash[0], KEY_SHOWN_CHARS)
+        raise CorruptArtifact(f"{where}: {shown} is listed both as a file and as a directory")
+    return manifest
+
+
+@dataclass(frozen=True)
+class LockHolder:
+    """Who holds an artifact's lock, as recorded in its lock file (for messages only)."""
+
+    pid: int | None
+    host: str
+    started_at: str
+
+    def __str__(self) -> str:
+        pid = "an unknown process" if self.pid is None else f"pid {self.pid}"
+        return f"{pid} on {self.host}, started {self.started_at}"
+
+
+def _printable(value: object, limit: int = 80) -> str:
+    text = "".join(char if char.isprintable() else "?" for char in str(value))
+    return text[:limit]
+
+
+def _read_holder(fd: int) -> LockHolder:
+    """The record a lock holder wrote into its lock file; fields it lacks read as unknown."""
+    record: Any = None
+    for _ in range(HOLDER_READ_TRIES):
+        try:
+            record = json.loads(os.pread(fd, 4096, 0))
+            break
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            time.sleep(HOLDER_READ_PAUSE_S)
+    record = record if isinstance(record, dict) else {}
+    pid = record.get("pid")
+    return LockHolder(
+        pid if type(pid) is int else None,
+        _printable(record.get("host", "an unknown host")),
+        _printable(record.get("started_at", "at an unknown time")),
+    )
+
+
+def _same_file(fd: int, path: Path) -> bool:
+    try:
+        here, there = os.fstat(fd), os.stat(path)
+    except FileNotFoundError:
+        return False
+    return (here.st_dev, here.st_ino) == (there.st_dev, there.st_ino)
+
+
+@dataclass(frozen=True)
+class ArtifactLock:
+    """A held artifact lock; ``waited_for`` is the holder this process waited for, or None."""
+
+    path: Path
+    waited_for: LockHolder | None
 
 
 def _pid_alive(pid: int) -> bool:
@@ -145,11 +271,12 @@ class ArtifactStore:
         return (self.path(stage, fp) / MANIFEST).is_file()
 
     def read_manifest(self, stage: str, fp: str) -> dict[str, Any]:
-        """The artifact's manifest; FileNotFoundError names the path when it is not published."""
+        """The artifact's manifest; FileNotFoundError names the path when it is not published,
+        CorruptArtifact when it is not of the store's shape (see :func:`checked_manifest`)."""
         manifest_path = self.path(stage, fp) / MANIFEST
         if not manifest_path.is_file():
             raise FileNotFoundError(f"no published artifact: {manifest_path} does not exist")
-        return json.loads(manifest_path.read_text(encoding="utf-8"))
+        return checked_manifest(str(manifest_path.parent), manifest_path.read_bytes())
 
     def materialise(self, stage: str, fp: str) -> Path:
         """The directory of a published artifact on this machine (here: where it is)."""
@@ -190,6 +317,70 @@ class ArtifactStore:
             shutil.rmtree(entry, ignore_errors=True)
             removed.append(entry)
         return removed
+
+    @contextmanager
+    def lock(
+        self,
+        stage: str,
+        fp: str,
+        *,
+        wait: bool = True,
+        on_wait: Callable[[LockHolder], None] | None = None,
+    ) -> Iterator[ArtifactLock]:
+        """Hold the exclusive lock of artifact (stage, fp) while building it.
+
+        The lock covers everything under that key: its staging directories and its scratch
+        beside them (``.staging/<stage>-<fp>.resume``, ``.ddp``), so two runs never write one
+        staging key. It is an ``fcntl.flock`` on ``.locks/<stage>-<fp>.lock``, which the kernel
+        drops when its holder exits or is killed, so a killed run's lock never blocks the next.
+        The file records the holder (pid, host, start time) for messages. When another process
+        holds it, ``on_wait`` is called once with that holder and the call blocks until it is
+        free, or, with ``wait=False``, raises :class:`ArtifactLocked` naming the holder. The
+        lock is local to this machine's file system: a :class:`MirroredStore` locks its cache,
+        so runs on two machines are not serialised (their uploads of equal content agree).
+        """
+        self.path(stage, fp)
+        locks = self.root / LOCKS_DIR
+        locks.mkdir(parents=True, exist_ok=True)
+        path = locks / f"{stage}-{fp}.lock"
+        waited_for = None
+        while True:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    holder = _read_holder(fd)
+                    if not wait:
+                        raise ArtifactLocked(
+                            f"another run is building {stage}/{fp} ({holder}); run again to "
+                            "reuse its artifact once published"
+                        ) from None
+                    if waited_for is None:
+                        waited_for = holder
+                        if on_wait is not None:
+                            on_wait(holder)
+                    fcntl.flock(fd, fcntl.LOCK_EX)
+            except BaseException:
+                os.close(fd)
+                raise
+            if _same_file(fd, path):
+                break
+            os.close(fd)  # the holder removed that file as it let go: lock the current one
+        try:
+            record = {
+                "pid": os.getpid(),
+                "host": socket.gethostname(),
+                "started_at": datetime.now(UTC).isoformat(timespec="seconds"),
+                "stage": stage,
+                "fingerprint": fp,
+            }
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, json.dumps(record, sort_keys=True).encode() + b"\n", 0)
+            yield ArtifactLock(path, waited_for)
+        finally:
+            path.unlink(missing_ok=True)  # while still held, so no waiter locks a stale file
+            os.close(fd)
 
     def _new_staging_dir(self, stage: str, fp: str) -> Path:
         self.staging_root.mkdir(parents=True, exist_ok=True)
@@ -310,8 +501,9 @@ class MirroredStore(ArtifactStore):
     prefix (invisible to :meth:`exists`, overwritten by the next publish of the same content);
     and a ``replace`` removes the remote manifest before uploading, so the artifact is briefly
     unpublished instead of switching in one step. Input artifacts are downloaded into the cache
-    on first use (they are immutable: a fingerprint names one content). Run records are
-    uploaded beside the artifacts.
+    on first use (they are immutable: a fingerprint names one content) and checked against
+    their manifest. Run records are uploaded beside the artifacts. :meth:`lock` is inherited:
+    it serialises runs that share this cache on one machine, not runs on two machines.
     """
 
     def __init__(self, url: str, cache_dir: str | Path | None = None) -> None:
@@ -333,7 +525,7 @@ class MirroredStore(ArtifactStore):
         remote = self._remote(stage, fp, MANIFEST)
         if not self.fs.exists(remote):
             raise FileNotFoundError(f"no published artifact: {self.url}/{stage}/{fp}/{MANIFEST}")
-        return json.loads(self.fs.cat_file(remote).decode("utf-8"))
+        return checked_manifest(f"{self.url}/{stage}/{fp}", self.fs.cat_file(remote))
 
     def list(self, stage: str | None = None) -> list[tuple[str, str]]:
         found = set(super().list(stage))
@@ -344,17 +536,41 @@ class MirroredStore(ArtifactStore):
         return sorted(found)
 
     def materialise(self, stage: str, fp: str) -> Path:
-        """The local copy of a published artifact, downloaded (manifest last) if missing."""
+        """The local copy of a published artifact, downloaded (manifest last) if missing.
+
+        Every key of the remote manifest must name a file inside the artifact (see
+        :func:`checked_manifest`) and every downloaded file must have the size and sha256 its
+        entry gives; otherwise :class:`CorruptArtifact` names the artifact and the key, and the
+        cache keeps nothing of it.
+        """
         local = self.path(stage, fp)
         if super().exists(stage, fp):
             return local
+        where = f"{self.url}/{stage}/{fp}"
         manifest = self.read_manifest(stage, fp)
         staging = self._new_staging_dir(stage, fp)
         try:
-            for relative in manifest.get("files", {}):
+            for relative, entry in manifest["files"].items():
+                shown = _printable(relative, KEY_SHOWN_CHARS)
                 target = staging / relative
+                if not target.resolve().is_relative_to(staging.resolve()):
+                    raise CorruptArtifact(f"{where}: file key {relative!r} leaves the artifact")
                 target.parent.mkdir(parents=True, exist_ok=True)
-                self.fs.get_file(self._remote(stage, fp, relative), str(target))
+                try:
+                    self.fs.get_file(self._remote(stage, fp, relative), str(target))
+                except FileNotFoundError:
+                    raise CorruptArtifact(
+                        f"{where}: {shown} is in {MANIFEST} but not in the store"
+                    ) from None
+                size = target.stat().st_size
+                if size != entry["bytes"]:
+                    raise CorruptArtifact(
+                        f"{where}: {shown} has {size} bytes, {MANIFEST} says {entry['bytes']}"
+                    )
+                if file_sha256(target) != entry["sha256"]:
+                    raise CorruptArtifact(
+                        f"{where}: {shown} does not match the sha256 in {MANIFEST}"
+                    )
             _write_json(staging / MANIFEST, manifest)
             self._rename_into_place(staging, local, stage, fp, replace=False)
         except BaseException:

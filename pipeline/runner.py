@@ -4,6 +4,8 @@ A stage's fingerprint hashes its name, its config section, the run seed, its inp
 fingerprints and the code version, so a change anywhere upstream re-runs everything downstream
 and a re-run with nothing changed does no work. Stages run inside ``ArtifactStore.publish``,
 so a killed run leaves no partial artifact and the next run resumes at the first missing stage.
+Each stage builds while holding ``ArtifactStore.lock`` on its (stage, fingerprint): a second run
+of the same stage on the same root waits, then reuses what the first published.
 """
 
 from __future__ import annotations
@@ -20,7 +22,14 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
 
-from pipeline.artifacts import ArtifactStore, canonical_json, fingerprint
+from pipeline.artifacts import (
+    MANIFEST,
+    ArtifactLock,
+    ArtifactStore,
+    LockHolder,
+    canonical_json,
+    fingerprint,
+)
 from pipeline.errors import ExpectedError, UsageError
 from pipeline.version import code_version as current_code_version
 
@@ -170,7 +179,9 @@ class Runner:
     ``config`` holds one section per stage, looked up by ``Stage.section`` as an attribute or a
     mapping key, and an optional ``seed`` (default 0) passed to every stage. A stage failing
     with an :class:`~pipeline.errors.ExpectedError` is logged as one line, its message; other
-    exceptions (bugs) also log their traceback, as every failure does with ``debug``.
+    exceptions (bugs) also log their traceback, as every failure does with ``debug``. A stage
+    whose lock another run holds is waited for (one log line names the holder), or with
+    ``wait=False`` fails at once with a message naming the holder.
     """
 
     def __init__(
@@ -186,9 +197,11 @@ class Runner:
         trackers: Sequence[Any] = (),
         engine: str = "local",
         ray_address: str | None = None,
+        wait: bool = True,
     ) -> None:
         self.store = store
         self.debug = debug
+        self.wait = wait
         self.trackers = list(trackers)
         self.engine, self.ray_address = engine, ray_address
         self.stages: dict[str, Stage] = {}
@@ -421,7 +434,7 @@ class Runner:
             result = self._run_stage(stage, fingerprints, replace=force)
             results.append(result)
             failed = result.status == "failed"
-            if not failed:
+            if result.status == "completed":
                 self._track(stage, fp, run_id)
         record = RunRecord(
             run_id=run_id,
@@ -491,9 +504,61 @@ class Runner:
                     f"{stage.name} first (without --only/--from)"
                 )
 
+    def _publication(self, stage: str, fp: str) -> tuple[int, int] | None:
+        """Identity of the local copy of an artifact's manifest (inode, mtime), None if absent:
+        a change means someone published it (or replaced it) in between."""
+        try:
+            stat = (self.store.path(stage, fp) / MANIFEST).stat()
+        except FileNotFoundError:
+            return None
+        return stat.st_ino, stat.st_mtime_ns
+
+    def _skip_reason(
+        self, stage: str, fp: str, replace: bool, held: ArtifactLock, before: tuple[int, int] | None
+    ) -> str | None:
+        """Why a stage that now holds its lock need not run: it is published and not to be
+        replaced, or the run this one waited for published it (even under ``replace``)."""
+        if not self.store.exists(stage, fp):
+            return None
+        if held.waited_for is not None and self._publication(stage, fp) != before:
+            return f"published by the run it waited for: {held.waited_for}"
+        return None if replace else "artifact exists"
+
     def _run_stage(
         self, stage: Stage, fingerprints: Mapping[str, str], replace: bool
     ) -> StageResult:
+        fp = fingerprints[stage.name]
+        path = str(self.store.path(stage.name, fp))
+
+        def waiting(holder: LockHolder) -> None:
+            self.log(f"[run] {stage.name} {fp[:8]}…  waiting for the run building it ({holder})")
+
+        before = self._publication(stage.name, fp)
+        start = time.perf_counter()
+        try:
+            with self.store.lock(stage.name, fp, wait=self.wait, on_wait=waiting) as held:
+                reason = self._skip_reason(stage.name, fp, replace, held, before)
+                if reason is not None:
+                    self.log(f"[run] {stage.name} {fp[:8]}…  skipped ({reason})")
+                    return StageResult(stage.name, fp, "skipped", 0.0, path)
+                start = time.perf_counter()
+                runtime = self._build(stage, fingerprints, replace)
+        except Exception as error:
+            duration_s = time.perf_counter() - start
+            expected = isinstance(error, ExpectedError)
+            message = str(error) if expected else f"{type(error).__name__}: {error}"
+            self.log(f"[run] {stage.name} {fp[:8]}…  failed in {duration_s:.1f}s: {message}")
+            if self.debug or not expected:
+                self.log("".join(traceback.format_exception(error)).rstrip())
+            return StageResult(stage.name, fp, "failed", duration_s, path, message)
+        duration_s = time.perf_counter() - start
+        self.log(f"[run] {stage.name} {fp[:8]}…  completed in {duration_s:.1f}s")
+        return StageResult(stage.name, fp, "completed", duration_s, path, runtime=runtime)
+
+    def _build(
+        self, stage: Stage, fingerprints: Mapping[str, str], replace: bool
+    ) -> dict[str, Any]:
+        """Run the stage function into a staging directory and publish it; its runtime facts."""
         fp = fingerprints[stage.name]
         section = self._section(stage)
         manifest = {
@@ -505,46 +570,22 @@ class Runner:
         }
         if stage.external_inputs is not None:
             manifest["external_inputs"] = stage.external_inputs(section)
-        start = time.perf_counter()
-        try:
-            inputs = {
-                name: self.store.materialise(name, fingerprints[name]) for name in stage.inputs
-            }
-            input_manifests = {
-                name: self.store.read_manifest(name, fingerprints[name]) for name in stage.inputs
-            }
-            with self.store.publish(stage.name, fp, manifest=manifest, replace=replace) as staging:
-                ctx = StageContext(
-                    stage=stage.name,
-                    config=section,
-                    inputs=inputs,
-                    input_manifests=input_manifests,
-                    out=staging.path,
-                    manifest=staging.manifest,
-                    fingerprint=fp,
-                    seed=self.seed,
-                    engine=self.engine,
-                    ray_address=self.ray_address,
-                )
-                stage.fn(ctx)
-                runtime = staging.manifest.pop(RUNTIME_KEY, {})
-        except Exception as error:
-            duration_s = time.perf_counter() - start
-            expected = isinstance(error, ExpectedError)
-            message = str(error) if expected else f"{type(error).__name__}: {error}"
-            self.log(f"[run] {stage.name} {fp[:8]}…  failed in {duration_s:.1f}s: {message}")
-            if self.debug or not expected:
-                self.log("".join(traceback.format_exception(error)).rstrip())
-            return StageResult(
-                stage.name, fp, "failed", duration_s, str(self.store.path(stage.name, fp)), message
+        inputs = {name: self.store.materialise(name, fingerprints[name]) for name in stage.inputs}
+        input_manifests = {
+            name: self.store.read_manifest(name, fingerprints[name]) for name in stage.inputs
+        }
+        with self.store.publish(stage.name, fp, manifest=manifest, replace=replace) as staging:
+            ctx = StageContext(
+                stage=stage.name,
+                config=section,
+                inputs=inputs,
+                input_manifests=input_manifests,
+                out=staging.path,
+                manifest=staging.manifest,
+                fingerprint=fp,
+                seed=self.seed,
+                engine=self.engine,
+                ray_address=self.ray_address,
             )
-        duration_s = time.perf_counter() - start
-        self.log(f"[run] {stage.name} {fp[:8]}…  completed in {duration_s:.1f}s")
-        return StageResult(
-            stage.name,
-            fp,
-            "completed",
-            duration_s,
-            str(self.store.path(stage.name, fp)),
-            runtime=runtime,
-        )
+            stage.fn(ctx)
+            return staging.manifest.pop(RUNTIME_KEY, {})

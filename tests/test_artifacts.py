@@ -14,7 +14,13 @@ from pydantic import BaseModel
 
 import pipeline
 import pipeline.artifacts
-from pipeline.artifacts import ArtifactStore, canonical_json, file_sha256, fingerprint
+from pipeline.artifacts import (
+    ArtifactStore,
+    CorruptArtifact,
+    canonical_json,
+    file_sha256,
+    fingerprint,
+)
 from pipeline.version import code_version, source_hash
 
 SHA256_HELLO = "2cf24dba5fb0a30e26e83b2ac5b9e29e1b161e5c1fa7425e73043362938b9824"
@@ -273,3 +279,12 @@ def test_run_records_are_written_as_json(tmp_path):
     assert path == tmp_path / "runs" / "20250101T000000-abcdef.json"
     assert json.loads(path.read_text()) == {"ok": True}
     assert [p.name for p in path.parent.iterdir()] == [path.name]
+
+
+def test_a_local_manifest_not_of_the_store_shape_is_refused_naming_it(tmp_path):
+    store = ArtifactStore(tmp_path)
+    path = publish_example(store)
+    assert store.read_manifest("train", "f00d")["files"]["nested/abc.bin"]["bytes"] == 3
+    (path / "manifest.json").write_text('{"files": {"../up.txt": {"sha256": "x", "bytes": 1}}}')
+    with pytest.raises(CorruptArtifact, match=r"train/f00d: file key '\.\./up\.txt' does not"):
+        store.read_manifest("train", "f00d")

@@ -12,7 +12,7 @@ from pathlib import Path
 import fsspec
 import pytest
 
-from pipeline.artifacts import MANIFEST, MirroredStore, open_store
+from pipeline.artifacts import MANIFEST, CorruptArtifact, MirroredStore, open_store
 from pipeline.cli.common import runner_for
 from pipeline.config import ConfigError, parse_config
 from pipeline.runner import Runner
@@ -128,3 +128,151 @@ def test_ingest_from_a_url_gives_the_datasets_it_gives_from_the_same_files_on_di
     missing = parse_config({"ingest": {"sources": [f"{url}/day-2/"]}})
     with pytest.raises(ConfigError, match=r"ingest: log source .*day-2/' matches no log file"):
         runner_for(missing, str(tmp_path / "store")).plan()
+
+
+# ---- a remote manifest is untrusted input ----------------------------------------------------
+FP = "0123456789abcdef0123"
+
+
+def published(url: str, cache: Path) -> str:
+    """Publish train/FP (weights.bin = b"whole", nested/config.json) from ``cache``; its remote
+    directory."""
+    with MirroredStore(url, cache).publish("train", FP) as staging:
+        (staging.path / "weights.bin").write_bytes(b"whole")
+        (staging.path / "nested").mkdir()
+        (staging.path / "nested" / "config.json").write_text("{}")
+    return f"{url}/train/{FP}"
+
+
+def rewrite_manifest(remote: str, change) -> None:
+    fs = fsspec.filesystem("memory")
+    manifest = json.loads(fs.cat_file(f"{remote}/{MANIFEST}"))
+    change(manifest)
+    fs.pipe_file(f"{remote}/{MANIFEST}", json.dumps(manifest).encode())
+
+
+def assert_nothing_cached(cache: Path) -> None:
+    assert not (cache / "train").exists()
+    assert list((cache / ".staging").glob("*")) == []
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "../../../../OUTSIDE.txt",
+        "nested/../../../../../OUTSIDE.txt",
+        "/tmp/OUTSIDE.txt",
+        "..\\..\\OUTSIDE.txt",
+        "nested//OUTSIDE.txt",
+        "./OUTSIDE.txt",
+        "nested/..",
+        "",
+        MANIFEST,
+    ],
+)
+def test_a_manifest_key_that_leaves_the_artifact_is_refused_and_nothing_is_written(
+    url, tmp_path, key
+):
+    remote = published(url, tmp_path / "first")
+    payload = b"written outside the cache"
+    if key not in ("", MANIFEST):  # the file the key points at exists, so only the key is wrong
+        fsspec.filesystem("memory").pipe_file(f"{remote}/{key}", payload)
+    entry = {"sha256": hashlib.sha256(payload).hexdigest(), "bytes": len(payload)}
+    rewrite_manifest(remote, lambda manifest: manifest["files"].update({key: entry}))
+    cache = tmp_path / "a" / "b" / "cache"
+    store = MirroredStore(url, cache)
+    with pytest.raises(CorruptArtifact) as caught:
+        store.materialise("train", FP)
+    assert str(caught.value).startswith(f"{remote}: file key {key!r} ")
+    assert list(tmp_path.rglob("*OUTSIDE*")) == []
+    assert_nothing_cached(cache)
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"wholE", "weights.bin does not match the sha256 in manifest.json"),
+        (b"whole!", "weights.bin has 6 bytes, manifest.json says 5"),
+    ],
+)
+def test_a_downloaded_file_of_the_wrong_sha256_or_size_is_refused_naming_the_key(
+    url, tmp_path, content, message
+):
+    remote = published(url, tmp_path / "first")
+    fs = fsspec.filesystem("memory")
+    fs.pipe_file(f"{remote}/weights.bin", content)
+    cache = tmp_path / "second"
+    with pytest.raises(CorruptArtifact) as caught:
+        MirroredStore(url, cache).materialise("train", FP)
+    assert str(caught.value) == f"{remote}: {message}"
+    assert_nothing_cached(cache)
+    fs.pipe_file(f"{remote}/weights.bin", b"whole")  # repaired: the cache was not poisoned
+    local = MirroredStore(url, cache).materialise("train", FP)
+    assert (local / "weights.bin").read_bytes() == b"whole"
+    assert tree(local) == tree(tmp_path / "first" / "train" / FP)
+
+
+def test_a_file_listed_but_missing_on_the_remote_is_named(url, tmp_path):
+    remote = published(url, tmp_path / "first")
+    fsspec.filesystem("memory").rm_file(f"{remote}/nested/config.json")
+    cache = tmp_path / "second"
+    with pytest.raises(CorruptArtifact) as caught:
+        MirroredStore(url, cache).materialise("train", FP)
+    assert (
+        str(caught.value)
+        == f"{remote}: nested/config.json is in manifest.json but not in the store"
+    )
+    assert_nothing_cached(cache)
+
+
+@pytest.mark.parametrize(
+    ("manifest", "message"),
+    [
+        (b"not json", "manifest.json is not valid JSON"),
+        (b"[1, 2]", "manifest.json is not a JSON object with a 'files' mapping"),
+        (
+            b'{"files": ["weights.bin"]}',
+            "manifest.json is not a JSON object with a 'files' mapping",
+        ),
+        (b'{"files": {"weights.bin": {"sha256": "x", "bytes": 5}}}', "weights.bin: manifest entry"),
+        (b'{"files": {"w": {"sha256": "' + b"a" * 64 + b'", "bytes": -1}}}', "w: manifest entry"),
+        (b'{"files": {"w": {"sha256": "' + b"a" * 64 + b'", "bytes": true}}}', "w: manifest entry"),
+        (
+            b'{"files": {"w": {"sha256": "'
+            + b"a" * 64
+            + b'", "bytes": 1}, "w/x": {"sha256": "'
+            + b"a" * 64
+            + b'", "bytes": 1}}}',
+            "w is listed both as a file and as a directory",
+        ),
+    ],
+)
+def test_a_remote_manifest_not_of_the_store_shape_is_refused(url, tmp_path, manifest, message):
+    remote = published(url, tmp_path / "first")
+    fsspec.filesystem("memory").pipe_file(f"{remote}/{MANIFEST}", manifest)
+    store = MirroredStore(url, tmp_path / "second")
+    with pytest.raises(CorruptArtifact) as caught:
+        store.read_manifest("train", FP)
+    assert str(caught.value).startswith(f"{remote}: {message}")
+    with pytest.raises(CorruptArtifact):
+        store.materialise("train", FP)
+    assert_nothing_cached(tmp_path / "second")
+
+
+def test_a_tampered_input_fails_its_stage_in_one_line_naming_the_artifact_and_key(url, tmp_path):
+    pipe = Wide()
+    first = mirrored_runner(url, tmp_path / "a", pipe).run()
+    a = first.stages[0]
+    remote = f"{url}/a/{a.fingerprint}"
+    fsspec.filesystem("memory").pipe_file(f"{remote}/a.txt", b"99")  # same size, other bytes
+    lines: list[str] = []
+    store = MirroredStore(url, tmp_path / "b")
+    runner = Runner(store, pipe.stages(), Config(b=BSection(offset=5)), log=lines.append)
+    record = runner.run(["b"])
+    assert [s.status for s in record.stages] == ["skipped", "failed"]
+    error = f"{remote}: a.txt does not match the sha256 in manifest.json"
+    assert record.stages[1].error == error
+    assert len(lines) == 2
+    assert lines[1].startswith(f"[run] b {record.stages[1].fingerprint[:8]}…  failed in ")
+    assert lines[1].endswith(f"s: {error}") and "\n" not in lines[1]
+    assert not (tmp_path / "b" / "a").exists() and pipe.calls["b"] == 1

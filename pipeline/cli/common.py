@@ -97,8 +97,11 @@ def write_atomically(out: Path, overwrite: bool, write) -> Any:
         raise
 
 
-def runner_for(cfg: PipelineConfig, root: str | None, debug: bool = False) -> Runner:
-    """A runner over every stage; with ``debug`` it logs the traceback of any failure."""
+def runner_for(
+    cfg: PipelineConfig, root: str | None, debug: bool = False, *, wait: bool = True
+) -> Runner:
+    """A runner over every stage; with ``debug`` it logs the traceback of any failure; without
+    ``wait`` a stage another run is building fails at once naming that run."""
     from pipeline.stages import build_stages
     from pipeline.tracking import trackers_for
 
@@ -113,6 +116,7 @@ def runner_for(cfg: PipelineConfig, root: str | None, debug: bool = False) -> Ru
         trackers=trackers,
         engine=cfg.run.engine,
         ray_address=cfg.run.ray_address,
+        wait=wait,
     )
 
 

@@ -20,7 +20,7 @@ from pipeline.runner import PlanEntry
 
 def cmd_run(args: argparse.Namespace) -> int:
     cfg = load(args)
-    runner = runner_for(cfg, args.root, args.debug)
+    runner = runner_for(cfg, args.root, args.debug, wait=not args.no_wait)
     if args.dry_run:
         print_plan(runner.explain(args.stages or None), args.force)
         return 0
@@ -120,12 +120,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         "run pipeline stages, skipping those whose artifact exists",
         "Run the stage DAG (or the named stages and what they depend on). Each stage's "
         "artifact directory is named by its fingerprint; existing artifacts are reused. "
+        "A stage that another run on the same root is building is waited for, then reused. "
         "A run record is written to <root>/runs/.",
     )
     config_opt(p)
     p.add_argument("stages", nargs="*", metavar="STAGE", help="stages to run (default: all)")
     p.add_argument("--root", default=None, help="artifact store root (default: [run].root)")
     p.add_argument("--force", action="store_true", help="re-run stages even if artifacts exist")
+    p.add_argument(
+        "--no-wait",
+        action="store_true",
+        help="fail (exit 1) naming the other run instead of waiting when another run on this "
+        "root is building a stage's artifact",
+    )
     p.add_argument(
         "--dry-run",
         action="store_true",
