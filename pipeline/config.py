@@ -282,7 +282,22 @@ class IngestConfig(Section):
         ge=0.0,
         le=1.0,
         description="Fail the run when more than this fraction of the input bytes is unreadable "
-        "(bad chunks, undecodable messages, unreadable files, a partial record at a cut).",
+        "(bad chunks, undecodable messages, unreadable files, the record cut through at a cut, "
+        "with the part its header says is missing).",
+    )
+    max_truncated_files: int = Field(
+        0,
+        ge=0,
+        le=1_000_000,
+        description="Fail the run when more source files than this are cut short or empty: "
+        "what followed a cut is unknown, so max_lost_fraction cannot measure it; 0: any cut "
+        "file fails the run.",
+    )
+    exclude: list[str] = Field(
+        default_factory=list,
+        description="Glob patterns (fnmatch, '*' also matches '/') of files to leave out of "
+        "the sources, matched against each file's name and absolute path (or URL), e.g. "
+        "'pair_truth.jsonl' or '*/scratch/*'.",
     )
     max_nesting_depth: int = Field(
         32,

@@ -21,8 +21,11 @@ from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import Writer
 
 from pipeline.config import FaultsConfig
+from pipeline.io.readers import SourceReader
+from pipeline.io.records import RawRecord
 from pipeline.schemas import validator
 from pipeline.simulate.faults import (
+    LOG_FORMATS,
     apply_file_faults,
     conflicting,
     corrupt_chunk_crc,
@@ -462,6 +465,25 @@ def test_truncated_parquet_is_unreadable(tmp_path):
     assert entry["salvageable_messages"] == 0
     with pytest.raises(pa.ArrowInvalid):
         pq.read_table(tmp_path / entry["file"])
+
+
+@pytest.mark.parametrize("fmt", LOG_FORMATS)
+def test_ingest_reads_the_simulators_truncated_file_as_cut_with_its_kept_bytes(tmp_path, fmt):
+    """``--faults-truncated-files`` files are what ingest calls ``truncated_file``: the bytes
+    kept are the bytes read, and every salvageable message comes back."""
+    files = write_all(
+        tmp_path, make_parts(), fmt, **({"chunk_size": 1024} if fmt == "mcap" else {})
+    )
+    [entry], _ = apply_file_faults(
+        tmp_path, files, FaultsConfig(truncated_files=1), np.random.default_rng(4), fmt
+    )
+    reader = SourceReader(tmp_path / entry["file"])
+
+    records = [item for item in reader if isinstance(item, RawRecord)]
+
+    assert (reader.report.bytes, reader.report.truncated) == (entry["kept_bytes"], True)
+    assert [i.code for i in reader.report.issues] == ["truncated_file"]
+    assert len(records) == entry["salvageable_messages"]
 
 
 def test_truncation_point_known_answers():

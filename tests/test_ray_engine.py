@@ -49,7 +49,12 @@ def ingest_manifest(logs: Path, root: Path, engine: str) -> dict:
     config = parse_config(
         {
             "run": {"root": str(root), "engine": engine},
-            "ingest": {"sources": [str(logs)], "workers": 2, "max_lost_fraction": 0.5},
+            "ingest": {
+                "sources": [str(logs)],
+                "workers": 2,
+                "max_lost_fraction": 0.5,
+                "max_truncated_files": 1,
+            },
         }
     )
     runner = runner_for(config, None)

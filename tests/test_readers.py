@@ -422,6 +422,104 @@ def test_truncated_mcap_salvages_every_message_before_the_cut(mcap_file, where):
     assert_checksum(report, mcap_file)
 
 
+def cut_record(data: bytes, kept: int) -> tuple[int, int, int]:
+    """``(opcode, start, end)`` of the record a cut at ``kept`` falls in (or starts at)."""
+    return next((op, s, e) for op, s, e in mcap_records(data) if s <= kept < e)
+
+
+@pytest.mark.parametrize(
+    "where", ["inside_chunk_2", "inside_a_record_header", "on_a_record_boundary", "summary"]
+)
+def test_a_cut_mcap_loses_the_record_cut_through_with_the_bytes_its_header_declares(
+    mcap_file, where
+):
+    """The bytes before the cut are read; the record the cut falls in is lost whole: its
+    present part (``bytes_lost``) and the rest its header declares (``bytes_missing``)."""
+    data = mcap_file.read_bytes()
+    chunk = mcap_chunks(data)[2]
+    summary_record = next(s for op, s, _ in mcap_records(data) if op == Opcode.CHUNK_INDEX)
+    kept = {
+        "inside_chunk_2": cut_inside_chunk(data, 2),
+        "inside_a_record_header": chunk.start + 5,
+        "on_a_record_boundary": chunk.start,
+        "summary": summary_record + 20,
+    }[where]
+    mcap_file.write_bytes(data[:kept])
+    _, start, end = cut_record(data, kept)
+    header_read = kept - start >= 9
+
+    _, issues, report = read_all(mcap_file)
+
+    [issue] = issues
+    assert (issue.code, issue.position) == ("truncated_file", f"offset={start}")
+    assert issue.bytes_lost == kept - start
+    assert issue.bytes_missing == (end - kept if header_read else 0)
+    assert (report.bytes, report.truncated) == (kept, True)
+    assert (f"bytes {start}..{end} ({end - kept} missing)" in issue.message) == header_read
+    assert ("every message was read" in issue.message) == (where == "summary")
+
+
+def with_opcode(data: bytes, index: int, opcode: int) -> bytes:
+    """The file with one chunk record's opcode byte replaced."""
+    start = mcap_chunks(data)[index].start
+    return data[:start] + bytes([opcode]) + data[start + 1 :]
+
+
+def test_a_chunk_mcap_skips_is_found_by_the_chunk_index_with_its_bytes_and_messages(mcap_file):
+    """``mcap`` skips a record of unknown opcode without a word; the summary's chunk index
+    still lists the chunk there, so its bytes and messages (by its message index) are lost."""
+    data = mcap_file.read_bytes()
+    counts, chunks = chunk_counts(data), mcap_chunks(data)
+    mcap_file.write_bytes(with_opcode(data, 3, 0x80))
+    assert len(mcap_view(mcap_file.read_bytes())) == sum(counts) - counts[3]
+
+    records, issues, report = read_all(mcap_file)
+
+    assert len(records) == sum(counts) - counts[3]
+    assert [(i.code, i.position, i.messages_lost, i.bytes_lost) for i in issues] == [
+        ("unreadable_file", f"offset={chunks[3].start}", counts[3], chunks[3].end - chunks[3].start)
+    ]
+    assert (report.status, report.truncated) == ("damaged", False)
+
+
+def with_indexed_length(data: bytes, offset: int, extra: int) -> bytes:
+    """The file with the chunk index entry of the chunk at ``offset`` ``extra`` bytes longer.
+
+    Chunk Index content: message start and end time, chunk start offset, chunk length (u64s).
+    """
+    out = bytearray(data)
+    for opcode, start, _ in mcap_records(data):
+        content = start + 9
+        if (
+            opcode == Opcode.CHUNK_INDEX
+            and struct.unpack_from("<Q", data, content + 16)[0] == offset
+        ):
+            (length,) = struct.unpack_from("<Q", data, content + 24)
+            struct.pack_into("<Q", out, content + 24, length + extra)
+    return bytes(out)
+
+
+def test_a_damaged_chunk_counts_the_bytes_the_chunk_index_gives_it(mcap_file):
+    """The file's own index says how long the chunk is; here it says 7 bytes more than the
+    chunk record holds, and the issue takes the index's word for it."""
+    data = mcap_file.read_bytes()
+    chunk = mcap_chunks(data)[4]
+    corrupted, n_lost = corrupt_chunk_crc(data, 4)
+    mcap_file.write_bytes(with_indexed_length(corrupted, chunk.start, 7))
+    [indexed] = [
+        c
+        for c in make_reader(io.BytesIO(mcap_file.read_bytes())).get_summary().chunk_indexes
+        if c.chunk_start_offset == chunk.start
+    ]
+    assert indexed.chunk_length == chunk.end - chunk.start + 7
+
+    _, issues, _ = read_all(mcap_file)
+
+    assert [(i.code, i.messages_lost, i.bytes_lost) for i in issues] == [
+        ("crc_mismatch", n_lost, chunk.end - chunk.start + 7)
+    ]
+
+
 @pytest.mark.parametrize("index", [0, 4, -1])
 def test_a_bad_crc_chunk_is_one_issue_and_every_other_chunk_is_read(mcap_file, index):
     data = mcap_file.read_bytes()
@@ -675,7 +773,8 @@ def test_a_corrupt_row_group_is_one_issue_and_the_other_row_groups_are_read(tmp_
     assert report.status == "damaged"
 
 
-def test_truncated_parquet_is_unreadable(tmp_path):
+def test_truncated_parquet_is_a_cut_file_with_every_byte_lost(tmp_path):
+    """A cut Parquet file has lost its footer: nothing in it is readable, and it was cut."""
     path = tmp_path / "part-0001.interaction.step.parquet"
     write_parquet(path, step_messages())
     path.write_bytes(path.read_bytes()[:-100])
@@ -683,9 +782,48 @@ def test_truncated_parquet_is_unreadable(tmp_path):
     records, issues, report = read_all(path)
 
     assert records == []
-    assert [(i.code, i.position) for i in issues] == [("unreadable_file", "row=0")]
-    assert report.status == "unreadable"
+    assert [(i.code, i.position, i.bytes_lost) for i in issues] == [
+        ("truncated_file", "row=0", path.stat().st_size)
+    ]
+    assert (report.status, report.truncated) == ("unreadable", True)
     assert_checksum(report, path)
+
+
+@pytest.mark.parametrize(
+    ("content", "code"),
+    [(b"PAR", "truncated_file"), (b"PAR1" + b"\x00" * 30, "truncated_file")]
+    + [
+        (b"not parquet at all", "unreadable_file"),
+        (b"PAR1" + b"\x00" * 30 + b"PAR1", "unreadable_file"),
+    ],
+    ids=["part_of_magic", "no_closing_magic", "no_magic", "both_magics_no_footer"],
+)
+def test_only_a_parquet_start_without_its_end_is_a_cut_file(tmp_path, content, code):
+    path = tmp_path / "x.interaction.step.parquet"
+    path.write_bytes(content)
+
+    records, issues, report = read_all(path)
+
+    assert records == []
+    assert [(i.code, i.bytes_lost) for i in issues] == [(code, len(content))]
+    assert report.truncated == (code == "truncated_file")
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["a.mcap", "interaction.step.jsonl", "interaction.step.jsonl.gz", "x.task.prompt.parquet"],
+)
+def test_an_empty_file_of_any_format_is_one_truncated_file_issue(tmp_path, name):
+    """0 bytes say nothing of what a file held: it is cut (or never written), never "ok"."""
+    path = tmp_path / name
+    path.write_bytes(b"")
+
+    records, issues, report = read_all(path)
+
+    assert records == []
+    assert [(i.code, i.bytes_lost, i.bytes_missing) for i in issues] == [("truncated_file", 0, 0)]
+    assert issues[0].message.startswith("empty file (0 bytes)")
+    assert (report.status, report.truncated, report.bytes) == ("unreadable", True, 0)
 
 
 # --- discovery and names ---------------------------------------------------------------------
@@ -731,6 +869,21 @@ def test_discover_sources_names_the_spec_that_matches_nothing(log_dir):
         discover_sources([str(log_dir / "empty")])
     with pytest.raises(ValueError, match="README.md"):
         discover_sources([str(log_dir / "a/README.md")])
+
+
+def test_exclude_leaves_out_files_by_name_or_path_and_says_so_when_nothing_is_left(log_dir):
+    root = log_dir.resolve()
+    (log_dir / "a/pair_truth.jsonl").write_bytes(b"")
+    every = discover_sources([str(log_dir)])
+    assert root / "a/pair_truth.jsonl" in every
+
+    assert discover_sources([str(log_dir)], ["pair_truth.jsonl"]) == [
+        p for p in every if p.name != "pair_truth.jsonl"
+    ]
+    assert discover_sources([str(log_dir)], ["*/a/*"]) == [root / "b/part-0001.mcap"]
+    assert discover_sources([str(log_dir)], ["*.JSONL"]) == every, "case-sensitive"
+    with pytest.raises(FileNotFoundError, match=r"matches no log file not left out by \[ingest\]"):
+        discover_sources([str(log_dir / "b")], ["part-*"])
 
 
 @pytest.mark.parametrize(

@@ -102,11 +102,17 @@ def print_ingest_summary(manifest: dict[str, Any], path: Path, file=None, rows: 
         )
     loss = manifest.get("loss")
     if loss is not None:
+        known = loss["bytes"] + loss.get("bytes_missing", 0)
         w(
-            f"unreadable input: {loss['bytes_lost']} of {loss['bytes']} bytes "
+            f"unreadable input: {loss['bytes_lost']} of {known} bytes "
             f"({loss['fraction']:.2%}, limit {loss['max_fraction']:.2%}) in {loss['regions']} "
             f"damaged region(s), {loss['messages_lost_known']} messages known lost\n"
         )
+        if loss.get("truncated_files"):
+            w(
+                f"cut short or empty: {loss['truncated_files']} file(s) "
+                f"(limit {loss['max_truncated_files']}): {', '.join(loss['truncated_sources'])}\n"
+            )
     q = manifest["quarantine"]
     w(f"quarantine: {q['records']} records ({q['fraction']:.2%}), {q['rows']} rows\n")
     for reason, n in q["by_reason"].items():
@@ -220,6 +226,45 @@ def cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+INGEST_DESCRIPTION = """\
+Read MCAP (json or protobuf), JSONL(.gz) and Parquet logs, validate every record
+against datasets/schemas, anonymise user ids (key from $RLPIPE_ANON_KEY or the
+variable named by [ingest].anonymise_key_env), scrub secrets, de-duplicate, join
+outcomes into rewards and write HF datasets plus a quarantine of every rejected
+record. Damaged files are salvaged and reported in the manifest, never a crash.
+
+Exits 1, publishing nothing, when no anonymisation key is set or the input is
+unusable as a whole: no readable file; more than [ingest].max_truncated_files
+(default 0) files cut short or empty; more than [ingest].max_quarantine_fraction
+(default 5%) of the records quarantined; or more than [ingest].max_lost_fraction
+(default 1%) of the input bytes unreadable. Exits 2, writing nothing, when a
+source matches no log file.
+
+A file whose name maps to no topic (e.g. pair_truth.jsonl beside the logs) is read
+as unknown_topic records, which are quarantined: leave it out with
+[ingest].exclude = ["pair_truth.jsonl"] (glob patterns on file names and paths)
+or name the log files to read."""
+
+INGEST_LOSS_HELP = """\
+the manifest's loss section (each entry of sources has bytes, bytes_missing,
+bytes_lost, messages_lost and truncated for its file):
+  bytes                bytes of the files as read (a cut file: the bytes before the cut)
+  bytes_missing        bytes a file's own records say it holds past its end (the rest
+                       of an MCAP record cut through, by its header)
+  bytes_lost           bytes whose records could not be read: damaged chunks (sized by
+                       the chunk index when there is one), row groups and messages,
+                       unreadable files, the record cut through at a cut, and
+                       bytes_missing
+  fraction             bytes_lost / (bytes + bytes_missing); fails the run past
+                       max_fraction (= [ingest].max_lost_fraction)
+  messages_lost_known  messages the lost regions are known to hold (none known for a cut)
+  regions              damaged regions (issues) in all files
+  unreadable_sources   files that yielded no record
+  truncated_files      files cut short or empty (listed in truncated_sources); fails
+                       the run past max_truncated_files. What followed a cut is unknown
+                       and counted in no number above."""
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add this module's commands to the ``rlpipe`` parser."""
     p = add_command(
@@ -254,14 +299,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         sub,
         "ingest",
         "validate and turn log files into datasets (transitions, preferences, prompts)",
-        "Read MCAP (json or protobuf), JSONL(.gz) and Parquet logs, validate every record "
-        "against datasets/schemas, anonymise user ids (key from $RLPIPE_ANON_KEY or the "
-        "variable named by [ingest].anonymise_key_env), scrub secrets, de-duplicate, join "
-        "outcomes into rewards and write HF datasets plus a quarantine of every rejected "
-        "record. Exits 1 when the input is unusable as a whole (no readable file, or more "
-        "than [ingest].max_quarantine_fraction quarantined) or no anonymisation key is set, "
-        "and 2, writing nothing, when a source matches no log file.",
+        INGEST_DESCRIPTION,
     )
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = INGEST_LOSS_HELP
     config_opt(p)
     p.add_argument(
         "sources",

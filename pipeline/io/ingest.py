@@ -60,7 +60,8 @@ QUARANTINE = "quarantine"
 
 
 class IngestError(ExpectedError, RuntimeError):
-    """The input is unusable as a whole (no readable file, too much quarantined)."""
+    """The input is unusable as a whole (no readable file, too much quarantined or lost, a
+    file cut short)."""
 
 
 def transition_features(space: ResolvedActionSpace, slice_keys: Sequence[str]) -> Features:
@@ -144,13 +145,17 @@ class IngestInputs:
 
     @staticmethod
     def from_specs(
-        specs: Sequence[str], root: Path | None = None, download_dir: Path | None = None
+        specs: Sequence[str],
+        root: Path | None = None,
+        download_dir: Path | None = None,
+        exclude: Sequence[str] = (),
     ) -> IngestInputs:
-        """Local specs (files, directories, globs) and fsspec URLs; the files a URL names are
-        downloaded into ``download_dir`` and reported under their URLs."""
+        """Local specs (files, directories, globs) and fsspec URLs, less the files an
+        ``exclude`` pattern matches; the files a URL names are downloaded into
+        ``download_dir`` and reported under their URLs."""
         local = [s for s in specs if not is_url(s)]
-        urls = [u for s in specs if is_url(s) for u in remote_log_files(s)]
-        paths = discover_sources(local) if local else []
+        urls = [u for s in specs if is_url(s) for u in remote_log_files(s, exclude)]
+        paths = discover_sources(local, exclude) if local else []
         root = root.resolve() if root is not None else None
         names = [
             str(p.relative_to(root)) if root and p.is_relative_to(root) else str(p) for p in paths
@@ -451,6 +456,10 @@ def _manifest(
             "bytes": scan.report.bytes,
             "sha256": scan.report.sha256,
             "status": scan.report.status,
+            "truncated": scan.report.truncated,
+            "unknown_topics": {
+                topic: n for topic, n in scan.report.records.items() if topic not in config.topics
+            },
             "kinds": {},
         }
         quarantined: Counter = Counter()
@@ -482,10 +491,13 @@ def _manifest(
                 "position": i.position,
                 "messages_lost": i.messages_lost,
                 "bytes_lost": i.bytes_lost,
+                "bytes_missing": i.bytes_missing,
             }
             for i in scan.report.issues
         ]
-        entry["bytes_lost"] = min(sum(i.bytes_lost for i in scan.report.issues), entry["bytes"])
+        entry["bytes_missing"] = sum(i.bytes_missing for i in scan.report.issues)
+        present_lost = min(sum(i.bytes_lost for i in scan.report.issues), entry["bytes"])
+        entry["bytes_lost"] = present_lost + entry["bytes_missing"]
         entry["messages_lost"] = sum(i.messages_lost or 0 for i in scan.report.issues)
         entry["salvaged"] = sum(scan.report.records.values())
         if entry["issues"]:
@@ -498,6 +510,7 @@ def _manifest(
                 }
             )
         per_source.append(entry)
+        warnings.extend(_unknown_topic_warnings(entry))
     reasons: Counter = Counter()
     for scan in scans:
         for (kind, reason), n in scan.quarantined.items():
@@ -505,22 +518,33 @@ def _manifest(
     for (_s, kind, reason), n in counts.quarantined.items():
         reasons[f"{kind}:{reason}"] += n
     bytes_total = sum(entry["bytes"] for entry in per_source)
+    bytes_missing = sum(entry["bytes_missing"] for entry in per_source)
     bytes_lost = sum(entry["bytes_lost"] for entry in per_source)
+    known = bytes_total + bytes_missing
+    truncated = [entry["source"] for entry in per_source if entry["truncated"]]
     loss = {
         "bytes": bytes_total,
+        "bytes_missing": bytes_missing,
         "bytes_lost": bytes_lost,
-        "fraction": bytes_lost / bytes_total if bytes_total else 0.0,
+        "fraction": bytes_lost / known if known else 0.0,
         "max_fraction": config.max_lost_fraction,
         "messages_lost_known": sum(entry["messages_lost"] for entry in per_source),
         "regions": sum(len(entry["issues"]) for entry in per_source),
         "unreadable_sources": sum(entry["status"] == "unreadable" for entry in per_source),
+        "truncated_files": len(truncated),
+        "max_truncated_files": config.max_truncated_files,
+        "truncated_sources": truncated,
     }
     read_total = sum(t["read"] for t in totals.values())
     quarantined_total = sum(t["quarantined"] for t in totals.values())
     fraction = quarantined_total / read_total if read_total else 1.0
     scrubbed: Counter = Counter()
+    hashed: Counter = Counter()
+    scrubbed_fields: Counter = Counter()
     for scan in scans:
         scrubbed.update(scan.scrubbed)
+        hashed.update(scan.hashed)
+        scrubbed_fields.update(scan.scrubbed_fields)
     reward_stats: dict[str, dict] = {}
     for (group, value), (n, total, shown, accepted) in sorted(
         counts.reward_by.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))
@@ -558,6 +582,8 @@ def _manifest(
             "anonymised": key is not None,
             "key_id": key_fingerprint(key),
             "scrubbed": dict(sorted(scrubbed.items())),
+            "scrubbed_fields": dict(sorted(scrubbed_fields.items())),
+            "hashed_identifiers": dict(sorted(hashed.items())),
             "dropped_fields": list(config.drop_fields),
             "quarantine_raw": config.quarantine_raw,
             "quarantine_scrubbed": dict(sorted(quarantine_scrubbed.items())),
@@ -567,8 +593,60 @@ def _manifest(
     }
 
 
+def _topic_origin(source: dict[str, Any]) -> str:
+    return "an MCAP channel" if source["format"] == "mcap" else "from its file name"
+
+
+def _unknown_topic_warnings(source: dict[str, Any]) -> list[str]:
+    return [
+        f"{source['source']}: {n} records on topic {topic!r} ({_topic_origin(source)}) map to "
+        f"no record kind and are quarantined as unknown_topic; map the topic in "
+        f"[ingest].topics or leave the file out with [ingest].exclude"
+        for topic, n in source["unknown_topics"].items()
+    ]
+
+
+def _unknown_topic_hint(sources: list[dict[str, Any]]) -> str:
+    """What the quarantine's unknown_topic records are: which files, which topics, and how
+    to map a topic or leave a file out (a file that holds nothing else)."""
+    found = [src for src in sources if src["unknown_topics"]]
+    if not found:
+        return ""
+    where = ", ".join(
+        f"{src['source']} (topic {topic!r}, {_topic_origin(src)}: {n} records)"
+        for src in found
+        for topic, n in src["unknown_topics"].items()
+    )
+    strays = [
+        Path(s["source"]).name for s in found if sum(s["unknown_topics"].values()) == s["salvaged"]
+    ]
+    exclude = (
+        f"[ingest].exclude = {json.dumps(sorted(set(strays)))}" if strays else "[ingest].exclude"
+    )
+    return (
+        f"; records on topics that map to no record kind: {where}; map a topic to a record kind "
+        f"in [ingest].topics, or leave a file out with {exclude} or by naming the log files to read"
+    )
+
+
+def _cut_state(source: dict[str, Any]) -> str:
+    return "empty" if source["bytes"] == 0 else f"{source['bytes']} bytes read"
+
+
 def check_usable(manifest: dict[str, Any]) -> None:
-    """Raise IngestError when too much of the input was quarantined or unreadable."""
+    """Raise IngestError when a file was cut short (more than ``max_truncated_files``), or too
+    much of the input was quarantined or unreadable."""
+    loss = manifest["loss"]
+    truncated = [src for src in manifest["sources"] if src["truncated"]]
+    if len(truncated) > loss["max_truncated_files"]:
+        listed = ", ".join(f"{src['source']} ({_cut_state(src)})" for src in truncated[:5])
+        more = f" and {len(truncated) - 5} more" if len(truncated) > 5 else ""
+        raise IngestError(
+            f"{len(truncated)} source file(s) cut short or empty, more than "
+            f"max_truncated_files = {loss['max_truncated_files']}: {listed}{more}; what followed "
+            f"a cut is unknown, so max_lost_fraction cannot count it; set "
+            f"[ingest].max_truncated_files = {len(truncated)} to accept them"
+        )
     q = manifest["quarantine"]
     if q["fraction"] > q["max_fraction"]:
         top = ", ".join(
@@ -577,8 +655,8 @@ def check_usable(manifest: dict[str, Any]) -> None:
         raise IngestError(
             f"{q['records']} of the records read were quarantined ({q['fraction']:.1%}), more than "
             f"max_quarantine_fraction = {q['max_fraction']:.1%}; most common reasons: {top}"
+            + _unknown_topic_hint(manifest["sources"])
         )
-    loss = manifest["loss"]
     if loss["fraction"] > loss["max_fraction"]:
         worst = sorted(manifest["sources"], key=lambda src: -src["bytes_lost"])[:3]
         where = ", ".join(
@@ -586,8 +664,9 @@ def check_usable(manifest: dict[str, Any]) -> None:
             for src in worst
             if src["bytes_lost"]
         )
+        known = loss["bytes"] + loss["bytes_missing"]
         raise IngestError(
-            f"{loss['bytes_lost']} of {loss['bytes']} input bytes were unreadable "
+            f"{loss['bytes_lost']} of {known} input bytes were unreadable "
             f"({loss['fraction']:.1%}), more than max_lost_fraction = {loss['max_fraction']:.1%}; "
             f"most loss in: {where}; set [ingest].max_lost_fraction to accept it"
         )

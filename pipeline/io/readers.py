@@ -13,22 +13,30 @@ split here; a damaged chunk becomes one issue and the rest of the file is still 
 
 Damage and its codes:
 
-- MCAP: a file that does not start with the MCAP magic is ``not_mcap``. An empty file, a
-  part of the magic, or a file ending inside a record is ``truncated_file`` (every byte
-  present fits an MCAP file that was cut; what came before the cut is kept). A corrupt
-  record with bytes left after it (a wrong closing magic) is ``unreadable_file``. A chunk
-  with an unknown compression, a CRC mismatch, or bytes that do not decompress or parse is
-  one ``unknown_compression``/``crc_mismatch``/``decode_error`` with ``messages_lost``; a
+- Any format: an empty file (0 bytes) is ``truncated_file``: it holds nothing and says
+  nothing of what it should have held.
+- MCAP: a file that does not start with the MCAP magic is ``not_mcap``. A part of the
+  magic, or a file ending inside a record is ``truncated_file`` (every byte present fits an
+  MCAP file that was cut; what came before the cut is kept; the rest of the record cut
+  through, as its header gives it, is ``bytes_missing``). A corrupt record with bytes left
+  after it (a wrong closing magic) is ``unreadable_file``. A chunk with an unknown
+  compression, a CRC mismatch, or bytes that do not decompress or parse is one
+  ``unknown_compression``/``crc_mismatch``/``decode_error`` with ``messages_lost``; its size
+  comes from the summary's chunk index when the file has one. A chunk the chunk index lists
+  but that was never read (a record ``mcap`` skips as unknown) is ``unreadable_file``. A
   message on an unknown channel, schema or encoding is one ``decode_error``.
 - JSONL: a last line without ``"\n"`` is ``truncated_file`` (writers end every line with
   one), as is a gzip stream that ends early; a corrupt gzip stream is ``unreadable_file``.
-- Parquet: a file without a readable footer, or a row group that does not decode, is
-  ``unreadable_file``; the other row groups are still read.
+- Parquet: a file that starts with the Parquet magic but does not end with it was cut: it
+  has no footer, so nothing is readable and it is ``truncated_file``. Any other file
+  without a readable footer, or a row group that does not decode, is ``unreadable_file``;
+  the other row groups are still read.
 """
 
 from __future__ import annotations
 
 import base64
+import fnmatch
 import glob
 import gzip
 import hashlib
@@ -50,11 +58,27 @@ from google.protobuf.message import Message as ProtoMessage
 from mcap.exceptions import InvalidMagic
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, McapRecord, Message, MessageIndex, Schema
+from mcap.records import (
+    Channel,
+    Chunk,
+    ChunkIndex,
+    DataEnd,
+    McapRecord,
+    Message,
+    MessageIndex,
+    Schema,
+)
 from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.summary import Summary
 from mcap_protobuf.decoder import DecoderFactory
 
-from pipeline.io.records import DEFAULT_TOPICS, RawRecord, SourceIssue, SourceReport
+from pipeline.io.records import (
+    DEFAULT_TOPICS,
+    TRUNCATED_FILE,
+    RawRecord,
+    SourceIssue,
+    SourceReport,
+)
 
 Item = RawRecord | SourceIssue
 
@@ -65,11 +89,13 @@ SUFFIXES: dict[str, str] = {
     ".mcap": "mcap",
 }
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+PARQUET_MAGIC = b"PAR1"
 MCAP_RECORD_LIMIT_BYTES = 1 << 30
 MAX_RAW_BYTES = 1 << 20
 READ_BLOCK_BYTES = 1 << 16
 PARQUET_BATCH_ROWS = 1024
 GLOB_CHARS = frozenset("*?[")
+FIRST_POSITION = {"mcap": "offset=0", "jsonl": "line=1", "parquet": "row=0"}
 _RECORD_HEADER = struct.Struct("<BQ")  # opcode, record length
 _MESSAGE_HEADER = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _INDEX_HEADER = struct.Struct("<HI")  # channel id, length of the entries
@@ -124,20 +150,35 @@ def _expand(spec: str) -> list[Path]:
     return _log_files(path)
 
 
-def discover_sources(specs: Sequence[str]) -> list[Path]:
+def is_excluded(name: str, full: str, exclude: Sequence[str]) -> bool:
+    """Whether a file's ``name`` or its ``full`` path (or URL) matches an ``exclude`` pattern
+    (``fnmatch``, case-sensitive; ``*`` also matches ``/``)."""
+    return any(fnmatch.fnmatchcase(name, p) or fnmatch.fnmatchcase(full, p) for p in exclude)
+
+
+def no_match_message(spec: str, excluded: int) -> str:
+    """Why ``spec`` names no log file to read: none there, or all left out by ``exclude``."""
+    if excluded:
+        return f"log source {spec!r} matches no log file not left out by [ingest].exclude"
+    return f"log source {spec!r} matches no {', '.join(SUFFIXES)} file"
+
+
+def discover_sources(specs: Sequence[str], exclude: Sequence[str] = ()) -> list[Path]:
     """Log files named by files, directories (searched recursively) or glob patterns.
 
     Directories and globs contribute only files with a log suffix (``.mcap``, ``.jsonl``,
     ``.jsonl.gz``, ``.parquet``); a file named explicitly must have one (``ValueError``).
-    Returns resolved paths, deduplicated and sorted. Raises ``FileNotFoundError`` naming
-    the first spec that matches no log file.
+    A file whose name or resolved path matches an ``exclude`` pattern is left out
+    (:func:`is_excluded`). Returns resolved paths, deduplicated and sorted. Raises
+    ``FileNotFoundError`` naming the first spec that matches no log file.
     """
     found: set[Path] = set()
     for spec in specs:
-        paths = _expand(str(spec))
-        if not paths:
-            raise FileNotFoundError(f"log source {spec!r} matches no {', '.join(SUFFIXES)} file")
-        found.update(p.resolve() for p in paths)
+        paths = [p.resolve() for p in _expand(str(spec))]
+        kept = [p for p in paths if not is_excluded(p.name, p.as_posix(), exclude)]
+        if not kept:
+            raise FileNotFoundError(no_match_message(str(spec), len(paths)))
+        found.update(kept)
     return sorted(found, key=str)
 
 
@@ -223,6 +264,10 @@ class SourceReader:
             self._file.close()
 
     def _items(self, raw: _HashingFile) -> Iterator[Item]:
+        if raw.size == 0:
+            message = "empty file (0 bytes): it holds no record and nothing says what it held"
+            empty = SourceIssue(TRUNCATED_FILE, message, self.source, FIRST_POSITION[self.format])
+            return iter([empty])
         if self.format == "mcap":
             return _McapSource(self.path, self.source, self.topics).items(raw)
         topic = topic_of_file(self.path, self.topics) or ""
@@ -326,16 +371,35 @@ def _parquet_items(path: Path, source: str, topic: str, kind: str | None) -> Ite
     try:
         parquet = pq.ParquetFile(path)
     except (pa.ArrowException, OSError) as exc:
-        message = f"not a readable Parquet file: {exc}"
-        yield SourceIssue(
-            "unreadable_file", message, source, "row=0", bytes_lost=path.stat().st_size
-        )
+        size = path.stat().st_size
+        if _parquet_cut(path, size):
+            code = TRUNCATED_FILE
+            message = (
+                f"file cut: it starts with the Parquet magic but does not end with it, so its "
+                f"footer is gone and none of its {size} bytes is readable ({exc})"
+            )
+        else:
+            code, message = "unreadable_file", f"not a readable Parquet file: {exc}"
+        yield SourceIssue(code, message, source, "row=0", bytes_lost=size)
         return
     with parquet:
         first = 0
         for group in range(parquet.num_row_groups):
             yield from _row_group_items(parquet, group, first, source, topic, kind)
             first += parquet.metadata.row_group(group).num_rows
+
+
+def _parquet_cut(path: Path, size: int) -> bool:
+    """Whether a file is the start of a Parquet file whose footer was cut off: it starts with
+    the magic (or a part of it) and has no closing magic after the opening one."""
+    magic = len(PARQUET_MAGIC)
+    with open(path, "rb") as fh:
+        head = fh.read(magic)
+        fh.seek(max(size - magic, 0))
+        tail = fh.read(magic)
+    if size < 2 * magic:
+        return PARQUET_MAGIC.startswith(head)
+    return head == PARQUET_MAGIC and tail != PARQUET_MAGIC
 
 
 def _row_group_items(
@@ -575,12 +639,17 @@ class _McapSource:
         self.topics = topics
         self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
-        self._summary: tuple[dict[int, Schema], dict[int, Channel]] | None = None
+        self._summary: Summary | None = None
+        self._summary_read = False
+        self._summary_chunks: dict[int, ChunkIndex] | None = None
         self._protobuf = DecoderFactory()
         self._decoders: dict[int, Callable[[bytes], Any] | str] = {}
         self._rejected: _RejectedChunk | None = None
         self._chunks = 0
         self._messages = 0
+        self._chunk_starts: set[int] = set()
+        self._chunk_indexes: list[ChunkIndex] = []  # as the summary section streams by
+        self._data_end = False
         # channel id -> (kind, topic) of a JSON channel whose messages decoded: their payload
         # is the message's bytes, so the next ones need no lookups (cleared by any definition)
         self._json_channels: dict[int, tuple[str | None, str]] = {}
@@ -604,6 +673,7 @@ class _McapSource:
             yield from self._record(record, start)
             start = raw.count
         yield from self._flush()
+        yield from self._unread_chunks()
 
     def _stopped(self, exc: Exception, raw: _HashingFile, start: int) -> SourceIssue:
         """The issue for a parse failure: not MCAP, a cut (no bytes left) or corruption."""
@@ -613,17 +683,76 @@ class _McapSource:
             return SourceIssue("not_mcap", message, self.source, "offset=0", bytes_lost=raw.size)
         salvaged = f"{self._messages} messages salvaged from bytes 0..{start} of {raw.size}"
         # InvalidMagic here is the closing magic: bytes are there, but wrong.
-        if raw.count >= raw.size and not isinstance(exc, InvalidMagic):
-            code, what = "truncated_file", "file cut inside a record"
-        else:
-            code, what = "unreadable_file", "corrupt record, rest of the file not read"
+        if raw.count < raw.size or isinstance(exc, InvalidMagic):
+            return SourceIssue(
+                "unreadable_file",
+                f"corrupt record, rest of the file not read ({reason}); {salvaged}",
+                self.source,
+                f"offset={start}",
+                bytes_lost=raw.size - start,
+            )
+        what = f"file cut at byte {raw.size}, inside a record"
+        declared = self._declared_end(start, raw.size)
+        missing = max(declared - raw.size, 0) if declared is not None else 0
+        if declared is not None:
+            what += f" whose header gives bytes {start}..{declared} ({missing} missing)"
+        if self._data_end:
+            what += ", after the data section's end: every message was read"
         return SourceIssue(
-            code,
-            f"{what} ({reason}); {salvaged}",
+            TRUNCATED_FILE,
+            f"{what} ({reason}); {salvaged}; what followed the cut is unknown",
             self.source,
             f"offset={start}",
             bytes_lost=raw.size - start,
+            bytes_missing=missing,
         )
+
+    def _declared_end(self, start: int, size: int) -> int | None:
+        """Where the record at ``start`` ends by its header; None when the header is cut or
+        gives a length no record may have."""
+        if size - start < _RECORD_HEADER.size:
+            return None
+        with open(self.path, "rb") as fh:
+            fh.seek(start)
+            _, length = _RECORD_HEADER.unpack(fh.read(_RECORD_HEADER.size))
+        if length > MCAP_RECORD_LIMIT_BYTES:
+            return None
+        return start + _RECORD_HEADER.size + length
+
+    def _unread_chunks(self) -> Iterator[SourceIssue]:
+        """One issue per chunk the summary's chunk index lists but the data section did not
+        hold where it says (``mcap`` skips a record whose opcode is damaged, silently)."""
+        for index in self._chunk_indexes:
+            offset = index.chunk_start_offset
+            if offset in self._chunk_starts:
+                continue
+            lost = self._indexed_messages(index)
+            count = "its" if lost is None else f"its {lost}"
+            yield SourceIssue(
+                "unreadable_file",
+                f"chunk at byte {offset} ({index.chunk_length} bytes by the chunk index) was "
+                f"never read: no chunk record starts there; {count} messages are dropped",
+                self.source,
+                f"offset={offset}",
+                messages_lost=lost,
+                bytes_lost=index.chunk_length,
+            )
+
+    def _indexed_messages(self, index: ChunkIndex) -> int | None:
+        """Messages of a chunk by its Message Index records; None when one does not read."""
+        total = 0
+        with open(self.path, "rb") as fh:
+            for offset in index.message_index_offsets.values():
+                fh.seek(offset)
+                head = fh.read(_RECORD_HEADER.size + _INDEX_HEADER.size)
+                if len(head) < _RECORD_HEADER.size + _INDEX_HEADER.size:
+                    return None
+                opcode, _ = _RECORD_HEADER.unpack_from(head)
+                _, entries_length = _INDEX_HEADER.unpack_from(head, _RECORD_HEADER.size)
+                if opcode != Opcode.MESSAGE_INDEX or entries_length % _INDEX_ENTRY.size:
+                    return None
+                total += entries_length // _INDEX_ENTRY.size
+        return total
 
     def _record(self, record: McapRecord, start: int) -> Iterator[Item]:
         if isinstance(record, Schema):
@@ -635,9 +764,15 @@ class _McapSource:
         elif isinstance(record, Message):
             yield self._message(record)
         elif isinstance(record, Chunk):
+            self._chunk_starts.add(start)
             yield from self._chunk(record, start)
-        elif isinstance(record, MessageIndex) and self._rejected is not None:
-            self._rejected.indexed = (self._rejected.indexed or 0) + len(record.records)
+        elif isinstance(record, MessageIndex):
+            if self._rejected is not None:
+                self._rejected.indexed = (self._rejected.indexed or 0) + len(record.records)
+        elif isinstance(record, ChunkIndex):
+            self._chunk_indexes.append(record)
+        elif isinstance(record, DataEnd):
+            self._data_end = True
 
     def _chunk(self, chunk: Chunk, start: int) -> Iterator[Item]:
         index = self._chunks
@@ -649,7 +784,8 @@ class _McapSource:
         except _Damage as exc:
             message = f"chunk {index} at byte {start}: {exc}; its messages are dropped"
             where = f"chunk={index} offset={start}"
-            size = self._raw.count - start
+            indexed = self._indexed_chunks().get(start)
+            size = indexed.chunk_length if indexed else self._raw.count - start
             self._rejected = _RejectedChunk(exc.code, message, where, exc.counted, size)
             return
         json_channels = self._json_channels
@@ -691,17 +827,30 @@ class _McapSource:
             self._json_channels[message.channel_id] = (kind, channel.topic)
         return RawRecord(kind, channel.topic, payload, self.source, position, message.log_time)
 
-    def _summary_tables(self) -> tuple[dict[int, Schema], dict[int, Channel]]:
-        """Schemas and channels of the summary section, for definitions lost with a chunk."""
-        if self._summary is None:
+    def _summary_section(self) -> Summary | None:
+        """The summary section, read by seeking, once; None when the file has none usable."""
+        if not self._summary_read:
+            self._summary_read = True
             try:
                 with open(self.path, "rb") as fh:
-                    summary = make_reader(fh).get_summary()
+                    self._summary = make_reader(fh).get_summary()
             # A damaged file may have no usable summary; the data section is all there is.
             except Exception:
-                summary = None
-            self._summary = (summary.schemas, summary.channels) if summary else ({}, {})
+                self._summary = None
         return self._summary
+
+    def _summary_tables(self) -> tuple[dict[int, Schema], dict[int, Channel]]:
+        """Schemas and channels of the summary section, for definitions lost with a chunk."""
+        summary = self._summary_section()
+        return (summary.schemas, summary.channels) if summary else ({}, {})
+
+    def _indexed_chunks(self) -> dict[int, ChunkIndex]:
+        """The summary's chunk index by chunk offset: a damaged chunk's size by the file."""
+        if self._summary_chunks is None:
+            summary = self._summary_section()
+            indexes = summary.chunk_indexes if summary else []
+            self._summary_chunks = {index.chunk_start_offset: index for index in indexes}
+        return self._summary_chunks
 
     def _channel(self, channel_id: int) -> Channel:
         channel = self.channels.get(channel_id) or self._summary_tables()[1].get(channel_id)

@@ -13,6 +13,9 @@ DEFAULT_TOPICS: dict[str, str] = {
 }
 
 
+TRUNCATED_FILE = "truncated_file"
+
+
 class RawRecord(NamedTuple):
     """One record as read, before parsing and validation.
 
@@ -42,6 +45,8 @@ class SourceIssue:
     ``raw`` holds bytes of the region when they are small enough to keep (≤ 1 MiB).
     ``bytes_lost`` is the size of the region in the file: the bytes whose records are lost
     (for gzip, compressed bytes from the failing block on, plus a partial line).
+    ``bytes_missing`` is what the file's own records say the region holds beyond the file's
+    end (an MCAP record cut through whose header gives its length); 0 when nothing says.
     """
 
     code: str
@@ -51,6 +56,7 @@ class SourceIssue:
     messages_lost: int | None = None
     raw: bytes | None = None
     bytes_lost: int = 0
+    bytes_missing: int = 0
 
 
 @dataclass
@@ -63,6 +69,11 @@ class SourceReport:
     sha256: str
     records: dict[str, int] = field(default_factory=dict)  # per topic, records yielded
     issues: list[SourceIssue] = field(default_factory=list)
+
+    @property
+    def truncated(self) -> bool:
+        """The file ends before its format's end (cut, or empty): what followed is unknown."""
+        return any(issue.code == TRUNCATED_FILE for issue in self.issues)
 
     @property
     def status(self) -> str:

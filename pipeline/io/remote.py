@@ -13,7 +13,7 @@ import hashlib
 from collections.abc import Sequence
 from pathlib import Path
 
-from pipeline.io.readers import GLOB_CHARS, _suffix
+from pipeline.io.readers import GLOB_CHARS, _suffix, is_excluded, no_match_message
 
 
 def is_url(spec: str) -> bool:
@@ -26,9 +26,10 @@ def _filesystem(url: str):
     return fsspec.core.url_to_fs(url)
 
 
-def remote_log_files(spec: str) -> list[str]:
-    """The URLs of the log files (known suffixes) ``spec`` names, sorted; FileNotFoundError
-    naming ``spec`` when it names none."""
+def remote_log_files(spec: str, exclude: Sequence[str] = ()) -> list[str]:
+    """The URLs of the log files (known suffixes) ``spec`` names, sorted, less those whose
+    name or URL an ``exclude`` pattern matches; FileNotFoundError naming ``spec`` when it
+    names none."""
     fs, path = _filesystem(spec)
     if GLOB_CHARS & set(path):
         matches = [m for hit in fs.glob(path) for m in (fs.find(hit) if fs.isdir(hit) else [hit])]
@@ -38,10 +39,13 @@ def remote_log_files(spec: str) -> list[str]:
         matches = [path]
     else:
         matches = []
-    files = sorted({m for m in matches if _suffix(Path(m))})
-    if not files:
+    urls = [fs.unstrip_protocol(m) for m in sorted({m for m in matches if _suffix(Path(m))})]
+    kept = [u for u in urls if not is_excluded(Path(u).name, u, exclude)]
+    if not urls:
         raise FileNotFoundError(f"log source {spec!r} matches no log file")
-    return [fs.unstrip_protocol(m) for m in files]
+    if not kept:
+        raise FileNotFoundError(no_match_message(spec, len(urls)))
+    return kept
 
 
 def remote_identity(url: str) -> str:

@@ -21,10 +21,12 @@ def run(ctx: StageContext) -> None:
     downloads = ctx.out.parent / f"{ctx.out.name}.sources"
     try:
         if cfg.sources:
-            inputs = IngestInputs.from_specs(cfg.sources, download_dir=downloads)
+            inputs = IngestInputs.from_specs(
+                cfg.sources, download_dir=downloads, exclude=cfg.exclude
+            )
         else:
             logs = ctx.inputs["simulate"] / LOG_DIR
-            inputs = IngestInputs.from_specs([str(logs)], root=logs)
+            inputs = IngestInputs.from_specs([str(logs)], root=logs, exclude=cfg.exclude)
         work = ctx.out.parent / f"{ctx.out.name}.work"
         manifest = run_ingest(
             inputs,
@@ -53,8 +55,8 @@ def external_inputs(section: dict) -> dict[str, str]:
     if cfg.sources:
         local = [s for s in cfg.sources if not is_url(s)]
         try:
-            paths = discover_sources(local) if local else []
-            urls = [u for s in cfg.sources if is_url(s) for u in remote_log_files(s)]
+            paths = discover_sources(local, cfg.exclude) if local else []
+            urls = [u for s in cfg.sources if is_url(s) for u in remote_log_files(s, cfg.exclude)]
         except (FileNotFoundError, ValueError) as exc:
             raise ConfigError(f"ingest: {exc}") from None
         for path in paths:
