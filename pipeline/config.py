@@ -261,7 +261,13 @@ class IngestConfig(Section):
     anonymise_key_env: str = Field(
         "RLPIPE_ANON_KEY", min_length=1, description="Environment variable holding the key."
     )
-    scrub: bool = Field(True, description="Scrub secrets and personal data from text fields.")
+    scrub: bool = Field(
+        True,
+        description="Screen every string field with scrub_patterns: a match in free text "
+        "becomes [NAME]; an identifier (event, episode, checkpoint, slice, pair, prompt id) "
+        "that matches becomes its keyed hash, or is quarantined (secret_in_identifier) "
+        "without a key.",
+    )
     scrub_patterns: dict[str, str] = Field(
         default_factory=lambda: dict(DEFAULT_SCRUB_PATTERNS),
         description="Name -> regular expression of text to replace by [NAME].",

@@ -388,7 +388,7 @@ def test_accounting_identity_with_every_fault_injected(tmp_path):
     record_rows = [r for r in quarantine if r["record_kind"] != "file"]
     assert len(record_rows) == manifest["quarantine"]["records"]
     assert {s["status"] for s in manifest["sources"]} == {"ok", "damaged"}
-    assert all(r["raw"] or r["raw_prefix"] for r in record_rows), "each keeps a (safe) payload"
+    assert all(r["raw"] or r["raw_sha256"] for r in record_rows), "a safe payload or its digest"
 
 
 @pytest.fixture(scope="module")

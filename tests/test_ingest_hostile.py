@@ -3,6 +3,8 @@ text, the quarantine keeps no raw id or secret, and unreadable input counts agai
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 import re
 import shutil
@@ -375,17 +377,17 @@ def test_quarantine_raw_keeps_exact_payloads_and_warns(tmp_path):
     assert any("quarantine_raw = true" in w for w in manifest["warnings"])
 
 
-def test_sanitiser_on_cut_and_binary_payloads():
+def test_sanitiser_keeps_only_length_and_keyed_digest_of_cut_and_binary_payloads():
     sanitiser = QuarantineSanitiser(KEY, Scrubber(DEFAULT_SCRUB_PATTERNS))
     cut = b'{"event_id": "e1", "user_id": "user-000042", "observation": {"text": "me@corp.io sk-'
     safe = sanitiser.payload(cut)
-    assert (safe.raw, safe.kept, safe.size) == (None, "summary", len(cut))
-    assert safe.prefix == (
-        f'{{"event_id": "e1", "user_id": "{anonymise("user-000042", KEY)}", '
-        '"observation": {"text": "[EMAIL] sk-'
-    )
-    assert sanitiser.text("user_id: 'user-000042' is not a string", safe.ids) == (
-        f"user_id: '{anonymise('user-000042', KEY)}' is not a string"
+    keyed = hmac.new(KEY, cut, hashlib.sha256).hexdigest()
+    assert (safe.raw, safe.kept, safe.prefix, safe.size, safe.sha256) == (
+        None,
+        "summary",
+        None,
+        len(cut),
+        keyed,
     )
     binary = sanitiser.payload(bytes(range(256)) * 4)
     assert (binary.kept, binary.prefix, binary.size) == ("summary", None, 1024)

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import json
+from collections import Counter
 
 import pytest
 
@@ -12,6 +14,7 @@ from pipeline.config import DEFAULT_SCRUB_PATTERNS
 from pipeline.io import privacy
 from pipeline.io.privacy import (
     PrivacyError,
+    QuarantineSanitiser,
     Scrubber,
     anonymisation_key,
     anonymise,
@@ -226,3 +229,93 @@ def test_scrub_record_scrubs_the_free_text_of_each_kind_into_a_new_record():
     assert scrubber.counts["email"] == 6
     outcome = {"event_id": "a@b.io", "kind": "accepted", "value": 1.0, "timestamp_ns": 1}
     assert scrub_record("interaction.outcome", outcome, scrubber) == outcome
+
+
+@pytest.mark.parametrize("arrow_screen", [True, False])
+def test_matching_finds_the_texts_scrubbing_would_change(arrow_screen):
+    """The identifier screen and the text screen share one decision: a text matches where
+    scrubbing it would replace something (with Arrow's RE2, or here where Arrow cannot)."""
+    import pyarrow as pa
+
+    scrubber = Scrubber(DEFAULT_SCRUB_PATTERNS)
+    scrubber._arrow_screen = arrow_screen
+    one_by_one = Scrubber(DEFAULT_SCRUB_PATTERNS)
+    expected = [t is not None and one_by_one.scrub(t) != t for t in COLUMN_TEXTS]
+    assert scrubber.matching(pa.array(COLUMN_TEXTS, pa.string())).tolist() == expected
+    assert [scrubber.found(t) for t in ("ev-1", "ev-1 a@b.io")] == [False, True]
+
+
+def test_scrub_record_counts_the_fields_it_scrubbed():
+    changed = Counter()
+    pair = {"pair_id": "p", "prompt": "x@y.io?", "chosen": "z@w.io and a@b.io", "rejected": "no"}
+    scrub_record("preference.pair", pair, Scrubber(DEFAULT_SCRUB_PATTERNS), changed)
+    assert changed == {"prompt": 1, "chosen": 1}
+
+
+SANITISER = QuarantineSanitiser(KEY, Scrubber(DEFAULT_SCRUB_PATTERNS))
+
+
+def test_every_value_under_a_key_naming_an_id_is_hashed_whatever_its_case_depth_or_type():
+    """Keys are compared decoded (``user\\u005fid`` is ``user_id``), in any case, separator and
+    compatibility form; a value of any type is hashed (non-strings as their JSON); a key that
+    names an id among other text is hashed too; every other string is scrubbed."""
+    payload = (
+        b'{"user\\u005fid": 7, "User-ID": ["a1"], "x": {"annotatorId": {"raw": "b2"}},'
+        b' "raw_user_id": "c3", "\xef\xbd\x95ser_id": "d4", "note": "mail me@corp.io",'
+        b' "list": [{"ANNOTATOR_ID": null}]}'
+    )
+    safe = SANITISER.payload(payload)
+    assert safe.kept == "sanitised" and safe.prefix is None
+    assert json.loads(safe.raw) == {
+        "user_id": anonymise("7", KEY),
+        "User-ID": anonymise('["a1"]', KEY),
+        "x": {"annotatorId": anonymise('{"raw": "b2"}', KEY)},
+        anonymise("raw_user_id", KEY): anonymise("c3", KEY),
+        "\uff55ser_id": anonymise("d4", KEY),
+        "note": "mail [EMAIL]",
+        "list": [{"ANNOTATOR_ID": None}],
+    }
+    assert (safe.size, safe.sha256) == (
+        len(payload),
+        hmac.new(KEY, payload, hashlib.sha256).hexdigest(),
+    )
+    assert SANITISER.text("raw_user_id: additional property, c3 and 7", safe.ids) == (
+        f"{anonymise('raw_user_id', KEY)}: additional property, {anonymise('c3', KEY)} and "
+        f"{anonymise('7', KEY)}"
+    )
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b'{"event_id": "e1", "user\\u005fid": "zed-42", "step": 0',  # cut, escaped key
+        b'{"event_id": "e1", "user_id": ["zed-42", "',  # cut, array value
+        b"user_id=zed-42 checkpoint=a",  # plain text
+        b'"user_id=zed-42"',  # JSON, but no object
+        b'[{"user_id": "zed-42"}]',
+        b'{"user_id": "zed-42", "x": "\xff"}',  # not UTF-8
+    ],
+)
+def test_a_payload_that_is_no_json_object_keeps_only_its_length_and_keyed_digest(payload):
+    safe = SANITISER.payload(payload)
+    assert (safe.raw, safe.kept, safe.prefix, safe.ids) == (None, "summary", None, ())
+    assert safe.sha256 == hmac.new(KEY, payload, hashlib.sha256).hexdigest()
+    assert safe.size == len(payload)
+
+
+def test_a_sanitised_payload_too_large_to_keep_keeps_its_start_only():
+    payload = json.dumps({"user_id": "zed-42", "text": "a@b.io " + "x" * (1 << 20)}).encode()
+    safe = SANITISER.payload(payload)
+    assert (safe.raw, safe.kept) == (None, "summary")
+    start = f'{{"user_id":"{anonymise("zed-42", KEY)}","text":"[EMAIL] ' + "x" * 256
+    assert safe.prefix == start[:256]
+    assert len(safe.prefix) == 256
+
+
+def test_a_rejected_records_id_is_hashed_as_the_datasets_hash_it():
+    assert SANITISER.record_id("ev-1 a@b.io") == anonymise("ev-1 a@b.io", KEY)
+    assert SANITISER.record_id("ev-" + "9" * 300) == "ev-" + "9" * 253
+    assert SANITISER.record_id(None) is None
+    keyless = QuarantineSanitiser(None, Scrubber(DEFAULT_SCRUB_PATTERNS))
+    assert keyless.record_id("ev-1 a@b.io") == "ev-1 [EMAIL]"
+    assert keyless.payload(b"user_id=zed").sha256 == hashlib.sha256(b"user_id=zed").hexdigest()

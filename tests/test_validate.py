@@ -154,9 +154,9 @@ def test_optional_fields_may_be_absent():
 
 SCHEMA_CASES = [
     ("interaction.step", "checkpoint", DELETE, "checkpoint: required property missing"),
-    ("interaction.step", "step", "4", "step: '4' is not of type 'integer'"),
+    ("interaction.step", "step", "4", "step: a string is not of type 'integer'"),
     ("interaction.step", "step", -1, "step: -1 is less than the minimum of 0"),
-    ("interaction.step", "terminal", "yes", "terminal: 'yes' is not of type 'boolean'"),
+    ("interaction.step", "terminal", "yes", "terminal: a string is not of type 'boolean'"),
     ("interaction.step", "debug_trace", "t-0", "debug_trace: additional property not allowed"),
     ("interaction.step", "action.score", 1, "action.score: additional property not allowed"),
     ("interaction.step", "latency_ms.render", DELETE, "latency_ms.render: required property"),
@@ -168,19 +168,24 @@ SCHEMA_CASES = [
         "interaction.step",
         "observation.features",
         [0.5, "x", 1.0],
-        "observation.features[1]: 'x' is not of type 'number'",
+        "observation.features[1]: a string is not of type 'number'",
     ),
     (
         "interaction.step",
         "observation.features",
         [0.5, True],
-        "observation.features[1]: True is not of type 'number'",
+        "observation.features[1]: a boolean is not of type 'number'",
     ),
-    ("interaction.step", "action_probs", [0.4, None], "action_probs[1]: None is not of type"),
-    ("interaction.step", "slices.language", 3, "slices.language: 3 is not of type 'string'"),
-    ("interaction.outcome", "kind", "liked", "kind: 'liked' is not one of ['accepted'"),
+    ("interaction.step", "action_probs", [0.4, None], "action_probs[1]: null is not of type"),
+    (
+        "interaction.step",
+        "slices.language",
+        3,
+        "slices.language: an integer is not of type 'string'",
+    ),
+    ("interaction.outcome", "kind", "liked", "kind: a string is not one of ['accepted'"),
     ("preference.pair", "margin", -0.5, "margin: -0.5 is less than the minimum of 0"),
-    ("task.prompt", "answer", 4, "answer: 4 is not of type 'string'"),
+    ("task.prompt", "answer", 4, "answer: an integer is not of type 'string'"),
 ]
 
 
@@ -531,7 +536,7 @@ def test_rejection_carries_code_and_message_and_pickles():
     again = pickle.loads(pickle.dumps(error))
     assert (again.code, again.message) == (error.code, error.message)
     assert UNKNOWN_TOPIC == "unknown_topic" and UNKNOWN_TOPIC in REJECTION_CODES
-    assert len(set(REJECTION_CODES)) == len(REJECTION_CODES) == 14
+    assert len(set(REJECTION_CODES)) == len(REJECTION_CODES) == 15
 
 
 def test_bad_timestamp_bounds_are_refused():

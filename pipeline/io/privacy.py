@@ -6,6 +6,8 @@ import hashlib
 import hmac
 import json
 import os
+import re
+import unicodedata
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -121,30 +123,48 @@ class Scrubber:
             self.counts.update(matches)
         return scrubbed
 
-    def scrub_array(self, texts: pa.Array) -> tuple[pa.Array, Counter[str]]:
+    def scrub_array(
+        self, texts: pa.Array, hits: np.ndarray | None = None
+    ) -> tuple[pa.Array, Counter[str]]:
         """A string column with every match replaced, and the matches per pattern (not
         added to ``counts``: the caller does, once the rows are kept).
 
-        One pass of Arrow's RE2 over the column (the same engine and combined pattern as
-        :meth:`scrub`'s screen) finds the texts with a match; only those are scrubbed one by
-        one. Where Arrow cannot compile a pattern, each text is screened here instead."""
+        :meth:`matching` finds the texts with a match (``hits``, where the caller has
+        screened them already); only those are scrubbed one by one."""
         found: Counter[str] = Counter()
-        if not self.patterns or len(texts) == 0 or texts.null_count == len(texts):
-            return texts, found
-        if self._arrow_screen:
-            hits = pc.match_substring_regex(texts, self._any_pattern).fill_null(False)
-        else:
-            found_any = self._any.search
-            hits = pa.array([t is not None and found_any(t) is not None for t in texts.to_pylist()])
-        rows = np.flatnonzero(hits.to_numpy(zero_copy_only=False))
+        if hits is None:
+            hits = self.matching(texts)
+        rows = np.flatnonzero(hits)
         if not len(rows):
             return texts, found
         scrubbed = []
-        for text in texts.take(rows).to_pylist():
+        for text in texts.take(pa.array(rows, pa.int64())).to_pylist():
             clean, matches = self._scrubbed(text)
             found.update(matches)
             scrubbed.append(clean)
-        return pc.replace_with_mask(texts, hits, pa.array(scrubbed, pa.string())), found
+        return pc.replace_with_mask(texts, pa.array(hits), pa.array(scrubbed, pa.string())), found
+
+    def matching(self, texts: pa.Array) -> np.ndarray:
+        """Which texts of a string column (null: none) hold a match of any pattern.
+
+        One pass of Arrow's RE2 over the column (the same engine and combined pattern as
+        :meth:`scrub`'s screen); where Arrow cannot compile a pattern, each text is screened
+        here instead."""
+        if not self.patterns or len(texts) == 0 or texts.null_count == len(texts):
+            return np.zeros(len(texts), dtype=bool)
+        if self._arrow_screen:
+            hits = pc.match_substring_regex(texts, self._any_pattern).fill_null(False)
+            return hits.to_numpy(zero_copy_only=False)
+        return np.fromiter(
+            (t is not None and self._any.search(t) is not None for t in texts.to_pylist()),
+            dtype=bool,
+            count=len(texts),
+        )
+
+    def found(self, text: str) -> bool:
+        """Whether ``text`` holds a match of any pattern, decided as :meth:`matching` decides
+        for a column: one identifier is judged alike wherever it appears."""
+        return bool(self.matching(pa.array([text], pa.string()))[0])
 
     def _scrubbed(self, text: str) -> tuple[str, dict[str, int]]:
         """The scrubbed text and its matches per pattern."""
@@ -249,29 +269,52 @@ def validate_drop_fields(kind: str, paths: Sequence[str]) -> None:
 _SCRUB_PARTS = {kind: [path.split(".") for path in paths] for kind, paths in SCRUB_FIELDS.items()}
 
 
-def scrub_record(kind: str, record: dict[str, Any], scrubber: Scrubber) -> dict[str, Any]:
+def scrub_record(
+    kind: str,
+    record: dict[str, Any],
+    scrubber: Scrubber,
+    changed: Counter[str] | None = None,
+) -> dict[str, Any]:
     """``record`` with the kind's free-text fields scrubbed: a copy if any text changed
-    (``record`` itself is never modified)."""
+    (``record`` itself is never modified). ``changed`` counts the fields scrubbed, by path."""
     out = record
-    for parts in _SCRUB_PARTS[kind]:
+    for path, parts in zip(SCRUB_FIELDS[kind], _SCRUB_PARTS[kind], strict=True):
         holder = _holder(out, parts)
         text = None if holder is None else holder[parts[-1]]
         if isinstance(text, str):
             scrubbed = scrubber.scrub(text)
             if scrubbed != text:
                 out = _replaced(out, parts, scrubbed)
+                if changed is not None:
+                    changed[path] += 1
     return out
 
+
+# The string fields that join or group records (``slices``: its keys and values). One that
+# matches a scrub pattern is replaced whole by its keyed hash, so that it still joins and
+# groups: scrubbing would merge distinct ids into one ``[NAME]``.
+IDENTIFIER_FIELDS: dict[str, tuple[str, ...]] = {
+    "interaction.step": ("event_id", "episode_id", "checkpoint", "slices"),
+    "interaction.outcome": ("event_id",),
+    "preference.pair": ("pair_id", "prompt_id"),
+    "task.prompt": ("prompt_id", "task_type"),
+}
 
 ID_FIELDS = ("user_id", "annotator_id")
 QUARANTINE_PREFIX_CHARS = 256
 QUARANTINE_MAX_RAW_BYTES = 1 << 20  # larger payloads keep a summary: the quarantine is no dump
 QUARANTINE_ID_CHARS = 256
-BINARY_FRACTION = 0.1
-_ID_IN_TEXT = compile_linear(
-    r"""(["']?(?:user_id|annotator_id)["']?\s*[:=]\s*)"""
-    r"""(?:"((?:[^"\\]|\\.)*)(?:"|\z)|'([^'\n]*)(?:'|\z)|(-?[0-9][0-9.eE+-]*))"""
-)
+# an id field's name in any case, with or without a separator: user_id, userId, "User ID"
+_ID_NAME = compile_linear(r"(?i)(?:user|annotator)[\s_.\-]*id")
+_ID_KEYS = frozenset(name.replace("_", "") for name in ID_FIELDS)
+
+
+def _id_key(key: str) -> tuple[bool, bool]:
+    """Whether a (decoded) key names an id field: exactly (``user_id``, ``userId``, ``User ID``)
+    and at all (``raw_user_id`` too), in any case, separators and Unicode compatibility form."""
+    name = unicodedata.normalize("NFKC", key)
+    exact = "".join(ch for ch in name if ch.isalnum()).casefold() in _ID_KEYS
+    return exact, exact or _ID_NAME.search(name) is not None
 
 
 @dataclass(frozen=True)
@@ -280,10 +323,12 @@ class SafePayload:
 
     ``kept`` says what ``raw`` holds: ``"exact"`` (the bytes as logged, only with
     ``[ingest].quarantine_raw``), ``"sanitised"`` (the record re-encoded as JSON with its id
-    fields anonymised and every string scrubbed), ``"summary"`` (nothing: the payload does not
-    parse or is over ``QUARANTINE_MAX_RAW_BYTES``; ``prefix`` is its start with ids and
-    secrets replaced, None for binary data) or
-    ``"none"`` (no payload). ``size`` and ``sha256`` describe the bytes as logged.
+    values replaced by keyed hashes and every string scrubbed), ``"summary"`` (nothing:
+    the payload does not parse, or its sanitised JSON is over ``QUARANTINE_MAX_RAW_BYTES``,
+    when ``prefix`` holds its first ``QUARANTINE_PREFIX_CHARS`` characters) or ``"none"``
+    (no payload). ``size`` and ``sha256`` (keyed: :meth:`QuarantineSanitiser.digest`) describe
+    the bytes as logged; ``ids`` are the raw ids found, to be replaced wherever else they
+    might appear.
     """
 
     raw: bytes | None
@@ -296,8 +341,11 @@ class SafePayload:
 
 class QuarantineSanitiser:
     """Applies the datasets' privacy rules to quarantine rows, which would otherwise keep raw
-    ids and secrets: id fields anonymised wherever readable, all text scrubbed, unparseable
-    payloads reduced to length, hash and a scrubbed prefix (unless ``keep_raw``).
+    ids and secrets. Only what is proven clean is kept: of a JSON object, a copy with every
+    value under a key naming an id field (any case and separator, at any depth, any type)
+    replaced by its keyed hash and every other string scrubbed; of any other payload (cut,
+    not UTF-8, plain text, not an object), only its length and keyed digest. ``keep_raw``
+    keeps the exact bytes instead.
 
     ``key`` None (anonymisation off) keeps ids; ``scrubber`` None (scrubbing off) keeps text.
     """
@@ -319,61 +367,75 @@ class QuarantineSanitiser:
         """What the quarantine keeps of ``raw``."""
         if raw is None:
             return SafePayload(None, "none", None, None, None)
-        size, digest = len(raw), hashlib.sha256(raw).hexdigest()
+        size, digest = len(raw), self.digest(raw)
         if self.keep_raw:
             return SafePayload(raw, "exact", None, size, digest)
-        record = self._parsed(raw) if size <= QUARANTINE_MAX_RAW_BYTES else None
-        if record is not None:
-            ids: list[str] = []
-            clean = self._clean(record, ids)
-            data = json.dumps(clean, ensure_ascii=False, separators=(",", ":"), allow_nan=True)
-            return SafePayload(data.encode("utf-8"), "sanitised", None, size, digest, tuple(ids))
-        text = raw[:QUARANTINE_MAX_RAW_BYTES].decode("utf-8", errors="replace")
-        if text.count("\ufffd") > BINARY_FRACTION * max(len(text), 1):
+        record = self._parsed(raw)
+        if record is None:
             return SafePayload(None, "summary", None, size, digest)
-        ids = []
-        text = self.text(self._ids_in_text(text, ids))
-        return SafePayload(
-            None, "summary", text[:QUARANTINE_PREFIX_CHARS], size, digest, tuple(ids)
-        )
+        ids: list[str] = []
+        clean = self._clean(record, ids)
+        data = json.dumps(clean, ensure_ascii=False, separators=(",", ":"), allow_nan=True)
+        encoded = data.encode("utf-8")
+        if len(encoded) <= QUARANTINE_MAX_RAW_BYTES:
+            return SafePayload(encoded, "sanitised", None, size, digest, tuple(ids))
+        prefix = self.text(data[:QUARANTINE_PREFIX_CHARS])  # a cut can make a new match
+        return SafePayload(None, "summary", prefix, size, digest, tuple(ids))
+
+    def digest(self, raw: bytes) -> str:
+        """Hex HMAC-SHA256 of ``raw`` under the key (SHA-256 without one): a digest of a
+        short payload such as ``user_id=alice`` must not be open to a dictionary attack."""
+        if self.key is None:
+            return hashlib.sha256(raw).hexdigest()
+        return hmac.new(self.key, raw, hashlib.sha256).hexdigest()
 
     def record_id(self, value: str | None) -> str | None:
-        """A rejected record's id as the quarantine keeps it: scrubbed, at most
-        ``QUARANTINE_ID_CHARS`` characters (an id can be as hostile as any field)."""
-        return None if value is None else self.text(value[:QUARANTINE_ID_CHARS])
+        """A rejected record's id as the quarantine keeps it: its keyed hash where it matches
+        a scrub pattern (as the datasets keep it, :data:`IDENTIFIER_FIELDS`), else at most
+        ``QUARANTINE_ID_CHARS`` characters, scrubbed (without a key)."""
+        if value is None:
+            return None
+        if self.key is not None and self.scrubber is not None and self.scrubber.found(value):
+            return anonymise(value, self.key)
+        return self.text(value[:QUARANTINE_ID_CHARS])
 
     def text(self, value: str, ids: Sequence[str] = ()) -> str:
-        """``value`` scrubbed, with every raw id in ``ids`` replaced by its pseudonym."""
-        if self.key is not None:
-            for raw_id in sorted(set(ids), key=len, reverse=True):
-                if raw_id:
-                    value = value.replace(raw_id, anonymise(raw_id, self.key))
+        """``value`` scrubbed, with every raw id in ``ids`` replaced by its pseudonym (in one
+        pass, longest first: a short id is never replaced inside a pseudonym)."""
+        present = sorted({i for i in ids if i and i in value}, key=len, reverse=True)
+        if self.key is not None and present:
+            found = re.compile("|".join(map(re.escape, present)))
+            value = found.sub(lambda match: anonymise(match.group(), self.key), value)
         return value if self.scrubber is None else self.scrubber.scrub(value)
 
-    def _parsed(self, raw: bytes) -> Any:
-        """The decoded JSON of ``raw`` (NaN literals allowed) within the depth limit, or None."""
+    def _parsed(self, raw: bytes) -> dict[str, Any] | None:
+        """The JSON object in ``raw`` (NaN literals allowed) within the depth limit, or None:
+        a payload of another JSON type is no record, whose fields could be told apart."""
         try:
             value = orjson.loads(raw)
         except orjson.JSONDecodeError:
             try:
-                value = json.loads(raw.decode("utf-8"))
+                value = without_surrogates(json.loads(raw.decode("utf-8")))
             except (ValueError, UnicodeDecodeError, RecursionError):
                 return None
-            if nesting_depth(value, self.max_depth) > self.max_depth:
-                return None
-            return without_surrogates(value)
-        return value if nesting_depth(value, self.max_depth) <= self.max_depth else None
+        if not isinstance(value, dict) or nesting_depth(value, self.max_depth) > self.max_depth:
+            return None
+        return value
 
     def _pseudonym(self, value: Any, ids: list[str]) -> Any:
-        if self.key is None or value is None:
+        """An id field's value (any type) as its keyed hash; scrubbed without a key."""
+        if self.key is None:
+            return self._clean(value, ids)
+        if value is None:
             return value
         raw_id = value if isinstance(value, str) else json.dumps(value, allow_nan=True)
         ids.append(raw_id)
         return anonymise(raw_id, self.key)
 
     def _clean(self, value: Any, ids: list[str]) -> Any:
-        """A copy of a decoded value (of bounded depth) with id fields anonymised at any depth
-        and every string, keys included, scrubbed."""
+        """A copy of a decoded value (of bounded depth) with the values of id fields
+        anonymised at any depth and every string scrubbed. A key is scrubbed too; one that
+        names an id field among other text (``raw_user_id``) is itself hashed."""
         if isinstance(value, str):
             return self.text(value)
         if isinstance(value, list):
@@ -381,30 +443,11 @@ class QuarantineSanitiser:
         if isinstance(value, dict):
             out = {}
             for key, item in value.items():
-                name = self.text(str(key))
-                out[name] = (
-                    self._pseudonym(item, ids) if key in ID_FIELDS else self._clean(item, ids)
+                name = str(key)
+                exact, id_named = _id_key(name)
+                safe_name = (
+                    self._pseudonym(name, ids) if id_named and not exact else self.text(name)
                 )
+                out[safe_name] = self._pseudonym(item, ids) if id_named else self._clean(item, ids)
             return out
         return value
-
-    def _ids_in_text(self, text: str, ids: list[str]) -> str:
-        """``text`` with the values of id fields that appear in it (JSON or similar, possibly
-        cut off) replaced by pseudonyms."""
-        if self.key is None:
-            return text
-
-        def replace(match: Any) -> str:
-            double, single, number = match.group(2), match.group(3), match.group(4)
-            if double is not None:
-                try:
-                    value = json.loads(f'"{double}"')
-                except ValueError:
-                    value = double
-                ids.extend({value, double})
-                return f'{match.group(1)}"{anonymise(value, self.key)}"'
-            value = single if single is not None else number
-            ids.append(value)
-            return f"{match.group(1)}'{anonymise(value, self.key)}'"
-
-        return _ID_IN_TEXT.sub(replace, text)

@@ -13,6 +13,7 @@ from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from itertools import chain
 from operator import attrgetter, itemgetter
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,7 @@ from pipeline.io.partitions import (
     partitions_of,
 )
 from pipeline.io.privacy import (
+    IDENTIFIER_FIELDS,
     Scrubber,
     anonymise,
     drop_fields,
@@ -47,6 +49,7 @@ from pipeline.io.validate import (
     OUTCOME,
     PAIR,
     RECORD_ERROR,
+    SECRET_IN_IDENTIFIER,
     STEP,
     UNKNOWN_TOPIC,
     RecordValidator,
@@ -96,6 +99,8 @@ class ScanResult:
     read: Counter = field(default_factory=Counter)  # per kind
     quarantined: Counter = field(default_factory=Counter)  # per (kind, reason)
     scrubbed: Counter = field(default_factory=Counter)  # per pattern
+    hashed: Counter = field(default_factory=Counter)  # "kind:field" -> identifiers hashed
+    scrubbed_fields: Counter = field(default_factory=Counter)  # "kind:field" -> texts scrubbed
     dims: Counter = field(default_factory=Counter)  # (dimension, value) -> steps
     slice_keys: set[str] = field(default_factory=set)
 
@@ -124,6 +129,7 @@ def _record_id(kind: str, parsed: dict | None, payload: bytes | dict) -> str | N
 
 # msgspec's encoder: 0.25 us for a slices object where orjson.dumps takes 3 us
 _encode_json = msgspec.json.Encoder().encode
+_decode_json = msgspec.json.Decoder(dict[str, str]).decode
 
 
 def _values(name: str, items: Sequence[Any]) -> list[Any]:
@@ -202,6 +208,28 @@ def action_space_shape(shape: tuple) -> tuple[tuple[str, int], ...]:
     return tuple(out)
 
 
+@dataclass
+class Privatised:
+    """What the privacy rules did to a batch of steps or outcomes: the matches scrubbed per
+    pattern, the values hashed and texts scrubbed per ``"kind:field"``, and the slice keys
+    as written."""
+
+    matches: Counter = field(default_factory=Counter)
+    hashed: Counter = field(default_factory=Counter)
+    scrubbed: Counter = field(default_factory=Counter)
+    slice_keys: set[str] = field(default_factory=set)
+
+
+@dataclass
+class IdentifierHits:
+    """A batch's identifiers that match a scrub pattern: per field, the rows holding one, and
+    the matching strings themselves (slice keys and values one by one)."""
+
+    strings: set[str]
+    rows: dict[str, np.ndarray] = field(default_factory=dict)
+    texts: list[np.ndarray] = field(default_factory=list)  # per text column: rows with a match
+
+
 # A valid step or outcome waiting for its batch: (record, seq, raw, semantic rules checked).
 Pending = tuple[Any, int, RawRecord, bool]
 # Records decoded and checked together: few enough to stay in the CPU's caches (2,048 steps
@@ -211,6 +239,7 @@ Pending = tuple[Any, int, RawRecord, bool]
 CHECK_BATCH_ROWS = 2048
 CHECK_BATCH_BYTES = 64 << 20
 COLUMNS = {STEP: step_columns, OUTCOME: outcome_columns}
+TEXT_COLUMNS = {"obs_text": "observation.text", "action_text": "action.text"}  # scrubbed
 
 
 class _Scanner:
@@ -285,8 +314,9 @@ class _Scanner:
         }
         self.out.append("quarantine", 0, row, len(raw or b""))
         if kind == "interaction.step" and record_id is not None:
-            part = partition_of(record_id, self.settings.n_partitions)
-            self.out.append("rejected", part, {"event_id": record_id})
+            event_id = self._identifier(record_id)  # as its outcomes' event_id is written
+            part = partition_of(event_id, self.settings.n_partitions)
+            self.out.append("rejected", part, {"event_id": event_id})
 
     def record(self, result: ScanResult, raw: RawRecord) -> None:
         """Validate one record and queue it for its batch (or spill its row), or quarantine
@@ -304,7 +334,7 @@ class _Scanner:
                 if record is None:
                     return
             if pending is None:
-                self._spill_row(raw, record)
+                self._spill_row(result, raw, record)
                 return
             pending.append((record, self.seq, raw, checked))
         except (OSError, MemoryError):
@@ -318,7 +348,8 @@ class _Scanner:
             self.spill(result, kind)
 
     def _failed(self, result: ScanResult, raw: RawRecord, seq: int, exc: Exception) -> None:
-        message = f"record could not be processed: {exc!r:.300}"
+        # the exception's type only: its text may quote a value of the record
+        message = f"record could not be processed: {type(exc).__name__}"
         self._reject(result, raw, RECORD_ERROR, message, None, seq)
 
     def _decoded(self, raw: RawRecord) -> Any | None:
@@ -410,7 +441,11 @@ class _Scanner:
             if kept is not None:
                 taken = pa.array(kept, pa.int64())
                 columns = {name: column.take(taken) for name, column in columns.items()}
-            found = self._private(kind, columns)
+            if self.scrubber is not None and self.settings.anonymise_key is None:
+                rows, records, columns = self._unhashable_refused(
+                    result, kind, rows, records, columns
+                )
+            done = self._private(kind, columns)
             batch = self._batch(kind, rows, columns)
             partitions = partitions_of(columns["event_id"].to_pylist(), self.out.n)
             shapes = shape_counts(columns) if kind == STEP else None
@@ -419,11 +454,13 @@ class _Scanner:
         except Exception as exc:
             self._split(result, kind, [(r, s, raw, True) for r, s, raw, _ in rows], exc)
             return
-        if found:
-            self.scrubber.counts.update(found)
+        if done.matches:
+            self.scrubber.counts.update(done.matches)
+        result.hashed.update(done.hashed)
+        result.scrubbed_fields.update(done.scrubbed)
         if shapes is not None:
             self.shapes.update(shapes)
-            result.slice_keys.update(*_values("slices", records))
+            result.slice_keys.update(done.slice_keys)
         self.out.append_partitioned(KIND_TABLE[kind], partitions, batch)
 
     def _split(self, result: ScanResult, kind: str, rows: list[Pending], exc: Exception) -> None:
@@ -472,22 +509,142 @@ class _Scanner:
             return None
         return [i for i in range(len(rows)) if i not in refused]
 
-    def _private(self, kind: str, columns: dict[str, pa.Array]) -> Counter[str]:
-        """Apply the privacy rules to a batch's columns in place: ids anonymised, free text
-        scrubbed; the scrubbed matches per pattern."""
-        found: Counter[str] = Counter()
-        if kind != STEP:
-            return found
-        if self.settings.anonymise_key is not None:
+    def _private(self, kind: str, columns: dict[str, pa.Array]) -> Privatised:
+        """Apply the privacy rules to a batch's columns in place: user ids anonymised,
+        identifiers that match a scrub pattern replaced by their keyed hash, free text
+        scrubbed. Each rule screens whole columns (:meth:`Scrubber.matching`); only the
+        values it finds are handled one by one."""
+        done = Privatised()
+        key = self.settings.anonymise_key
+        if kind == STEP and key is not None:
             ids = columns["user_id"]
             unique = pc.unique(ids)
             pseudonyms = pa.array(list(map(self._anonymise, unique.to_pylist())), pa.string())
             columns["user_id"] = pseudonyms.take(pc.index_in(ids, value_set=unique))
         if self.scrubber is not None:
-            for name in ("obs_text", "action_text"):
-                columns[name], matches = self.scrubber.scrub_array(columns[name])
-                found.update(matches)
-        return found
+            text_columns = TEXT_COLUMNS if kind == STEP else {}
+            texts = [columns[name] for name in text_columns]
+            hits = self._identifier_hits(kind, columns, texts, identifiers=key is not None)
+            for name, rows in hits.rows.items():
+                if rows.any():
+                    done.hashed[f"{kind}:{name}"] += self._hash_identifiers(
+                        name, rows, columns, hits.strings
+                    )
+            for (name, path), found in zip(text_columns.items(), hits.texts, strict=True):
+                logged = columns[name]
+                columns[name], matches = self.scrubber.scrub_array(logged, found)
+                if matches:
+                    done.matches.update(matches)
+                    changed = pc.sum(pc.not_equal(logged, columns[name])).as_py()
+                    done.scrubbed[f"{kind}:{path}"] += changed or 0
+        if kind == STEP:
+            distinct = pc.unique(columns["slices"]).to_pylist()
+            done.slice_keys = {k for text in distinct for k in _decode_json(text)}
+        return done
+
+    def _identifier_hits(
+        self,
+        kind: str,
+        columns: dict[str, pa.Array],
+        texts: Sequence[pa.Array] = (),
+        *,
+        identifiers: bool = True,
+    ) -> IdentifierHits:
+        """The identifiers of a batch (:data:`IDENTIFIER_FIELDS`; none unless ``identifiers``)
+        that match a scrub pattern, and which of the ``texts`` hold a match: each distinct
+        identifier (for ``slices``: each key and value of each distinct object) and each text
+        screened in one pass of :meth:`Scrubber.matching` over them all (Arrow compiles the
+        patterns once per pass)."""
+        names = IDENTIFIER_FIELDS[kind] if identifiers else ()
+        distinct = {name: pc.unique(columns[name]) for name in names}
+        screened: list[pa.Array] = []
+        owners: dict[str, np.ndarray] = {}  # per field: the distinct value of each string
+        for name, values in distinct.items():
+            if name == "slices":
+                items = [
+                    list(chain.from_iterable(_decode_json(t).items())) for t in values.to_pylist()
+                ]
+                owners[name] = np.repeat(np.arange(len(items)), list(map(len, items)))
+                screened.append(pa.array(list(chain.from_iterable(items)), pa.string()))
+            else:
+                owners[name] = np.arange(len(values))
+                screened.append(values)
+        n = sum(map(len, screened))
+        everything = pa.concat_arrays([*screened, *texts]) if screened or texts else None
+        found = self.scrubber.matching(everything) if everything is not None else np.zeros(0, bool)
+        matches = np.flatnonzero(found[:n])
+        strings = set(everything.take(pa.array(matches)).to_pylist()) if len(matches) else set()
+        hits = IdentifierHits(strings=strings)
+        start = n
+        for text in texts:
+            hits.texts.append(found[start : start + len(text)])
+            start += len(text)
+        start = 0
+        for name, values in distinct.items():
+            owner = owners[name]
+            matched = np.zeros(len(values), dtype=bool)
+            matched[owner[found[start : start + len(owner)]]] = True
+            start += len(owner)
+            if not matched.any():
+                hits.rows[name] = np.zeros(len(columns[name]), dtype=bool)
+                continue
+            value_set = values.filter(pa.array(matched))
+            rows = pc.is_in(columns[name], value_set=value_set)
+            hits.rows[name] = rows.to_numpy(zero_copy_only=False)
+        return hits
+
+    def _hash_identifiers(
+        self, name: str, rows: np.ndarray, columns: dict[str, pa.Array], strings: set[str]
+    ) -> int:
+        """Replace the identifiers of ``rows`` that are among the matching ``strings`` by
+        their keyed hashes (a slice's key and value each on its own); the strings replaced."""
+        column = columns[name]
+        values = column.filter(pa.array(rows)).to_pylist()
+        if name != "slices":
+            hashed, n = list(map(self._anonymise, values)), len(values)
+        else:
+            screened: dict[bytes, tuple[bytes, int]] = {}
+            for text in set(values):
+                pairs, changed = {}, 0
+                for k, v in _decode_json(text).items():
+                    changed += (k in strings) + (v in strings)
+                    k = self._anonymise(k) if k in strings else k
+                    pairs[k] = self._anonymise(v) if v in strings else v
+                screened[text] = (_encode_json(pairs), changed)
+            hashed = [screened[text][0] for text in values]
+            n = sum(screened[text][1] for text in values)
+        columns[name] = pc.replace_with_mask(column, pa.array(rows), pa.array(hashed, column.type))
+        return n
+
+    def _identifier(self, value: str) -> str:
+        """An identifier as the datasets keep it: its keyed hash where it matches a scrub
+        pattern (decided as for a column), else itself."""
+        if self.scrubber is None or self.settings.anonymise_key is None:
+            return value
+        return self._anonymise(value) if self.scrubber.found(value) else value
+
+    def _unhashable_refused(
+        self,
+        result: ScanResult,
+        kind: str,
+        rows: list[Pending],
+        records: list[Any],
+        columns: dict[str, pa.Array],
+    ) -> tuple[list[Pending], list[Any], dict[str, pa.Array]]:
+        """Without an anonymisation key no identifier can be hashed: quarantine the rows
+        whose identifier matches a scrub pattern (``secret_in_identifier``); the rest."""
+        refused = np.zeros(len(rows), dtype=bool)
+        for name, hits in self._identifier_hits(kind, columns).rows.items():
+            for i in np.flatnonzero(hits & ~refused).tolist():
+                _record, seq, raw, _checked = rows[i]
+                self._reject(result, raw, SECRET_IN_IDENTIFIER, _unhashable(name), None, seq)
+            refused |= hits
+        if not refused.any():
+            return rows, records, columns
+        kept = np.flatnonzero(~refused)
+        taken = pa.array(kept, pa.int64())
+        columns = {name: column.take(taken) for name, column in columns.items()}
+        return [rows[i] for i in kept.tolist()], [records[i] for i in kept.tolist()], columns
 
     def _batch(
         self, kind: str, rows: list[Pending], columns: dict[str, pa.Array]
@@ -503,12 +660,21 @@ class _Scanner:
         arrays = {**columns, **provenance}
         return pa.RecordBatch.from_arrays([arrays[name] for name in schema.names], schema=schema)
 
-    def _spill_row(self, raw: RawRecord, record: dict[str, Any]) -> None:
+    def _spill_row(self, result: ScanResult, raw: RawRecord, record: dict[str, Any]) -> None:
         """Apply the privacy rules to a valid pair or prompt and append its row."""
         kind = raw.kind
-        if self.scrubber is not None:
-            record = scrub_record(kind, record, self.scrubber)
         row = dict(record)
+        hashed: list[str] = []
+        scrubbed: Counter[str] = Counter()
+        if self.scrubber is not None:
+            hashed = [n for n in IDENTIFIER_FIELDS[kind] if self._matches(row.get(n))]
+            if hashed and self.settings.anonymise_key is None:
+                message = _unhashable(hashed[0])
+                self._reject(result, raw, SECRET_IN_IDENTIFIER, message, None, self.seq)
+                return
+            for name in hashed:
+                row[name] = self._anonymise(row[name])
+            row = scrub_record(kind, row, self.scrubber, scrubbed)
         if kind == PAIR and self.settings.anonymise_key is not None:
             row["annotator_id"] = self._anonymise(row["annotator_id"])
         provenance = (self.src, self.seq, raw.position, _raw_bytes(raw.payload))
@@ -516,6 +682,11 @@ class _Scanner:
         key = row[ID_FIELD[kind]]
         part = partition_of(key, self.settings.n_partitions)
         self.out.append(KIND_TABLE[kind], part, row, len(row["raw"]))
+        result.hashed.update(f"{kind}:{name}" for name in hashed)
+        result.scrubbed_fields.update({f"{kind}:{path}": n for path, n in scrubbed.items()})
+
+    def _matches(self, value: Any) -> bool:
+        return isinstance(value, str) and self.scrubber.found(value)
 
     def issue(self, result: ScanResult, issue: SourceIssue) -> None:
         self.seq += 1
@@ -536,6 +707,13 @@ class _Scanner:
         for kind in self.pending:
             self.spill(result, kind)
         self.out.close()
+
+
+def _unhashable(name: str) -> str:
+    return (
+        f"{name}: matches a scrub pattern; an identifier is kept only as its keyed hash, and "
+        f"there is no key with [ingest].anonymise = false"
+    )
 
 
 @contextmanager

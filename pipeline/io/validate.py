@@ -24,6 +24,7 @@ import math
 from collections.abc import Callable, Iterable, Sequence
 from datetime import UTC, datetime
 from functools import cache
+from numbers import Integral, Real
 from typing import Any
 
 import fastjsonschema
@@ -48,6 +49,7 @@ UNKNOWN_TOPIC = "unknown_topic"
 TOO_DEEP = "too_deep"
 FIELD_TOO_LONG = "field_too_long"
 RECORD_ERROR = "record_error"
+SECRET_IN_IDENTIFIER = "secret_in_identifier"
 REJECTION_CODES: tuple[str, ...] = (
     INVALID_UTF8,
     INVALID_JSON,
@@ -63,6 +65,7 @@ REJECTION_CODES: tuple[str, ...] = (
     ACTION_SPACE_MISMATCH,
     UNKNOWN_TOPIC,
     RECORD_ERROR,
+    SECRET_IN_IDENTIFIER,
 )
 DEFAULT_MAX_DEPTH = 32
 DEFAULT_MAX_FIELD_CHARS = 1_000_000
@@ -340,6 +343,31 @@ def _brief(value: Any) -> str:
     return text if len(text) <= _BRIEF_CHARS else text[: _BRIEF_CHARS - 3] + "..."
 
 
+def _type_name(value: Any) -> str:
+    """The JSON type of a value (``"an object"``, ``"a string"``, ...): what a message says of
+    a value that may be an id or a secret, never the value itself."""
+    if isinstance(value, bool) or value is None:
+        return "a boolean" if value is not None else "null"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, (list, tuple)):
+        return "an array"
+    if isinstance(value, dict):
+        return "an object"
+    if isinstance(value, Integral):
+        return "an integer"
+    if isinstance(value, Real):
+        return "a number"
+    return "a value of another type"
+
+
+def _number_or_type(value: Any) -> str:
+    """A number as written (a bound's message needs it), anything else by its type."""
+    if isinstance(value, Real) and not isinstance(value, bool):
+        return _brief(value)
+    return _type_name(value)
+
+
 def _join(path: str, key: str) -> str:
     return f"{path}.{key}" if path else key
 
@@ -362,17 +390,19 @@ def describe_schema_error(exc: fastjsonschema.JsonSchemaValueException) -> str:
             return f"{_join(path, str(extra[0]))}: additional property not allowed"
     limit = definition.get(rule)
     if rule == "type":
-        return f"{where}: {_brief(value)} is not of type {definition.get('type')!r}"
+        return f"{where}: {_type_name(value)} is not of type {definition.get('type')!r}"
     if rule == "minimum":
-        return f"{where}: {_brief(value)} is less than the minimum of {limit}"
+        return f"{where}: {_number_or_type(value)} is less than the minimum of {limit}"
     if rule == "maximum":
-        return f"{where}: {_brief(value)} is greater than the maximum of {limit}"
+        return f"{where}: {_number_or_type(value)} is greater than the maximum of {limit}"
     if rule == "exclusiveMinimum":
-        return f"{where}: {_brief(value)} is less than or equal to the minimum of {limit}"
+        return f"{where}: {_number_or_type(value)} is less than or equal to the minimum of {limit}"
     if rule == "exclusiveMaximum":
-        return f"{where}: {_brief(value)} is greater than or equal to the maximum of {limit}"
+        return (
+            f"{where}: {_number_or_type(value)} is greater than or equal to the maximum of {limit}"
+        )
     if rule == "enum":
-        return f"{where}: {_brief(value)} is not one of {definition.get('enum')}"
+        return f"{where}: {_type_name(value)} is not one of {definition.get('enum')}"
     if rule in ("minLength", "maxLength") and isinstance(value, str):
         bound = "at least" if rule == "minLength" else "at most"
         return f"{where}: {len(value)} characters, expected {bound} {limit}"
