@@ -113,6 +113,7 @@ from evals.ope.estimators import (  # noqa: E402
     pdis_estimate,
 )
 from evals.ope.evaluate import step_ratios  # noqa: E402
+from evals.records import MetricRecord  # noqa: E402
 from pipeline.config import SimulateConfig  # noqa: E402
 from pipeline.simulate.world import (  # noqa: E402
     FEATURE_NAMES,
@@ -517,14 +518,14 @@ def episode_slices(data: Any) -> np.ndarray:
 
 
 def measurement(values: np.ndarray, log: Log, method: str) -> Measurement:
-    record = {
-        "name": METRIC,
-        "value": float(values.mean()),
-        "method": method,
-        "n": len(values),
-        "higher_is_better": True,
-        "reliable": True,
-    }
+    record = MetricRecord(
+        name=METRIC,
+        value=values.mean(),
+        method=method,
+        n=len(values),
+        higher_is_better=True,
+        reliable=True,
+    )
     return Measurement(record, UnitValues(log.keys, values, {SLICE_KEY: log.language}))
 
 

@@ -14,6 +14,7 @@ import numpy as np
 from scipy import stats
 
 from evals.calibration import classwise_calibration_error, reliability_bins
+from evals.records import MetricRecord
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:
@@ -83,22 +84,20 @@ def mean_record(
     method: str,
     level: float = 0.95,
     **fields: Any,
-) -> dict[str, Any]:
+) -> MetricRecord:
     """A metric record (DESIGN.md "Estimates are records") of the mean of per-unit values."""
     mean, low, high = mean_interval(values, level)
-    record = {
-        "name": name,
-        "value": mean,
-        "ci_low": None if np.isnan(low) else low,
-        "ci_high": None if np.isnan(high) else high,
-        "level": level,
-        "method": f"{method}+t_interval",
-        "n": int(len(values)),
-        "slice": {},
-        "higher_is_better": higher_is_better,
-    }
-    record.update(fields)
-    return record
+    return MetricRecord(
+        name=name,
+        value=mean,
+        ci_low=low,
+        ci_high=high,
+        level=level,
+        method=f"{method}+t_interval",
+        n=len(values),
+        higher_is_better=higher_is_better,
+        **fields,
+    )
 
 
 def sequence_kl(policy_logps: np.ndarray, reference_logps: np.ndarray) -> np.ndarray:

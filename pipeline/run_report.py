@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from evals.records import MetricRecord, read_records
 from evals.report.run_report import StageView, render_run_report
 from pipeline.artifacts import ArtifactStore
 
@@ -14,13 +15,12 @@ DOCUMENTS = ("report.md", "decision.json", "selection.json", "monitor.json", "me
 RECORDS = "metrics.json"
 
 
-def _headline_records(artifact: Path) -> list[dict[str, Any]]:
+def _headline_records(artifact: Path) -> list[MetricRecord]:
     """The artifact's metric records, component and per-action breakdowns left out."""
     path = artifact / RECORDS
     if not path.is_file():
         return []
-    records = json.loads(path.read_text(encoding="utf-8"))
-    return [r for r in records if isinstance(r, dict) and "/" not in str(r.get("name", ""))]
+    return [r for r in read_records(path) if "/" not in r.name]
 
 
 def stage_view(result: dict[str, Any], page_dir: Path) -> StageView:

@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Protocol
 
+from evals.records import read_records
 from pipeline.config import ConfigError
 
 TRAINING_LOG = "metrics.jsonl"
@@ -49,16 +50,14 @@ def record_values(artifact: Path) -> Iterator[tuple[str, float]]:
     path = artifact / RECORDS
     if not path.is_file():
         return
-    records = json.loads(path.read_text(encoding="utf-8"))
-    for record in records if isinstance(records, list) else []:
-        value = record.get("value")
-        if not isinstance(value, int | float) or isinstance(value, bool):
+    for record in read_records(path):
+        if record.value is None:
             continue
-        parts = [record["name"], record.get("target"), record.get("method")]
-        parts += [f"{k}={v}" for k, v in sorted((record.get("slice") or {}).items())]
-        if "step" in record:
-            parts.append(f"step={record['step']}")
-        yield "/".join(str(p) for p in parts if p not in (None, "")), float(value)
+        parts = [record.name, record.target, record.method]
+        parts += [f"{k}={v}" for k, v in sorted(record.slice.items())]
+        if "step" in record.extras:
+            parts.append(f"step={record.extras['step']}")
+        yield "/".join(str(p) for p in parts if p not in (None, "")), record.value
 
 
 def flat_params(section: Any, prefix: str = "") -> dict[str, str]:

@@ -144,7 +144,7 @@ def test_eval_records_are_the_means_of_their_per_prompt_values(store):
     keyed by prompt_id, with task_type), and a slice record exists per task type."""
     out = artifact(store, "eval_lm")
     prompts = split(store, "prompts", "test")
-    overall = [r for r in _records(store) if not r["slice"] and "samples" in r]
+    overall = [r for r in _records(store) if not r["slice"] and r["samples"]]
     assert {r["target"] for r in overall} == {"sft", "dpo", "ppo", "grpo"}
     for record in overall:
         table = pq.read_table(out / record["samples"]).to_pydict()

@@ -248,3 +248,32 @@ def test_hostile_candidates_and_slice_values_give_files_and_xml_that_hold(tmp_pa
         ["decision.json", "decisions", "junit", "scorecards"]
         + [f"{file_slug(c)}.{ext}" for c in candidates for ext in ("json", "xml", "html")]
     )
+
+
+@pytest.mark.parametrize("samples", ["../../outside.parquet", "/etc/passwd", "per_unit\\x.parquet"])
+def test_a_record_whose_samples_leave_its_artifact_is_refused(records, tmp_path, capsys, samples):
+    """The gate reads the per-unit file a record names only inside the record's artifact."""
+    data, policy = records
+    rows = json.loads((data / "metrics.json").read_text())
+    for row in rows:
+        if row["target"] == "better" and row["samples"]:
+            row["samples"] = samples
+    (data / "metrics.json").write_text(json.dumps(rows))
+    assert gate(data, policy, tmp_path / "out", "better") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"rlpipe: {data / 'metrics.json'}: a record's samples path {samples!r} leaves its "
+        "artifact directory"
+    ]
+
+
+def test_a_malformed_record_is_one_line_naming_the_file(records, tmp_path, capsys):
+    data, policy = records
+    rows = json.loads((data / "metrics.json").read_text())
+    del rows[0]["n"]
+    (data / "metrics.json").write_text(json.dumps(rows))
+    assert gate(data, policy, tmp_path / "out", "better") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"rlpipe: {data / 'metrics.json'}: record 0 is not a metric record: n: Field required"
+    ]

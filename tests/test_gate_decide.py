@@ -15,6 +15,7 @@ from evals.gates.decide import (
     decide,
 )
 from evals.gates.policy import GateCheck, GatePolicy
+from evals.records import MetricRecord
 
 N = 400
 
@@ -27,16 +28,28 @@ def units(values, keys=None, **slices) -> UnitValues:
 
 def measurement(name, values, *, higher=True, keys=None, reliable=True, **slices) -> Measurement:
     u = units(values, keys, **slices)
-    record = {
-        "name": name,
-        "value": float(u.values.mean()),
-        "method": "mdr+bootstrap_normal",
-        "n": len(u.values),
-        "higher_is_better": higher,
-        "reliable": reliable,
-        "reason": None if reliable else "effective sample size 3.0 is below 10% of 400",
-    }
+    record = MetricRecord(
+        name=name,
+        value=float(u.values.mean()),
+        method="mdr+bootstrap_normal",
+        n=len(u.values),
+        higher_is_better=higher,
+        reliable=reliable,
+        reason=None if reliable else "effective sample size 3.0 is below 10% of 400",
+    )
     return Measurement(record, u)
+
+
+def shares_record(shares: list[float]) -> MetricRecord:
+    """An action-distribution record: silent/show shares."""
+    return MetricRecord(
+        name="action_distribution",
+        value=0.0,
+        method="mean_action_probs",
+        n=100,
+        distribution=shares,
+        categories=["silent", "show"],
+    )
 
 
 def lookup_from(table: dict[tuple[str, str], Measurement]):
@@ -131,7 +144,8 @@ def test_a_missing_required_metric_is_inconclusive_and_an_optional_one_is_skippe
 def test_an_unreliable_record_or_too_few_units_cannot_decide():
     table = seed_case(1.0, 0.05)
     base = table[("base", "reward")]
-    table[("base", "reward")] = Measurement({**base.record, "reliable": False}, base.units)
+    unreliable = base.record.model_copy(update={"reliable": False})
+    table[("base", "reward")] = Measurement(unreliable, base.units)
     decision = decide(policy(REWARD), lookup_from(table), "cand", "base")
     assert decision.verdict == "inconclusive"
     assert "not reliable" in decision.checks[0].sentence
@@ -259,10 +273,9 @@ def test_a_floor_judges_the_candidate_alone():
 
 def test_drift_of_an_action_distribution_by_psi():
     """Baseline shows a suggestion 50% of the time, the candidate 90%: PSI = 0.4·ln 9 ≈ 0.879."""
-    rec = {"name": "action_distribution", "value": 0.0, "categories": ["silent", "show"]}
     table = {
-        ("c", "action_distribution"): Measurement({**rec, "distribution": [0.1, 0.9]}),
-        ("b", "action_distribution"): Measurement({**rec, "distribution": [0.5, 0.5]}),
+        ("c", "action_distribution"): Measurement(shares_record([0.1, 0.9])),
+        ("b", "action_distribution"): Measurement(shares_record([0.5, 0.5])),
     }
     check = GateCheck(name="d", metric="action_distribution", role="drift", area="Behaviour")
     decision = decide(policy(check), lookup_from(table), "c", "b")
@@ -276,18 +289,15 @@ def test_drift_of_an_action_distribution_by_psi():
 
 def test_drift_hidden_in_one_slice_fails_the_drift_check_with_slices():
     """Overall the shares hardly move; on rust sessions the candidate shows 90% instead of 50%."""
-    rec = {"name": "action_distribution", "value": 0.0, "categories": ["silent", "show"]}
 
-    def side(overall, rust):
+    def side(overall, rust, go):
         return Measurement(
-            {**rec, "distribution": overall},
-            sliced={"language": {"rust": {**rec, "distribution": rust}, "go": {**rec}}},
+            shares_record(overall),
+            sliced={"language": {"rust": shares_record(rust), "go": shares_record(go)}},
         )
 
-    base = side([0.5, 0.5], [0.5, 0.5])
-    base.sliced["language"]["go"]["distribution"] = [0.4, 0.6]
-    cand = side([0.46, 0.54], [0.1, 0.9])
-    cand.sliced["language"]["go"]["distribution"] = [0.4, 0.6]
+    base = side([0.5, 0.5], [0.5, 0.5], [0.4, 0.6])
+    cand = side([0.46, 0.54], [0.1, 0.9], [0.4, 0.6])
     table = {("c", "action_distribution"): cand, ("b", "action_distribution"): base}
     check = GateCheck(name="d", metric="action_distribution", role="drift", area="Behaviour")
     assert decide(policy(check), lookup_from(table), "c", "b").verdict == "ship"

@@ -201,7 +201,7 @@ def test_a_hostile_current_checkpoint_goes_through_ope_to_the_gate(hostile_run):
     for directory in (ope, gate):
         assert_safe_files(directory)
     records = json.loads((ope / "metrics.json").read_text())
-    current = [r for r in records if r["target"] == baseline and "samples" in r]
+    current = [r for r in records if r["target"] == baseline and r["samples"]]
     assert current and all((ope / r["samples"]).is_file() for r in current)
     assert {r["samples"] for r in current} <= {str(p.relative_to(ope)) for p in files_under(ope)}
     for plot in json.loads((ope / "ope_report.json").read_text())["plots"]:
@@ -232,7 +232,7 @@ def test_every_hostile_name_goes_through_rlpipe_ope_and_rlpipe_gate(hostile_run,
     records = json.loads((ope_out / "metrics.json").read_text())
     samples = {r["target"]: set() for r in records}
     for r in records:
-        if "samples" in r:
+        if r["samples"]:
             samples[r["target"]].add(r["samples"])
     assert set(NAMES) <= set(samples)
     assert len({frozenset(s) for s in samples.values()}) == len(samples)  # no two share a file

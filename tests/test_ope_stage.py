@@ -9,6 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from evals.records import SHARED_KEYS
 from pipeline.cli import main
 from pipeline.simulate.world import N_ACTIONS
 from pipeline.stages.ope import current_checkpoint
@@ -66,22 +67,11 @@ def test_metric_records_cover_every_target_and_estimator(ope_artifact):
                 if r["target"] == target and r["name"] == f"components/{component}"
             }
             assert found == COMPONENT_ESTIMATORS, (target, component)
-    sampled = [r for r in records if "samples" in r]
+    for r in records:  # one shape for every record, action distributions included
+        assert list(r)[: len(SHARED_KEYS)] == list(SHARED_KEYS), r["name"]
+    assert any(r["name"] == "action_distribution" for r in records)
+    sampled = [r for r in records if r["samples"]]
     for r in sampled:
-        assert set(r) >= {
-            "name",
-            "value",
-            "ci_low",
-            "ci_high",
-            "level",
-            "method",
-            "n",
-            "reliable",
-            "slice",
-            "higher_is_better",
-            "policy",
-            "samples",
-        }
         assert r["level"] == 0.95 and r["ci_low"] <= r["ci_high"]
         samples = pq.read_table(ope_artifact / r["samples"]).to_pandas()
         assert len(samples) == r["n"] and samples["episode_id"].is_unique
@@ -179,7 +169,7 @@ def test_per_unit_files_are_named_by_the_target_slug(ope_artifact):
     """A plain target keeps its name; ``current:assist-v3`` (a ``:`` no Windows path may hold)
     becomes its slug and hash; every record's samples path names a file the stage wrote."""
     records = json.loads((ope_artifact / "metrics.json").read_text())
-    samples = {r["samples"] for r in records if "samples" in r}
+    samples = {r["samples"] for r in records if r["samples"]}
     assert "per_unit/iql__dr.parquet" in samples
     assert "per_unit/iql__accepted__wdr.parquet" in samples
     assert "per_unit/current_assist-v3--833754178772__on_policy.parquet" in samples

@@ -193,7 +193,9 @@ def test_a_near_greedy_target_with_tiny_ess_is_marked_unreliable_in_its_records(
     config = CONFIG.model_copy(update={"time_limit_is_terminal": True})
     result = evaluate_target(Policy([1.0, 0.0, 0.0]), data, np.ones(len(data), bool), config)
     assert result.diagnostics["ess_fraction"] < 0.01
-    records = {r["method"].split("+")[0]: r for r in metric_records("greedy", "fp", result, 0.95)}
+    records = {
+        r.method.split("+")[0]: r.to_json() for r in metric_records("greedy", "fp", result, 0.95)
+    }
     for name in ("wis", "pdis", "dr", "wdr"):
         assert records[name]["reliable"] is False
         assert "effective sample size" in records[name]["reason"], name
@@ -285,9 +287,9 @@ def test_dm_with_a_wrong_fixed_model_misses_the_truth_and_its_record_says_so(mon
     assert dm["value"] == pytest.approx(1.1 * truth)
     assert not dm["ci_low"] <= truth <= dm["ci_high"]
     assert dr["ci_low"] <= truth <= dr["ci_high"]
-    records = {r["method"].split("+")[0]: r for r in metric_records("t", "fp", result, 0.95)}
-    assert records["dm"]["reliable"] is False and records["dm"]["reason"] == DM_INTERVAL_REASON
-    assert records["dr"]["reliable"] is True
+    records = {r.method.split("+")[0]: r for r in metric_records("t", "fp", result, 0.95)}
+    assert records["dm"].reliable is False and records["dm"].reason == DM_INTERVAL_REASON
+    assert records["dr"].reliable is True
 
     keys = np.array([f"ep-{e:04d}" for e in range(400)])
     table = {
@@ -361,7 +363,9 @@ def test_the_is_record_carries_the_lower_bound_when_returns_are_bounded(monkeypa
     config = CONFIG.model_copy(update={"time_limit_is_terminal": True, "return_lower_bound": 0.0})
     target, rows = Policy([1.0, 0.0, 0.0]), np.ones(len(data), bool)
     result = evaluate_target(target, data, rows, config)
-    records = {r["method"].split("+")[0]: r for r in metric_records("greedy", "fp", result, 0.95)}
+    records = {
+        r.method.split("+")[0]: r.to_json() for r in metric_records("greedy", "fp", result, 0.95)
+    }
     truth = (1 - GAMMA**6) / (1 - GAMMA)
     assert records["is"]["reliable"] is False
     assert 0.0 <= records["is"]["lower_bound"] <= truth

@@ -17,6 +17,7 @@ import pytest
 
 from evals.gates.decide import Measurement, UnitValues, decide
 from evals.gates.policy import GateCheck, GatePolicy
+from evals.records import MetricRecord
 from evals.report.scorecard import render_scorecard, write_scorecard
 
 N = 200
@@ -35,14 +36,24 @@ ALERTS = ("<script>alert(1)</script>", '"><img src=x onerror=alert(1)>', "</svg>
 def measurement(values, *, higher=True, **slices) -> Measurement:
     values = np.asarray(values, dtype=np.float64)
     keys = np.array([f"u{i}" for i in range(len(values))])
-    record = {"value": float(values.mean()), "n": len(values), "higher_is_better": higher}
+    record = MetricRecord(
+        name="m", value=values.mean(), method="test", n=len(values), higher_is_better=higher
+    )
     return Measurement(
         record, UnitValues(keys, values, {k: np.asarray(v) for k, v in slices.items()})
     )
 
 
 def drift_record(shares, categories) -> Measurement:
-    return Measurement({"value": 0.0, "categories": list(categories), "distribution": shares})
+    record = MetricRecord(
+        name="action_distribution",
+        value=0.0,
+        method="mean_action_probs",
+        n=100,
+        categories=list(categories),
+        distribution=shares,
+    )
+    return Measurement(record)
 
 
 def gate(

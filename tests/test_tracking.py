@@ -20,8 +20,15 @@ CURVE = [
     {"step": 20, "losses/td": 0.25, "q/mean": -1.5},
 ]
 RECORDS = [
-    {"name": "policy_value", "value": 1.5, "target": "cql", "method": "dr+normal", "slice": {}},
-    {"name": "pass_rate", "value": 0.75, "target": "sft", "slice": {"task_type": "code"}},
+    {"name": "policy_value", "value": 1.5, "target": "cql", "method": "dr+normal", "n": 9},
+    {
+        "name": "pass_rate",
+        "value": 0.75,
+        "target": "sft",
+        "method": "verifier",
+        "n": 4,
+        "slice": {"task_type": "code"},
+    },
 ]
 
 
@@ -70,7 +77,7 @@ def test_a_stage_is_tracked_in_tensorboard_and_mlflow_under_its_own_names(tmp_pa
     assert [(e.step, e.value) for e in events.Scalars("losses/td")] == [(10, 0.5), (20, 0.25)]
     assert [(e.step, e.value) for e in events.Scalars("q/mean")] == [(10, -1.25), (20, -1.5)]
     assert events.Scalars("policy_value/cql/dr+normal")[0].value == 1.5
-    assert events.Scalars("pass_rate/sft/task_type=code")[0].value == 0.75
+    assert events.Scalars("pass_rate/sft/verifier/task_type=code")[0].value == 0.75
 
     client = MlflowClient(uri)
     (run,) = client.search_runs([client.get_experiment_by_name("tests").experiment_id])

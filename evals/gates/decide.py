@@ -40,6 +40,7 @@ from evals.gates.stats import (
     units_to_decide,
     unpaired_delta,
 )
+from evals.records import MetricRecord
 
 Outcome = Literal["pass", "fail", "inconclusive", "skipped"]
 Verdict = Literal["ship", "block", "inconclusive"]
@@ -75,9 +76,9 @@ class Measurement:
     """A metric record, its per-unit values when the record points at them, and the same
     metric's per-slice records (slice key → slice value → record) where there are some."""
 
-    record: Mapping[str, Any]
+    record: MetricRecord
     units: UnitValues | None = None
-    sliced: Mapping[str, Mapping[str, Mapping[str, Any]]] = field(default_factory=dict)
+    sliced: Mapping[str, Mapping[str, MetricRecord]] = field(default_factory=dict)
 
 
 @dataclass
@@ -366,14 +367,14 @@ def evaluate_check(
         result.sentence = f"{_label(check)}: {missing}."
         return result
     assert candidate is not None
-    result.records = {"candidate": dict(candidate.record)}
-    result.candidate_value = _value(candidate.record)
+    result.records = {"candidate": candidate.record.to_json()}
+    result.candidate_value = candidate.record.value
     if baseline is not None and check.role != "floor":
-        result.records["baseline"] = dict(baseline.record)
-        result.baseline_value = _value(baseline.record)
+        result.records["baseline"] = baseline.record.to_json()
+        result.baseline_value = baseline.record.value
     hib = check.higher_is_better
     if hib is None:
-        hib = bool(candidate.record.get("higher_is_better", True))
+        hib = bool(candidate.record.higher_is_better)
     result.higher_is_better = hib
     if check.role == "drift":
         return _evaluate_drift(check, candidate, baseline, result)
@@ -419,11 +420,6 @@ def _missing(
     return None
 
 
-def _value(record: Mapping[str, Any]) -> float | None:
-    value = record.get("value")
-    return None if value is None else float(value)
-
-
 def _unreliable(
     check: GateCheck, candidate: Measurement, baseline: Measurement | None
 ) -> str | None:
@@ -433,9 +429,9 @@ def _unreliable(
     if baseline is not None and check.role != "floor":
         sides.append(("baseline", baseline))
     for side, m in sides:
-        if m.record.get("reliable") is False:
-            reason = m.record.get("reason") or "its diagnostics break its interval"
-            return f"the {side}'s {m.record.get('method', 'estimate')} is not reliable ({reason})"
+        if m.record.reliable is False:
+            reason = m.record.reason or "its diagnostics break its interval"
+            return f"the {side}'s {m.record.method} is not reliable ({reason})"
     return None
 
 
@@ -499,13 +495,13 @@ def drift_between(candidate: Measurement, baseline: Measurement) -> tuple[float,
     """(PSI, what moved) between two measurements: of the records' ``distribution`` shares
     (with Jensen–Shannon beside it), else of the per-unit values over the baseline's deciles
     (with the two-sample KS statistic); None when neither is there to compare."""
-    cd, bd = candidate.record.get("distribution"), baseline.record.get("distribution")
+    cd, bd = candidate.record.extras.get("distribution"), baseline.record.extras.get("distribution")
     if cd is not None and bd is not None:
         if len(cd) != len(bd):
             raise ValueError(f"the distributions have {len(cd)} and {len(bd)} categories")
         psi = population_stability_index(bd, cd)
         js = jensen_shannon_divergence(bd, cd)
-        names = candidate.record.get("categories") or [str(i) for i in range(len(cd))]
+        names = candidate.record.extras.get("categories") or [str(i) for i in range(len(cd))]
         moved = max(range(len(cd)), key=lambda i: abs(float(cd[i]) - float(bd[i])))
         return psi, (
             f"PSI {psi:.3f}, JS {js:.3f} bits; most moved: {names[moved]} "
@@ -661,17 +657,16 @@ def _holm_success(policy: GatePolicy, results: list[CheckResult]) -> Outcome:
     return "inconclusive"
 
 
-def consistency_warning(off_policy: Mapping[str, Any], on_policy: Mapping[str, Any]) -> str | None:
+def consistency_warning(off_policy: MetricRecord, on_policy: MetricRecord) -> str | None:
     """A warning when the baseline's off-policy estimate and its own logged sessions' return
     disagree beyond both intervals: a biased baseline biases every Δ against it."""
-    try:
-        a_low, a_high = float(off_policy["ci_low"]), float(off_policy["ci_high"])
-        b_low, b_high = float(on_policy["ci_low"]), float(on_policy["ci_high"])
-    except (KeyError, TypeError, ValueError):
+    bounds = (off_policy.ci_low, off_policy.ci_high, on_policy.ci_low, on_policy.ci_high)
+    if any(bound is None for bound in bounds) or None in (off_policy.value, on_policy.value):
         return None
+    a_low, a_high, b_low, b_high = bounds
     if a_high >= b_low and b_high >= a_low:
         return None
-    cut = on_policy.get("cut_off_fraction")
+    cut = on_policy.extras.get("cut_off_fraction")
     note = (
         f"; {cut:.0%} of its sessions were cut off, and the on-policy return counts only their "
         "logged steps while the off-policy estimators complete them"
@@ -679,9 +674,9 @@ def consistency_warning(off_policy: Mapping[str, Any], on_policy: Mapping[str, A
         else ""
     )
     return (
-        f"the baseline's {off_policy.get('name')} by {off_policy.get('method')} is "
-        f"{float(off_policy['value']):+.4g} [{a_low:+.4g}, {a_high:+.4g}] but its own sessions "
-        f"returned {float(on_policy['value']):+.4g} [{b_low:+.4g}, {b_high:+.4g}]: the intervals "
+        f"the baseline's {off_policy.name} by {off_policy.method} is "
+        f"{off_policy.value:+.4g} [{a_low:+.4g}, {a_high:+.4g}] but its own sessions "
+        f"returned {on_policy.value:+.4g} [{b_low:+.4g}, {b_high:+.4g}]: the intervals "
         f"do not overlap, so every Δ against this baseline may be biased{note}"
     )
 

@@ -14,6 +14,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from evals.records import MetricRecord
 from evals.report.scorecard import STYLE
 
 MAX_RECORDS = 12
@@ -30,7 +31,7 @@ class StageView:
     href: str  # link to the artifact directory, relative to the page
     error: str | None = None
     documents: Sequence[tuple[str, str]] = ()  # (label, href)
-    records: Sequence[Mapping[str, Any]] = ()
+    records: Sequence[MetricRecord] = ()
     plots: Sequence[tuple[str, bytes]] = ()  # (caption, PNG bytes)
     notes: Mapping[str, Any] = field(default_factory=dict)
 
@@ -43,16 +44,16 @@ def _number(value: Any) -> str:
     return f"{value:.4g}" if isinstance(value, int | float) and not isinstance(value, bool) else "–"
 
 
-def _record_row(r: Mapping[str, Any]) -> str:
+def _record_row(r: MetricRecord) -> str:
     interval = ""
-    if r.get("ci_low") is not None and r.get("ci_high") is not None:
-        interval = f"[{_number(r['ci_low'])}, {_number(r['ci_high'])}]"
-    slices = ", ".join(f"{k}={v}" for k, v in sorted((r.get("slice") or {}).items()))
-    flag = "" if r.get("reliable", True) else " <span class=muted>(not reliable)</span>"
+    if r.ci_low is not None and r.ci_high is not None:
+        interval = f"[{_number(r.ci_low)}, {_number(r.ci_high)}]"
+    slices = ", ".join(f"{k}={v}" for k, v in sorted(r.slice.items()))
+    flag = " <span class=muted>(not reliable)</span>" if r.reliable is False else ""
     return (
-        f"<tr><td>{_e(r.get('name'))}</td><td>{_e(r.get('target', ''))}</td>"
-        f"<td>{_e(r.get('method', ''))}</td><td>{_e(slices)}</td>"
-        f"<td class=num>{_number(r.get('value'))}</td><td class=num>{_e(interval)}{flag}</td></tr>"
+        f"<tr><td>{_e(r.name)}</td><td>{_e(r.target or '')}</td>"
+        f"<td>{_e(r.method)}</td><td>{_e(slices)}</td>"
+        f"<td class=num>{_number(r.value)}</td><td class=num>{_e(interval)}{flag}</td></tr>"
     )
 
 

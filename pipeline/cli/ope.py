@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from evals.names import one_line
+from evals.records import read_records
 from pipeline.cli.common import (
     EXIT_FAILED,
     add_command,
@@ -101,10 +102,10 @@ def print_ope_summary(
     report = json.loads((ope_dir / "ope_report.json").read_text())["targets"]
     world = world_from_manifest(sim)
     truth = sim["truth"]
-    first = json.loads((ope_dir / "metrics.json").read_text())[0]
-    interval = first["method"].split("+", 1)[1].removeprefix("bootstrap_")
+    first = read_records(ope_dir / "metrics.json")[0]
+    interval = first.method.split("+", 1)[1].removeprefix("bootstrap_")
     w(
-        f"off-policy estimates ({first['level']:.0%} bootstrap {interval} intervals, held-out "
+        f"off-policy estimates ({first.level:.0%} bootstrap {interval} intervals, held-out "
         "episodes) vs exact true value:\n"
     )
     w(f"  {'target':<20} {'true':>8}" + "".join(f"{m.upper():>27}" for m in DEMO_ESTIMATORS))

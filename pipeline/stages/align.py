@@ -34,6 +34,7 @@ from datasets import load_from_disk
 from transformers.utils import logging as hf_logging
 
 from evals.lm import bayes_optimal_accuracy, length_correlation, pairwise_metrics
+from evals.records import MetricRecord, write_records
 from models.alignment.config import BuildConfig, DPOConfig, RewardConfig, SFTConfig
 from models.alignment.data import (
     PairExample,
@@ -235,11 +236,19 @@ def run_sft(
     if held_out:
         nll = completion_nll(model, held_out, tokenizer.pad_token_id)
         records.append(
-            _record("completion_nll", nll, len(held_out), "validation", False, "sft", "sft")
+            MetricRecord(
+                name="completion_nll",
+                value=nll,
+                method="sft",
+                n=len(held_out),
+                split="validation",
+                higher_is_better=False,
+                target="sft",
+            )
         )
     model.save_pretrained(out)
     tokenizer.save_pretrained(out)
-    (out / METRIC_RECORDS).write_text(json.dumps(records, indent=2) + "\n")
+    write_records(out / METRIC_RECORDS, records)
     return {
         "source": config.source,
         "train_examples": len(train),
@@ -247,20 +256,6 @@ def run_sft(
         "steps": result.steps,
         "runtime": {"resumed_from_step": result.resumed_from},
         "final_metrics": result.last_metrics,
-    }
-
-
-def _record(name, value, n, split, higher_is_better, target, method, **extra) -> dict[str, Any]:
-    return {
-        "name": name,
-        "value": float(value),
-        "method": method,
-        "n": int(n),
-        "slice": {},
-        "split": split,
-        "higher_is_better": higher_is_better,
-        "target": target,
-        **extra,
     }
 
 
@@ -337,7 +332,7 @@ def run_reward(
     records, calibration = reward_records(model, test, test_rows, pad, config, truth)
     model.save_pretrained(out)
     tokenizer.save_pretrained(out)
-    (out / METRIC_RECORDS).write_text(json.dumps(records, indent=2) + "\n")
+    write_records(out / METRIC_RECORDS, records)
     (out / CALIBRATION_FILE).write_text(json.dumps(calibration, indent=2) + "\n")
     return {
         "train_pairs": len(train),
@@ -373,8 +368,16 @@ def reward_records(
     )
     n = len(test)
 
-    def rec(name: str, value: float, hib: bool | None, method: str = "bradley_terry", **kw):
-        return _record(name, value, n, "test", hib, "reward_model", method, **kw)
+    def rec(name: str, value: float, hib: bool | None, method: str = "bradley_terry"):
+        return MetricRecord(
+            name=name,
+            value=value,
+            method=method,
+            n=n,
+            split="test",
+            higher_is_better=hib,
+            target="reward_model",
+        )
 
     records = [
         rec("pairwise_accuracy", m["accuracy"], True),
@@ -437,7 +440,7 @@ def run_dpo(
         records = dpo_records(model, test, test_reference, pad, config)
     model.save_pretrained(out)
     tokenizer.save_pretrained(out)
-    (out / METRIC_RECORDS).write_text(json.dumps(records, indent=2) + "\n")
+    write_records(out / METRIC_RECORDS, records)
     return {
         "train_pairs": len(train),
         "skipped": skipped.to_dict(),
@@ -451,7 +454,7 @@ def run_dpo(
 
 
 @torch.no_grad()
-def dpo_records(model, test, test_reference, pad: int, config: DPOConfig) -> list[dict]:
+def dpo_records(model, test, test_reference, pad: int, config: DPOConfig) -> list[MetricRecord]:
     """The DPO loss and implicit-reward metrics on the test pairs (TRL's eval names)."""
     from models.alignment.trainers import DPOBatch, make_pair_batcher
 
@@ -471,7 +474,15 @@ def dpo_records(model, test, test_reference, pad: int, config: DPOConfig) -> lis
     names = {"loss": ("dpo_loss", False), "rewards/accuracies": ("rewards/accuracies", True)}
     names.update({"rewards/margins": ("rewards/margins", True)})
     return [
-        _record(label, totals[key] / n, n, "test", hib, "dpo", f"dpo_{config.loss}")
+        MetricRecord(
+            name=label,
+            value=totals[key] / n,
+            method=f"dpo_{config.loss}",
+            n=n,
+            split="test",
+            higher_is_better=hib,
+            target="dpo",
+        )
         for key, (label, hib) in names.items()
     ]
 

@@ -21,6 +21,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from evals.lm import mean_record, sequence_kl
+from evals.names import file_slug
+from evals.records import MetricRecord, write_records
 from evals.verifier import verify
 from models.alignment.config import EvalLMConfig
 from models.alignment.data import usable_prompts
@@ -113,29 +115,31 @@ def sample_values(
     return out
 
 
-def write_records(
+def policy_records(
     out: Path,
     policy: str,
     fingerprint: str,
     values: dict[str, np.ndarray],
     rows: dict[str, list],
     split: str,
-) -> list[dict[str, Any]]:
+) -> list[MetricRecord]:
     """per_unit parquet files and metric records (overall and per task type) of one policy."""
     (out / "per_unit").mkdir(exist_ok=True)
     records = []
     slices = np.asarray(rows[SLICE_KEY])
     for metric, per_unit in values.items():
         higher, method = METRICS[metric]
-        samples = f"per_unit/{policy}__{metric.replace('/', '_')}.parquet"
+        samples = f"per_unit/{file_slug(policy)}__{file_slug(metric)}.parquet"
         table = {UNIT_KEY: rows[UNIT_KEY], "value": per_unit, SLICE_KEY: rows[SLICE_KEY]}
         pq.write_table(pa.table(table), out / samples)
         common = {"target": policy, "policy": fingerprint, "split": split}
         records.append(mean_record(metric, per_unit, higher, method, samples=samples, **common))
         for value in sorted(set(slices.tolist())):
-            sliced = mean_record(metric, per_unit[slices == value], higher, method, **common)
-            sliced["slice"] = {SLICE_KEY: value}
-            records.append(sliced)
+            where = {SLICE_KEY: value}
+            rows_of_value = per_unit[slices == value]
+            records.append(
+                mean_record(metric, rows_of_value, higher, method, slice=where, **common)
+            )
     return records
 
 
@@ -182,7 +186,7 @@ def evaluate_lm(
             s = samples[name]
             log(f"[eval_lm] {name}: {len(s.texts)} completions in {s.seconds:.1f}s")
     reward_model = load_reward_model(reward_dir) if reward_dir is not None else None
-    records: list[dict[str, Any]] = []
+    records: list[MetricRecord] = []
     summary: dict[str, Any] = {}
     speed: dict[str, float] = {}
     lines = []
@@ -204,13 +208,13 @@ def evaluate_lm(
         n = len(rows["prompt"])
         per_unit = {k: per_prompt(v, s, n) for k, v in per_sample.items()}
         fp = (fingerprints or {}).get(name, str(policies[name]))
-        records += write_records(out, name, fp, per_unit, rows, config.split)
+        records += policy_records(out, name, fp, per_unit, rows, config.split)
         speed[name] = s.new_tokens / max(s.seconds, 1e-9)
         summary[name] = {k: float(v.mean()) for k, v in per_unit.items()}
         for i, text in enumerate(s.texts):
             pid = rows["prompt_id"][s.prompt_index[i]]
             lines.append(json.dumps({"policy": name, UNIT_KEY: pid, "completion": text}))
-    (out / METRIC_RECORDS).write_text(json.dumps(records, indent=2, allow_nan=False) + "\n")
+    write_records(out / METRIC_RECORDS, records)
     (out / SAMPLES_FILE).write_text("\n".join(lines) + "\n")
     return {
         "split": config.split,

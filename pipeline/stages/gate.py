@@ -18,7 +18,7 @@ import json
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 from xml.sax.saxutils import escape, quoteattr
 
@@ -35,6 +35,7 @@ from evals.gates.decide import (
 )
 from evals.gates.policy import GateCheck, GatePolicy
 from evals.names import file_slug
+from evals.records import MetricRecord, RecordError, read_records
 from evals.report.scorecard import write_scorecard
 from pipeline.config import (
     ConfigError,
@@ -81,37 +82,33 @@ class RecordIndex:
     """Metric records of one or more artifact directories, found by target and check."""
 
     def __init__(self, directories: Iterable[Path]) -> None:
-        self.entries: list[tuple[Path, dict[str, Any]]] = []
+        self.entries: list[tuple[Path, MetricRecord]] = []
         self.directories = [Path(d) for d in directories]
         for directory in self.directories:
             path = directory / RECORDS_FILE
             if not path.is_file():
                 raise ConfigError(f"{directory}: no {RECORDS_FILE} of metric records")
             try:
-                records = json.loads(path.read_text())
-            except json.JSONDecodeError as exc:
-                raise ConfigError(f"{path}: not valid JSON: {exc}") from None
-            if not isinstance(records, list):
-                raise ConfigError(f"{path}: expected a list of metric records")
+                records = read_records(path)
+            except RecordError as exc:
+                raise ConfigError(str(exc)) from None
             for i, record in enumerate(records):
-                if not isinstance(record, dict) or "name" not in record or "target" not in record:
-                    raise ConfigError(f"{path}: record {i} has no 'name' or 'target'")
+                if record.target is None:
+                    raise ConfigError(f"{path}: record {i} ({record.name}) has no 'target'")
                 self.entries.append((directory, record))
 
     @property
     def targets(self) -> list[str]:
-        return sorted({str(r["target"]) for _, r in self.entries})
+        return sorted({str(r.target) for _, r in self.entries})
 
-    def matching(self, target: str, check: GateCheck) -> list[tuple[Path, dict[str, Any]]]:
+    def matching(self, target: str, check: GateCheck) -> list[tuple[Path, MetricRecord]]:
         """Overall (unsliced) records of ``check.metric`` for ``target`` by the check's
         estimator (the record method before '+'); on-policy records only when asked for."""
         found = []
         for directory, record in self.entries:
-            if record["target"] != target or record["name"] != check.metric:
+            if record.target != target or record.name != check.metric or record.slice:
                 continue
-            if record.get("slice"):
-                continue
-            method = str(record.get("method", "")).split("+", 1)[0]
+            method = record.method.split("+", 1)[0]
             if check.estimator is not None and method != check.estimator:
                 continue
             if check.estimator is None and method.startswith("on_policy"):
@@ -123,7 +120,7 @@ class RecordIndex:
         """The one record ``check`` names for ``target`` with its per-unit values, or None."""
         found = self.matching(target, check)
         if len(found) > 1:
-            methods = sorted(str(r.get("method")) for _, r in found)
+            methods = sorted(r.method for _, r in found)
             raise ConfigError(
                 f"gate check {check.name!r}: {len(found)} records of {check.metric!r} for "
                 f"{target!r} ({', '.join(methods)}); set 'estimator' to choose one"
@@ -131,29 +128,39 @@ class RecordIndex:
         if not found:
             return None
         directory, record = found[0]
-        samples = record.get("samples")
-        units = read_units(directory / samples) if samples else None
+        units = read_units(samples_path(directory, record.samples)) if record.samples else None
         return Measurement(record, units, self.sliced(directory, record))
 
-    def sliced(self, directory: Path, overall: dict[str, Any]) -> dict[str, dict[str, dict]]:
+    def sliced(self, directory: Path, overall: MetricRecord) -> dict[str, dict[str, MetricRecord]]:
         """The records of the same metric, method and target on one slice value each."""
-        out: dict[str, dict[str, Any]] = {}
+        out: dict[str, dict[str, MetricRecord]] = {}
+        same = (overall.name, overall.target, overall.method)
         for d, record in self.entries:
-            where = record.get("slice") or {}
-            if d != directory or len(where) != 1:
+            if d != directory or len(record.slice) != 1:
                 continue
-            if all(record.get(k) == overall.get(k) for k in ("name", "target", "method")):
-                ((key, value),) = where.items()
-                out.setdefault(str(key), {})[str(value)] = record
+            if (record.name, record.target, record.method) == same:
+                ((key, value),) = record.slice.items()
+                out.setdefault(key, {})[value] = record
         return out
 
-    def on_policy(self, target: str, metric: str) -> dict[str, Any] | None:
+    def on_policy(self, target: str, metric: str) -> MetricRecord | None:
         for _, record in self.entries:
-            method = str(record.get("method", ""))
-            if record["target"] == target and record["name"] == metric:
-                if method.startswith("on_policy") and not record.get("slice"):
+            if record.target == target and record.name == metric and not record.slice:
+                if record.method.startswith("on_policy"):
                     return record
         return None
+
+
+def samples_path(directory: Path, samples: str) -> Path:
+    """The per-unit file a record's ``samples`` names: a relative path inside its artifact
+    directory; a ConfigError naming the record file for any other path."""
+    relative = PurePosixPath(samples)
+    if relative.is_absolute() or "\\" in samples or ".." in relative.parts or not relative.parts:
+        raise ConfigError(
+            f"{directory / RECORDS_FILE}: a record's samples path {samples!r} leaves its "
+            "artifact directory"
+        )
+    return directory / relative
 
 
 def read_units(path: Path) -> UnitValues:

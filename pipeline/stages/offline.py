@@ -30,6 +30,7 @@ import numpy as np
 from evals.calibration import expected_calibration_error, fit_temperature, mean_nll
 from evals.ope.config import FQEConfig
 from evals.ope.selection import Selection, select_by_fqe
+from evals.records import MetricRecord, write_records
 from models.offline.config import CommonConfig, LoopConfig
 from models.offline.data import Transitions
 from models.offline.policy import OfflinePolicy
@@ -133,11 +134,11 @@ def train_offline(
     records = policy_metric_records(algo, policy, test)
     if selection is not None:
         curve = selection_records(algo, selection)
-        records += [r for r in curve if r["selected"]]
+        records += [r for r in curve if r.extras["selected"]]
         (out / SELECTION_FILE).write_text(
             json.dumps(selection_summary(selection, curve, loop, config), indent=2) + "\n"
         )
-    (out / METRIC_RECORDS).write_text(json.dumps(records, indent=2) + "\n")
+    write_records(out / METRIC_RECORDS, records)
     return {
         "algorithm": algo,
         "train_rows": len(data),
@@ -179,27 +180,26 @@ def select_snapshot(
     return select_by_fqe(candidates, fit_on, validation, selection_fqe_config(config, loop))
 
 
-def selection_records(algo: str, selection: Selection) -> list[dict[str, Any]]:
+def selection_records(algo: str, selection: Selection) -> list[MetricRecord]:
     """One metric record per snapshot: its estimated value on the validation split."""
     return [
-        {
-            "name": "snapshot_value",
-            "value": value,
-            "method": SELECTION_METHOD,
-            "n": selection.n_episodes,
-            "slice": {},
-            "split": "validation",
-            "higher_is_better": True,
-            "target": algo,
-            "step": step,
-            "selected": step == selection.selected,
-        }
+        MetricRecord(
+            name="snapshot_value",
+            value=value,
+            method=SELECTION_METHOD,
+            n=selection.n_episodes,
+            split="validation",
+            higher_is_better=True,
+            target=algo,
+            step=step,
+            selected=step == selection.selected,
+        )
         for step, value in selection.curve.items()
     ]
 
 
 def selection_summary(
-    selection: Selection, curve: list[dict[str, Any]], loop: LoopConfig, config: CommonConfig
+    selection: Selection, curve: list[MetricRecord], loop: LoopConfig, config: CommonConfig
 ) -> dict[str, Any]:
     """``selection.json``: what was chosen, how, and the whole curve."""
     return {
@@ -209,13 +209,13 @@ def selection_summary(
         "last_step": max(selection.curve),
         "eval_every": loop.eval_every,
         "fqe": selection_fqe_config(config, loop).model_dump(mode="json"),
-        "curve": curve,
+        "curve": [record.to_json() for record in curve],
     }
 
 
 def policy_metric_records(
     algo: str, policy: OfflinePolicy, held_out: Transitions
-) -> list[dict[str, Any]]:
+) -> list[MetricRecord]:
     """Held-out records: how often the policy picks the logged action; for BC (the behaviour
     estimator) its NLL and calibration error on the logged actions, next to the NLL of the
     logged propensities themselves (the floor a perfect behaviour model reaches)."""
@@ -223,16 +223,16 @@ def policy_metric_records(
     if n == 0:
         return []
 
-    def record(name: str, value: float, higher_is_better: bool, method: str = algo) -> dict:
-        return {
-            "name": name,
-            "value": float(value),
-            "method": method,
-            "n": n,
-            "slice": {},
-            "split": "test",
-            "higher_is_better": higher_is_better,
-        }
+    def record(name: str, value: float, higher_is_better: bool, method: str = algo):
+        return MetricRecord(
+            name=name,
+            value=value,
+            method=method,
+            n=n,
+            split="test",
+            higher_is_better=higher_is_better,
+            target=algo,
+        )
 
     records = []
     logged = held_out.propensity

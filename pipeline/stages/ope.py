@@ -44,6 +44,7 @@ from evals.ope.evaluate import (
     evaluate_target,
 )
 from evals.ope.intervals import ReturnBoundError
+from evals.records import MetricRecord, write_records
 from evals.report.plots import estimates_plot, reliability_plot, weights_plot
 from models.offline.config import BCConfig, LoopConfig
 from models.offline.data import Transitions
@@ -101,15 +102,14 @@ def metric_records(
     evaluation: PolicyEvaluation,
     level: float,
     component_directions: dict[str, bool] | None = None,
-) -> list[dict[str, Any]]:
+) -> list[MetricRecord]:
     """One record per estimator of the value, and per component × estimator of each reward
     component's expected discounted sum (``components/<name>``; its direction is the sign of
     its weight in the reward spec)."""
     records = value_records(target, fingerprint, evaluation.estimates, level)
     for component, estimates in evaluation.components.items():
         higher = (component_directions or {}).get(component, True)
-        for record in value_records(target, fingerprint, estimates, level, component):
-            records.append({**record, "higher_is_better": higher})
+        records += value_records(target, fingerprint, estimates, level, component, higher)
     return records
 
 
@@ -119,30 +119,28 @@ def value_records(
     estimates: dict[str, dict[str, Any]],
     level: float,
     component: str | None = None,
-) -> list[dict[str, Any]]:
-    records = []
+    higher_is_better: bool = True,
+) -> list[MetricRecord]:
     name = "policy_value" if component is None else f"{COMPONENT_METRIC}{component}"
-    for method, est in estimates.items():
-        records.append(
-            {
-                "name": name,
-                "value": est["value"],
-                "ci_low": est["ci_low"],
-                "ci_high": est["ci_high"],
-                "level": level,
-                "method": f"{method}+{est['interval']}",
-                "n": est["n"],
-                "reliable": est["reliable"],
-                "reason": est["reason"],
-                **{k: est[k] for k in LOWER_BOUND_FIELDS if k in est},
-                "slice": {},
-                "higher_is_better": True,
-                "policy": fingerprint,
-                "target": target,
-                "samples": per_unit_path(target, method, component),
-            }
+    return [
+        MetricRecord(
+            name=name,
+            value=est["value"],
+            ci_low=est["ci_low"],
+            ci_high=est["ci_high"],
+            level=level,
+            method=f"{method}+{est['interval']}",
+            n=est["n"],
+            higher_is_better=higher_is_better,
+            policy=fingerprint,
+            target=target,
+            samples=per_unit_path(target, method, component),
+            reliable=est["reliable"],
+            reason=est["reason"],
+            **{k: est[k] for k in LOWER_BOUND_FIELDS if k in est},
         )
-    return records
+        for method, est in estimates.items()
+    ]
 
 
 def component_directions(reward_spec: dict[str, Any]) -> dict[str, bool]:
@@ -166,7 +164,7 @@ def episode_slices(data: Transitions) -> dict[str, np.ndarray]:
 
 def on_policy_record(
     name: str, data: Transitions, config: OPEConfig, out: Path
-) -> dict[str, Any] | None:
+) -> MetricRecord | None:
     """The logged checkpoint ``name``'s own held-out sessions' mean discounted return: an
     on-policy estimate of its value beside the off-policy ones (no weights, no model), with a
     bootstrap interval; per-episode returns under ``per_unit``. Cut-off sessions count their
@@ -184,28 +182,26 @@ def on_policy_record(
     units = episode_ids(own)
     table = {"episode_id": units, "value": returns.astype(np.float64), **episode_slices(own)}
     pq.write_table(pa.table(table), out / path)
-    return {
-        "name": "policy_value",
-        "value": summary["value"],
-        "ci_low": summary["ci_low"],
-        "ci_high": summary["ci_high"],
-        "level": config.level,
-        "method": f"on_policy_return+{summary['interval']}",
-        "n": summary["n"],
-        "reliable": True,
-        "reason": None,
-        "slice": {},
-        "higher_is_better": True,
-        "policy": f"checkpoint:{name}",
-        "target": target,
-        "samples": path,
-        "cut_off_fraction": float(own.truncated.sum() / max(len(returns), 1)),
-    }
+    return MetricRecord(
+        name="policy_value",
+        value=summary["value"],
+        ci_low=summary["ci_low"],
+        ci_high=summary["ci_high"],
+        level=config.level,
+        method=f"on_policy_return+{summary['interval']}",
+        n=summary["n"],
+        higher_is_better=True,
+        policy=f"checkpoint:{name}",
+        target=target,
+        samples=path,
+        reliable=True,
+        cut_off_fraction=float(own.truncated.sum() / max(len(returns), 1)),
+    )
 
 
 def action_distribution_records(
     target: str, fingerprint: str, policy, data: Transitions, silent_action: int | None
-) -> list[dict[str, Any]]:
+) -> list[MetricRecord]:
     """The target's mean action distribution over the held-out states (the drift monitors'
     input), overall and on every slice value's states: shares per action, and as ``value``
     the share of steps it would show something."""
@@ -234,22 +230,21 @@ def _action_record(
     where: dict[str, str],
     n_actions: int,
     silent_action: int | None,
-) -> dict[str, Any]:
+) -> MetricRecord:
     shares = probs.mean(0)
     names = ["silent" if a == silent_action else f"action {a}" for a in range(n_actions)]
     show = 1.0 - float(shares[silent_action]) if silent_action is not None else None
-    return {
-        "name": "action_distribution",
-        "value": show,
-        "distribution": shares.tolist(),
-        "categories": names,
-        "method": "mean_action_probs",
-        "n": len(probs),
-        "slice": where,
-        "higher_is_better": None,
-        "policy": fingerprint,
-        "target": target,
-    }
+    return MetricRecord(
+        name="action_distribution",
+        value=show,
+        method="mean_action_probs",
+        n=len(probs),
+        slice=where,
+        policy=fingerprint,
+        target=target,
+        distribution=shares.tolist(),
+        categories=names,
+    )
 
 
 def behaviour_calibration(behaviour, data: Transitions) -> dict[str, Any]:
@@ -507,7 +502,7 @@ def run_ope(
     report: dict[str, Any] = {"targets": results, "plots": plots}
     if calibration is not None:
         report["behaviour_calibration"] = calibration
-    (out / "metrics.json").write_text(json.dumps(records, indent=2) + "\n")
+    write_records(out / "metrics.json", records)
     (out / "ope_report.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
     write_report(out / "report.md", results, config.level, plots, calibration)
     return {"targets": list(results), "evaluation_episodes": len(units), "results": results}

@@ -24,6 +24,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from evals.records import MetricRecord, write_records
 from evals.report.plots import overoptimisation_plot
 from models.alignment.config import GRPOConfig, PPOConfig, RewardsConfig
 from models.alignment.data import usable_prompts
@@ -41,7 +42,6 @@ from pipeline.runner import Stage, StageContext
 from pipeline.simulate.text import TextWorld
 from pipeline.stages.align import (
     METRIC_RECORDS,
-    _record,
     load_split,
     on_ray_train,
     resume_dir,
@@ -122,7 +122,7 @@ def _publish(out: Path, kind: str, policy, tokenizer, result, section, tasks, sk
     policy.save_pretrained(out)
     tokenizer.save_pretrained(out)
     rows = result.monitor
-    records: list[dict[str, Any]] = []
+    records: list[MetricRecord] = []
     if rows:
         pq.write_table(pa.Table.from_pylist(rows), out / MONITOR_TABLE)
         (out / MONITOR_JSON).write_text(json.dumps(rows, indent=2) + "\n")
@@ -132,8 +132,18 @@ def _publish(out: Path, kind: str, policy, tokenizer, result, section, tasks, sk
         for name, value in rows[-1].items():
             if name in MONITOR_METRICS:
                 hib, method = MONITOR_METRICS[name]
-                records.append(_record(name, value, n, split, hib, kind, f"monitor_{method}"))
-    (out / METRIC_RECORDS).write_text(json.dumps(records, indent=2, allow_nan=False) + "\n")
+                records.append(
+                    MetricRecord(
+                        name=name,
+                        value=value,
+                        method=f"monitor_{method}",
+                        n=n,
+                        split=split,
+                        higher_is_better=hib,
+                        target=kind,
+                    )
+                )
+    write_records(out / METRIC_RECORDS, records)
     return {
         "train_prompts": len(tasks),
         "skipped": skipped.to_dict() if skipped else {},
