@@ -208,6 +208,61 @@ class ArtifactLock:
     waited_for: LockHolder | None
 
 
+@contextmanager
+def exclusive_lock(
+    path: Path,
+    busy: str,
+    advice: str,
+    *,
+    wait: bool = True,
+    on_wait: Callable[[LockHolder], None] | None = None,
+    about: Mapping[str, str] | None = None,
+) -> Iterator[ArtifactLock]:
+    """Hold an exclusive ``fcntl.flock`` on ``path`` (created if missing) while the block runs.
+
+    The kernel drops the lock when its holder exits or is killed, so a killed process never
+    blocks the next. The file records the holder (pid, host, start time, and ``about``: what it
+    builds) for messages and is
+    removed while still held, so no waiter locks a stale file. When another process holds it,
+    ``on_wait`` is called once with that holder and the call blocks until it is free, or, with
+    ``wait=False``, raises :class:`ArtifactLocked`: "``busy`` (holder); ``advice``".
+    """
+    waited_for = None
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _read_holder(fd)
+                if not wait:
+                    raise ArtifactLocked(f"{busy} ({holder}); {advice}") from None
+                if waited_for is None:
+                    waited_for = holder
+                    if on_wait is not None:
+                        on_wait(holder)
+                fcntl.flock(fd, fcntl.LOCK_EX)
+        except BaseException:
+            os.close(fd)
+            raise
+        if _same_file(fd, path):
+            break
+        os.close(fd)  # the holder removed that file as it let go: lock the current one
+    try:
+        record = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "started_at": datetime.now(UTC).isoformat(timespec="seconds"),
+            **(about or {}),
+        }
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(record, sort_keys=True).encode() + b"\n", 0)
+        yield ArtifactLock(path, waited_for)
+    finally:
+        path.unlink(missing_ok=True)
+        os.close(fd)
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -331,56 +386,22 @@ class ArtifactStore:
 
         The lock covers everything under that key: its staging directories and its scratch
         beside them (``.staging/<stage>-<fp>.resume``, ``.ddp``), so two runs never write one
-        staging key. It is an ``fcntl.flock`` on ``.locks/<stage>-<fp>.lock``, which the kernel
-        drops when its holder exits or is killed, so a killed run's lock never blocks the next.
-        The file records the holder (pid, host, start time) for messages. When another process
-        holds it, ``on_wait`` is called once with that holder and the call blocks until it is
-        free, or, with ``wait=False``, raises :class:`ArtifactLocked` naming the holder. The
-        lock is local to this machine's file system: a :class:`MirroredStore` locks its cache,
+        staging key. It is :func:`exclusive_lock` on ``.locks/<stage>-<fp>.lock``. The lock is
+        local to this machine's file system: a :class:`MirroredStore` locks its cache,
         so runs on two machines are not serialised (their uploads of equal content agree).
         """
         self.path(stage, fp)
         locks = self.root / LOCKS_DIR
         locks.mkdir(parents=True, exist_ok=True)
-        path = locks / f"{stage}-{fp}.lock"
-        waited_for = None
-        while True:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-            try:
-                try:
-                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                except BlockingIOError:
-                    holder = _read_holder(fd)
-                    if not wait:
-                        raise ArtifactLocked(
-                            f"another run is building {stage}/{fp} ({holder}); run again to "
-                            "reuse its artifact once published"
-                        ) from None
-                    if waited_for is None:
-                        waited_for = holder
-                        if on_wait is not None:
-                            on_wait(holder)
-                    fcntl.flock(fd, fcntl.LOCK_EX)
-            except BaseException:
-                os.close(fd)
-                raise
-            if _same_file(fd, path):
-                break
-            os.close(fd)  # the holder removed that file as it let go: lock the current one
-        try:
-            record = {
-                "pid": os.getpid(),
-                "host": socket.gethostname(),
-                "started_at": datetime.now(UTC).isoformat(timespec="seconds"),
-                "stage": stage,
-                "fingerprint": fp,
-            }
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, json.dumps(record, sort_keys=True).encode() + b"\n", 0)
-            yield ArtifactLock(path, waited_for)
-        finally:
-            path.unlink(missing_ok=True)  # while still held, so no waiter locks a stale file
-            os.close(fd)
+        with exclusive_lock(
+            locks / f"{stage}-{fp}.lock",
+            f"another run is building {stage}/{fp}",
+            "run again to reuse its artifact once published",
+            wait=wait,
+            on_wait=on_wait,
+            about={"stage": stage, "fingerprint": fp},
+        ) as held:
+            yield held
 
     def _new_staging_dir(self, stage: str, fp: str) -> Path:
         self.staging_root.mkdir(parents=True, exist_ok=True)

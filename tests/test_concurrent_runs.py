@@ -284,3 +284,63 @@ def test_a_run_killed_while_holding_its_lock_does_not_block_the_next_run(solo, t
     assert main(["run", "--no-wait", "--config", config, "train_iql"]) == 0
     assert statuses(root)["train_iql"] == ["completed"]
     assert len(ArtifactStore(root).list("train_iql")) == 1
+
+
+HOLD_OUTPUT = (
+    "import sys\n"
+    "from pathlib import Path\n"
+    "from pipeline.cli.common import write_atomically\n"
+    "def write(tmp):\n"
+    "    (tmp / 'weights').write_text('first')\n"
+    "    print('WRITING', flush=True)\n"
+    "    sys.stdin.readline()\n"
+    "write_atomically(Path(sys.argv[1]), False, write, scratch=Path(sys.argv[1] + '.resume'))\n"
+)
+
+
+def test_two_writers_of_one_output_directory_take_turns(tmp_path, capsys):
+    """`rlpipe train --out X` and the other direct outputs hold a lock beside X: a second writer
+    waits while the first writes (and may not touch X.resume), then finds X and refuses it
+    without --overwrite; with it, it replaces X whole."""
+    out = tmp_path / "policy"
+    resume = tmp_path / "policy.resume"
+    resume.mkdir()
+    first = subprocess.Popen(
+        [sys.executable, "-c", HOLD_OUTPUT, str(out)],
+        cwd=REPO_ROOT,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert first.stdout.readline() == "WRITING\n"
+        from pipeline.cli.common import write_atomically
+        from pipeline.config import ConfigError
+
+        errors = []
+
+        def second(overwrite: bool) -> None:
+            try:
+                write_atomically(out, overwrite, lambda tmp: (tmp / "weights").write_text("2nd"))
+            except ConfigError as error:
+                errors.append(str(error))
+
+        waiter = threading.Thread(target=second, args=(False,))
+        waiter.start()
+        said, deadline = "", time.monotonic() + 60
+        while "waiting" not in said and time.monotonic() < deadline:
+            time.sleep(0.05)
+            said += capsys.readouterr().err
+        assert waiter.is_alive() and not out.exists()
+        first.stdin.write("go\n")
+        first.stdin.flush()
+        assert first.wait(timeout=60) == 0
+        waiter.join(timeout=60)
+    finally:
+        first.kill()
+    assert errors == [f"{out}: exists and is not empty (pass --overwrite to replace it)"]
+    assert (out / "weights").read_text() == "first" and not resume.exists()
+    assert said.startswith(f"rlpipe: waiting for the process writing {out} (pid {first.pid} on ")
+    second(True)
+    assert (out / "weights").read_text() == "2nd"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["policy"]

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from evals.records import read_records
 from pipeline.cli.common import (
     EXIT_FAILED,
     add_command,
@@ -62,9 +63,9 @@ def print_lm_summary(kind: str, manifest: dict[str, Any], path: Path, file=None)
         w(f"  last metrics: {shown}\n")
     records = path / "metrics.json"
     if records.exists():
-        for r in json.loads(records.read_text()):
-            if not r.get("slice"):
-                w(f"  {r.get('split', '')} {r['name']} [{r['method']}]: {r['value']:.4f}\n")
+        for r in read_records(records):
+            if not r.slice:
+                w(f"  {r.split or ''} {r.name} [{r.method}]: {r.value_text()}\n")
 
 
 def cmd_build(args: argparse.Namespace) -> int:
@@ -114,10 +115,7 @@ def cmd_train_lm(args: argparse.Namespace) -> int:
         def train(tmp: Path) -> dict[str, Any]:
             return fn(data, model, section, tmp, resume, progress)
 
-    summary = write_atomically(out, args.force, train)
-    from models.state import discard_resume
-
-    discard_resume(resume)
+    summary = write_atomically(out, args.force, train, scratch=resume)
     print_lm_summary(kind, summary, out)
     return 0
 
@@ -238,17 +236,15 @@ def print_align_summary(
     same pairs, then each policy's held-out numbers (win rate vs SFT, KL, pass rate);
     ``runtime`` is the run record's, by stage."""
     w = (file or sys.stdout).write
-    records = {
-        r["name"]: r for r in json.loads((paths["train_reward"] / "metrics.json").read_text())
-    }
+    records = {r.name: r for r in read_records(paths["train_reward"] / "metrics.json")}
     if "pairwise_accuracy" in records:
         acc = records["pairwise_accuracy"]
-        line = f"reward model: test accuracy {acc['value']:.3f} on {acc['n']} pairs"
+        line = f"reward model: test accuracy {acc.value_text('.3f')} on {acc.n} pairs"
         if "bayes_optimal_accuracy" in records:
-            line += f" (Bayes-optimal {records['bayes_optimal_accuracy']['value']:.3f})"
-        ece = records["calibration_ece"]["value"]
-        rho = records["reward_length_spearman"]["value"]
-        w(line + f", ECE {ece:.3f}, length Spearman {rho:+.2f}\n")
+            line += f" (Bayes-optimal {records['bayes_optimal_accuracy'].value_text('.3f')})"
+        ece = records["calibration_ece"].value_text(".3f")
+        rho = records["reward_length_spearman"].value_text("+.2f")
+        w(line + f", ECE {ece}, length Spearman {rho}\n")
     for kind in RL_KINDS:
         if STAGE_OF[kind] in paths:
             print_monitor_summary(kind, paths[STAGE_OF[kind]], file)

@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel
 
-from pipeline.artifacts import open_store
+from pipeline.artifacts import LockHolder, exclusive_lock, open_store
 from pipeline.config import ConfigError, PipelineConfig, load_config
 from pipeline.runner import Runner
 
@@ -79,22 +79,39 @@ def load(args: argparse.Namespace, overrides: dict[str, Any] | None = None) -> P
     return load_config(getattr(args, "config", None), overrides)
 
 
-def write_atomically(out: Path, overwrite: bool, write) -> Any:
-    """Run ``write(tmp_dir)`` then rename the directory to ``out``; nothing partial is left."""
-    if out.exists() and any(out.iterdir()):
-        if not overwrite:
-            raise ConfigError(f"{out}: exists and is not empty (pass --overwrite to replace it)")
+def write_atomically(out: Path, overwrite: bool, write, scratch: Path | None = None) -> Any:
+    """Run ``write(tmp_dir)`` then rename the directory to ``out``; nothing partial is left.
+
+    The whole write holds the exclusive lock ``.<name>.lock`` beside ``out``, so two processes
+    writing one directory take turns: the second waits (saying once who holds it), then finds
+    the first one's output and, without ``overwrite``, refuses it. ``scratch`` (the resume
+    directory a trainer keeps beside ``out``) belongs to the same lock and is removed once
+    ``out`` is in place.
+    """
+    from models.state import discard_resume
+
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
-    try:
-        result = write(tmp)
-        if out.exists():
-            shutil.rmtree(out)
-        os.rename(tmp, out)
+
+    def waiting(holder: LockHolder) -> None:
+        print(f"rlpipe: waiting for the process writing {out} ({holder})", file=sys.stderr)
+
+    lock = out.parent / f".{out.name}.lock"
+    busy = f"{out} is being written"
+    with exclusive_lock(lock, busy, "try again later", on_wait=waiting, about={"output": str(out)}):
+        if out.exists() and any(out.iterdir()) and not overwrite:
+            raise ConfigError(f"{out}: exists and is not empty (pass --overwrite to replace it)")
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+        try:
+            result = write(tmp)
+            if out.exists():
+                shutil.rmtree(out)
+            os.rename(tmp, out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        if scratch is not None:
+            discard_resume(scratch)
         return result
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def runner_for(

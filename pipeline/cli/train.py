@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from evals.records import read_records
 from pipeline.cli.common import (
     EXIT_FAILED,
     add_command,
@@ -32,8 +33,8 @@ def print_training_summary(algo: str, manifest: dict[str, Any], path: Path, file
     w(f"  last metrics: {final}\n")
     records = path / "metrics.json"
     if records.exists():
-        for r in json.loads(records.read_text()):
-            w(f"  {r['split']} {r['name']} [{r['method']}]: {r['value']:.4f} (n={r['n']})\n")
+        for r in read_records(records):
+            w(f"  {r.split} {r.name} [{r.method}]: {r.value_text()} (n={r.n})\n")
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -78,10 +79,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             resume,
             progress=sys.stderr.isatty(),
         ),
+        scratch=resume,
     )
-    from models.state import discard_resume
-
-    discard_resume(resume)
     print_training_summary(algo, summary, out)
     return 0
 
