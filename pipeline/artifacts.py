@@ -552,8 +552,11 @@ class MirroredStore(ArtifactStore):
         found = set(super().list(stage))
         for manifest in self.fs.glob(self._remote(stage or "*", "*", MANIFEST)):
             *_, name, fp, _ = manifest.split("/")
-            if not name.startswith(".") and name != RUNS_DIR:
-                found.add((name, fp))
+            try:
+                self.path(name, fp)
+            except ValueError:  # not a name this store makes: never an artifact of it
+                continue
+            found.add((name, fp))
         return sorted(found)
 
     def materialise(self, stage: str, fp: str) -> Path:

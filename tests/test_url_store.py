@@ -276,3 +276,14 @@ def test_a_tampered_input_fails_its_stage_in_one_line_naming_the_artifact_and_ke
     assert lines[1].startswith(f"[run] b {record.stages[1].fingerprint[:8]}…  failed in ")
     assert lines[1].endswith(f"s: {error}") and "\n" not in lines[1]
     assert not (tmp_path / "b" / "a").exists() and pipe.calls["b"] == 1
+
+
+def test_listing_a_remote_leaves_out_names_this_store_never_makes(url, tmp_path):
+    """Prefixes at the URL that no artifact directory could have (hidden, runs, a backslash)
+    are not artifacts: they are left out, not an error."""
+    remote = published(url, tmp_path / "first")
+    fs = fsspec.filesystem("memory")
+    manifest = fs.cat_file(f"{remote}/{MANIFEST}")
+    for odd in (".hidden/x", "runs/y", "train/a\\b", "tr\\ain/z"):
+        fs.pipe_file(f"{url}/{odd}/{MANIFEST}", manifest)
+    assert MirroredStore(url, tmp_path / "second").list() == [("train", FP)]
