@@ -8,6 +8,7 @@ import json
 import shutil
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -15,7 +16,6 @@ import ray
 import torch
 
 import pipeline.io.ingest as ingest_module
-from models.distributed import init_local_ray
 from models.offline.config import CQLConfig, LoopConfig
 from models.offline.data import ActionSpace, Transitions
 from models.offline.distributed import fit_data_parallel, shard
@@ -26,13 +26,6 @@ from pipeline.cli import main
 from pipeline.cli.common import runner_for
 from pipeline.config import parse_config
 from pipeline.io.pool import RayDataPool, ordered_map, worker_pool
-
-
-@pytest.fixture(scope="module")
-def ray_cluster():
-    init_local_ray(2)
-    yield
-    ray.shutdown()
 
 
 @pytest.fixture(scope="module")
@@ -135,15 +128,16 @@ def test_ray_data_runs_the_jobs_in_job_order_on_the_cluster_and_reraises_a_failu
 
 def test_ray_data_runs_on_the_existing_cluster_at_ray_address(ray_cluster):
     """Another driver given ``ray_address`` joins this cluster instead of starting its own Ray:
-    its jobs run on this cluster's node, in order."""
+    its jobs run on this cluster's node, in order; ``release_ray`` then only disconnects it."""
     import subprocess
 
     code = (
         "import json, sys, ray\n"
+        "from models.distributed import release_ray\n"
         "from pipeline.io.pool import worker_pool\n"
         "pool = worker_pool('ray', 2, sys.argv[1])\n"
         "node = lambda x: (abs(x), ray.get_runtime_context().get_node_id())\n"
-        "print(json.dumps(pool.map(node, [-1, -2, 3])))\n"
+        "print(json.dumps([pool.map(node, [-1, -2, 3]), release_ray(), ray.is_initialized()]))\n"
     )
     context = ray.get_runtime_context()
     driver = subprocess.run(
@@ -155,7 +149,8 @@ def test_ray_data_runs_on_the_existing_cluster_at_ray_address(ray_cluster):
     )
     assert driver.returncode == 0, driver.stderr
     node = context.get_node_id()
-    assert json.loads(driver.stdout) == [[1, node], [2, node], [3, node]]
+    assert json.loads(driver.stdout) == [[[1, node], [2, node], [3, node]], [], False]
+    assert worker_pool("ray", 2).map(abs, [-4]) == [4]  # leaving did not stop this cluster
 
 
 def small_transitions(n: int = 2000, seed: int = 0) -> Transitions:
@@ -362,19 +357,29 @@ def test_the_dpo_stage_on_two_ray_train_workers_publishes_what_one_process_does(
     assert not any(p.name.endswith((".ddp", ".resume")) for p in (store / "train_dpo").iterdir())
 
 
-def test_training_joins_the_cluster_at_ray_address_and_starts_a_local_one_without(monkeypatch):
+def test_training_joins_the_cluster_at_ray_address_and_starts_a_local_one_without(
+    monkeypatch, tmp_path
+):
     """``connect_ray`` (ingest's Ray Data pool and every Ray Train run): ``[run].ray_address``
-    is joined as given; without it a local instance with the workers' CPUs is started; an
-    instance already up is used as it is."""
+    is joined as given, and ``release_ray`` only disconnects from it; without it a local
+    instance with the workers' CPUs is started, which ``release_ray`` shuts down; an instance
+    already up is used as it is, and left up."""
     import models.distributed as distributed
 
-    calls: list[dict] = []
+    calls: list = []
+    started = SimpleNamespace(address_info={"session_dir": str(tmp_path / "session")})
+    monkeypatch.setattr(distributed, "_opened_by_connect", False)
+    monkeypatch.setattr(distributed, "_local_session", None)
     monkeypatch.setattr(ray, "is_initialized", lambda: False)
-    monkeypatch.setattr(ray, "init", lambda **kw: calls.append(kw))
+    monkeypatch.setattr(ray, "init", lambda **kw: calls.append(kw) or started)
+    monkeypatch.setattr(ray, "shutdown", lambda: calls.append("shutdown"))
     distributed.connect_ray("ray://head:10001", 2)
+    assert distributed.release_ray() == [] and distributed.release_ray() == []
     distributed.connect_ray(None, 3)
+    assert distributed.release_ray() == []
     assert calls[0] == {"address": "ray://head:10001", "log_to_driver": False}
-    assert calls[1]["num_cpus"] == 3 and calls[1]["_system_config"] == {"worker_niceness": 0}
+    assert calls[2]["num_cpus"] == 3 and calls[2]["_system_config"] == {"worker_niceness": 0}
+    assert calls[1::2] == ["shutdown", "shutdown"]
     monkeypatch.setattr(ray, "is_initialized", lambda: True)
     distributed.connect_ray("ray://head:10001", 2)
-    assert len(calls) == 2
+    assert distributed.release_ray() == [] and len(calls) == 4

@@ -11,14 +11,13 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from models.distributed import OWNER_FILE, OwnerError, claim, member
+from models.distributed import OWNER_FILE, OwnerError, claim, end_processes, member, ray_processes
 from models.state import META_FILE
 from pipeline.artifacts import STAGING_DIR, ArtifactStore
 from pipeline.cli import main
@@ -42,7 +41,7 @@ def pipeline_toml(root: Path) -> str:
 
 def train_cql(config: Path, ray_tmp: Path) -> subprocess.Popen:
     """``rlpipe run --only train_cql`` in its own process group, its Ray instance under
-    ``ray_tmp`` (which every Ray process it starts has in its environment)."""
+    ``ray_tmp`` (where every Ray process it starts keeps its log files open)."""
     ray_tmp.mkdir()
     return subprocess.Popen(
         [
@@ -61,23 +60,6 @@ def train_cql(config: Path, ray_tmp: Path) -> subprocess.Popen:
         stderr=subprocess.DEVNULL,
         start_new_session=True,
     )
-
-
-def ray_processes(ray_tmp: Path) -> list[int]:
-    """Live processes of the Ray instance under ``ray_tmp`` (driver, services, workers)."""
-    entry = f"RAY_TMPDIR={ray_tmp}".encode()
-    found = []
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit():
-            continue
-        try:
-            environ = (proc / "environ").read_bytes().split(b"\0")
-            state = (proc / "stat").read_text().rsplit(")", 1)[1].split()[0]
-        except OSError:
-            continue
-        if entry in environ and state != "Z":
-            found.append(int(proc.name))
-    return found
 
 
 def wait_for(condition, timeout: float, process: subprocess.Popen | None = None):
@@ -110,7 +92,7 @@ def test_killed_after_a_resume_checkpoint_the_ray_train_stage_resumes_to_the_sam
         configs[name].write_text(pipeline_toml(store))
     assert main(["run", "--config", str(configs["unbroken"]), "ingest"]) == 0
     shutil.copytree(stores["unbroken"], stores["killed"])
-    ray_tmp = Path(tempfile.mkdtemp(prefix="rlpipe-ray-"))
+    ray_tmp = Path(os.environ["RAY_TMPDIR"])  # the suite's (conftest): socket paths stay short
     staging = stores["killed"] / STAGING_DIR
     runs: list[subprocess.Popen] = []
     try:
@@ -138,7 +120,9 @@ def test_killed_after_a_resume_checkpoint_the_ray_train_stage_resumes_to_the_sam
             if run.poll() is None:
                 os.killpg(run.pid, signal.SIGKILL)
                 run.wait()
-        shutil.rmtree(ray_tmp, ignore_errors=True)
+        for name in ("unbroken", "killed", "resumed"):
+            end_processes(ray_tmp / name, 60)
+            shutil.rmtree(ray_tmp / name, ignore_errors=True)
 
     expected, got = (artifact_bytes(store) for store in stores.values())
     assert sorted(got) == sorted(expected)

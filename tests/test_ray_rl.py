@@ -33,19 +33,12 @@ from transformers import (
 from models.alignment.config import GRPOConfig, LMLoopConfig, PPOConfig, SamplingConfig
 from models.alignment.data import encode_prompt
 from models.alignment.rollout import PromptSet, generate_rollout
-from models.distributed import init_local_ray, run_data_parallel
+from models.distributed import run_data_parallel
 from pipeline.cli import main
 
 VOCAB = ["<pad>", "<s>", "</s>", "q", "a", "b", "c", "d"]
 PROMPTS = ["q", "q a", "q b c", "q d d d", "q c", "q a b", "q d", "q b b a"]
 SAMPLING = SamplingConfig(max_new_tokens=6, temperature=1.0, top_p=0.95, batch_size=64)
-
-
-@pytest.fixture(scope="module")
-def ray_cluster():
-    init_local_ray(2)
-    yield
-    ray.shutdown()
 
 
 def tokenizer() -> PreTrainedTokenizerFast:

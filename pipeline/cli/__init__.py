@@ -45,7 +45,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; expected failures print ``rlpipe: <message>``, not a traceback.
 
     Exit codes: 0 success, 1 a stage or the input failed, 2 a usage or config error, 130
-    interrupted. ``--debug`` adds the traceback to every failure.
+    interrupted. ``--debug`` adds the traceback to every failure. A Ray instance the command
+    started is shut down before it returns, and none of its processes is left.
     """
     args = build_parser().parse_args(argv)
     try:
@@ -60,3 +61,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
         print(f"rlpipe: {args.command}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:
+        _release_ray()
+
+
+def _release_ray() -> None:
+    """Stop the local Ray instance the command started, waiting until no process of it is
+    left, or leave the cluster it joined (``models.distributed.release_ray``). Only that
+    module starts Ray: if the command never imported it (nor torch with it), there is none."""
+    distributed = sys.modules.get("models.distributed")
+    if distributed is not None:
+        distributed.release_ray()

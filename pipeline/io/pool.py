@@ -137,7 +137,8 @@ class RayDataPool:
         return list(self.imap(fn, jobs))
 
     def terminate(self) -> None:
-        """Nothing to stop: the tasks end with each ``imap``; Ray stays up."""
+        """Nothing to stop: the tasks end with each ``imap``; Ray stays up until the command
+        ends (``models.distributed.release_ray``)."""
 
     def join(self) -> None:
         """See ``terminate``."""
