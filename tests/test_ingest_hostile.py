@@ -33,10 +33,9 @@ from pipeline.io import scan
 from pipeline.io.ingest import IngestError, IngestInputs, check_usable, run_ingest
 from pipeline.io.privacy import QuarantineSanitiser, Scrubber, anonymise
 from pipeline.io.readers import discover_sources, read_source
+from pipeline.io.reasons import FIELD_TOO_LONG, TOO_DEEP
 from pipeline.io.records import RawRecord
 from pipeline.io.validate import (
-    FIELD_TOO_LONG,
-    TOO_DEEP,
     RecordValidator,
     Rejection,
     nesting_depth,

@@ -17,13 +17,7 @@ from mcap.reader import make_reader
 
 from pipeline.config import FaultsConfig, RewardSpec, SimulateConfig
 from pipeline.io import validate as validate_module
-from pipeline.io.schema_structs import (
-    RecordType,
-    Untranslatable,
-    conformance_check,
-    schema_type,
-)
-from pipeline.io.validate import (
+from pipeline.io.reasons import (
     ACTION_PROBS_INVALID,
     FLOAT32_OUT_OF_RANGE,
     INVALID_JSON,
@@ -35,6 +29,14 @@ from pipeline.io.validate import (
     SCHEMA_VIOLATION,
     TIMESTAMP_OUT_OF_RANGE,
     UNKNOWN_TOPIC,
+)
+from pipeline.io.schema_structs import (
+    RecordType,
+    Untranslatable,
+    conformance_check,
+    schema_type,
+)
+from pipeline.io.validate import (
     RecordValidator,
     Rejection,
     compiled_validators,

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import hashlib
 from collections import Counter, defaultdict
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 
@@ -24,12 +24,24 @@ import pyarrow.json as pa_json
 from pipeline.artifacts import file_sha256
 from pipeline.config import RewardSpec
 from pipeline.io.partitions import (
+    ID_FIELD,
     LATENCY_FIELDS,
     STEP_SCHEMA,
     PartitionWriter,
+    QuarantineRow,
+    WorkLayout,
     partition_of,
     read_partition,
     remove_partition,
+)
+from pipeline.io.reasons import (
+    ACTION_SPACE_MISMATCH,
+    DUPLICATE_CONFLICT,
+    ORPHAN_OUTCOME,
+    OUTCOME_BEFORE_STEP,
+    OUTCOME_OF_REJECTED_STEP,
+    REPEATED_STEP,
+    STEP_AFTER_TERMINAL,
 )
 from pipeline.reward import COMPONENTS, reward_from_components
 
@@ -108,52 +120,46 @@ class PhaseCounts:
                 acc[i] += v
 
 
-def _quarantine(
-    writer: PartitionWriter,
-    counts: PhaseCounts,
-    table: pa.Table,
-    rows,
-    kind: str,
-    reason: str,
-    message,
-    id_column: str,
-    sources: list[str],
-    payloads: Callable[[pa.Table], pa.Array] | None = None,
-) -> None:
-    """Send rows (indices into ``table``) to quarantine with their raw payloads: the
-    table's ``raw`` column, or where it has none, ``payloads(rows)``."""
-    if len(rows) == 0:
-        return
-    sub = table.take(pa.array(rows, type=pa.int64()))
-    if "raw" not in sub.column_names:
-        sub = sub.append_column("raw", payloads(sub))
-    srcs = sub["src"].to_pylist()
-    for i, (src, seq, pos, rid, raw) in enumerate(
-        zip(
-            srcs,
-            sub["seq"].to_pylist(),
-            sub["position"].to_pylist(),
-            sub[id_column].to_pylist(),
-            sub["raw"].to_pylist(),
-            strict=True,
-        )
-    ):
-        counts.quarantined[(src, kind, reason)] += 1
-        writer.append(
-            "quarantine",
-            0,
-            {
-                "source": sources[src],
-                "position": pos,
-                "record_kind": kind,
-                "reason": reason,
-                "message": message(i) if callable(message) else message,
-                "record_id": rid,
-                "raw": raw,
-                "src": src,
-                "seq": seq,
-            },
-        )
+@dataclass(frozen=True)
+class QuarantineSink:
+    """Where a join or assembly partition sends the rows of one record kind it rejects,
+    counted in ``counts.quarantined`` per (source, kind, reason).
+
+    ``payloads`` gives the raw payloads of a table that has no ``raw`` column."""
+
+    writer: PartitionWriter
+    counts: PhaseCounts
+    sources: list[str]
+    kind: str
+    payloads: Callable[[pa.Table], pa.Array] | None = None
+
+    def of(self, kind: str) -> QuarantineSink:
+        """The same sink for the rows of another record kind."""
+        return replace(self, kind=kind)
+
+    def reject(
+        self,
+        table: pa.Table,
+        rows: Sequence[int] | np.ndarray,
+        code: str,
+        message: str | Callable[[int], str],
+    ) -> None:
+        """Quarantine ``rows`` (indices into ``table``) under ``code``; a callable ``message``
+        gives the message of the i-th of them."""
+        if len(rows) == 0:
+            return
+        sub = table.take(pa.array(rows, type=pa.int64()))
+        if "raw" not in sub.column_names:
+            sub = sub.append_column("raw", self.payloads(sub))
+        columns = ("src", "seq", "position", ID_FIELD[self.kind], "raw")
+        values = zip(*(sub[name].to_pylist() for name in columns), strict=True)
+        for i, (src, seq, position, record_id, raw) in enumerate(values):
+            self.counts.quarantined[(src, self.kind, code)] += 1
+            text = message(i) if callable(message) else message
+            row = QuarantineRow(
+                self.sources[src], position, self.kind, code, text, record_id, raw, src, seq
+            )
+            row.write(self.writer)
 
 
 def dedupe(table: pa.Table, id_column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -270,7 +276,7 @@ def _action_space_problems(table: pa.Table, space: ResolvedActionSpace) -> dict[
 
 def join_partition(
     part: int,
-    work: Path,
+    work: WorkLayout,
     n_partitions: int,
     sources: list[str],
     space: ResolvedActionSpace,
@@ -279,48 +285,39 @@ def join_partition(
 ) -> PhaseCounts:
     """Phase 2 for one event-id partition; writes joined steps by episode partition."""
     counts = PhaseCounts()
-    scan = work / "scan"
-    out = PartitionWriter(work / "joined", n_partitions, f"{part:05d}", batch_size)
-    quarantine = PartitionWriter(work / "quarantine2", 1, f"{part:05d}", batch_size)
+    scan = work.scan
+    out = PartitionWriter(work.joined, n_partitions, f"{part:05d}", batch_size)
+    writer = PartitionWriter(work.join_quarantine, 1, f"{part:05d}", batch_size)
+    quarantine = QuarantineSink(writer, counts, sources, "interaction.step")
     rejected = set(read_partition(scan, "rejected", part)["event_id"].to_pylist())
 
     steps = read_partition(scan, "steps", part)
     kept, dup, conflict = dedupe(steps, "event_id")
     _count_sources(counts.duplicates, steps["src"].to_numpy()[dup], "interaction.step")
     conflict_rows = np.flatnonzero(conflict)
-    _quarantine(
-        quarantine,
-        counts,
+    quarantine.reject(
         steps,
         conflict_rows,
-        "interaction.step",
-        "duplicate_conflict",
+        DUPLICATE_CONFLICT,
         "event_id appears more than once with different content; every copy quarantined",
-        "event_id",
-        sources,
     )
     rejected.update(steps["event_id"].take(pa.array(conflict_rows, type=pa.int64())).to_pylist())
     steps = _only(steps, kept)
     problems = _action_space_problems(steps, space)
     bad = sorted(problems)
-    _quarantine(
-        quarantine,
-        counts,
-        steps,
-        bad,
-        "interaction.step",
-        "action_space_mismatch",
-        lambda i: problems[bad[i]],
-        "event_id",
-        sources,
-    )
+    quarantine.reject(steps, bad, ACTION_SPACE_MISMATCH, lambda i: problems[bad[i]])
     rejected.update(steps["event_id"].take(pa.array(bad, type=pa.int64())).to_pylist())
     fits = np.ones(steps.num_rows, dtype=bool)
     fits[bad] = False
     steps = _only(steps, fits)
 
     comps = _join_outcomes(
-        steps, read_partition(scan, "outcomes", part), rejected, reward, counts, quarantine, sources
+        steps,
+        read_partition(scan, "outcomes", part),
+        rejected,
+        reward,
+        counts,
+        quarantine.of("interaction.outcome"),
     )
     steps_out = steps
     for name in COMPONENTS:
@@ -349,23 +346,18 @@ def join_partition(
         rows = read_partition(scan, table_name, part)
         kept, dup, conflict = dedupe(rows, id_column)
         _count_sources(counts.duplicates, rows["src"].to_numpy()[dup], kind)
-        _quarantine(
-            quarantine,
-            counts,
+        quarantine.of(kind).reject(
             rows,
             np.flatnonzero(conflict),
-            kind,
-            "duplicate_conflict",
+            DUPLICATE_CONFLICT,
             f"{id_column} appears more than once with different content; every copy quarantined",
-            id_column,
-            sources,
         )
         rows = _only(rows, kept).drop_columns(["raw"])
         _count_sources(counts.written, rows["src"].to_numpy(), kind)
         for batch in rows.to_batches(max_chunksize=batch_size):
             out.append_batch(table_name, part, batch)
     out.close()
-    quarantine.close()
+    writer.close()
     # the scanned steps stay: assembly reads the payloads of the steps it quarantines
     remove_partition(scan, ("outcomes", "pairs", "prompts", "rejected"), part)
     return counts
@@ -377,10 +369,10 @@ def _join_outcomes(
     rejected: set[str],
     reward: RewardSpec,
     counts: PhaseCounts,
-    quarantine: PartitionWriter,
-    sources: list[str],
+    quarantine: QuarantineSink,
 ) -> dict:
-    """Reward components per step from its outcomes within the persistence window."""
+    """Reward components per step from its outcomes within the persistence window; the
+    outcomes that join no step go to ``quarantine``."""
     kind = "interaction.outcome"
     comps = {name: np.zeros(steps.num_rows) for name in COMPONENTS}
     kept, dup = _dedupe_outcomes(outcomes)
@@ -406,27 +398,17 @@ def _join_outcomes(
     for rows, reason, message in (
         (
             kept & ~found & ~of_rejected,
-            "orphan_outcome",
+            ORPHAN_OUTCOME,
             "outcome for an event_id that no step has",
         ),
         (
             kept & ~found & of_rejected,
-            "outcome_of_rejected_step",
+            OUTCOME_OF_REJECTED_STEP,
             "outcome of a step that was quarantined",
         ),
-        (joined & (delay < 0), "outcome_before_step", "outcome timestamp is earlier than its step"),
+        (joined & (delay < 0), OUTCOME_BEFORE_STEP, "outcome timestamp is earlier than its step"),
     ):
-        _quarantine(
-            quarantine,
-            counts,
-            outcomes,
-            np.flatnonzero(rows),
-            kind,
-            reason,
-            message,
-            "event_id",
-            sources,
-        )
+        quarantine.reject(outcomes, np.flatnonzero(rows), reason, message)
     action = steps["action"].to_numpy(zero_copy_only=False)
     shown = np.where(
         np.isnan(action.astype(np.float64)), 1.0, (action != reward.silent_action).astype(float)
@@ -472,13 +454,13 @@ class OutputSchemas:
     prompts: pa.Schema
 
 
-def _scanned_payloads(work: Path, n_partitions: int, rows: pa.Table) -> pa.Array:
+def _scanned_payloads(work: WorkLayout, n_partitions: int, rows: pa.Table) -> pa.Array:
     """The raw payloads of joined steps, found by (source, record number) in the scan
     partitions of their event ids."""
     wanted = (rows["src"].to_numpy().astype(np.int64) << 40) | rows["seq"].to_numpy()
     found: dict[int, bytes] = {}
     for part in {partition_of(e, n_partitions) for e in rows["event_id"].to_pylist()}:
-        scanned = read_partition(work / "scan", "steps", part).select(["src", "seq", "raw"])
+        scanned = read_partition(work.scan, "steps", part).select(["src", "seq", "raw"])
         keys = (scanned["src"].to_numpy().astype(np.int64) << 40) | scanned["seq"].to_numpy()
         hit = np.isin(keys, wanted)
         found.update(zip(keys[hit].tolist(), scanned["raw"].filter(hit).to_pylist(), strict=True))
@@ -487,7 +469,7 @@ def _scanned_payloads(work: Path, n_partitions: int, rows: pa.Table) -> pa.Array
 
 def assemble_partition(
     part: int,
-    work: Path,
+    work: WorkLayout,
     n_partitions: int,
     sources: list[str],
     schemas: OutputSchemas,
@@ -497,9 +479,11 @@ def assemble_partition(
 ) -> tuple[PhaseCounts, dict]:
     """Phase 3 for one episode partition: ordered episodes → transitions per split."""
     counts = PhaseCounts()
-    quarantine = PartitionWriter(work / "quarantine3", 1, f"{part:05d}", batch_size)
+    writer = PartitionWriter(work.assemble_quarantine, 1, f"{part:05d}", batch_size)
+    payloads = partial(_scanned_payloads, work, n_partitions)
+    quarantine = QuarantineSink(writer, counts, sources, "interaction.step", payloads)
     report: dict = defaultdict(int)
-    joined = read_partition(work / "joined", "joined", part, JOINED_SCHEMA)
+    joined = read_partition(work.joined, "joined", part, JOINED_SCHEMA)
     order = ["episode_id", "step", "timestamp_ns", "src", "seq"]
     table = joined.sort_by([(key, "ascending") for key in order])
     ep = np.asarray(table["episode_id"].to_pylist(), dtype=object)
@@ -514,30 +498,17 @@ def assemble_partition(
     episode_start = np.maximum.accumulate(np.where(same_prev, 0, np.arange(n)))
     ended = ends_before - ends_before[episode_start] > 0  # ... of its own episode
     after_terminal = same_prev & ~repeated & ended
-    payloads = partial(_scanned_payloads, work, n_partitions)
-    _quarantine(
-        quarantine,
-        counts,
+    quarantine.reject(
         table,
         np.flatnonzero(repeated),
-        "interaction.step",
-        "repeated_step",
+        REPEATED_STEP,
         "another event of this episode has the same step",
-        "event_id",
-        sources,
-        payloads,
     )
-    _quarantine(
-        quarantine,
-        counts,
+    quarantine.reject(
         table,
         np.flatnonzero(after_terminal),
-        "interaction.step",
-        "step_after_terminal",
+        STEP_AFTER_TERMINAL,
         "step logged after the episode's terminal step",
-        "event_id",
-        sources,
-        payloads,
     )
     table = table.filter(pa.array(~repeated & ~after_terminal))
     report["repeated_steps"] += int(repeated.sum())
@@ -604,7 +575,7 @@ def assemble_partition(
     for name in SPLITS:
         sub = out.filter(pa.array(split == name))
         counts.splits[("transitions", name)] += sub.num_rows
-        _write_final(counts, work / "final" / "transitions" / name / f"q{part:05d}.arrow", sub)
+        _write_final(counts, work.final("transitions", name) / f"q{part:05d}.arrow", sub)
     for src in table["src"].to_pylist():
         counts.written[(src, "interaction.step")] += 1
     _reward_stats(counts, table, slices)
@@ -613,7 +584,7 @@ def assemble_partition(
         ("pairs", "preferences", "pair_id", schemas.preferences),
         ("prompts", "prompts", "prompt_id", schemas.prompts),
     ):
-        rows = read_partition(work / "joined", table_name, part).sort_by(id_column)
+        rows = read_partition(work.joined, table_name, part).sort_by(id_column)
         rows = pa.table({f.name: _cast(rows[f.name], f.type) for f in schema}, schema=schema)
         split = np.array(
             [split_of(k, fractions) for k in rows[id_column].to_pylist()], dtype=object
@@ -621,9 +592,9 @@ def assemble_partition(
         for name in SPLITS:
             sub = rows.filter(pa.array(split == name))
             counts.splits[(dataset, name)] += sub.num_rows
-            _write_final(counts, work / "final" / dataset / name / f"q{part:05d}.arrow", sub)
-    quarantine.close()
-    remove_partition(work / "joined", ("joined", "pairs", "prompts"), part)
+            _write_final(counts, work.final(dataset, name) / f"q{part:05d}.arrow", sub)
+    writer.close()
+    remove_partition(work.joined, ("joined", "pairs", "prompts"), part)
     return counts, dict(report)
 
 

@@ -39,7 +39,7 @@ from pipeline.io.assemble import (
     resolve_action_space,
     write_stream,
 )
-from pipeline.io.partitions import LATENCY_FIELDS, read_partition
+from pipeline.io.partitions import LATENCY_FIELDS, QUARANTINE, WorkLayout, read_partition
 from pipeline.io.pool import ordered_map, worker_pool
 from pipeline.io.privacy import (
     QuarantineSanitiser,
@@ -56,7 +56,6 @@ from pipeline.reward import COMPONENTS
 from pipeline.schemas import RECORD_KINDS, schema_version
 
 DATASETS = ("transitions", "preferences", "prompts")
-QUARANTINE = "quarantine"
 
 
 class IngestError(ExpectedError, RuntimeError):
@@ -263,7 +262,7 @@ def run_ingest(
         drop_fields=tuple(config.drop_fields),
         n_partitions=n_parts,
         batch_size=config.batch_size,
-        work_dir=str(work),
+        work=WorkLayout(work),
         max_depth=config.max_nesting_depth,
         max_field_chars=config.max_field_chars,
     )
@@ -271,21 +270,55 @@ def run_ingest(
     workers = min(config.workers, jobs)
     pool = worker_pool(engine, workers, ray_address)
     try:
-        return _run_phases(
-            inputs, config, reward, out, work, settings, key, n_parts, pool, progress
-        )
+        return _run_phases(IngestWork(inputs, config, reward, out, settings, key), pool, progress)
     finally:
         if pool is not None:
             pool.terminate()
             pool.join()
 
 
-def _run_phases(inputs, config, reward, out, work, settings, key, n_parts, pool, progress):
+@dataclass(frozen=True)
+class IngestWork:
+    """One ingest as its phases see it: what to read, under which rules, where to write."""
+
+    inputs: IngestInputs
+    config: IngestConfig
+    reward: RewardSpec
+    out: Path
+    settings: ScanSettings
+    key: bytes | None  # the anonymisation key; None with [ingest].anonymise = false
+
+    @property
+    def dirs(self) -> WorkLayout:
+        return self.settings.work
+
+    @property
+    def n_partitions(self) -> int:
+        return self.settings.n_partitions
+
+
+@dataclass(frozen=True)
+class PhaseResults:
+    """What the phases found and wrote, for the manifest."""
+
+    scans: list[ScanResult]
+    counts: PhaseCounts
+    episodes: Counter
+    space: ResolvedActionSpace
+    slice_keys: list[str]
+    fingerprints: dict[str, dict[str, str]]
+    quarantine_rows: int
+    quarantine_scrubbed: Counter  # matches replaced in quarantine rows, per pattern
+
+
+def _run_phases(job: IngestWork, pool: Any, progress: bool) -> dict[str, Any]:
     """Scan, join and assemble (in ``pool`` if given), then write the datasets."""
+    inputs, config, reward, out = job.inputs, job.config, job.reward, job.out
+    work, n_parts = job.dirs, job.n_partitions
     scans: list[ScanResult] = list(
         ordered_map(
             scan_source,
-            ((i, str(p), inputs.names[i], settings) for i, p in enumerate(inputs.paths)),
+            ((i, str(p), inputs.names[i], job.settings) for i, p in enumerate(inputs.paths)),
             pool,
             "scan",
             progress,
@@ -343,49 +376,33 @@ def _run_phases(inputs, config, reward, out, work, settings, key, n_parts, pool,
     }
     fingerprints: dict[str, dict[str, str]] = {}
     for name in DATASETS:
-        splits = {
-            split: sorted((work / "final" / name / split).glob("*.arrow")) for split in SPLITS
-        }
+        splits = {split: sorted(work.final(name, split).glob("*.arrow")) for split in SPLITS}
         fingerprints[name] = publish_dataset_dict(out / name, splits, features[name], counts.files)
     sanitiser = QuarantineSanitiser(
-        key,
+        job.key,
         Scrubber(config.scrub_patterns) if config.scrub else None,
         keep_raw=config.quarantine_raw,
         max_depth=config.max_nesting_depth,
     )
-    quarantine_rows = _write_quarantine(work, work / "final" / "quarantine.arrow", sanitiser)
+    quarantine_rows = _write_quarantine(work, sanitiser)
     fingerprints[QUARANTINE] = {
-        "all": publish_dataset(
-            out / QUARANTINE, [work / "final" / "quarantine.arrow"], QUARANTINE_FEATURES
-        )
+        "all": publish_dataset(out / QUARANTINE, [work.quarantine_file], QUARANTINE_FEATURES)
     }
     if config.export_parquet:
         _export_parquet(out)
-    shutil.rmtree(work, ignore_errors=True)
-    manifest = _manifest(
-        inputs,
-        scans,
-        counts,
-        episodes,
-        space,
-        keys,
-        config,
-        reward,
-        key,
-        fingerprints,
-        quarantine_rows,
-        sanitiser,
+    shutil.rmtree(work.root, ignore_errors=True)
+    quarantine_scrubbed = sanitiser.scrubber.counts if sanitiser.scrubber else Counter()
+    found = PhaseResults(
+        scans, counts, episodes, space, keys, fingerprints, quarantine_rows, quarantine_scrubbed
     )
-    return manifest
+    return _manifest(job, found)
 
 
-def _write_quarantine(work: Path, path: Path, sanitiser: QuarantineSanitiser) -> int:
-    """All quarantine rows in a stable order (source, position in it) as one Arrow stream,
-    each payload, message and id kept only as the privacy rules allow (``sanitiser``)."""
-    tables = [
-        read_partition(work / phase, "quarantine", 0)
-        for phase in ("scan", "quarantine2", "quarantine3")
-    ]
+def _write_quarantine(work: WorkLayout, sanitiser: QuarantineSanitiser) -> int:
+    """All quarantine rows in a stable order (source, position in it) as one Arrow stream
+    (``work.quarantine_file``), each payload, message and id kept only as the privacy rules
+    allow (``sanitiser``)."""
+    tables = [read_partition(phase, QUARANTINE, 0) for phase in work.quarantines]
     table = pa.concat_tables(tables).sort_by(
         [("src", "ascending"), ("seq", "ascending"), ("reason", "ascending")]
     )
@@ -410,7 +427,7 @@ def _write_quarantine(work: Path, path: Path, sanitiser: QuarantineSanitiser) ->
         else:
             table = table.append_column(field, array)
     table = table.select(list(QUARANTINE_FEATURES)).cast(QUARANTINE_FEATURES.arrow_schema)
-    write_stream(path, table)
+    write_stream(work.quarantine_file, table)
     return table.num_rows
 
 
@@ -422,28 +439,16 @@ def _export_parquet(out: Path) -> None:
     load_from_disk(str(out / QUARANTINE)).to_parquet(str(out / "parquet" / f"{QUARANTINE}.parquet"))
 
 
-def _manifest(
-    inputs,
-    scans,
-    counts: PhaseCounts,
-    episodes,
-    space,
-    slice_keys,
-    config: IngestConfig,
-    reward: RewardSpec,
-    key,
-    fingerprints,
-    quarantine_rows,
-    sanitiser: QuarantineSanitiser,
-) -> dict[str, Any]:
+def _manifest(job: IngestWork, found: PhaseResults) -> dict[str, Any]:
     """Row accounting per source and kind, file reports, reward statistics, privacy facts."""
+    inputs, config, reward, key = job.inputs, job.config, job.reward, job.key
+    scans, counts = found.scans, found.counts
     warnings = []
     if config.quarantine_raw:
         warnings.append(
             "[ingest].quarantine_raw = true: the quarantine keeps rejected payloads exactly as "
             "logged, raw user/annotator ids and secrets included; restrict access to it"
         )
-    quarantine_scrubbed = sanitiser.scrubber.counts if sanitiser.scrubber else Counter()
     kinds = (*RECORD_KINDS, "unknown")
     per_source = []
     totals = {k: Counter() for k in kinds}
@@ -559,7 +564,7 @@ def _manifest(
         "sources": per_source,
         "totals": {k: dict(v) for k, v in totals.items() if v},
         "quarantine": {
-            "rows": quarantine_rows,
+            "rows": found.quarantine_rows,
             "records": quarantined_total,
             "fraction": fraction,
             "max_fraction": config.max_quarantine_fraction,
@@ -567,10 +572,10 @@ def _manifest(
         },
         "loss": loss,
         "file_issues": file_issues,
-        "episodes": dict(sorted(episodes.items())),
+        "episodes": dict(sorted(found.episodes.items())),
         "splits": {f"{d}/{s}": n for (d, s), n in sorted(counts.splits.items())},
-        "action_space": space.to_dict(),
-        "slice_keys": list(slice_keys),
+        "action_space": found.space.to_dict(),
+        "slice_keys": list(found.slice_keys),
         "reward_spec": {
             "version": reward.version,
             "hash": reward.spec_hash(),
@@ -586,10 +591,12 @@ def _manifest(
             "hashed_identifiers": dict(sorted(hashed.items())),
             "dropped_fields": list(config.drop_fields),
             "quarantine_raw": config.quarantine_raw,
-            "quarantine_scrubbed": dict(sorted(quarantine_scrubbed.items())),
+            "quarantine_scrubbed": dict(sorted(found.quarantine_scrubbed.items())),
         },
         "warnings": warnings,
-        "datasets": {name: {"path": name, "fingerprints": fp} for name, fp in fingerprints.items()},
+        "datasets": {
+            name: {"path": name, "fingerprints": fp} for name, fp in found.fingerprints.items()
+        },
     }
 
 

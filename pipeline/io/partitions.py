@@ -8,13 +8,23 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.ipc as ipc
 
 LATENCY_FIELDS = ("queue", "prefill", "decode", "network", "render")
+# the id column of each record kind's table: what duplicates and partitions are keyed by
+ID_FIELD = {
+    "interaction.step": "event_id",
+    "interaction.outcome": "event_id",
+    "preference.pair": "pair_id",
+    "task.prompt": "prompt_id",
+}
+QUARANTINE = "quarantine"
 
 # Where a row came from (source index, record number, position text) and its payload.
 PROVENANCE = [
@@ -93,6 +103,29 @@ QUARANTINE_SCHEMA = pa.schema(
         ("seq", pa.int64()),
     ]
 )
+
+
+class QuarantineRow(NamedTuple):
+    """One row of the ``quarantine`` table (``QUARANTINE_SCHEMA``), as every phase writes it.
+
+    ``record_kind`` is ``"file"`` for a damaged region of a source; ``raw`` the payload as
+    logged (the privacy rules decide what of it is published)."""
+
+    source: str
+    position: str
+    record_kind: str
+    reason: str
+    message: str
+    record_id: str | None
+    raw: bytes | None
+    src: int
+    seq: int
+
+    def write(self, writer: PartitionWriter, nbytes: int = 0) -> None:
+        """Append the row to ``writer``'s quarantine (one partition)."""
+        writer.append(QUARANTINE, 0, self._asdict(), nbytes)
+
+
 # Ids of steps rejected before the join, so their outcomes are told apart from orphans.
 REJECTED_SCHEMA = pa.schema([("event_id", pa.string())])
 
@@ -101,9 +134,48 @@ SCHEMAS: dict[str, pa.Schema] = {
     "outcomes": OUTCOME_SCHEMA,
     "pairs": PAIR_SCHEMA,
     "prompts": PROMPT_SCHEMA,
-    "quarantine": QUARANTINE_SCHEMA,
+    QUARANTINE: QUARANTINE_SCHEMA,
     "rejected": REJECTED_SCHEMA,
 }
+
+
+@dataclass(frozen=True)
+class WorkLayout:
+    """The work directory of one ingest: where each phase writes, named once."""
+
+    root: Path
+
+    @property
+    def scan(self) -> Path:
+        """Phase 1: rows by event-id partition, its quarantine, the ids of rejected steps."""
+        return self.root / "scan"
+
+    @property
+    def joined(self) -> Path:
+        """Phase 2: joined steps by episode partition, pairs and prompts by id partition."""
+        return self.root / "joined"
+
+    @property
+    def join_quarantine(self) -> Path:
+        return self.root / "quarantine2"
+
+    @property
+    def assemble_quarantine(self) -> Path:
+        return self.root / "quarantine3"
+
+    @property
+    def quarantines(self) -> tuple[Path, ...]:
+        """Every phase's quarantine partitions, in phase order."""
+        return (self.scan, self.join_quarantine, self.assemble_quarantine)
+
+    def final(self, dataset: str, split: str) -> Path:
+        """Phase 3: the Arrow files of one split of a final dataset."""
+        return self.root / "final" / dataset / split
+
+    @property
+    def quarantine_file(self) -> Path:
+        """The quarantine, every phase's rows sanitised, as one Arrow stream."""
+        return self.root / "final" / "quarantine.arrow"
 
 
 def partition_of(key: str, n_partitions: int) -> int:

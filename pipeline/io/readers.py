@@ -72,13 +72,15 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.summary import Summary
 from mcap_protobuf.decoder import DecoderFactory
 
-from pipeline.io.records import (
-    DEFAULT_TOPICS,
+from pipeline.io.reasons import (
+    CRC_MISMATCH,
+    DECODE_ERROR,
+    NOT_MCAP,
     TRUNCATED_FILE,
-    RawRecord,
-    SourceIssue,
-    SourceReport,
+    UNKNOWN_COMPRESSION,
+    UNREADABLE_FILE,
 )
+from pipeline.io.records import DEFAULT_TOPICS, RawRecord, SourceIssue, SourceReport
 
 Item = RawRecord | SourceIssue
 
@@ -327,7 +329,7 @@ def _jsonl_items(
         return
     except (gzip.BadGzipFile, zlib.error) as exc:
         yield SourceIssue(
-            "unreadable_file",
+            UNREADABLE_FILE,
             f"corrupt gzip stream after line {line}, rest of the file not read: {exc}",
             source,
             f"line={line + 1}",
@@ -341,7 +343,7 @@ def _jsonl_items(
 
 def _jsonl_cut(tail: bytes, line: int, source: str, why: str) -> SourceIssue:
     return SourceIssue(
-        "truncated_file",
+        TRUNCATED_FILE,
         f"file cut at line {line}: {why}; {len(tail)} bytes of a partial line dropped",
         source,
         f"line={line}",
@@ -379,7 +381,7 @@ def _parquet_items(path: Path, source: str, topic: str, kind: str | None) -> Ite
                 f"footer is gone and none of its {size} bytes is readable ({exc})"
             )
         else:
-            code, message = "unreadable_file", f"not a readable Parquet file: {exc}"
+            code, message = UNREADABLE_FILE, f"not a readable Parquet file: {exc}"
         yield SourceIssue(code, message, source, "row=0", bytes_lost=size)
         return
     with parquet:
@@ -415,7 +417,7 @@ def _row_group_items(
     except (pa.ArrowException, OSError, KeyError) as exc:
         lost = first + rows - row
         yield SourceIssue(
-            "unreadable_file",
+            UNREADABLE_FILE,
             f"row group {group} (rows {first}..{first + rows - 1}) unreadable at row {row}: {exc}",
             source,
             f"row={row}",
@@ -515,7 +517,7 @@ def _decompress(chunk: Chunk) -> bytes:
     if chunk.compression == "lz4":
         return lz4.frame.decompress(chunk.data)
     raise _Damage(
-        "unknown_compression",
+        UNKNOWN_COMPRESSION,
         f"unknown chunk compression {chunk.compression!r} (known: '', 'zstd', 'lz4')",
     )
 
@@ -601,18 +603,18 @@ def _chunk_payload(chunk: Chunk) -> bytes:
         raise
     # zstandard and lz4 raise library-specific errors for corrupt frames.
     except Exception as exc:
-        raise _Damage("decode_error", f"chunk does not decompress: {exc}") from exc
+        raise _Damage(DECODE_ERROR, f"chunk does not decompress: {exc}") from exc
     if chunk.uncompressed_crc:
         actual = zlib.crc32(payload)
         if actual != chunk.uncompressed_crc:
             raise _Damage(
-                "crc_mismatch",
+                CRC_MISMATCH,
                 f"chunk CRC {actual:#010x}, recorded {chunk.uncompressed_crc:#010x}",
                 _message_count(payload, chunk),
             )
     if len(payload) != chunk.uncompressed_size:
         raise _Damage(
-            "decode_error",
+            DECODE_ERROR,
             f"chunk decompresses to {len(payload)} bytes, header says {chunk.uncompressed_size}",
         )
     return payload
@@ -623,7 +625,7 @@ def _chunk_records(payload: bytes, chunk: Chunk) -> list[McapRecord]:
     try:
         return breakup_chunk(replace(chunk, compression="", data=payload))
     except Exception as exc:
-        raise _Damage("decode_error", f"chunk records do not parse: {exc!r}") from exc
+        raise _Damage(DECODE_ERROR, f"chunk records do not parse: {exc!r}") from exc
 
 
 def _position(log_time: int, sequence: int, channel_id: int) -> str:
@@ -680,12 +682,12 @@ class _McapSource:
         reason = f"{type(exc).__name__}: {exc}"
         if not MCAP_MAGIC.startswith(raw.head):
             message = f"not an MCAP file: it does not start with the MCAP magic ({reason})"
-            return SourceIssue("not_mcap", message, self.source, "offset=0", bytes_lost=raw.size)
+            return SourceIssue(NOT_MCAP, message, self.source, "offset=0", bytes_lost=raw.size)
         salvaged = f"{self._messages} messages salvaged from bytes 0..{start} of {raw.size}"
         # InvalidMagic here is the closing magic: bytes are there, but wrong.
         if raw.count < raw.size or isinstance(exc, InvalidMagic):
             return SourceIssue(
-                "unreadable_file",
+                UNREADABLE_FILE,
                 f"corrupt record, rest of the file not read ({reason}); {salvaged}",
                 self.source,
                 f"offset={start}",
@@ -729,7 +731,7 @@ class _McapSource:
             lost = self._indexed_messages(index)
             count = "its" if lost is None else f"its {lost}"
             yield SourceIssue(
-                "unreadable_file",
+                UNREADABLE_FILE,
                 f"chunk at byte {offset} ({index.chunk_length} bytes by the chunk index) was "
                 f"never read: no chunk record starts there; {count} messages are dropped",
                 self.source,
@@ -813,7 +815,7 @@ class _McapSource:
             payload = self._decode(channel, message)
         except _Damage as exc:
             return SourceIssue(
-                "decode_error",
+                DECODE_ERROR,
                 str(exc),
                 self.source,
                 position,
@@ -855,7 +857,7 @@ class _McapSource:
     def _channel(self, channel_id: int) -> Channel:
         channel = self.channels.get(channel_id) or self._summary_tables()[1].get(channel_id)
         if channel is None:
-            raise _Damage("decode_error", f"no channel record with id {channel_id}")
+            raise _Damage(DECODE_ERROR, f"no channel record with id {channel_id}")
         return channel
 
     def _schema(self, channel: Channel) -> Schema | None:
@@ -865,7 +867,7 @@ class _McapSource:
         schema = schema or self._summary_tables()[0].get(channel.schema_id)
         if schema is None:
             raise _Damage(
-                "decode_error",
+                DECODE_ERROR,
                 f"no schema record with id {channel.schema_id} for channel {channel.topic!r}",
             )
         return schema
@@ -876,7 +878,7 @@ class _McapSource:
         if encoding == "json":
             if schema is not None and schema.encoding != "jsonschema":
                 raise _Damage(
-                    "decode_error",
+                    DECODE_ERROR,
                     f"json channel {channel.topic!r} has a {schema.encoding!r} schema, "
                     "expected 'jsonschema' or none",
                 )
@@ -887,10 +889,10 @@ class _McapSource:
                 return protobuf_to_dict(decode(message.data))
             except Exception as exc:
                 raise _Damage(
-                    "decode_error", f"protobuf message on {channel.topic!r} does not parse: {exc}"
+                    DECODE_ERROR, f"protobuf message on {channel.topic!r} does not parse: {exc}"
                 ) from exc
         raise _Damage(
-            "decode_error",
+            DECODE_ERROR,
             f"unsupported message encoding {encoding!r} on channel {channel.topic!r}",
         )
 
@@ -898,7 +900,7 @@ class _McapSource:
         if schema is None or schema.encoding != "protobuf":
             found = "no schema" if schema is None else f"a {schema.encoding!r} schema"
             raise _Damage(
-                "decode_error",
+                DECODE_ERROR,
                 f"protobuf channel {channel.topic!r} has {found}, expected 'protobuf'",
             )
         if schema.id not in self._decoders:
@@ -909,5 +911,5 @@ class _McapSource:
                 self._decoders[schema.id] = f"schema {schema.name!r} is not a descriptor set: {exc}"
         decoder = self._decoders[schema.id]
         if isinstance(decoder, str):
-            raise _Damage("decode_error", decoder)
+            raise _Damage(DECODE_ERROR, decoder)
         return decoder

@@ -5,15 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
+from pipeline.io.reasons import TRUNCATED_FILE
+
 DEFAULT_TOPICS: dict[str, str] = {
     "interaction.step": "interaction.step",
     "interaction.outcome": "interaction.outcome",
     "preference.pair": "preference.pair",
     "task.prompt": "task.prompt",
 }
-
-
-TRUNCATED_FILE = "truncated_file"
 
 
 class RawRecord(NamedTuple):
@@ -39,9 +38,9 @@ class RawRecord(NamedTuple):
 class SourceIssue:
     """A damaged region of a source file that yields no records (or records not trusted).
 
-    ``code`` is a stable reason code (``not_mcap``, ``truncated_file``, ``crc_mismatch``,
-    ``unknown_compression``, ``unreadable_file``, ``decode_error``); ``messages_lost`` is the
-    number of messages known to be in the region (None when unknown, e.g. after a cut).
+    ``code`` is a stable reason code of :data:`~pipeline.io.reasons.FILE_REASONS`;
+    ``messages_lost`` is the number of messages known to be in the region (None when
+    unknown, e.g. after a cut).
     ``raw`` holds bytes of the region when they are small enough to keep (≤ 1 MiB).
     ``bytes_lost`` is the size of the region in the file: the bytes whose records are lost
     (for gzip, compressed bytes from the failing block on, plus a partial line).

@@ -25,11 +25,14 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from pipeline.io.partitions import (
+    ID_FIELD,
     LATENCY_FIELDS,
     OUTCOME_SCHEMA,
     PROVENANCE,
     STEP_SCHEMA,
     PartitionWriter,
+    QuarantineRow,
+    WorkLayout,
     partition_of,
     partitions_of,
 )
@@ -42,16 +45,14 @@ from pipeline.io.privacy import (
     without_surrogates,
 )
 from pipeline.io.readers import SourceReader
+from pipeline.io.reasons import RECORD_ERROR, SECRET_IN_IDENTIFIER, UNKNOWN_TOPIC
 from pipeline.io.records import RawRecord, SourceIssue, SourceReport
 from pipeline.io.validate import (
     DEFAULT_MAX_DEPTH,
     DEFAULT_MAX_FIELD_CHARS,
     OUTCOME,
     PAIR,
-    RECORD_ERROR,
-    SECRET_IN_IDENTIFIER,
     STEP,
-    UNKNOWN_TOPIC,
     RecordValidator,
     Rejection,
     parse_payload,
@@ -65,12 +66,6 @@ KIND_TABLE = {
     "task.prompt": "prompts",
 }
 PROVENANCE_NAMES = tuple(name for name, _type in PROVENANCE)
-ID_FIELD = {
-    "interaction.step": "event_id",
-    "interaction.outcome": "event_id",
-    "preference.pair": "pair_id",
-    "task.prompt": "prompt_id",
-}
 
 
 @dataclass(frozen=True)
@@ -85,7 +80,7 @@ class ScanSettings:
     drop_fields: tuple[str, ...]
     n_partitions: int
     batch_size: int
-    work_dir: str
+    work: WorkLayout
     max_depth: int = DEFAULT_MAX_DEPTH
     max_field_chars: int = DEFAULT_MAX_FIELD_CHARS
 
@@ -262,7 +257,7 @@ class _Scanner:
         }
         self.scrubber = Scrubber(settings.scrub_patterns) if settings.scrub_patterns else None
         self.out = PartitionWriter(
-            Path(settings.work_dir) / "scan",
+            settings.work.scan,
             settings.n_partitions,
             f"{src:05d}",
             settings.batch_size,
@@ -287,34 +282,13 @@ class _Scanner:
             out = self._anonymised[value] = anonymise(value, self.settings.anonymise_key)
         return out
 
-    def quarantine(
-        self,
-        result: ScanResult,
-        *,
-        kind: str,
-        reason: str,
-        message: str,
-        source: str,
-        position: str,
-        raw: bytes | None,
-        record_id: str | None,
-        seq: int,
-    ) -> None:
-        result.quarantined[(kind, reason)] += 1
-        row = {
-            "source": source,
-            "position": position,
-            "record_kind": kind,
-            "reason": reason,
-            "message": message,
-            "record_id": record_id,
-            "raw": raw,
-            "src": self.src,
-            "seq": seq,
-        }
-        self.out.append("quarantine", 0, row, len(raw or b""))
-        if kind == "interaction.step" and record_id is not None:
-            event_id = self._identifier(record_id)  # as its outcomes' event_id is written
+    def quarantine(self, result: ScanResult, row: QuarantineRow) -> None:
+        """Write a quarantine row; a rejected step's id goes to ``rejected`` too, so that the
+        join tells its outcomes from orphans."""
+        result.quarantined[(row.record_kind, row.reason)] += 1
+        row.write(self.out, len(row.raw or b""))
+        if row.record_kind == STEP and row.record_id is not None:
+            event_id = self._identifier(row.record_id)  # as its outcomes' event_id is written
             part = partition_of(event_id, self.settings.n_partitions)
             self.out.append("rejected", part, {"event_id": event_id})
 
@@ -403,17 +377,11 @@ class _Scanner:
             record_id = _record_id(kind, parsed, raw.payload) if raw.kind else None
         except Exception:
             record_id = None
-        self.quarantine(
-            result,
-            kind=kind,
-            reason=code,
-            message=message,
-            source=raw.source,
-            position=raw.position,
-            raw=_raw_bytes(raw.payload),
-            record_id=record_id,
-            seq=seq,
+        payload = _raw_bytes(raw.payload)
+        row = QuarantineRow(
+            raw.source, raw.position, kind, code, message, record_id, payload, self.src, seq
         )
+        self.quarantine(result, row)
 
     def spill(self, result: ScanResult, kind: str) -> None:
         """Write the pending steps or outcomes as one batch."""
@@ -690,17 +658,18 @@ class _Scanner:
 
     def issue(self, result: ScanResult, issue: SourceIssue) -> None:
         self.seq += 1
-        self.quarantine(
-            result,
-            kind="file",
-            reason=issue.code,
-            message=issue.message,
+        row = QuarantineRow(
             source=issue.source,
             position=issue.position,
-            raw=issue.raw,
+            record_kind="file",
+            reason=issue.code,
+            message=issue.message,
             record_id=None,
+            raw=issue.raw,
+            src=self.src,
             seq=self.seq,
         )
+        self.quarantine(result, row)
 
     def close(self, result: ScanResult) -> None:
         """Write what is pending and close the partition files."""

@@ -32,41 +32,22 @@ import numpy as np
 import orjson
 import pyarrow as pa
 
+from pipeline.io.reasons import (
+    ACTION_PROBS_INVALID,
+    FIELD_TOO_LONG,
+    FLOAT32_OUT_OF_RANGE,
+    INVALID_JSON,
+    INVALID_UTF8,
+    MISSING_ACTION,
+    NON_FINITE_NUMBER,
+    PROPENSITY_OUT_OF_RANGE,
+    SCHEMA_VIOLATION,
+    TIMESTAMP_OUT_OF_RANGE,
+    TOO_DEEP,
+)
 from pipeline.io.schema_structs import RecordType, conformance_check
 from pipeline.schemas import load_schema
 
-INVALID_UTF8 = "invalid_utf8"
-INVALID_JSON = "invalid_json"
-NON_FINITE_NUMBER = "non_finite_number"
-SCHEMA_VIOLATION = "schema_violation"
-MISSING_ACTION = "missing_action"
-PROPENSITY_OUT_OF_RANGE = "propensity_out_of_range"
-ACTION_PROBS_INVALID = "action_probs_invalid"
-TIMESTAMP_OUT_OF_RANGE = "timestamp_out_of_range"
-FLOAT32_OUT_OF_RANGE = "float32_out_of_range"
-ACTION_SPACE_MISMATCH = "action_space_mismatch"
-UNKNOWN_TOPIC = "unknown_topic"
-TOO_DEEP = "too_deep"
-FIELD_TOO_LONG = "field_too_long"
-RECORD_ERROR = "record_error"
-SECRET_IN_IDENTIFIER = "secret_in_identifier"
-REJECTION_CODES: tuple[str, ...] = (
-    INVALID_UTF8,
-    INVALID_JSON,
-    TOO_DEEP,
-    FIELD_TOO_LONG,
-    NON_FINITE_NUMBER,
-    SCHEMA_VIOLATION,
-    FLOAT32_OUT_OF_RANGE,
-    MISSING_ACTION,
-    PROPENSITY_OUT_OF_RANGE,
-    ACTION_PROBS_INVALID,
-    TIMESTAMP_OUT_OF_RANGE,
-    ACTION_SPACE_MISMATCH,
-    UNKNOWN_TOPIC,
-    RECORD_ERROR,
-    SECRET_IN_IDENTIFIER,
-)
 DEFAULT_MAX_DEPTH = 32
 DEFAULT_MAX_FIELD_CHARS = 1_000_000
 
