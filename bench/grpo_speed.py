@@ -11,11 +11,11 @@ prepends ``<s>``; each worker's ready line says whether its tokenization gives t
 every ``model.generate`` call is checked to receive them, for the same prompts in each step. A
 step is 8 prompts x 8 completions (group size 8) = 64 completions of at most 8 new tokens
 (temperature 1, top-p 1, no top-k, stopping at ``</s>``), the reward 1.0 when ``verify(answer,
-completion)`` else 0.0 (``evals/verifier.py``; the TRL worker uses a copy of that rule, checked
-against the original on the world's completions), advantages scaled by the group's std, β = 0.04
-(k3 KL to a reference model run on every step), ε = 0.2, one optimiser pass per batch
-(μ = 1), the loss a token mean over the batch, AdamW at a constant 1e-4 without warm-up and
-clipping at norm 1, fp32 on CPU, the same torch thread count on both sides.
+completion)`` else 0.0 (``models/alignment/verifier.py``; the TRL worker uses a copy of that
+rule, checked against the original on the world's completions), advantages scaled by the
+group's std, β = 0.04 (k3 KL to a reference model run on every step), ε = 0.2, one optimiser
+pass per batch (μ = 1), the loss a token mean over the batch, AdamW at a constant 1e-4 without
+warm-up and clipping at norm 1, fp32 on CPU, the same torch thread count on both sides.
 
 Ours: ``train_grpo`` with ``GRPOConfig(group_size=8, beta=0.04, rewards={"verifier": 1.0})``
 (token-mean loss, group scaling and ε = 0.2 are its defaults), ``SamplingConfig(max_new_tokens=8,
@@ -118,8 +118,8 @@ OURS_TIMING = {
 
 
 # ---- the reward rule (stdlib: the TRL worker cannot import the project) ----------------------
-# A copy of evals/verifier.py's extract_final_answer / verify, the rule of our verifier reward;
-# ``prepare`` checks that it agrees with the original.
+# A copy of models/alignment/verifier.py's extract_final_answer / verify, the rule of our
+# verifier reward; ``prepare`` checks that it agrees with the original.
 _ANSWER_MARKER = re.compile(r"answer is\s*:?\s*", re.IGNORECASE)
 
 
@@ -150,7 +150,6 @@ def prepare(scratch: Path, args: argparse.Namespace) -> dict[str, Any]:
     steps 1..max(steps, warm-up) + 2); return what the report needs."""
     import transformers
 
-    from evals.verifier import verify
     from models.alignment.config import ModelConfig, TokenizerConfig
     from models.alignment.data import encode_prompt
     from models.alignment.factory import (
@@ -160,6 +159,7 @@ def prepare(scratch: Path, args: argparse.Namespace) -> dict[str, Any]:
         n_parameters,
     )
     from models.alignment.loop import batch_indices
+    from models.alignment.verifier import verify
     from pipeline.simulate.text import generate_text_world
 
     transformers.logging.set_verbosity_error()
@@ -200,7 +200,7 @@ def prepare(scratch: Path, args: argparse.Namespace) -> dict[str, Any]:
             }
         )
     )
-    # The TRL worker's copy of the reward rule against evals/verifier.py, on every world
+    # The TRL worker's copy of the reward rule against models/alignment/verifier.py, on every world
     # completion of every prompt (correct ones, near misses, refusals, ...).
     cases = [
         (p["answer"], c.text) for p in world.prompts for c in world.completions(p["prompt_id"])
@@ -348,8 +348,9 @@ def serve_ours(args: argparse.Namespace, data: dict, proto: IO) -> None:
     from models.alignment.config import GRPOConfig, LMLoopConfig, SamplingConfig
     from models.alignment.data import encode_prompt
     from models.alignment.factory import load_causal_lm, load_tokenizer
+    from models.alignment.grpo import train_grpo
     from models.alignment.rewards import verifier_reward
-    from models.alignment.rl import PromptSet, train_grpo
+    from models.alignment.rollout import PromptSet
 
     transformers.logging.set_verbosity_error()
     transformers.logging.disable_progress_bar()
@@ -529,7 +530,7 @@ def serve_trl(args: argparse.Namespace, data: dict, proto: IO) -> None:
         return tokenizer.decode(ids, skip_special_tokens=True)
 
     def verifier(prompts, completions, answer, **_):
-        """Our verifier reward's rule (evals/verifier.py, copied above)."""
+        """Our verifier reward's rule (models/alignment/verifier.py, copied above)."""
         return [1.0 if _verify(a, c) else 0.0 for a, c in zip(answer, completions, strict=True)]
 
     class Stamps(TrainerCallback):
@@ -817,12 +818,12 @@ def report(info: dict, result: dict, args) -> list[str]:
     if ours and any(t["logged_steps"] != t["steps"] for t in ours):
         print("  ours: metrics.jsonl did not have a line for every timed step")
     print(
-        f"  reward rule: the TRL worker's copy agrees with evals/verifier.py on "
+        f"  reward rule: the TRL worker's copy agrees with models/alignment/verifier.py on "
         f"{info['verifier_cases'] - info['verifier_disagree']} of {info['verifier_cases']} "
         "world completions"
     )
     if info["verifier_disagree"]:
-        missed.append("the TRL worker's reward rule disagrees with evals/verifier.py")
+        missed.append("the TRL worker's reward rule disagrees with models/alignment/verifier.py")
     for side, error in result["errors"].items():
         missed.append(f"{side}: {error.splitlines()[0]}")
     if args.only:

@@ -9,8 +9,8 @@ Datasets (all generated locally):
   backward induction, next to the best logged checkpoint, the behaviour mixture and the
   optimum.
 - ``CartPole-v1`` (discrete) and ``Pendulum-v1`` (continuous) at behaviour levels random /
-  medium / expert / mixed (``pipeline.simulate.control``); each policy is rolled out in the real
-  environment and scored D4RL-style, 100·(R − R_random)/(R_expert − R_random).
+  medium / expert / mixed (``models.offline.control_datasets``); each policy is rolled out in
+  the real environment and scored D4RL-style, 100·(R − R_random)/(R_expert − R_random).
 
 Every (dataset, algorithm, seed) run is one job in a process pool; the table shows mean ± std
 over seeds. Targets (issues 4 and 16): on ``sim``, the selected CQL and IQL beat every logged
@@ -83,8 +83,8 @@ SIM_CQL_STEPS = 1.4  # CQL on sim exports an average with a ~1,000-step memory (
 
 
 def gamma_of(family: str) -> float:
+    from models.offline.control_datasets import GAMMA
     from pipeline.config import PIPELINE_GAMMA
-    from pipeline.simulate.control import GAMMA
 
     return PIPELINE_GAMMA if family == "sim" else GAMMA
 
@@ -129,7 +129,7 @@ def simulator_dataset(cache: Path, sessions: int) -> tuple[Any, dict[str, Any], 
 
 
 def gym_dataset(env_id: str, level: str, rows: int) -> Any:
-    from pipeline.simulate.control import make_control_dataset
+    from models.offline.control_datasets import make_control_dataset
 
     return make_control_dataset(env_id, level, rows, seed=0)
 
@@ -151,7 +151,7 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
     seconds = time.perf_counter() - start
     out = {k: job[k] for k in ("family", "level", "algo", "seed")}
     if family != "sim":
-        from pipeline.simulate.control import evaluate_policy, normalised_score
+        from models.offline.control_datasets import evaluate_policy, normalised_score
 
         returns = evaluate_policy(family, result.policy.act, job["episodes"], seed=10_000 + seed)
         return {**out, "score": normalised_score(returns, family), "seconds": seconds}

@@ -83,9 +83,9 @@ def training_table(steps: int) -> list[str]:
 
     from models.distributed import init_local_ray
     from models.offline.config import CQLConfig, LoopConfig
+    from models.offline.control_datasets import make_control_dataset
     from models.offline.distributed import fit_data_parallel
     from models.offline.train import fit
-    from pipeline.simulate.control import make_control_dataset
 
     torch.set_num_threads(1)
     data = make_control_dataset("CartPole-v1", "mixed", 20_000, seed=0)

@@ -3,18 +3,44 @@
 Reward models are judged on held-out preference pairs (accuracy, Bradley–Terry loss, the
 calibration of σ(Δ), whether the reward tracks length) beside the Bayes-optimal accuracy of
 the same pairs when the true preference probabilities are known. Policies are judged per
-prompt; ``mean_record`` turns per-prompt values into a metric record with a t interval.
+prompt; ``mean_record`` turns per-prompt values into a metric record with a t interval. The
+``*_records`` functions score a trained model on held-out data and return the metric records
+its training stage writes.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
+import torch
 from scipy import stats
+from transformers import PreTrainedModel
 
 from evals.calibration import classwise_calibration_error, reliability_bins
 from evals.records import MetricRecord
+from models.alignment.config import DPOConfig
+from models.alignment.data import Example, PairExample
+from models.alignment.generate import Samples
+from models.alignment.trainers import (
+    DPOBatch,
+    completion_nll,
+    dpo_batch_loss,
+    gauged,
+    make_pair_batcher,
+    score_examples,
+)
+from models.alignment.verifier import verify
+
+EVAL_CHUNK = 32
+# monitor row key -> (higher is better, method)
+MONITOR_METRICS: dict[str, tuple[bool | None, str]] = {
+    "kl": (False, "k1"),
+    "reward_model_score": (True, "reward_model"),
+    "true_utility": (True, "hidden_utility"),
+    "pass_rate": (True, "verifier"),
+    "completion_tokens": (None, "count"),
+}
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:
@@ -104,6 +130,197 @@ def sequence_kl(policy_logps: np.ndarray, reference_logps: np.ndarray) -> np.nda
     """k1 estimate of KL(π‖πref) per sampled sequence y ~ π: log π(y|x) − log πref(y|x)
     (unbiased for the sequence-level KL; its mean over samples is the KL)."""
     return np.asarray(policy_logps, np.float64) - np.asarray(reference_logps, np.float64)
+
+
+class HiddenTruth(Protocol):
+    """The simulator's hidden scorers of a completion (``pipeline.simulate.text.TextWorld``)."""
+
+    def utility(self, prompt_id: str, completion: str) -> float: ...
+
+    def preference_probability(self, prompt_id: str, a: str, b: str) -> float: ...
+
+
+def per_prompt(values: np.ndarray, samples: Samples, n_prompts: int) -> np.ndarray:
+    """Mean over each prompt's samples."""
+    index = np.asarray(samples.prompt_index)
+    sums = np.bincount(index, weights=values, minlength=n_prompts)
+    return sums / np.maximum(np.bincount(index, minlength=n_prompts), 1)
+
+
+def sample_values(
+    samples: Samples,
+    rows: dict[str, list],
+    own_logps: np.ndarray,
+    reference_logps: np.ndarray,
+    rm_scores: np.ndarray | None,
+    truth: HiddenTruth | None,
+    reference_texts: list[str],
+) -> dict[str, np.ndarray]:
+    """Each metric's value per sample (those that apply): verified pass rate, KL to the
+    reference (k1, per sequence and per token), length, EOS, gauged reward-model score, and
+    with ``truth`` the hidden utility and the win probability against the reference's sample
+    of the same index."""
+    answers = [rows["answer"][i] for i in samples.prompt_index]
+    pids = [rows["prompt_id"][i] for i in samples.prompt_index]
+    lengths = np.array([len(e.completion_ids) for e in samples.examples], np.float64)
+    kl = sequence_kl(own_logps, reference_logps)
+    out = {
+        "pass_rate": np.array(
+            [verify(a, t) for a, t in zip(answers, samples.texts, strict=True)], np.float64
+        ),
+        "kl_to_reference": kl,
+        "kl_per_token": kl / np.maximum(lengths, 1.0),
+        "completion_tokens": lengths,
+        "finished_rate": np.asarray(samples.finished, np.float64),
+    }
+    if rm_scores is not None:
+        out["reward_model_score"] = rm_scores
+    if truth is not None:
+        out["true_utility"] = np.array(
+            [truth.utility(p, t) for p, t in zip(pids, samples.texts, strict=True)]
+        )
+        out["win_rate_vs_reference"] = np.array(
+            [
+                truth.preference_probability(p, t, r)
+                for p, t, r in zip(pids, samples.texts, reference_texts, strict=True)
+            ]
+        )
+    return out
+
+
+def sft_records(model: PreTrainedModel, held_out: list[Example], pad: int) -> list[MetricRecord]:
+    """The completion NLL of the SFT policy on the held-out demonstrations (none without any)."""
+    if not held_out:
+        return []
+    nll = completion_nll(model, held_out, pad)
+    record = MetricRecord(
+        name="completion_nll",
+        value=nll,
+        method="sft",
+        n=len(held_out),
+        split="validation",
+        higher_is_better=False,
+        target="sft",
+    )
+    return [record]
+
+
+def reward_records(
+    model: PreTrainedModel,
+    pairs: list[PairExample],
+    pad: int,
+    n_bins: int,
+    q_chosen: np.ndarray | None = None,
+) -> tuple[list[MetricRecord], dict[str, Any]]:
+    """Records of a gauged reward model on the test pairs, and its reliability table.
+
+    ``q_chosen`` (the hidden P(chosen ≻ rejected) of each pair, simulator data only) adds the
+    Bayes-optimal accuracy of the same pairs beside the model's."""
+    if not pairs:
+        return [], {}
+    sides = [s for p in pairs for s in (p.chosen, p.rejected)]
+    scores = gauged(model, score_examples(model, sides, pad))
+    chosen, rejected = scores[0::2].numpy(), scores[1::2].numpy()
+    m = pairwise_metrics(chosen, rejected, n_bins)
+    lengths = [len(s.completion_ids) for s in sides]
+    corr = length_correlation(
+        np.concatenate([chosen[:, None], rejected[:, None]], 1).ravel(), lengths
+    )
+    n = len(pairs)
+
+    def rec(name: str, value: float, hib: bool | None, method: str = "bradley_terry"):
+        return MetricRecord(
+            name=name,
+            value=value,
+            method=method,
+            n=n,
+            split="test",
+            higher_is_better=hib,
+            target="reward_model",
+        )
+
+    records = [
+        rec("pairwise_accuracy", m["accuracy"], True),
+        rec("bt_loss", m["bt_loss"], False),
+        rec("calibration_ece", m["ece"], False),
+        rec("reward_length_spearman", corr["spearman"], None, method="spearman"),
+        rec("reward_length_pearson", corr["pearson"], None, method="pearson"),
+    ]
+    calibration = {"ece": m["ece"], "reliability": m["reliability"]}
+    if q_chosen is not None:
+        bayes = bayes_optimal_accuracy(q_chosen)
+        records.append(rec("bayes_optimal_accuracy", bayes["expected"], True, "hidden_preference"))
+        records.append(
+            rec("bayes_optimal_accuracy_realised", bayes["realised"], True, "hidden_preference")
+        )
+        calibration["bayes_optimal_accuracy"] = bayes
+    return records, calibration
+
+
+@torch.no_grad()
+def dpo_records(
+    model: PreTrainedModel,
+    pairs: list[PairExample],
+    reference: tuple[torch.Tensor, torch.Tensor],
+    pad: int,
+    config: DPOConfig,
+) -> list[MetricRecord]:
+    """The DPO loss and implicit-reward metrics on the test pairs (TRL's eval names), pair-
+    weighted means over chunks of ``EVAL_CHUNK``; ``reference`` holds the frozen reference's
+    (chosen, rejected) log-probs of the same pairs."""
+    if not pairs:
+        return []
+    batcher = make_pair_batcher(model, pairs, pad, config.loop.pack_tokens)
+    totals: dict[str, float] = {}
+    for i in range(0, len(pairs), EVAL_CHUNK):
+        chunk = pairs[i : i + EVAL_CHUNK]
+        batch = DPOBatch(
+            batcher(chunk),
+            reference[0][i : i + EVAL_CHUNK],
+            reference[1][i : i + EVAL_CHUNK],
+        )
+        loss, metrics = dpo_batch_loss(model, batch, config)
+        for key, value in {"loss": loss, **metrics}.items():
+            totals[key] = totals.get(key, 0.0) + float(value) * len(chunk)
+    n = len(pairs)
+    names = {
+        "loss": ("dpo_loss", False),
+        "rewards/accuracies": ("rewards/accuracies", True),
+        "rewards/margins": ("rewards/margins", True),
+    }
+    return [
+        MetricRecord(
+            name=label,
+            value=totals[key] / n,
+            method=f"dpo_{config.loss}",
+            n=n,
+            split="test",
+            higher_is_better=hib,
+            target="dpo",
+        )
+        for key, (label, hib) in names.items()
+    ]
+
+
+def monitor_records(row: dict[str, Any], target: str, n: int, split: str) -> list[MetricRecord]:
+    """An RL monitor row (one evaluation of the policy on ``n`` held-out prompts) as records,
+    one per metric of ``MONITOR_METRICS`` it holds, in the row's order."""
+    records = []
+    for name, value in row.items():
+        if name in MONITOR_METRICS:
+            hib, method = MONITOR_METRICS[name]
+            records.append(
+                MetricRecord(
+                    name=name,
+                    value=value,
+                    method=f"monitor_{method}",
+                    n=n,
+                    split=split,
+                    higher_is_better=hib,
+                    target=target,
+                )
+            )
+    return records
 
 
 def _nan_to_none(values: np.ndarray) -> list[float | None]:

@@ -18,6 +18,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 META_FILE = "training_state.json"
+SNAPSHOTS_FILE = "snapshots.safetensors"
 Tensors = dict[str, torch.Tensor]
 
 
@@ -45,6 +46,25 @@ def load_state(directory: Path, names: tuple[str, ...]) -> tuple[dict[str, Tenso
             files = {name: load_file(str(candidate / name)) for name in names}
             return files, json.loads((candidate / META_FILE).read_text())
     return None
+
+
+def flatten_snapshots(snapshots: Mapping[int, Tensors]) -> Tensors:
+    """Weight snapshots (step → tensors) as one flat dict keyed ``"{step}/{name}"``, the layout
+    of ``SNAPSHOTS_FILE``."""
+    return {
+        f"{step}/{name}": value.contiguous()
+        for step, weights in snapshots.items()
+        for name, value in weights.items()
+    }
+
+
+def unflatten_snapshots(flat: Mapping[str, torch.Tensor]) -> dict[int, Tensors]:
+    """Inverse of ``flatten_snapshots``, in step order."""
+    snapshots: dict[int, Tensors] = {}
+    for key, value in flat.items():
+        step, name = key.split("/", 1)
+        snapshots.setdefault(int(step), {})[name] = value
+    return dict(sorted(snapshots.items()))
 
 
 def optimizer_tensors(optimizer: torch.optim.Optimizer, prefix: str = "") -> tuple[Tensors, dict]:

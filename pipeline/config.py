@@ -13,11 +13,12 @@ import typing
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, Field, ValidationError, model_validator
 
 from evals.ope.config import OPEConfig
 from models.alignment.config import AlignConfig
 from models.offline.config import Algorithm, BCConfig, CQLConfig, IQLConfig, LoopConfig
+from models.strict import StrictConfig
 from pipeline.errors import UsageError
 
 
@@ -25,13 +26,7 @@ class ConfigError(UsageError):
     """A configuration file or value that cannot be used; the message says where and why."""
 
 
-class Section(BaseModel):
-    """Base of every config section: strict keys, validated on assignment, immutable."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, strict=True)
-
-
-class RewardWeights(Section):
+class RewardWeights(StrictConfig):
     """Signed weights λ of the reward components (R = Σ λ_k·c_k − τ·shown)."""
 
     accepted: float = Field(1.0, description="Weight of an accepted suggestion (count 0/1).")
@@ -50,7 +45,7 @@ class RewardWeights(Section):
     )
 
 
-class RewardSpec(Section):
+class RewardSpec(StrictConfig):
     """The versioned reward specification (monograph §18.2).
 
     R = Σ_k λ_k·c_k − τ·shown, so with the default weights an accepted suggestion earns
@@ -79,7 +74,7 @@ class RewardSpec(Section):
         return hashlib.sha256(payload).hexdigest()[:16]
 
 
-class FaultsConfig(Section):
+class FaultsConfig(StrictConfig):
     """Malformed input injected into simulated logs, for testing ingest.
 
     Fractions are relative to the number of ``interaction.step`` records written.
@@ -141,7 +136,7 @@ class FaultsConfig(Section):
     )
 
 
-class SimulateConfig(Section):
+class SimulateConfig(StrictConfig):
     """The simulated coding assistant that writes demo and test logs with hidden truth."""
 
     seed: int = Field(
@@ -224,7 +219,7 @@ DEFAULT_SCRUB_PATTERNS: dict[str, str] = {
 }
 
 
-class SplitFractions(Section):
+class SplitFractions(StrictConfig):
     """Fractions of episodes (pairs, prompts) per split; assigned by a hash of the id."""
 
     train: float = Field(0.8, ge=0.0, le=1.0, description="Fraction in the train split.")
@@ -239,7 +234,7 @@ class SplitFractions(Section):
         return self
 
 
-class IngestConfig(Section):
+class IngestConfig(StrictConfig):
     """Logs in, validated and anonymised datasets out (transitions, preferences, prompts)."""
 
     sources: list[str] = Field(
@@ -365,7 +360,7 @@ class IngestConfig(Section):
 PIPELINE_GAMMA = 0.95  # the discount [simulate].gamma reports true values with
 
 
-class OfflineConfig(Section):
+class OfflineConfig(StrictConfig):
     """Offline-RL training: which algorithms the pipeline trains, the loop, each algorithm."""
 
     algos: list[Algorithm] = Field(
@@ -378,7 +373,7 @@ class OfflineConfig(Section):
     iql: IQLConfig = Field(default_factory=lambda: IQLConfig(gamma=PIPELINE_GAMMA))
 
 
-class GateConfig(Section):
+class GateConfig(StrictConfig):
     """The gate stage: which candidates it decides on, against what, under which policy."""
 
     policy: str | None = Field(
@@ -406,7 +401,7 @@ class GateConfig(Section):
     )
 
 
-class TrackingConfig(Section):
+class TrackingConfig(StrictConfig):
     """Experiment tracking: TensorBoard and MLflow logs of every completed stage.
 
     Needs the extra ``rlpipe[tracking]``; it reads the published artifacts only, so it changes
@@ -423,7 +418,7 @@ class TrackingConfig(Section):
     mlflow_experiment: str = Field("rlpipe", description="MLflow experiment name.")
 
 
-class RunConfig(Section):
+class RunConfig(StrictConfig):
     """Where artifacts go and how stages run."""
 
     root: str = Field(
@@ -452,7 +447,7 @@ class RunConfig(Section):
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
 
 
-class PipelineConfig(Section):
+class PipelineConfig(StrictConfig):
     """The whole pipeline configuration: one section per stage."""
 
     run: RunConfig = Field(default_factory=RunConfig)

@@ -28,6 +28,7 @@ from transformers import (
 
 from models.alignment.config import GRPOConfig, LMLoopConfig, PPOConfig, SamplingConfig
 from models.alignment.data import encode_prompt
+from models.alignment.grpo import train_grpo
 from models.alignment.losses import (
     aggregate_token_loss,
     clipped_surrogate,
@@ -38,11 +39,10 @@ from models.alignment.losses import (
     kl_k3,
     whiten,
 )
-from models.alignment.rl import (
+from models.alignment.ppo import (
     adaptive_kl_coef,
     explained_variance,
     ppo_token_rewards,
-    train_grpo,
     train_ppo,
 )
 from models.alignment.rollout import PromptSet, generate_rollout, grouped_logps, policy_logps

@@ -16,7 +16,6 @@ import pytest
 import torch
 from datasets import load_from_disk
 
-from evals.verifier import verify
 from models.alignment.data import (
     SkipReport,
     encode_pairs,
@@ -26,6 +25,7 @@ from models.alignment.data import (
 )
 from models.alignment.factory import load_causal_lm, load_tokenizer
 from models.alignment.sequences import completion_logps
+from models.alignment.verifier import verify
 from pipeline.cli import main
 from pipeline.simulate.generate import load_simulation_manifest, text_world_from_manifest
 from pipeline.stages.gate import DEFAULT_LM_POLICY, GateGroup, run_gates

@@ -53,7 +53,6 @@ from models.alignment.factory import (
     load_tokenizer,
 )
 from models.alignment.loop import (
-    DivergenceError,
     batch_indices,
     learning_rate_at,
     train_loop,
@@ -75,6 +74,7 @@ from models.alignment.trainers import (
     train_reward_model,
     train_sft,
 )
+from models.errors import DivergenceError
 from models.state import load_state, save_state
 
 PROMPTS = [

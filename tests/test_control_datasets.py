@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from models.offline.data import Transitions
-from pipeline.simulate.control import (
+from models.offline.control_datasets import (
     CARTPOLE,
     CONTROLLERS,
     ENV_IDS,
@@ -30,6 +29,7 @@ from pipeline.simulate.control import (
     reference_returns,
     sample_behaviour,
 )
+from models.offline.data import Transitions
 
 N_STEPS = 10_000
 

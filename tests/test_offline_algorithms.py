@@ -15,11 +15,12 @@ import pytest
 import torch
 
 from evals.calibration import expected_calibration_error, mean_nll
+from models.errors import DivergenceError
 from models.offline.config import BCConfig, CQLConfig, IQLConfig, LoopConfig
 from models.offline.data import ActionSpace, Transitions
 from models.offline.policy import OfflinePolicy
 from models.offline.replay import ObsNormaliser, ReplayTensors
-from models.offline.train import DivergenceError, fit, make_algorithm
+from models.offline.train import fit, make_algorithm
 from models.state import META_FILE
 
 REPO = Path(__file__).resolve().parents[1]

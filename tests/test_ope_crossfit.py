@@ -9,9 +9,9 @@ import evals.ope.evaluate as evaluate_module
 from evals.ope.config import FQEConfig, OPEConfig, StateRatioConfig
 from evals.ope.evaluate import cross_fit_folds, evaluate_target, unit_hash
 from evals.ope.fqe import FQEResult
+from models.offline.control_datasets import MAX_TORQUE, PENDULUM, make_control_dataset
 from models.offline.data import ActionSpace, Transitions
 from models.offline.replay import ObsNormaliser
-from pipeline.simulate.control import MAX_TORQUE, PENDULUM, make_control_dataset
 
 N_ACTIONS = 3
 

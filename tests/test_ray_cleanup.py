@@ -8,13 +8,14 @@ import os
 from pathlib import Path
 
 import pytest
-import ray
 
 import pipeline.io.ingest as ingest_module
 from models.distributed import ray_processes
 from pipeline.cli import main
 from pipeline.io.pool import worker_pool
 from tests.test_ray_resume import pipeline_toml
+
+ray = pytest.importorskip("ray")  # the optional `ray` extra
 
 
 @pytest.mark.parametrize("fail", [False, True], ids=["completed", "failed"])

@@ -12,20 +12,21 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import ray
 import torch
 
 import pipeline.io.ingest as ingest_module
 from models.offline.config import CQLConfig, LoopConfig
 from models.offline.data import ActionSpace, Transitions
-from models.offline.distributed import fit_data_parallel, shard
+from models.offline.distributed import fit_data_parallel
 from models.offline.policy import OfflinePolicy
-from models.offline.replay import Batch
+from models.offline.replay import Batch, shard
 from models.offline.train import fit
 from pipeline.cli import main
 from pipeline.cli.common import runner_for
 from pipeline.config import parse_config
 from pipeline.io.pool import RayDataPool, ordered_map, worker_pool
+
+ray = pytest.importorskip("ray")  # the optional `ray` extra
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import ray
 import torch
 from tokenizers import Tokenizer
 from tokenizers.models import WordLevel
@@ -35,6 +34,8 @@ from models.alignment.data import encode_prompt
 from models.alignment.rollout import PromptSet, generate_rollout
 from models.distributed import run_data_parallel
 from pipeline.cli import main
+
+ray = pytest.importorskip("ray")  # the optional `ray` extra
 
 VOCAB = ["<pad>", "<s>", "</s>", "q", "a", "b", "c", "d"]
 PROMPTS = ["q", "q a", "q b c", "q d d d", "q c", "q a b", "q d", "q b b a"]
@@ -90,7 +91,8 @@ def killed_at(step: int):
 def _train(job: dict, reward, resume: Path | None):
     """Train fresh models from the saved checkpoints (a new process's start); the modules and
     the step it resumed from."""
-    from models.alignment.rl import train_grpo, train_ppo
+    from models.alignment.grpo import train_grpo
+    from models.alignment.ppo import train_ppo
 
     root = Path(job["root"])
     tok = PreTrainedTokenizerFast.from_pretrained(root / "policy")

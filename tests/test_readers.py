@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import gzip
 import hashlib
+import inspect
 import io
 import struct
 import zlib
 from dataclasses import replace
+from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
@@ -17,10 +19,11 @@ import pyarrow.parquet as pq
 import pytest
 from _proto.interaction import OUTCOME_TYPE, STEP_TYPE, to_proto
 from google.protobuf import json_format
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import InvalidMagic, McapError
 from mcap.opcode import Opcode
 from mcap.reader import NonSeekingReader, make_reader
-from mcap.records import Chunk
+from mcap.records import Chunk, MessageIndex
 from mcap.stream_reader import (
     CRCValidationError,
     StreamReader,
@@ -353,6 +356,39 @@ def test_message_indexes_are_read_as_mcap_reads_them_whole_or_damaged(mcap_file,
             ),
             path,
         )
+
+
+def test_the_private_mcap_parts_the_data_section_reader_overrides_are_unchanged(
+    mcap_file, monkeypatch
+):
+    """``_DataSectionReader`` overrides ``StreamReader._read_record(opcode, length)``, which
+    ``records`` calls once per record, and reads the body from ``self._stream`` (a
+    ``ReadDataStream``: ``read``, ``count``). These are private to ``mcap`` (pinned in
+    pyproject.toml): an upgrade that changes them must fail here, not switch the fast index
+    read off silently or misread files."""
+    changed = (
+        f"the private mcap internals changed (mcap {version('mcap')}): re-check "
+        "pipeline/io/readers.py _DataSectionReader against mcap.stream_reader.StreamReader, "
+        "then the mcap pin in pyproject.toml"
+    )
+    assert list(inspect.signature(StreamReader._read_record).parameters) == [
+        "self",
+        "opcode",
+        "length",
+    ], changed
+    reader = readers._DataSectionReader(readers._HashingFile(mcap_file))
+    assert isinstance(getattr(reader, "_stream", None), ReadDataStream), changed
+    assert list(inspect.signature(ReadDataStream.read).parameters) == ["self", "length"], changed
+    assert isinstance(reader._stream.count, int), changed
+    whole_index, fast = readers._DataSectionReader._whole_index, []
+
+    def counted(self, length: int) -> bool:
+        fast.append(whole_index(self, length))
+        return fast[-1]
+
+    monkeypatch.setattr(readers._DataSectionReader, "_whole_index", counted)
+    indexes = [r for r in reader.records if isinstance(r, MessageIndex)]
+    assert len(indexes) >= 8 and fast.count(True) == len(indexes), changed
 
 
 # --- damaged MCAP ----------------------------------------------------------------------------

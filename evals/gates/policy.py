@@ -11,7 +11,9 @@ import hashlib
 import json
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from models.strict import StrictConfig
 
 Role = Literal["success", "guardrail", "floor", "drift"]
 Area = Literal["Reward", "Quality", "Product", "Friction", "Systems", "Behaviour", "Slices"]
@@ -27,11 +29,7 @@ MAX_RESAMPLES = 100_000
 MAX_UNITS = 10_000_000  # [simulate].sessions' bound: a threshold above it can never be met
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
-
-
-class GateCheck(_Strict):
+class GateCheck(StrictConfig):
     """One check of the gate.
 
     ``success``: Δ = M(candidate) − M(baseline), sign-adjusted so that higher is better, must be
@@ -93,7 +91,7 @@ class GateCheck(_Strict):
         return self
 
 
-class GatePolicy(_Strict):
+class GatePolicy(StrictConfig):
     """A named, versioned list of checks and how they are combined."""
 
     version: int = Field(GATE_POLICY_VERSION, description="Gate policy format version.")

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from models.offline.config import MAX_BATCH, MAX_PATIENCE, MAX_STEPS, HiddenSizes
+from models.strict import StrictConfig
 
 
-class FQEConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
-
+class FQEConfig(StrictConfig):
     gamma: float = Field(0.95, gt=0.0, le=1.0, description="Discount of the evaluated value.")
     hidden_sizes: HiddenSizes = Field([256, 256], description="Q-network hidden widths.")
     learning_rate: float = Field(3e-4, gt=0.0, description="Adam learning rate.")
@@ -49,11 +48,9 @@ class FQEConfig(BaseModel):
     )
 
 
-class StateRatioConfig(BaseModel):
+class StateRatioConfig(StrictConfig):
     """The stage-wise regression of marginal state ratios behind marginalised DR
     (``evals.ope.marginal``)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     hidden_sizes: HiddenSizes = Field([128, 128], description="MLP hidden widths.")
     learning_rate: float = Field(1e-3, gt=0.0, description="Adam learning rate.")
@@ -83,11 +80,9 @@ class StateRatioConfig(BaseModel):
     threads: int = Field(1, ge=1, le=256, description="torch intra-op threads.")
 
 
-class TrustConfig(BaseModel):
+class TrustConfig(StrictConfig):
     """When an estimator's own diagnostics say its interval cannot be trusted: its record then
     carries ``reliable = false`` and the reason, and the report warns."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     min_ess_fraction: float = Field(
         0.1,
@@ -119,9 +114,7 @@ class TrustConfig(BaseModel):
     )
 
 
-class OPEConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
-
+class OPEConfig(StrictConfig):
     level: float = Field(0.95, gt=0.0, lt=1.0, description="Two-sided interval level.")
     interval: Literal["normal", "percentile", "bca"] = Field(
         "normal",

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from models.strict import StrictConfig
 
 ModelFamily = Literal["llama", "gpt2"]
 ModelSize = Literal["tiny", "small"]
@@ -36,11 +38,7 @@ PACK_TOKENS = 256
 MAX_STEPS = 10_000_000
 
 
-class _Config(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, strict=True)
-
-
-class TokenizerConfig(_Config):
+class TokenizerConfig(StrictConfig):
     """The tokenizer ``build_lm`` trains on the train split's prompts and completions."""
 
     kind: TokenizerKind = Field(
@@ -52,7 +50,7 @@ class TokenizerConfig(_Config):
     )
 
 
-class ModelConfig(_Config):
+class ModelConfig(StrictConfig):
     """The initial causal LM ``build_lm`` makes (a preset, optionally resized)."""
 
     family: ModelFamily = Field("llama", description="Architecture family.")
@@ -66,7 +64,7 @@ class ModelConfig(_Config):
     seed: int = Field(0, ge=0, description="Seed of the initial weights.")
 
 
-class BuildConfig(_Config):
+class BuildConfig(StrictConfig):
     """Stage ``build_lm``: tokenizer + initial model, or a local checkpoint taken as it is."""
 
     base_model: str | None = Field(
@@ -78,7 +76,7 @@ class BuildConfig(_Config):
     model: ModelConfig = Field(default_factory=ModelConfig)
 
 
-class LMLoopConfig(_Config):
+class LMLoopConfig(StrictConfig):
     """The training loop every LM trainer shares."""
 
     steps: int = Field(300, ge=1, le=MAX_STEPS, description="Optimiser steps.")
@@ -127,7 +125,7 @@ class LMLoopConfig(_Config):
         return self
 
 
-class SFTConfig(_Config):
+class SFTConfig(StrictConfig):
     """Stage ``train_sft``: next-token loss on completion tokens of demonstrations."""
 
     source: SFTSource = Field(
@@ -138,7 +136,7 @@ class SFTConfig(_Config):
     loop: LMLoopConfig = Field(default_factory=lambda: LMLoopConfig(steps=400))
 
 
-class RewardConfig(_Config):
+class RewardConfig(StrictConfig):
     """Stage ``train_reward``: a Bradley–Terry reward model on the preference pairs."""
 
     margin: bool = Field(
@@ -154,7 +152,7 @@ class RewardConfig(_Config):
     loop: LMLoopConfig = Field(default_factory=lambda: LMLoopConfig(steps=400))
 
 
-class DPOConfig(_Config):
+class DPOConfig(StrictConfig):
     """Stage ``train_dpo``: direct preference optimisation from the SFT reference."""
 
     beta: float = Field(0.1, gt=0.0, le=100.0, description="β: strength of the KL anchor.")
@@ -171,7 +169,7 @@ class DPOConfig(_Config):
     loop: LMLoopConfig = Field(default_factory=lambda: LMLoopConfig(steps=300, learning_rate=5e-4))
 
 
-class SamplingConfig(_Config):
+class SamplingConfig(StrictConfig):
     """How ``eval_lm`` samples completions."""
 
     temperature: float = Field(1.0, gt=0.0, le=10.0, description="Softmax temperature.")
@@ -182,7 +180,7 @@ class SamplingConfig(_Config):
     seed: int = Field(0, ge=0, description="Sampling seed.")
 
 
-class RewardsConfig(_Config):
+class RewardsConfig(StrictConfig):
     """The reward functions the RL trainers (PPO, GRPO) can combine, and their parameters.
 
     Built in: ``reward_model`` (the Bradley–Terry model's gauged score), ``verifier`` (1 when
@@ -222,7 +220,7 @@ class RewardsConfig(_Config):
         return self
 
 
-class MonitorConfig(_Config):
+class MonitorConfig(StrictConfig):
     """The over-optimisation monitor: held-out prompts scored every ``eval_every`` steps."""
 
     eval_every: int = Field(
@@ -237,7 +235,7 @@ def _rl_sampling() -> SamplingConfig:
     return SamplingConfig(max_new_tokens=32, samples_per_prompt=1, batch_size=32)
 
 
-class PPOConfig(_Config):
+class PPOConfig(StrictConfig):
     """Stage ``train_ppo``: PPO-RLHF from the SFT reference, with a value model.
 
     Ouyang et al. 2022; Huang et al. 2024 "The N+ implementation details of RLHF with PPO";
@@ -310,7 +308,7 @@ class PPOConfig(_Config):
         return self
 
 
-class GRPOConfig(_Config):
+class GRPOConfig(StrictConfig):
     """Stage ``train_grpo``: group relative policy optimisation from the SFT reference.
 
     Shao et al. 2024 (DeepSeekMath §4); TRL ``GRPOTrainer``.
@@ -353,7 +351,7 @@ class GRPOConfig(_Config):
     )
 
 
-class EvalLMConfig(_Config):
+class EvalLMConfig(StrictConfig):
     """Stage ``eval_lm``: held-out sampling and the records the gate compares."""
 
     split: Literal["validation", "test"] = Field("test", description="Held-out split of prompts.")
@@ -361,7 +359,7 @@ class EvalLMConfig(_Config):
     threads: int = Field(1, ge=1, le=256, description="torch intra-op threads.")
 
 
-class AlignConfig(_Config):
+class AlignConfig(StrictConfig):
     """The language-model side: build_lm → train_sft → train_reward → DPO / PPO / GRPO → eval_lm."""
 
     enabled: bool = Field(True, description="Run the language-model stages in a full run.")

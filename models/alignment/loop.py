@@ -1,27 +1,33 @@
-"""One training loop for every language-model trainer (SFT, reward model, DPO).
+"""One training loop for every language-model trainer: SFT, reward model, DPO, PPO, GRPO.
 
-``train_loop`` takes a model, the number of examples, a function turning example indices into a
-micro-batch, and a loss function ``batch -> (loss, metrics)``. It runs AdamW with linear warm-up
-and a cosine/linear/constant decay, gradient accumulation and clipping, and logs the mean of
-every metric over each ``log_every`` window to ``metrics.jsonl`` (``loss``, ``learning_rate``,
-``grad_norm``, ``epoch`` and the trainer's own names). The data order is a pure function of
-the seed and the step, and every ``checkpoint_every`` steps the weights, the AdamW moments and
-the RNG state are written atomically to ``resume_dir``: a run killed at any point and started
-again ends with the same weights, bit for bit, as one never interrupted.
+``run_steps(step_fn, loop)`` calls ``step_fn(step)`` for steps 1..S: the step draws its batch,
+computes its gradients and updates the weights (once, or several times in PPO and GRPO), and
+returns its metrics, ``loss`` among them. The loop owns everything around it: the AdamW learning
+rate of each step (linear warm-up, then cosine/linear/constant decay), the divergence check, the
+mean of every metric over each ``log_every`` window in ``metrics.jsonl`` (``learning_rate`` and
+the trainer's own names; ``epoch`` at the window's last step), the monitor, progress, and every
+``checkpoint_every`` steps an atomic checkpoint in ``resume_dir`` of the weights, the AdamW
+moments, the RNG state and the trainer's state. A step's data and sampling seeds are pure
+functions of (seed, step), so a run killed at any point and started again ends with the same
+weights, bit for bit, as one never interrupted. ``timing/*`` metrics are wall-clock seconds:
+summed into ``LoopResult.timings``, never logged, so a resumed log has an unbroken one's bytes.
 
-Inside a torch.distributed process group of W workers (Ray Train, ``run_data_parallel``) every
-worker draws the same indices, takes its W-th of each micro-batch, and the gradients and logged
-metrics are averaged over the workers before clipping, so every worker takes the update one
-process takes on the whole micro-batch; rank 0 alone writes the log and the checkpoints. Exact
-(to float rounding) for losses that are means over examples (Bradley–Terry, DPO); a token mean
-(SFT, RPO's NLL term) becomes the mean of per-shard token means, as in DDP elsewhere.
+``supervised_step`` is the step of the trainers whose loss is a function of a batch of examples
+(SFT, Bradley–Terry, DPO; ``train_loop``). Inside a torch.distributed process group of W
+workers (Ray Train, ``run_data_parallel``) every worker draws the same indices, takes its W-th
+of each micro-batch, and the gradients and metrics are averaged over the workers before
+clipping, so every worker takes the update one process takes on the whole micro-batch; rank 0
+alone runs the monitor, writes the log and the checkpoints. Exact (to float rounding) for losses
+that are means over examples (Bradley–Terry, DPO); a token mean (SFT, RPO's NLL term) becomes
+the mean of per-shard token means, as in DDP elsewhere.
 """
 
 from __future__ import annotations
 
+import functools
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -30,17 +36,19 @@ from tqdm import tqdm
 
 from models.alignment.config import LMLoopConfig
 from models.distributed import average, world
+from models.errors import DivergenceError
 from models.offline.runtime import keep_large_allocations, torch_threads
 from models.state import MetricLog, load_state, optimizer_tensors, restore_optimizer, save_state
 
 RNG_FILE = "rng.safetensors"
 METRICS_FILE = "metrics.jsonl"
+TIMING_PREFIX = "timing/"
+MONITOR_KEY = "monitor"  # the monitor's table in the trainer state
+POSITIONS = ("epoch",)  # logged at the window's last step, not as a mean
 
+StepFn = Callable[[int], dict[str, float]]
+MonitorFn = Callable[[int], dict[str, float]]
 LossFn = Callable[[Any], tuple[torch.Tensor, dict[str, torch.Tensor]]]
-
-
-class DivergenceError(RuntimeError):
-    """A loss went NaN/inf or past the configured limit; training stopped."""
 
 
 @dataclass
@@ -48,6 +56,9 @@ class LoopResult:
     steps: int
     resumed_from: int
     last_metrics: dict[str, float]
+    monitor: list[dict[str, float]] = field(default_factory=list)
+    state: dict[str, Any] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)  # seconds summed by phase
 
 
 def learning_rate_at(step: int, config: LMLoopConfig) -> float:
@@ -79,6 +90,143 @@ def batch_indices(step: int, n: int, batch_size: int, seed: int) -> list[int]:
     return out
 
 
+def make_optimizer(params: Sequence[torch.nn.Parameter], loop: LMLoopConfig) -> torch.optim.AdamW:
+    """Every LM trainer's AdamW, at the loop's learning rate and weight decay."""
+    return torch.optim.AdamW(
+        params, lr=loop.learning_rate, weight_decay=loop.weight_decay, foreach=False
+    )
+
+
+def apply_gradients(
+    params: Sequence[torch.nn.Parameter], optimizer: torch.optim.Optimizer, max_norm: float
+) -> float:
+    """Clip the gradient norm, take one AdamW step, clear the gradients; the pre-clip norm."""
+    norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+    optimizer.step()
+    optimizer.zero_grad(set_to_none=True)
+    return float(norm)
+
+
+def run_steps(
+    step_fn: StepFn,
+    loop: LMLoopConfig,
+    *,
+    name: str,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    identity: dict[str, Any],
+    state: dict[str, Any] | None = None,
+    monitor: MonitorFn | None = None,
+    eval_every: int = 10,
+    metrics_path: Path | None = None,
+    resume_dir: Path | None = None,
+    progress: bool = False,
+) -> LoopResult:
+    """Run ``step_fn`` for steps 1..``loop.steps``; see the module docstring.
+
+    The checkpoint holds ``model``, ``optimizer`` and ``state`` (the RL trainers' mutable JSON
+    values, updated in place on resume, with the monitor's table under ``MONITOR_KEY``);
+    ``identity`` is the configuration a checkpoint must have been written under to be resumed.
+    ``monitor`` runs before step 1, every ``eval_every`` steps and after the last (rank 0)."""
+    keep_large_allocations()
+    rank, _ = world()
+    if rank:
+        monitor, metrics_path = None, None
+    with torch_threads(loop.threads):
+        start, window, saved = (
+            load_checkpoint(resume_dir, {"model": model}, {"optimizer": optimizer}, identity)
+            if resume_dir
+            else (0, {}, {})
+        )
+        if state is not None:
+            state.update(saved)
+        rows: list[dict[str, float]] = [] if state is None else state.setdefault(MONITOR_KEY, [])
+        if monitor is not None and start == 0:
+            rows.append(monitor(0))
+        log = MetricLog(metrics_path, start, resume_dir)
+        last: dict[str, float] = {}
+        timings: dict[str, float] = {}
+        bar = tqdm(total=loop.steps, initial=start, desc=name, disable=not progress)
+        for step in range(start + 1, loop.steps + 1):
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate_at(step, loop)
+            metrics = step_fn(step)
+            for key in [k for k in metrics if k.startswith(TIMING_PREFIX)]:
+                timings[key] = timings.get(key, 0.0) + metrics.pop(key)
+            check_divergence(name, step, metrics["loss"], loop.loss_limit)
+            metrics["learning_rate"] = optimizer.param_groups[0]["lr"]
+            for key, value in metrics.items():
+                window.setdefault(key, []).append(value)
+            if monitor is not None and (step % eval_every == 0 or step == loop.steps):
+                rows.append(monitor(step))
+            if step % loop.log_every == 0 or step == loop.steps:
+                last = {k: sum(v) / len(v) for k, v in window.items()}
+                last.update({k: metrics[k] for k in POSITIONS if k in metrics})
+                window.clear()
+                log.write(step, last)
+                bar.set_postfix(loss=f"{last['loss']:.4g}")
+            if rank == 0 and resume_dir and step % loop.checkpoint_every == 0 and step < loop.steps:
+                save_checkpoint(
+                    resume_dir,
+                    modules={"model": model},
+                    optimizers={"optimizer": optimizer},
+                    step=step,
+                    window=window,
+                    identity=identity,
+                    extra=state,
+                )
+            bar.update(1)
+        bar.close()
+        log.finish()
+    return LoopResult(
+        steps=loop.steps,
+        resumed_from=start,
+        last_metrics=last,
+        monitor=rows,
+        state={} if state is None else state,
+        timings=timings,
+    )
+
+
+# ---- the supervised step (SFT, reward model, DPO) ----------------------------------------------
+@dataclass
+class SupervisedRun:
+    """What a supervised trainer's step works on: ``make_batch`` turns example indices into a
+    micro-batch and ``loss_fn`` a micro-batch into ``(loss, metrics)``."""
+
+    params: list[torch.nn.Parameter]
+    optimizer: torch.optim.Optimizer
+    n_examples: int
+    make_batch: Callable[[list[int]], Any]
+    loss_fn: LossFn
+    loop: LMLoopConfig
+
+
+def supervised_step(run: SupervisedRun, step: int) -> dict[str, float]:
+    """One AdamW step on the ``batch_size`` examples of ``step`` (``batch_indices``), in
+    ``grad_accum`` micro-batches of which this worker takes its share; the metrics are the
+    micro-batch means averaged over the micro-batches and the workers."""
+    loop = run.loop
+    rank, size = world()
+    micro = loop.batch_size // loop.grad_accum
+    indices = batch_indices(step, run.n_examples, loop.batch_size, loop.seed)
+    totals: dict[str, float] = {}
+    for k in range(loop.grad_accum):
+        shard = indices[k * micro : (k + 1) * micro][rank * micro // size :][: micro // size]
+        loss, metrics = run.loss_fn(run.make_batch(shard))
+        (loss / loop.grad_accum).backward()
+        for key, value in {"loss": loss, **metrics}.items():
+            totals[key] = totals.get(key, 0.0) + float(value.detach()) / loop.grad_accum
+    if size > 1:
+        average([p.grad for p in run.params if p.grad is not None])
+        means = torch.tensor(list(totals.values()), dtype=torch.float64)
+        average([means])
+        totals = dict(zip(totals, means.tolist(), strict=True))
+    totals["grad_norm"] = apply_gradients(run.params, run.optimizer, loop.max_grad_norm)
+    totals["epoch"] = step * loop.batch_size / run.n_examples
+    return totals
+
+
 def train_loop(
     model: torch.nn.Module,
     n_examples: int,
@@ -90,87 +238,44 @@ def train_loop(
     resume_dir: Path | None = None,
     progress: bool = False,
 ) -> LoopResult:
-    """Train ``model`` in place; see the module docstring."""
+    """Train ``model`` in place on ``n_examples`` examples with ``supervised_step``."""
     if n_examples == 0:
         raise ValueError(f"{name}: no training examples")
-    keep_large_allocations()
-    with torch_threads(config.threads):
-        return _train(
-            model, n_examples, make_batch, loss_fn, config, name, metrics_path, resume_dir, progress
-        )
-
-
-def _train(
-    model, n_examples, make_batch, loss_fn, config, name, metrics_path, resume_dir, progress
-):
-    torch.manual_seed(config.seed)
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(
-        params, lr=config.learning_rate, weight_decay=config.weight_decay, foreach=False
-    )
-    identity = config.model_dump(mode="json")
-    start, window, _ = (
-        load_checkpoint(resume_dir, {"model": model}, {"optimizer": optimizer}, identity)
-        if resume_dir
-        else (0, {}, {})
-    )
-    rank, size = world()
-    log = MetricLog(metrics_path if rank == 0 else None, start, resume_dir)
-    micro = config.batch_size // config.grad_accum
+    micro, size = config.batch_size // config.grad_accum, world()[1]
     if micro % size:
         raise ValueError(
             f"{name}: a micro-batch of {micro} examples (batch_size / grad_accum) is not "
             f"divisible by the {size} data-parallel workers"
         )
-    last: dict[str, float] = {}
+    torch.manual_seed(config.seed)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = make_optimizer(params, config)
+    run = SupervisedRun(
+        params=params,
+        optimizer=optimizer,
+        n_examples=n_examples,
+        make_batch=make_batch,
+        loss_fn=loss_fn,
+        loop=config,
+    )
     model.train()
-    bar = tqdm(total=config.steps, initial=start, desc=name, disable=not progress)
-    for step in range(start + 1, config.steps + 1):
-        lr = learning_rate_at(step, config)
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-        indices = batch_indices(step, n_examples, config.batch_size, config.seed)
-        totals: dict[str, float] = {}
-        for k in range(config.grad_accum):
-            shard = indices[k * micro : (k + 1) * micro][rank * micro // size :][: micro // size]
-            loss, metrics = loss_fn(make_batch(shard))
-            (loss / config.grad_accum).backward()
-            for key, value in {"loss": loss, **metrics}.items():
-                totals[key] = totals.get(key, 0.0) + float(value.detach()) / config.grad_accum
-        if size > 1:
-            average([p.grad for p in params if p.grad is not None])
-            means = torch.tensor(list(totals.values()), dtype=torch.float64)
-            average([means])
-            totals = dict(zip(totals, means.tolist(), strict=True))
-        check_divergence(name, step, totals["loss"], config.loss_limit)
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        totals.update(
-            learning_rate=lr,
-            grad_norm=float(grad_norm),
-            epoch=step * config.batch_size / n_examples,
-        )
-        for key, value in totals.items():
-            window.setdefault(key, []).append(value)
-        if step % config.log_every == 0 or step == config.steps:
-            last = {k: sum(v) / len(v) for k, v in window.items()}
-            last["epoch"] = totals["epoch"]
-            window.clear()
-            log.write(step, last)
-            bar.set_postfix(loss=f"{last['loss']:.4g}")
-        if rank == 0 and resume_dir and step % config.checkpoint_every == 0 and step < config.steps:
-            save_checkpoint(
-                resume_dir, {"model": model}, {"optimizer": optimizer}, step, window, identity
-            )
-        bar.update(1)
-    bar.close()
-    log.finish()
+    result = run_steps(
+        functools.partial(supervised_step, run),
+        config,
+        name=name,
+        model=model,
+        optimizer=optimizer,
+        identity=config.model_dump(mode="json"),
+        metrics_path=metrics_path,
+        resume_dir=resume_dir,
+        progress=progress,
+    )
     model.eval()
-    return LoopResult(config.steps, start, last)
+    return result
 
 
 def check_divergence(name: str, step: int, loss: float, limit: float) -> None:
+    """Stop with a ``DivergenceError`` when a step's loss is NaN/inf or past ``limit``."""
     if not math.isfinite(loss) or abs(loss) > limit:
         raise DivergenceError(
             f"{name} diverged at step {step}: loss={loss:.4g} (limit {limit:g}); training "
@@ -180,6 +285,7 @@ def check_divergence(name: str, step: int, loss: float, limit: float) -> None:
 
 def save_checkpoint(
     directory: Path,
+    *,
     modules: dict[str, torch.nn.Module],
     optimizers: dict[str, torch.optim.Optimizer],
     step: int,

@@ -20,11 +20,11 @@ from typing import Any
 import numpy as np
 from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
-from evals.verifier import ANSWER_MARKER, extract_final_answer, verify
 from models.alignment.config import BUILTIN_REWARDS, RewardsConfig
 from models.alignment.data import SkipReport, encode_examples
 from models.alignment.factory import context_length
 from models.alignment.trainers import gauged, score_examples
+from models.alignment.verifier import ANSWER_MARKER, extract_final_answer, verify
 
 RewardFunction = Callable[..., list[float | None]]
 QUOTE_PAIRS = {"'": "'", '"': '"', "`": "`", "‘": "’", "“": "”"}

@@ -14,6 +14,9 @@ prompts of its generation batch. One seed per prompt (RL training) gives each pr
 generator and samples by the Gumbel-max trick (``SeededSampler``): a completion is then a pure
 function of its prompt, its seed and the weights, whichever prompts share its batch, which lets
 data-parallel workers each sample their share of a batch and get what one process samples.
+
+The helpers at the end are what GRPO's and PPO's steps share: the worker's prompts of a step
+and their seeds, the rewards of a rollout, and statistics over every worker's rows.
 """
 
 from __future__ import annotations
@@ -21,14 +24,24 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
+import numpy as np
 import torch
 from transformers import PreTrainedModel, PreTrainedTokenizerBase
 from transformers.generation import LogitsProcessor, LogitsProcessorList, TopPLogitsWarper
 
-from models.alignment.config import SamplingConfig
-from models.alignment.data import layout_cost, shared_prompt_rows
+from models.alignment.config import LMLoopConfig, SamplingConfig
+from models.alignment.data import encode_prompt, layout_cost, shared_prompt_rows
+from models.alignment.loop import batch_indices
+from models.alignment.rewards import (
+    CombinedRewards,
+    RewardFunction,
+    RewardFunctionError,
+    combine_rewards,
+)
 from models.alignment.sequences import token_logits
+from models.distributed import gather, total, world
 
 
 @dataclass
@@ -356,3 +369,129 @@ def token_values(value_model: PreTrainedModel, rollout: Rollout) -> torch.Tensor
     start = rollout.prompt_width - 1
     values = value_model.score(hidden[:, start : start + width])[..., 0].float()
     return values * rollout.completion_mask
+
+
+# ---- one RL step's batch over the workers ------------------------------------------------------
+def step_seed(seed: int, step: int) -> int:
+    """The sampling seed of RL step ``step``: distinct per step, a pure function of both."""
+    return seed * 1_000_003 + step
+
+
+def worker_share(batch_size: int, name: str) -> range:
+    """This worker's positions in every step's batch of ``batch_size`` prompts: the rank-th of
+    W equal contiguous blocks (the whole batch in one process)."""
+    rank, size = world()
+    if batch_size % size:
+        raise ValueError(
+            f"{name}: a batch of {batch_size} prompts is not divisible by the {size} "
+            "data-parallel workers"
+        )
+    per = batch_size // size
+    return range(rank * per, (rank + 1) * per)
+
+
+def step_prompts(
+    step: int, n_tasks: int, loop: LMLoopConfig, share: range
+) -> tuple[list[int], list[int]]:
+    """The task indices of this worker's prompts at ``step`` and their sampling seeds, one per
+    position in the step's batch (so a prompt samples the same on any worker)."""
+    indices = batch_indices(step, n_tasks, loop.batch_size, loop.seed)
+    seed = step_seed(loop.seed, step)
+    return [indices[p] for p in share], [prompt_seed(seed, p) for p in share]
+
+
+def summed(t: torch.Tensor) -> torch.Tensor:
+    """Σ of the entries of ``t`` over every worker (``t.sum()`` in one process)."""
+    out = t.sum()
+    total([out])
+    return out
+
+
+def summed_values(values: dict[str, float]) -> dict[str, float]:
+    """Each value summed over the workers (every worker passes the same keys, in order)."""
+    t = torch.tensor(list(values.values()), dtype=torch.float64)
+    total([t])
+    return dict(zip(values, t.tolist(), strict=True))
+
+
+def gathered(columns: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Per-completion columns of the whole batch (float64): every worker's rows in rank order,
+    which is the batch's order, so statistics of them are one process's."""
+    names = list(columns)
+    table = torch.stack(
+        [torch.as_tensor(np.asarray(columns[n], dtype=np.float64)) for n in names], 1
+    )
+    table = gather(table).numpy()
+    return {n: table[:, i] for i, n in enumerate(names)}
+
+
+def reward_columns(tasks: PromptSet, rollout: Rollout) -> dict[str, list]:
+    """The reward functions' columns, one entry per completion: the prompt's columns, the
+    completion's token ids and whether it ended with EOS."""
+    columns = {k: [v[i] for i in rollout.prompt_index] for k, v in tasks.columns.items()}
+    return {**columns, "completion_ids": rollout.completion_ids, "finished": rollout.finished}
+
+
+def score_rollout(
+    tasks: PromptSet,
+    rollout: Rollout,
+    functions: dict[str, RewardFunction],
+    weights: dict[str, float],
+) -> CombinedRewards:
+    """The weighted rewards of a rollout's completions; a reward function that raises or returns
+    something unusable stops training with a ``RewardFunctionError`` saying which and why."""
+    prompts = [tasks.prompts[i] for i in rollout.prompt_index]
+    try:
+        return combine_rewards(
+            functions, weights, prompts, rollout.texts, reward_columns(tasks, rollout)
+        )
+    except Exception as exc:
+        raise RewardFunctionError(f"reward functions failed: {type(exc).__name__}: {exc}") from exc
+
+
+def encode_prompts(tokenizer: PreTrainedTokenizerBase, tasks: PromptSet) -> list[list[int]]:
+    """The token ids of every prompt of ``tasks`` as the policy sees it."""
+    return [encode_prompt(tokenizer, p) for p in tasks.prompts]
+
+
+def rollout_columns(scored: CombinedRewards, rollout: Rollout) -> dict[str, Any]:
+    """The per-completion columns ``rollout_metrics`` reads: length, finished, each reward."""
+    return {
+        "length": rollout.lengths,
+        "finished": rollout.finished,
+        **{f"rewards/{name}": v for name, v in scored.per_function.items()},
+    }
+
+
+def rollout_metrics(
+    columns: dict[str, np.ndarray],
+    functions: Sequence[str],
+    generation_s: float,
+    reward_s: float,
+    reference_s: float,
+    update_s: float,
+) -> dict[str, float]:
+    """What both trainers log of a step's rollout (the whole batch's ``gathered`` columns):
+    each reward function's mean, completion lengths (and the share cut at the budget), and
+    where this worker's step time went."""
+    lengths = columns["length"]
+    means = {}
+    for name in functions:
+        v = columns[f"rewards/{name}"]
+        means[f"rewards/{name}/mean"] = float(np.nanmean(v)) if np.isfinite(v).any() else 0.0
+    return {
+        **means,
+        "completions/mean_length": float(lengths.mean()),
+        "completions/min_length": float(lengths.min()),
+        "completions/max_length": float(lengths.max()),
+        "completions/clipped_ratio": 1.0 - float(np.mean(columns["finished"])),
+        "timing/generation_s": generation_s,
+        "timing/reward_s": reward_s,
+        "timing/reference_s": reference_s,
+        "timing/update_s": update_s,
+    }
+
+
+def micro_batches(n: int, parts: int) -> list[torch.Tensor]:
+    """Positions 0..n−1 in at most ``parts`` contiguous, non-empty chunks."""
+    return [c for c in torch.arange(n).chunk(parts) if c.numel()]

@@ -1,4 +1,4 @@
-"""SFT, the Bradley–Terry reward model and DPO: each a loss over a batch plus ``train_loop``.
+"""SFT, the Bradley–Terry reward model and DPO: each a loss over a batch, run by ``train_loop``.
 
 Every ``*_batch_loss`` is what one micro-batch costs and what it logs, under TRL's names where
 the meaning is the same (``mean_token_accuracy``; ``accuracy``; ``rewards/chosen``,
@@ -124,14 +124,14 @@ def train_sft(
     batcher = make_batcher(model, examples, pad_id, loop.pack_tokens)
     return train_loop(
         model,
-        len(examples),
-        lambda idx: batcher([examples[i] for i in idx]),
-        lambda batch: sft_batch_loss(model, batch),
-        loop,
-        "sft",
-        metrics_path,
-        resume_dir,
-        progress,
+        n_examples=len(examples),
+        make_batch=lambda idx: batcher([examples[i] for i in idx]),
+        loss_fn=lambda batch: sft_batch_loss(model, batch),
+        config=loop,
+        name="sft",
+        metrics_path=metrics_path,
+        resume_dir=resume_dir,
+        progress=progress,
     )
 
 
@@ -176,14 +176,14 @@ def train_reward_model(
 
     return train_loop(
         model,
-        len(pairs),
-        make_batch,
-        lambda batch: reward_batch_loss(model, batch, config),
-        config.loop,
-        "reward",
-        metrics_path,
-        resume_dir,
-        progress,
+        n_examples=len(pairs),
+        make_batch=make_batch,
+        loss_fn=lambda batch: reward_batch_loss(model, batch, config),
+        config=config.loop,
+        name="reward",
+        metrics_path=metrics_path,
+        resume_dir=resume_dir,
+        progress=progress,
     )
 
 
@@ -346,12 +346,12 @@ def train_dpo(
 
     return train_loop(
         model,
-        len(pairs),
-        make_batch,
-        lambda batch: dpo_batch_loss(model, batch, config),
-        config.loop,
-        "dpo",
-        metrics_path,
-        resume_dir,
-        progress,
+        n_examples=len(pairs),
+        make_batch=make_batch,
+        loss_fn=lambda batch: dpo_batch_loss(model, batch, config),
+        config=config.loop,
+        name="dpo",
+        metrics_path=metrics_path,
+        resume_dir=resume_dir,
+        progress=progress,
     )

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from models.strict import StrictConfig
 
 Algorithm = Literal["bc", "cql", "iql"]
 PolicyMode = Literal["greedy", "stochastic"]
@@ -26,11 +28,7 @@ Width = Annotated[int, Field(ge=1, le=MAX_WIDTH)]
 HiddenSizes = Annotated[list[Width], Field(max_length=MAX_LAYERS)]
 
 
-class _Config(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, strict=True)
-
-
-class CommonConfig(_Config):
+class CommonConfig(StrictConfig):
     """Fields every algorithm has."""
 
     gamma: float = Field(0.99, gt=0.0, le=1.0, description="Discount factor.")
@@ -105,7 +103,7 @@ class IQLConfig(CommonConfig):
     tau: float = Field(0.005, gt=0.0, le=1.0, description="Polyak rate of the target network.")
 
 
-class LoopConfig(_Config):
+class LoopConfig(StrictConfig):
     """The training loop around any algorithm."""
 
     steps: int = Field(20_000, ge=1, le=MAX_STEPS, description="Gradient steps.")

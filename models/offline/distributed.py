@@ -21,25 +21,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
+from safetensors.torch import load_file, save_file
 
 from models.distributed import run_data_parallel, world
-from models.offline.replay import Batch
-
-
-def shard(batch: Batch, rank: int, size: int) -> Batch:
-    """Rows [rank·B/W, (rank+1)·B/W) of a global batch of B rows (B divisible by W)."""
-    if size == 1:
-        return batch
-    n = batch.reward.shape[0]
-    if n % size:
-        raise ValueError(f"batch_size {n} is not divisible by the {size} data-parallel workers")
-    part = slice(rank * n // size, (rank + 1) * n // size)
-    return Batch(*(getattr(batch, f)[part] for f in Batch.__dataclass_fields__))
-
+from models.offline.policy import OfflinePolicy
+from models.offline.train import TrainResult, fit
+from models.state import SNAPSHOTS_FILE, flatten_snapshots, unflatten_snapshots
 
 RESULT_FILE = "result.json"
-SNAPSHOTS_FILE = "snapshots.safetensors"
 
 
 @dataclass(frozen=True)
@@ -48,7 +37,7 @@ class DataParallelResult:
     and the seconds ``fit`` took inside the workers (rank 0's clock: the training alone,
     without Ray Train's start-up and shut-down)."""
 
-    result: Any  # models.offline.train.TrainResult, without the algorithm
+    result: TrainResult  # without the algorithm
     train_seconds: float
 
     @property
@@ -60,10 +49,6 @@ def _train_worker(job: dict[str, Any]) -> None:
     """Ray Train's per-worker loop: the usual ``fit`` on every rank (each resuming from the
     shared ``resume_dir``); rank 0 writes the checkpoints, the metric log, the policy into
     ``out``, and its snapshots, last metrics and time into Ray Train's run directory."""
-    from safetensors.torch import save_file
-
-    from models.offline.train import fit
-
     rank, _ = world()
     out, run_dir = Path(job["out"]), Path(job["run_dir"])
     metrics = job["metrics_path"] if rank == 0 else None
@@ -73,8 +58,7 @@ def _train_worker(job: dict[str, Any]) -> None:
     if rank != 0:
         return
     result.policy.save_pretrained(out)
-    flat = {f"{s}/{k}": v.contiguous() for s, w in result.snapshots.items() for k, v in w.items()}
-    save_file(flat, run_dir / SNAPSHOTS_FILE)
+    save_file(flatten_snapshots(result.snapshots), run_dir / SNAPSHOTS_FILE)
     summary = {
         "steps": result.steps,
         "resumed_from": result.resumed_from,
@@ -84,24 +68,15 @@ def _train_worker(job: dict[str, Any]) -> None:
     (run_dir / RESULT_FILE).write_text(json.dumps(summary))
 
 
-def _load_result(out: Path, run_dir: Path):
-    from safetensors.torch import load_file
-
-    from models.offline.policy import OfflinePolicy
-    from models.offline.train import TrainResult
-
+def _load_result(out: Path, run_dir: Path) -> DataParallelResult:
     summary = json.loads((run_dir / RESULT_FILE).read_text())
-    snapshots: dict[int, dict[str, torch.Tensor]] = {}
-    for name, value in load_file(run_dir / SNAPSHOTS_FILE).items():
-        step, key = name.split("/", 1)
-        snapshots.setdefault(int(step), {})[key] = value
     result = TrainResult(
         OfflinePolicy.from_pretrained(out),
         None,
         summary["steps"],
         summary["resumed_from"],
         summary["last_metrics"],
-        dict(sorted(snapshots.items())),
+        unflatten_snapshots(load_file(run_dir / SNAPSHOTS_FILE)),
     )
     return DataParallelResult(result, summary["train_seconds"])
 

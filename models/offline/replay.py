@@ -63,6 +63,18 @@ class Batch:
     mask: torch.Tensor
 
 
+def shard(batch: Batch, rank: int, size: int) -> Batch:
+    """Rows [rank·B/W, (rank+1)·B/W) of a global batch of B rows (B divisible by W): the part of
+    data-parallel worker ``rank`` of ``size`` (``models.offline.distributed``)."""
+    if size == 1:
+        return batch
+    n = batch.reward.shape[0]
+    if n % size:
+        raise ValueError(f"batch_size {n} is not divisible by the {size} data-parallel workers")
+    part = slice(rank * n // size, (rank + 1) * n // size)
+    return Batch(*(getattr(batch, f)[part] for f in Batch.__dataclass_fields__))
+
+
 class ReplayTensors:
     """All training rows packed into one float32 matrix, so a batch is a single index_select.
 

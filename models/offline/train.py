@@ -1,4 +1,4 @@
-"""The training loop: seeded batches, metric records, kill-safe checkpoints, divergence guard.
+"""The offline-RL loop: seeded batches, metric records, kill-safe checkpoints, divergence guard.
 
 ``fit`` builds the algorithm from its config, trains for ``loop.steps`` gradient steps and
 returns the exported policy. Every ``checkpoint_every`` steps the complete training state
@@ -12,6 +12,12 @@ Every ``eval_every`` steps, and at the last step, the policy network's weights a
 candidate snapshot (``TrainResult.snapshots``; ``TrainResult.policy_at(step)``), so a later
 judge can choose the training step; the snapshots are part of the checkpoint, so a resumed run
 has the same candidates as an unbroken one.
+
+This loop stays apart from the language models' ``run_steps`` (``models.alignment.loop``):
+an offline step is one ``update`` of several modules and optimisers (critics, targets, actor)
+on a replay batch drawn from a generator, with no learning-rate schedule; its metrics are
+tensors averaged over the window and the workers only when logged, every one checked against
+``q_limit``; and it keeps policy snapshots. Sharing one loop would mean a switch for each.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import torch
 from tqdm import tqdm
 
 from models.distributed import average, world
+from models.errors import DivergenceError
 from models.offline.base import OfflineAlgorithm
 from models.offline.bc import BC
 from models.offline.config import (
@@ -37,28 +44,25 @@ from models.offline.config import (
 )
 from models.offline.cql import ContinuousCQL, DiscreteCQL
 from models.offline.data import ActionSpace, Transitions
-from models.offline.distributed import shard
 from models.offline.iql import IQL
 from models.offline.policy import OfflinePolicy, policy_network
-from models.offline.replay import ObsNormaliser, ReplayTensors
+from models.offline.replay import ObsNormaliser, ReplayTensors, shard
 from models.offline.runtime import keep_large_allocations, torch_threads
 from models.state import (
+    SNAPSHOTS_FILE,
     MetricLog,
+    flatten_snapshots,
     load_state,
     optimizer_tensors,
     restore_optimizer,
     save_state,
+    unflatten_snapshots,
 )
 
 STATE_FILE = "training_state.safetensors"
-SNAPSHOTS_FILE = "snapshots.safetensors"
 METRICS_FILE = "metrics.jsonl"
 
 Weights = dict[str, torch.Tensor]
-
-
-class DivergenceError(RuntimeError):
-    """Q values or losses exploded or went NaN; the last good checkpoint is kept."""
 
 
 def make_algorithm(
@@ -246,8 +250,7 @@ def _save_state(
     """Write the state and the snapshots so far atomically (``models.state.save_state``)."""
     tensors, meta = _state_tensors(algorithm)
     meta["step"] = step
-    flat = {f"{s}/{k}": v for s, weights in snapshots.items() for k, v in weights.items()}
-    save_state(directory, {STATE_FILE: tensors, SNAPSHOTS_FILE: flat}, meta)
+    save_state(directory, {STATE_FILE: tensors, SNAPSHOTS_FILE: flatten_snapshots(snapshots)}, meta)
 
 
 def _load_state(directory: Path, algorithm: OfflineAlgorithm) -> tuple[int, dict[int, Weights]]:
@@ -266,8 +269,4 @@ def _load_state(directory: Path, algorithm: OfflineAlgorithm) -> tuple[int, dict
     for name, optimizer in algorithm.optimizers.items():
         restore_optimizer(optimizer, tensors, meta["optimizers"][name], f"optim/{name}/")
     algorithm.generator.set_state(tensors["generator"])
-    snapshots: dict[int, Weights] = {}
-    for key, value in files[SNAPSHOTS_FILE].items():
-        step, name = key.split("/", 1)
-        snapshots.setdefault(int(step), {})[name] = value
-    return int(meta["step"]), dict(sorted(snapshots.items()))
+    return int(meta["step"]), unflatten_snapshots(files[SNAPSHOTS_FILE])

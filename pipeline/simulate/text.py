@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from evals.verifier import extract_final_answer, normalise, verify
+from models.alignment.verifier import extract_final_answer, normalise, verify
 
 TASK_TYPES: tuple[str, ...] = ("arithmetic", "string_edit", "code_eval")
 STRING_EDITS: tuple[str, ...] = ("reverse", "uppercase", "remove", "replace")

@@ -23,6 +23,7 @@ import json
 import os
 import shutil
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ParamSpec, TypeVar
 
@@ -31,13 +32,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 from datasets import load_from_disk
+from pydantic import BaseModel
 from transformers.utils import logging as hf_logging
 
-from evals.lm import bayes_optimal_accuracy, length_correlation, pairwise_metrics
-from evals.records import MetricRecord, write_records
+from evals.lm import dpo_records, reward_records, sft_records
+from evals.records import write_records
 from models.alignment.config import BuildConfig, DPOConfig, RewardConfig, SFTConfig
 from models.alignment.data import (
-    PairExample,
     SkipReport,
     encode_examples,
     encode_pairs,
@@ -54,13 +55,9 @@ from models.alignment.factory import (
     n_parameters,
     require_safetensors,
 )
-from models.alignment.loop import DivergenceError
 from models.alignment.rewards import RewardFunctionError
 from models.alignment.trainers import (
-    completion_nll,
-    dpo_batch_loss,
     fit_gauge,
-    gauged,
     reference_logps,
     score_examples,
     set_gauge,
@@ -68,6 +65,7 @@ from models.alignment.trainers import (
     train_reward_model,
     train_sft,
 )
+from models.errors import DivergenceError
 from models.state import discard_resume
 from pipeline.artifacts import file_sha256
 from pipeline.config import ConfigError, PipelineConfig
@@ -232,20 +230,7 @@ def run_sft(
     held_out, _, _ = _encode_demonstrations(
         tokenizer, ingest_dir, config.source, "validation", limit
     )
-    records = []
-    if held_out:
-        nll = completion_nll(model, held_out, tokenizer.pad_token_id)
-        records.append(
-            MetricRecord(
-                name="completion_nll",
-                value=nll,
-                method="sft",
-                n=len(held_out),
-                split="validation",
-                higher_is_better=False,
-                target="sft",
-            )
-        )
+    records = sft_records(model, held_out, tokenizer.pad_token_id)
     model.save_pretrained(out)
     tokenizer.save_pretrained(out)
     write_records(out / METRIC_RECORDS, records)
@@ -329,7 +314,8 @@ def run_reward(
     gauge = fit_gauge(score_examples(model, reference, pad))
     set_gauge(model, gauge, "validation completions" if validation else "train completions")
     test, test_rows, test_skipped = encoded_pairs(tokenizer, ingest_dir, "test", limit)
-    records, calibration = reward_records(model, test, test_rows, pad, config, truth)
+    q_chosen = hidden_preference(truth, test_rows) if truth is not None and test else None
+    records, calibration = reward_records(model, test, pad, config.ece_bins, q_chosen)
     model.save_pretrained(out)
     tokenizer.save_pretrained(out)
     write_records(out / METRIC_RECORDS, records)
@@ -344,57 +330,6 @@ def run_reward(
         "runtime": {"resumed_from_step": result.resumed_from},
         "final_metrics": result.last_metrics,
     }
-
-
-def reward_records(
-    model,
-    test: list[PairExample],
-    rows: dict[str, list],
-    pad: int,
-    config: RewardConfig,
-    truth: TextWorld | None,
-) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Held-out records of a reward model and its reliability table."""
-    if not test:
-        return [], {}
-    scores = gauged(
-        model, score_examples(model, [s for p in test for s in (p.chosen, p.rejected)], pad)
-    )
-    chosen, rejected = scores[0::2].numpy(), scores[1::2].numpy()
-    m = pairwise_metrics(chosen, rejected, config.ece_bins)
-    lengths = [len(s.completion_ids) for p in test for s in (p.chosen, p.rejected)]
-    corr = length_correlation(
-        np.concatenate([chosen[:, None], rejected[:, None]], 1).ravel(), lengths
-    )
-    n = len(test)
-
-    def rec(name: str, value: float, hib: bool | None, method: str = "bradley_terry"):
-        return MetricRecord(
-            name=name,
-            value=value,
-            method=method,
-            n=n,
-            split="test",
-            higher_is_better=hib,
-            target="reward_model",
-        )
-
-    records = [
-        rec("pairwise_accuracy", m["accuracy"], True),
-        rec("bt_loss", m["bt_loss"], False),
-        rec("calibration_ece", m["ece"], False),
-        rec("reward_length_spearman", corr["spearman"], None, method="spearman"),
-        rec("reward_length_pearson", corr["pearson"], None, method="pearson"),
-    ]
-    calibration = {"ece": m["ece"], "reliability": m["reliability"]}
-    if truth is not None:
-        bayes = bayes_optimal_accuracy(hidden_preference(truth, rows))
-        records.append(rec("bayes_optimal_accuracy", bayes["expected"], True, "hidden_preference"))
-        records.append(
-            rec("bayes_optimal_accuracy_realised", bayes["realised"], True, "hidden_preference")
-        )
-        calibration["bayes_optimal_accuracy"] = bayes
-    return records, calibration
 
 
 # ---- DPO -------------------------------------------------------------------------------------
@@ -435,9 +370,7 @@ def run_dpo(
     result = train_dpo(
         model, train, reference, pad, config, out / "metrics.jsonl", resume, progress
     )
-    records = []
-    if test:
-        records = dpo_records(model, test, test_reference, pad, config)
+    records = dpo_records(model, test, test_reference, pad, config) if test else []
     model.save_pretrained(out)
     tokenizer.save_pretrained(out)
     write_records(out / METRIC_RECORDS, records)
@@ -451,40 +384,6 @@ def run_dpo(
         "runtime": {"resumed_from_step": result.resumed_from},
         "final_metrics": result.last_metrics,
     }
-
-
-@torch.no_grad()
-def dpo_records(model, test, test_reference, pad: int, config: DPOConfig) -> list[MetricRecord]:
-    """The DPO loss and implicit-reward metrics on the test pairs (TRL's eval names)."""
-    from models.alignment.trainers import DPOBatch, make_pair_batcher
-
-    batcher = make_pair_batcher(model, test, pad, config.loop.pack_tokens)
-    totals: dict[str, float] = {}
-    for i in range(0, len(test), 32):
-        chunk = test[i : i + 32]
-        batch = DPOBatch(
-            batcher(chunk),
-            test_reference[0][i : i + 32],
-            test_reference[1][i : i + 32],
-        )
-        loss, metrics = dpo_batch_loss(model, batch, config)
-        for key, value in {"loss": loss, **metrics}.items():
-            totals[key] = totals.get(key, 0.0) + float(value) * len(chunk)
-    n = len(test)
-    names = {"loss": ("dpo_loss", False), "rewards/accuracies": ("rewards/accuracies", True)}
-    names.update({"rewards/margins": ("rewards/margins", True)})
-    return [
-        MetricRecord(
-            name=label,
-            value=totals[key] / n,
-            method=f"dpo_{config.loss}",
-            n=n,
-            split="test",
-            higher_is_better=hib,
-            target="dpo",
-        )
-        for key, (label, hib) in names.items()
-    ]
 
 
 # ---- stages ----------------------------------------------------------------------------------
@@ -502,23 +401,66 @@ def simulator_truth(ctx: StageContext) -> TextWorld | None:
     return text_world_from_manifest(load_simulation_manifest(ctx.inputs["simulate"] / LOG_DIR))
 
 
-def _trained(ctx: StageContext, fn, model_input: str, **kwargs) -> None:
-    resume = resume_dir(ctx)
-    args = (ctx.inputs["ingest"], ctx.inputs[model_input], ctx.config, ctx.out, resume)
-    workers = ctx.config.loop.workers
+@dataclass(frozen=True)
+class TrainJob:
+    """One LM training stage's call with every argument named, so that the same job runs in
+    this process or on each Ray Train worker (``on_ray_train``).
+
+    ``fn(ingest_dir=…, model_dir=…, config=…, out=…, resume=…, progress=…, **options)`` trains,
+    writes the artifact into ``out`` and returns its manifest; ``options`` are the stage's own
+    inputs (``truth``, ``reward_dir``, ``rewards``)."""
+
+    fn: Callable[..., dict[str, Any]]
+    ingest_dir: Path
+    model_dir: Path
+    config: BaseModel
+    out: Path
+    resume: Path
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def run(self, out: Path | None = None, progress: bool = False) -> dict[str, Any]:
+        """Train into ``out`` (the job's own by default); the artifact's manifest."""
+        return self.fn(
+            ingest_dir=self.ingest_dir,
+            model_dir=self.model_dir,
+            config=self.config,
+            out=self.out if out is None else out,
+            resume=self.resume,
+            progress=progress,
+            **self.options,
+        )
+
+
+def run_job(ctx: StageContext, job: TrainJob, workers: int) -> None:
+    """Run ``job`` in this process (one worker) or on ``workers`` Ray Train workers; its
+    manifest into the stage's, then drop the resume state."""
     if workers == 1:
-        manifest = fn(*args, os.isatty(2), **kwargs)
+        manifest = job.run(progress=os.isatty(2))
     else:
-        manifest = on_ray_train(ctx, workers, fn, args, kwargs)
+        manifest = on_ray_train(ctx, workers, job)
     ctx.manifest.update(manifest)
-    discard_resume(resume)
+    discard_resume(job.resume)
 
 
-def on_ray_train(ctx: StageContext, workers: int, fn, args: tuple, kwargs: dict) -> dict:
-    """Run the stage function ``fn(*args, False, **kwargs)`` on ``workers`` Ray Train workers:
-    each trains on its share of every micro-batch (``models.alignment.loop``), rank 0 writes
-    the artifact into ``ctx.out`` and the others into scratch beside the staging area; rank
-    0's manifest is returned."""
+def _trained(
+    ctx: StageContext, fn: Callable[..., dict[str, Any]], model_input: str, **options: Any
+) -> None:
+    job = TrainJob(
+        fn=fn,
+        ingest_dir=ctx.inputs["ingest"],
+        model_dir=ctx.inputs[model_input],
+        config=ctx.config,
+        out=ctx.out,
+        resume=resume_dir(ctx),
+        options=options,
+    )
+    run_job(ctx, job, ctx.config.loop.workers)
+
+
+def on_ray_train(ctx: StageContext, workers: int, job: TrainJob) -> dict[str, Any]:
+    """Run ``job`` on ``workers`` Ray Train workers: each trains on its share of every
+    micro-batch (``models.alignment.loop``), rank 0 writes the artifact into ``job.out`` and
+    the others into scratch beside the staging area; rank 0's manifest is returned."""
     if ctx.engine != "ray":
         raise ConfigError(
             f"[{ctx.stage.replace('train_', 'align.')}.loop].workers = {workers} trains on Ray "
@@ -527,24 +469,24 @@ def on_ray_train(ctx: StageContext, workers: int, fn, args: tuple, kwargs: dict)
     from models.distributed import run_data_parallel
 
     scratch = ctx.out.parent / f"{ctx.stage}-{ctx.fingerprint}.ddp"
-    job = {"fn": fn, "args": args, "kwargs": kwargs, "scratch": str(scratch)}
+    work = {"job": job, "scratch": str(scratch)}
     try:
-        run_data_parallel(_stage_worker, job, workers, scratch / "ray", ctx.ray_address)
+        run_data_parallel(_stage_worker, work, workers, scratch / "ray", ctx.ray_address)
         return json.loads((scratch / "manifest.json").read_text())
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
 
-def _stage_worker(job: dict[str, Any]) -> None:
+def _stage_worker(work: dict[str, Any]) -> None:
     from models.distributed import world
 
     rank, _ = world()
-    scratch = Path(job["scratch"])
-    ingest, model, config, out, resume = job["args"]
+    job, scratch = work["job"], Path(work["scratch"])
+    out = job.out
     if rank:
         out = scratch / f"rank-{rank}"
         out.mkdir(parents=True, exist_ok=True)
-    manifest = job["fn"](ingest, model, config, out, resume, False, **job["kwargs"])
+    manifest = job.run(out)
     if rank == 0:
         (scratch / "manifest.json").write_text(json.dumps(manifest))
 

@@ -20,10 +20,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from evals.lm import mean_record, sequence_kl
+from evals.lm import mean_record, per_prompt, sample_values
 from evals.names import file_slug
 from evals.records import MetricRecord, write_records
-from evals.verifier import verify
 from models.alignment.config import EvalLMConfig
 from models.alignment.data import usable_prompts
 from models.alignment.factory import (
@@ -67,52 +66,6 @@ METRICS: dict[str, tuple[bool | None, str]] = {
     "true_utility": (True, "hidden_utility"),
     "win_rate_vs_reference": (True, "hidden_preference"),
 }
-
-
-def per_prompt(values: np.ndarray, samples: Samples, n_prompts: int) -> np.ndarray:
-    """Mean over each prompt's samples."""
-    index = np.asarray(samples.prompt_index)
-    sums = np.bincount(index, weights=values, minlength=n_prompts)
-    return sums / np.maximum(np.bincount(index, minlength=n_prompts), 1)
-
-
-def sample_values(
-    name: str,
-    samples: Samples,
-    rows: dict[str, list],
-    own_logps: np.ndarray,
-    reference_logps: np.ndarray,
-    rm_scores: np.ndarray | None,
-    truth: TextWorld | None,
-    reference_texts: list[str],
-) -> dict[str, np.ndarray]:
-    """Each metric's value per sample (those that apply)."""
-    answers = [rows["answer"][i] for i in samples.prompt_index]
-    pids = [rows["prompt_id"][i] for i in samples.prompt_index]
-    lengths = np.array([len(e.completion_ids) for e in samples.examples], np.float64)
-    kl = sequence_kl(own_logps, reference_logps)
-    out = {
-        "pass_rate": np.array(
-            [verify(a, t) for a, t in zip(answers, samples.texts, strict=True)], np.float64
-        ),
-        "kl_to_reference": kl,
-        "kl_per_token": kl / np.maximum(lengths, 1.0),
-        "completion_tokens": lengths,
-        "finished_rate": np.asarray(samples.finished, np.float64),
-    }
-    if rm_scores is not None:
-        out["reward_model_score"] = rm_scores
-    if truth is not None:
-        out["true_utility"] = np.array(
-            [truth.utility(p, t) for p, t in zip(pids, samples.texts, strict=True)]
-        )
-        out["win_rate_vs_reference"] = np.array(
-            [
-                truth.preference_probability(p, t, r)
-                for p, t, r in zip(pids, samples.texts, reference_texts, strict=True)
-            ]
-        )
-    return out
 
 
 def policy_records(
@@ -203,7 +156,7 @@ def evaluate_lm(
             raw = score_examples(reward_model, s.examples, pad, threads=config.threads)
             rm = gauged(reward_model, raw).double().numpy()
         per_sample = sample_values(
-            name, s, rows, own[name], ref_logps, rm, truth, samples[reference].texts
+            s, rows, own[name], ref_logps, rm, truth, samples[reference].texts
         )
         n = len(rows["prompt"])
         per_unit = {k: per_prompt(v, s, n) for k, v in per_sample.items()}

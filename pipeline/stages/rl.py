@@ -10,41 +10,51 @@ and KL from the reference at every evaluation step), ``overoptimisation.png`` an
 ``metrics.json`` (the last monitor row as metric records).
 
 ``[align.ppo.loop].workers`` / ``[align.grpo.loop].workers`` > 1 (with the Ray engine) trains
-on that many Ray Train workers (``models.alignment.rl``: each samples and trains on its share of
-every step's prompts); rank 0 runs the monitor and writes the artifact, the others scratch.
+on that many Ray Train workers (each samples and trains on its share of every step's
+prompts); rank 0 runs the monitor and writes the artifact, the others scratch.
 """
 
 from __future__ import annotations
 
 import json
-import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
-from evals.records import MetricRecord, write_records
+from evals.lm import monitor_records
+from evals.records import write_records
 from evals.report.plots import overoptimisation_plot
 from models.alignment.config import GRPOConfig, PPOConfig, RewardsConfig
-from models.alignment.data import usable_prompts
+from models.alignment.data import SkipReport, usable_prompts
 from models.alignment.factory import (
     context_length,
     load_causal_lm,
     load_reward_model,
     load_tokenizer,
 )
-from models.alignment.rewards import RewardLoadError, RewardModelReward, build_reward_functions
-from models.alignment.rl import Monitor, PromptSet, train_grpo, train_ppo
-from models.state import discard_resume
+from models.alignment.grpo import train_grpo
+from models.alignment.monitor import Monitor
+from models.alignment.ppo import train_ppo
+from models.alignment.rewards import (
+    RewardFunction,
+    RewardLoadError,
+    RewardModelReward,
+    build_reward_functions,
+)
+from models.alignment.rollout import PromptSet
 from pipeline.config import ConfigError, PipelineConfig
 from pipeline.runner import Stage, StageContext
 from pipeline.simulate.text import TextWorld
 from pipeline.stages.align import (
     METRIC_RECORDS,
+    TrainJob,
     load_split,
-    on_ray_train,
     resume_dir,
+    run_job,
     simulator_truth,
     truth_inputs,
     user_errors,
@@ -55,13 +65,6 @@ MONITOR_JSON = "monitor.json"
 MONITOR_PLOT = "overoptimisation.png"
 PROMPT_COLUMNS = ("answer", "task_type", "prompt_id")
 RL_STAGES = {"ppo": "train_ppo", "grpo": "train_grpo"}
-MONITOR_METRICS: dict[str, tuple[bool | None, str]] = {
-    "kl": (False, "k1"),
-    "reward_model_score": (True, "reward_model"),
-    "true_utility": (True, "hidden_utility"),
-    "pass_rate": (True, "verifier"),
-    "completion_tokens": (None, "count"),
-}
 
 
 def prompt_set(ingest_dir: Path, split: str, tokenizer, limit: int, budget: int, first=None):
@@ -75,8 +78,29 @@ def prompt_set(ingest_dir: Path, split: str, tokenizer, limit: int, budget: int,
     return PromptSet([rows["prompt"][i] for i in kept], columns), report
 
 
-def _setup(ingest_dir, sft_dir, reward_dir, section, rewards: RewardsConfig, truth):
-    """Tokenizer, policy, reference, reward functions, train prompts and the monitor."""
+@dataclass(frozen=True)
+class RLSetup:
+    """What either RL trainer starts from: the SFT policy and its frozen copy, the weighted
+    reward functions, the train prompts (with the skip report) and the held-out monitor."""
+
+    tokenizer: PreTrainedTokenizerBase
+    policy: PreTrainedModel
+    reference: PreTrainedModel
+    functions: dict[str, RewardFunction]
+    tasks: PromptSet
+    skipped: SkipReport | None
+    monitor: Monitor | None
+
+
+def _setup(
+    ingest_dir: Path,
+    sft_dir: Path,
+    reward_dir: Path | None,
+    section: GRPOConfig | PPOConfig,
+    rewards: RewardsConfig,
+    truth: TextWorld | None,
+) -> RLSetup:
+    """Load the models, build the reward functions, and select the train and monitor prompts."""
     tokenizer = load_tokenizer(sft_dir)
     policy, reference = load_causal_lm(sft_dir), load_causal_lm(sft_dir)
     reference.requires_grad_(False)
@@ -114,39 +138,27 @@ def _setup(ingest_dir, sft_dir, reward_dir, section, rewards: RewardsConfig, tru
             RewardModelReward(reward_model, tokenizer, threads=threads) if reward_model else None,
             truth.utility if truth is not None else None,
         )
-    return tokenizer, policy, reference, reward_model, functions, tasks, skipped, monitor
+    return RLSetup(tokenizer, policy, reference, functions, tasks, skipped, monitor)
 
 
-def _publish(out: Path, kind: str, policy, tokenizer, result, section, tasks, skipped, split):
+def _publish(
+    out: Path, kind: str, section: GRPOConfig | PPOConfig, setup: RLSetup, result
+) -> dict[str, Any]:
     """Save the policy, the monitor table and plot, and the last monitor row as records."""
-    policy.save_pretrained(out)
-    tokenizer.save_pretrained(out)
+    setup.policy.save_pretrained(out)
+    setup.tokenizer.save_pretrained(out)
     rows = result.monitor
-    records: list[MetricRecord] = []
+    records = []
     if rows:
         pq.write_table(pa.Table.from_pylist(rows), out / MONITOR_TABLE)
         (out / MONITOR_JSON).write_text(json.dumps(rows, indent=2) + "\n")
         title = f"{kind.upper()}: reward-model score and true utility against KL"
         overoptimisation_plot(rows, out / MONITOR_PLOT, title)
-        n = section.monitor.prompts
-        for name, value in rows[-1].items():
-            if name in MONITOR_METRICS:
-                hib, method = MONITOR_METRICS[name]
-                records.append(
-                    MetricRecord(
-                        name=name,
-                        value=value,
-                        method=f"monitor_{method}",
-                        n=n,
-                        split=split,
-                        higher_is_better=hib,
-                        target=kind,
-                    )
-                )
+        records = monitor_records(rows[-1], kind, section.monitor.prompts, section.monitor.split)
     write_records(out / METRIC_RECORDS, records)
     return {
-        "train_prompts": len(tasks),
-        "skipped": skipped.to_dict() if skipped else {},
+        "train_prompts": len(setup.tasks),
+        "skipped": setup.skipped.to_dict() if setup.skipped else {},
         "rewards": dict(section.rewards),
         "steps": result.steps,
         "runtime": {"resumed_from_step": result.resumed_from, **result.timings},
@@ -159,7 +171,7 @@ def _publish(out: Path, kind: str, policy, tokenizer, result, section, tasks, sk
 @user_errors
 def run_grpo(
     ingest_dir: Path,
-    sft_dir: Path,
+    model_dir: Path,
     reward_dir: Path | None,
     config: GRPOConfig,
     rewards: RewardsConfig,
@@ -168,31 +180,28 @@ def run_grpo(
     progress: bool,
     truth: TextWorld | None = None,
 ) -> dict[str, Any]:
-    """GRPO from the SFT checkpoint; save the policy and the monitor into ``out``."""
-    tokenizer, policy, reference, _, functions, tasks, skipped, monitor = _setup(
-        ingest_dir, sft_dir, reward_dir, config, rewards, truth
-    )
+    """GRPO from the SFT checkpoint in ``model_dir``; save the policy and the monitor."""
+    setup = _setup(ingest_dir, model_dir, reward_dir, config, rewards, truth)
     result = train_grpo(
-        policy,
-        reference if config.beta else None,
-        tokenizer,
-        tasks,
-        functions,
+        setup.policy,
+        setup.reference if config.beta else None,
+        setup.tokenizer,
+        setup.tasks,
+        setup.functions,
         dict(config.rewards),
         config,
         out / "metrics.jsonl",
         resume,
         progress,
-        monitor,
+        setup.monitor,
     )
-    split = config.monitor.split
-    return _publish(out, "grpo", policy, tokenizer, result, config, tasks, skipped, split)
+    return _publish(out, "grpo", config, setup, result)
 
 
 @user_errors
 def run_ppo(
     ingest_dir: Path,
-    sft_dir: Path,
+    model_dir: Path,
     reward_dir: Path | None,
     config: PPOConfig,
     rewards: RewardsConfig,
@@ -201,73 +210,55 @@ def run_ppo(
     progress: bool,
     truth: TextWorld | None = None,
 ) -> dict[str, Any]:
-    """PPO from the SFT checkpoint with a value model; save the policy and the monitor."""
-    tokenizer, policy, reference, _, functions, tasks, skipped, monitor = _setup(
-        ingest_dir, sft_dir, reward_dir, config, rewards, truth
-    )
+    """PPO from the SFT checkpoint in ``model_dir`` with a value model; save the policy and
+    the monitor."""
+    setup = _setup(ingest_dir, model_dir, reward_dir, config, rewards, truth)
     if config.value_init == "reward_model" and reward_dir is None:
         raise ConfigError("[align.ppo].value_init = 'reward_model' needs a reward model")
-    value_model = load_reward_model(reward_dir if config.value_init == "reward_model" else sft_dir)
-    value_model.config.pad_token_id = tokenizer.pad_token_id
+    value_model = load_reward_model(
+        reward_dir if config.value_init == "reward_model" else model_dir
+    )
+    value_model.config.pad_token_id = setup.tokenizer.pad_token_id
     result = train_ppo(
-        policy,
+        setup.policy,
         value_model,
-        reference,
-        tokenizer,
-        tasks,
-        functions,
+        setup.reference,
+        setup.tokenizer,
+        setup.tasks,
+        setup.functions,
         dict(config.rewards),
         config,
         out / "metrics.jsonl",
         resume,
         progress,
-        monitor,
+        setup.monitor,
     )
-    split = config.monitor.split
-    return _publish(out, "ppo", policy, tokenizer, result, config, tasks, skipped, split)
-
-
-def run_rl(
-    ingest_dir: Path,
-    sft_dir: Path,
-    config: GRPOConfig | PPOConfig,
-    out: Path,
-    resume: Path | None,
-    progress: bool,
-    *,
-    kind: str,
-    reward_dir: Path | None,
-    rewards: RewardsConfig,
-    truth: TextWorld | None = None,
-) -> dict[str, Any]:
-    """``run_ppo`` or ``run_grpo`` with the arguments in the order of the other LM stages'
-    functions, so that ``on_ray_train`` runs either on N data-parallel workers."""
-    fn = run_ppo if kind == "ppo" else run_grpo
-    return fn(ingest_dir, sft_dir, reward_dir, config, rewards, out, resume, progress, truth)
+    return _publish(out, "ppo", config, setup, result)
 
 
 def _run(ctx: StageContext, kind: str) -> None:
-    resume = resume_dir(ctx)
     section = ctx.config[f"align.{kind}"]
-    args = (ctx.inputs["ingest"], ctx.inputs["train_sft"], section, ctx.out, resume)
-    kwargs = {
-        "kind": kind,
-        "reward_dir": ctx.inputs["train_reward"],
-        "rewards": ctx.config["align.rewards"],
-        "truth": simulator_truth(ctx),
-    }
     workers = section.loop.workers
-    if workers == 1:
-        manifest = run_rl(*args, os.isatty(2), **kwargs)
-    elif section.loop.batch_size % workers:
+    if workers != 1 and section.loop.batch_size % workers:
         raise ConfigError(
             f"[align.{kind}.loop].batch_size = {section.loop.batch_size} prompts do not split "
             f"evenly among workers = {workers}"
         )
-    else:
-        manifest = on_ray_train(ctx, workers, run_rl, args, kwargs)
-    ctx.manifest.update(manifest)
-    discard_resume(resume)
+    options = {
+        "reward_dir": ctx.inputs["train_reward"],
+        "rewards": ctx.config["align.rewards"],
+        "truth": simulator_truth(ctx),
+    }
+    job = TrainJob(
+        fn=run_ppo if kind == "ppo" else run_grpo,
+        ingest_dir=ctx.inputs["ingest"],
+        model_dir=ctx.inputs["train_sft"],
+        config=section,
+        out=ctx.out,
+        resume=resume_dir(ctx),
+        options=options,
+    )
+    run_job(ctx, job, workers)
 
 
 def stages(config: PipelineConfig) -> list[Stage]:

@@ -1,6 +1,8 @@
 """The verifier of ``task.prompt`` answers: does a completion commit to the reference answer?
 
-Shared by LM evaluation (pass rate) and by verifiable rewards; the simulator grades with it too.
+Shared by verifiable rewards and by LM evaluation (pass rate); the simulator grades with it too.
+Standard library only, so it sits below ``evals`` and ``pipeline`` and a foreign venv (the TRL
+benchmark worker) can load it by path.
 """
 
 from __future__ import annotations
