@@ -1,23 +1,36 @@
-"""What the bench scripts that time a peer library need: its venv and a worker process.
+"""What the bench scripts that time a peer library need: its venv, a worker process, the report.
 
 A peer (d3rlpy, TRL) runs in a venv of its own, made by :func:`ensure_venv`, and each side of a
-comparison in a long-lived :class:`Worker` process. Only the standard library: a peer's venv
-runs the bench scripts, and so this module, with neither the project nor its dependencies.
+comparison in a long-lived :class:`Worker` process (:func:`worker_parser`,
+:func:`protocol_stream` on the worker's side). Only the standard library: a peer's venv runs the
+bench workers, and so this module, with neither the project nor its dependencies.
 """
 
 from __future__ import annotations
 
+import argparse
+import importlib.util
 import json
 import os
 import re
+import statistics
 import subprocess
 import sys
+import textwrap
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from types import ModuleType
 from typing import IO, Any
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+WORKERS = Path(__file__).resolve().parent / "workers"
+# Workers of the Hugging Face peers never reach the network and keep the tokenizers to one thread.
+WORKER_ENV = {"HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
+
+TRL_VERSION = "1.20.0"
+TRL_REQUIREMENTS = ("torch==2.13.0", f"trl=={TRL_VERSION}")  # torch first, then pinned
+DEFAULT_TRL_VENV = Path.home() / ".cache" / "rlpipe-bench" / "trl-venv"
 
 
 class Worker:
@@ -77,8 +90,65 @@ class Worker:
         self.proc.wait()
 
 
+def start_worker(
+    python: Path, script: str, name: str, log: Path, args: Any, extra: Sequence[str] = ()
+) -> Worker:
+    """A :class:`Worker` of ``workers/<script>`` run by ``python`` with ``extra`` arguments and the
+    parent's ``--threads`` and ``--seed``, in :data:`WORKER_ENV`, its stderr in ``log``."""
+    command = [str(python), str(WORKERS / script), *extra]
+    command += ["--threads", str(args.threads), "--seed", str(args.seed)]
+    return Worker(command, name, args.threads, open(log, "w+"), WORKER_ENV)  # noqa: SIM115
+
+
 def _stderr(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
+
+
+def sayer(script: str) -> Callable[[str], None]:
+    """A progress printer to stderr, each line prefixed ``[bench/<script>]``."""
+
+    def say(message: str) -> None:
+        print(f"[bench/{script}] {message}", file=sys.stderr, flush=True)
+
+    return say
+
+
+def worker_parser(description: str) -> argparse.ArgumentParser:
+    """The arguments every worker takes from its parent: ``--data``, ``--threads``, ``--seed``."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--data", type=Path, required=True, help="the parent's data.json")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--seed", type=int, default=0, help="the parent's seed")
+    return parser
+
+
+def protocol_stream() -> IO:
+    """The worker's protocol stream: a duplicate of the original stdout, fd 1 then pointed at
+    stderr so that library output cannot interleave with it."""
+    proto = os.fdopen(os.dup(1), "w", buffering=1)
+    os.dup2(2, 1)
+    return proto
+
+
+def run_worker(
+    serve: Callable[[argparse.Namespace, Any, IO], None], parser: argparse.ArgumentParser
+) -> None:
+    """A worker's main: ``serve(args, data, proto)`` with the parsed arguments, the parent's
+    data.json and the :func:`protocol_stream`. ``serve`` writes its ready line, then answers every
+    ``N`` read on stdin with one JSON line."""
+    args = parser.parse_args()
+    proto = protocol_stream()
+    serve(args, json.loads(args.data.read_text()), proto)
+
+
+def load_by_path(relative: str) -> ModuleType:
+    """The stdlib-only module at ``relative`` (to the repository root), loaded from its file, for
+    a peer's venv that cannot import the project (``"models/alignment/verifier.py"``)."""
+    path = REPO_ROOT / relative
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def ensure_venv(
@@ -121,12 +191,38 @@ def ensure_venv(
     return python, time.perf_counter() - start
 
 
+def ensure_trl_venv(venv: Path, say: Callable[[str], None] = _stderr) -> tuple[Path, float | None]:
+    """The python of a venv with TRL (:data:`TRL_VERSION`), created when ``venv`` lacks it, and
+    the install's seconds. torch goes first and is pinned, so pip never replaces the local CPU
+    wheel with another build."""
+    torch, *rest = TRL_REQUIREMENTS
+    return ensure_venv(venv, rest, "trl", TRL_VERSION, torch, say=say, expect="a minute or two")
+
+
 def print_targets(missed: Sequence[str]) -> None:
     """One ``TARGET MISSED: ...`` line per missed target, or ``all targets met``."""
     for line in missed:
         print(f"TARGET MISSED: {line}")
     if not missed:
         print("all targets met")
+
+
+def median(values: Sequence[float | None]) -> float | None:
+    """The median of the values that are not None; None when there are none."""
+    present = [v for v in values if v is not None]
+    return statistics.median(present) if present else None
+
+
+def verdict(ratio: float | None, min_ratio: float, error: bool = False) -> str:
+    """A target cell: ``>= R met`` / ``>= R MISSED``, or ``error`` / ``n/a`` without a ratio."""
+    if ratio is None:
+        return "error" if error else "n/a"
+    return f">= {min_ratio} {'MISSED' if ratio < min_ratio else 'met'}"
+
+
+def note(text: str, indent: str = "") -> None:
+    """Print ``text`` wrapped at 100 columns, continuation lines indented one more space."""
+    print(textwrap.fill(text, 100, initial_indent=indent, subsequent_indent=indent + " "))
 
 
 def fmt(value: float | None, spec: str = ".1f") -> str:
