@@ -76,7 +76,7 @@ TOLERANCE = 1e-5
 HIDDEN, LAYERS, HEADS = 128, 2, 4
 WORLD = {"n_prompts": 400, "n_pairs": 20_000, "n_annotators": 5}
 VARIANTS = ("shipped", "padded")  # pack_tokens: the LMLoopConfig default, or 0 (or --variants N)
-_say = sayer("align_speed")
+say = sayer("align_speed")
 
 
 def prepare(scratch: Path, args: argparse.Namespace) -> dict[str, Any]:
@@ -225,10 +225,10 @@ def bench_task(task: str, trl_python: Path | None, args, scratch: Path) -> dict[
                 timing = worker.run(args.steps)
                 result["timings"][worker.name].append(timing)
                 rate = BATCH_SIZE * timing["steps"] / timing["seconds"]
-                _say(f"{task} {worker.name} {repeat + 1}/{args.repeats}: {rate:.0f} pairs/s")
+                say(f"{task} {worker.name} {repeat + 1}/{args.repeats}: {rate:.0f} pairs/s")
     except RuntimeError as exc:
         result["error"] = str(exc)
-        _say(str(exc))
+        say(str(exc))
     finally:
         for worker in workers:
             worker.close()
@@ -470,11 +470,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
-        trl_python, install_s = ensure_trl_venv(args.trl_venv, _say)
+        trl_python, install_s = ensure_trl_venv(args.trl_venv, say)
         if install_s is not None:
-            _say(f"TRL venv installed in {install_s:.0f} s")
+            say(f"TRL venv installed in {install_s:.0f} s")
     except (subprocess.CalledProcessError, OSError) as exc:
-        _say(f"could not set up TRL in {args.trl_venv}: {exc}")
+        say(f"could not set up TRL in {args.trl_venv}: {exc}")
         trl_python = None
     results = {}
     with tempfile.TemporaryDirectory(prefix="rlpipe-bench-align-") as temporary:

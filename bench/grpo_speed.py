@@ -102,7 +102,7 @@ CONTEXT_LENGTH = 64  # the longest prompt is 45 tokens with <s>
 WORLD = {"n_prompts": 400, "n_pairs": 0, "n_annotators": 5}  # prompts do not depend on n_pairs
 SIDES = ("ours", "trl")
 LABELS = {"ours": "ours train_grpo", "trl": "TRL GRPOTrainer"}
-_say = sayer("grpo_speed")
+say = sayer("grpo_speed")
 
 
 def prepare(scratch: Path, args: argparse.Namespace) -> dict[str, Any]:
@@ -192,7 +192,7 @@ def bench(trl_python: Path | None, args, scratch: Path) -> dict[str, Any]:
             live.append(worker)
         except RuntimeError as exc:
             result["errors"][worker.name] = str(exc)
-            _say(str(exc))
+            say(str(exc))
     try:
         for repeat in range(args.repeats):
             for worker in list(live):
@@ -200,12 +200,12 @@ def bench(trl_python: Path | None, args, scratch: Path) -> dict[str, Any]:
                     timing = worker.run(args.steps)
                 except RuntimeError as exc:
                     result["errors"][worker.name] = str(exc)
-                    _say(str(exc))
+                    say(str(exc))
                     live.remove(worker)
                     continue
                 result["timings"][worker.name].append(timing)
                 rate = _rate(timing)
-                _say(f"{worker.name} {repeat + 1}/{args.repeats}: {rate:.0f} completions/s")
+                say(f"{worker.name} {repeat + 1}/{args.repeats}: {rate:.0f} completions/s")
     finally:
         for worker in workers:
             worker.close()
@@ -381,11 +381,11 @@ def main(argv: list[str] | None = None) -> int:
     trl_python = None
     if args.only != "ours":
         try:
-            trl_python, install_s = ensure_trl_venv(args.trl_venv, _say)
+            trl_python, install_s = ensure_trl_venv(args.trl_venv, say)
             if install_s is not None:
-                _say(f"TRL venv installed in {install_s:.0f} s")
+                say(f"TRL venv installed in {install_s:.0f} s")
         except (subprocess.CalledProcessError, OSError) as exc:
-            _say(f"could not set up TRL in {args.trl_venv}: {exc}")
+            say(f"could not set up TRL in {args.trl_venv}: {exc}")
     with tempfile.TemporaryDirectory(prefix="rlpipe-bench-grpo-") as temporary:
         scratch = args.keep or Path(temporary)
         scratch.mkdir(parents=True, exist_ok=True)

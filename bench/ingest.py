@@ -34,8 +34,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-# Only the standard library is imported at module level: each measurement child imports
-# just what it measures, so its peak RSS is not inflated by the other side's imports.
+from peers import print_targets, sayer
+
+# Only the standard library (and peers, which is stdlib only) is imported at module level: each
+# measurement child imports just what it measures, so its peak RSS is not inflated by the other
+# side's imports.
+say = sayer("ingest")
 
 STEPS_PER_SESSION = 7.5  # mean session length of the simulator with max_steps = 20
 MIN_RATIO = 0.5
@@ -213,7 +217,7 @@ def ensure_logs(logdir: Path, steps: int, files: int) -> int:
     """Simulate ``steps`` steps into ``logdir`` unless it holds a simulation; the steps written."""
     manifest_path = logdir / "simulation.json"
     if not manifest_path.exists():
-        _say(f"simulating {sessions_for(steps)} sessions (~{steps:,} steps) into {logdir}")
+        say(f"simulating {sessions_for(steps)} sessions (~{steps:,} steps) into {logdir}")
         _run_child(
             [
                 "--child",
@@ -229,7 +233,7 @@ def ensure_logs(logdir: Path, steps: int, files: int) -> int:
     manifest = json.loads(manifest_path.read_text())
     written_files = len(manifest["files"])
     if written_files != files:
-        _say(f"note: reusing {logdir} with {written_files} files, not --files {files}")
+        say(f"note: reusing {logdir} with {written_files} files, not --files {files}")
     return int(manifest["counts"]["episodes"]["steps"])
 
 
@@ -266,9 +270,9 @@ def bench_size(root: Path, steps: int, args: argparse.Namespace) -> SizeResult:
     """Simulate (or reuse) the logs of one size and measure baseline and ingest on them."""
     logdir = root / str(steps)
     actual = ensure_logs(logdir, steps, args.files)
-    _say(f"{steps}: baseline read of {actual} steps")
+    say(f"{steps}: baseline read of {actual} steps")
     baseline = _measure(["--child", "baseline", "--logdir", str(logdir)])
-    _say(f"{steps}: full ingest, workers={args.workers}")
+    say(f"{steps}: full ingest, workers={args.workers}")
     with tempfile.TemporaryDirectory(prefix="rlpipe-bench-ingest-") as scratch:
         try:
             ingest = _measure(
@@ -375,14 +379,8 @@ def check_targets(small: SizeResult, large: SizeResult) -> list[str]:
         )
         if growth > MAX_RSS_GROWTH:
             missed.append(f"ingest RSS grows {growth:.2f}x > {MAX_RSS_GROWTH} from small to large")
-    from peers import print_targets
-
     print_targets(missed)
     return missed
-
-
-def _say(message: str) -> None:
-    print(f"[bench/ingest] {message}", file=sys.stderr, flush=True)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

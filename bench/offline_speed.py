@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -42,7 +41,9 @@ from typing import Any
 # worker, and it has neither the project nor its dependencies.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from peers import Worker, ensure_venv, print_targets  # noqa: E402
+from peers import Worker, ensure_venv, fmt, median, print_targets, sayer  # noqa: E402
+
+say = sayer("offline_speed")
 
 D3RLPY_REQUIREMENTS = ("torch==2.13.0", "d3rlpy==2.8.1")  # torch first, then pinned
 D3RLPY_VERSION = "2.8.1"
@@ -235,7 +236,7 @@ def ensure_d3rlpy_venv(venv: Path) -> tuple[Path, float | None]:
     """The venv's python, after creating ``venv`` with d3rlpy when it lacks it; install seconds."""
     torch, *rest = D3RLPY_REQUIREMENTS
     return ensure_venv(
-        venv, rest, "d3rlpy", D3RLPY_VERSION, torch, say=_say, expect="about a minute"
+        venv, rest, "d3rlpy", D3RLPY_VERSION, torch, say=say, expect="about a minute"
     )
 
 
@@ -269,7 +270,7 @@ def bench_case(algo: str, kind: str, d3rlpy_python: Path | None, args, scratch: 
             for worker in workers:
                 timing = Timing(**worker.run(args.steps))
                 (result.ours if worker.name == "ours" else result.theirs).append(timing)
-                _say(
+                say(
                     f"{algo} {kind} {worker.name} {repeat + 1}/{args.repeats}: "
                     f"{timing.steps_per_s:.1f} steps/s"
                 )
@@ -283,11 +284,7 @@ def bench_case(algo: str, kind: str, d3rlpy_python: Path | None, args, scratch: 
 
 
 def _median(timings: list[Timing], rate: str) -> float | None:
-    return statistics.median(getattr(t, rate) for t in timings) if timings else None
-
-
-def _fmt(value: float | None, spec: str = ".1f") -> str:
-    return "n/a" if value is None else format(value, spec)
+    return median([getattr(t, rate) for t in timings])
 
 
 HEADER = [
@@ -326,13 +323,13 @@ def report(results: list[CaseResult]) -> list[str]:
             [
                 r.algo.upper(),
                 r.kind,
-                _fmt(ours),
-                _fmt(theirs),
-                _fmt(ratio, ".2f"),
+                fmt(ours),
+                fmt(theirs),
+                fmt(ratio, ".2f"),
                 f">= {MIN_RATIO} {verdict}",
-                _fmt(ours_upd),
-                _fmt(theirs_upd),
-                _fmt(upd_ratio, ".2f"),
+                fmt(ours_upd),
+                fmt(theirs_upd),
+                fmt(upd_ratio, ".2f"),
             ]
         )
     widths = [max(len(row[c]) for row in rows) for c in range(len(HEADER))]
@@ -344,10 +341,6 @@ def report(results: list[CaseResult]) -> list[str]:
     )
     print_targets(missed)
     return missed
-
-
-def _say(message: str) -> None:
-    print(f"[bench/offline_speed] {message}", file=sys.stderr, flush=True)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -395,9 +388,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         d3rlpy_python, install_s = ensure_d3rlpy_venv(args.d3rlpy_venv)
         if install_s is not None:
-            _say(f"d3rlpy venv installed in {install_s:.0f} s")
+            say(f"d3rlpy venv installed in {install_s:.0f} s")
     except (subprocess.CalledProcessError, OSError) as exc:
-        _say(f"could not set up d3rlpy in {args.d3rlpy_venv}: {exc}")
+        say(f"could not set up d3rlpy in {args.d3rlpy_venv}: {exc}")
         d3rlpy_python = None
     print(
         f"steps/s, {args.steps} steps x {args.repeats} repeats, {args.threads} thread(s), "

@@ -42,7 +42,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import offline_speed  # noqa: E402
 from offline_speed import BATCH_SIZE, HIDDEN, N_ACTIONS, OBS_DIM, Timing  # noqa: E402
-from peers import Worker, print_targets  # noqa: E402
+from peers import Worker, fmt, print_targets, sayer  # noqa: E402
+
+say = sayer("ope")
 
 MAX_RATIO = 10.0
 MAX_HORIZON = 20
@@ -122,7 +124,7 @@ def bench_dr(args: argparse.Namespace) -> dict[str, Any]:
         point.append(_timed(lambda: dr_point(data))[0])
         seconds, (value, ci) = _timed(lambda: dr_interval(data, args.resamples, args.seed))
         interval.append(seconds)
-        _say(
+        say(
             f"dr {repeat + 1}/{args.repeats}: point {point[-1]:.3f} s, with CI {interval[-1]:.3f} s"
         )
     return {
@@ -267,7 +269,7 @@ def bench_fqe(args: argparse.Namespace, scratch: Path) -> dict[str, Any]:
     try:
         d3rlpy_python, install_s = offline_speed.ensure_d3rlpy_venv(args.d3rlpy_venv)
         if install_s is not None:
-            _say(f"d3rlpy venv installed in {install_s:.0f} s")
+            say(f"d3rlpy venv installed in {install_s:.0f} s")
         sides.append(("d3rlpy", d3rlpy_python))
         error = None
     except (subprocess.CalledProcessError, OSError) as exc:
@@ -285,7 +287,7 @@ def bench_fqe(args: argparse.Namespace, scratch: Path) -> dict[str, Any]:
             for worker in workers:
                 timings[worker.name].append(Timing(**worker.run(args.fqe_steps)))
                 rate = timings[worker.name][-1].steps_per_s
-                _say(f"fqe {worker.name} {repeat + 1}/{args.repeats}: {rate:.1f} steps/s")
+                say(f"fqe {worker.name} {repeat + 1}/{args.repeats}: {rate:.1f} steps/s")
     except RuntimeError as exc:
         error = str(exc)
     finally:
@@ -338,9 +340,9 @@ def report(dr: dict[str, Any], fqe: dict[str, Any], args: argparse.Namespace) ->
         ours, theirs = (offline_speed._median(fqe[side], rate) for side in ("ours", "d3rlpy"))
         ratio = ours / theirs if ours and theirs else None
         row += [
-            offline_speed._fmt(ours),
-            offline_speed._fmt(theirs),
-            offline_speed._fmt(ratio, ".2f"),
+            fmt(ours),
+            fmt(theirs),
+            fmt(ratio, ".2f"),
         ]
     header = ["ours steps/s", "d3rlpy steps/s", "ratio", "ours upd/s", "d3rlpy upd/s", "upd ratio"]
     _table([header, row])
@@ -353,10 +355,6 @@ def report(dr: dict[str, Any], fqe: dict[str, Any], args: argparse.Namespace) ->
         missed.append(f"FQE: {fqe['error'].splitlines()[0]}")
     print_targets(missed)
     return missed
-
-
-def _say(message: str) -> None:
-    print(f"[bench/ope] {message}", file=sys.stderr, flush=True)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

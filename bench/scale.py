@@ -42,11 +42,11 @@ def measure_ingest(logdir: Path, workers: int, engine: str) -> ingest_bench.Meas
 
 
 def ingest_table(logdir: Path) -> list[str]:
-    ingest_bench._say("baseline: raw mcap + orjson decode")
+    ingest_bench.say("baseline: raw mcap + orjson decode")
     baseline = ingest_bench._measure(["--child", "baseline", "--logdir", str(logdir)])
     runs = {}
     for workers, engine in ((1, "local"), (2, "local"), (2, "ray")):
-        ingest_bench._say(f"ingest: {workers} worker(s), {engine}")
+        ingest_bench.say(f"ingest: {workers} worker(s), {engine}")
         runs[(workers, engine)] = measure_ingest(logdir, workers, engine)
     events = runs[(1, "local")].events
     print(f"\ningest of {events:,} events ({logdir}); baseline {baseline.events_per_s:,.0f}/s")
