@@ -301,7 +301,7 @@ HOLD_OUTPUT = (
 def test_two_writers_of_one_output_directory_take_turns(tmp_path, capsys):
     """`rlpipe train --out X` and the other direct outputs hold a lock beside X: a second writer
     waits while the first writes (and may not touch X.resume), then finds X and refuses it
-    without --overwrite; with it, it replaces X whole."""
+    without --force; with it, it replaces X whole."""
     out = tmp_path / "policy"
     resume = tmp_path / "policy.resume"
     resume.mkdir()
@@ -338,7 +338,7 @@ def test_two_writers_of_one_output_directory_take_turns(tmp_path, capsys):
         waiter.join(timeout=60)
     finally:
         first.kill()
-    assert errors == [f"{out}: exists and is not empty (pass --overwrite to replace it)"]
+    assert errors == [f"{out}: exists and is not empty (pass --force to replace it)"]
     assert (out / "weights").read_text() == "first" and not resume.exists()
     assert said.startswith(f"rlpipe: waiting for the process writing {out} (pid {first.pid} on ")
     second(True)

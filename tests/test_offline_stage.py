@@ -80,9 +80,12 @@ def test_train_offline_on_an_ingest_artifact_into_a_directory(store, tmp_path, c
     assert ("behaviour_nll", "bc") in records and ("behaviour_ece", "bc") in records
     assert records[("behaviour_nll", "logged_propensity")]["value"] > 0
     assert json.loads((out / "config.json").read_text())["training"]["steps"] == 30
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["stage"] == "train_bc" and manifest["config"]["offline.loop"]["steps"] == 30
+    assert manifest["inputs"] == {"data": ingest_artifact(store).name}
     capsys.readouterr()
     assert main(argv) == 2
-    assert "exists and is not empty" in capsys.readouterr().err
+    assert "exists and is not empty (pass --force to replace it)" in capsys.readouterr().err
 
 
 def test_train_offline_rejects_a_directory_that_is_not_an_ingest_artifact(tmp_path, capsys):

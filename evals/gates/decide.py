@@ -42,7 +42,7 @@ from evals.gates.stats import (
 )
 from evals.records import MetricRecord
 
-Outcome = Literal["pass", "fail", "inconclusive", "skipped"]
+Outcome = Literal["pass", "fail", "inconclusive", "skipped", "not_applicable"]
 Verdict = Literal["ship", "block", "inconclusive"]
 EXIT_CODES: dict[str, int] = {"ship": 0, "block": 1, "inconclusive": 2}
 DECISION_VERSION = 1
@@ -134,6 +134,7 @@ class CheckResult:
     slices: list[SliceResult] = field(default_factory=list)
     records: dict[str, Any] = field(default_factory=dict)  # {"candidate": rec, "baseline": rec}
     warnings: list[str] = field(default_factory=list)
+    one_sided: bool = False  # a when_present metric recorded for one side only: undecidable
 
     @property
     def blocks(self) -> bool:
@@ -362,9 +363,21 @@ def evaluate_check(
         alpha=check.alpha,
     )
     missing = _missing(check, candidate, baseline)
+    floor = check.role == "floor"  # reads the candidate only
+    if check.when_present and candidate is None and (floor or baseline is None):
+        result.outcome = "not_applicable"
+        sides = "the candidate" if floor else "the candidate or the baseline"
+        result.sentence = (
+            f"{_label(check)}: not applicable: no record for {sides} "
+            "(the check applies only where the data has the metric)."
+        )
+        return result
     if missing:
         result.outcome = "inconclusive" if check.required else "skipped"
         result.sentence = f"{_label(check)}: {missing}."
+        if check.when_present:
+            result.one_sided = True
+            result.sentence += " The other side has one: the two were not measured alike."
         return result
     assert candidate is not None
     result.records = {"candidate": candidate.record.to_json()}
@@ -590,9 +603,10 @@ def decide(
     found by ``lookup(target, check)``) and combine them.
 
     Block when a fail-severity guardrail, floor or drift check fails, or when the success group
-    fails (no success check passes after Holm and every one is significantly short of its
-    threshold). Otherwise inconclusive when a required fail-severity check could not be decided
-    or the success group is undecided; otherwise ship.
+    fails (no success check passes after Holm and every applicable one is significantly short
+    of its threshold). Otherwise inconclusive when a required fail-severity check could not be
+    decided, a ``when_present`` metric is recorded for one side only (success checks too), or
+    the success group is undecided; otherwise ship. A ``not_applicable`` check takes no part.
     """
     results = [
         evaluate_check(check, lookup(candidate, check), lookup(baseline, check), policy)
@@ -609,18 +623,22 @@ def decide(
     undecided = [
         r
         for r in results
-        if r.role != "success" and r.severity == "fail" and r.outcome == "inconclusive"
+        if (r.role != "success" or r.one_sided)
+        and r.severity == "fail"
+        and r.outcome == "inconclusive"
     ]
+    every_success = [r for r in results if r.role == "success"]
+    applicable = [r for r in every_success if r.outcome != "not_applicable"] or every_success
     reasons += [r.sentence for r in blocking]
     if success == "fail":
-        reasons += [r.sentence for r in results if r.role == "success"]
+        reasons += [r.sentence for r in applicable]
     if blocking or success == "fail":
         verdict: Verdict = "block"
     elif undecided or success == "inconclusive":
         verdict = "inconclusive"
         reasons += [r.sentence for r in undecided]
         if success == "inconclusive":
-            reasons += [r.sentence for r in results if r.role == "success"]
+            reasons += [r.sentence for r in applicable]
     else:
         verdict = "ship"
         reasons += [r.sentence for r in results if r.role == "success" and r.outcome == "pass"]
@@ -638,10 +656,12 @@ def decide(
 
 def _holm_success(policy: GatePolicy, results: list[CheckResult]) -> Outcome:
     """Holm over the success checks that could be tested: "pass" when at least one passes,
-    "fail" when every one is significantly short of its threshold, else "inconclusive"."""
+    "fail" when every applicable one is significantly short of its threshold, else
+    "inconclusive" (also when none applies: nothing shows an improvement)."""
     success = [r for r in results if r.role == "success"]
     if not success:
         return "pass"
+    success = [r for r in success if r.outcome != "not_applicable"]
     tested = [r for r in success if r.comparison is not None]
     if tested:
         adjusted = holm([r.comparison.p_pass for r in tested])

@@ -65,6 +65,12 @@ class GateCheck(StrictConfig):
     required: bool = Field(
         True, description="A missing metric makes the decision inconclusive (else: skipped)."
     )
+    when_present: bool = Field(
+        False,
+        description="Applies only where the data has the metric (the simulator's hidden truth): "
+        "no record on any side it compares is 'not_applicable'; a record on one side only "
+        "still leaves the check undecided, and the decision with it.",
+    )
     require_reliable: bool = Field(
         True, description="A record marked reliable = false cannot decide (inconclusive)."
     )

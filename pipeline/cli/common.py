@@ -1,23 +1,37 @@
 """What every ``rlpipe`` command shares: exit codes, config loading, options from config
-models, atomic output directories and the stage runner."""
+models, atomic output directories (with the manifest of a direct ``--out`` artifact) and the
+stage runner."""
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shutil
 import sys
 import tempfile
 import typing
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel
 
-from pipeline.artifacts import LockHolder, exclusive_lock, open_store
+from pipeline.artifacts import (
+    MANIFEST,
+    ArtifactStore,
+    LockHolder,
+    canonical_json,
+    exclusive_lock,
+    file_sha256,
+    fingerprint,
+    open_store,
+)
 from pipeline.config import ConfigError, PipelineConfig, load_config
-from pipeline.runner import Runner
+from pipeline.runner import RUNTIME_KEY, Runner
+from pipeline.version import code_version
 
 EXIT_CONFIG = 2
 EXIT_FAILED = 1
@@ -40,6 +54,12 @@ def config_opt(p: argparse.ArgumentParser) -> None:
         default=None,
         help="pipeline config file (TOML); `rlpipe config` prints every key with its default",
     )
+
+
+def force_opt(p: argparse.ArgumentParser, help_: str) -> None:
+    """``--force`` (alias ``--overwrite``, the name ``simulate`` uses): re-run the stage, or
+    replace a non-empty ``--out`` directory."""
+    p.add_argument("--force", "--overwrite", dest="force", action="store_true", help=help_)
 
 
 def option_name(prefix: str, field: str) -> str:
@@ -79,14 +99,93 @@ def load(args: argparse.Namespace, overrides: dict[str, Any] | None = None) -> P
     return load_config(getattr(args, "config", None), overrides)
 
 
-def write_atomically(out: Path, overwrite: bool, write, scratch: Path | None = None) -> Any:
+def artifact_fingerprint(path: Path) -> str | None:
+    """The fingerprint in a directory's ``manifest.json`` (a store artifact, or a direct
+    ``--out`` one), None when it has none."""
+    manifest = path / MANIFEST
+    if not manifest.is_file():
+        return None
+    try:
+        value = json.loads(manifest.read_text()).get("fingerprint")
+    except (UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        return None
+    return value if isinstance(value, str) and value else None
+
+
+def input_identity(name: str, path: Path) -> dict[str, str]:
+    """How an input enters a direct artifact's fingerprint: ``{name: fingerprint}`` when it
+    has a manifest, else ``{name/<file>: sha256}`` for each of its files (a user's checkpoint;
+    a file input is its own one entry). A path that is not there adds nothing: the stage that
+    reads it fails with its own message."""
+    found = artifact_fingerprint(path) if path.is_dir() else None
+    if found is not None:
+        return {name: found}
+    if path.is_file():
+        return {name: file_sha256(path)}
+    files = sorted(f for f in path.rglob("*") if f.is_file()) if path.is_dir() else []
+    return {f"{name}/{f.relative_to(path).as_posix()}": file_sha256(f) for f in files}
+
+
+@dataclass(frozen=True)
+class DirectArtifact:
+    """What the manifest of a direct ``--out`` artifact records, in the runner's shape: the
+    stage, its config section, the run seed and its inputs (name → directory or file). Its
+    fingerprint is the runner's :func:`~pipeline.artifacts.fingerprint` of those, each input
+    counted by :func:`input_identity`."""
+
+    stage: str
+    section: Any
+    inputs: Mapping[str, Path]
+    seed: int
+
+    def manifest(self) -> tuple[str, dict[str, Any]]:
+        """(fingerprint, the manifest fields the store's writer completes)."""
+        inputs: dict[str, str] = {}
+        for name, path in self.inputs.items():
+            inputs.update(input_identity(name, Path(path)))
+        version = code_version()
+        config = {"section": self.section, "seed": self.seed}
+        fp = fingerprint(self.stage, config, inputs, version)
+        return fp, {
+            "code_version": version,
+            "config": self.section,
+            "config_sha256": hashlib.sha256(canonical_json(self.section)).hexdigest(),
+            "inputs": inputs,
+            "seed": self.seed,
+        }
+
+
+def publish_direct(root: Path, artifact: DirectArtifact, write: Callable[[Path], Any]):
+    """Run ``write`` in a staging directory of a one-artifact store at ``root`` and publish it
+    there, so the store writes its manifest (the writer's result but ``runtime``, files and
+    their checksums, last); (the result, the published directory)."""
+    fp, manifest = artifact.manifest()
+    store = ArtifactStore(root)
+    with store.publish(artifact.stage, fp, manifest=manifest) as staging:
+        result = write(staging.path)
+        if isinstance(result, Mapping):
+            staging.manifest.update({k: v for k, v in result.items() if k != RUNTIME_KEY})
+    return result, store.path(artifact.stage, fp)
+
+
+def write_atomically(
+    out: Path,
+    overwrite: bool,
+    write,
+    scratch: Path | None = None,
+    *,
+    flag: str = "--force",
+    artifact: DirectArtifact | None = None,
+) -> Any:
     """Run ``write(tmp_dir)`` then rename the directory to ``out``; nothing partial is left.
 
     The whole write holds the exclusive lock ``.<name>.lock`` beside ``out``, so two processes
     writing one directory take turns: the second waits (saying once who holds it), then finds
-    the first one's output and, without ``overwrite``, refuses it. ``scratch`` (the resume
-    directory a trainer keeps beside ``out``) belongs to the same lock and is removed once
-    ``out`` is in place.
+    the first one's output and, without ``overwrite`` (the command's ``flag``), refuses it.
+    ``scratch`` (the resume directory a trainer keeps beside ``out``) belongs to the same lock
+    and is removed once ``out`` is in place. With ``artifact`` the directory gets the store's
+    ``manifest.json`` (:func:`publish_direct`), so later stages and the gate know its
+    fingerprint.
     """
     from models.state import discard_resume
 
@@ -99,16 +198,20 @@ def write_atomically(out: Path, overwrite: bool, write, scratch: Path | None = N
     busy = f"{out} is being written"
     with exclusive_lock(lock, busy, "try again later", on_wait=waiting, about={"output": str(out)}):
         if out.exists() and any(out.iterdir()) and not overwrite:
-            raise ConfigError(f"{out}: exists and is not empty (pass --overwrite to replace it)")
+            raise ConfigError(f"{out}: exists and is not empty (pass {flag} to replace it)")
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
         try:
-            result = write(tmp)
+            if artifact is None:
+                result, written = write(tmp), tmp
+            else:
+                result, written = publish_direct(tmp, artifact, write)
             if out.exists():
                 shutil.rmtree(out)
-            os.rename(tmp, out)
+            os.rename(written, out)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
+        shutil.rmtree(tmp, ignore_errors=True)  # what is left of a one-artifact store
         if scratch is not None:
             discard_resume(scratch)
         return result

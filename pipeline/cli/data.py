@@ -277,7 +277,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "override the [simulate] section of --config.",
     )
     p.add_argument("--out", "-o", required=True, metavar="DIR", help="output log directory")
-    p.add_argument("--overwrite", action="store_true", help="replace DIR if it is not empty")
+    p.add_argument(
+        "--force",
+        "--overwrite",
+        dest="overwrite",
+        action="store_true",
+        help="replace DIR if it is not empty",
+    )
     p.add_argument("--quiet", "-q", action="store_true", help="no progress messages on stderr")
     config_opt(p)
     group = p.add_argument_group("simulation (the [simulate] config section)")

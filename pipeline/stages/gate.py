@@ -51,6 +51,7 @@ DEFAULT_LM_POLICY = DEFAULT_POLICY.with_name("lm.toml")
 UNIT_KEYS = ("episode_id", "prompt_id", "unit_id")
 RECORDS_FILE = "metrics.json"
 CURRENT_PREFIX = "current:"
+UNDECIDED_OUTCOMES = ("inconclusive", "skipped", "not_applicable")  # a JUnit <skipped/>
 XML_FORBIDDEN = re.compile("[^\t\n\r\x20-\ud7ff\ue000-\ufffd\U00010000-\U0010ffff]")
 
 
@@ -243,12 +244,12 @@ def _xml_text(text: str) -> str:
 
 def junit_xml(record: dict[str, Any]) -> str:
     """The checks as one JUnit test suite: a failure per failing check, a skip per
-    inconclusive or skipped one, for CI systems that read JUnit. Every string passes
-    :func:`xml_chars`, then XML escaping."""
+    inconclusive, skipped or not applicable one, for CI systems that read JUnit. Every string
+    passes :func:`xml_chars`, then XML escaping."""
     checks = record["checks"]
     suite = f"gate {record['candidate']} vs {record['baseline']}"
     failures = sum(c["outcome"] == "fail" and c["severity"] == "fail" for c in checks)
-    skipped = sum(c["outcome"] in ("inconclusive", "skipped") for c in checks)
+    skipped = sum(c["outcome"] in UNDECIDED_OUTCOMES for c in checks)
     lines = [
         '<?xml version="1.0" encoding="UTF-8"?>',
         f'<testsuite name={_xml_attr(suite)} tests="{len(checks)}" '
@@ -258,7 +259,7 @@ def junit_xml(record: dict[str, Any]) -> str:
         lines.append(f"  <testcase classname={_xml_attr(c['area'])} name={_xml_attr(c['name'])}>")
         if c["outcome"] == "fail" and c["severity"] == "fail":
             lines.append(f"    <failure message={_xml_attr(c['sentence'])}/>")
-        elif c["outcome"] in ("inconclusive", "skipped"):
+        elif c["outcome"] in UNDECIDED_OUTCOMES:
             lines.append(f"    <skipped message={_xml_attr(c['sentence'])}/>")
         lines.append(f"    <system-out>{_xml_text(c['sentence'])}</system-out>")
         lines.append("  </testcase>")
