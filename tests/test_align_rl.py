@@ -10,6 +10,7 @@ reference's logits give exactly.
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import math
 from pathlib import Path
@@ -26,9 +27,16 @@ from transformers import (
     PreTrainedTokenizerFast,
 )
 
-from models.alignment.config import GRPOConfig, LMLoopConfig, PPOConfig, SamplingConfig
+from models.alignment.config import (
+    GRPOConfig,
+    LMLoopConfig,
+    MonitorConfig,
+    PPOConfig,
+    SamplingConfig,
+)
 from models.alignment.data import encode_prompt
 from models.alignment.grpo import train_grpo
+from models.alignment.loop import KeptWeights
 from models.alignment.losses import (
     aggregate_token_loss,
     clipped_surrogate,
@@ -39,6 +47,7 @@ from models.alignment.losses import (
     kl_k3,
     whiten,
 )
+from models.alignment.monitor import over_budget, select_step, selection_metric
 from models.alignment.ppo import (
     adaptive_kl_coef,
     explained_variance,
@@ -323,13 +332,16 @@ def test_a_killed_rl_run_resumes_to_identical_weights(world, tmp_path: Path, kin
     policy, tokenizer, tasks = world
     loop = LMLoopConfig(steps=5, batch_size=4, learning_rate=0.01, warmup_steps=1,
                         log_every=2, checkpoint_every=2)  # fmt: skip
-    common = {"rewards": {"r": 1.0}, "sampling": ONE_TOKEN, "loop": loop}
+    common = {"rewards": {"r": 1.0}, "sampling": ONE_TOKEN, "loop": loop,
+              "monitor": MonitorConfig(eval_every=1)}  # fmt: skip
     if kind == "ppo":
         config = PPOConfig(kl_coef=0.1, target_kl=0.5, epochs=2, minibatches=2, **common)
     else:
         config = GRPOConfig(group_size=4, iterations=2, **common)
 
     def run(model, reward, resume, metrics):
+        keep = KeptWeights(model, functools.partial(select_step, metric="judge_score",
+                                                    kl_budget=None))  # fmt: skip
         value = None
         if kind == "ppo":
             torch.manual_seed(3)
@@ -337,21 +349,26 @@ def test_a_killed_rl_run_resumes_to_identical_weights(world, tmp_path: Path, kin
             value = LlamaForSequenceClassification(cfg)
         reference = copy.deepcopy(world[0])
         args = (tokenizer, tasks, {"r": reward}, {"r": 1.0}, config, metrics, resume)
+        scored = functools.partial(peaked_monitor, 1)
         if kind == "ppo":
-            return train_ppo(model, value, reference, *args)
-        return train_grpo(model, reference, *args)
+            return train_ppo(model, value, reference, *args, False, scored, keep), keep
+        return train_grpo(model, reference, *args, False, scored, keep), keep
 
     unbroken = copy.deepcopy(policy)
-    run(unbroken, one_token_reward, None, tmp_path / "a.jsonl")
+    _, kept = run(unbroken, one_token_reward, None, tmp_path / "a.jsonl")
     resumed = copy.deepcopy(policy)
     with pytest.raises(Killed):
         run(resumed, killing_reward(3), tmp_path / "resume", tmp_path / "b.jsonl")
     fresh = copy.deepcopy(policy)  # a new process: the starting weights again
-    result = run(fresh, one_token_reward, tmp_path / "resume", tmp_path / "b.jsonl")
+    result, kept_again = run(fresh, one_token_reward, tmp_path / "resume", tmp_path / "b.jsonl")
     assert result.resumed_from == 2
     for (name, a), b in zip(unbroken.state_dict().items(), fresh.state_dict().values(),
                             strict=True):  # fmt: skip
         assert torch.equal(a, b), name
+    # the copy kept at step 1, before the checkpoint of step 2, came back from the checkpoint
+    assert kept.step == kept_again.step == 1
+    for name, a in kept.weights.items():
+        assert torch.equal(a, kept_again.weights[name]), name
     assert (tmp_path / "a.jsonl").read_bytes() == (tmp_path / "b.jsonl").read_bytes()
     phases = ("generation", "reward", "reference", "update")
     assert set(result.timings) == {f"timing/{p}_s" for p in phases}
@@ -391,3 +408,181 @@ def test_the_seeded_sampler_never_draws_infinite_or_nan_noise(monkeypatch):
     assert not torch.isnan(out).any()
     assert torch.isfinite(out[0, :2]).all() and torch.isneginf(out[0, 2:]).all()
     assert int(out.argmax()) == 0
+
+
+# ---- selecting the published checkpoint ------------------------------------------------------
+ROWS = [
+    {"step": 0, "kl": 0.0, "judge_score": 0.1, "pass_rate": 0.2, "true_utility": 0.0},
+    {"step": 1, "kl": 5.0, "judge_score": 0.4, "pass_rate": 0.5, "true_utility": 0.9},
+    {"step": 2, "kl": 12.0, "judge_score": 0.7, "pass_rate": 0.5, "true_utility": 0.2},
+    {"step": 3, "kl": 25.0, "judge_score": 0.9, "pass_rate": 0.6, "true_utility": 0.1},
+    {"step": 4, "kl": 18.0, "judge_score": 0.7, "pass_rate": float("nan"), "true_utility": 0.3},
+    {"step": 5, "kl": 19.0, "pass_rate": 0.4, "true_utility": 1.0},
+]
+
+
+def test_select_step_by_hand():
+    """Budget 20 nats excludes step 3 (KL 25, the best judge score 0.9); steps 2 and 4 tie at
+    0.7 and the earlier wins; step 5 has no judge score. The hidden utility would pick step 5
+    (1.0) — the rule never looks at it, and refuses to be asked to."""
+    assert select_step(ROWS, "judge_score", 20.0) == 2
+    assert over_budget(ROWS, 20.0) == [3]
+    assert select_step(ROWS, "judge_score", None) == 3  # no budget: the best score anywhere
+    assert select_step(ROWS, "pass_rate", 20.0) == 1  # 0.5 at 1 and 2; NaN at 4 not eligible
+    assert select_step(ROWS, "judge_score", 4.0) == 0  # only step 0 is within 4 nats
+    assert select_step(ROWS, "reward_model_score", 20.0) is None  # measured nowhere
+    assert max(ROWS, key=lambda r: r["true_utility"])["step"] == 5
+    truthless = [{k: v for k, v in r.items() if k != "true_utility"} for r in ROWS]
+    assert select_step(truthless, "judge_score", 20.0) == select_step(ROWS, "judge_score", 20.0)
+    with pytest.raises(ValueError, match="hidden truth"):
+        select_step(ROWS, "true_utility", 20.0)
+
+
+def test_selection_falls_back_to_the_reward_model_score_with_a_note():
+    assert selection_metric("judge_score", ["kl", "judge_score"]) == ("judge_score", None)
+    metric, note = selection_metric("judge_score", ["kl", "reward_model_score"])
+    assert metric == "reward_model_score" and "judge_score" in note
+    metric, note = selection_metric("pass_rate", ["kl", "completion_tokens"])
+    assert metric is None and "last step" in note
+
+
+def peaked_monitor(peak: int, step: int) -> dict[str, float]:
+    """A monitor row whose judge score peaks at step ``peak`` (−|step − peak|), wherever
+    training takes the policy: the kept weights must be those of step ``peak``. Step
+    ``peak`` + 1 reports a KL of 25 nats, beyond the default budget."""
+    kl_ = 25.0 if step == peak + 1 else 0.0
+    return {"step": float(step), "kl": kl_, "judge_score": -abs(step - peak)}
+
+
+def test_kept_weights_copy_the_best_eligible_evaluation_so_far():
+    """Scores 0.2, 0.5, 0.3 (KL 30 for step 3's 0.9): the copy is taken at step 1 and never
+    replaced; later changes to the module do not reach it."""
+    module = torch.nn.Linear(1, 1, bias=False)
+    keep = KeptWeights(module, functools.partial(select_step, metric="m", kl_budget=20.0))
+    rows = []
+    for step, (score, kl_) in enumerate([(0.2, 0.0), (0.5, 3.0), (0.3, 4.0), (0.9, 30.0)]):
+        module.weight.data.fill_(float(step))
+        rows.append({"step": step, "kl": kl_, "m": score})
+        keep.observe(rows)
+    assert keep.step == 1 and float(keep.weights["weight"]) == 1.0
+    assert float(module.weight.detach()) == 3.0
+
+
+def _publish_ppo(tmp_path: Path, world, select: str) -> tuple[Path, dict, dict, dict]:
+    """A 3-step PPO run on the one-token language with the peaked monitor (best at step 1),
+    published by the RL stage's ``_publish``: (artifact, manifest, the policy's weights at each
+    monitor evaluation, the last weights)."""
+    from pipeline.stages.rl import RLSetup, _publish, _selection
+
+    policy, tokenizer, tasks = world
+    reference = copy.deepcopy(policy)
+    torch.manual_seed(3)
+    value = LlamaForSequenceClassification(
+        LlamaConfig(**{**one_token_config().to_dict(), "num_labels": 1})
+    )
+    config = PPOConfig(
+        rewards={"r": 1.0}, epochs=1, sampling=ONE_TOKEN, select=select,
+        monitor=MonitorConfig(eval_every=1, prompts=4),
+        loop=LMLoopConfig(steps=3, batch_size=4, learning_rate=0.05, warmup_steps=0,
+                          schedule="constant", log_every=1),
+    )  # fmt: skip
+    snapshots = {}
+
+    def monitor(step: int) -> dict[str, float]:
+        snapshots[step] = {k: v.clone() for k, v in policy.state_dict().items()}
+        return peaked_monitor(1, step)
+
+    monitor.metrics = lambda: ["kl", "judge_score"]
+    metric, note = _selection(config, monitor)
+    keep = None
+    if metric is not None:
+        keep = KeptWeights(
+            policy, functools.partial(select_step, metric=metric, kl_budget=config.kl_budget)
+        )
+    result = train_ppo(policy, value, reference, tokenizer, tasks, {"r": one_token_reward},
+                       {"r": 1.0}, config, None, None, False, monitor, keep)  # fmt: skip
+    last = {k: v.clone() for k, v in policy.state_dict().items()}
+    setup = RLSetup(tokenizer, policy, reference, {}, tasks, None, monitor, keep, metric, note)
+    out = tmp_path / select
+    out.mkdir()
+    manifest = _publish(out, "ppo", config, setup, result)
+    return out, manifest, snapshots, last
+
+
+def _published_weights(out: Path) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    return load_file(str(out / "model.safetensors"))
+
+
+@pytest.mark.parametrize("select", ["monitor", "last"])
+def test_ppo_publishes_the_selected_steps_weights(world, tmp_path: Path, select):
+    """select = monitor: the artifact holds the policy as it was at step 1 (the monitor's best),
+    not the last step's, and says so in the manifest, metrics.json and the plot; select = last:
+    the last weights."""
+    out, manifest, snapshots, last = _publish_ppo(tmp_path, world, select)
+    saved = _published_weights(out)
+    expected = snapshots[1] if select == "monitor" else last
+    assert not all(torch.equal(snapshots[1][k], last[k]) for k in last)  # training moved it
+    for name, value in saved.items():
+        assert torch.equal(value, expected[name]), name
+    selection = manifest["selection"]
+    records = json.loads((out / "metrics.json").read_text())
+    if select == "monitor":
+        assert selection["step"] == 1 and selection["metric"] == "judge_score"
+        rows = json.loads((out / "monitor.json").read_text())
+        assert selection["value"] == rows[1]["judge_score"]
+        assert selection["kl_budget_excluded"] and selection["kl_budget_excluded_steps"] == [2]
+        assert selection["note"] is None
+    else:
+        assert selection["step"] == 3 and selection["metric"] is None
+    assert {r["step"] for r in records} == {selection["step"]}
+    assert (out / "overoptimisation.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# ---- the held-out judge -------------------------------------------------------------------------
+def test_the_judge_and_the_reward_model_train_on_disjoint_prompts(tmp_path: Path):
+    """200 train pairs over 100 prompts (two pairs each): the policy's reward model and the
+    judge share no prompt, together they hold every train pair, a prompt's two pairs land on
+    the same side, and the judge's share is near judge_fraction = 0.3 (the hash is salted, so
+    it is a share of the train split, not of [0, 1) below the train fraction)."""
+    from datasets import Dataset, DatasetDict
+
+    from pipeline.stages.align import encoded_pairs, pair_part
+
+    prompts = [f"Compute {i} + {i}." for i in range(100)] * 2
+    columns = {
+        "prompt": prompts,
+        "chosen": [str(i) for i in range(200)],
+        "rejected": [f"no {i}" for i in range(200)],
+        "pair_id": [f"p{i}" for i in range(200)],
+    }
+    DatasetDict(train=Dataset.from_dict(columns)).save_to_disk(str(tmp_path / "preferences"))
+    tokenizer = one_token_tokenizer()
+    sides = {}
+    for part in ("policy", "judge", "all"):
+        _, rows, _ = encoded_pairs(tokenizer, tmp_path, "train", 64, "exact", part, 0.3)
+        sides[part] = rows
+    policy, judge = (set(sides[p]["pair_id"]) for p in ("policy", "judge"))
+    assert not policy & judge and policy | judge == set(columns["pair_id"])
+    assert not set(sides["policy"]["prompt"]) & set(sides["judge"]["prompt"])
+    assert 0.2 < len(set(sides["judge"]["prompt"])) / 100 < 0.4
+    assert len(sides["all"]["pair_id"]) == 200
+    assert pair_part(prompts, "judge", 0.0) == []  # judge_fraction 0: no judge
+    assert pair_part(prompts, "policy", 0.0) == list(range(200))
+
+
+def test_ppo_and_grpo_take_the_judge_from_the_base_checkpoint():
+    """train_judge is declared like train_reward (same inputs, same [align.reward] section);
+    PPO and GRPO take it as an input, and judge_fraction = 0 removes it."""
+    from pipeline.config import PipelineConfig
+    from pipeline.stages import build_stages
+
+    stages = {s.name: s for s in build_stages(PipelineConfig())}
+    judge, reward = stages["train_judge"], stages["train_reward"]
+    assert judge.inputs == reward.inputs and judge.section == reward.section == "align.reward"
+    assert all("train_judge" in stages[s].inputs for s in ("train_ppo", "train_grpo"))
+    config = PipelineConfig.model_validate({"align": {"reward": {"judge_fraction": 0.0}}})
+    stages = {s.name: s for s in build_stages(config)}
+    assert "train_judge" not in stages
+    assert not any("train_judge" in stages[s].inputs for s in ("train_ppo", "train_grpo"))

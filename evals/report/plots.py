@@ -111,17 +111,37 @@ def _save(fig, path: Path) -> None:
     plt.close(fig)
 
 
-def overoptimisation_plot(rows: list[dict[str, float]], path: Path, title: str) -> None:
-    """Left: reward-model score and hidden true utility (or pass rate without truth) over
-    training steps. Right: the same against the KL from the reference, one marker per monitor
-    evaluation labelled by its step. Where the RM score keeps rising while the true utility
-    falls, the policy is exploiting the reward model (Gao et al. 2023)."""
+MONITOR_LABELS = {
+    "reward_model_score": "reward-model score (gauged)",
+    "judge_score": "held-out judge score (gauged)",
+    "pass_rate": "pass rate",
+    "true_utility": "hidden true utility",
+}
+
+
+def overoptimisation_plot(
+    rows: list[dict[str, float]],
+    path: Path,
+    title: str,
+    metric: str = "reward_model_score",
+    published: int | None = None,
+) -> None:
+    """Left: ``metric`` (the score the published step was selected by) and the hidden true
+    utility (or, without truth, the pass rate or the reward-model score) over training steps.
+    Right: the same against the KL from the reference, one marker per monitor evaluation
+    labelled by its step. The ``published`` step is marked on both (a dashed line, a star).
+    Where the score keeps rising while the true utility falls, the policy is exploiting the
+    reward model (Gao et al. 2023); the star shows where on both curves the published policy
+    sits."""
     steps = np.array([r["step"] for r in rows])
     kl = np.array([r["kl"] for r in rows])
-    second = "true_utility" if any("true_utility" in r for r in rows) else "pass_rate"
-    labels = {"true_utility": "hidden true utility", "pass_rate": "pass rate"}
-    series = [("reward_model_score", "reward-model score (gauged)", "C0", "o"),
-              (second, labels[second], "C3", "s")]  # fmt: skip
+    if any("true_utility" in r for r in rows):
+        second = "true_utility"
+    else:
+        second = "pass_rate" if metric != "pass_rate" else "reward_model_score"
+    series = [(metric, MONITOR_LABELS.get(metric, metric), "C0", "o"),
+              (second, MONITOR_LABELS[second], "C3", "s")]  # fmt: skip
+    chosen = [i for i, r in enumerate(rows) if published is not None and r["step"] == published]
     fig, (by_step, by_kl) = plt.subplots(1, 2, figsize=(10, 3.8))
     for axis, x, xlabel, style in (
         (by_step, steps, "training step", "-"),
@@ -133,11 +153,16 @@ def overoptimisation_plot(rows: list[dict[str, float]], path: Path, title: str) 
             if np.isnan(values).all():
                 continue
             ax.plot(x, values, marker + style, ms=4, color=colour, label=label)
+            ax.plot(x[chosen], values[chosen], "*", ms=13, color=colour, mec="k", zorder=5)
             ax.set_ylabel(label, color=colour)
         axis.set_xlabel(xlabel)
         axis.grid(alpha=0.3)
+    if chosen:
+        text = f"published (step {published})"
+        by_step.axvline(published, color="k", ls="--", lw=0.8, label=text)
+        by_step.legend(loc="best", fontsize=7)
     for r in rows[:: max(1, len(rows) // 8)]:
-        by_kl.annotate(f"{int(r['step'])}", (r["kl"], r.get("reward_model_score", np.nan)),
+        by_kl.annotate(f"{int(r['step'])}", (r["kl"], r.get(metric, np.nan)),
                        fontsize=7, xytext=(3, 3), textcoords="offset points")  # fmt: skip
     fig.suptitle(title, fontsize=10)
     _save(fig, path)

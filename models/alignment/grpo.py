@@ -23,7 +23,13 @@ import torch
 from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
 from models.alignment.config import GRPOConfig
-from models.alignment.loop import LoopResult, apply_gradients, make_optimizer, run_steps
+from models.alignment.loop import (
+    KeptWeights,
+    LoopResult,
+    apply_gradients,
+    make_optimizer,
+    run_steps,
+)
 from models.alignment.losses import (
     aggregate_token_loss,
     clipped_surrogate,
@@ -259,8 +265,10 @@ def train_grpo(
     resume_dir: Path | None = None,
     progress: bool = False,
     monitor: Callable[[int], dict[str, float]] | None = None,
+    keep: KeptWeights | None = None,
 ) -> LoopResult:
-    """GRPO from ``policy`` (updated in place); ``reference`` is needed when β > 0."""
+    """GRPO from ``policy`` (updated in place); ``reference`` is needed when β > 0; ``keep``
+    (on ``policy``) copies the weights of the monitor evaluation it chooses, checkpointed too."""
     if not len(tasks):
         raise ValueError("grpo: no prompts to train on")
     if config.beta and reference is None:
@@ -296,4 +304,5 @@ def train_grpo(
         metrics_path=metrics_path,
         resume_dir=resume_dir,
         progress=progress,
+        keep=keep,
     )

@@ -7,10 +7,12 @@ rate of each step (linear warm-up, then cosine/linear/constant decay), the diver
 mean of every metric over each ``log_every`` window in ``metrics.jsonl`` (``learning_rate`` and
 the trainer's own names; ``epoch`` at the window's last step), the monitor, progress, and every
 ``checkpoint_every`` steps an atomic checkpoint in ``resume_dir`` of the weights, the AdamW
-moments, the RNG state and the trainer's state. A step's data and sampling seeds are pure
-functions of (seed, step), so a run killed at any point and started again ends with the same
-weights, bit for bit, as one never interrupted. ``timing/*`` metrics are wall-clock seconds:
-summed into ``LoopResult.timings``, never logged, so a resumed log has an unbroken one's bytes.
+moments, the RNG state, the trainer's state and the weights kept at a monitor evaluation
+(``KeptWeights``: the RL trainers publish them instead of the last). A step's data and
+sampling seeds are pure functions of (seed, step), so a run killed at any point and started
+again ends with the same weights, bit for bit, as one never interrupted. ``timing/*``
+metrics are wall-clock seconds: summed into ``LoopResult.timings``, never logged, so a resumed
+log has an unbroken one's bytes.
 
 ``supervised_step`` is the step of the trainers whose loss is a function of a batch of examples
 (SFT, Bradley–Terry, DPO; ``train_loop``). Inside a torch.distributed process group of W
@@ -38,7 +40,16 @@ from models.alignment.config import LMLoopConfig
 from models.distributed import average, world
 from models.errors import DivergenceError
 from models.offline.runtime import keep_large_allocations, torch_threads
-from models.state import MetricLog, load_state, optimizer_tensors, restore_optimizer, save_state
+from models.state import (
+    SNAPSHOTS_FILE,
+    MetricLog,
+    flatten_snapshots,
+    load_state,
+    optimizer_tensors,
+    restore_optimizer,
+    save_state,
+    unflatten_snapshots,
+)
 
 RNG_FILE = "rng.safetensors"
 METRICS_FILE = "metrics.jsonl"
@@ -49,6 +60,36 @@ POSITIONS = ("epoch",)  # logged at the window's last step, not as a mean
 StepFn = Callable[[int], dict[str, float]]
 MonitorFn = Callable[[int], dict[str, float]]
 LossFn = Callable[[Any], tuple[torch.Tensor, dict[str, torch.Tensor]]]
+ChooseFn = Callable[[list[dict[str, float]]], int | None]  # monitor rows -> the step to keep
+
+
+@dataclass
+class KeptWeights:
+    """A copy of ``module``'s weights at the monitor evaluation that ``choose`` names: taken
+    when the newest row is the one chosen (the best so far, for a rule whose choice among old
+    rows never changes as rows are added), held in memory and saved with every checkpoint so
+    a resumed run keeps the same copy, bit for bit."""
+
+    module: torch.nn.Module
+    choose: ChooseFn
+    step: int | None = None
+    weights: dict[str, torch.Tensor] | None = None
+
+    def observe(self, rows: list[dict[str, float]]) -> None:
+        """Copy the weights now when ``choose(rows)`` is the newest row's step."""
+        chosen = self.choose(rows)
+        if chosen is not None and chosen == int(rows[-1]["step"]):
+            self.step = chosen
+            self.weights = {k: v.detach().clone() for k, v in self.module.state_dict().items()}
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """The copy in the layout of ``SNAPSHOTS_FILE`` (empty when none is kept)."""
+        return {} if self.weights is None else flatten_snapshots({self.step: self.weights})
+
+    def restore(self, flat: dict[str, torch.Tensor]) -> None:
+        """Inverse of ``tensors``."""
+        for step, weights in unflatten_snapshots(flat).items():
+            self.step, self.weights = step, weights
 
 
 @dataclass
@@ -121,28 +162,36 @@ def run_steps(
     metrics_path: Path | None = None,
     resume_dir: Path | None = None,
     progress: bool = False,
+    keep: KeptWeights | None = None,
 ) -> LoopResult:
     """Run ``step_fn`` for steps 1..``loop.steps``; see the module docstring.
 
-    The checkpoint holds ``model``, ``optimizer`` and ``state`` (the RL trainers' mutable JSON
-    values, updated in place on resume, with the monitor's table under ``MONITOR_KEY``);
-    ``identity`` is the configuration a checkpoint must have been written under to be resumed.
-    ``monitor`` runs before step 1, every ``eval_every`` steps and after the last (rank 0)."""
+    The checkpoint holds ``model``, ``optimizer``, ``state`` (the RL trainers' mutable JSON
+    values, updated in place on resume, with the monitor's table under ``MONITOR_KEY``) and
+    ``keep``'s copy; ``identity`` is the configuration a checkpoint must have been written
+    under to be resumed. ``monitor`` runs before step 1, every ``eval_every`` steps and after
+    the last (rank 0), and ``keep`` observes its rows after each."""
     keep_large_allocations()
     rank, _ = world()
     if rank:
-        monitor, metrics_path = None, None
+        monitor, metrics_path, keep = None, None, None
     with torch_threads(loop.threads):
         start, window, saved = (
-            load_checkpoint(resume_dir, {"model": model}, {"optimizer": optimizer}, identity)
+            load_checkpoint(resume_dir, {"model": model}, {"optimizer": optimizer}, identity, keep)
             if resume_dir
             else (0, {}, {})
         )
         if state is not None:
             state.update(saved)
         rows: list[dict[str, float]] = [] if state is None else state.setdefault(MONITOR_KEY, [])
+
+        def evaluate(step: int) -> None:
+            rows.append(monitor(step))
+            if keep is not None:
+                keep.observe(rows)
+
         if monitor is not None and start == 0:
-            rows.append(monitor(0))
+            evaluate(0)
         log = MetricLog(metrics_path, start, resume_dir)
         last: dict[str, float] = {}
         timings: dict[str, float] = {}
@@ -158,7 +207,7 @@ def run_steps(
             for key, value in metrics.items():
                 window.setdefault(key, []).append(value)
             if monitor is not None and (step % eval_every == 0 or step == loop.steps):
-                rows.append(monitor(step))
+                evaluate(step)
             if step % loop.log_every == 0 or step == loop.steps:
                 last = {k: sum(v) / len(v) for k, v in window.items()}
                 last.update({k: metrics[k] for k in POSITIONS if k in metrics})
@@ -174,6 +223,7 @@ def run_steps(
                     window=window,
                     identity=identity,
                     extra=state,
+                    kept=keep,
                 )
             bar.update(1)
         bar.close()
@@ -292,11 +342,13 @@ def save_checkpoint(
     window: dict,
     identity: dict,
     extra: dict | None = None,
+    kept: KeptWeights | None = None,
 ) -> None:
-    """Weights (``<name>.safetensors``), AdamW moments and the torch RNG state, and in the
-    metadata the step, the open logging window (the metrics of the steps since the last
-    metrics.jsonl line, so a resumed run logs the same window means as an unbroken one; JSON
-    round-trips floats exactly), the loop identity and any trainer ``extra`` state."""
+    """Weights (``<name>.safetensors``), AdamW moments, the torch RNG state and the ``kept``
+    weights (``SNAPSHOTS_FILE``), and in the metadata the step, the open logging window (the
+    metrics of the steps since the last metrics.jsonl line, so a resumed run logs the same
+    window means as an unbroken one; JSON round-trips floats exactly), the loop identity and
+    any trainer ``extra`` state."""
     files: dict[str, dict[str, torch.Tensor]] = {}
     metas = {}
     for name, module in modules.items():
@@ -306,6 +358,8 @@ def save_checkpoint(
         moments, metas[name] = optimizer_tensors(optimizer)
         files[f"{name}.safetensors"] = moments
     files[RNG_FILE] = {"rng": torch.get_rng_state()}
+    if kept is not None:
+        files[SNAPSHOTS_FILE] = kept.tensors()
     meta = {"step": step, "optimizers": metas, "window": window, "config": identity}
     save_state(directory, files, {**meta, "extra": extra or {}})
 
@@ -315,11 +369,13 @@ def load_checkpoint(
     modules: dict[str, torch.nn.Module],
     optimizers: dict[str, torch.optim.Optimizer],
     identity: dict,
+    kept: KeptWeights | None = None,
 ) -> tuple[int, dict, dict]:
-    """(step, logging window, extra state) to continue from, the modules and optimizers
-    restored; (0, {}, {}) — a fresh start — when there is no checkpoint or it was written under
-    another configuration."""
+    """(step, logging window, extra state) to continue from, the modules, optimizers and
+    ``kept`` weights restored; (0, {}, {}) — a fresh start — when there is no checkpoint or it
+    was written under another configuration."""
     names = (*(f"{n}.safetensors" for n in (*modules, *optimizers)), RNG_FILE)
+    names += (SNAPSHOTS_FILE,) if kept is not None else ()
     state = load_state(directory, names)
     if state is None or state[1].get("config") != identity:
         return 0, {}, {}
@@ -329,6 +385,8 @@ def load_checkpoint(
     torch.set_rng_state(files[RNG_FILE]["rng"])
     for name, optimizer in optimizers.items():
         restore_optimizer(optimizer, files[f"{name}.safetensors"], meta["optimizers"][name])
+    if kept is not None:
+        kept.restore(files[SNAPSHOTS_FILE])
     return int(meta["step"]), meta.get("window", {}), meta.get("extra", {})
 
 

@@ -24,7 +24,13 @@ import torch
 from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
 from models.alignment.config import PPOConfig
-from models.alignment.loop import LoopResult, apply_gradients, make_optimizer, run_steps
+from models.alignment.loop import (
+    KeptWeights,
+    LoopResult,
+    apply_gradients,
+    make_optimizer,
+    run_steps,
+)
 from models.alignment.losses import (
     clipped_surrogate,
     clipped_value_loss,
@@ -311,8 +317,10 @@ def train_ppo(
     resume_dir: Path | None = None,
     progress: bool = False,
     monitor: Callable[[int], dict[str, float]] | None = None,
+    keep: KeptWeights | None = None,
 ) -> LoopResult:
-    """PPO-RLHF from ``policy`` with ``value_model`` (both updated in place)."""
+    """PPO-RLHF from ``policy`` with ``value_model`` (both updated in place); ``keep`` (on
+    ``policy``) copies the weights of the monitor evaluation it chooses, checkpointed too."""
     if not len(tasks):
         raise ValueError("ppo: no prompts to train on")
     loop = config.loop
@@ -347,4 +355,5 @@ def train_ppo(
         metrics_path=metrics_path,
         resume_dir=resume_dir,
         progress=progress,
+        keep=keep,
     )

@@ -3,11 +3,20 @@
 Inputs: the ingest ``prompts`` dataset (train split: the RL prompts with their answers; the
 monitor's held-out split), the SFT checkpoint (the starting policy and the frozen reference) and
 the reward model (a reward function when weighted, the value model's start in PPO, and the
-monitor's RM score). On simulator data the monitor also scores the hidden true utility. Each
-artifact is a HuggingFace checkpoint of the final policy with ``metrics.jsonl`` (per-step
-training metrics), ``monitor.parquet`` / ``monitor.json`` (RM score, true utility, pass rate
-and KL from the reference at every evaluation step), ``overoptimisation.png`` and
-``metrics.json`` (the last monitor row as metric records).
+monitor's RM score) and, when ``[align.reward].judge_fraction`` > 0, the held-out judge
+(``train_judge``: the monitor's ``judge_score``). On simulator data the monitor also scores the
+hidden true utility. Each artifact is a HuggingFace checkpoint of the published policy with
+``metrics.jsonl`` (per-step training metrics), ``monitor.parquet`` / ``monitor.json`` (RM and
+judge score, true utility, pass rate and KL from the reference at every evaluation step),
+``overoptimisation.png`` (the selection metric and the truth over steps, the published step
+marked) and ``metrics.json`` (the published step's monitor row as metric records).
+
+The published policy is the last step's (``select = "last"``) or, by default, the weights of
+the monitor evaluation ``select_step`` picks: the best ``select_metric`` among the evaluations
+within ``kl_budget`` — signals a user has, never the hidden utility. Those weights are copied
+when the evaluation is the best so far and checkpointed with the run (``KeptWeights``), so a
+resumed run publishes the same bytes; the manifest's ``selection`` says which step, by which
+metric and value, and which steps the KL budget excluded.
 
 ``[align.ppo.loop].workers`` / ``[align.grpo.loop].workers`` > 1 (with the Ray engine) trains
 on that many Ray Train workers (each samples and trains on its share of every step's
@@ -16,6 +25,7 @@ prompts); rank 0 runs the monitor and writes the artifact, the others scratch.
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +47,8 @@ from models.alignment.factory import (
     load_tokenizer,
 )
 from models.alignment.grpo import train_grpo
-from models.alignment.monitor import Monitor
+from models.alignment.loop import KeptWeights
+from models.alignment.monitor import Monitor, over_budget, select_step, selection_metric
 from models.alignment.ppo import train_ppo
 from models.alignment.rewards import (
     RewardFunction,
@@ -81,7 +92,9 @@ def prompt_set(ingest_dir: Path, split: str, tokenizer, limit: int, budget: int,
 @dataclass(frozen=True)
 class RLSetup:
     """What either RL trainer starts from: the SFT policy and its frozen copy, the weighted
-    reward functions, the train prompts (with the skip report) and the held-out monitor."""
+    reward functions, the train prompts (with the skip report), the held-out monitor and the
+    copy of the weights to publish (``keep``, None: the last weights) with the metric it is
+    selected by and a note when that is not the configured one."""
 
     tokenizer: PreTrainedTokenizerBase
     policy: PreTrainedModel
@@ -90,6 +103,21 @@ class RLSetup:
     tasks: PromptSet
     skipped: SkipReport | None
     monitor: Monitor | None
+    keep: KeptWeights | None
+    metric: str | None
+    note: str | None
+
+
+def _selection(
+    section: GRPOConfig | PPOConfig, monitor: Monitor | None
+) -> tuple[str | None, str | None]:
+    """(the monitor metric the published step is selected by, a note): None with
+    ``select = "last"`` or without a monitor; the fallback of ``selection_metric`` otherwise."""
+    if section.select == "last":
+        return None, None
+    if monitor is None:
+        return None, "no held-out monitor prompts; published the last step"
+    return selection_metric(section.select_metric, monitor.metrics())
 
 
 def _setup(
@@ -99,8 +127,10 @@ def _setup(
     section: GRPOConfig | PPOConfig,
     rewards: RewardsConfig,
     truth: TextWorld | None,
+    judge_dir: Path | None = None,
 ) -> RLSetup:
-    """Load the models, build the reward functions, and select the train and monitor prompts."""
+    """Load the models, build the reward functions, select the train and monitor prompts, and
+    set up the selection of the published step."""
     tokenizer = load_tokenizer(sft_dir)
     policy, reference = load_causal_lm(sft_dir), load_causal_lm(sft_dir)
     reference.requires_grad_(False)
@@ -128,6 +158,9 @@ def _setup(
     )
     monitor = None
     if len(held_out):
+        judge = load_reward_model(judge_dir) if judge_dir is not None else None
+        if judge is not None:
+            judge.requires_grad_(False)
         monitor = Monitor(
             tokenizer,
             reference,
@@ -137,25 +170,65 @@ def _setup(
             policy,
             RewardModelReward(reward_model, tokenizer, threads=threads) if reward_model else None,
             truth.utility if truth is not None else None,
+            RewardModelReward(judge, tokenizer, threads=threads) if judge else None,
         )
-    return RLSetup(tokenizer, policy, reference, functions, tasks, skipped, monitor)
+    metric, note = _selection(section, monitor)
+    keep = None
+    if metric is not None:
+        keep = KeptWeights(
+            policy, functools.partial(select_step, metric=metric, kl_budget=section.kl_budget)
+        )
+    return RLSetup(
+        tokenizer, policy, reference, functions, tasks, skipped, monitor, keep, metric, note
+    )
+
+
+def _published_row(
+    setup: RLSetup, rows: list[dict[str, float]]
+) -> tuple[dict[str, float] | None, str | None]:
+    """Load the kept weights into the policy (when some were kept); the monitor row of the
+    step it now holds (the last row otherwise) and the notes on how it was selected."""
+    keep, notes = setup.keep, [setup.note] if setup.note else []
+    if keep is None or keep.weights is None:
+        if keep is not None and rows:
+            notes.append("no monitor evaluation was eligible; published the last step")
+        return (rows[-1] if rows else None), "; ".join(notes) or None
+    setup.policy.load_state_dict(keep.weights)
+    return next(r for r in rows if int(r["step"]) == keep.step), "; ".join(notes) or None
 
 
 def _publish(
     out: Path, kind: str, section: GRPOConfig | PPOConfig, setup: RLSetup, result
 ) -> dict[str, Any]:
-    """Save the policy, the monitor table and plot, and the last monitor row as records."""
+    """Save the published policy, the monitor table and plot, and the published step's monitor
+    row as records; the selection for the manifest."""
+    rows = result.monitor
+    published, note = _published_row(setup, rows)
     setup.policy.save_pretrained(out)
     setup.tokenizer.save_pretrained(out)
-    rows = result.monitor
     records = []
+    step = result.steps if published is None else int(published["step"])
+    shown = setup.metric or "reward_model_score"
     if rows:
         pq.write_table(pa.Table.from_pylist(rows), out / MONITOR_TABLE)
         (out / MONITOR_JSON).write_text(json.dumps(rows, indent=2) + "\n")
-        title = f"{kind.upper()}: reward-model score and true utility against KL"
-        overoptimisation_plot(rows, out / MONITOR_PLOT, title)
-        records = monitor_records(rows[-1], kind, section.monitor.prompts, section.monitor.split)
+        title = f"{kind.upper()}: the monitor over training; published step {step} (by {shown})"
+        overoptimisation_plot(rows, out / MONITOR_PLOT, title, shown, step)
+        records = monitor_records(published, kind, section.monitor.prompts, section.monitor.split)
     write_records(out / METRIC_RECORDS, records)
+    excluded = over_budget(rows, section.kl_budget) if setup.metric else []
+    selection = {
+        "select": section.select,
+        "select_metric": section.select_metric,
+        "metric": setup.metric,
+        "step": step,
+        "value": published.get(setup.metric) if published and setup.metric else None,
+        "kl": published["kl"] if published else None,
+        "kl_budget": section.kl_budget,
+        "kl_budget_excluded": bool(excluded),
+        "kl_budget_excluded_steps": excluded,
+        "note": note,
+    }
     return {
         "train_prompts": len(setup.tasks),
         "skipped": setup.skipped.to_dict() if setup.skipped else {},
@@ -163,7 +236,8 @@ def _publish(
         "steps": result.steps,
         "runtime": {"resumed_from_step": result.resumed_from, **result.timings},
         "final_metrics": result.last_metrics,
-        "monitor": {"first": rows[0], "last": rows[-1]} if rows else None,
+        "selection": selection,
+        "monitor": {"first": rows[0], "published": published, "last": rows[-1]} if rows else None,
         "trainer_state": {k: v for k, v in result.state.items() if k != "monitor"},
     }
 
@@ -179,9 +253,11 @@ def run_grpo(
     resume: Path | None,
     progress: bool,
     truth: TextWorld | None = None,
+    judge_dir: Path | None = None,
 ) -> dict[str, Any]:
-    """GRPO from the SFT checkpoint in ``model_dir``; save the policy and the monitor."""
-    setup = _setup(ingest_dir, model_dir, reward_dir, config, rewards, truth)
+    """GRPO from the SFT checkpoint in ``model_dir``; save the selected policy and the
+    monitor."""
+    setup = _setup(ingest_dir, model_dir, reward_dir, config, rewards, truth, judge_dir)
     result = train_grpo(
         setup.policy,
         setup.reference if config.beta else None,
@@ -194,6 +270,7 @@ def run_grpo(
         resume,
         progress,
         setup.monitor,
+        setup.keep,
     )
     return _publish(out, "grpo", config, setup, result)
 
@@ -209,10 +286,11 @@ def run_ppo(
     resume: Path | None,
     progress: bool,
     truth: TextWorld | None = None,
+    judge_dir: Path | None = None,
 ) -> dict[str, Any]:
-    """PPO from the SFT checkpoint in ``model_dir`` with a value model; save the policy and
-    the monitor."""
-    setup = _setup(ingest_dir, model_dir, reward_dir, config, rewards, truth)
+    """PPO from the SFT checkpoint in ``model_dir`` with a value model; save the selected
+    policy and the monitor."""
+    setup = _setup(ingest_dir, model_dir, reward_dir, config, rewards, truth, judge_dir)
     if config.value_init == "reward_model" and reward_dir is None:
         raise ConfigError("[align.ppo].value_init = 'reward_model' needs a reward model")
     value_model = load_reward_model(
@@ -232,6 +310,7 @@ def run_ppo(
         resume,
         progress,
         setup.monitor,
+        setup.keep,
     )
     return _publish(out, "ppo", config, setup, result)
 
@@ -248,6 +327,7 @@ def _run(ctx: StageContext, kind: str) -> None:
         "reward_dir": ctx.inputs["train_reward"],
         "rewards": ctx.config["align.rewards"],
         "truth": simulator_truth(ctx),
+        "judge_dir": ctx.inputs.get("train_judge"),
     }
     job = TrainJob(
         fn=run_ppo if kind == "ppo" else run_grpo,
@@ -266,14 +346,15 @@ def stages(config: PipelineConfig) -> list[Stage]:
     if not config.align.enabled:
         return []
     truth = truth_inputs(config)
+    judge = ("train_judge",) if config.align.reward.judge_fraction > 0 else ()
     return [
         Stage(
             name=RL_STAGES[kind],
             section=(f"align.{kind}", "align.rewards"),
-            inputs=("ingest", "train_sft", "train_reward", *truth),
+            inputs=("ingest", "train_sft", "train_reward", *judge, *truth),
             fn=lambda ctx, kind=kind: _run(ctx, kind),
             description=f"{kind.upper()} policy from the SFT reference (HuggingFace directory), "
-            "with the over-optimisation monitor.",
+            "published at the step the monitor selects, with the over-optimisation monitor.",
         )
         for kind in ("ppo", "grpo")
     ]
