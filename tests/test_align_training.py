@@ -24,6 +24,7 @@ import torch
 from torch.optim.optimizer import register_optimizer_step_pre_hook
 from transformers import AutoModelForSequenceClassification
 
+from evals.lm import pairwise_metrics, reward_records
 from models.alignment.config import (
     DPOConfig,
     LMLoopConfig,
@@ -261,8 +262,8 @@ def test_too_long_is_strictly_beyond_the_context(tokenizer):
 
 
 def test_encode_pairs_skips_pairs_without_a_preference(tokenizer):
-    """chosen == rejected, also when they differ only in whitespace, carries no preference;
-    either side empty or too long skips the pair under that side's reason."""
+    """chosen == rejected carries no preference; either side empty or too long skips the pair
+    under that side's reason. Sides that differ only in case or whitespace are kept."""
     long = "word " * 40
     prompts = ["Q"] * 7
     chosen = ["yes", "a b", "yes", "", "yes", "yes", "Yes"]
@@ -270,11 +271,63 @@ def test_encode_pairs_skips_pairs_without_a_preference(tokenizer):
     ids = [f"p{i}" for i in range(7)]
     report = SkipReport()
     kept_pairs, kept = encode_pairs(tokenizer, prompts, chosen, rejected, ids, 64, report)
-    assert kept == [2, 6]  # "Yes" vs "yes" is a real difference
-    assert report.counts == {"chosen_equals_rejected": 2, "empty_completion": 2, "too_long": 1}
-    assert report.examples["chosen_equals_rejected"] == ["p0", "p1"]
-    assert kept_pairs[0].chosen.completion_ids == encode_completion(tokenizer, "yes")
-    assert kept_pairs[0].rejected.completion_ids == encode_completion(tokenizer, "no")
+    assert kept == [1, 2, 6]  # "Yes" vs "yes" is a real difference
+    assert report.counts == {"chosen_equals_rejected": 1, "empty_completion": 2, "too_long": 1}
+    assert report.examples["chosen_equals_rejected"] == ["p0"]
+    assert kept_pairs[1].chosen.completion_ids == encode_completion(tokenizer, "yes")
+    assert kept_pairs[1].rejected.completion_ids == encode_completion(tokenizer, "no")
+
+
+@pytest.mark.parametrize(
+    ("pair_equality", "kept_indices", "dropped"),
+    [("exact", [0], ["ws"]), ("whitespace", [], ["trail", "ws"])],
+)
+def test_pairs_differing_only_in_whitespace_are_kept_unless_asked(
+    tokenizer, pair_equality, kept_indices, dropped
+):
+    """Under ``exact`` (the default) "a" vs "a " is a preference, and its sides are two
+    different token sequences (the byte-level tokenizer keeps the space), so the BT/DPO loss
+    sees a difference; under ``whitespace`` it is dropped as chosen_equals_rejected.
+    Identical strings are dropped under both."""
+    report = SkipReport()
+    pairs, kept = encode_pairs(
+        tokenizer,
+        ["Q", "Q"],
+        ["a", "a b"],
+        ["a ", "a b"],
+        ["trail", "ws"],
+        64,
+        report,
+        pair_equality=pair_equality,
+    )
+    assert kept == kept_indices
+    assert report.counts == {"chosen_equals_rejected": len(dropped)}
+    assert report.examples["chosen_equals_rejected"] == dropped
+    if pairs:
+        chosen, rejected = pairs[0].chosen.completion_ids, pairs[0].rejected.completion_ids
+        assert chosen == encode_completion(tokenizer, "a")
+        assert rejected == encode_completion(tokenizer, "a ")
+        assert chosen != rejected
+        assert tokenizer.decode(rejected[:-1]) == "a "
+
+
+def test_pairs_whose_sides_encode_to_the_same_tokens_are_dropped(tokenizer):
+    """A tokenizer that normalises whitespace (some base models' do) maps "a" and "a " to the
+    same tokens: no loss can see a preference there, so the pair is chosen_equals_rejected
+    even under ``exact``."""
+
+    class CollapsingTokenizer:
+        bos_token_id, eos_token_id = tokenizer.bos_token_id, tokenizer.eos_token_id
+
+        def __call__(self, text: str, add_special_tokens: bool = False) -> dict:
+            return tokenizer(" ".join(text.split()), add_special_tokens=add_special_tokens)
+
+    report = SkipReport()
+    pairs, kept = encode_pairs(
+        CollapsingTokenizer(), ["Q", "Q"], ["a", "a"], ["a ", "b"], ["same", "differ"], 64, report
+    )
+    assert kept == [1]
+    assert report.examples == {"chosen_equals_rejected": ["same"]}
 
 
 def test_training_on_no_examples_is_a_clear_error(tokenizer):
@@ -560,6 +613,52 @@ def test_reward_model_keeps_its_gauge_and_gauged_scores_are_standardised(
         assert standard.std().item() == pytest.approx(1.0, abs=1e-5)
     # constant scores have no spread to divide by: scale falls back to 1
     assert fit_gauge(torch.full((5,), 3.0)) == {"offset": 3.0, "scale": 1.0}
+
+
+def test_bt_loss_and_ece_by_hand_on_the_raw_and_the_gauged_scale():
+    """r_c = (2, 0.5, 1), r_r = (1, 1.5, −1): Δ = (1, −1, 2), accuracy ⅔, BT loss
+    mean log(1 + e^−Δ) = (0.31326 + 1.31326 + 0.12693)/3 = 0.58448. With 2 bins the
+    two-way ECE is |mean σ(|Δ|) − accuracy| = |0.78097 − ⅔| = 0.11431. The gauge
+    (offset 0.5, scale 2) keeps the accuracy but halves Δ: BT loss
+    (0.47408 + 0.97408 + 0.31326)/3 = 0.58714, ECE |0.65866 − ⅔| = 0.00801."""
+    chosen, rejected = np.array([2.0, 0.5, 1.0]), np.array([1.0, 1.5, -1.0])
+    raw = pairwise_metrics(chosen, rejected, n_bins=2)
+    standard = pairwise_metrics((chosen - 0.5) / 2.0, (rejected - 0.5) / 2.0, n_bins=2)
+    assert raw["accuracy"] == standard["accuracy"] == pytest.approx(2 / 3)
+    assert raw["bt_loss"] == pytest.approx(0.584484, abs=1e-6)
+    assert raw["ece"] == pytest.approx(0.114305, abs=1e-6)
+    assert standard["bt_loss"] == pytest.approx(0.587139, abs=1e-6)
+    assert standard["ece"] == pytest.approx(0.008008, abs=1e-6)
+
+
+def test_reward_records_report_the_trained_scale_and_the_gauged_one(checkpoints, pairs):
+    """With a known gauge (offset 0.3, scale 0.05) on the reward model, ``bt_loss`` is
+    mean −log σ(r_c − r_r) of the raw scores (the scale BT trained) and ``bt_loss_gauged``
+    the same of (r − 0.3)/0.05, written out here; both ECEs likewise (2 bins: |mean σ(|Δ|) −
+    accuracy|); calibration.json's tables are keyed ``raw`` and ``gauged``."""
+    rm = load_reward_model(checkpoints / "llama")
+    pad = rm.config.pad_token_id
+    scores = score_examples(rm, [s for p in pairs for s in (p.chosen, p.rejected)], pad)
+    delta = (scores[0::2] - scores[1::2]).double().numpy()
+    set_gauge(rm, {"offset": 0.3, "scale": 0.05}, reference="test")
+    records, calibration = reward_records(rm, pairs, pad, n_bins=2)
+    value = {r.name: r.value for r in records}
+
+    def by_hand(d: np.ndarray) -> tuple[float, float]:
+        bt = np.mean([math.log1p(math.exp(-x)) for x in d])
+        accuracy = np.mean(d > 0)
+        return bt, abs(np.mean(1 / (1 + np.exp(-np.abs(d)))) - accuracy)
+
+    (bt, ece), (bt_gauged, ece_gauged) = by_hand(delta), by_hand(delta / 0.05)
+    assert value["bt_loss"] == pytest.approx(bt, abs=1e-5)
+    assert value["calibration_ece"] == pytest.approx(ece, abs=1e-5)
+    assert value["bt_loss_gauged"] == pytest.approx(bt_gauged, abs=1e-5)
+    assert value["calibration_ece_gauged"] == pytest.approx(ece_gauged, abs=1e-5)
+    assert abs(value["bt_loss"] - value["bt_loss_gauged"]) > 1e-3  # scale ≠ 1
+    assert calibration["raw"]["ece"] == value["calibration_ece"]
+    assert calibration["gauged"]["ece"] == value["calibration_ece_gauged"]
+    assert calibration["gauged"]["gauge"] == {"offset": 0.3, "scale": 0.05, "reference": "test"}
+    assert sum(calibration["raw"]["reliability"]["count"]) == 2 * len(pairs)
 
 
 # ---- 8. the loop -----------------------------------------------------------------------------

@@ -3,8 +3,9 @@
 A sequence is ``[<s>] + tokens(prompt + "\\n") + tokens(completion) + [</s>]``; prompt and
 completion are tokenised separately (as TRL does) so the boundary is exact whatever the
 tokenizer merges. Examples that cannot be used are skipped with a counted reason, never
-truncated: ``empty_prompt``, ``empty_completion``, ``chosen_equals_rejected``, ``too_long``
-(prompt + completion beyond the model's context).
+truncated: ``empty_prompt``, ``empty_completion``, ``chosen_equals_rejected`` (the same string
+on both sides; optionally also sides differing only in whitespace), ``too_long`` (prompt +
+completion beyond the model's context).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from transformers import PreTrainedTokenizerBase
 
 PROMPT_SEPARATOR = "\n"
 PaddingSide = Literal["left", "right"]
+PairEquality = Literal["exact", "whitespace"]
 ATTENTION_WIDTH = 256
 
 
@@ -122,6 +124,16 @@ class PairExample:
     rejected: Example
 
 
+def same_completion(chosen: str, rejected: str, equality: PairEquality = "exact") -> bool:
+    """Whether a pair's sides count as one completion: ``exact`` compares the strings (the
+    byte-level tokenizer keeps every whitespace character, so sides that differ only there
+    are different token sequences and can carry a preference); ``whitespace`` compares them
+    with every whitespace run collapsed to one space and the ends stripped."""
+    if equality == "whitespace":
+        return " ".join(chosen.split()) == " ".join(rejected.split())
+    return chosen == rejected
+
+
 def encode_pairs(
     tokenizer: PreTrainedTokenizerBase,
     prompts: Sequence[str],
@@ -130,12 +142,15 @@ def encode_pairs(
     ids: Sequence[str],
     max_length: int,
     report: SkipReport,
+    *,
+    pair_equality: PairEquality = "exact",
 ) -> tuple[list[PairExample], list[int]]:
     """Encoded preference pairs and their indices; a pair whose chosen equals its rejected
-    completion (after whitespace normalisation) carries no preference and is skipped."""
+    completion (``same_completion`` under ``pair_equality``, or the same tokens, as with a
+    tokenizer that normalises whitespace) carries no preference and is skipped."""
     pairs, kept = [], []
     for i, (prompt, c, r, pair_id) in enumerate(zip(prompts, chosen, rejected, ids, strict=True)):
-        if " ".join(c.split()) == " ".join(r.split()):
+        if same_completion(c, r, pair_equality):
             report.skip("chosen_equals_rejected", pair_id)
             continue
         encoded, _ = encode_examples(
@@ -143,6 +158,9 @@ def encode_pairs(
         )
         if sub.total:
             report.skip(next(iter(sub.counts)), pair_id)
+            continue
+        if encoded[0].completion_ids == encoded[1].completion_ids:
+            report.skip("chosen_equals_rejected", pair_id)
             continue
         pairs.append(PairExample(*encoded))
         kept.append(i)
