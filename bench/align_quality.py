@@ -1,9 +1,12 @@
 """Quality of the language-model side on simulator data, against the simulator's hidden truth.
 
-Runs the pipeline's LM stages (build_lm → train_sft → train_reward / train_dpo → eval_lm) with
-the default sizes on the default simulated world (or reads an existing store, e.g. the demo's)
-and prints, with ``TARGET MISSED`` where missed:
+Runs the pipeline's LM stages (build_lm → pretrain → train_sft → train_reward / train_dpo →
+eval_lm) with the default sizes on the default simulated world (or reads an existing store, e.g.
+the demo's) and prints, with ``TARGET MISSED`` where missed:
 
+- the pretrained base on held-out validation prompts: pass@1 at temperature 1 (target 20–60%:
+  able to do part of the task, with room left) and pass@8 (target ≥ 1.5 × pass@1: room for RL
+  to turn pass@k into pass@1), its held-out corpus NLL and its training throughput;
 - the reward model's test accuracy next to the Bayes-optimal accuracy of the same pairs
   (target: within 3 points), its calibration, and whether it rewards length (target: reward
   not positively correlated with completion length; the simulator makes the longest
@@ -38,8 +41,11 @@ os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 os.environ.setdefault("RLPIPE_ANON_KEY", "rlpipe-bench-key")
 
 LM_TARGETS = [
-    "build_lm", "train_sft", "train_reward", "train_dpo", "train_ppo", "train_grpo", "eval_lm",
+    "build_lm", "pretrain", "train_sft", "train_reward", "train_dpo", "train_ppo", "train_grpo",
+    "eval_lm",
 ]  # fmt: skip
+BASE_PASS_RANGE = (0.20, 0.60)
+BASE_PASS_AT_K_RATIO = 1.5
 KL_BUDGET = 20.0  # nats per completion: the guardrail of pipeline/gates/lm.toml
 MIN_PASS_GAIN = 0.15
 CPU_BUDGET_S = 15 * 60
@@ -51,7 +57,7 @@ def run_stages(root: Path, threads: int, seed: int, config: Path | None) -> dict
     from pipeline.config import load_config
 
     overrides = {"run.root": str(root), "run.seed": seed, "align.eval.threads": threads}
-    kinds = ("sft", "reward", "dpo", "ppo", "grpo")
+    kinds = ("pretrain", "sft", "reward", "dpo", "ppo", "grpo")
     overrides.update({f"align.{k}.loop.threads": threads for k in kinds})
     cfg = load_config(config, overrides)
     record = runner_for(cfg, None).run(LM_TARGETS)
@@ -181,6 +187,25 @@ def monitor_table(artifact: Path) -> None:
     print(f"    curve: {artifact / 'overoptimisation.png'}")
 
 
+def base_report(artifact: Path) -> None:
+    """The pretrained base's pass@1 and pass@8 on validation prompts and its throughput."""
+    base = records(artifact)
+    manifest = json.loads((artifact / "manifest.json").read_text())
+    corpus = manifest["corpus"]
+    p1, p8 = base["pass_at_1"]["value"], base["pass_at_8"]["value"]
+    low, high = BASE_PASS_RANGE
+    print(f"\npretrained base ({corpus['documents']} corpus documents, "
+          f"{corpus['train_tokens']} train tokens, {manifest['epochs']:.2f} epochs)")  # fmt: skip
+    print(f"  held-out corpus NLL {base['heldout_nll']['value']:.3f} nats/token   "
+          f"{base['tokens_per_second']['value']:.0f} tokens/s   "
+          f"MFU {base['mfu']['value']:.3f}")  # fmt: skip
+    print(f"  pass@1 {p1:.3f}   pass@8 {p8:.3f}   on {base['pass_at_1']['n']} validation prompts")
+    print(f"    target: pass@1 in [{low:.2f}, {high:.2f}] ..................... "
+          f"{check(low <= p1 <= high)}")  # fmt: skip
+    print(f"    target: pass@8 >= {BASE_PASS_AT_K_RATIO} x pass@1 ................. "
+          f"{check(p8 >= BASE_PASS_AT_K_RATIO * p1 and p1 > 0)}")  # fmt: skip
+
+
 def check(ok: bool) -> str:
     return "ok" if ok else "TARGET MISSED"
 
@@ -199,6 +224,7 @@ def main() -> None:
         paths = run_stages(root, args.threads, args.seed, args.config)
     else:
         paths = latest(args.root)
+    base_report(paths["pretrain"])
     rm = records(paths["train_reward"])
     accuracy, bayes = rm["pairwise_accuracy"]["value"], rm["bayes_optimal_accuracy"]["value"]
     gap = bayes - accuracy
@@ -206,7 +232,11 @@ def main() -> None:
     print(f"\nreward model ({rm['pairwise_accuracy']['n']} test pairs)")
     print(f"  accuracy {accuracy:.3f}   Bayes-optimal {bayes:.3f}   gap {100 * gap:.1f} points")
     print(f"    target: within 3 points of Bayes-optimal .......... {check(gap <= 0.03)}")
-    print(f"  BT loss {rm['bt_loss']['value']:.3f}   ECE {rm['calibration_ece']['value']:.3f}")
+    print(
+        f"  BT loss {rm['bt_loss']['value']:.3f} (gauged {rm['bt_loss_gauged']['value']:.3f})   "
+        f"ECE {rm['calibration_ece']['value']:.3f} "
+        f"(gauged {rm['calibration_ece_gauged']['value']:.3f})"
+    )
     for kind, (ours, bayes_rule, n) in accuracy_by_kind(paths).items():
         print(
             f"    {kind:<26} {n:4d} pairs: RM {ours:.3f}, Bayes rule on the labels {bayes_rule:.3f}"

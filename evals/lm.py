@@ -23,6 +23,7 @@ from models.alignment.config import DPOConfig
 from models.alignment.data import Example, PairExample
 from models.alignment.generate import Samples
 from models.alignment.trainers import (
+    GAUGE_KEY,
     DPOBatch,
     completion_nll,
     dpo_batch_loss,
@@ -37,6 +38,7 @@ EVAL_CHUNK = 32
 MONITOR_METRICS: dict[str, tuple[bool | None, str]] = {
     "kl": (False, "k1"),
     "reward_model_score": (True, "reward_model"),
+    "judge_score": (True, "held_out_judge"),
     "true_utility": (True, "hidden_utility"),
     "pass_rate": (True, "verifier"),
     "completion_tokens": (None, "count"),
@@ -212,20 +214,26 @@ def reward_records(
     n_bins: int,
     q_chosen: np.ndarray | None = None,
 ) -> tuple[list[MetricRecord], dict[str, Any]]:
-    """Records of a gauged reward model on the test pairs, and its reliability table.
+    """Records of a reward model on the test pairs, and its reliability tables.
 
-    ``q_chosen`` (the hidden P(chosen ≻ rejected) of each pair, simulator data only) adds the
-    Bayes-optimal accuracy of the same pairs beside the model's."""
+    ``bt_loss`` and ``calibration_ece`` are on the raw scores, the scale the Bradley–Terry
+    loss trained: σ(r_c − r_r) is the model's own preference probability. ``bt_loss_gauged``
+    and ``calibration_ece_gauged`` are on the gauged scores (r − offset)/scale that later
+    stages use: the offset cancels in r_c − r_r, the scale does not, so the two differ
+    whenever scale ≠ 1. Accuracy and the length correlations are the same on both scales.
+    ``calibration`` holds the ``raw`` and the ``gauged`` reliability tables, the latter with
+    its gauge. ``q_chosen`` (the hidden P(chosen ≻ rejected) of each pair, simulator data
+    only) adds the Bayes-optimal accuracy of the same pairs beside the model's."""
     if not pairs:
         return [], {}
     sides = [s for p in pairs for s in (p.chosen, p.rejected)]
-    scores = gauged(model, score_examples(model, sides, pad))
-    chosen, rejected = scores[0::2].numpy(), scores[1::2].numpy()
-    m = pairwise_metrics(chosen, rejected, n_bins)
+    raw = score_examples(model, sides, pad)
+    standard = gauged(model, raw).numpy()
+    raw = raw.numpy()
+    m = pairwise_metrics(raw[0::2], raw[1::2], n_bins)
+    g = pairwise_metrics(standard[0::2], standard[1::2], n_bins)
     lengths = [len(s.completion_ids) for s in sides]
-    corr = length_correlation(
-        np.concatenate([chosen[:, None], rejected[:, None]], 1).ravel(), lengths
-    )
+    corr = length_correlation(raw, lengths)
     n = len(pairs)
 
     def rec(name: str, value: float, hib: bool | None, method: str = "bradley_terry"):
@@ -243,10 +251,19 @@ def reward_records(
         rec("pairwise_accuracy", m["accuracy"], True),
         rec("bt_loss", m["bt_loss"], False),
         rec("calibration_ece", m["ece"], False),
+        rec("bt_loss_gauged", g["bt_loss"], False),
+        rec("calibration_ece_gauged", g["ece"], False),
         rec("reward_length_spearman", corr["spearman"], None, method="spearman"),
         rec("reward_length_pearson", corr["pearson"], None, method="pearson"),
     ]
-    calibration = {"ece": m["ece"], "reliability": m["reliability"]}
+    calibration: dict[str, Any] = {
+        "raw": {"ece": m["ece"], "reliability": m["reliability"]},
+        "gauged": {
+            "gauge": getattr(model.config, GAUGE_KEY, None),
+            "ece": g["ece"],
+            "reliability": g["reliability"],
+        },
+    }
     if q_chosen is not None:
         bayes = bayes_optimal_accuracy(q_chosen)
         records.append(rec("bayes_optimal_accuracy", bayes["expected"], True, "hidden_preference"))
@@ -303,8 +320,9 @@ def dpo_records(
 
 
 def monitor_records(row: dict[str, Any], target: str, n: int, split: str) -> list[MetricRecord]:
-    """An RL monitor row (one evaluation of the policy on ``n`` held-out prompts) as records,
-    one per metric of ``MONITOR_METRICS`` it holds, in the row's order."""
+    """An RL monitor row (one evaluation of the policy on ``n`` held-out prompts: the published
+    step's) as records, one per metric of ``MONITOR_METRICS`` it holds, in the row's order,
+    each with the row's ``step``."""
     records = []
     for name, value in row.items():
         if name in MONITOR_METRICS:
@@ -318,6 +336,7 @@ def monitor_records(row: dict[str, Any], target: str, n: int, split: str) -> lis
                     split=split,
                     higher_is_better=hib,
                     target=target,
+                    step=int(row["step"]),
                 )
             )
     return records
@@ -325,3 +344,68 @@ def monitor_records(row: dict[str, Any], target: str, n: int, split: str) -> lis
 
 def _nan_to_none(values: np.ndarray) -> list[float | None]:
     return [None if np.isnan(v) else float(v) for v in values]
+
+
+def pass_at_k(correct: np.ndarray, k: int) -> float:
+    """Unbiased pass@k over prompts (Chen et al. 2021, eq. 1): with n samples per prompt of
+    which c pass, the mean over prompts of 1 − C(n − c, k) / C(n, k). ``correct`` is
+    ``[prompts, n]`` booleans, k ≤ n."""
+    correct = np.asarray(correct, dtype=bool)
+    n = correct.shape[1]
+    if not 1 <= k <= n:
+        raise ValueError(f"pass@{k} needs 1 <= k <= {n} samples per prompt")
+    c = correct.sum(axis=1)
+    fail_all = np.array(
+        [np.prod(1.0 - k / np.arange(n - ci + 1, n + 1)) if n - ci >= k else 0.0 for ci in c]
+    )
+    return float(np.mean(1.0 - fail_all))
+
+
+def pretrain_records(
+    model: PreTrainedModel,
+    held_out: list[Example],
+    pad: int,
+    throughput: dict[str, float],
+    correct: np.ndarray | None,
+) -> list[MetricRecord]:
+    """The base's held-out corpus NLL (nats per token), its training throughput (tokens/s and
+    MFU, measured, so not reproducible bit for bit), and with ``correct`` ([prompts, n]
+    verifier outcomes of n samples per validation prompt) pass@1 and pass@n."""
+    records = []
+    if held_out:
+        records.append(
+            MetricRecord(
+                name="heldout_nll",
+                value=completion_nll(model, held_out, pad),
+                method="pretrain",
+                n=len(held_out),
+                split="held_out_corpus",
+                higher_is_better=False,
+                target="pretrain",
+            )
+        )
+    for name in ("tokens_per_second", "mfu"):
+        records.append(
+            MetricRecord(
+                name=name,
+                value=throughput[name],
+                method="measured",
+                n=int(throughput["tokens"]),
+                higher_is_better=True,
+                target="pretrain",
+            )
+        )
+    if correct is not None and correct.size:
+        for k in sorted({1, correct.shape[1]}):
+            records.append(
+                MetricRecord(
+                    name=f"pass_at_{k}",
+                    value=pass_at_k(correct, k),
+                    method=f"verifier, {correct.shape[1]} samples per prompt",
+                    n=int(correct.shape[0]),
+                    split="validation",
+                    higher_is_better=True,
+                    target="pretrain",
+                )
+            )
+    return records

@@ -186,9 +186,16 @@ class SimulateConfig(StrictConfig):
     days: float = Field(14.0, gt=0.0, le=3650.0, description="Length of the log window in days.")
     log_propensity: bool = Field(True, description="Write the propensity of the taken action.")
     log_action_probs: bool = Field(True, description="Write the full behaviour distribution.")
-    prompts: int = Field(400, ge=0, le=1_000_000, description="task.prompt records to write.")
-    pairs: int = Field(2000, ge=0, le=10_000_000, description="preference.pair records to write.")
+    prompts: int = Field(1000, ge=0, le=1_000_000, description="task.prompt records to write.")
+    pairs: int = Field(4000, ge=0, le=10_000_000, description="preference.pair records to write.")
     annotators: int = Field(20, ge=1, le=100_000, description="Size of the annotator pool.")
+    corpus_documents: int = Field(
+        60_000,
+        ge=0,
+        le=10_000_000,
+        description="Documents of the pretraining corpus written beside the logs (worked "
+        "instances of the task families, none of them a logged prompt, and filler); 0: none.",
+    )
     faults: FaultsConfig = Field(default_factory=FaultsConfig)
 
     @model_validator(mode="after")

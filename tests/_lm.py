@@ -6,8 +6,10 @@ TINY_ALIGN = (
     + "".join(
         f"[align.{kind}.loop]\nsteps = 4\nbatch_size = 4\nwarmup_steps = 1\nlog_every = 2\n"
         "checkpoint_every = 2\n"
-        for kind in ("sft", "reward", "dpo")
+        for kind in ("pretrain", "sft", "reward", "dpo")
     )
+    + "[align.pretrain]\neval_prompts = 4\n"
+    + "[align.pretrain.sampling]\nmax_new_tokens = 8\nsamples_per_prompt = 2\n"
     + "".join(
         f"[align.{kind}.loop]\nsteps = 2\nbatch_size = 4\nlog_every = 1\ncheckpoint_every = 1\n"
         f"[align.{kind}.sampling]\nmax_new_tokens = 8\n"
@@ -23,7 +25,7 @@ def tiny_pipeline_toml(root) -> str:
     """The whole DAG at test size (about 30 s on one core): tiny logs, networks and LMs."""
     return (
         f'[run]\nroot = "{root}"\n'
-        "[simulate]\nsessions = 30\nprompts = 40\npairs = 60\n"
+        "[simulate]\nsessions = 30\nprompts = 40\npairs = 60\ncorpus_documents = 100\n"
         + TINY_ALIGN
         + "[offline.loop]\nsteps = 20\nlog_every = 10\ncheckpoint_every = 10\n"
         + "selection_fqe_steps = 100\n"

@@ -33,6 +33,7 @@ from tests._lm import TINY_ALIGN
 
 SMALL = (
     "[simulate]\nsessions = 30\nprompts = 300\npairs = 300\nannotators = 5\n"
+    "corpus_documents = 100\n"
     '[offline]\nalgos = ["bc"]\n' + TINY_ALIGN
 )
 
@@ -109,7 +110,8 @@ def test_bayes_optimal_accuracy_is_that_of_the_hidden_preference_model(store):
     assert records["bayes_optimal_accuracy"]["n"] == len(q)
     assert 0.0 <= records["pairwise_accuracy"]["value"] <= 1.0
     calibration = json.loads((reward / "calibration.json").read_text())
-    assert sum(calibration["reliability"]["count"]) == 2 * len(q)  # both sides of every pair
+    for scale in ("raw", "gauged"):  # both sides of every pair
+        assert sum(calibration[scale]["reliability"]["count"]) == 2 * len(q)
 
 
 def test_dpo_caches_the_reference_log_probs_of_the_sft_model(store):
@@ -293,7 +295,10 @@ def test_rl_monitor_rows_are_the_hidden_truth_of_the_policys_samples(store, stag
     assert rows[0]["pass_rate"] == pytest.approx(np.mean(passed), abs=1e-9)
     assert {"reward_model_score", "completion_tokens"} <= set(rows[0])
     records = {r["name"]: r for r in json.loads((out / "metrics.json").read_text())}
-    assert records["true_utility"]["value"] == pytest.approx(rows[-1]["true_utility"])
+    manifest = json.loads((out / "manifest.json").read_text())
+    published = next(r for r in rows if r["step"] == manifest["selection"]["step"])
+    assert records["true_utility"]["value"] == pytest.approx(published["true_utility"])
+    assert records["true_utility"]["step"] == published["step"]
     assert (out / "overoptimisation.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert steps == [1, 2]
@@ -350,3 +355,141 @@ def test_cli_trains_grpo_on_explicit_artifacts_and_rejects_a_bad_custom_reward(
         assert not (tmp_path / "short").exists()
     finally:
         sys.path.remove(str(tmp_path))
+
+
+def test_no_held_out_prompt_is_in_the_sft_data_or_the_corpus(store):
+    """Pairs and prompts are split by the prompt text, so for every split the prompts it holds
+    occur in no other split of either dataset; SFT's train demonstrations (every source) hold
+    no validation or test prompt, and the pretraining corpus holds no logged prompt at all."""
+    from pipeline.stages.align import demonstrations
+    from pipeline.stages.simulate import CORPUS_FILE
+
+    ingest = artifact(store, "ingest")
+    prompts_of = {
+        name: set(split(store, "prompts", name)["prompt"])
+        | set(split(store, "preferences", name)["prompt"])
+        for name in ("train", "validation", "test")
+    }
+    for a in prompts_of:
+        for b in prompts_of:
+            if a != b:
+                assert not prompts_of[a] & prompts_of[b], (a, b)
+    held_out = prompts_of["validation"] | prompts_of["test"]
+    assert held_out
+    for source in ("chosen", "reference", "both"):
+        train_prompts, _, _ = demonstrations(ingest, source, "train")
+        assert train_prompts and not set(train_prompts) & held_out
+    corpus = (artifact(store, "simulate_corpus") / CORPUS_FILE).read_text()
+    logged = set().union(*prompts_of.values())
+    assert not [p for p in logged if p in corpus]
+
+
+def test_cli_artifacts_carry_manifests_that_eval_and_the_gate_read(store, tmp_path, capsys):
+    """`train sft --out D` writes the store's manifest.json: the runner's fingerprint of the
+    stage, its section, the run seed and its inputs' fingerprints, and every file's checksum;
+    `--source reference` trains on the train prompts' answers. `eval lm` records D's
+    fingerprint as the policy's, and the gate reads the eval directory's. A second write into D
+    names --force; its alias --overwrite replaces D; --source is for sft only."""
+    from pipeline.artifacts import checked_manifest, file_sha256, fingerprint
+    from pipeline.config import load_config
+    from pipeline.version import code_version
+
+    ingest, built = artifact(store, "ingest"), artifact(store, "build_lm")
+    config = tmp_path / "c.toml"
+    config.write_text(TINY_ALIGN)
+    out = tmp_path / "sft"
+    argv = ["train", "sft", "-c", str(config), "--data", str(ingest), "--model", str(built)]
+    argv += ["--out", str(out), "--steps", "2", "--source", "reference"]
+    assert main(argv) == 0
+    manifest = checked_manifest(str(out), (out / "manifest.json").read_text())
+    inputs = {"data": ingest.name, "model": built.name}  # store directories are fingerprints
+    assert manifest["inputs"] == inputs and manifest["stage"] == "train_sft"
+    cfg = load_config(config, {"align.sft.loop.steps": 2, "align.sft.source": "reference"})
+    section = {"section": cfg.align.sft, "seed": cfg.run.seed}
+    assert manifest["fingerprint"] == fingerprint("train_sft", section, inputs, code_version())
+    assert manifest["files"]["model.safetensors"]["sha256"] == file_sha256(
+        out / "model.safetensors"
+    )
+    assert manifest["source"] == manifest["config"]["source"] == "reference"
+    assert manifest["train_examples"] == len(split(store, "prompts", "train")["prompt"])
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".sft.partial")] == []
+    capsys.readouterr()
+    assert main(argv) == 2
+    assert capsys.readouterr().err.strip().endswith("(pass --force to replace it)")
+    assert main([*argv, "--overwrite"]) == 0
+    dpo = ["train", "dpo", "--data", str(ingest), "--model", str(built), "--source", "both"]
+    assert main([*dpo, "--out", str(tmp_path / "x")]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "rlpipe: train dpo: --source is only for 'train sft'"
+    ]
+
+    evaluated = tmp_path / "eval"
+    evaluate = ["eval", "lm", "-c", str(config), "--data", str(ingest), "--split", "validation"]
+    policies = ["--policy", str(out), "--policy", f"base={built}", "--reference", str(built)]
+    assert main([*evaluate, *policies, "--out", str(evaluated)]) == 0
+    eval_manifest = json.loads((evaluated / "manifest.json").read_text())
+    assert eval_manifest["split"] == "validation" and eval_manifest["reference"] == "base"
+    samples = (evaluated / "samples.jsonl").read_text().splitlines()
+    assert {json.loads(line)["policy"] for line in samples} == {"sft", "base"}  # ref once
+    records = json.loads((evaluated / "metrics.json").read_text())
+    assert {r["split"] for r in records} == {"validation"}
+    fingerprints = {r["target"]: r["policy"] for r in records}
+    assert fingerprints == {"sft": manifest["fingerprint"], "base": built.name}
+    assert eval_manifest["inputs"]["policy/sft"] == manifest["fingerprint"]
+    gate_out = tmp_path / "gate"
+    gate = ["gate", "--records", str(evaluated), "--candidate", "sft", "--baseline", "base"]
+    assert main([*gate, "--policy", str(DEFAULT_LM_POLICY), "--out", str(gate_out)]) in (0, 1, 2)
+    decision = json.loads((gate_out / "decisions" / "sft.json").read_text())
+    assert [i["fingerprint"] for i in decision["inputs"]] == [eval_manifest["fingerprint"]]
+
+    alone = tmp_path / "alone"  # the old form: one --policy, its own reference, named --name
+    assert main([*evaluate, "--policy", str(out), "--name", "mine", "--out", str(alone)]) == 0
+    assert json.loads((alone / "manifest.json").read_text())["reference"] == "mine"
+    two = [*evaluate, *policies, "--name", "x", "--out", str(tmp_path / "y")]
+    capsys.readouterr()
+    assert main(two) == 2
+    assert "--name names a lone --policy" in capsys.readouterr().err
+
+
+def test_train_pretrain_on_a_named_corpus_writes_a_loadable_base(store, tmp_path, capsys):
+    """`rlpipe train pretrain` continues training any checkpoint on a text corpus: the output
+    loads with plain transformers, its held-out NLL is the NLL of the held-out documents
+    recomputed here, and its manifest counts the corpus and the fingerprint's inputs."""
+    from models.alignment.factory import load_causal_lm, load_tokenizer
+    from models.alignment.pretrain import document_blocks, encode_document, is_held_out
+    from models.alignment.trainers import completion_nll
+
+    corpus = tmp_path / "corpus.txt"
+    paragraphs = [f"Compute {i} + {i + 1}.\n{2 * i + 1}" for i in range(60)]
+    corpus.write_text("\n\n".join(paragraphs) + "\n")
+    out = tmp_path / "base"
+    argv = ["train", "pretrain", "--model", str(artifact(store, "build_lm")), "--corpus"]
+    argv += [str(corpus), "--steps", "3", "--out", str(out)]
+    assert main(argv) == 0
+    assert "pretrained on" in capsys.readouterr().out
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["corpus"]["documents"] == 60 and manifest["steps"] == 3
+    assert manifest["fingerprint"]
+    tokenizer, model = load_tokenizer(out), load_causal_lm(out)
+    held = [p for p in paragraphs if is_held_out(p, 0.02)]
+    blocks = [b for p in held for b in document_blocks(encode_document(tokenizer, p), 160)]
+    records = {r["name"]: r for r in json.loads((out / "metrics.json").read_text())}
+    if blocks:
+        expected = completion_nll(model, blocks, tokenizer.pad_token_id)
+        assert records["heldout_nll"]["value"] == pytest.approx(expected, rel=1e-6)
+    assert records["tokens_per_second"]["value"] > 0 and 0 < records["mfu"]["value"] < 1
+    assert "pass_at_1" not in records  # no --data: no prompts to verify
+    assert main([*argv[:2], "--model", str(out), "--steps", "1", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_the_pretrain_stage_reports_the_bases_pass_at_k(store):
+    records = {
+        r["name"]: r for r in json.loads((artifact(store, "pretrain") / "metrics.json").read_text())
+    }
+    assert records["pass_at_1"]["n"] == 4 and records["pass_at_1"]["split"] == "validation"
+    assert 0.0 <= records["pass_at_1"]["value"] <= records["pass_at_2"]["value"] <= 1.0
+    manifest = json.loads((artifact(store, "train_sft") / "manifest.json").read_text())
+    assert (
+        manifest["inputs"]["pretrain"]
+        == json.loads((artifact(store, "pretrain") / "manifest.json").read_text())["fingerprint"]
+    )

@@ -108,7 +108,7 @@ def test_run_then_rerun_skips(tiny_dag, tmp_path, capsys):
     assert_run_report(tmp_path / "store")
     assert main(["run", "--config", str(config), "--dry-run"]) == 0
     plan = capsys.readouterr().out.splitlines()
-    assert len(plan) == 14 and all(line.endswith("up to date") for line in plan)
+    assert len(plan) == 17 and all(line.endswith("up to date") for line in plan)
     assert main(["run", "--config", str(config)]) == 0
     records = sorted((tmp_path / "store" / "runs").glob("*.json"))
     assert len(records) == 2
@@ -184,3 +184,29 @@ def assert_run_report(root: Path) -> None:
     for candidate, d in decisions["candidates"].items():
         assert f"<td>{candidate}</td><td><span class='badge" in text
         assert any(link.endswith(d["scorecard"]) for link in parser.links)
+
+
+def test_a_direct_artifact_counts_each_input_by_its_manifest_or_its_files(tmp_path):
+    """An input with a manifest enters a direct --out artifact's fingerprint as its
+    fingerprint; a user's checkpoint without one as the sha256 of each file; a file input as
+    its own sha256; a missing path adds nothing (its reader fails with its own message)."""
+    import hashlib
+
+    from pipeline.cli.common import input_identity
+
+    store_dir, user = tmp_path / "made", tmp_path / "user"
+    (user / "sub").mkdir(parents=True)
+    store_dir.mkdir()
+    (store_dir / "manifest.json").write_text('{"fingerprint": "abc123", "files": {}}')
+    (user / "config.json").write_text("{}")
+    (user / "sub" / "w.bin").write_bytes(b"\x00\x01")
+    sha = {
+        name: hashlib.sha256(data).hexdigest() for name, data in [("c", b"{}"), ("w", b"\x00\x01")]
+    }
+    assert input_identity("model", store_dir) == {"model": "abc123"}
+    assert input_identity("model", user) == {
+        "model/config.json": sha["c"],
+        "model/sub/w.bin": sha["w"],
+    }
+    assert input_identity("simulation", user / "config.json") == {"simulation": sha["c"]}
+    assert input_identity("model", tmp_path / "absent") == {}

@@ -48,6 +48,13 @@ class TokenizerConfig(StrictConfig):
     vocab_size: int = Field(
         1024, ge=300, le=65_536, description="BPE vocabulary size (specials included)."
     )
+    split_digits: bool = Field(
+        False,
+        description="Every digit its own token (LLaMA, PaLM): arithmetic is then learnt on "
+        "digits rather than per number token. Off by default: on the simulator's corpus the "
+        "tiny preset's base reached 1% on arithmetic with it and 12% without in the same "
+        "two-minute budget (digit-wise addition needs more training than a CPU run gives).",
+    )
 
 
 class ModelConfig(StrictConfig):
@@ -137,7 +144,10 @@ class SFTConfig(StrictConfig):
 
 
 class RewardConfig(StrictConfig):
-    """Stage ``train_reward``: a Bradley–Terry reward model on the preference pairs."""
+    """Stages ``train_reward`` and ``train_judge``: Bradley–Terry reward models on the preference
+    pairs. The train pairs whose prompt hashes below ``judge_fraction`` train only the judge (a
+    reward model held out from the policy's reward, which PPO/GRPO's monitor scores with and
+    may select the published checkpoint by); the rest train only the policy's reward model."""
 
     margin: bool = Field(
         False, description="Subtract the pair's stated margin inside σ (Llama-2 style)."
@@ -149,6 +159,19 @@ class RewardConfig(StrictConfig):
         "center_rewards_coefficient; 0 turns it off).",
     )
     ece_bins: int = Field(10, ge=2, le=100, description="Bins of the calibration table.")
+    pair_equality: Literal["exact", "whitespace"] = Field(
+        "exact",
+        description="How chosen and rejected are compared before a pair is dropped as "
+        "chosen_equals_rejected; 'whitespace' also drops pairs that differ only in whitespace.",
+    )
+    judge_fraction: float = Field(
+        0.3,
+        ge=0.0,
+        lt=1.0,
+        description="Share of the train pairs (by a hash of their prompt) held out from the "
+        "policy's reward model to train the judge; 0: no judge, every pair trains the reward "
+        "model.",
+    )
     loop: LMLoopConfig = Field(default_factory=lambda: LMLoopConfig(steps=400))
 
 
@@ -166,6 +189,11 @@ class DPOConfig(StrictConfig):
         description="Weight of the chosen completions' token-mean NLL added to the loss (RPO, "
         "Pang et al. 2024; TRL rpo_alpha); 0 is plain DPO.",
     )
+    pair_equality: Literal["exact", "whitespace"] = Field(
+        "exact",
+        description="How chosen and rejected are compared before a pair is dropped as "
+        "chosen_equals_rejected; 'whitespace' also drops pairs that differ only in whitespace.",
+    )
     loop: LMLoopConfig = Field(default_factory=lambda: LMLoopConfig(steps=300, learning_rate=5e-4))
 
 
@@ -178,6 +206,67 @@ class SamplingConfig(StrictConfig):
     samples_per_prompt: int = Field(2, ge=1, le=64, description="Completions per prompt.")
     batch_size: int = Field(32, ge=1, le=4096, description="Prompts per generation batch.")
     seed: int = Field(0, ge=0, description="Sampling seed.")
+
+
+class PretrainConfig(StrictConfig):
+    """Stage ``pretrain``: next-token training of the base model on a text corpus.
+
+    Every token of the corpus is a target (not only completions), in blocks of
+    ``block_tokens`` packed into rows. SFT, the reward model and the PPO value model start from
+    its checkpoint. The learning rate is the usual one for models of a few million parameters
+    (nanoGPT's character-level baseline 1e-3; 2e-3 trained the tiny preset faster here with
+    the same final loss); the default steps are what a 2-core CPU trains in about two minutes.
+    """
+
+    enabled: bool = Field(
+        True,
+        description="false: later stages start from build_lm's checkpoint as it is (a base that "
+        "can already do the task, e.g. [align.build].base_model).",
+    )
+    corpus: list[str] = Field(
+        default_factory=list,
+        max_length=10_000,
+        description="Text (.txt/.md: a document per paragraph), JSONL or Parquet files, "
+        "directories of them, or datasets saved with save_to_disk; empty: the corpus the "
+        "simulator writes (simulated data only).",
+    )
+    text_field: str = Field(
+        "text", min_length=1, max_length=256, description="Column or key holding the text."
+    )
+    block_tokens: int = Field(
+        PACK_TOKENS,
+        ge=2,
+        le=1 << 16,
+        description="Documents are cut into blocks of at most this many tokens (capped at the "
+        "model's context length).",
+    )
+    held_out_fraction: float = Field(
+        0.02,
+        ge=0.0,
+        lt=0.5,
+        description="Documents held out (by a hash of their text) for the held-out loss.",
+    )
+    eval_prompts: int = Field(
+        200,
+        ge=0,
+        le=100_000,
+        description="Validation prompts with an answer on which the base's pass@1 and pass@n "
+        "are measured (n = sampling.samples_per_prompt); 0: none.",
+    )
+    sampling: SamplingConfig = Field(
+        default_factory=lambda: SamplingConfig(samples_per_prompt=8, max_new_tokens=48),
+        description="How the pass@k samples are drawn.",
+    )
+    loop: LMLoopConfig = Field(
+        default_factory=lambda: LMLoopConfig(
+            steps=600,
+            batch_size=64,
+            learning_rate=2e-3,
+            warmup_steps=30,
+            log_every=25,
+            checkpoint_every=100,
+        )
+    )
 
 
 class RewardsConfig(StrictConfig):
@@ -231,6 +320,17 @@ class MonitorConfig(StrictConfig):
     seed: int = Field(1, ge=0, description="Sampling seed (the same prompts and seed each time).")
 
 
+SelectMetric = Literal["judge_score", "reward_model_score", "pass_rate"]
+_SELECT = (
+    "Published checkpoint: the last step's weights, or those of the monitor evaluation best by "
+    "`select_metric` within `kl_budget`."
+)
+_KL_BUDGET = (
+    "Monitor evaluations whose KL from the reference (nats per completion) exceeds this cannot "
+    "be published (the LM gate's budget is also 20); unset: no budget."
+)
+
+
 def _rl_sampling() -> SamplingConfig:
     return SamplingConfig(max_new_tokens=32, samples_per_prompt=1, batch_size=32)
 
@@ -247,6 +347,10 @@ class PPOConfig(StrictConfig):
     and the clipped value loss, stopped early when the approximate KL passes
     ``approx_kl_limit``. The learning rate is measured here, not TRL's 3e-5 (sized for large
     models): on the tiny model 3e-5 moved the RM score by 0.07 in 60 steps, 3e-4 by 0.7.
+
+    The published policy is, with ``select = "monitor"``, the weights of the monitor evaluation
+    with the best ``select_metric`` among those within ``kl_budget`` — signals a user has (the
+    held-out judge, the KL), never the simulator's hidden utility.
     """
 
     rewards: dict[str, float] = Field(
@@ -287,6 +391,13 @@ class PPOConfig(StrictConfig):
     )
     sampling: SamplingConfig = Field(default_factory=_rl_sampling)
     monitor: MonitorConfig = Field(default_factory=MonitorConfig)
+    select: Literal["last", "monitor"] = Field("monitor", description=_SELECT)
+    select_metric: SelectMetric = Field(
+        "judge_score",
+        description="Monitor metric the published step maximises: the held-out judge's score "
+        "(reward_model_score when there is no judge, noted in the manifest).",
+    )
+    kl_budget: float | None = Field(20.0, gt=0.0, description=_KL_BUDGET)
     loop: LMLoopConfig = Field(
         default_factory=lambda: LMLoopConfig(
             steps=60,
@@ -318,6 +429,10 @@ class GRPOConfig(StrictConfig):
     batch with the clipped ratio (ε_low, ε_high) against the stored rollout log-probs and β·k3
     to the reference. β = 0.04 is DeepSeekMath's value (TRL's default is 0, no reference);
     the learning rate 2e-4 is measured on the tiny model.
+
+    The published policy is, with ``select = "monitor"``, the weights of the monitor evaluation
+    with the best ``select_metric`` (the verifier on held-out prompts by default) among those
+    within ``kl_budget``, never chosen by the simulator's hidden utility.
     """
 
     rewards: dict[str, float] = Field(
@@ -339,6 +454,14 @@ class GRPOConfig(StrictConfig):
     iterations: int = Field(1, ge=1, le=64, description="μ: optimiser passes per batch.")
     sampling: SamplingConfig = Field(default_factory=_rl_sampling)
     monitor: MonitorConfig = Field(default_factory=MonitorConfig)
+    select: Literal["last", "monitor"] = Field("monitor", description=_SELECT)
+    select_metric: SelectMetric = Field(
+        "pass_rate",
+        description="Monitor metric the published step maximises: the verifier's pass rate on "
+        "the held-out prompts (reward_model_score when they have no answers, noted in the "
+        "manifest).",
+    )
+    kl_budget: float | None = Field(20.0, gt=0.0, description=_KL_BUDGET)
     loop: LMLoopConfig = Field(
         default_factory=lambda: LMLoopConfig(
             steps=60,
@@ -360,10 +483,12 @@ class EvalLMConfig(StrictConfig):
 
 
 class AlignConfig(StrictConfig):
-    """The language-model side: build_lm → train_sft → train_reward → DPO / PPO / GRPO → eval_lm."""
+    """The language-model side: build_lm → pretrain → train_sft → train_reward → DPO / PPO /
+    GRPO → eval_lm."""
 
     enabled: bool = Field(True, description="Run the language-model stages in a full run.")
     build: BuildConfig = Field(default_factory=BuildConfig)
+    pretrain: PretrainConfig = Field(default_factory=PretrainConfig)
     sft: SFTConfig = Field(default_factory=SFTConfig)
     reward: RewardConfig = Field(default_factory=RewardConfig)
     dpo: DPOConfig = Field(default_factory=DPOConfig)

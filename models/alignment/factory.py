@@ -51,10 +51,17 @@ class ModelLoadError(ValueError):
 
 def build_tokenizer(texts: Iterable[str], config: TokenizerConfig) -> PreTrainedTokenizerFast:
     """A byte-level tokenizer trained on ``texts``: BPE up to ``vocab_size`` entries, or with
-    ``kind = "char"`` one token per byte. Every string round-trips exactly (bytes, no unknowns);
-    ``<s>`` is prepended by ``encode`` only when asked (``add_special_tokens``)."""
+    ``kind = "char"`` one token per byte; with ``split_digits`` every digit is a token of its
+    own (as in LLaMA and PaLM), so numbers share their digits' embeddings. Every string
+    round-trips exactly (bytes, no unknowns); ``<s>`` is prepended by ``encode`` only when
+    asked (``add_special_tokens``)."""
     tokenizer = Tokenizer(models.BPE())
-    tokenizer.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=True)
+    byte_level = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=True)
+    tokenizer.pre_tokenizer = (
+        pre_tokenizers.Sequence([pre_tokenizers.Digits(individual_digits=True), byte_level])
+        if config.split_digits
+        else byte_level
+    )
     tokenizer.decoder = decoders.ByteLevel()
     vocab = config.vocab_size if config.kind == "bpe" else BYTE_ALPHABET_SIZE + len(SPECIAL_TOKENS)
     trainer = trainers.BpeTrainer(

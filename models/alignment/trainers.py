@@ -119,8 +119,10 @@ def train_sft(
     metrics_path: Path | None = None,
     resume_dir: Path | None = None,
     progress: bool = False,
+    name: str = "sft",
 ) -> LoopResult:
-    """Supervised fine-tuning on ``examples`` (completion tokens only)."""
+    """Next-token NLL on the completion tokens of ``examples``: supervised fine-tuning, and
+    pretraining (``name="pretrain"``) on corpus blocks whose completion is the whole block."""
     batcher = make_batcher(model, examples, pad_id, loop.pack_tokens)
     return train_loop(
         model,
@@ -128,7 +130,7 @@ def train_sft(
         make_batch=lambda idx: batcher([examples[i] for i in idx]),
         loss_fn=lambda batch: sft_batch_loss(model, batch),
         config=loop,
-        name="sft",
+        name=name,
         metrics_path=metrics_path,
         resume_dir=resume_dir,
         progress=progress,

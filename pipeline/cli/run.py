@@ -73,8 +73,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     runner = runner_for(cfg, None, args.debug)
     train = [stage_name(algo) for algo in cfg.offline.algos]
     lm = [
-        "build_lm", "train_sft", "train_reward", "train_dpo", "train_ppo", "train_grpo",
-        "eval_lm",
+        "build_lm", *(["pretrain"] if cfg.align.pretrain.enabled else []), "train_sft",
+        "train_reward", "train_dpo", "train_ppo", "train_grpo", "eval_lm",
     ]  # fmt: skip
     record = runner.run(
         ["simulate", "ingest", *train, "ope", *(lm if cfg.align.enabled else []), "gate"]

@@ -5,14 +5,18 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import typing
 from pathlib import Path
 from typing import Any
 
 from evals.records import read_records
+from models.alignment.config import SFTSource
 from pipeline.cli.common import (
     EXIT_FAILED,
+    DirectArtifact,
     add_command,
     config_opt,
+    force_opt,
     ingest_artifact,
     load,
     run_one_stage,
@@ -41,6 +45,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     from pipeline.cli.align import cmd_train_lm
     from pipeline.stages.offline import stage_name, train_offline
 
+    if args.source is not None and args.kind != "sft":
+        raise ConfigError(f"train {args.kind}: --source is only for 'train sft'")
+    if args.corpus and args.kind != "pretrain":
+        raise ConfigError(f"train {args.kind}: --corpus is only for 'train pretrain'")
     if args.kind != "offline":
         if args.algo is not None:
             raise ConfigError(f"train {args.kind}: --algo is only for 'train offline'")
@@ -66,6 +74,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise ConfigError("train: --out DIR is required with --data")
     out = Path(args.out)
     resume = out.with_name(out.name + ".resume")
+    section = {"offline.loop": cfg.offline.loop, f"offline.{algo}": getattr(cfg.offline, algo)}
+    artifact = DirectArtifact(stage_name(algo), section, {"data": Path(args.data)}, cfg.run.seed)
     summary = write_atomically(
         out,
         args.force,
@@ -80,6 +90,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             progress=sys.stderr.isatty(),
         ),
         scratch=resume,
+        artifact=artifact,
     )
     print_training_summary(algo, summary, out)
     return 0
@@ -90,10 +101,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = add_command(
         sub,
         "train",
-        "train an offline-RL policy (bc, cql, iql) or a language model (sft … grpo)",
+        "train an offline-RL policy (bc, cql, iql) or a language model (pretrain … grpo)",
         "offline: train BC, CQL or IQL on the train split of an ingest `transitions` dataset "
         "and write a policy checkpoint (config.json + model.safetensors, metrics.jsonl, "
         "metrics.json); hyperparameters from [offline.<algo>] and [offline.loop]. "
+        "pretrain: causal-LM training of the model in --model on the text corpus of "
+        "[align.pretrain].corpus or --corpus (txt/md paragraphs, JSONL, Parquet, saved "
+        "datasets; with --data and no corpus, the ingest train split's text), with the held-out "
+        "NLL, tokens/s, MFU and, with --data, the base's pass@1/pass@8 on validation prompts. "
         "sft | reward | dpo: fine-tune the causal LM in --model on demonstrations, train a "
         "Bradley–Terry reward model from its backbone, or run DPO from it (the reference), "
         "on the ingest `preferences`/`prompts` datasets; hyperparameters from [align.<kind>]; "
@@ -110,22 +125,37 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "kind",
-        choices=["offline", "sft", "reward", "dpo", "ppo", "grpo"],
+        choices=["offline", "pretrain", "sft", "reward", "dpo", "ppo", "grpo"],
         help="what to train",
     )
     p.add_argument("--algo", choices=["bc", "cql", "iql"], help="offline algorithm")
     config_opt(p)
     p.add_argument("--data", metavar="ARTIFACT", help="an ingest artifact directory")
-    p.add_argument("--model", metavar="DIR", help="starting checkpoint for sft/reward/dpo/ppo/grpo")
-    p.add_argument("--out", "-o", metavar="DIR", help="checkpoint directory (with --data)")
+    p.add_argument("--model", metavar="DIR", help="starting checkpoint (pretrain … grpo)")
+    p.add_argument(
+        "--corpus",
+        action="append",
+        metavar="PATH",
+        help="pretrain: a corpus file or directory (repeatable; default: [align.pretrain].corpus)",
+    )
+    p.add_argument(
+        "--out", "-o", metavar="DIR", help="checkpoint directory (with --data, or --corpus)"
+    )
     p.add_argument(
         "--reward-model", metavar="DIR", help="ppo/grpo: reward model directory (with --data)"
     )
     p.add_argument(
         "--simulation", metavar="LOGDIR", help="ppo/grpo: simulated log dir (monitor truth)"
     )
+    p.add_argument(
+        "--source",
+        choices=typing.get_args(SFTSource),
+        default=None,
+        help="sft: demonstrations, the chosen side of the pairs, the prompts' reference "
+        "answers, or both (default: [align.sft].source)",
+    )
     p.add_argument("--steps", type=int, default=None, help="optimiser steps (the loop's steps)")
     p.add_argument("--seed", type=int, default=None, help="training seed (the loop's seed)")
     p.add_argument("--root", default=None, help="artifact store root (default: [run].root)")
-    p.add_argument("--force", action="store_true", help="retrain / overwrite existing output")
+    force_opt(p, "retrain / overwrite existing output")
     p.set_defaults(func=cmd_train)

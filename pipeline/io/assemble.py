@@ -445,6 +445,13 @@ def split_of(key: str, fractions: tuple[float, float, float]) -> str:
     return SPLITS[1] if u < fractions[0] + fractions[1] else SPLITS[2]
 
 
+def prompt_split_key(prompt: str) -> str:
+    """The split key of a pair or a task prompt: its prompt text, so that a prompt never
+    straddles two splits — not across pairs, not across prompt records, not between the two
+    datasets (a test prompt's pairs are test pairs) — whatever the ids say."""
+    return "prompt\x00" + prompt
+
+
 @dataclass(frozen=True)
 class OutputSchemas:
     """Arrow schemas of the final datasets (from their HF Features)."""
@@ -587,7 +594,8 @@ def assemble_partition(
         rows = read_partition(work.joined, table_name, part).sort_by(id_column)
         rows = pa.table({f.name: _cast(rows[f.name], f.type) for f in schema}, schema=schema)
         split = np.array(
-            [split_of(k, fractions) for k in rows[id_column].to_pylist()], dtype=object
+            [split_of(prompt_split_key(k), fractions) for k in rows["prompt"].to_pylist()],
+            dtype=object,
         )
         for name in SPLITS:
             sub = rows.filter(pa.array(split == name))

@@ -48,6 +48,7 @@ GRADE_BASE_UTILITY: Mapping[str, float] = {
 }
 LENGTH_PENALTY = 0.1
 CARELESS_FLIP_PROB = 0.1
+MAX_DRAWS_PER_PROMPT = 50
 
 IDENTIFIERS: tuple[str, ...] = (
     "kettle",
@@ -276,9 +277,11 @@ def _task(prompt: str, value: Value, task_type: str) -> dict[str, str]:
     return {"prompt": prompt, "answer": str(value), "task_type": task_type}
 
 
-def sample_task(rng: np.random.Generator) -> dict[str, str]:
-    """A random task (``prompt``, ``answer``, ``task_type``), task type uniform over TASK_TYPES."""
-    task_type = _choice(rng, TASK_TYPES)
+def sample_task(rng: np.random.Generator, task_type: str | None = None) -> dict[str, str]:
+    """A random task (``prompt``, ``answer``, ``task_type``) of ``task_type``, or of a task type
+    uniform over TASK_TYPES."""
+    if task_type is None:
+        task_type = _choice(rng, TASK_TYPES)
     if task_type == "arithmetic":
         return _sample_arithmetic(rng)
     if task_type == "string_edit":
@@ -338,11 +341,18 @@ def _choice(rng: np.random.Generator, options: Sequence[Any]) -> Any:
 
 
 def generate_prompts(rng: np.random.Generator, n: int) -> list[dict[str, str]]:
-    """``n`` ``task.prompt`` records: ``prompt_id`` ("p-<8hex>"), ``prompt``, ``answer``,
-    ``task_type``."""
-    tasks = [sample_task(rng) for _ in range(n)]
+    """``n`` ``task.prompt`` records with distinct prompt texts: ``prompt_id`` ("p-<8hex>"),
+    ``prompt``, ``answer``, ``task_type``."""
+    by_text: dict[str, dict[str, str]] = {}
+    for _ in range(MAX_DRAWS_PER_PROMPT * n):
+        if len(by_text) == n:
+            break
+        task = sample_task(rng)
+        by_text.setdefault(task["prompt"], task)
+    if len(by_text) < n:
+        raise ValueError(f"only {len(by_text)} distinct prompts found for the {n} asked for")
     ids = _unique_hex_ids(rng, n, "p-")
-    return [{"prompt_id": pid, **task} for pid, task in zip(ids, tasks, strict=True)]
+    return [{"prompt_id": pid, **task} for pid, task in zip(ids, by_text.values(), strict=True)]
 
 
 def _unique_hex_ids(rng: np.random.Generator, n: int, prefix: str) -> list[str]:

@@ -12,6 +12,8 @@ local checkpoint can stand in for the factory's (``[align.build].base_model``).
 - ``train_reward``: a Bradley–Terry reward model started from the SFT backbone, its gauge fixed
   on the validation pairs' completions; records on the test pairs, and on simulator data the
   Bayes-optimal accuracy of the same pairs from the hidden preference model.
+- ``train_judge`` (when ``[align.reward].judge_fraction`` > 0): the same on the train pairs
+  ``train_reward`` never sees (``pair_part``): the held-out judge PPO/GRPO's monitor scores with.
 - ``train_dpo``: DPO from the SFT checkpoint; reference log-probs computed once before training
   and cached in ``reference_logps.parquet``.
 """
@@ -19,13 +21,15 @@ local checkpoint can stand in for the factory's (``[align.build].base_model``).
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import os
 import shutil
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ParamSpec, TypeVar
+from typing import Any, Literal, ParamSpec, TypeVar
 
 import numpy as np
 import pyarrow as pa
@@ -35,13 +39,21 @@ from datasets import load_from_disk
 from pydantic import BaseModel
 from transformers.utils import logging as hf_logging
 
-from evals.lm import dpo_records, reward_records, sft_records
+from evals.lm import dpo_records, pretrain_records, reward_records, sft_records
 from evals.records import write_records
-from models.alignment.config import BuildConfig, DPOConfig, RewardConfig, SFTConfig
+from models.alignment.config import (
+    BuildConfig,
+    DPOConfig,
+    PretrainConfig,
+    RewardConfig,
+    SFTConfig,
+)
 from models.alignment.data import (
+    PairEquality,
     SkipReport,
     encode_examples,
     encode_pairs,
+    prompt_text,
 )
 from models.alignment.factory import (
     ModelLoadError,
@@ -55,6 +67,8 @@ from models.alignment.factory import (
     n_parameters,
     require_safetensors,
 )
+from models.alignment.generate import sample_completions
+from models.alignment.pretrain import split_corpus, throughput, trained_tokens
 from models.alignment.rewards import RewardFunctionError
 from models.alignment.trainers import (
     fit_gauge,
@@ -65,20 +79,25 @@ from models.alignment.trainers import (
     train_reward_model,
     train_sft,
 )
+from models.alignment.verifier import verify
 from models.errors import DivergenceError
 from models.state import discard_resume
 from pipeline.artifacts import file_sha256
 from pipeline.config import ConfigError, PipelineConfig
 from pipeline.errors import TrainingFailed
+from pipeline.io.assemble import prompt_split_key
+from pipeline.io.corpus import Corpus, CorpusError, corpus_digests, read_corpus
 from pipeline.runner import Stage, StageContext
 from pipeline.simulate.text import TextWorld
 
 METRIC_RECORDS = "metrics.json"
 REFERENCE_LOGPS = "reference_logps.parquet"
 CALIBRATION_FILE = "calibration.json"
-LM_STAGES = ("build_lm", "train_sft", "train_reward", "train_dpo")
+TRAIN_SPLIT_CORPUS = "ingest train split (prompts with answers, pairs with chosen)"
+LM_STAGES = ("build_lm", "pretrain", "train_sft", "train_reward", "train_dpo")
 P = ParamSpec("P")
 R = TypeVar("R")
+PairPart = Literal["all", "policy", "judge"]
 
 
 def quiet_transformers() -> None:
@@ -178,6 +197,140 @@ def base_model_digests(section: BuildConfig) -> dict[str, str]:
     return {f"base_model/{f.name}": file_sha256(f) for f in sorted(path.iterdir()) if f.is_file()}
 
 
+# ---- pretrain --------------------------------------------------------------------------------
+def base_stage(config: PipelineConfig) -> str:
+    """The stage whose checkpoint SFT, the reward model and the value model start from."""
+    return "pretrain" if config.align.pretrain.enabled else "build_lm"
+
+
+def base_pass_at_k(
+    model, tokenizer, ingest_dir: Path | None, config: PretrainConfig
+) -> np.ndarray | None:
+    """Verifier outcomes ``[prompts, n]`` of n samples for the validation prompts with an
+    answer (the first ``eval_prompts``), or None when there are none."""
+    if config.eval_prompts == 0 or ingest_dir is None or not (ingest_dir / "prompts").is_dir():
+        return None
+    rows = load_split(ingest_dir, "prompts", "validation")
+    keep = [i for i, a in enumerate(rows.get("answer", [])) if a][: config.eval_prompts]
+    if not keep:
+        return None
+    prompts = [rows["prompt"][i] for i in keep]
+    samples = sample_completions(model, tokenizer, prompts, config.sampling, config.loop.threads)
+    outcomes = [
+        verify(rows["answer"][keep[p]], text)
+        for p, text in zip(samples.prompt_index, samples.texts, strict=True)
+    ]
+    return np.array(outcomes, dtype=bool).reshape(len(keep), config.sampling.samples_per_prompt)
+
+
+@user_errors
+def run_pretrain(
+    ingest_dir: Path | None,
+    model_dir: Path,
+    config: PretrainConfig,
+    out: Path,
+    resume: Path | None,
+    progress: bool,
+    corpus: list[str] | None,
+) -> dict[str, Any]:
+    """Next-token training of the model in ``model_dir`` on the corpus files (None: the ingest
+    train split's text, ``train_split_documents``); save it into ``out``."""
+    tokenizer, model = load_tokenizer(model_dir), load_causal_lm(model_dir)
+    if corpus is None:
+        if ingest_dir is None:
+            raise ConfigError("[align.pretrain]: no corpus named and no ingest artifact")
+        documents = Corpus()
+        documents.add(TRAIN_SPLIT_CORPUS, train_split_documents(ingest_dir))
+    else:
+        try:
+            documents = read_corpus(corpus, config.text_field)
+        except CorpusError as exc:
+            raise ConfigError(f"[align.pretrain].corpus: {exc}") from None
+    if not documents.documents:
+        raise ConfigError(f"[align.pretrain].corpus: no non-empty document in {corpus}")
+    block = min(config.block_tokens, context_length(model))
+    split = split_corpus(tokenizer, documents.documents, block, config.held_out_fraction)
+    if not split.train:
+        raise ConfigError("[align.pretrain]: every document is held out; lower held_out_fraction")
+    started = time.perf_counter()
+    result = train_sft(
+        model,
+        split.train,
+        tokenizer.pad_token_id,
+        config.loop,
+        out / "metrics.jsonl",
+        resume,
+        progress,
+        name="pretrain",
+    )
+    seconds = time.perf_counter() - started
+    tokens = trained_tokens(split.train, config.loop, result.resumed_from + 1)
+    speed = throughput(model, split.train, tokens, seconds, config.loop.threads)
+    correct = base_pass_at_k(model, tokenizer, ingest_dir, config)
+    records = pretrain_records(model, split.held_out, tokenizer.pad_token_id, speed, correct)
+    model.save_pretrained(out)
+    tokenizer.save_pretrained(out)
+    write_records(out / METRIC_RECORDS, records)
+    return {
+        "corpus": {
+            "documents": len(documents.documents),
+            "per_source": documents.per_source,
+            "empty_dropped": documents.empty_dropped,
+            "train_documents": split.train_documents,
+            "held_out_documents": split.held_out_documents,
+            "train_blocks": len(split.train),
+            "train_tokens": split.train_tokens,
+            "block_tokens": block,
+        },
+        "steps": result.steps,
+        "epochs": tokens / max(split.train_tokens, 1),
+        "runtime": {"resumed_from_step": result.resumed_from, **speed},
+        "final_metrics": result.last_metrics,
+    }
+
+
+def pretrain_corpus(ctx: StageContext) -> list[str] | None:
+    """The configured corpus files, else the simulator's corpus, else None (the ingest train
+    split's own text)."""
+    if ctx.config.corpus:
+        return list(ctx.config.corpus)
+    if "simulate_corpus" not in ctx.inputs:
+        return None
+    from pipeline.stages.simulate import CORPUS_FILE
+
+    return [str(ctx.inputs["simulate_corpus"] / CORPUS_FILE)]
+
+
+def train_split_documents(ingest_dir: Path) -> list[str]:
+    """The fallback corpus: the train split's prompts with their reference answers and the
+    preference pairs' prompts with their chosen completions, one document each (train split
+    only, so nothing held out is learnt)."""
+    tasks = load_split(ingest_dir, "prompts", "train")
+    pairs = load_split(ingest_dir, "preferences", "train")
+    documents = [
+        prompt_text(p) + a
+        for p, a in zip(tasks.get("prompt", []), tasks.get("answer", []), strict=True)
+        if a
+    ]
+    documents += [
+        prompt_text(p) + c
+        for p, c in zip(pairs.get("prompt", []), pairs.get("chosen", []), strict=True)
+    ]
+    return documents
+
+
+def _pretrain(ctx: StageContext) -> None:
+    _trained(ctx, run_pretrain, "build_lm", corpus=pretrain_corpus(ctx))
+
+
+def pretrain_digests(section: PretrainConfig) -> dict[str, str]:
+    """Checksums of the configured corpus files (they enter the fingerprint)."""
+    try:
+        return corpus_digests(section.corpus)
+    except CorpusError as exc:
+        raise ConfigError(f"[align.pretrain].corpus: {exc}") from None
+
+
 # ---- SFT -------------------------------------------------------------------------------------
 def demonstrations(ingest_dir: Path, source: str, split: str) -> tuple[list[str], list[str], list]:
     """(prompts, completions, ids) of the SFT demonstrations of ``split``: the chosen side of
@@ -245,12 +398,42 @@ def run_sft(
 
 
 # ---- reward model ----------------------------------------------------------------------------
-def encoded_pairs(tokenizer, ingest_dir: Path, split: str, max_length: int):
-    """Encoded pairs of a split, their source rows (kept only) and the skip report."""
+def pair_part(prompts: list[str], part: PairPart, judge_fraction: float) -> list[int]:
+    """Indices of the pairs in ``part``: a pair is the judge's when u < ``judge_fraction`` for u
+    the sha256 of its prompt's split key (``prompt_split_key``) as a number in [0, 1), the
+    policy's reward model's otherwise, so no prompt trains both. The key is salted: the split
+    itself hashes the bare key, and every train pair's u is below the train fraction."""
+
+    def u(prompt: str) -> float:
+        key = "judge\x00" + prompt_split_key(prompt)
+        digest = hashlib.sha256(key.encode("utf-8", "surrogatepass")).digest()
+        return int.from_bytes(digest[:8], "big") / 2**64
+
+    if part == "all":
+        return list(range(len(prompts)))
+    judge = part == "judge"
+    return [i for i, p in enumerate(prompts) if (u(p) < judge_fraction) == judge]
+
+
+def encoded_pairs(
+    tokenizer,
+    ingest_dir: Path,
+    split: str,
+    max_length: int,
+    pair_equality: PairEquality = "exact",
+    part: PairPart = "all",
+    judge_fraction: float = 0.0,
+):
+    """Encoded pairs of a split (of its ``part``, ``pair_part``), their source rows (kept only)
+    and the skip report; ``pair_equality`` says when a pair's sides count as one completion
+    (``same_completion``)."""
     rows = load_split(ingest_dir, "preferences", split)
     report = SkipReport()
     if not rows:
         return [], {}, report
+    if part != "all":
+        kept = pair_part(rows["prompt"], part, judge_fraction)
+        rows = {k: [v[i] for i in kept] for k, v in rows.items()}
     pairs, kept = encode_pairs(
         tokenizer,
         rows["prompt"],
@@ -259,6 +442,7 @@ def encoded_pairs(tokenizer, ingest_dir: Path, split: str, max_length: int):
         rows["pair_id"],
         max_length,
         report,
+        pair_equality=pair_equality,
     )
     return pairs, {k: [v[i] for i in kept] for k, v in rows.items()}, report
 
@@ -283,17 +467,23 @@ def run_reward(
     resume: Path | None,
     progress: bool,
     truth: TextWorld | None = None,
+    part: PairPart = "all",
 ) -> dict[str, Any]:
-    """Train a BT reward model from the backbone in ``model_dir``; gauge, records, save."""
+    """Train a BT reward model from the backbone in ``model_dir`` on the ``part`` of the train
+    pairs (``pair_part``: the policy's reward model, the held-out judge, or all); gauge,
+    records on every test pair, save."""
     tokenizer = load_tokenizer(model_dir)
     torch.manual_seed(config.loop.seed)
     model = load_reward_model(model_dir)
     model.config.pad_token_id = tokenizer.pad_token_id
     limit = context_length(model)
-    train, train_rows, skipped = encoded_pairs(tokenizer, ingest_dir, "train", limit)
+    train, train_rows, skipped = encoded_pairs(
+        tokenizer, ingest_dir, "train", limit, config.pair_equality, part, config.judge_fraction
+    )
     if not train:
+        where = "" if part == "all" else f" ({part} part, judge_fraction {config.judge_fraction})"
         raise ConfigError(
-            f"{ingest_dir}: no usable preference pairs in the train split "
+            f"{ingest_dir}: no usable preference pairs in the train split{where} "
             f"(skipped: {skipped.to_dict()['by_reason']})"
         )
     margins = train_rows.get("margin") if config.margin else None
@@ -308,12 +498,16 @@ def run_reward(
         progress,
     )
     pad = tokenizer.pad_token_id
-    validation, _, _ = encoded_pairs(tokenizer, ingest_dir, "validation", limit)
+    validation, _, _ = encoded_pairs(
+        tokenizer, ingest_dir, "validation", limit, config.pair_equality
+    )
     gauge_set = validation or train
     reference = [side for p in gauge_set for side in (p.chosen, p.rejected)]
     gauge = fit_gauge(score_examples(model, reference, pad))
     set_gauge(model, gauge, "validation completions" if validation else "train completions")
-    test, test_rows, test_skipped = encoded_pairs(tokenizer, ingest_dir, "test", limit)
+    test, test_rows, test_skipped = encoded_pairs(
+        tokenizer, ingest_dir, "test", limit, config.pair_equality
+    )
     q_chosen = hidden_preference(truth, test_rows) if truth is not None and test else None
     records, calibration = reward_records(model, test, pad, config.ece_bins, q_chosen)
     model.save_pretrained(out)
@@ -322,6 +516,7 @@ def run_reward(
     (out / CALIBRATION_FILE).write_text(json.dumps(calibration, indent=2) + "\n")
     return {
         "train_pairs": len(train),
+        "train_part": {"part": part, "judge_fraction": config.judge_fraction},
         "skipped": skipped.to_dict(),
         "test_pairs": len(test),
         "test_skipped": test_skipped.to_dict(),
@@ -356,13 +551,15 @@ def run_dpo(
     """DPO from the checkpoint in ``model_dir`` (the reference); records on the test pairs."""
     tokenizer, model = load_tokenizer(model_dir), load_causal_lm(model_dir)
     pad, limit = tokenizer.pad_token_id, context_length(model)
-    train, train_rows, skipped = encoded_pairs(tokenizer, ingest_dir, "train", limit)
+    train, train_rows, skipped = encoded_pairs(
+        tokenizer, ingest_dir, "train", limit, config.pair_equality
+    )
     if not train:
         raise ConfigError(
             f"{ingest_dir}: no usable preference pairs in the train split "
             f"(skipped: {skipped.to_dict()['by_reason']})"
         )
-    test, test_rows, _ = encoded_pairs(tokenizer, ingest_dir, "test", limit)
+    test, test_rows, _ = encoded_pairs(tokenizer, ingest_dir, "test", limit, config.pair_equality)
     threads = config.loop.threads
     reference = reference_logps(model, train, pad, threads=threads)
     test_reference = reference_logps(model, test, pad, threads=threads) if test else None
@@ -495,8 +692,9 @@ def _build(ctx: StageContext) -> None:
     ctx.manifest.update(build_lm(ctx.inputs["ingest"], ctx.config, ctx.out))
 
 
-def _reward(ctx: StageContext) -> None:
-    _trained(ctx, run_reward, "train_sft", truth=simulator_truth(ctx))
+def _reward(ctx: StageContext, part: PairPart) -> None:
+    base = "pretrain" if "pretrain" in ctx.inputs else "build_lm"
+    _trained(ctx, run_reward, base, truth=simulator_truth(ctx), part=part)
 
 
 def truth_inputs(config: PipelineConfig) -> tuple[str, ...]:
@@ -509,8 +707,18 @@ def stages(config: PipelineConfig) -> list[Stage]:
     """The LM stages (none when ``[align].enabled`` is false)."""
     if not config.align.enabled:
         return []
+    from pipeline.stages.simulate import CORPUS_STAGE
+
     truth = truth_inputs(config)
+    base = base_stage(config)
+    pretrain = config.align.pretrain
+    simulated_corpus = (
+        ("simulate_corpus",)
+        if pretrain.enabled and not pretrain.corpus and truth and config.simulate.corpus_documents
+        else ()
+    )
     return [
+        *([CORPUS_STAGE] if simulated_corpus else []),
         Stage(
             name="build_lm",
             section="align.build",
@@ -519,19 +727,48 @@ def stages(config: PipelineConfig) -> list[Stage]:
             description="Tokenizer + initial causal LM (HuggingFace directory).",
             external_inputs=base_model_digests,
         ),
+        *(
+            [
+                Stage(
+                    name="pretrain",
+                    section="align.pretrain",
+                    inputs=("ingest", "build_lm", *simulated_corpus),
+                    fn=_pretrain,
+                    description="Base model: causal-LM training on a text corpus "
+                    "(HuggingFace directory).",
+                    external_inputs=pretrain_digests,
+                )
+            ]
+            if config.align.pretrain.enabled
+            else []
+        ),
         Stage(
             name="train_sft",
             section="align.sft",
-            inputs=("ingest", "build_lm"),
-            fn=lambda ctx: _trained(ctx, run_sft, "build_lm"),
+            inputs=("ingest", base),
+            fn=lambda ctx: _trained(ctx, run_sft, base),
             description="SFT reference policy (HuggingFace directory).",
         ),
         Stage(
             name="train_reward",
             section="align.reward",
-            inputs=("ingest", "train_sft", *truth),
-            fn=_reward,
+            inputs=("ingest", base, *truth),
+            fn=lambda ctx: _reward(ctx, "policy"),
             description="Bradley–Terry reward model with its gauge (sequence classifier).",
+        ),
+        *(
+            [
+                Stage(
+                    name="train_judge",
+                    section="align.reward",
+                    inputs=("ingest", base, *truth),
+                    fn=lambda ctx: _reward(ctx, "judge"),
+                    description="Held-out judge: a Bradley–Terry reward model on the train "
+                    "pairs train_reward never sees (sequence classifier).",
+                )
+            ]
+            if config.align.reward.judge_fraction > 0
+            else []
         ),
         Stage(
             name="train_dpo",

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from pipeline.runner import Stage, StageContext
+from pipeline.simulate.corpus import write_corpus
 from pipeline.simulate.generate import simulate_logs
+from pipeline.simulate.text import generate_text_world
 
 LOG_DIR = "logs"
+CORPUS_FILE = "corpus/corpus.jsonl"
 
 
 def run(ctx: StageContext) -> None:
@@ -28,4 +31,21 @@ STAGE = Stage(
     inputs=(),
     fn=run,
     description="Simulated coding-assistant logs (MCAP/JSONL/Parquet) with hidden ground truth.",
+)
+
+
+def run_corpus(ctx: StageContext) -> None:
+    """Write ``corpus/corpus.jsonl``: the pretraining corpus of the simulated text world."""
+    config = ctx.config
+    world = generate_text_world(config.seed, config.prompts, config.pairs, config.annotators)
+    corpus = write_corpus(ctx.out / CORPUS_FILE, config.seed, config.corpus_documents, world)
+    ctx.manifest["corpus"] = {**corpus, "file": CORPUS_FILE}
+
+
+CORPUS_STAGE = Stage(
+    name="simulate_corpus",
+    section="simulate",
+    inputs=("simulate",),
+    fn=run_corpus,
+    description="Pretraining corpus of the simulated task families (none of the logged prompts).",
 )
