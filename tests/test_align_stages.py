@@ -239,7 +239,9 @@ def test_an_empty_preference_split_is_a_clear_error(tmp_path, capsys):
     config = tmp_path / "pipeline.toml"
     config.write_text(
         f'[run]\nroot = "{tmp_path / "store"}"\n'
-        "[simulate]\nsessions = 20\nprompts = 20\npairs = 0\n" + TINY_ALIGN
+        "[simulate]\nsessions = 20\nprompts = 20\npairs = 0\n"
+        + TINY_ALIGN
+        + '[align.sft]\nsource = "chosen"\n'
     )
     assert main(["run", "--config", str(config), "train_sft"]) == 1
     err = capsys.readouterr().err
@@ -376,7 +378,11 @@ def test_no_held_out_prompt_is_in_the_sft_data_or_the_corpus(store):
                 assert not prompts_of[a] & prompts_of[b], (a, b)
     held_out = prompts_of["validation"] | prompts_of["test"]
     assert held_out
-    for source in ("chosen", "reference", "both"):
+    from pipeline.stages.align import resolved_source
+
+    assert resolved_source(ingest, "auto") == "reference"  # the simulator's prompts have answers
+    assert resolved_source(ingest, "chosen") == "chosen"
+    for source in ("auto", "chosen", "reference", "both"):
         train_prompts, _, _ = demonstrations(ingest, source, "train")
         assert train_prompts and not set(train_prompts) & held_out
     corpus = (artifact(store, "simulate_corpus") / CORPUS_FILE).read_text()

@@ -28,7 +28,7 @@ RewardScaling = Literal["group", "batch", "none"]
 LossAggregation = Literal["sequence_mean", "token_mean", "constant_length"]
 ValueInit = Literal["reward_model", "policy"]
 BUILTIN_REWARDS = ("reward_model", "verifier", "format", "overlong")
-SFTSource = Literal["chosen", "reference", "both"]
+SFTSource = Literal["auto", "chosen", "reference", "both"]
 # Packed-row length: attention on CPU is dense within a row, so short rows keep its quadratic
 # cost small while packing still removes most padding (measured: 256 is ~3x faster per DPO
 # step than 1,024 and ~2.5x faster than one padded row per sequence on the simulator's pairs).
@@ -136,9 +136,13 @@ class SFTConfig(StrictConfig):
     """Stage ``train_sft``: next-token loss on completion tokens of demonstrations."""
 
     source: SFTSource = Field(
-        "chosen",
+        "auto",
         description="Demonstrations: 'chosen' (the chosen side of train-split pairs), "
-        "'reference' (each train prompt's verified answer, stated plainly), or 'both'.",
+        "'reference' (each train prompt's verified answer, stated plainly), 'both', or 'auto': "
+        "'reference' when train prompts carry answers, else 'chosen'. Measured: on held-out "
+        "task families SFT on the reference answers was the best policy (+0.22 true utility "
+        "over SFT on the chosen sides, whose chosen completions are often wrong); on the "
+        "simulator SFT on chosen sides had pass rate 0.032 against the base's 0.064.",
     )
     loop: LMLoopConfig = Field(default_factory=lambda: LMLoopConfig(steps=400))
 

@@ -17,7 +17,6 @@ over the FLOP/s this machine reaches on a dense fp32 matrix product with the sam
 
 from __future__ import annotations
 
-import hashlib
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ from transformers import PreTrainedModel, PreTrainedTokenizerBase
 from models.alignment.config import LMLoopConfig
 from models.alignment.data import Example
 from models.alignment.loop import batch_indices
+from models.hashing import unit_hash
 from models.offline.runtime import torch_threads
 
 PEAK_MATRIX_SIZE = 512
@@ -71,8 +71,7 @@ def encode_document(tokenizer: PreTrainedTokenizerBase, text: str) -> list[int]:
 
 def is_held_out(text: str, fraction: float) -> bool:
     """Is a document held out? u = sha256(text) as a number in [0, 1) below ``fraction``."""
-    digest = hashlib.sha256(text.encode("utf-8", "surrogatepass")).digest()
-    return int.from_bytes(digest[:8], "big") / 2**64 < fraction
+    return unit_hash(text) < fraction
 
 
 def split_corpus(

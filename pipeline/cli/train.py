@@ -152,7 +152,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         choices=typing.get_args(SFTSource),
         default=None,
         help="sft: demonstrations, the chosen side of the pairs, the prompts' reference "
-        "answers, or both (default: [align.sft].source)",
+        "answers, both, or auto: reference answers where the prompts have them, else chosen "
+        "(default: [align.sft].source)",
     )
     p.add_argument("--steps", type=int, default=None, help="optimiser steps (the loop's steps)")
     p.add_argument("--seed", type=int, default=None, help="training seed (the loop's seed)")

@@ -8,7 +8,6 @@ by step, reports gaps and repeats, and builds transitions with ``next_obs``.
 
 from __future__ import annotations
 
-import hashlib
 from collections import Counter, defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -21,6 +20,7 @@ import pyarrow.compute as pc
 import pyarrow.ipc as ipc
 import pyarrow.json as pa_json
 
+from models.hashing import unit_hash
 from pipeline.artifacts import file_sha256
 from pipeline.config import RewardSpec
 from pipeline.io.partitions import (
@@ -436,10 +436,7 @@ def _dedupe_outcomes(outcomes: pa.Table) -> tuple[np.ndarray, np.ndarray]:
 
 def split_of(key: str, fractions: tuple[float, float, float]) -> str:
     """Split by a hash of the id: uniform u in [0, 1); stable when more data arrives."""
-    u = (
-        int.from_bytes(hashlib.sha256(key.encode("utf-8", "surrogatepass")).digest()[:8], "big")
-        / 2**64
-    )
+    u = unit_hash(key)
     if u < fractions[0]:
         return SPLITS[0]
     return SPLITS[1] if u < fractions[0] + fractions[1] else SPLITS[2]

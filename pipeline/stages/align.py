@@ -21,7 +21,6 @@ local checkpoint can stand in for the factory's (``[align.build].base_model``).
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 import os
 import shutil
@@ -81,6 +80,7 @@ from models.alignment.trainers import (
 )
 from models.alignment.verifier import verify
 from models.errors import DivergenceError
+from models.hashing import unit_hash
 from models.state import discard_resume
 from pipeline.artifacts import file_sha256
 from pipeline.config import ConfigError, PipelineConfig
@@ -94,7 +94,6 @@ METRIC_RECORDS = "metrics.json"
 REFERENCE_LOGPS = "reference_logps.parquet"
 CALIBRATION_FILE = "calibration.json"
 TRAIN_SPLIT_CORPUS = "ingest train split (prompts with answers, pairs with chosen)"
-LM_STAGES = ("build_lm", "pretrain", "train_sft", "train_reward", "train_dpo")
 P = ParamSpec("P")
 R = TypeVar("R")
 PairPart = Literal["all", "policy", "judge"]
@@ -332,10 +331,21 @@ def pretrain_digests(section: PretrainConfig) -> dict[str, str]:
 
 
 # ---- SFT -------------------------------------------------------------------------------------
+def resolved_source(ingest_dir: Path, source: str) -> str:
+    """``source`` with 'auto' resolved: 'reference' when a train-split prompt has an answer,
+    else 'chosen'."""
+    if source != "auto":
+        return source
+    path = ingest_dir / "prompts"
+    answers = load_split(ingest_dir, "prompts", "train").get("answer", []) if path.is_dir() else []
+    return "reference" if any(answers) else "chosen"
+
+
 def demonstrations(ingest_dir: Path, source: str, split: str) -> tuple[list[str], list[str], list]:
     """(prompts, completions, ids) of the SFT demonstrations of ``split``: the chosen side of
     the preference pairs, the prompts' reference answers stated plainly (the simulator's
-    concise style), or both."""
+    concise style), both, or 'auto' (``resolved_source``)."""
+    source = resolved_source(ingest_dir, source)
     prompts, completions, ids = [], [], []
     if source in ("chosen", "both"):
         pairs = load_split(ingest_dir, "preferences", split)
@@ -388,7 +398,8 @@ def run_sft(
     tokenizer.save_pretrained(out)
     write_records(out / METRIC_RECORDS, records)
     return {
-        "source": config.source,
+        "source": resolved_source(ingest_dir, config.source),
+        "source_configured": config.source,
         "train_examples": len(train),
         "skipped": skipped.to_dict(),
         "steps": result.steps,
@@ -404,15 +415,14 @@ def pair_part(prompts: list[str], part: PairPart, judge_fraction: float) -> list
     policy's reward model's otherwise, so no prompt trains both. The key is salted: the split
     itself hashes the bare key, and every train pair's u is below the train fraction."""
 
-    def u(prompt: str) -> float:
-        key = "judge\x00" + prompt_split_key(prompt)
-        digest = hashlib.sha256(key.encode("utf-8", "surrogatepass")).digest()
-        return int.from_bytes(digest[:8], "big") / 2**64
-
     if part == "all":
         return list(range(len(prompts)))
     judge = part == "judge"
-    return [i for i, p in enumerate(prompts) if (u(p) < judge_fraction) == judge]
+    return [
+        i
+        for i, p in enumerate(prompts)
+        if (unit_hash("judge\x00" + prompt_split_key(p)) < judge_fraction) == judge
+    ]
 
 
 def encoded_pairs(
