@@ -67,10 +67,13 @@ def run_stages(root: Path, threads: int, seed: int, config: Path | None) -> dict
     for s in record.stages:
         print(f"  {s.name:<13} {s.status:<9} {s.duration_s:7.1f} s")
         DURATIONS[s.name] = s.duration_s
+        if s.name == "pretrain":
+            RUNTIME.update(s.runtime or {})
     return {s.name: Path(s.path) for s in record.stages}
 
 
 DURATIONS: dict[str, float] = {}
+RUNTIME: dict[str, float] = {}  # the pretrain stage's run-record runtime (tokens/s, MFU)
 
 
 def latest(root: Path) -> dict[str, Path]:
@@ -197,8 +200,8 @@ def base_report(artifact: Path) -> None:
     print(f"\npretrained base ({corpus['documents']} corpus documents, "
           f"{corpus['train_tokens']} train tokens, {manifest['epochs']:.2f} epochs)")  # fmt: skip
     print(f"  held-out corpus NLL {base['heldout_nll']['value']:.3f} nats/token   "
-          f"{base['tokens_per_second']['value']:.0f} tokens/s   "
-          f"MFU {base['mfu']['value']:.3f}")  # fmt: skip
+          f"{RUNTIME.get('tokens_per_second', float('nan')):.0f} tokens/s   "
+          f"MFU {RUNTIME.get('mfu', float('nan')):.3f}")  # fmt: skip
     print(f"  pass@1 {p1:.3f}   pass@8 {p8:.3f}   on {base['pass_at_1']['n']} validation prompts")
     print(f"    target: pass@1 in [{low:.2f}, {high:.2f}] ..................... "
           f"{check(low <= p1 <= high)}")  # fmt: skip

@@ -362,15 +362,11 @@ def pass_at_k(correct: np.ndarray, k: int) -> float:
 
 
 def pretrain_records(
-    model: PreTrainedModel,
-    held_out: list[Example],
-    pad: int,
-    throughput: dict[str, float],
-    correct: np.ndarray | None,
+    model: PreTrainedModel, held_out: list[Example], pad: int, correct: np.ndarray | None
 ) -> list[MetricRecord]:
-    """The base's held-out corpus NLL (nats per token), its training throughput (tokens/s and
-    MFU, measured, so not reproducible bit for bit), and with ``correct`` ([prompts, n]
-    verifier outcomes of n samples per validation prompt) pass@1 and pass@n."""
+    """The base's held-out corpus NLL (nats per token) and, with ``correct`` ([prompts, n]
+    verifier outcomes of n samples per validation prompt), pass@1 and pass@n. Throughput is
+    measured, not reproducible bit for bit, so it goes to the run's runtime, not here."""
     records = []
     if held_out:
         records.append(
@@ -381,17 +377,6 @@ def pretrain_records(
                 n=len(held_out),
                 split="held_out_corpus",
                 higher_is_better=False,
-                target="pretrain",
-            )
-        )
-    for name in ("tokens_per_second", "mfu"):
-        records.append(
-            MetricRecord(
-                name=name,
-                value=throughput[name],
-                method="measured",
-                n=int(throughput["tokens"]),
-                higher_is_better=True,
                 target="pretrain",
             )
         )

@@ -5,6 +5,7 @@ independent recomputation."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import tomllib
@@ -472,7 +473,7 @@ def test_train_pretrain_on_a_named_corpus_writes_a_loadable_base(store, tmp_path
     argv = ["train", "pretrain", "--model", str(artifact(store, "build_lm")), "--corpus"]
     argv += [str(corpus), "--steps", "3", "--out", str(out)]
     assert main(argv) == 0
-    assert "pretrained on" in capsys.readouterr().out
+    assert re.search(r"pretrained on .* tokens/s, MFU 0\.\d+", capsys.readouterr().out)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["corpus"]["documents"] == 60 and manifest["steps"] == 3
     assert manifest["fingerprint"]
@@ -483,7 +484,7 @@ def test_train_pretrain_on_a_named_corpus_writes_a_loadable_base(store, tmp_path
     if blocks:
         expected = completion_nll(model, blocks, tokenizer.pad_token_id)
         assert records["heldout_nll"]["value"] == pytest.approx(expected, rel=1e-6)
-    assert records["tokens_per_second"]["value"] > 0 and 0 < records["mfu"]["value"] < 1
+    assert "tokens_per_second" not in records  # measured: in the runtime, not the records
     assert "pass_at_1" not in records  # no --data: no prompts to verify
     assert main([*argv[:2], "--model", str(out), "--steps", "1", "--out", str(tmp_path / "x")]) == 2
 

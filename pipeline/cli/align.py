@@ -53,9 +53,12 @@ def print_lm_summary(kind: str, manifest: dict[str, Any], path: Path, file=None)
         w(f"  {manifest['architecture']}: {manifest['parameters']:,} parameters, vocabulary ")
         w(f"{manifest['vocab_size']}, context {manifest['context_length']}\n")
     if "corpus" in manifest:
-        corpus = manifest["corpus"]
+        corpus, runtime = manifest["corpus"], manifest.get("runtime", {})
         w(f"  pretrained on {corpus['train_tokens']:,} tokens of {corpus['train_documents']:,} ")
-        w(f"documents ({manifest['epochs']:.2f} epochs, {manifest['steps']} steps)\n")
+        w(f"documents ({manifest['epochs']:.2f} epochs, {manifest['steps']} steps)")
+        if "tokens_per_second" in runtime:
+            w(f", {runtime['tokens_per_second']:.0f} tokens/s, MFU {runtime['mfu']:.3f}")
+        w("\n")
     count = next(
         (manifest[k] for k in ("train_examples", "train_pairs", "train_prompts") if k in manifest),
         None,
@@ -337,7 +340,7 @@ def print_align_summary(
     ``runtime`` is the run record's, by stage."""
     w = (file or sys.stdout).write
     if "pretrain" in paths:
-        print_base_summary(paths["pretrain"], file)
+        print_base_summary(paths["pretrain"], file, (runtime or {}).get("pretrain"))
     records = {r.name: r for r in read_records(paths["train_reward"] / "metrics.json")}
     if "pairwise_accuracy" in records:
         acc = records["pairwise_accuracy"]
@@ -354,20 +357,23 @@ def print_align_summary(
     print_eval_summary(manifest, paths["eval_lm"], file, (runtime or {}).get("eval_lm"))
 
 
-def print_base_summary(path: Path, file=None) -> None:
-    """The pretrained base: pass@1 / pass@n on validation prompts, held-out NLL, throughput."""
+def print_base_summary(path: Path, file=None, runtime: dict[str, Any] | None = None) -> None:
+    """The pretrained base: held-out NLL, pass@1 / pass@n on validation prompts, and the
+    throughput in ``runtime`` (the run record's, for a store artifact) or the manifest's."""
     w = (file or sys.stdout).write
     records = {r.name: r for r in read_records(path / "metrics.json")}
     manifest = json.loads((path / "manifest.json").read_text())
-    parts = [f"held-out NLL {records['heldout_nll'].value_text('.3f')} nats/token"]
+    parts = []
+    if "heldout_nll" in records:
+        parts.append(f"held-out NLL {records['heldout_nll'].value_text('.3f')} nats/token")
     parts += [
         f"{name.replace('_at_', '@')} {records[name].value_text('.3f')}"
         for name in sorted(records)
         if name.startswith("pass_at_")
     ]
-    if "tokens_per_second" in records:
-        speed, mfu = records["tokens_per_second"], records["mfu"]
-        parts.append(f"{speed.value_text('.0f')} tokens/s, MFU {mfu.value_text('.3f')}")
+    runtime = runtime if runtime is not None else manifest.get("runtime", {})
+    if "tokens_per_second" in runtime:
+        parts.append(f"{runtime['tokens_per_second']:.0f} tokens/s, MFU {runtime['mfu']:.3f}")
     tokens = manifest["corpus"]["train_tokens"]
     w(f"pretrained base ({tokens:,} corpus tokens, {manifest['epochs']:.2f} epochs): ")
     w(", ".join(parts) + "\n")

@@ -266,7 +266,7 @@ def run_pretrain(
     tokens = trained_tokens(split.train, config.loop, result.resumed_from + 1)
     speed = throughput(model, split.train, tokens, seconds, config.loop.threads)
     correct = base_pass_at_k(model, tokenizer, ingest_dir, config)
-    records = pretrain_records(model, split.held_out, tokenizer.pad_token_id, speed, correct)
+    records = pretrain_records(model, split.held_out, tokenizer.pad_token_id, correct)
     model.save_pretrained(out)
     tokenizer.save_pretrained(out)
     write_records(out / METRIC_RECORDS, records)
@@ -282,7 +282,7 @@ def run_pretrain(
             "block_tokens": block,
         },
         "steps": result.steps,
-        "epochs": tokens / max(split.train_tokens, 1),
+        "epochs": trained_tokens(split.train, config.loop) / max(split.train_tokens, 1),
         "runtime": {"resumed_from_step": result.resumed_from, **speed},
         "final_metrics": result.last_metrics,
     }
