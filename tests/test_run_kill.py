@@ -69,4 +69,4 @@ def test_killed_at_random_points_and_rerun_gives_byte_identical_artifacts(tiny_d
     assert sorted(got) == sorted(expected), where
     differing = [path for path in expected if got[path] != expected[path]]
     assert not differing, f"{where}: {differing}"
-    assert len({path.split("/")[0] for path in expected}) == 14
+    assert len({path.split("/")[0] for path in expected}) == 17

@@ -231,6 +231,7 @@ def run_pretrain(
     resume: Path | None,
     progress: bool,
     corpus: list[str] | None,
+    source_names: dict[str, str] | None = None,
 ) -> dict[str, Any]:
     """Next-token training of the model in ``model_dir`` on the corpus files (None: the ingest
     train split's text, ``train_split_documents``); save it into ``out``."""
@@ -273,7 +274,9 @@ def run_pretrain(
     return {
         "corpus": {
             "documents": len(documents.documents),
-            "per_source": documents.per_source,
+            "per_source": {
+                (source_names or {}).get(k, k): n for k, n in documents.per_source.items()
+            },
             "empty_dropped": documents.empty_dropped,
             "train_documents": split.train_documents,
             "held_out_documents": split.held_out_documents,
@@ -319,7 +322,13 @@ def train_split_documents(ingest_dir: Path) -> list[str]:
 
 
 def _pretrain(ctx: StageContext) -> None:
-    _trained(ctx, run_pretrain, "build_lm", corpus=pretrain_corpus(ctx))
+    corpus = pretrain_corpus(ctx)
+    names = {}
+    if "simulate_corpus" in ctx.inputs and corpus:
+        from pipeline.stages.simulate import CORPUS_FILE
+
+        names = {corpus[0]: f"simulate_corpus/{CORPUS_FILE}"}  # no store path in the artifact
+    _trained(ctx, run_pretrain, "build_lm", corpus=corpus, source_names=names)
 
 
 def pretrain_digests(section: PretrainConfig) -> dict[str, str]:
