@@ -84,6 +84,10 @@ def latest(root: Path) -> dict[str, Path]:
         if not dirs:
             raise SystemExit(f"{root}: no {stage} artifact")
         out[stage] = dirs[-1].parent
+    for record in sorted((root / "runs").glob("*.json")):
+        for s in json.loads(record.read_text()).get("stages", []):
+            if s["name"] == "pretrain" and s["fingerprint"] == out["pretrain"].name:
+                RUNTIME.update(s.get("runtime") or {})
     return out
 
 
