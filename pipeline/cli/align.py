@@ -126,7 +126,7 @@ def cmd_train_lm(args: argparse.Namespace) -> int:
     inputs = {"model": model, **({} if data is None else {"data": data})}
     config: Any = section
     if kind == "pretrain":
-        from pipeline.stages.align import pretrain_digests, run_pretrain
+        from pipeline.stages.pretrain import pretrain_digests, run_pretrain
 
         if data is None and not section.corpus:
             raise ConfigError("train pretrain: name a corpus (--corpus PATH) or --data ARTIFACT")

@@ -1,4 +1,5 @@
-"""Stages ``build_lm``, ``train_sft``, ``train_reward``, ``train_dpo``: the language-model side.
+"""Stages ``build_lm``, ``train_sft``, ``train_reward``, ``train_judge``, ``train_dpo``: the
+language-model side (``pretrain`` is in ``pipeline/stages/pretrain.py``).
 
 Each artifact directory is itself a HuggingFace checkpoint (``save_pretrained``: config.json,
 model.safetensors, tokenizer files) that plain ``transformers`` loads, with the training log
@@ -9,7 +10,8 @@ local checkpoint can stand in for the factory's (``[align.build].base_model``).
 - ``build_lm``: a byte-level BPE tokenizer trained on the train split's prompts, answers and
   completions, and a seeded tiny/small Llama or GPT-2 (or the configured base model, copied).
 - ``train_sft``: the reference policy, trained on demonstrations (``[align.sft].source``).
-- ``train_reward``: a Bradley–Terry reward model started from the SFT backbone, its gauge fixed
+- ``train_reward``: a Bradley–Terry reward model started from the base (``pretrain``, or
+  ``build_lm`` when pretraining is off), its gauge fixed
   on the validation pairs' completions; records on the test pairs, and on simulator data the
   Bayes-optimal accuracy of the same pairs from the hidden preference model.
 - ``train_judge`` (when ``[align.reward].judge_fraction`` > 0): the same on the train pairs
@@ -24,7 +26,6 @@ import functools
 import json
 import os
 import shutil
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,12 +39,11 @@ from datasets import load_from_disk
 from pydantic import BaseModel
 from transformers.utils import logging as hf_logging
 
-from evals.lm import dpo_records, pretrain_records, reward_records, sft_records
+from evals.lm import dpo_records, reward_records, sft_records
 from evals.records import write_records
 from models.alignment.config import (
     BuildConfig,
     DPOConfig,
-    PretrainConfig,
     RewardConfig,
     SFTConfig,
 )
@@ -52,7 +52,6 @@ from models.alignment.data import (
     SkipReport,
     encode_examples,
     encode_pairs,
-    prompt_text,
 )
 from models.alignment.factory import (
     ModelLoadError,
@@ -66,8 +65,6 @@ from models.alignment.factory import (
     n_parameters,
     require_safetensors,
 )
-from models.alignment.generate import sample_completions
-from models.alignment.pretrain import split_corpus, throughput, trained_tokens
 from models.alignment.rewards import RewardFunctionError
 from models.alignment.trainers import (
     fit_gauge,
@@ -78,7 +75,6 @@ from models.alignment.trainers import (
     train_reward_model,
     train_sft,
 )
-from models.alignment.verifier import verify
 from models.errors import DivergenceError
 from models.hashing import unit_hash
 from models.state import discard_resume
@@ -86,14 +82,12 @@ from pipeline.artifacts import file_sha256
 from pipeline.config import ConfigError, PipelineConfig
 from pipeline.errors import TrainingFailed
 from pipeline.io.assemble import prompt_split_key
-from pipeline.io.corpus import Corpus, CorpusError, corpus_digests, read_corpus
 from pipeline.runner import Stage, StageContext
 from pipeline.simulate.text import TextWorld
 
 METRIC_RECORDS = "metrics.json"
 REFERENCE_LOGPS = "reference_logps.parquet"
 CALIBRATION_FILE = "calibration.json"
-TRAIN_SPLIT_CORPUS = "ingest train split (prompts with answers, pairs with chosen)"
 P = ParamSpec("P")
 R = TypeVar("R")
 PairPart = Literal["all", "policy", "judge"]
@@ -196,147 +190,10 @@ def base_model_digests(section: BuildConfig) -> dict[str, str]:
     return {f"base_model/{f.name}": file_sha256(f) for f in sorted(path.iterdir()) if f.is_file()}
 
 
-# ---- pretrain --------------------------------------------------------------------------------
+# ---- pretrain: pipeline/stages/pretrain.py ---------------------------------------------
 def base_stage(config: PipelineConfig) -> str:
     """The stage whose checkpoint SFT, the reward model and the value model start from."""
     return "pretrain" if config.align.pretrain.enabled else "build_lm"
-
-
-def base_pass_at_k(
-    model, tokenizer, ingest_dir: Path | None, config: PretrainConfig
-) -> np.ndarray | None:
-    """Verifier outcomes ``[prompts, n]`` of n samples for the validation prompts with an
-    answer (the first ``eval_prompts``), or None when there are none."""
-    if config.eval_prompts == 0 or ingest_dir is None or not (ingest_dir / "prompts").is_dir():
-        return None
-    rows = load_split(ingest_dir, "prompts", "validation")
-    keep = [i for i, a in enumerate(rows.get("answer", [])) if a][: config.eval_prompts]
-    if not keep:
-        return None
-    prompts = [rows["prompt"][i] for i in keep]
-    samples = sample_completions(model, tokenizer, prompts, config.sampling, config.loop.threads)
-    outcomes = [
-        verify(rows["answer"][keep[p]], text)
-        for p, text in zip(samples.prompt_index, samples.texts, strict=True)
-    ]
-    return np.array(outcomes, dtype=bool).reshape(len(keep), config.sampling.samples_per_prompt)
-
-
-@user_errors
-def run_pretrain(
-    ingest_dir: Path | None,
-    model_dir: Path,
-    config: PretrainConfig,
-    out: Path,
-    resume: Path | None,
-    progress: bool,
-    corpus: list[str] | None,
-    source_names: dict[str, str] | None = None,
-) -> dict[str, Any]:
-    """Next-token training of the model in ``model_dir`` on the corpus files (None: the ingest
-    train split's text, ``train_split_documents``); save it into ``out``."""
-    tokenizer, model = load_tokenizer(model_dir), load_causal_lm(model_dir)
-    if corpus is None:
-        if ingest_dir is None:
-            raise ConfigError("[align.pretrain]: no corpus named and no ingest artifact")
-        documents = Corpus()
-        documents.add(TRAIN_SPLIT_CORPUS, train_split_documents(ingest_dir))
-    else:
-        try:
-            documents = read_corpus(corpus, config.text_field)
-        except CorpusError as exc:
-            raise ConfigError(f"[align.pretrain].corpus: {exc}") from None
-    if not documents.documents:
-        raise ConfigError(f"[align.pretrain].corpus: no non-empty document in {corpus}")
-    block = min(config.block_tokens, context_length(model))
-    split = split_corpus(tokenizer, documents.documents, block, config.held_out_fraction)
-    if not split.train:
-        raise ConfigError("[align.pretrain]: every document is held out; lower held_out_fraction")
-    started = time.perf_counter()
-    result = train_sft(
-        model,
-        split.train,
-        tokenizer.pad_token_id,
-        config.loop,
-        out / "metrics.jsonl",
-        resume,
-        progress,
-        name="pretrain",
-    )
-    seconds = time.perf_counter() - started
-    tokens = trained_tokens(split.train, config.loop, result.resumed_from + 1)
-    speed = throughput(model, split.train, tokens, seconds, config.loop.threads)
-    correct = base_pass_at_k(model, tokenizer, ingest_dir, config)
-    records = pretrain_records(model, split.held_out, tokenizer.pad_token_id, correct)
-    model.save_pretrained(out)
-    tokenizer.save_pretrained(out)
-    write_records(out / METRIC_RECORDS, records)
-    return {
-        "corpus": {
-            "documents": len(documents.documents),
-            "per_source": {
-                (source_names or {}).get(k, k): n for k, n in documents.per_source.items()
-            },
-            "empty_dropped": documents.empty_dropped,
-            "train_documents": split.train_documents,
-            "held_out_documents": split.held_out_documents,
-            "train_blocks": len(split.train),
-            "train_tokens": split.train_tokens,
-            "block_tokens": block,
-        },
-        "steps": result.steps,
-        "epochs": trained_tokens(split.train, config.loop) / max(split.train_tokens, 1),
-        "runtime": {"resumed_from_step": result.resumed_from, **speed},
-        "final_metrics": result.last_metrics,
-    }
-
-
-def pretrain_corpus(ctx: StageContext) -> list[str] | None:
-    """The configured corpus files, else the simulator's corpus, else None (the ingest train
-    split's own text)."""
-    if ctx.config.corpus:
-        return list(ctx.config.corpus)
-    if "simulate_corpus" not in ctx.inputs:
-        return None
-    from pipeline.stages.simulate import CORPUS_FILE
-
-    return [str(ctx.inputs["simulate_corpus"] / CORPUS_FILE)]
-
-
-def train_split_documents(ingest_dir: Path) -> list[str]:
-    """The fallback corpus: the train split's prompts with their reference answers and the
-    preference pairs' prompts with their chosen completions, one document each (train split
-    only, so nothing held out is learnt)."""
-    tasks = load_split(ingest_dir, "prompts", "train")
-    pairs = load_split(ingest_dir, "preferences", "train")
-    documents = [
-        prompt_text(p) + a
-        for p, a in zip(tasks.get("prompt", []), tasks.get("answer", []), strict=True)
-        if a
-    ]
-    documents += [
-        prompt_text(p) + c
-        for p, c in zip(pairs.get("prompt", []), pairs.get("chosen", []), strict=True)
-    ]
-    return documents
-
-
-def _pretrain(ctx: StageContext) -> None:
-    corpus = pretrain_corpus(ctx)
-    names = {}
-    if "simulate_corpus" in ctx.inputs and corpus:
-        from pipeline.stages.simulate import CORPUS_FILE
-
-        names = {corpus[0]: f"simulate_corpus/{CORPUS_FILE}"}  # no store path in the artifact
-    _trained(ctx, run_pretrain, "build_lm", corpus=corpus, source_names=names)
-
-
-def pretrain_digests(section: PretrainConfig) -> dict[str, str]:
-    """Checksums of the configured corpus files (they enter the fingerprint)."""
-    try:
-        return corpus_digests(section.corpus)
-    except CorpusError as exc:
-        raise ConfigError(f"[align.pretrain].corpus: {exc}") from None
 
 
 # ---- SFT -------------------------------------------------------------------------------------
@@ -658,7 +515,7 @@ def run_job(ctx: StageContext, job: TrainJob, workers: int) -> None:
     discard_resume(job.resume)
 
 
-def _trained(
+def train_in_stage(
     ctx: StageContext, fn: Callable[..., dict[str, Any]], model_input: str, **options: Any
 ) -> None:
     job = TrainJob(
@@ -713,7 +570,7 @@ def _build(ctx: StageContext) -> None:
 
 def _reward(ctx: StageContext, part: PairPart) -> None:
     base = "pretrain" if "pretrain" in ctx.inputs else "build_lm"
-    _trained(ctx, run_reward, base, truth=simulator_truth(ctx), part=part)
+    train_in_stage(ctx, run_reward, base, truth=simulator_truth(ctx), part=part)
 
 
 def truth_inputs(config: PipelineConfig) -> tuple[str, ...]:
@@ -726,6 +583,7 @@ def stages(config: PipelineConfig) -> list[Stage]:
     """The LM stages (none when ``[align].enabled`` is false)."""
     if not config.align.enabled:
         return []
+    from pipeline.stages.pretrain import pretrain_stage
     from pipeline.stages.simulate import CORPUS_STAGE
 
     truth = truth_inputs(config)
@@ -746,26 +604,12 @@ def stages(config: PipelineConfig) -> list[Stage]:
             description="Tokenizer + initial causal LM (HuggingFace directory).",
             external_inputs=base_model_digests,
         ),
-        *(
-            [
-                Stage(
-                    name="pretrain",
-                    section="align.pretrain",
-                    inputs=("ingest", "build_lm", *simulated_corpus),
-                    fn=_pretrain,
-                    description="Base model: causal-LM training on a text corpus "
-                    "(HuggingFace directory).",
-                    external_inputs=pretrain_digests,
-                )
-            ]
-            if config.align.pretrain.enabled
-            else []
-        ),
+        *([pretrain_stage(simulated_corpus)] if config.align.pretrain.enabled else []),
         Stage(
             name="train_sft",
             section="align.sft",
             inputs=("ingest", base),
-            fn=lambda ctx: _trained(ctx, run_sft, base),
+            fn=lambda ctx: train_in_stage(ctx, run_sft, base),
             description="SFT reference policy (HuggingFace directory).",
         ),
         Stage(
@@ -793,7 +637,7 @@ def stages(config: PipelineConfig) -> list[Stage]:
             name="train_dpo",
             section="align.dpo",
             inputs=("ingest", "train_sft"),
-            fn=lambda ctx: _trained(ctx, run_dpo, "train_sft"),
+            fn=lambda ctx: train_in_stage(ctx, run_dpo, "train_sft"),
             description="DPO policy from the SFT reference (HuggingFace directory).",
         ),
     ]
