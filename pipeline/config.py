@@ -398,7 +398,7 @@ class GateConfig(StrictConfig):
     lm_policy: str | None = Field(
         None,
         description="Gate policy for the language-model policies; unset: the shipped default "
-        "pipeline/gates/lm.toml (true utility, pass rate, KL, length).",
+        "pipeline/gates/lm.toml (pass rate; true utility where measured; KL, length).",
     )
     lm_baseline: str = Field(
         "sft", min_length=1, description="Baseline LM policy (eval_lm target): the SFT reference."

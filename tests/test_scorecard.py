@@ -301,3 +301,13 @@ def test_logged_payloads_do_not_run_in_chromium_even_without_the_csp(chromium, t
         assert "BLOCK" in dom and "Estimator diagnostics" in dom
         assert "PWNED" not in dom
         assert "PW'+'NED" in dom  # the payloads are there, as text
+
+
+def test_outcome_classes_are_ours_and_not_applicable_has_its_own():
+    """A check the policy marks when_present and neither side measured renders as
+    not_applicable (grey, like skipped), and a logged string never becomes a CSS class."""
+    from evals.report.scorecard import OUTCOME_COLOURS, _outcome
+
+    assert _outcome("not_applicable") == "not_applicable"
+    assert OUTCOME_COLOURS["not_applicable"] == OUTCOME_COLOURS["skipped"]
+    assert _outcome('pass" onclick="x') == "unknown"

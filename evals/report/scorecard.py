@@ -26,6 +26,7 @@ OUTCOME_COLOURS = {
     "fail": "#cf222e",
     "inconclusive": "#bf8700",
     "skipped": "#6e7781",
+    "not_applicable": "#6e7781",
 }
 VERDICT_WORDS = {"ship": "SHIP", "block": "BLOCK", "inconclusive": "INCONCLUSIVE"}
 BASELINE_COLOUR, CANDIDATE_COLOUR = "#8c959f", "#0969da"
@@ -51,7 +52,7 @@ td.num{font-variant-numeric:tabular-nums;white-space:nowrap}
 .badge{display:inline-block;border-radius:10px;padding:1px 8px;color:#fff;font-size:12px;
 font-weight:600}
 .o-pass{background:#1a7f37}.o-fail{background:#cf222e}.o-inconclusive{background:#bf8700}
-.o-skipped,.o-unknown{background:#6e7781}
+.o-skipped,.o-not_applicable,.o-unknown{background:#6e7781}
 figure{margin:10px 0}figcaption{color:#57606a;font-size:12px}
 svg{max-width:100%;height:auto;font-family:system-ui,sans-serif}
 code{font-size:12px;white-space:nowrap}
