@@ -7,7 +7,7 @@ DEMO_ARGS ?=
 export HF_HUB_OFFLINE := 1
 export HF_DATASETS_OFFLINE := 1
 
-.PHONY: demo test lint clean browser
+.PHONY: demo test lint clean browser base
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
 $(BIN)/python:
@@ -28,6 +28,16 @@ demo: $(VENV)/.installed
 test: $(VENV)/.installed-dev browser
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
+# Remake the committed base datasets/bases/sim-tiny from nothing (about half an hour on 2 cores):
+# the pretrain stage with use_committed_base = false, then its artifact committed.
+BASE_ROOT ?= base-out
+BASE := datasets/bases/sim-tiny
+base: $(VENV)/.installed
+	rm -rf $(BASE_ROOT)
+	RLPIPE_ANON_KEY=rlpipe-demo-key-not-for-production \
+	  $(BIN)/rlpipe run pretrain --root $(BASE_ROOT) --config $(BASE)/pipeline.toml
+	$(BIN)/python -m pipeline.io.bases $(BASE_ROOT)/pretrain/* $(BASE)
+
 # Headless Chromium renders the gate scorecard in tests/test_scorecard.py (Debian's package;
 # about 25 s to install). RLPIPE_SKIP_BROWSER=1 skips both the install and the browser tests.
 browser:
@@ -42,4 +52,4 @@ lint: $(VENV)/.installed-dev
 	$(BIN)/ruff format --check pipeline models evals tests bench
 
 clean:
-	rm -rf $(VENV) demo-out .pytest_cache
+	rm -rf $(VENV) demo-out base-out .pytest_cache

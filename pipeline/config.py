@@ -190,7 +190,7 @@ class SimulateConfig(StrictConfig):
     pairs: int = Field(4000, ge=0, le=10_000_000, description="preference.pair records to write.")
     annotators: int = Field(20, ge=1, le=100_000, description="Size of the annotator pool.")
     corpus_documents: int = Field(
-        60_000,
+        240_000,
         ge=0,
         le=10_000_000,
         description="Documents of the pretraining corpus written beside the logs (worked "

@@ -219,13 +219,30 @@ class PretrainConfig(StrictConfig):
     ``block_tokens`` packed into rows. SFT, the reward model and the PPO value model start from
     its checkpoint. The learning rate is the usual one for models of a few million parameters
     (nanoGPT's character-level baseline 1e-3; 2e-3 trained the tiny preset faster here with
-    the same final loss); the default steps are what a 2-core CPU trains in about two minutes.
+    the same final loss). The default 6,000 steps of 64 blocks (about 1.6 passes over the
+    simulator's corpus; half an hour on a 2-core CPU) are what the tiny preset needed to do a
+    fair share of the tasks: 600 steps left its pass@1 at 6%, 1,500 at 14%. ``max_epochs``
+    shortens the run on a small corpus (such as a train split's own text), which more passes
+    would only memorise. The simulator's base is committed (``datasets/bases``), so a run
+    whose inputs are the ones it was made from starts from it.
     """
 
     enabled: bool = Field(
         True,
         description="false: later stages start from build_lm's checkpoint as it is (a base that "
         "can already do the task, e.g. [align.build].base_model).",
+    )
+    use_committed_base: bool = Field(
+        True,
+        description="Start from a committed base (datasets/bases) when it was made from exactly "
+        "this run's tokenizer, initial weights, corpus documents and settings, instead of "
+        "training again; false: always train.",
+    )
+    max_epochs: float | None = Field(
+        8.0,
+        gt=0.0,
+        description="At most this many passes over the training blocks: loop.steps shrinks to "
+        "fit on a small corpus; null: loop.steps as given.",
     )
     corpus: list[str] = Field(
         default_factory=list,
@@ -263,7 +280,7 @@ class PretrainConfig(StrictConfig):
     )
     loop: LMLoopConfig = Field(
         default_factory=lambda: LMLoopConfig(
-            steps=600,
+            steps=6000,
             batch_size=64,
             learning_rate=2e-3,
             warmup_steps=30,

@@ -32,6 +32,7 @@ from models.offline.runtime import torch_threads
 
 PEAK_MATRIX_SIZE = 512
 PEAK_SECONDS = 0.3
+ENCODE_BATCH = 4096
 
 
 @dataclass(frozen=True)
@@ -64,9 +65,20 @@ def document_blocks(ids: Sequence[int], block_tokens: int) -> list[Example]:
 
 def encode_document(tokenizer: PreTrainedTokenizerBase, text: str) -> list[int]:
     """``[<s>] + tokens(text) + [</s>]`` (no ``<s>`` when the tokenizer has none)."""
-    ids = tokenizer(text, add_special_tokens=False)["input_ids"]
+    return encode_documents(tokenizer, [text])[0]
+
+
+def encode_documents(
+    tokenizer: PreTrainedTokenizerBase, texts: Sequence[str], batch: int = ENCODE_BATCH
+) -> list[list[int]]:
+    """``encode_document`` of every text, encoded in batches (a fast tokenizer encodes a batch
+    on all its threads)."""
     bos = [] if tokenizer.bos_token_id is None else [tokenizer.bos_token_id]
-    return bos + ids + [tokenizer.eos_token_id]
+    encoded = []
+    for start in range(0, len(texts), batch):
+        ids = tokenizer(list(texts[start : start + batch]), add_special_tokens=False)["input_ids"]
+        encoded += [bos + piece + [tokenizer.eos_token_id] for piece in ids]
+    return encoded
 
 
 def is_held_out(text: str, fraction: float) -> bool:
@@ -84,12 +96,10 @@ def split_corpus(
     train: list[Example] = []
     held_out: list[Example] = []
     counts = [0, 0]
-    for text in documents:
+    for text, ids in zip(documents, encode_documents(tokenizer, documents), strict=True):
         side = is_held_out(text, held_out_fraction)
         counts[side] += 1
-        (held_out if side else train).extend(
-            document_blocks(encode_document(tokenizer, text), block_tokens)
-        )
+        (held_out if side else train).extend(document_blocks(ids, block_tokens))
     return CorpusSplit(train, held_out, counts[0], counts[1])
 
 

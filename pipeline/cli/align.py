@@ -126,12 +126,12 @@ def cmd_train_lm(args: argparse.Namespace) -> int:
     inputs = {"model": model, **({} if data is None else {"data": data})}
     config: Any = section
     if kind == "pretrain":
-        from pipeline.stages.pretrain import pretrain_digests, run_pretrain
+        from pipeline.stages.pretrain import corpus_file_digests, run_pretrain
 
         if data is None and not section.corpus:
             raise ConfigError("train pretrain: name a corpus (--corpus PATH) or --data ARTIFACT")
         corpus = list(section.corpus) or None
-        inputs.update({k: Path(k.removeprefix("corpus/")) for k in pretrain_digests(section)})
+        inputs.update({k: Path(k.removeprefix("corpus/")) for k in corpus_file_digests(section)})
 
         def train(tmp: Path) -> dict[str, Any]:
             return run_pretrain(data, model, section, tmp, resume, progress, corpus)
@@ -377,6 +377,12 @@ def print_base_summary(path: Path, file=None, runtime: dict[str, Any] | None = N
     tokens = manifest["corpus"]["train_tokens"]
     w(f"pretrained base ({tokens:,} corpus tokens, {manifest['epochs']:.2f} epochs): ")
     w(", ".join(parts) + "\n")
+    if manifest.get("committed_base"):
+        w(
+            f"  started from the committed base {manifest['committed_base']} (made from these "
+            f"inputs in {manifest['steps']:,} steps; `make base` remakes it; tokens/s and MFU "
+            "are the run that made it)\n"
+        )
 
 
 MONITOR_LABELS = {

@@ -9,6 +9,7 @@ reward models and the PPO value model start from it.
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -17,14 +18,16 @@ import numpy as np
 
 from evals.lm import pretrain_records
 from evals.records import write_records
-from models.alignment.config import PretrainConfig
+from models.alignment.config import LMLoopConfig, PretrainConfig
 from models.alignment.data import prompt_text
 from models.alignment.factory import context_length, load_causal_lm, load_tokenizer
 from models.alignment.generate import sample_completions
-from models.alignment.pretrain import split_corpus, throughput, trained_tokens
+from models.alignment.pretrain import CorpusSplit, split_corpus, throughput, trained_tokens
 from models.alignment.trainers import train_sft
 from models.alignment.verifier import verify
 from pipeline.config import ConfigError
+from pipeline.io import bases as committed
+from pipeline.io.bases import base_inputs, bases_digests, find_base, use_base
 from pipeline.io.corpus import Corpus, CorpusError, corpus_digests, read_corpus
 from pipeline.runner import Stage, StageContext
 from pipeline.stages.align import METRIC_RECORDS, load_split, train_in_stage, user_errors
@@ -62,9 +65,12 @@ def run_pretrain(
     progress: bool,
     corpus: list[str] | None,
     source_names: dict[str, str] | None = None,
+    bases: Path | None = None,
 ) -> dict[str, Any]:
     """Next-token training of the model in ``model_dir`` on the corpus files (None: the ingest
-    train split's text, ``train_split_documents``); save it into ``out``."""
+    train split's text, ``train_split_documents``); save it into ``out``. With ``bases`` (a
+    directory of committed bases), a base made from exactly these inputs is used instead of
+    training (``pipeline.io.bases``); its records are measured afresh."""
     tokenizer, model = load_tokenizer(model_dir), load_causal_lm(model_dir)
     if corpus is None:
         if ingest_dir is None:
@@ -82,20 +88,12 @@ def run_pretrain(
     split = split_corpus(tokenizer, documents.documents, block, config.held_out_fraction)
     if not split.train:
         raise ConfigError("[align.pretrain]: every document is held out; lower held_out_fraction")
-    started = time.perf_counter()
-    result = train_sft(
-        model,
-        split.train,
-        tokenizer.pad_token_id,
-        config.loop,
-        out / "metrics.jsonl",
-        resume,
-        progress,
-        name="pretrain",
-    )
-    seconds = time.perf_counter() - started
-    tokens = trained_tokens(split.train, config.loop, result.resumed_from + 1)
-    speed = throughput(model, split.train, tokens, seconds, config.loop.threads)
+    inputs = base_inputs(model_dir, documents.documents, config)
+    base = find_base(inputs, bases) if bases is not None else None
+    if base is None:
+        training = train_base(model, split, tokenizer.pad_token_id, config, out, resume, progress)
+    else:
+        training, model = use_base(base, out), load_causal_lm(base)
     correct = base_pass_at_k(model, tokenizer, ingest_dir, config)
     records = pretrain_records(model, split.held_out, tokenizer.pad_token_id, correct)
     model.save_pretrained(out)
@@ -114,11 +112,54 @@ def run_pretrain(
             "train_tokens": split.train_tokens,
             "block_tokens": block,
         },
+        "base_inputs": inputs,
+        "committed_base": None if base is None else f"datasets/bases/{base.name}",
+        **training,
+    }
+
+
+def train_base(
+    model,
+    split: CorpusSplit,
+    pad_token_id: int,
+    config: PretrainConfig,
+    out: Path,
+    resume: Path | None,
+    progress: bool,
+) -> dict[str, Any]:
+    """Train ``model`` on the split's training blocks in place; the training summary."""
+    loop = capped_loop(config, len(split.train))
+    started = time.perf_counter()
+    result = train_sft(
+        model,
+        split.train,
+        pad_token_id,
+        loop,
+        out / "metrics.jsonl",
+        resume,
+        progress,
+        name="pretrain",
+    )
+    seconds = time.perf_counter() - started
+    tokens = trained_tokens(split.train, loop, result.resumed_from + 1)
+    speed = throughput(model, split.train, tokens, seconds, loop.threads)
+    return {
         "steps": result.steps,
-        "epochs": trained_tokens(split.train, config.loop) / max(split.train_tokens, 1),
+        "epochs": trained_tokens(split.train, loop) / max(split.train_tokens, 1),
         "runtime": {"resumed_from_step": result.resumed_from, **speed},
         "final_metrics": result.last_metrics,
     }
+
+
+def capped_loop(config: PretrainConfig, train_blocks: int) -> LMLoopConfig:
+    """``config.loop`` with its steps cut to ``max_epochs`` passes over ``train_blocks`` blocks
+    (at least one step)."""
+    if config.max_epochs is None:
+        return config.loop
+    steps = max(1, math.ceil(config.max_epochs * train_blocks / config.loop.batch_size))
+    if steps >= config.loop.steps:
+        return config.loop
+    return config.loop.model_copy(update={"steps": steps})
 
 
 def pretrain_corpus(ctx: StageContext) -> list[str] | None:
@@ -158,11 +199,19 @@ def _pretrain(ctx: StageContext) -> None:
         from pipeline.stages.simulate import CORPUS_FILE
 
         names = {corpus[0]: f"simulate_corpus/{CORPUS_FILE}"}  # no store path in the artifact
-    train_in_stage(ctx, run_pretrain, "build_lm", corpus=corpus, source_names=names)
+    bases = committed.BASES_DIR if ctx.config.use_committed_base else None
+    train_in_stage(ctx, run_pretrain, "build_lm", corpus=corpus, source_names=names, bases=bases)
 
 
 def pretrain_digests(section: PretrainConfig) -> dict[str, str]:
-    """Checksums of the configured corpus files (they enter the fingerprint)."""
+    """Checksums of the configured corpus files and of the committed bases a run may start
+    from (they enter the fingerprint)."""
+    bases = bases_digests() if section.use_committed_base else {}
+    return {**corpus_file_digests(section), **bases}
+
+
+def corpus_file_digests(section: PretrainConfig) -> dict[str, str]:
+    """``corpus/<path>`` → sha256 of every configured corpus file."""
     try:
         return corpus_digests(section.corpus)
     except CorpusError as exc:
