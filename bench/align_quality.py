@@ -203,6 +203,9 @@ def base_report(artifact: Path) -> None:
     low, high = BASE_PASS_RANGE
     print(f"\npretrained base ({corpus['documents']} corpus documents, "
           f"{corpus['train_tokens']} train tokens, {manifest['epochs']:.2f} epochs)")  # fmt: skip
+    if manifest.get("committed_base"):
+        print(f"  started from the committed base {manifest['committed_base']}: the training "
+              "figures are the run that made it")  # fmt: skip
     print(f"  held-out corpus NLL {base['heldout_nll']['value']:.3f} nats/token   "
           f"{RUNTIME.get('tokens_per_second', float('nan')):.0f} tokens/s   "
           f"MFU {RUNTIME.get('mfu', float('nan')):.3f}")  # fmt: skip

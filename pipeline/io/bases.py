@@ -10,7 +10,8 @@ content, never on names or paths:
 - the corpus: sha256 over the documents in reading order (so any change of the simulator's
   world, its seed or a user's files trains afresh);
 - every ``[align.pretrain]`` setting that changes the weights (block length, held-out
-  fraction, epochs cap, the loop), not the ones that only choose what is measured.
+  fraction, epochs cap, the loop but its thread count), not the ones that only choose what is
+  measured.
 
 A base directory holds the checkpoint (``config.json``, ``generation_config.json``,
 ``model.safetensors``), the training log (``metrics.jsonl``) and ``base.json``: those inputs,
@@ -61,8 +62,11 @@ def documents_digest(documents: Iterable[str]) -> str:
 
 
 def weight_settings(config: PretrainConfig) -> dict[str, Any]:
-    """The ``[align.pretrain]`` settings that change the trained weights, as JSON values."""
-    return config.model_dump(mode="json", exclude=set(NOT_WEIGHT_SETTINGS))
+    """The ``[align.pretrain]`` settings that change the trained weights, as JSON values.
+    ``loop.threads`` is left out: more threads compute the same steps, in another order of
+    float additions (the demo trains on two, ``make base`` on one)."""
+    exclude: dict[str, Any] = {name: True for name in NOT_WEIGHT_SETTINGS}
+    return config.model_dump(mode="json", exclude={**exclude, "loop": {"threads"}})
 
 
 def base_inputs(model_dir: Path, documents: list[str], config: PretrainConfig) -> dict[str, Any]:
