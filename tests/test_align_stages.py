@@ -240,7 +240,7 @@ def test_an_empty_preference_split_is_a_clear_error(tmp_path, capsys):
     config = tmp_path / "pipeline.toml"
     config.write_text(
         f'[run]\nroot = "{tmp_path / "store"}"\n'
-        "[simulate]\nsessions = 20\nprompts = 20\npairs = 0\n"
+        "[simulate]\nsessions = 20\nprompts = 20\npairs = 0\ncorpus_documents = 100\n"
         + TINY_ALIGN
         + '[align.sft]\nsource = "chosen"\n'
     )

@@ -37,9 +37,9 @@ def test_only_settings_that_change_the_weights_are_compared():
     base = bases.weight_settings(PretrainConfig())
     measured = PretrainConfig(eval_prompts=3, use_committed_base=False, corpus=["x.txt"])
     assert bases.weight_settings(measured) == base
-    threads = PretrainConfig.model_validate({"loop": {"threads": 2}})  # the demo's
+    threads = PretrainConfig(loop=PretrainConfig().loop.model_copy(update={"threads": 2}))
     assert bases.weight_settings(threads) == base
-    longer = PretrainConfig.model_validate({"loop": {"steps": 7}})
+    longer = PretrainConfig(loop=PretrainConfig().loop.model_copy(update={"steps": 7}))
     assert bases.weight_settings(longer) != base
     assert bases.weight_settings(PretrainConfig(max_epochs=2.0)) != base
 
