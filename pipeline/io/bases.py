@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import shutil
 import sys
 from collections.abc import Iterable
@@ -141,22 +142,27 @@ def use_base(directory: Path, out: Path) -> dict[str, Any]:
 
 
 def commit_base(artifact: Path, dest: Path, command: str = REMAKE_COMMAND) -> dict[str, Any]:
-    """Write the pretrain artifact ``artifact`` as the committed base ``dest``; its
-    ``base.json``. The artifact must have trained (not reused a committed base)."""
+    """Write the pretrain artifact ``artifact`` as the committed base ``dest`` (replaced as a
+    whole, keeping its ``pipeline.toml``); its ``base.json``. The artifact must have trained
+    (not reused a committed base)."""
     manifest = json.loads((artifact / "manifest.json").read_text(encoding="utf-8"))
     if manifest.get("committed_base"):
         raise ConfigError(
             f"{artifact}: reused the committed base {manifest['committed_base']}; commit an "
             "artifact that trained (use_committed_base = false)"
         )
-    dest.mkdir(parents=True, exist_ok=True)
+    staging = dest.with_name(f".{dest.name}.staging-{os.getpid()}")
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
     for name in (*CHECKPOINT_FILES, TRAINING_LOG):
         if (artifact / name).is_file():
-            shutil.copyfile(artifact / name, dest / name)
+            shutil.copyfile(artifact / name, staging / name)
+    if (dest / "pipeline.toml").is_file():
+        shutil.copyfile(dest / "pipeline.toml", staging / "pipeline.toml")
     records = json.loads((artifact / "metrics.json").read_text(encoding="utf-8"))
     meta = {
         "inputs": manifest["base_inputs"],
-        "weights_sha256": file_sha256(dest / WEIGHTS),
+        "weights_sha256": file_sha256(staging / WEIGHTS),
         "training": {
             "steps": manifest["steps"],
             "epochs": manifest["epochs"],
@@ -168,8 +174,19 @@ def commit_base(artifact: Path, dest: Path, command: str = REMAKE_COMMAND) -> di
         "code_version": manifest.get("code_version"),
         "remake": command,
     }
-    (dest / BASE_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    (staging / BASE_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    _swap_in(staging, dest)
     return meta
+
+
+def _swap_in(staging: Path, dest: Path) -> None:
+    """Replace ``dest`` by ``staging`` with renames, so a reader sees the old base or the new
+    one, never weights of one with the ``base.json`` of the other."""
+    old = dest.with_name(f".{dest.name}.old-{os.getpid()}")
+    if dest.exists():
+        dest.rename(old)
+    staging.rename(dest)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def recorded_runtime(artifact: Path, fingerprint: str | None) -> dict[str, Any]:
