@@ -7,9 +7,16 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
+from safetensors.numpy import save_file
 
 import pipeline.io.bases as bases
 from models.alignment import trainers
@@ -42,6 +49,27 @@ def test_only_settings_that_change_the_weights_are_compared():
     longer = PretrainConfig(loop=PretrainConfig().loop.model_copy(update={"steps": 7}))
     assert bases.weight_settings(longer) != base
     assert bases.weight_settings(PretrainConfig(max_epochs=2.0)) != base
+
+
+def test_initial_weights_match_to_float_rounding_and_no_further(tmp_path):
+    """torch's init differs in the last bit between CPU instruction sets, so weights one ulp
+    apart have the same signature; weights of another draw do not."""
+    rng = np.random.default_rng(0)
+    weights = {"w": (0.02 * rng.standard_normal((64, 32))).astype(np.float32)}
+    weights["b"] = np.ones(32, dtype=np.float32)
+    one_ulp = {k: np.nextafter(v, np.float32(np.inf)) for k, v in weights.items()}
+    redrawn = {**weights, "w": (0.02 * rng.standard_normal((64, 32))).astype(np.float32)}
+    signatures = {}
+    for name, tensors in (("a", weights), ("ulp", one_ulp), ("redrawn", redrawn)):
+        save_file(tensors, tmp_path / f"{name}.safetensors")
+        signatures[name] = bases.weights_signature(tmp_path / f"{name}.safetensors")
+    assert bases.same_weights(signatures["a"], signatures["ulp"])
+    assert not bases.same_weights(signatures["a"], signatures["redrawn"])
+    reshaped = {**weights, "w": weights["w"].reshape(32, 64)}
+    save_file(reshaped, tmp_path / "reshaped.safetensors")
+    assert not bases.same_weights(
+        signatures["a"], bases.weights_signature(tmp_path / "reshaped.safetensors")
+    )
 
 
 def test_max_epochs_shortens_training_on_a_small_corpus():
@@ -117,13 +145,31 @@ def default_inputs(tmp_path_factory):
 
 
 def test_the_simulators_committed_base_is_what_the_default_run_trains(default_inputs, tmp_path):
-    """The default config's inputs find datasets/bases/sim-tiny, and retraining from them
-    reproduces its training log (first 25 steps: same data order, initial weights and
-    schedule), so `make base` would remake it."""
+    """The default config's inputs find datasets/bases/sim-tiny, also with initial weights
+    drawn by torch's scalar kernels (last bits differ from the vectorised ones), and
+    retraining from them reproduces its training log (first 25 steps: same data order,
+    initial weights and schedule), so `make base` would remake it."""
     build, documents = default_inputs
     config = PretrainConfig()
-    inputs = bases.base_inputs(build, documents, config)
-    assert bases.find_base(inputs) == bases.BASES_DIR / "sim-tiny"
+    inputs_base = bases.find_base(bases.base_inputs(build, documents, config))
+    assert inputs_base == bases.BASES_DIR / "sim-tiny"
+
+    script = (
+        "import sys\n"
+        "from models.alignment.config import ModelConfig\n"
+        "from models.alignment.factory import build_causal_lm, load_tokenizer\n"
+        "build_causal_lm(ModelConfig(), load_tokenizer(sys.argv[1])).save_pretrained(sys.argv[2])\n"
+    )
+    other = tmp_path / "initial-default-isa"  # the scalar kernels: other last bits (measured)
+    env = {**os.environ, "ATEN_CPU_CAPABILITY": "default", "HF_HUB_OFFLINE": "1"}
+    subprocess.run([sys.executable, "-c", script, str(build), str(other)], env=env, check=True)
+    if torch.backends.cpu.get_cpu_capability() != "DEFAULT":
+        differ = (other / "model.safetensors").read_bytes() != (
+            build / "model.safetensors"
+        ).read_bytes()
+        assert differ
+    shutil.copy(build / "tokenizer.json", other / "tokenizer.json")
+    assert bases.find_base(bases.base_inputs(other, documents, config)) == inputs_base
 
     tokenizer, model = load_tokenizer(build), load_causal_lm(build)
     split = split_corpus(tokenizer, documents, config.block_tokens, config.held_out_fraction)
@@ -158,6 +204,6 @@ def test_the_simulators_committed_base_is_what_the_default_run_trains(default_in
 def test_a_base_description_that_is_not_json_is_named(tmp_path):
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "base.json").write_text("{")
-    inputs = {"tokenizer_sha256": "a", "initial_weights_sha256": "b"}
+    inputs = {"tokenizer_sha256": "a", "initial_weights": {}}
     with pytest.raises(ConfigError, match=r"bad/base\.json: not a committed base description"):
         bases.find_base(inputs, tmp_path)

@@ -5,8 +5,10 @@ own output be committed: a run whose pretraining inputs equal the ones a committ
 made from starts from it instead of training again, and says so. "Equal" is checked on
 content, never on names or paths:
 
-- the tokenizer (sha256 of ``tokenizer.json``) and the initial weights (sha256 of
-  ``model.safetensors``) of the model being pretrained, i.e. ``build_lm``'s output;
+- the tokenizer (sha256 of ``tokenizer.json``) and the initial weights of the model being
+  pretrained, i.e. ``build_lm``'s output. The weights are compared to float rounding, by a
+  signature per tensor (shape, norm, four fixed random projections): torch draws the same
+  initial weights to the last bit only on one CPU instruction set;
 - the corpus: sha256 over the documents in reading order (so any change of the simulator's
   world, its seed or a user's files trains afresh);
 - every ``[align.pretrain]`` setting that changes the weights (block length, held-out
@@ -35,6 +37,9 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+from safetensors.numpy import load_file
+
 from models.alignment.config import PretrainConfig
 from pipeline.artifacts import file_sha256
 from pipeline.config import ConfigError
@@ -45,6 +50,10 @@ WEIGHTS = "model.safetensors"
 CHECKPOINT_FILES = ("config.json", "generation_config.json", WEIGHTS)
 TRAINING_LOG = "metrics.jsonl"
 REMAKE_COMMAND = "make base"
+SIGNATURE_PROBES = 4
+# torch's vectorised init draws differ in the last bit between CPU instruction sets (measured:
+# relative 5e-7 between ATEN_CPU_CAPABILITY=default and avx2); other weights differ by ~1.
+SIGNATURE_RTOL = 1e-4
 # Settings that choose what is measured, or where the corpus comes from (the documents'
 # digest covers the corpus itself); none of them changes the weights.
 NOT_WEIGHT_SETTINGS = frozenset(
@@ -70,15 +79,57 @@ def weight_settings(config: PretrainConfig) -> dict[str, Any]:
     return config.model_dump(mode="json", exclude={**exclude, "loop": {"threads"}})
 
 
+def weights_signature(path: Path) -> dict[str, dict[str, Any]]:
+    """Per tensor of a safetensors file: its shape, L2 norm and projections on
+    ``SIGNATURE_PROBES`` fixed random ±1 vectors, in float64. Weights equal to float rounding
+    have signatures equal to ``SIGNATURE_RTOL`` of the norm; any other weights (another seed,
+    size or init) differ by about the norm itself."""
+    tensors = load_file(str(path))
+    signature = {}
+    for name in sorted(tensors):
+        x = tensors[name].astype(np.float64).ravel()
+        signs = np.random.default_rng(x.size).integers(0, 2, (SIGNATURE_PROBES, x.size)) * 2 - 1
+        signature[name] = {
+            "shape": list(tensors[name].shape),
+            "norm": float(np.linalg.norm(x)),
+            "projections": [float(v) for v in signs @ x],
+        }
+    return signature
+
+
+def same_weights(a: dict[str, dict[str, Any]], b: dict[str, dict[str, Any]]) -> bool:
+    """Do two ``weights_signature``s describe the same weights to float rounding?"""
+    if a.keys() != b.keys():
+        return False
+    for name, sa in a.items():
+        sb = b[name]
+        if sa["shape"] != sb["shape"]:
+            return False
+        tol = SIGNATURE_RTOL * max(sa["norm"], sb["norm"]) + 1e-12
+        pairs = [(sa["norm"], sb["norm"]), *zip(sa["projections"], sb["projections"], strict=True)]
+        if any(abs(u - v) > tol for u, v in pairs):
+            return False
+    return True
+
+
 def base_inputs(model_dir: Path, documents: list[str], config: PretrainConfig) -> dict[str, Any]:
     """What a pretrained base is a function of (see the module docstring)."""
+    weights = model_dir / WEIGHTS
     return {
         "tokenizer_sha256": _sha256_or_none(model_dir / "tokenizer.json"),
-        "initial_weights_sha256": _sha256_or_none(model_dir / WEIGHTS),
+        "initial_weights": weights_signature(weights) if weights.is_file() else None,
         "corpus_sha256": documents_digest(documents),
         "corpus_documents": len(documents),
         "settings": weight_settings(config),
     }
+
+
+def same_inputs(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Equal inputs: every entry exactly, the initial weights to float rounding
+    (``same_weights``)."""
+    if a.keys() != b.keys() or any(a[k] != b[k] for k in a if k != "initial_weights"):
+        return False
+    return same_weights(a["initial_weights"], b["initial_weights"])
 
 
 def _sha256_or_none(path: Path) -> str | None:
@@ -109,11 +160,11 @@ def committed_bases(root: Path | None = None) -> list[Path]:
 def find_base(inputs: dict[str, Any], root: Path | None = None) -> Path | None:
     """The committed base made from exactly ``inputs``, or None. A match whose weights do not
     have the sha256 its ``base.json`` records is refused (ConfigError), never used."""
-    if inputs["tokenizer_sha256"] is None or inputs["initial_weights_sha256"] is None:
+    if inputs["tokenizer_sha256"] is None or inputs["initial_weights"] is None:
         return None
     for directory in committed_bases(root):
         meta = read_base(directory)
-        if meta["inputs"] != inputs:
+        if not same_inputs(meta["inputs"], inputs):
             continue
         weights = directory / WEIGHTS
         if not weights.is_file() or file_sha256(weights) != meta.get("weights_sha256"):
