@@ -290,11 +290,15 @@ def _fsync_path(path: Path) -> None:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    text = json.dumps(
-        obj, indent=2, sort_keys=True, ensure_ascii=False, allow_nan=False, default=_json_default
-    )
+    """``obj`` as UTF-8 JSON; as ASCII JSON when a string holds a lone surrogate (a hostile name
+    from the logs or the command line), whose ``\\u`` escape reads back as the same string."""
+    options = {"indent": 2, "sort_keys": True, "allow_nan": False, "default": _json_default}
+    try:
+        data = json.dumps(obj, ensure_ascii=False, **options).encode()
+    except UnicodeEncodeError:
+        data = json.dumps(obj, ensure_ascii=True, **options).encode()
     with open(path, "wb") as handle:
-        handle.write(text.encode() + b"\n")
+        handle.write(data + b"\n")
         handle.flush()
         os.fsync(handle.fileno())
 

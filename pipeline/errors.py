@@ -17,4 +17,4 @@ class TrainingFailed(ExpectedError, RuntimeError):
 
 
 class UsageError(ExpectedError, ValueError):
-    """Bad arguments or configuration (exit 2): an unknown stage, a key that cannot be used."""
+    """Bad arguments or configuration (exit 64): an unknown stage, a key that cannot be used."""

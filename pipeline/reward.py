@@ -22,6 +22,19 @@ COMPONENTS: tuple[str, ...] = (
     "latency_s",
 )
 
+# Whether more of each component is better, by what it counts: a property of the component,
+# not of its weight (a weight of 0 removes a component from the reward, it does not turn a cost
+# into a benefit).
+HIGHER_IS_BETTER: dict[str, bool] = {
+    "shown": False,
+    "accepted": True,
+    "persisted": True,
+    "reverted": False,
+    "dissatisfied_followup": False,
+    "tool_error": False,
+    "latency_s": False,
+}
+
 
 def reward_from_components(
     spec: RewardSpec, components: Mapping[str, np.ndarray | float]

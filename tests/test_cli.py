@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.cli import build_parser, main
+from pipeline.cli import EXIT_CONFIG, build_parser, main
 from pipeline.config import PipelineConfig, SimulateConfig
 from tests._lm import tiny_pipeline_toml
 
@@ -96,7 +96,7 @@ def test_simulate_writes_logs_and_summary(tmp_path, capsys):
         for i in range(2)
         for t in ("interaction.step", "interaction.outcome", "preference.pair", "task.prompt")
     )
-    assert main(argv) == 2, "refuses to overwrite without --overwrite"
+    assert main(argv) == EXIT_CONFIG, "refuses to overwrite without --overwrite"
     assert main([*argv, "--overwrite"]) == 0
     assert not list(tmp_path.glob(".logs.partial-*"))
 

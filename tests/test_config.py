@@ -7,7 +7,7 @@ import tomllib
 import pytest
 
 from models.alignment.config import LMLoopConfig, PPOConfig
-from pipeline.cli import main
+from pipeline.cli import EXIT_CONFIG, main
 from pipeline.config import (
     ConfigError,
     PipelineConfig,
@@ -129,7 +129,7 @@ def test_reward_spec_hash_changes_with_spec():
 def test_cli_reports_config_error_before_work(tmp_path, capsys):
     path = _write(tmp_path, "[simulate]\nsessions = 0\n")
     out = tmp_path / "logs"
-    assert main(["simulate", "--config", str(path), "--out", str(out)]) == 2
+    assert main(["simulate", "--config", str(path), "--out", str(out)]) == EXIT_CONFIG
     err = capsys.readouterr().err
     assert "simulate.sessions" in err and str(path) in err
     assert not out.exists()

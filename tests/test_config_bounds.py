@@ -188,6 +188,7 @@ def test_cli_refuses_a_gate_policy_with_a_billion_resamples(tmp_path, capsys, va
         'role = "guardrail"\n'
     )
     out = tmp_path / "decision"
+    (tmp_path / "metrics.json").write_text("[]")
     argv = ["gate", "--records", str(tmp_path), "--policy", str(policy), "--out", str(out)]
     assert main(argv) == EXIT_CONFIG
     got = "1000000000.0" if value == "1e9" else "1000000000"

@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from evals.names import file_slug, one_line
-from pipeline.cli import main
+from pipeline.cli import EXIT_CONFIG, main
 from pipeline.stages.gate import junit_xml, xml_chars
 
 N = 300
@@ -139,28 +139,58 @@ def test_a_missing_required_metric_is_inconclusive(records, tmp_path):
     assert "tool_calls: no record for the candidate" in " ".join(decision["reasons"])
 
 
-def test_a_malformed_policy_names_the_key_exits_2_and_writes_nothing(records, tmp_path, capsys):
+def test_a_malformed_policy_names_the_key_exits_64_and_writes_nothing(records, tmp_path, capsys):
     data, policy = records
     policy.write_text(POLICY.replace("margin = 0.10", "margin = -0.1"))
     out = tmp_path / "bad"
-    assert gate(data, policy, out, "better") == 2
+    assert gate(data, policy, out, "better") == EXIT_CONFIG == 64
     err = capsys.readouterr().err
     assert "checks.1.margin" in err and str(policy) in err and "Traceback" not in err
     assert not out.exists()
     policy.write_text(POLICY.replace('role = "guardrail"', 'role = "gaurdrail"'))
-    assert gate(data, policy, out, "better") == 2
+    assert gate(data, policy, out, "better") == EXIT_CONFIG
     assert "checks.1.role" in capsys.readouterr().err and not out.exists()
 
 
 def test_unknown_targets_and_missing_records_are_one_line_errors(records, tmp_path, capsys):
     data, policy = records
-    assert gate(data, policy, tmp_path / "x", "nobody") == 2
+    assert gate(data, policy, tmp_path / "x", "nobody") == EXIT_CONFIG
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [
         "rlpipe: no metric records for 'nobody'; targets with records: base, better, same, slower"
     ]
-    assert main(["gate", "--records", str(tmp_path / "nothing"), "--out", str(tmp_path / "y")]) == 2
+    argv = ["gate", "--records", str(tmp_path / "nothing"), "--out", str(tmp_path / "y")]
+    assert main(argv) == EXIT_CONFIG
     assert "no metrics.json" in capsys.readouterr().err
+
+
+def test_usage_errors_exit_apart_from_inconclusive_and_before_the_statistics_load(tmp_path):
+    """A scheduler tells a wrong call from an undecided candidate: a --records directory
+    without records, a missing policy file and an unknown flag exit 64, never the gate's 2,
+    and the first two are found before pipeline.stages.gate (scipy, pandas) is imported."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys\nfrom pipeline.cli import main\n"
+        "code = main(sys.argv[1:])\n"
+        "print(code, 'pipeline.stages.gate' in sys.modules, 'scipy' in sys.modules)\n"
+    )
+    out = str(tmp_path / "y")
+    for argv in (
+        ["gate", "--records", str(tmp_path / "nothing"), "--out", out],
+        ["gate", "--records", str(tmp_path), "--policy", str(tmp_path / "no.toml"), "--out", out],
+    ):
+        (tmp_path / "metrics.json").write_text("[]")
+        done = subprocess.run(
+            [sys.executable, "-c", probe, *argv], capture_output=True, text=True, check=False
+        )
+        assert done.stdout.split() == ["64", "False", "False"], done.stderr
+        assert done.stderr.count("\n") == 1 and "rlpipe:" in done.stderr
+    assert not (tmp_path / "y").exists()
+    with pytest.raises(SystemExit) as exit_:
+        main(["gate", "--no-such-flag"])
+    assert exit_.value.code == EXIT_CONFIG
 
 
 # ---- hostile strings in the JUnit XML ----------------------------------------------------------
@@ -259,7 +289,7 @@ def test_a_record_whose_samples_leave_its_artifact_is_refused(records, tmp_path,
         if row["target"] == "better" and row["samples"]:
             row["samples"] = samples
     (data / "metrics.json").write_text(json.dumps(rows))
-    assert gate(data, policy, tmp_path / "out", "better") == 2
+    assert gate(data, policy, tmp_path / "out", "better") == EXIT_CONFIG
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [
         f"rlpipe: {data / 'metrics.json'}: a record's samples path {samples!r} leaves its "
@@ -272,7 +302,7 @@ def test_a_malformed_record_is_one_line_naming_the_file(records, tmp_path, capsy
     rows = json.loads((data / "metrics.json").read_text())
     del rows[0]["n"]
     (data / "metrics.json").write_text(json.dumps(rows))
-    assert gate(data, policy, tmp_path / "out", "better") == 2
+    assert gate(data, policy, tmp_path / "out", "better") == EXIT_CONFIG
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [
         f"rlpipe: {data / 'metrics.json'}: record 0 is not a metric record: n: Field required"

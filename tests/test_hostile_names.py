@@ -240,6 +240,9 @@ def test_every_hostile_name_goes_through_rlpipe_ope_and_rlpipe_gate(hostile_run,
     assert set().union(*samples.values()) == written
     report = (ope_out / "report.md").read_text()
     assert all(f"## {markdown_text(name)}" in report for name in NAMES)
+    manifest = json.loads((ope_out / "manifest.json").read_text())  # lone surrogates: \u escapes
+    assert set(manifest["results"]) >= set(NAMES)
+    assert {f"policy/{file_slug(n)}" for n in NAMES} <= set(manifest["inputs"])
 
     argv = ["gate", "--records", str(ope_out), "--baseline", "current:" + KITCHEN_SINK]
     for name in NAMES:

@@ -10,7 +10,7 @@ import pytest
 from datasets import load_from_disk
 
 from models.offline.policy import OfflinePolicy
-from pipeline.cli import main
+from pipeline.cli import EXIT_CONFIG, main
 from pipeline.transitions import load_transitions
 
 SMALL = (
@@ -84,11 +84,11 @@ def test_train_offline_on_an_ingest_artifact_into_a_directory(store, tmp_path, c
     assert manifest["stage"] == "train_bc" and manifest["config"]["offline.loop"]["steps"] == 30
     assert manifest["inputs"] == {"data": ingest_artifact(store).name}
     capsys.readouterr()
-    assert main(argv) == 2
+    assert main(argv) == EXIT_CONFIG
     assert "exists and is not empty (pass --force to replace it)" in capsys.readouterr().err
 
 
 def test_train_offline_rejects_a_directory_that_is_not_an_ingest_artifact(tmp_path, capsys):
     argv = ["train", "offline", "--algo", "iql", "--data", str(tmp_path), "--out", "x"]
-    assert main(argv) == 2
+    assert main(argv) == EXIT_CONFIG
     assert "not an ingest artifact" in capsys.readouterr().err

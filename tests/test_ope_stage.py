@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from evals.records import SHARED_KEYS
-from pipeline.cli import main
+from pipeline.cli import EXIT_CONFIG, main
 from pipeline.simulate.world import N_ACTIONS
 from pipeline.stages.ope import current_checkpoint
 from pipeline.transitions import load_transitions
@@ -160,8 +160,11 @@ def test_ope_command_on_explicit_checkpoints(ope_artifact, tmp_path, capsys):
     assert "| mine |" in capsys.readouterr().out
     records = json.loads((out / "metrics.json").read_text())
     assert {r["target"] for r in records} >= {"mine"}
+    manifest = json.loads((out / "manifest.json").read_text())  # the gate reads its fingerprint
+    assert manifest["stage"] == "ope" and manifest["fingerprint"]
+    assert manifest["inputs"] == {"data": ingest.name, "policy/mine": iql.name}
     bad = ["ope", "--data", str(ingest), "--policy", str(tmp_path), "--out", str(tmp_path / "x")]
-    assert main(bad) == 2
+    assert main(bad) == EXIT_CONFIG
     assert "not a policy checkpoint" in capsys.readouterr().err
 
 
@@ -260,3 +263,120 @@ def test_the_gate_stage_decides_every_trained_policy_against_the_current_checkpo
     assert decision["inputs"][0]["fingerprint"] == ope_artifact.name
     assert (gate_dir / "scorecards" / "iql.html").is_file()
     assert f"iql              {verdict.upper()}" in capsys.readouterr().out
+
+
+def test_a_component_constant_in_the_logs_is_not_measured():
+    """A deployment that never logs tool errors records 0 at every step: that component gets
+    no record (its estimate would be 0 with a zero-width interval, marked reliable); one that
+    varies, however rarely, is measured."""
+    from pipeline.stages.ope import measured_components
+
+    rare = np.zeros(1000)
+    rare[17] = 1.0
+    components = {"tool_error": np.zeros(1000), "reverted": rare, "latency_s": np.full(1000, 0.4)}
+    measured, unmeasured = measured_components(components)
+    assert set(measured) == {"reverted"} and measured["reverted"] is rare
+    assert unmeasured == ["latency_s", "tool_error"]
+
+
+def test_guardrail_directions_come_from_what_a_component_counts_not_its_weight():
+    """With latency's weight set to 0 (latency left out of the reward) latency is still a cost:
+    more of it is worse, as are reverts and tool errors whatever their weights; the default
+    gate policy states each component guardrail's direction itself, and treats a component
+    the logs do not measure as not applicable."""
+    from pipeline.reward import HIGHER_IS_BETTER
+    from pipeline.stages.gate import DEFAULT_POLICY, load_gate_policy
+    from pipeline.stages.ope import component_directions
+
+    weights = {"accepted": 1.0, "reverted": 0.0, "latency_s": 0.0, "tool_error": 0.0}
+    directions = component_directions({"weights": weights})
+    assert directions["accepted"] and directions["persisted"]
+    assert not any(directions[c] for c in ("reverted", "latency_s", "tool_error", "shown"))
+    assert component_directions({"weights": {"custom_signal": 0.0}})["custom_signal"]
+    policy = load_gate_policy(DEFAULT_POLICY)
+    checks = [c for c in policy.checks if c.metric.startswith("components/")]
+    assert len(checks) == 6
+    for check in checks:
+        assert check.higher_is_better is HIGHER_IS_BETTER[check.metric.split("/", 1)[1]]
+        assert check.when_present
+
+
+def test_logs_without_tool_errors_give_no_tool_error_record_and_the_gate_skips_its_check(
+    ope_artifact, tmp_path, monkeypatch
+):
+    """The same logs with tool_error 0 at every step (a deployment that does not log it): the
+    ope command writes no components/tool_error record and names it unmeasured; the default
+    gate's tool-error guardrail is then not applicable, and the other guardrails still decide."""
+    import pipeline.stages.ope as ope_stage
+    from evals.gates.decide import decide
+    from pipeline.stages.gate import DEFAULT_POLICY, RecordIndex, load_gate_policy
+    from pipeline.transitions import COMPONENT_PREFIX
+
+    real = ope_stage.load_transitions
+    markdown_text = ope_stage.markdown_text
+
+    def without_tool_errors(*args, **kwargs):
+        data = real(*args, **kwargs)
+        data.info[f"{COMPONENT_PREFIX}tool_error"] = np.zeros(len(data))
+        return data
+
+    monkeypatch.setattr(ope_stage, "load_transitions", without_tool_errors)
+    store = ope_artifact.parents[1]
+    ingest, iql = next((store / "ingest").iterdir()), next((store / "train_iql").iterdir())
+    config = tmp_path / "c.toml"
+    config.write_text(SMALL)
+    out = tmp_path / "ope-out"
+    argv = ["ope", "--config", str(config), "--data", str(ingest), "--policy", f"mine={iql}"]
+    assert main([*argv, "--out", str(out)]) == 0
+    names = {r["name"] for r in json.loads((out / "metrics.json").read_text())}
+    assert "components/tool_error" not in names and "components/reverted" in names
+    report = json.loads((out / "ope_report.json").read_text())
+    assert report["unmeasured_components"] == ["tool_error"]
+    assert f"Not measured: {markdown_text('tool_error')} " in (out / "report.md").read_text()
+    index = RecordIndex([out])
+    baseline = next(t for t in index.targets if t.startswith("current:"))
+    decision = decide(load_gate_policy(DEFAULT_POLICY), index.lookup, "mine", baseline)
+    outcome = {r.name: r.outcome for r in decision.checks}
+    assert outcome["tool errors do not rise"] == "not_applicable"
+    assert outcome["reverts do not rise"] != "not_applicable"
+
+
+def test_a_constant_negative_control_is_evaluated_and_blocked(ope_artifact, tmp_path, capsys):
+    """[ope].constant_actions = [2] adds the target 'always:2' (a block completion in every
+    state; the simulator's exact value is far below the current checkpoint's): its records sit
+    beside the trained policy's and the default gate blocks it, as the truth says it should."""
+    from models.offline.data import ActionSpace
+    from models.offline.policy import constant_policy
+    from models.offline.replay import ObsNormaliser
+    from pipeline.simulate.generate import world_from_manifest
+
+    store = ope_artifact.parents[1]
+    ingest, iql = next((store / "ingest").iterdir()), next((store / "train_iql").iterdir())
+    config = tmp_path / "c.toml"
+    config.write_text(SMALL.replace("[ope]\n", "[ope]\nconstant_actions = [2]\n"))
+    out = tmp_path / "ope-out"
+    argv = ["ope", "--config", str(config), "--data", str(ingest), "--policy", f"mine={iql}"]
+    assert main([*argv, "--out", str(out)]) == 0
+    targets = {r["target"] for r in json.loads((out / "metrics.json").read_text())}
+    assert {"mine", "always:2"} <= targets
+    gate = ["gate", "--records", str(out), "--candidate", "always:2", "--out", str(tmp_path / "g")]
+    assert main(gate) == 1
+    summary = json.loads((tmp_path / "g" / "decision.json").read_text())
+    assert summary["candidates"]["always:2"]["verdict"] == "block"
+    logs = next((store / "simulate").iterdir()) / "logs"
+    sim = json.loads((logs / "simulation.json").read_text())
+    world = world_from_manifest(sim)
+    space = ActionSpace.from_dict({"kind": "discrete", "n": N_ACTIONS})
+    identity = ObsNormaliser(np.zeros(25, np.float32), np.ones(25, np.float32))
+    control = constant_policy(2, space, identity)
+    obs = np.random.default_rng(0).normal(size=(50, 25)) * 10
+    assert (control.action_probs(obs) == np.eye(4)[[2] * 50]).all()
+    assert (control.act(obs) == 2).all()
+    with pytest.raises(ValueError, match="not one of the 4 actions"):
+        constant_policy(4, space, identity)
+    truth = world.true_value(control)
+    assert truth < sim["truth"]["checkpoints"]["assist-v3"] - 0.5
+    bad = config.read_text().replace("constant_actions = [2]", "constant_actions = [7]")
+    config.write_text(bad)
+    assert main([*argv, "--out", str(tmp_path / "bad")]) == EXIT_CONFIG
+    assert "not among the data's 4 actions" in capsys.readouterr().err

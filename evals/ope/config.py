@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field
 
 from models.offline.config import MAX_BATCH, MAX_PATIENCE, MAX_STEPS, HiddenSizes
 from models.strict import StrictConfig
+
+MAX_ACTIONS = 100_000  # a discrete action index; the data's own count is checked at run time
 
 
 class FQEConfig(StrictConfig):
@@ -127,6 +129,13 @@ class OPEConfig(StrictConfig):
         None, gt=0.0, description="Clip cumulative importance weights at this (unset: no clip)."
     )
     seed: int = Field(0, ge=0, description="Seed of FQE and the bootstrap.")
+    constant_actions: list[Annotated[int, Field(ge=0, le=MAX_ACTIONS)]] = Field(
+        default_factory=list,
+        max_length=16,
+        description="Discrete actions each evaluated as a target 'always:<action>' (the policy "
+        "that takes it in every state): negative controls the gate should block. The demo adds "
+        "one; none by default.",
+    )
     clone_steps: int = Field(
         2000,
         ge=1,

@@ -180,3 +180,19 @@ class OfflinePolicy:
         with torch.no_grad():
             unit, _ = self.network.rsample(self._obs(obs), generator)
         return from_unit_box(unit.numpy(), self.action_space)
+
+
+def constant_policy(action: int, space: ActionSpace, normaliser: ObsNormaliser) -> OfflinePolicy:
+    """The deterministic policy that takes discrete ``action`` in every state: a negative
+    control for the gate (its value is what the logs say that action earns everywhere).
+    ``normaliser`` is the data's, so the value models OPE fits for it see the features as
+    they see a trained policy's."""
+    if not space.discrete:
+        raise ValueError("a constant policy needs a discrete action space")
+    if not 0 <= action < space.n:
+        raise ValueError(f"action {action} is not one of the {space.n} actions")
+    network = CategoricalPolicy(int(normaliser.mean.size), space.n, ())
+    with torch.no_grad():
+        network.net[-1].weight.zero_()
+        network.net[-1].bias.copy_(torch.nn.functional.one_hot(torch.tensor(action), space.n))
+    return OfflinePolicy(network, "actor", space, normaliser, "greedy", {"constant_action": action})

@@ -1,7 +1,8 @@
 """The ``rlpipe`` command line: one module per command group, wired here.
 
-Exit codes: 0 success, 1 a stage or the input failed, 2 a usage or config error, 130
-interrupted.
+Exit codes: 0 success, 1 a stage or the input failed, 64 a usage, config or gate-policy
+error (argparse's own errors too), 130 interrupted; ``rlpipe gate`` also 1 block, 2
+inconclusive.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import argparse
 import sys
 import traceback
 from collections.abc import Sequence
+from typing import NoReturn
 
 from pipeline.cli import align, data, gate, ope, run, train
 from pipeline.cli.common import EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED
@@ -20,9 +22,18 @@ __all__ = ["EXIT_CONFIG", "EXIT_FAILED", "EXIT_INTERRUPTED", "build_parser", "ma
 COMMAND_GROUPS = (data, run, train, align, ope, gate)
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with its usage errors on ``EXIT_CONFIG`` rather than its own 2 (the gate's
+    "inconclusive"); its subcommand parsers are of this class too."""
+
+    def error(self, message: str) -> NoReturn:
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_CONFIG, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``rlpipe`` parser with every command group's subcommands."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="rlpipe",
         description=(
             "Offline-RL and LLM-alignment pipeline: logs -> datasets -> reward models and "
@@ -44,9 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; expected failures print ``rlpipe: <message>``, not a traceback.
 
-    Exit codes: 0 success, 1 a stage or the input failed, 2 a usage or config error, 130
-    interrupted. ``--debug`` adds the traceback to every failure. A Ray instance the command
-    started is shut down before it returns, and none of its processes is left.
+    Exit codes: 0 success, 1 a stage or the input failed, 64 a usage, config or gate-policy
+    error, 130 interrupted; ``rlpipe gate`` also 1 block, 2 inconclusive. ``--debug`` adds the
+    traceback to every failure. A Ray instance the command started is shut down before it
+    returns, and none of its processes is left.
     """
     args = build_parser().parse_args(argv)
     try:

@@ -33,7 +33,9 @@ from pipeline.config import ConfigError, PipelineConfig, load_config
 from pipeline.runner import RUNTIME_KEY, Runner
 from pipeline.version import code_version
 
-EXIT_CONFIG = 2
+# 64 is sysexits EX_USAGE: never 2, which is the gate's "inconclusive", so a scheduler can tell
+# a candidate that may not ship yet from a call that was wrong.
+EXIT_CONFIG = 64
 EXIT_FAILED = 1
 EXIT_INTERRUPTED = 130
 

@@ -36,7 +36,20 @@ def print_gate_summary(summary: dict[str, Any], out: Path, file=None) -> None:
         w(f"      scorecard: {out / result['scorecard']}\n")
 
 
+def check_gate_paths(args: argparse.Namespace) -> None:
+    """Usage errors a path shows, found before the statistics are imported: a --records
+    directory without metric records, a --policy file that does not exist."""
+    from pipeline.errors import UsageError
+
+    for directory in args.records or ():
+        if not (Path(directory) / "metrics.json").is_file():
+            raise UsageError(f"{directory}: no metrics.json of metric records (--records)")
+    if args.policy is not None and not Path(args.policy).is_file():
+        raise UsageError(f"{args.policy}: gate policy file not found (--policy)")
+
+
 def cmd_gate(args: argparse.Namespace) -> int:
+    check_gate_paths(args)
     from pipeline.stages.gate import (
         RecordIndex,
         combined_exit_code,

@@ -9,10 +9,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from evals.names import one_line
+from evals.names import file_slug, one_line
 from evals.records import read_records
 from pipeline.cli.common import (
     EXIT_FAILED,
+    DirectArtifact,
     add_command,
     config_opt,
     ingest_artifact,
@@ -46,6 +47,10 @@ def cmd_ope(args: argparse.Namespace) -> int:
             raise ConfigError(f"--policy {spec}: {path} is not a policy checkpoint directory")
         policies[name or path.name] = (path, str(path.resolve()))
     behaviour = Path(args.behaviour) if args.behaviour else None
+    inputs = {"data": Path(args.data)}
+    inputs.update({f"policy/{file_slug(n)}": p for n, (p, _) in policies.items()})
+    if behaviour is not None:
+        inputs["behaviour"] = behaviour
     write_atomically(
         Path(args.out),
         args.force,
@@ -58,19 +63,39 @@ def cmd_ope(args: argparse.Namespace) -> int:
             behaviour,
             manifest.get("reward_spec"),
         ),
+        artifact=DirectArtifact("ope", cfg.ope, inputs, cfg.run.seed),
     )
     print((Path(args.out) / "report.md").read_text())
     return 0
 
 
-def print_policy_truth(sim: dict[str, Any], policies: dict[str, Path], file=None) -> None:
-    """Exact true value of each trained policy next to the logged checkpoints and the optimum.
+def constant_truth(world, target: str) -> float:
+    """The exact true value of an ``always:<a>`` target (the ope stage's negative control)."""
+    import numpy as np
+
+    from models.offline.data import ActionSpace
+    from models.offline.policy import constant_policy
+    from models.offline.replay import ObsNormaliser
+    from pipeline.simulate.world import N_ACTIONS, OBS_DIM
+
+    action = int(target.split(":", 1)[1])
+    identity = ObsNormaliser(np.zeros(OBS_DIM, np.float32), np.ones(OBS_DIM, np.float32))
+    space = ActionSpace.from_dict({"kind": "discrete", "n": N_ACTIONS})
+    return world.true_value(constant_policy(action, space, identity))
+
+
+def print_policy_truth(
+    sim: dict[str, Any], policies: dict[str, Path], file=None, constant_actions=()
+) -> None:
+    """Exact true value of each trained policy (and each ``always:<a>`` negative control) next
+    to the logged checkpoints and the optimum.
 
     The demo's simulator knows its hidden model, so each policy is valued by backward induction
     (``world.true_value``), not estimated: this is the yardstick the OPE stage is judged by.
     """
     from models.offline.policy import OfflinePolicy
     from pipeline.simulate.generate import world_from_manifest
+    from pipeline.simulate.world import ACTIONS
 
     w = (file or sys.stdout).write
     truth = sim["truth"]
@@ -84,6 +109,10 @@ def print_policy_truth(sim: dict[str, Any], policies: dict[str, Path], file=None
         value = world.true_value(OfflinePolicy.from_pretrained(path))
         gain = value - best_logged
         w(f"  learned {algo:<15} {value:+.4f}  ({gain:+.4f} vs best logged)  {path}\n")
+    for action in constant_actions:
+        value = constant_truth(world, f"always:{action}")
+        gain = value - best_logged
+        w(f"  always {ACTIONS[action]:<16} {value:+.4f}  ({gain:+.4f} vs best logged; a control)\n")
     w(
         f"  optimum                 {truth['optimal']:+.4f} "
         f"({truth['optimal_ignoring_hidden_effects']:+.4f} from observable features)\n"
@@ -99,7 +128,8 @@ def print_ope_summary(
     from pipeline.simulate.generate import world_from_manifest
 
     w = (file or sys.stdout).write
-    report = json.loads((ope_dir / "ope_report.json").read_text())["targets"]
+    full_report = json.loads((ope_dir / "ope_report.json").read_text())
+    report = full_report["targets"]
     world = world_from_manifest(sim)
     truth = sim["truth"]
     first = read_records(ope_dir / "metrics.json")[0]
@@ -113,6 +143,8 @@ def print_ope_summary(
     for target, r in report.items():
         if target.startswith("current:"):
             true = truth["checkpoints"][target.split(":", 1)[1]]
+        elif target.startswith("always:"):
+            true = constant_truth(world, target)
         else:
             true = world.true_value(OfflinePolicy.from_pretrained(policies[target]))
         cells = []
@@ -124,6 +156,10 @@ def print_ope_summary(
         for warning in r["warnings"]:
             w(f"      warning: {warning}\n")
     w("  * reliable = false: the estimator's own diagnostics break its interval (see the record)\n")
+    unmeasured = full_report.get("unmeasured_components")
+    if unmeasured:
+        names = ", ".join(one_line(str(n)) for n in unmeasured)
+        w(f"  not measured (one value at every logged step, so no record): {names}\n")
     w(f"  report: {ope_dir / 'report.md'}\n")
 
 

@@ -51,6 +51,9 @@ DEMO_LM_THREADS = 2  # the demo's stages run one at a time, so the LM trainers m
 # A short PPO: 30 of its 60 default steps already show the reward model's score rising while the
 # hidden true utility falls (the demo's point), at half the cost.
 DEMO_PPO_STEPS = 30
+# The gate's negative control: always a block completion (action 2), exact true value about −0.96
+# against the current checkpoint's +0.59; the gate must block it.
+DEMO_CONTROL_ACTION = 2
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -65,6 +68,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         overrides.update({f"align.{kind}.loop.threads": DEMO_LM_THREADS for kind in LM_KINDS})
         overrides["align.eval.threads"] = DEMO_LM_THREADS
         overrides["align.ppo.loop.steps"] = DEMO_PPO_STEPS
+        overrides["ope.constant_actions"] = [DEMO_CONTROL_ACTION]
     cfg = load(args, overrides)
     env = cfg.ingest.anonymise_key_env
     if cfg.ingest.anonymise and not os.environ.get(env):
@@ -96,7 +100,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         path = paths[stage_name(algo)]
         print_training_summary(algo, json.loads((path / "manifest.json").read_text()), path)
     print()
-    print_policy_truth(sim, {algo: paths[stage_name(algo)] for algo in cfg.offline.algos})
+    policies = {algo: paths[stage_name(algo)] for algo in cfg.offline.algos}
+    print_policy_truth(sim, policies, constant_actions=cfg.ope.constant_actions)
     print()
     print_ope_summary(
         sim, paths["ope"], {algo: paths[stage_name(algo)] for algo in cfg.offline.algos}

@@ -14,7 +14,7 @@ def stage_commands(config_path: str | Path, rlpipe: str = "rlpipe") -> dict[str,
 
     Each is ``rlpipe run --config C --only STAGE``: it reads its inputs' published artifacts
     (named by fingerprint) from the store, does nothing when its own artifact exists, and exits
-    0 (done), 1 (failed, or an input artifact missing) or 2 (a usage or config error). The gate
+    0 (done), 1 (failed, or an input artifact missing) or 64 (a usage or config error). The gate
     is ``rlpipe gate --config C``, whose exit code is the decision: 0 ship, 1 block, 2
     inconclusive.
     """

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -48,10 +48,12 @@ from evals.records import MetricRecord, write_records
 from evals.report.plots import estimates_plot, reliability_plot, weights_plot
 from models.offline.config import BCConfig, LoopConfig
 from models.offline.data import Transitions
-from models.offline.policy import OfflinePolicy
+from models.offline.policy import OfflinePolicy, constant_policy
+from models.offline.replay import ObsNormaliser
 from models.offline.train import fit
 from pipeline.config import ConfigError, PipelineConfig
 from pipeline.io.pool import ordered_map
+from pipeline.reward import HIGHER_IS_BETTER
 from pipeline.runner import Stage, StageContext
 from pipeline.stages.offline import ALGORITHMS, stage_name
 from pipeline.transitions import COMPONENT_PREFIX, SLICE_PREFIX, load_transitions
@@ -66,6 +68,7 @@ INTERVAL_TEXT = {
 }
 PLOTS = ("plots/estimates.png", "plots/weights.png")
 COMPONENT_METRIC = "components/"
+CONSTANT_PREFIX = "always:"
 CALIBRATION_PLOT = "plots/behaviour_calibration.png"
 
 
@@ -80,6 +83,27 @@ def clone_checkpoint(data: Transitions, name: str, steps: int, seed: int) -> Off
     config = BCConfig(hidden_sizes=[64, 64])
     loop = LoopConfig(steps=steps, log_every=steps, checkpoint_every=steps, seed=seed)
     return fit("bc", data.subset(np.flatnonzero(rows)), config, loop).policy
+
+
+def constant_targets(actions: Sequence[int], train: Transitions) -> dict[str, tuple[Any, str]]:
+    """``always:<a>`` → (the policy taking action a in every state, its fingerprint) for each
+    configured negative control; a ConfigError for actions the data does not have."""
+    if not actions:
+        return {}
+    space = train.action_space
+    if not space.discrete:
+        raise ConfigError("[ope].constant_actions needs discrete actions; these are continuous")
+    unknown = [a for a in actions if not 0 <= a < space.n]
+    if unknown:
+        raise ConfigError(
+            f"[ope].constant_actions: {unknown} not among the data's {space.n} actions "
+            f"(0 to {space.n - 1})"
+        )
+    normaliser = ObsNormaliser.fit(train.obs)
+    return {
+        f"{CONSTANT_PREFIX}{a}": (constant_policy(a, space, normaliser), f"constant:{a}")
+        for a in actions
+    }
 
 
 def per_unit_path(target: str, method: str, component: str | None = None) -> str:
@@ -144,12 +168,23 @@ def value_records(
 
 
 def component_directions(reward_spec: dict[str, Any]) -> dict[str, bool]:
-    """Whether more of each reward component is better: the sign of its weight (``shown`` is
-    priced by the threshold τ, a cost)."""
+    """Whether more of each reward component is better: what the component counts
+    (``HIGHER_IS_BETTER``), whatever its weight; the sign of the weight only for a component
+    this product does not know (a zero weight: higher is better)."""
     weights = dict(reward_spec.get("weights", {}))
     directions = {name: weight >= 0 for name, weight in weights.items()}
-    directions["shown"] = False
-    return directions
+    return {**directions, **HIGHER_IS_BETTER}
+
+
+def measured_components(
+    components: dict[str, np.ndarray],
+) -> tuple[dict[str, np.ndarray], list[str]]:
+    """The reward components that vary in the logs, and the names of those that take one value
+    at every step: a component the deployment never logs is recorded as 0 everywhere, and its
+    estimate would be that constant with a zero-width interval, reported as reliable. It is not
+    measured, so it gets no record (gate checks on it are then not applicable)."""
+    measured = {k: v for k, v in components.items() if v.size and np.ptp(v) > 0}
+    return measured, sorted(set(components) - set(measured))
 
 
 def episode_slices(data: Transitions) -> dict[str, np.ndarray]:
@@ -288,6 +323,7 @@ def write_report(
     level: float,
     plots: list[str],
     calibration: dict[str, Any] | None,
+    unmeasured: Sequence[str] = (),
 ) -> None:
     first = next(iter(results.values()))
     folds = first["diagnostics"]["folds"]
@@ -319,6 +355,13 @@ def write_report(
             + f" | {diag['ess']:.0f}/{diag['episodes']} | "
             f"{len(r['warnings'])} |"
         )
+    if unmeasured:
+        names = ", ".join(markdown_text(n) for n in unmeasured)
+        lines += [
+            "",
+            f"Not measured: {names} (one value at every logged step, so no record; gate "
+            "checks on them are not applicable).",
+        ]
     bounds = {t: r["estimates"]["is"] for t, r in results.items()}
     if any("lower_bound" in e for e in bounds.values()):
         lines += [
@@ -456,14 +499,17 @@ def run_ope(
         current = current_checkpoint(train)
         clone = clone_checkpoint(train, current, config.clone_steps, config.seed)
         targets[f"current:{current}"] = (clone, f"checkpoint:{current}")
+    targets.update(constant_targets(config.constant_actions, train))
     held_out = data.subset(evaluate)
     units = episode_ids(held_out)
     slices = episode_slices(held_out)
-    components = {
-        key.removeprefix(COMPONENT_PREFIX): np.asarray(values, np.float64)
-        for key, values in data.info.items()
-        if key.startswith(COMPONENT_PREFIX)
-    }
+    components, unmeasured = measured_components(
+        {
+            key.removeprefix(COMPONENT_PREFIX): np.asarray(values, np.float64)
+            for key, values in data.info.items()
+            if key.startswith(COMPONENT_PREFIX)
+        }
+    )
     spec = (reward_spec or {}).get("spec", reward_spec or {})
     directions = component_directions(spec)
     silent = spec.get("silent_action")
@@ -499,13 +545,22 @@ def run_ope(
     if "bc_estimate" in sources and behaviour is not None and train.action_space.discrete:
         calibration = behaviour_calibration(behaviour, data.subset(evaluate))
     plots = write_plots(out, evaluations, calibration)
-    report: dict[str, Any] = {"targets": results, "plots": plots}
+    report: dict[str, Any] = {
+        "targets": results,
+        "plots": plots,
+        "unmeasured_components": unmeasured,
+    }
     if calibration is not None:
         report["behaviour_calibration"] = calibration
     write_records(out / "metrics.json", records)
     (out / "ope_report.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
-    write_report(out / "report.md", results, config.level, plots, calibration)
-    return {"targets": list(results), "evaluation_episodes": len(units), "results": results}
+    write_report(out / "report.md", results, config.level, plots, calibration, unmeasured)
+    return {
+        "targets": list(results),
+        "evaluation_episodes": len(units),
+        "unmeasured_components": unmeasured,
+        "results": results,
+    }
 
 
 def _run(ctx: StageContext) -> None:
