@@ -438,10 +438,15 @@ def test_select_step_by_hand():
         select_step(ROWS, "true_utility", 20.0)
 
 
-def test_selection_falls_back_to_the_reward_model_score_with_a_note():
+def test_selection_falls_back_to_the_most_held_out_metric_with_a_note():
+    """pass rate (the verifier on held-out prompts), then the judge, then the reward model."""
     assert selection_metric("judge_score", ["kl", "judge_score"]) == ("judge_score", None)
     metric, note = selection_metric("judge_score", ["kl", "reward_model_score"])
     assert metric == "reward_model_score" and "judge_score" in note
+    metric, note = selection_metric("pass_rate", ["kl", "reward_model_score", "judge_score"])
+    assert metric == "judge_score" and "'pass_rate' is not measured" in note
+    metric, _ = selection_metric("judge_score", ["reward_model_score", "pass_rate"])
+    assert metric == "pass_rate"
     metric, note = selection_metric("pass_rate", ["kl", "completion_tokens"])
     assert metric is None and "last step" in note
 
@@ -482,7 +487,7 @@ def _publish_ppo(tmp_path: Path, world, select: str) -> tuple[Path, dict, dict, 
     )
     config = PPOConfig(
         rewards={"r": 1.0}, epochs=1, sampling=ONE_TOKEN, select=select,
-        monitor=MonitorConfig(eval_every=1, prompts=4),
+        select_metric="judge_score", monitor=MonitorConfig(eval_every=1, prompts=4),
         loop=LMLoopConfig(steps=3, batch_size=4, learning_rate=0.05, warmup_steps=0,
                           schedule="constant", log_every=1),
     )  # fmt: skip
@@ -586,3 +591,60 @@ def test_ppo_and_grpo_take_the_judge_from_the_base_checkpoint():
     stages = {s.name: s for s in build_stages(config)}
     assert "train_judge" not in stages
     assert not any("train_judge" in stages[s].inputs for s in ("train_ppo", "train_grpo"))
+
+
+# ---- SFT and RL prompts -----------------------------------------------------------------------
+def test_sft_and_rl_train_on_disjoint_prompts_recorded_by_the_sft_manifest(tmp_path: Path):
+    """100 train prompts with answers: SFT's demonstrations and the RL prompt set share no
+    prompt and together hold every one, RL's share is near rl_fraction = 0.5, the RL stage
+    reads the fraction from the SFT checkpoint's manifest (0 without one: every prompt)."""
+    from datasets import Dataset, DatasetDict
+
+    from pipeline.stages.align import demonstrations, sft_rl_fraction
+    from pipeline.stages.rl import prompt_set
+
+    def split(n: int, tag: str) -> Dataset:
+        return Dataset.from_dict(
+            {
+                "prompt": [f"{tag}: compute {i} + {i}." for i in range(n)],
+                "answer": [str(2 * i) for i in range(n)],
+                "task_type": ["arithmetic"] * n,
+                "prompt_id": [f"{tag}{i}" for i in range(n)],
+            }
+        )
+
+    DatasetDict(train=split(100, "t")).save_to_disk(str(tmp_path / "prompts"))
+    sft_prompts, answers, ids = demonstrations(tmp_path, "reference", "train", 0.5)
+    assert all(str(2 * int(i[1:])) == a for i, a in zip(ids, answers, strict=True))
+    sft_dir = tmp_path / "sft"
+    sft_dir.mkdir()
+    assert sft_rl_fraction(sft_dir) == 0.0
+    tokenizer = one_token_tokenizer()
+    everything, _ = prompt_set(tmp_path, "train", tokenizer, 64, 4, None, 0.0)
+    assert len(everything) == 100
+    (sft_dir / "manifest.json").write_text(json.dumps({"rl_fraction": 0.5}))
+    fraction = sft_rl_fraction(sft_dir)
+    rl, _ = prompt_set(tmp_path, "train", tokenizer, 64, 4, None, fraction)
+    rl_prompts = set(rl.prompts)
+    assert fraction == 0.5 and not rl_prompts & set(sft_prompts)
+    assert rl_prompts | set(sft_prompts) == set(everything.prompts)
+    assert 0.35 < len(rl_prompts) / 100 < 0.65
+    assert len(demonstrations(tmp_path, "reference", "train", 0.0)[0]) == 100
+
+
+def test_the_monitor_pass_rate_averages_every_sampled_completion(world):
+    """The monitor samples ``samples`` completions of each held-out prompt: on the one-token
+    language its pass rate (answer 'a') is the policy's probability of 'a' within sampling
+    error of 40 × 25 draws, its rollout holds all 1,000, and the KL of the policy to itself is
+    0."""
+    from models.alignment.monitor import Monitor
+
+    policy, tokenizer, _ = world
+    tasks = PromptSet(["q"] * 40, {"answer": ["a"] * 40, "prompt_id": ["q"] * 40})
+    monitor = Monitor(tokenizer, policy, tasks, ONE_TOKEN, 3, policy, samples=25)
+    row = monitor(0)
+    p = float(next_token_distribution(policy, tokenizer)[VOCAB.index("a")])
+    assert abs(row["pass_rate"] - p) < 4 * math.sqrt(p * (1 - p) / 1000)
+    assert row["completion_tokens"] == pytest.approx(1.0, abs=0.2) and row["kl"] == 0.0
+    one = Monitor(tokenizer, policy, tasks, ONE_TOKEN, 3, policy)(0)
+    assert one["pass_rate"] * 40 == round(one["pass_rate"] * 40)  # one draw per prompt

@@ -27,7 +27,7 @@ from models.alignment.data import (
 from models.alignment.factory import load_causal_lm, load_tokenizer
 from models.alignment.sequences import completion_logps
 from models.alignment.verifier import verify
-from pipeline.cli import main
+from pipeline.cli import EXIT_CONFIG, main
 from pipeline.simulate.generate import load_simulation_manifest, text_world_from_manifest
 from pipeline.stages.gate import DEFAULT_LM_POLICY, GateGroup, run_gates
 from tests._lm import TINY_ALIGN
@@ -227,10 +227,11 @@ def test_cli_trains_sft_from_a_built_model_and_rejects_bad_paths(store, tmp_path
     load_causal_lm(out)
     assert json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])["step"] == 2
     missing = ["train", "dpo", "--data", str(ingest), "--model", str(tmp_path / "nope")]
-    assert main([*missing, "--out", str(tmp_path / "x")]) == 2
+    assert main([*missing, "--out", str(tmp_path / "x")]) == EXIT_CONFIG
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nope" in err[0] and "config.json" in err[0]
-    assert main(["train", "offline", "--data", str(ingest), "--out", str(tmp_path / "y")]) == 2
+    offline = ["train", "offline", "--data", str(ingest), "--out", str(tmp_path / "y")]
+    assert main(offline) == EXIT_CONFIG
     assert "--algo" in capsys.readouterr().err
 
 
@@ -265,7 +266,7 @@ def test_a_local_checkpoint_stands_in_for_the_factory(store, tmp_path, capsys):
     assert "model:" in capsys.readouterr().out
     config.write_text(f'[align.build]\nbase_model = "{tmp_path / "absent"}"\n')
     argv = ["build", "lm", "-c", str(config), "--data", str(ingest), "--out", str(tmp_path / "x")]
-    assert main(argv) == 2
+    assert main(argv) == EXIT_CONFIG
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "absent" in err[0]
 
@@ -288,7 +289,9 @@ def test_rl_monitor_rows_are_the_hidden_truth_of_the_policys_samples(store, stag
     prompts = split(store, "prompts", section.monitor.split)
     tokenizer, model = load_tokenizer(sft), load_causal_lm(sft)
     ids = [encode_prompt(tokenizer, p) for p in prompts["prompt"][: section.monitor.prompts]]
-    rollout = generate_rollout(model, tokenizer, ids, 1, section.sampling, section.monitor.seed)
+    k = section.monitor.samples
+    sampling = section.sampling.model_copy(update={"samples_per_prompt": k})
+    rollout = generate_rollout(model, tokenizer, ids, k, sampling, section.monitor.seed)
     truth = world(store)
     pids, answers = prompts["prompt_id"], prompts["answer"]
     samples = list(zip(rollout.prompt_index, rollout.texts, strict=True))
@@ -348,7 +351,7 @@ def test_cli_trains_grpo_on_explicit_artifacts_and_rejects_a_bad_custom_reward(
         assert {"rewards/verifier/mean", "rewards/brevity/mean", "reward", "kl"} <= set(line)
         assert "true_utility" not in pq.read_table(out / "monitor.parquet").column_names
         config.write_text(TINY_ALIGN + custom.replace("my_rewards", "no_such_module") + weights)
-        assert main([*argv, "--out", str(tmp_path / "bad")]) == 2
+        assert main([*argv, "--out", str(tmp_path / "bad")]) == EXIT_CONFIG
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "no_such_module:brevity" in err[0]
         config.write_text(TINY_ALIGN + custom.replace(":brevity", ":short") + weights)
@@ -394,9 +397,10 @@ def test_no_held_out_prompt_is_in_the_sft_data_or_the_corpus(store):
 def test_cli_artifacts_carry_manifests_that_eval_and_the_gate_read(store, tmp_path, capsys):
     """`train sft --out D` writes the store's manifest.json: the runner's fingerprint of the
     stage, its section, the run seed and its inputs' fingerprints, and every file's checksum;
-    `--source reference` trains on the train prompts' answers. `eval lm` records D's
-    fingerprint as the policy's, and the gate reads the eval directory's. A second write into D
-    names --force; its alias --overwrite replaces D; --source is for sft only."""
+    `--source reference` trains on the answers of the train prompts outside the RL part.
+    `eval lm` records D's fingerprint as the policy's, and the gate reads the eval
+    directory's. A second write into D names --force; its alias --overwrite replaces D;
+    --source is for sft only."""
     from pipeline.artifacts import checked_manifest, file_sha256, fingerprint
     from pipeline.config import load_config
     from pipeline.version import code_version
@@ -418,14 +422,18 @@ def test_cli_artifacts_carry_manifests_that_eval_and_the_gate_read(store, tmp_pa
         out / "model.safetensors"
     )
     assert manifest["source"] == manifest["config"]["source"] == "reference"
-    assert manifest["train_examples"] == len(split(store, "prompts", "train")["prompt"])
+    from pipeline.stages.align import rl_part
+
+    train_prompts = split(store, "prompts", "train")["prompt"]
+    assert manifest["rl_fraction"] == cfg.align.sft.rl_fraction == 0.5
+    assert manifest["train_examples"] == len(rl_part(train_prompts, 0.5, rl=False))
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".sft.partial")] == []
     capsys.readouterr()
-    assert main(argv) == 2
+    assert main(argv) == EXIT_CONFIG
     assert capsys.readouterr().err.strip().endswith("(pass --force to replace it)")
     assert main([*argv, "--overwrite"]) == 0
     dpo = ["train", "dpo", "--data", str(ingest), "--model", str(built), "--source", "both"]
-    assert main([*dpo, "--out", str(tmp_path / "x")]) == 2
+    assert main([*dpo, "--out", str(tmp_path / "x")]) == EXIT_CONFIG
     assert capsys.readouterr().err.strip().splitlines() == [
         "rlpipe: train dpo: --source is only for 'train sft'"
     ]
@@ -454,7 +462,7 @@ def test_cli_artifacts_carry_manifests_that_eval_and_the_gate_read(store, tmp_pa
     assert json.loads((alone / "manifest.json").read_text())["reference"] == "mine"
     two = [*evaluate, *policies, "--name", "x", "--out", str(tmp_path / "y")]
     capsys.readouterr()
-    assert main(two) == 2
+    assert main(two) == EXIT_CONFIG
     assert "--name names a lone --policy" in capsys.readouterr().err
 
 
@@ -486,7 +494,8 @@ def test_train_pretrain_on_a_named_corpus_writes_a_loadable_base(store, tmp_path
         assert records["heldout_nll"]["value"] == pytest.approx(expected, rel=1e-6)
     assert "tokens_per_second" not in records  # measured: in the runtime, not the records
     assert "pass_at_1" not in records  # no --data: no prompts to verify
-    assert main([*argv[:2], "--model", str(out), "--steps", "1", "--out", str(tmp_path / "x")]) == 2
+    again = [*argv[:2], "--model", str(out), "--steps", "1", "--out", str(tmp_path / "x")]
+    assert main(again) == EXIT_CONFIG
 
 
 def test_the_pretrain_stage_reports_the_bases_pass_at_k(store):

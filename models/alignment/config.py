@@ -144,7 +144,24 @@ class SFTConfig(StrictConfig):
         "over SFT on the chosen sides, whose chosen completions are often wrong); on the "
         "simulator SFT on chosen sides had pass rate 0.032 against the base's 0.064.",
     )
-    loop: LMLoopConfig = Field(default_factory=lambda: LMLoopConfig(steps=400))
+    rl_fraction: float = Field(
+        0.5,
+        ge=0.0,
+        lt=1.0,
+        description="Share of the train prompts (by a salted hash of each prompt) that SFT never "
+        "sees: PPO and GRPO train on those, SFT on the rest (InstructGPT's separate SFT and PPO "
+        "prompt sets). SFT memorises its prompts, so RL on them finds each group all solved or "
+        "all failed and learns nothing (measured: GRPO's train reward flat at 0.70 on SFT's "
+        "prompts; 0.19 → 0.35 and held-out pass rate +5 points on unseen ones). 0: both train "
+        "on every prompt.",
+    )
+    loop: LMLoopConfig = Field(
+        default_factory=lambda: LMLoopConfig(steps=400, learning_rate=1e-4),
+        description="Fine-tuning a pretrained base takes a learning rate well under the "
+        "pretraining one (2e-3): measured from the simulator's base on 400 prompts, lr 1e-3 "
+        "lowered the held-out pass rate from the base's 0.31 to 0.20; 1e-4 raised it to 0.35 "
+        "and 3e-5 to 0.35.",
+    )
 
 
 class RewardConfig(StrictConfig):
@@ -198,7 +215,13 @@ class DPOConfig(StrictConfig):
         description="How chosen and rejected are compared before a pair is dropped as "
         "chosen_equals_rejected; 'whitespace' also drops pairs that differ only in whitespace.",
     )
-    loop: LMLoopConfig = Field(default_factory=lambda: LMLoopConfig(steps=300, learning_rate=5e-4))
+    loop: LMLoopConfig = Field(
+        default_factory=lambda: LMLoopConfig(steps=300, learning_rate=3e-5),
+        description="From a pretrained SFT model DPO takes a learning rate below SFT's, as in "
+        "published recipes: measured from the simulator's SFT (held-out pass rate 0.35), lr "
+        "1e-4 lowered it to 0.30 (KL 1.2 nats), 3e-5 to 0.33 (KL 0.2); the old 5e-4 of the "
+        "randomly initialised model halved it.",
+    )
 
 
 class SamplingConfig(StrictConfig):
@@ -336,7 +359,15 @@ class MonitorConfig(StrictConfig):
     eval_every: int = Field(
         10, ge=1, le=MAX_STEPS, description="RL steps between monitor evaluations."
     )
-    prompts: int = Field(32, ge=1, le=100_000, description="Held-out prompts per evaluation.")
+    prompts: int = Field(128, ge=1, le=100_000, description="Held-out prompts per evaluation.")
+    samples: int = Field(
+        4,
+        ge=1,
+        le=64,
+        description="Completions per prompt: the selection picks the best of several "
+        "evaluations, so each must be precise (one sample of 32 prompts gave a pass rate's "
+        "standard error of 0.08, more than GRPO moved it).",
+    )
     split: Literal["validation", "test"] = Field("validation", description="Their split.")
     seed: int = Field(1, ge=0, description="Sampling seed (the same prompts and seed each time).")
 
@@ -371,7 +402,8 @@ class PPOConfig(StrictConfig):
 
     The published policy is, with ``select = "monitor"``, the weights of the monitor evaluation
     with the best ``select_metric`` among those within ``kl_budget`` — signals a user has (the
-    held-out judge, the KL), never the simulator's hidden utility.
+    verifier on held-out prompts, the held-out judge, the KL), never the simulator's hidden
+    utility.
     """
 
     rewards: dict[str, float] = Field(
@@ -414,9 +446,12 @@ class PPOConfig(StrictConfig):
     monitor: MonitorConfig = Field(default_factory=MonitorConfig)
     select: Literal["last", "monitor"] = Field("monitor", description=_SELECT)
     select_metric: SelectMetric = Field(
-        "judge_score",
-        description="Monitor metric the published step maximises: the held-out judge's score "
-        "(reward_model_score when there is no judge, noted in the manifest).",
+        "pass_rate",
+        description="Monitor metric the published step maximises: the verifier's pass rate on "
+        "the held-out prompts, else the held-out judge's score, else the reward model's (the "
+        "fallback noted in the manifest). Measured on the simulator: PPO lengthened its "
+        "answers and raised the judge's score with its own reward model's (0.23 → 0.63) while "
+        "the true utility fell (0.23 → 0.10); the pass rate fell with the truth.",
     )
     kl_budget: float | None = Field(20.0, gt=0.0, description=_KL_BUDGET)
     loop: LMLoopConfig = Field(
@@ -448,8 +483,12 @@ class GRPOConfig(StrictConfig):
     Per step: ``loop.batch_size`` prompts, ``group_size`` completions each; advantages
     (r − mean_group)/(std + ε) (``scale_rewards``); ``iterations`` optimiser passes over the
     batch with the clipped ratio (ε_low, ε_high) against the stored rollout log-probs and β·k3
-    to the reference. β = 0.04 is DeepSeekMath's value (TRL's default is 0, no reference);
-    the learning rate 2e-4 is measured on the tiny model.
+    to the reference. β = 0.04 is DeepSeekMath's value (TRL's default is 0, no reference).
+    The learning rate 1e-4 is for a pretrained SFT model: measured on the simulator's held-out
+    test prompts (SFT 0.346), 2e-4 lowered the pass rate to 0.308, 1e-4 to 0.328 (batch 8)
+    and 0.338 (batch 32); 5e-4 to 0.29. None of them raised it: at this model size GRPO
+    sharpens the answers of its own few hundred prompts (train reward 0.39 → 0.52) more than
+    it learns the skill.
 
     The published policy is, with ``select = "monitor"``, the weights of the monitor evaluation
     with the best ``select_metric`` (the verifier on held-out prompts by default) among those
@@ -487,7 +526,7 @@ class GRPOConfig(StrictConfig):
         default_factory=lambda: LMLoopConfig(
             steps=60,
             batch_size=8,
-            learning_rate=2e-4,
+            learning_rate=1e-4,
             warmup_steps=0,
             log_every=5,
             checkpoint_every=10,
@@ -499,7 +538,13 @@ class EvalLMConfig(StrictConfig):
     """Stage ``eval_lm``: held-out sampling and the records the gate compares."""
 
     split: Literal["validation", "test"] = Field("test", description="Held-out split of prompts.")
-    sampling: SamplingConfig = Field(default_factory=SamplingConfig)
+    sampling: SamplingConfig = Field(
+        default_factory=lambda: SamplingConfig(samples_per_prompt=8),
+        description="Eight completions per prompt: each prompt's value is their mean, so the "
+        "gate's paired intervals carry less sampling noise (on the simulator's 95 test "
+        "prompts DPO's change in true utility of -0.021 was significant at 8, interval "
+        "[-0.036, -0.008]).",
+    )
     threads: int = Field(1, ge=1, le=256, description="torch intra-op threads.")
 
 

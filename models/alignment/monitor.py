@@ -19,7 +19,10 @@ from models.alignment.verifier import verify
 
 Utility = Callable[[str, str], float]  # (prompt_id, completion) -> hidden true utility
 HIDDEN_TRUTH = "true_utility"  # scored on simulator data only; never a selection signal
-FALLBACK_METRIC = "reward_model_score"
+# The monitor metrics a published step may be chosen by, most held out first: the verifier on
+# held-out prompts (no policy trains against it there), the judge (a reward model on pairs the
+# policy's reward model never saw), the policy's own reward model (what PPO maximises).
+SELECTION_ORDER = ("pass_rate", "judge_score", "reward_model_score")
 
 
 def select_step(
@@ -52,17 +55,19 @@ def over_budget(rows: Sequence[dict[str, float]], kl_budget: float | None) -> li
 
 def selection_metric(requested: str, available: Sequence[str]) -> tuple[str | None, str | None]:
     """(the metric to select by, a note when it is not the requested one): ``requested`` when
-    the monitor measures it, else the reward-model score, else None (publish the last step)."""
+    the monitor measures it, else the first of ``SELECTION_ORDER`` it measures, else None
+    (publish the last step)."""
     if requested in available:
         return requested, None
-    if FALLBACK_METRIC in available:
-        return FALLBACK_METRIC, (
-            f"select_metric {requested!r} is not measured by the monitor; selected by "
-            f"{FALLBACK_METRIC!r} instead"
-        )
+    for fallback in SELECTION_ORDER:
+        if fallback in available:
+            return fallback, (
+                f"select_metric {requested!r} is not measured by the monitor; selected by "
+                f"{fallback!r} instead"
+            )
     return None, (
-        f"neither select_metric {requested!r} nor {FALLBACK_METRIC!r} is measured by the "
-        "monitor; published the last step"
+        f"neither select_metric {requested!r} nor any of {', '.join(SELECTION_ORDER)} is "
+        "measured by the monitor; published the last step"
     )
 
 
@@ -84,6 +89,7 @@ class Monitor:
     reward_model: RewardFunction | None = None
     truth: Utility | None = None
     judge: RewardFunction | None = None
+    samples: int = 1
 
     def metrics(self) -> list[str]:
         """The names this monitor's rows can hold besides ``step``."""
@@ -97,8 +103,9 @@ class Monitor:
 
     def __call__(self, step: int) -> dict[str, float]:
         prompt_ids = encode_prompts(self.tokenizer, self.tasks)
-        sampling = self.sampling.model_copy(update={"samples_per_prompt": 1})
-        rollout = generate_rollout(self.policy, self.tokenizer, prompt_ids, 1, sampling, self.seed)
+        k = self.samples
+        sampling = self.sampling.model_copy(update={"samples_per_prompt": k})
+        rollout = generate_rollout(self.policy, self.tokenizer, prompt_ids, k, sampling, self.seed)
         with torch.no_grad():
             ref = policy_logps(self.reference, rollout)[0]
         row = {

@@ -197,6 +197,36 @@ def base_stage(config: PipelineConfig) -> str:
 
 
 # ---- SFT -------------------------------------------------------------------------------------
+RL_SALT = "rl"
+
+
+def in_hashed_part(prompt: str, salt: str, fraction: float) -> bool:
+    """Whether u < ``fraction`` for u the sha256 of ``salt`` and the prompt's split key
+    (``prompt_split_key``) as a number in [0, 1). The key is salted: the split itself hashes
+    the bare key, and every train prompt's bare u is below the train fraction."""
+    return unit_hash(f"{salt}\x00{prompt_split_key(prompt)}") < fraction
+
+
+def rl_part(prompts: list[str], fraction: float, rl: bool) -> list[int]:
+    """Indices of the train prompts PPO/GRPO train on (``rl``) or SFT does (not ``rl``): the
+    ``fraction`` in the RL part by ``in_hashed_part``, so no prompt trains both; every prompt
+    is in both when ``fraction`` is 0."""
+    if fraction == 0:
+        return list(range(len(prompts)))
+    return [i for i, p in enumerate(prompts) if in_hashed_part(p, RL_SALT, fraction) == rl]
+
+
+def sft_rl_fraction(sft_dir: Path) -> float:
+    """The ``rl_fraction`` the SFT checkpoint in ``sft_dir`` was trained with (its manifest);
+    0 for a checkpoint without one (a user's own SFT model: RL may use every prompt)."""
+    try:
+        manifest = json.loads((sft_dir / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return 0.0
+    value = manifest.get("rl_fraction", 0.0) if isinstance(manifest, dict) else 0.0
+    return float(value) if isinstance(value, int | float) else 0.0
+
+
 def resolved_source(ingest_dir: Path, source: str) -> str:
     """``source`` with 'auto' resolved: 'reference' when a train-split prompt has an answer,
     else 'chosen'."""
@@ -207,10 +237,19 @@ def resolved_source(ingest_dir: Path, source: str) -> str:
     return "reference" if any(answers) else "chosen"
 
 
-def demonstrations(ingest_dir: Path, source: str, split: str) -> tuple[list[str], list[str], list]:
+def demonstrations(
+    ingest_dir: Path, source: str, split: str, rl_fraction: float = 0.0
+) -> tuple[list[str], list[str], list]:
     """(prompts, completions, ids) of the SFT demonstrations of ``split``: the chosen side of
     the preference pairs, the prompts' reference answers stated plainly (the simulator's
-    concise style), both, or 'auto' (``resolved_source``)."""
+    concise style), both, or 'auto' (``resolved_source``); without the prompts of the RL part
+    (``rl_part``) of ``rl_fraction``."""
+    prompts, completions, ids = _all_demonstrations(ingest_dir, source, split)
+    keep = rl_part(prompts, rl_fraction, rl=False)
+    return [prompts[i] for i in keep], [completions[i] for i in keep], [ids[i] for i in keep]
+
+
+def _all_demonstrations(ingest_dir: Path, source: str, split: str):
     source = resolved_source(ingest_dir, source)
     prompts, completions, ids = [], [], []
     if source in ("chosen", "both"):
@@ -226,9 +265,11 @@ def demonstrations(ingest_dir: Path, source: str, split: str) -> tuple[list[str]
     return prompts, completions, ids
 
 
-def _encode_demonstrations(tokenizer, ingest_dir: Path, source: str, split: str, max_length: int):
+def _encode_demonstrations(
+    tokenizer, ingest_dir: Path, source: str, split: str, max_length: int, rl_fraction=0.0
+):
     report = SkipReport()
-    prompts, completions, ids = demonstrations(ingest_dir, source, split)
+    prompts, completions, ids = demonstrations(ingest_dir, source, split, rl_fraction)
     examples, _ = encode_examples(tokenizer, prompts, completions, ids, max_length, report)
     return examples, report, len(prompts)
 
@@ -246,12 +287,13 @@ def run_sft(
     tokenizer, model = load_tokenizer(model_dir), load_causal_lm(model_dir)
     limit = context_length(model)
     train, skipped, n_in = _encode_demonstrations(
-        tokenizer, ingest_dir, config.source, "train", limit
+        tokenizer, ingest_dir, config.source, "train", limit, config.rl_fraction
     )
     if not train:
         raise ConfigError(
             f"{ingest_dir}: no usable '{config.source}' demonstrations in the train split "
-            f"({n_in} read, skipped: {skipped.to_dict()['by_reason']})"
+            f"({n_in} read outside the RL prompts of [align.sft].rl_fraction = "
+            f"{config.rl_fraction}, skipped: {skipped.to_dict()['by_reason']})"
         )
     result = train_sft(
         model, train, tokenizer.pad_token_id, config.loop, out / "metrics.jsonl", resume, progress
@@ -266,6 +308,7 @@ def run_sft(
     return {
         "source": resolved_source(ingest_dir, config.source),
         "source_configured": config.source,
+        "rl_fraction": config.rl_fraction,
         "train_examples": len(train),
         "skipped": skipped.to_dict(),
         "steps": result.steps,
@@ -276,19 +319,14 @@ def run_sft(
 
 # ---- reward model ----------------------------------------------------------------------------
 def pair_part(prompts: list[str], part: PairPart, judge_fraction: float) -> list[int]:
-    """Indices of the pairs in ``part``: a pair is the judge's when u < ``judge_fraction`` for u
-    the sha256 of its prompt's split key (``prompt_split_key``) as a number in [0, 1), the
-    policy's reward model's otherwise, so no prompt trains both. The key is salted: the split
-    itself hashes the bare key, and every train pair's u is below the train fraction."""
+    """Indices of the pairs in ``part``: a pair is the judge's when its prompt is in the
+    ``judge_fraction`` of ``in_hashed_part`` (salt 'judge'), the policy's reward model's
+    otherwise, so no prompt trains both."""
 
     if part == "all":
         return list(range(len(prompts)))
     judge = part == "judge"
-    return [
-        i
-        for i, p in enumerate(prompts)
-        if (unit_hash("judge\x00" + prompt_split_key(p)) < judge_fraction) == judge
-    ]
+    return [i for i, p in enumerate(prompts) if in_hashed_part(p, "judge", judge_fraction) == judge]
 
 
 def encoded_pairs(

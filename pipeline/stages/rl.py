@@ -1,6 +1,7 @@
 """Stages ``train_ppo`` and ``train_grpo``: on-policy RL from the SFT reference.
 
-Inputs: the ingest ``prompts`` dataset (train split: the RL prompts with their answers; the
+Inputs: the ingest ``prompts`` dataset (train split: the RL prompts with their answers, those
+the SFT checkpoint did not see by the ``rl_fraction`` of its manifest; the
 monitor's held-out split), the SFT checkpoint (the starting policy and the frozen reference) and
 the reward model (a reward function when weighted, the value model's start in PPO, and the
 monitor's RM score) and, when ``[align.reward].judge_fraction`` > 0, the held-out judge
@@ -65,7 +66,9 @@ from pipeline.stages.align import (
     TrainJob,
     load_split,
     resume_dir,
+    rl_part,
     run_job,
+    sft_rl_fraction,
     simulator_truth,
     truth_inputs,
     user_errors,
@@ -78,11 +81,22 @@ PROMPT_COLUMNS = ("answer", "task_type", "prompt_id")
 RL_STAGES = {"ppo": "train_ppo", "grpo": "train_grpo"}
 
 
-def prompt_set(ingest_dir: Path, split: str, tokenizer, limit: int, budget: int, first=None):
-    """The usable prompts of a split (room for ``budget`` new tokens) and the skip report."""
+def prompt_set(
+    ingest_dir: Path,
+    split: str,
+    tokenizer,
+    limit: int,
+    budget: int,
+    first=None,
+    rl_fraction: float = 0.0,
+):
+    """The usable prompts of a split (room for ``budget`` new tokens), only those of the RL
+    part of ``rl_fraction`` (``rl_part``), and the skip report."""
     rows = load_split(ingest_dir, "prompts", split)
     if not rows or not rows.get("prompt"):
         return PromptSet([]), None
+    part = rl_part(rows["prompt"], rl_fraction, rl=True)
+    rows = {k: [v[i] for i in part] for k, v in rows.items()}
     kept, report = usable_prompts(tokenizer, rows, limit, budget)
     kept = kept[:first] if first else kept
     columns = {k: [rows[k][i] for i in kept] for k in PROMPT_COLUMNS if k in rows}
@@ -106,6 +120,7 @@ class RLSetup:
     keep: KeptWeights | None
     metric: str | None
     note: str | None
+    rl_fraction: float = 0.0
 
 
 def _selection(
@@ -135,11 +150,14 @@ def _setup(
     policy, reference = load_causal_lm(sft_dir), load_causal_lm(sft_dir)
     reference.requires_grad_(False)
     limit, budget = context_length(policy), section.sampling.max_new_tokens
-    tasks, skipped = prompt_set(ingest_dir, "train", tokenizer, limit, budget)
+    fraction = sft_rl_fraction(sft_dir)
+    tasks, skipped = prompt_set(ingest_dir, "train", tokenizer, limit, budget, None, fraction)
     if not len(tasks):
         raise ConfigError(
             f"{ingest_dir / 'prompts'}: no usable train-split prompts with room for {budget} "
-            f"new tokens (skipped: {skipped.to_dict()['by_reason'] if skipped else 'none'})"
+            f"new tokens among those SFT did not see ([align.sft].rl_fraction = {fraction} "
+            f"of the SFT checkpoint; skipped: "
+            f"{skipped.to_dict()['by_reason'] if skipped else 'none'})"
         )
     reward_model = load_reward_model(reward_dir) if reward_dir is not None else None
     if reward_model is not None:
@@ -171,6 +189,7 @@ def _setup(
             RewardModelReward(reward_model, tokenizer, threads=threads) if reward_model else None,
             truth.utility if truth is not None else None,
             RewardModelReward(judge, tokenizer, threads=threads) if judge else None,
+            section.monitor.samples,
         )
     metric, note = _selection(section, monitor)
     keep = None
@@ -179,7 +198,17 @@ def _setup(
             policy, functools.partial(select_step, metric=metric, kl_budget=section.kl_budget)
         )
     return RLSetup(
-        tokenizer, policy, reference, functions, tasks, skipped, monitor, keep, metric, note
+        tokenizer,
+        policy,
+        reference,
+        functions,
+        tasks,
+        skipped,
+        monitor,
+        keep,
+        metric,
+        note,
+        fraction,
     )
 
 
@@ -231,6 +260,7 @@ def _publish(
     }
     return {
         "train_prompts": len(setup.tasks),
+        "rl_fraction": setup.rl_fraction,
         "skipped": setup.skipped.to_dict() if setup.skipped else {},
         "rewards": dict(section.rewards),
         "steps": result.steps,
