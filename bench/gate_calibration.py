@@ -1,9 +1,10 @@
 """Does the regression gate's decision hold against the simulator's exact truth?
 
 A guardrail of ``evals.gates`` passes iff the one-sided (1 − α) bootstrap-t lower bound of
-Δ = M(candidate) − M(baseline) is above −ε. This bench runs that decision (``decide`` with a
-one-check policy on ``policy_value``, ε = ``MARGIN`` absolute, α = 0.05, the gate's default 2000
-resamples) on candidates whose TRUE Δ is known exactly, and counts how often it ships:
+Δ = M(candidate) − M(baseline) is above −ε (on heavy tails, the lower of it and Catoni's
+bound). This bench runs that decision (``decide`` with a one-check policy on
+``policy_value``, ε = ``MARGIN`` absolute, α = 0.05, the gate's default 2000 resamples) on
+candidates whose TRUE Δ is known exactly, and counts how often it ships:
 
 1. false ship at the margin: true Δ = −ε exactly; the pass (ship) rate must be ≤ α;
 2. power: true Δ ∈ {−0.5ε, 0, +0.5ε, +ε, +2ε} (0.5ε … 3ε above the margin): the pass rate;
@@ -52,8 +53,9 @@ the trajectory weight w_t, and on these logs (a session under assist-v1 valued f
 reaches w ≈ 10⁴) that noise is most of the variance. On-policy (w = 1) DR's per-episode sd is
 1.52 against 1.56 for the return (measured once); on 100000 mixture sessions it is 5.8 against
 PDIS's 5.4 (the check prints both), and the median tail ratio of the paired Δ is about 70 with
-either estimator, so the guard holds back nearly every pass of both (``heavy`` ≥ 0.995 on
-every row of 200 repetitions).
+either estimator, so the guard decides nearly every comparison of both (``heavy`` ≥ 0.995 on
+every row of 200 repetitions): on the hull of the bootstrap-t and Catoni's robust bounds
+(``evals.gates.decide.compare``), where the old veto held every such pass back.
 
 Paired: candidate and baseline valued on the SAME episodes, keyed by episode id (the gate pairs
 them). Unpaired: each on its own fresh log of the same size (keys differ, so the gate uses the
@@ -70,13 +72,13 @@ interval should be built on) and the median ŝe it was built on; then the tail d
 gate's overall comparison (``Comparison.tail_ratio`` and ``largest_unit_share``, medians over the
 repetitions) and ``heavy``, the share of repetitions in which some comparison of the check (a
 slice's included) is over both of the guard's limits, ``max_tail_ratio`` and ``max_unit_share``
-(with the guard on, such a comparison cannot pass). Per-episode values on the mixture logs are
-heavy-tailed (a few episodes with large trajectory weights carry most of the variance), so a typical
-draw under-states its ŝe; ``sd Δ̂`` against ``med ŝe`` shows by how much. Targets: at the margin
-(paired and unpaired, guard on), ``TARGET MISSED`` when the pass rate p̂ > α + 2·sqrt(α(1 − α)/R),
-i.e. the standard error taken at the null rate α (a one-sided binomial z-test at about 2.3%); for
-the hidden regression with slice checks (guard on), when the block rate < 80%; and for the exactness
-checks, |z| > 4.
+(with the guard on, such a comparison is decided on the hull). Per-episode values on the mixture
+logs are heavy-tailed (a few episodes with large trajectory weights carry most of the variance), so
+a typical draw under-states its ŝe; ``sd Δ̂`` against ``med ŝe`` shows by how much. Targets: at the
+margin (paired and unpaired, guard on), ``TARGET MISSED`` when the pass rate p̂ > α + 2·sqrt(α(1 −
+α)/R), i.e. the standard error taken at the null rate α (a one-sided binomial z-test at about 2.3%);
+for the hidden regression with slice checks (guard on), when the block rate < 80%; and for the
+exactness checks, |z| > 4.
 
     .venv/bin/python bench/gate_calibration.py                   # dr_exact, 200 reps, 3000 sessions
     .venv/bin/python bench/gate_calibration.py --quick           # 40 repetitions (smoke run)
@@ -533,9 +535,9 @@ def gate_verdict(
     candidate: Measurement, baseline: Measurement, slices: bool, guard: bool = True
 ) -> tuple[str, Comparison, bool]:
     """The gate's verdict on one guardrail check, its overall comparison, and whether the
-    heavy-tail guard (at the policy's defaults) holds back some comparison of the check (overall
-    or a slice's); ``guard = False`` switches the guard off to show what it buys (the third item
-    then says where it would have held a pass back)."""
+    heavy-tail guard (at the policy's defaults: the hull of the bootstrap-t and Catoni bounds)
+    decides some comparison of the check (overall or a slice's); ``guard = False`` switches the
+    guard off to show what it buys (the third item then says where it would have decided)."""
     check = GateCheck(
         name="policy_value_guardrail",
         metric=METRIC,
@@ -675,8 +677,9 @@ def report(
     missed = []
     print(
         f"\ngate verdicts on per-episode {estimator} values "
-        f"({ESTIMATORS[estimator][0]}); guard (on): no pass when tail ratio > "
-        f"{GUARD_TAIL_RATIO:g} and largest unit share > {GUARD_UNIT_SHARE:g}"
+        f"({ESTIMATORS[estimator][0]}); guard (on): when tail ratio > "
+        f"{GUARD_TAIL_RATIO:g} and largest unit share > {GUARD_UNIT_SHARE:g}, decided on the "
+        "hull of the bootstrap-t and Catoni bounds; off: bootstrap-t alone"
     )
     print(
         f"\n{'scenario':<14}{'pairing':<10}{'slices':<10}{'guard':<7}{'true Δ':>9}{'margin':>8}"

@@ -310,10 +310,12 @@ def test_drift_hidden_in_one_slice_fails_the_drift_check_with_slices():
 
 
 def test_a_pass_resting_on_one_unit_is_inconclusive_and_a_fail_stays_a_fail():
-    """400 sessions where the candidate is a little better, plus one session whose difference
-    is +60: without the guard Δ's lower bound clears the margin, but that session carries
-    nearly all of the variance, so the interval is no confidence interval. A clear regression
-    with an outlier still blocks."""
+    """400 sessions where the candidate is a little better (+0.05), plus one session whose
+    difference is +60: without the guard Δ's lower bound clears the −0.1 margin, but that
+    session carries nearly all of the variance. Catoni's bound, whose width rests on that
+    variance (about 3²/400 per unit) and not on the central limit theorem, does not clear it:
+    inconclusive, and the sentence says which bounds decided. With the veto instead
+    (heavy_tail_bound = "none") it is held back too. A clear regression with an outlier blocks."""
     rng = np.random.default_rng(7)
     base = rng.normal(1.0, 0.2, N)
     cand = base + rng.normal(0.05, 0.05, N)
@@ -325,13 +327,39 @@ def test_a_pass_resting_on_one_unit_is_inconclusive_and_a_fail_stays_a_fail():
     decision = decide(policy(check), lookup_from(table), "c", "b")
     result = decision.checks[0]
     assert decision.verdict == "inconclusive" and result.comparison.heavy_tailed
+    assert result.comparison.robust_bound and result.comparison.method.endswith("+catoni")
     assert result.comparison.largest_unit_share > 0.95
-    assert "one unit carries" in result.sentence and "tail ratio" in result.sentence
+    assert "one unit carries" in result.sentence and "Catoni" in result.sentence
+    veto = decide(policy(check, heavy_tail_bound="none"), lookup_from(table), "c", "b")
+    assert veto.verdict == "inconclusive" and not veto.checks[0].comparison.robust_bound
+    assert "no robust bound applies" in veto.checks[0].sentence
     worse = base - 1.0 + rng.normal(0.0, 0.05, N)
     worse[0] += 10.0
     table[("c", "m")] = measurement("m", worse)
     bad = decide(policy(check), lookup_from(table), "c", "b")
     assert bad.verdict == "block" and bad.checks[0].comparison.heavy_tailed
+
+
+def test_a_clear_improvement_with_one_extreme_unit_ships_on_the_robust_bound():
+    """The same outlier on a candidate that is better by 0.6: Catoni's lower bound, about
+    θ̂ − √(2·s²·ln 20/(n − 2 ln 20)) ≈ 0.6 − 0.37, clears the −0.1 margin, so the check passes
+    where the old veto held every heavy-tailed pass back."""
+    rng = np.random.default_rng(7)
+    base = rng.normal(1.0, 0.2, N)
+    cand = base + rng.normal(0.6, 0.05, N)
+    cand[0] += 60.0
+    check = GateCheck(name="g", metric="m", role="guardrail", margin=0.1)
+    table = {("c", "m"): measurement("m", cand), ("b", "m"): measurement("m", base)}
+    decision = decide(policy(check), lookup_from(table), "c", "b")
+    comparison = decision.checks[0].comparison
+    assert decision.verdict == "ship" and comparison.heavy_tailed and comparison.robust_bound
+    d = cand - base
+    from evals.gates.stats import catoni_lower_bound
+
+    assert comparison.ci_low <= catoni_lower_bound(d, 0.05) + 1e-12
+    assert comparison.ci_low > -0.1
+    veto = decide(policy(check, heavy_tail_bound="none"), lookup_from(table), "c", "b")
+    assert veto.verdict == "inconclusive"
 
 
 def test_the_guard_spares_small_normal_samples_and_large_samples_of_rare_events():

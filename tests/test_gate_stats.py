@@ -201,6 +201,17 @@ def test_units_to_decide_closed_form():
     assert units_to_decide(estimate(0.5, 0.0), threshold=0.0, alpha=0.05) == 2
 
 
+def test_robust_units_to_decide_closed_form():
+    """L = ln 20 = 2.9957, sd = 1, gap 0.1: n = ⌊2L·(1 + 100)⌋ + 1 = ⌊605.1⌋ + 1 = 606, where
+    Catoni's width √(2L/(n − 2L)) first drops below 0.1 (0.09995 at 606, 0.10003 at 605)."""
+    from evals.gates.stats import catoni_width, robust_units_to_decide
+
+    n = robust_units_to_decide(estimate(0.05, 1.0), threshold=-0.05, alpha=0.05)
+    assert n == 606
+    assert catoni_width(n, 0.05, 1.0) < 0.1 < catoni_width(n - 1, 0.05, 1.0)
+    assert robust_units_to_decide(estimate(-0.25, 1.0), threshold=-0.25, alpha=0.05) is None
+
+
 def test_values_are_checked_per_side():
     good = np.ones(5)
     with pytest.raises(ValueError, match="candidate has 1 non-finite values .*index 2"):
@@ -269,3 +280,76 @@ def test_the_tail_ratio_is_about_one_for_normal_samples_of_any_size():
         assert 0.5 < np.median(ratios) < 1.2 and max(ratios) < 2.5, n
     heavy = rng.standard_cauchy(3000)
     assert tail_ratio(largest_share(heavy), 3000) > 20
+
+
+def test_catoni_width_and_estimate_by_hand():
+    """Width √(2v·L/(n − 2L)): n = 3, L = ln(1/δ) = 1, v = 1 gives √2; infinite when n ≤ 2L.
+    A sample symmetric about c has the Catoni estimate c (ψ is odd); as v → ∞ the scale s → 0
+    and ψ(s·x) ≈ s·x, so the estimate tends to the sample mean."""
+    from evals.gates.stats import catoni_mean, catoni_width
+
+    assert catoni_width(3, math.exp(-1.0), 1.0) == pytest.approx(math.sqrt(2.0))
+    assert catoni_width(2, math.exp(-1.0), 1.0) == math.inf
+    symmetric = np.array([2.0, 3.0, 4.0, 3.5, 2.5, 3.2, 2.8])
+    assert catoni_mean(symmetric, 0.05, 1.0) == pytest.approx(3.0)
+    skewed = np.array([0.0, 0.0, 1.0, 2.0, 10.0, 0.5, 0.2, 0.1])  # n = 8 > 2·ln 20
+    assert catoni_mean(skewed, 0.05, 1e12) == pytest.approx(skewed.mean(), rel=1e-6)
+
+
+def test_catoni_estimate_solves_its_equation_and_one_unit_cannot_carry_it():
+    """Σ ψ(s·(x_i − θ̂)) = 0 at the estimate; pushing one of 100 units from 10 to 10⁶ moves
+    the sample mean by about 10⁴ and the Catoni estimate (variance held fixed) by less than
+    1.5 (about ln(s·10⁶)/(n·s)), since that unit's pull grows like ln |x|."""
+    from evals.gates.stats import catoni_mean, catoni_psi
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(0.0, 1.0, 100)
+    x[0] = 10.0
+    delta, v = 0.05, 1.0
+    theta = catoni_mean(x, delta, v)
+    log_term = math.log(1 / delta)
+    s = math.sqrt(2 * log_term / (100 * v * (1 + 2 * log_term / (100 - 2 * log_term))))
+    assert abs(catoni_psi(s * (x - theta)).sum()) < 1e-8
+    far = x.copy()
+    far[0] = 1e6
+    assert far.mean() - x.mean() > 9_000
+    assert 0.0 < catoni_mean(far, delta, v) - theta < 1.5
+
+
+def test_catoni_bounds_cover_a_heavy_tailed_mean_where_the_normal_bound_does_not():
+    """−Pareto(2.5) values (finite variance, infinite third moment, a long left tail; mean
+    −1/1.5), n = 400, 1000 draws: the normal 95% lower bound x̄ − 1.645·ŝe lies above the mean in
+    about 11% of draws; the lower of the bootstrap-t and Catoni lower bounds (what a heavy-tailed
+    gate check must clear to pass) in at most 5% + 2 MCSE."""
+    reps, n, alpha, mu = 1000, 400, 0.05, -1.0 / 1.5
+    normal_cover = hull_cover = 0
+    for r in range(reps):
+        x = -np.random.default_rng(r).pareto(2.5, n)
+        normal_cover += x.mean() - norm.ppf(1 - alpha) * x.std(ddof=1) / math.sqrt(n) <= mu
+        est = paired_delta(x, np.zeros(n), resamples=200, seed=r)
+        hull_cover += min(est.lower_bound(alpha), est.robust_lower_bound(alpha)) <= mu
+    mcse = math.sqrt(alpha * (1 - alpha) / reps)
+    assert normal_cover / reps < 1 - alpha - 3 * mcse
+    assert hull_cover / reps >= 1 - alpha - 2 * mcse
+
+
+@pytest.mark.parametrize("paired", [True, False])
+def test_robust_p_value_and_bound_agree(paired):
+    """robust_p_above(θ) < α exactly when robust_lower_bound(α) > θ (and the mirror), over a
+    grid of θ; unpaired, the bound is the candidate's lower bound minus the baseline's upper
+    bound, each at α/2."""
+    from evals.gates.stats import catoni_lower_bound, catoni_upper_bound
+
+    rng = np.random.default_rng(5)
+    c, b = rng.lognormal(0.0, 1.0, 300), rng.lognormal(0.0, 1.0, 300) - 0.2
+    est = (paired_delta if paired else unpaired_delta)(c, b, resamples=200, seed=0)
+    alpha = 0.05
+    low, high = est.robust_lower_bound(alpha), est.robust_upper_bound(alpha)
+    if not paired:
+        assert low == pytest.approx(
+            catoni_lower_bound(c, alpha / 2) - catoni_upper_bound(b, alpha / 2)
+        )
+    assert low < est.delta < high
+    for theta in np.linspace(low - 0.3, high + 0.3, 13):
+        assert (est.robust_p_above(theta) < alpha) == (low > theta), theta
+        assert (est.robust_p_below(theta) < alpha) == (high < theta), theta

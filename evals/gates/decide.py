@@ -37,6 +37,7 @@ from evals.gates.stats import (
     benjamini_hochberg,
     holm,
     paired_delta,
+    robust_units_to_decide,
     units_to_decide,
     unpaired_delta,
 )
@@ -99,7 +100,8 @@ class Comparison:
     units_needed: int | None
     largest_unit_share: float = 0.0
     tail_ratio: float = 0.0
-    heavy_tailed: bool = False
+    heavy_tailed: bool = False  # one unit carries too much of Δ's variance for bootstrap-t alone
+    robust_bound: bool = False  # so its lower end is the lower of bootstrap-t and Catoni bounds
 
 
 @dataclass
@@ -187,21 +189,44 @@ def compare(
     alpha: float,
     max_tail_ratio: float = math.inf,
     max_unit_share: float = 1.0,
+    heavy_tail_bound: str = "catoni",
 ) -> Comparison:
     """Three-way test of the sign-adjusted ``estimate`` against ``threshold`` (both in the
     higher-is-better direction): pass iff the (1 − α) lower bound is above θ, fail iff the upper
-    bound is below θ. A pass becomes inconclusive when the per-unit values are too heavy-tailed
-    for the interval to be trusted: one unit carries more than ``max_unit_share`` of ŝe² AND
-    its tail ratio exceeds ``max_tail_ratio`` (the share alone would flag small normal samples,
-    the ratio alone large samples of a rare binary event). A fail stays a fail. The
-    returned numbers are turned back into the metric's own direction."""
+    bound is below θ.
+
+    When the per-unit values are too heavy-tailed for the bootstrap-t interval alone to be
+    trusted (one unit carries more than ``max_unit_share`` of ŝe² AND its tail ratio exceeds
+    ``max_tail_ratio``; the share alone would flag small normal samples, the ratio alone large
+    samples of a rare binary event), a pass needs Catoni's robust lower bound above θ as well
+    as the bootstrap-t one (``heavy_tail_bound = "catoni"``; the lower end of the interval is
+    the lower of the two), so one extreme unit can no longer carry a pass. With ``"none"`` (or
+    too few units for Catoni's bound) such a pass is held back as inconclusive instead, the old
+    veto. Either way a fail on the bootstrap-t upper bound stays a fail: the robust bound guards
+    shipping, and widening the upper end too cost a third of the blocks of a hidden one-slice
+    regression (bench/gate_calibration.py, dr_exact). The returned numbers are turned back into
+    the metric's own direction."""
     low, high = estimate.lower_bound(alpha), estimate.upper_bound(alpha)
     p_pass, p_fail = estimate.p_above(threshold), estimate.p_below(threshold)
-    outcome = _three_way(p_pass, p_fail, alpha)
     heavy = estimate.tail_ratio > max_tail_ratio and estimate.largest_unit_share > max_unit_share
-    if heavy and outcome == "pass":
+    method = estimate.method
+    robust = heavy and heavy_tail_bound == "catoni" and bool(estimate.units)
+    if robust:
+        robust_low = estimate.robust_lower_bound(alpha)
+        robust = math.isfinite(robust_low)
+    if robust:
+        low = min(low, robust_low)
+        p_pass = max(p_pass, estimate.robust_p_above(threshold))
+        method = f"{method}+catoni"
+    outcome = _three_way(p_pass, p_fail, alpha)
+    vetoed = heavy and not robust and outcome == "pass"
+    if vetoed:
         outcome = "inconclusive"
     needed = None
+    if outcome == "inconclusive" and robust:
+        needed = robust_units_to_decide(estimate, threshold, alpha)
+        if needed is not None and needed <= min(estimate.n_candidate, estimate.n_baseline):
+            needed = None
     if outcome == "inconclusive" and not heavy:
         needed = units_to_decide(estimate, threshold, alpha)
         if needed is not None and needed <= min(estimate.n_candidate, estimate.n_baseline):
@@ -219,11 +244,12 @@ def compare(
         n_candidate=estimate.n_candidate,
         n_baseline=estimate.n_baseline,
         paired=estimate.paired,
-        method=estimate.method,
+        method=method,
         units_needed=needed,
         largest_unit_share=estimate.largest_unit_share,
         tail_ratio=estimate.tail_ratio,
         heavy_tailed=heavy,
+        robust_bound=robust,
     )
 
 
@@ -276,6 +302,7 @@ def _compare_units(
         check.alpha,
         policy.max_tail_ratio,
         policy.max_unit_share,
+        policy.heavy_tail_bound,
     )
 
 
@@ -305,16 +332,30 @@ def comparison_sentence(check: GateCheck, c: Comparison, where: str = "") -> str
             f"n = {c.n_candidate})"
         )
     limit = _limit(check, c.threshold)
+    tail = (
+        f"; one unit carries {c.largest_unit_share:.0%} of Δ's variance (tail ratio "
+        f"{c.tail_ratio:.1f}), so a pass also needs Catoni's heavy-tail-robust lower bound "
+        "(the interval's lower end)"
+        if c.robust_bound
+        else ""
+    )
     if c.outcome == "pass":
-        return f"{body}: {limit[0]}."
+        return f"{body}{tail}: {limit[0]}."
     if c.outcome == "fail":
-        return f"{body}: {limit[1]}."
-    if c.heavy_tailed:
+        return f"{body}{tail}: {limit[1]}."
+    if c.heavy_tailed and not c.robust_bound:
         return (
             f"{body}: one unit carries {c.largest_unit_share:.0%} of Δ's variance (tail "
             f"ratio {c.tail_ratio:.1f}), too heavy a tail for the interval to be a confidence "
-            "interval; undecided."
+            "interval, and no robust bound applies; undecided."
         )
+    if c.robust_bound:
+        more = (
+            f"; about {c.units_needed} units per side would decide it at the observed variance"
+            if c.units_needed is not None
+            else ""
+        )
+        return f"{body}{tail}: it straddles {limit[2]}, undecided{more}."
     more = (
         f"; about {c.units_needed} units per side would decide it at the observed variance"
         if c.units_needed is not None

@@ -112,15 +112,21 @@ class GatePolicy(StrictConfig):
         0.05,
         gt=0.0,
         le=1.0,
-        description="With max_tail_ratio: a check cannot pass when one unit carries more than "
-        "this share of Δ's variance (fewer than about 1/share units decide it) ...",
+        description="With max_tail_ratio: a check whose one unit carries more than this share "
+        "of Δ's variance (fewer than about 1/share units decide it) ...",
     )
     max_tail_ratio: float = Field(
         4.0,
         gt=0.0,
         description="... and its z² exceeds this many times 2·ln(n), what the largest of n "
-        "normal draws reaches: so heavy a tail that the bootstrap-t interval is not a "
-        "confidence interval (evals.gates.stats.tail_ratio).",
+        "normal draws reaches, is decided as heavy_tail_bound says: so heavy a tail that the "
+        "bootstrap-t interval alone is not a confidence interval (evals.gates.stats.tail_ratio).",
+    )
+    heavy_tail_bound: Literal["catoni", "none"] = Field(
+        "catoni",
+        description="How a check whose per-unit values are that heavy-tailed may pass: "
+        "'catoni', when Catoni's robust lower bound clears the threshold as well as the "
+        "bootstrap-t one; 'none', never (inconclusive). A fail stays a fail either way.",
     )
     seed: int = Field(0, ge=0, description="Seed of the bootstrap.")
     checks: list[GateCheck] = Field(min_length=1, description="The checks, [[checks]] tables.")

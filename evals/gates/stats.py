@@ -11,16 +11,23 @@ lower bound is Δ̂ − q_{1−α}(T*)·ŝe. The non-inferiority test of H0: Δ 
 H1: Δ > −ε (ε = 0: superiority) has p = (1 + #{T* ≥ (Δ̂ + ε)/ŝe}) / (1 + B) (Davison &
 Hinkley 1997, §4.2), and the order statistic behind q is chosen so that p < α exactly when
 the lower bound is above −ε.
+
+When one unit carries so much of the variance that the bootstrap-t interval is no confidence
+interval (importance-weighted episodes), the gate also needs a bound whose deviation does not
+rest on the central limit theorem: Catoni's M-estimator of the mean (Catoni 2012), whose
+influence function grows like log |x|, so no single unit can move it far, and whose deviation
+is sub-Gaussian for any distribution with finite variance (:func:`catoni_lower_bound`).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike
+from scipy.optimize import brentq
 from scipy.stats import norm
 
 from evals.ope.intervals import bootstrap_draws
@@ -48,6 +55,8 @@ class DeltaEstimate:
     t_star: np.ndarray = field(compare=False, repr=False)
     largest_unit_share: float = 0.0  # the most any one unit contributes to ŝe²
     tail_ratio: float = 0.0  # max z² / (2 ln n) of the per-unit values: ≈ 1 for normal tails
+    units: tuple[np.ndarray, ...] = field(default=(), compare=False, repr=False)
+    # the per-unit values Δ̂ is the mean of: (d,) paired, (candidate, baseline) unpaired
 
     @property
     def resamples(self) -> int:
@@ -91,6 +100,39 @@ class DeltaEstimate:
         below = int(np.searchsorted(self.t_star, t, side="right"))
         return (1.0 + below) / (1.0 + self.resamples)
 
+    def robust_lower_bound(self, alpha: float) -> float:
+        """Catoni's one-sided (1 − α) lower bound of Δ: on d when paired; unpaired, the
+        candidate's lower and the baseline's upper bound at α/2 each (a union bound)."""
+        if len(self.units) == 1:
+            return catoni_lower_bound(self.units[0], alpha)
+        c, b = self._sides()
+        return catoni_lower_bound(c, alpha / 2) - catoni_upper_bound(b, alpha / 2)
+
+    def robust_upper_bound(self, alpha: float) -> float:
+        """The mirror image of :meth:`robust_lower_bound`."""
+        if len(self.units) == 1:
+            return catoni_upper_bound(self.units[0], alpha)
+        c, b = self._sides()
+        return catoni_upper_bound(c, alpha / 2) - catoni_lower_bound(b, alpha / 2)
+
+    def robust_p_above(self, threshold: float) -> float:
+        """The smallest α at which :meth:`robust_lower_bound` is above θ (1 when none is)."""
+        return _smallest_level(lambda a: self.robust_lower_bound(a) > threshold, self._n_min())
+
+    def robust_p_below(self, threshold: float) -> float:
+        """The smallest α at which :meth:`robust_upper_bound` is below θ (1 when none is)."""
+        return _smallest_level(lambda a: self.robust_upper_bound(a) < threshold, self._n_min())
+
+    def _sides(self) -> tuple[np.ndarray, np.ndarray]:
+        if len(self.units) != 2:
+            raise ValueError("this estimate kept no per-unit values; robust bounds need them")
+        return self.units[0], self.units[1]
+
+    def _n_min(self) -> int:
+        if not self.units:
+            raise ValueError("this estimate kept no per-unit values; robust bounds need them")
+        return min(len(u) for u in self.units)
+
     def _t(self, threshold: float) -> float:
         if not math.isfinite(threshold):
             raise ValueError(f"the threshold must be finite, got {threshold}")
@@ -132,7 +174,7 @@ def paired_delta(
         t_star = _studentised(means - delta, variances / n)
     share = largest_share(d)
     return DeltaEstimate(
-        delta, se, sd, n, n, True, "paired_bootstrap_t", t_star, share, tail_ratio(share, n)
+        delta, se, sd, n, n, True, "paired_bootstrap_t", t_star, share, tail_ratio(share, n), (d,)
     )
 
 
@@ -166,8 +208,78 @@ def unpaired_delta(
         share = max(s * w for s, _, w in sides)
         ratio = max(tail_ratio(s, n) * w for s, n, w in sides)
     return DeltaEstimate(
-        delta, se, sd, n_c, n_b, False, "unpaired_bootstrap_t", t_star, share, ratio
+        delta, se, sd, n_c, n_b, False, "unpaired_bootstrap_t", t_star, share, ratio, (c, b)
     )
+
+
+def catoni_psi(x: np.ndarray) -> np.ndarray:
+    """Catoni's (2012) narrowest influence function ψ(x) = sign(x)·ln(1 + |x| + x²/2): like x
+    near 0, like ln |x| far out."""
+    return np.sign(x) * np.log1p(np.abs(x) + 0.5 * x * x)
+
+
+def catoni_width(n: int, delta: float, variance: float) -> float:
+    """√(2v·L / (n − 2L)), L = ln(1/δ): with probability ≥ 1 − δ the Catoni estimate is at most
+    this far above the mean (and, separately, at most this far below it) for any distribution
+    of variance ≤ v (Catoni 2012, Prop. 2.4; Devroye et al. 2016, Thm. 3.1). ∞ when n ≤ 2L."""
+    log_term = math.log(1.0 / delta)
+    if n <= 2.0 * log_term:
+        return math.inf
+    return math.sqrt(2.0 * variance * log_term / (n - 2.0 * log_term))
+
+
+def catoni_mean(values: ArrayLike, delta: float, variance: float) -> float:
+    """Catoni's M-estimate of the mean: the θ with Σ_i ψ(s·(x_i − θ)) = 0, with the scale
+    s = √(2L / (n·v·(1 + 2L/(n − 2L)))), L = ln(1/δ), tuned to the level its bound is for.
+
+    Each unit's pull on θ grows only like ln |x_i − θ|, so one extreme unit cannot carry the
+    estimate the way it carries the sample mean; for light tails it is the mean to first order.
+    """
+    x = np.asarray(values, dtype=np.float64)
+    n, log_term = len(x), math.log(1.0 / delta)
+    low, high = float(x.min()), float(x.max())
+    if variance <= 0.0 or low == high:
+        return float(x.mean())
+    if n <= 2.0 * log_term:
+        raise ValueError(f"Catoni's bound at δ = {delta:g} needs > {2 * log_term:.1f} units")
+    spread = n * variance * (1.0 + 2.0 * log_term / (n - 2.0 * log_term))
+    scale = math.sqrt(2.0 * log_term / spread)
+    return float(brentq(lambda t: catoni_psi(scale * (x - t)).sum(), low, high, xtol=1e-12))
+
+
+def catoni_lower_bound(values: ArrayLike, alpha: float, variance: float | None = None) -> float:
+    """One-sided (1 − α) lower bound of the mean, θ̂_Catoni − :func:`catoni_width`, guaranteed
+    for any distribution whose variance is at most ``variance``. Without it the sample variance
+    stands in (−∞ for fewer than 2L units): then the bound is no longer guaranteed in finite
+    samples, but it keeps the estimator's bounded influence, and its error rate on heavy-tailed
+    importance-weighted values is measured in ``bench/gate_calibration.py``."""
+    x = np.asarray(values, dtype=np.float64)
+    v = _sd(x) ** 2 if variance is None else float(variance)
+    width = catoni_width(len(x), alpha, v)
+    if not math.isfinite(width):
+        return -math.inf
+    return catoni_mean(x, alpha, v) - width
+
+
+def catoni_upper_bound(values: ArrayLike, alpha: float, variance: float | None = None) -> float:
+    """One-sided (1 − α) upper bound of the mean: −(lower bound of −x)."""
+    return -catoni_lower_bound(-np.asarray(values, dtype=np.float64), alpha, variance)
+
+
+def _smallest_level(holds: Callable[[float], bool], n: int, iterations: int = 60) -> float:
+    """The smallest α in (0, 1) at which ``holds(α)`` (monotone: true for every larger α), by
+    bisection on ln α; 1 when it fails at α → 1. The p-value of a bound family."""
+    top = 1.0 - 1e-12
+    if not holds(top):
+        return 1.0
+    lowest = max(math.exp(-n / 2.0) * (1.0 + 1e-9), 1e-300)
+    if holds(lowest):
+        return lowest
+    lo, hi = math.log(lowest), math.log(top)
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if holds(math.exp(mid)) else (mid, hi)
+    return math.exp(hi)
 
 
 def tail_ratio(share: float, n: int) -> float:
@@ -218,6 +330,20 @@ def units_to_decide(estimate: DeltaEstimate, threshold: float, alpha: float) -> 
         return None
     ratio = norm.ppf(1.0 - alpha) * estimate.sd / gap
     return max(math.floor(ratio * ratio) + 1, MIN_UNITS)
+
+
+def robust_units_to_decide(estimate: DeltaEstimate, threshold: float, alpha: float) -> int | None:
+    """Units at which Catoni's bound would decide Δ against θ at the observed sd and Δ̂: the
+    smallest n with √(2·sd²·L/(n − 2L)) < |Δ̂ − θ|, L = ln(1/α), i.e.
+    n = ⌊2L·(1 + sd²/(Δ̂ − θ)²)⌋ + 1 (paired; per side, at α/2, unpaired). None when Δ̂ = θ."""
+    _check_alpha(alpha)
+    gap = estimate.delta - threshold
+    if gap == 0.0:
+        return None
+    level = alpha if estimate.paired else alpha / 2
+    log_term = math.log(1.0 / level)
+    spread = estimate.sd if estimate.paired else estimate.sd * math.sqrt(2.0)
+    return max(math.floor(2.0 * log_term * (1.0 + (spread / gap) ** 2)) + 1, MIN_UNITS)
 
 
 def holm(p_values: Sequence[float]) -> np.ndarray:
