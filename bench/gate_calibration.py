@@ -105,7 +105,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.ope_accuracy import UniformPolicy, fresh_sessions  # noqa: E402
+from bench.ope_accuracy import UniformPolicy, WithNormaliser, fresh_sessions  # noqa: E402
 from evals.gates.decide import Comparison, Measurement, UnitValues, decide  # noqa: E402
 from evals.gates.policy import GateCheck, GatePolicy  # noqa: E402
 from evals.ope.episodes import pad_episodes  # noqa: E402
@@ -116,6 +116,7 @@ from evals.ope.estimators import (  # noqa: E402
 )
 from evals.ope.evaluate import step_ratios  # noqa: E402
 from evals.records import MetricRecord  # noqa: E402
+from models.offline.replay import ObsNormaliser  # noqa: E402
 from pipeline.config import SimulateConfig  # noqa: E402
 from pipeline.simulate.world import (  # noqa: E402
     FEATURE_NAMES,
@@ -144,7 +145,13 @@ ESTIMATORS = {  # --estimator -> what the table says and the metric record's met
         "marginalised DR with the exact Q^π and the exact state ratios d^π_t/d^μ_t",
         "mdr+exact",
     ),
+    "mdr_refit": (
+        "marginalised DR end to end: FQE and the state ratios refitted on every log by the ope "
+        "stage's own code (evaluate_targets, cross-fitted over every episode)",
+        "mdr",
+    ),
 }
+REFIT_SCENARIOS = ("margin", "power +1ε", "power +2ε")  # mdr_refit's rows: 4 fits per log
 GUARD_TAIL_RATIO = GatePolicy.model_fields["max_tail_ratio"].default
 GUARD_UNIT_SHARE = GatePolicy.model_fields["max_unit_share"].default
 
@@ -512,6 +519,24 @@ def episode_values(
     return marginal_dr_estimate(episodes, gamma).per_episode()
 
 
+def refit_values(policies: dict[str, Any], data: Any) -> dict[str, np.ndarray]:
+    """Per-episode MDR values of every policy as the ope stage computes them on ``data``
+    (``evaluate_targets``: FQE and the state ratios fitted and cross-fitted over all of its
+    episodes, one process, one thread), in episode order."""
+    from evals.ope.config import OPEConfig
+    from pipeline.stages.ope import evaluate_targets
+
+    config = OPEConfig(workers=1)
+    evaluate = np.ones(len(data.episode), dtype=bool)
+    normaliser = ObsNormaliser.fit(data.obs)
+    targets = {name: (WithNormaliser(p, normaliser), name) for name, p in policies.items()}
+    results = evaluate_targets(targets, data, evaluate, config)
+    return {
+        name: result.per_episode["mdr"].astype(np.float64)
+        for name, result in zip(targets, results, strict=True)
+    }
+
+
 def episode_slices(data: Any) -> np.ndarray:
     """The language of each episode (its first step's one-hot), in episode order."""
     first = np.flatnonzero(np.r_[True, data.episode[1:] != data.episode[:-1]])
@@ -584,6 +609,9 @@ def with_exact_q(setup: Setup, state_ratios: bool = False) -> Setup:
 def _init_worker(weights: dict[str, float], estimator: str) -> None:
     global _SETUP, _ESTIMATOR
     _SETUP, _ESTIMATOR = _setup(make_world(), weights, math.nan, {}), estimator
+    if estimator == "mdr_refit":
+        kept = {k: v for k, v in _SETUP.candidates.items() if k in REFIT_SCENARIOS}
+        _SETUP = dataclasses.replace(_SETUP, candidates=kept)
     if estimator in ("dr_exact", "mdr_exact"):
         _SETUP = with_exact_q(_SETUP, state_ratios=estimator == "mdr_exact")
 
@@ -627,7 +655,15 @@ def one_repetition(task: tuple[int, int, int]) -> dict[str, Outcome]:
         for s in (0, 1)
     ]
 
+    refitted: dict[tuple[str, int], np.ndarray] = {}
+    if _ESTIMATOR == "mdr_refit":
+        everyone = {BASELINE: setup.baseline, **setup.candidates}
+        refitted = {(k, 0): v for k, v in refit_values(everyone, logs[0].data).items()}
+        refitted[(BASELINE, 1)] = refit_values({BASELINE: setup.baseline}, logs[1].data)[BASELINE]
+
     def measured(name: str, policy: Any, side: int) -> Measurement:
+        if refitted:
+            return measurement(refitted[(name, side)], logs[side], method)
         values = episode_values(
             policy, logs[side], gamma, setup.exact_q.get(name), setup.state_ratio.get(name)
         )
@@ -723,6 +759,48 @@ def report(
     return missed
 
 
+def plot_power(
+    rows: dict[str, list[Outcome]], truth: dict[str, float], path: Path, estimator: str
+) -> None:
+    """Ship rate (solid) and block rate (dashed) against the true Δ, one line per pairing and
+    guard, the margin −ε and ±2 MCSE around α marked: the gate's power curves."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves: dict[tuple[str, str], list[tuple[float, float, float, int]]] = {}
+    for row, outcomes in rows.items():
+        if row == "slice units":
+            continue
+        name, pairing, slices, guard = row.split("|")
+        if name == "hidden slice":
+            continue
+        verdicts = np.array([o.verdict for o in outcomes])
+        ship, block = (verdicts == "ship").mean(), (verdicts == "block").mean()
+        curves.setdefault((pairing, guard), []).append((truth[name], ship, block, len(outcomes)))
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for (pairing, guard), points in sorted(curves.items()):
+        points.sort()
+        x = [p[0] for p in points]
+        label = f"{pairing}, guard {guard}"
+        (line,) = ax.plot(x, [p[1] for p in points], marker="o", label=f"ship: {label}")
+        ax.plot(x, [p[2] for p in points], ls="--", color=line.get_color(), alpha=0.6)
+    reps = max(p[3] for points in curves.values() for p in points)
+    ax.axvline(-MARGIN, color="grey", lw=0.8)
+    ax.axhline(ALPHA, color="red", lw=0.8)
+    ax.axhspan(0, ALPHA + 2 * math.sqrt(ALPHA * (1 - ALPHA) / reps), color="red", alpha=0.07)
+    ax.set_xlabel("true Δ (candidate − baseline value)")
+    ax.set_ylabel("share of repetitions (solid: ship, dashed: block)")
+    ax.set_title(f"gate power curves ({estimator}, {reps} repetitions)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend(fontsize=7, loc="center right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def _tails(outcomes: list[Outcome]) -> str:
     """Median tail ratio and largest unit share, and the share of repetitions flagged heavy."""
     tail = np.median([o.tail_ratio for o in outcomes])
@@ -750,6 +828,11 @@ def main() -> None:
     )
     parser.add_argument("--workers", type=int, default=2, help="worker processes (2)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulated logs")
+    parser.add_argument(
+        "--plot",
+        default="out/gate_power.png",
+        help="where to write the power curves (ship/block rate against the true Δ)",
+    )
     parser.add_argument(
         "--estimator",
         choices=list(ESTIMATORS),
@@ -782,6 +865,8 @@ def main() -> None:
                 rows.setdefault(row, []).append(value)
     print(f"repetitions: {time.perf_counter() - t0:.0f}s")
     missed += report(rows, setup.true_delta, setup.slice_share, args.estimator)
+    plot_power(rows, setup.true_delta, Path(args.plot), args.estimator)
+    print(f"power curves: {args.plot}")
     print(f"\ntotal {time.perf_counter() - start:.0f}s")
     from peers import print_targets
 

@@ -210,3 +210,34 @@ def test_a_direct_artifact_counts_each_input_by_its_manifest_or_its_files(tmp_pa
     }
     assert input_identity("simulation", user / "config.json") == {"simulation": sha["c"]}
     assert input_identity("model", tmp_path / "absent") == {}
+
+
+def test_demo_truth_prints_every_guardrail_against_the_baseline(tiny_dag):
+    """The demo's truth table: each learned policy's exact value (the same number as
+    world.true_value, here derived from the exact component sums), and every reward component
+    against the latest logged checkpoint; an always-silent control shows nothing, so each of
+    its components is 0, −100% of the baseline's."""
+    import io
+
+    from models.offline.policy import OfflinePolicy
+    from pipeline.cli.ope import print_policy_truth
+    from pipeline.simulate.generate import world_from_manifest
+
+    store = tiny_dag.parent / "store"
+    sim = json.loads(next((store / "simulate").glob("*/manifest.json")).read_text())
+    policies = {a: next((store / f"train_{a}").iterdir()) for a in ("cql",)}
+    out = io.StringIO()
+    print_policy_truth(sim, policies, file=out, constant_actions=[0])
+    text = out.getvalue()
+    world = world_from_manifest(sim)
+    exact = world.true_value(OfflinePolicy.from_pretrained(policies["cql"]))
+    learned = next(line for line in text.splitlines() if line.strip().startswith("learned cql"))
+    assert learned.split()[2] == f"{exact:+.4f}"
+    lines = text.split("reward components", 1)[1].splitlines()
+    assert lines[1].split() == [
+        "accepted", "↑", "persisted", "↑", "reverted", "↓", "dissatisfied", "↓",
+        "tool_error", "↓", "latency_s", "↓",
+    ]  # fmt: skip
+    assert lines[2].split()[0] == world.checkpoints[-1].name
+    silent = next(line for line in lines if line.strip().startswith("always silent"))
+    assert silent.split()[2:] == ["0.0000", "-100%"] * 6

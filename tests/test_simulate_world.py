@@ -85,6 +85,31 @@ def test_tiny_world_closed_form_value():
     assert abs(mean - expected) < 4 * se
 
 
+def test_tiny_world_closed_form_component_values():
+    """Always showing, two steps: shown = 1 + 0.9·(0.5·0.9 + 0.5·0.7) = 1.72 (the user stays
+    with 0.9 after an accept, 0.7 after a reject); accepted = 0.5 + 0.9·(0.5·0.9·0.5 +
+    0.5·0.7·σ(−0.45)); silent always: every component 0."""
+    world = _tiny_world()
+    shows, silent = world.true_component_values([Constant(1), Constant(0)])
+    accept_tired = 1 / (1 + np.exp(0.45))
+    assert shows["shown"] == pytest.approx(1.72, abs=1e-12)
+    accepted = 0.5 + 0.9 * (0.5 * 0.9 * 0.5 + 0.5 * 0.7 * accept_tired)
+    assert shows["accepted"] == pytest.approx(accepted, abs=1e-12)
+    assert all(v == 0.0 for v in silent.values())
+
+
+def test_component_values_weigh_up_to_the_value(world):
+    """The reward is linear in its components, R = Σ_k λ_k·c_k − τ·shown, so the exact values
+    must be too: J(π) = Σ_k λ_k·J_k(π) − τ·J_shown(π) for every policy."""
+    policies = [world.checkpoints[0], world.checkpoints[-1], Uniform()]
+    spec = world.reward_spec
+    for policy, parts in zip(policies, world.true_component_values(policies), strict=True):
+        weighed = -spec.tau * parts["shown"] + sum(
+            getattr(spec.weights, k) * v for k, v in parts.items() if k != "shown"
+        )
+        assert weighed == pytest.approx(world.true_value(policy), abs=1e-9)
+
+
 def test_tiny_world_one_step_is_the_monograph_threshold_rule():
     # One decision: showing is worth p − τ (monograph §18.2), here 0.5 − 0.3.
     world = _tiny_world(max_steps=1)

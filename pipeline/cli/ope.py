@@ -69,8 +69,8 @@ def cmd_ope(args: argparse.Namespace) -> int:
     return 0
 
 
-def constant_truth(world, target: str) -> float:
-    """The exact true value of an ``always:<a>`` target (the ope stage's negative control)."""
+def constant_policy_of(world, action: int):
+    """The policy taking ``action`` in every state of ``world`` (an ``always:<a>`` target)."""
     import numpy as np
 
     from models.offline.data import ActionSpace
@@ -78,10 +78,14 @@ def constant_truth(world, target: str) -> float:
     from models.offline.replay import ObsNormaliser
     from pipeline.simulate.world import N_ACTIONS, OBS_DIM
 
-    action = int(target.split(":", 1)[1])
     identity = ObsNormaliser(np.zeros(OBS_DIM, np.float32), np.ones(OBS_DIM, np.float32))
     space = ActionSpace.from_dict({"kind": "discrete", "n": N_ACTIONS})
-    return world.true_value(constant_policy(action, space, identity))
+    return constant_policy(action, space, identity)
+
+
+def constant_truth(world, target: str) -> float:
+    """The exact true value of an ``always:<a>`` target (the ope stage's negative control)."""
+    return world.true_value(constant_policy_of(world, int(target.split(":", 1)[1])))
 
 
 def print_policy_truth(
@@ -94,6 +98,7 @@ def print_policy_truth(
     (``world.true_value``), not estimated: this is the yardstick the OPE stage is judged by.
     """
     from models.offline.policy import OfflinePolicy
+    from pipeline.reward import reward_from_components
     from pipeline.simulate.generate import world_from_manifest
     from pipeline.simulate.world import ACTIONS
 
@@ -105,18 +110,48 @@ def print_policy_truth(
         w(f"  logged {name:<16} {value:+.4f}\n")
     w(f"  behaviour mixture       {truth['behaviour_mixture']:+.4f}\n")
     best_logged = max(truth["checkpoints"].values())
-    for algo, path in policies.items():
-        value = world.true_value(OfflinePolicy.from_pretrained(path))
-        gain = value - best_logged
-        w(f"  learned {algo:<15} {value:+.4f}  ({gain:+.4f} vs best logged)  {path}\n")
-    for action in constant_actions:
-        value = constant_truth(world, f"always:{action}")
-        gain = value - best_logged
-        w(f"  always {ACTIONS[action]:<16} {value:+.4f}  ({gain:+.4f} vs best logged; a control)\n")
+    learned = {f"learned {a}": OfflinePolicy.from_pretrained(p) for a, p in policies.items()}
+    controls = {f"always {ACTIONS[a]}": constant_policy_of(world, a) for a in constant_actions}
+    current = world.checkpoints[-1]
+    shown = {current.name: current, **learned, **controls}
+    parts = dict(zip(shown, world.true_component_values(list(shown.values())), strict=True))
+    value = {name: float(reward_from_components(world.reward_spec, parts[name])) for name in shown}
+    for label, path in zip(learned, policies.values(), strict=True):
+        gain = value[label] - best_logged
+        w(f"  {label:<23} {value[label]:+.4f}  ({gain:+.4f} vs best logged)  {path}\n")
+    for label in controls:
+        gain = value[label] - best_logged
+        w(f"  {label:<23} {value[label]:+.4f}  ({gain:+.4f} vs best logged; a control)\n")
     w(
         f"  optimum                 {truth['optimal']:+.4f} "
         f"({truth['optimal_ignoring_hidden_effects']:+.4f} from observable features)\n"
     )
+    print_component_truth(parts, current.name, w)
+
+
+def print_component_truth(parts: dict[str, dict[str, float]], baseline: str, w) -> None:
+    """Exact expected discounted sum of every reward component per session (the guardrails'
+    truth, ``world.true_component_values``) of ``baseline`` (the latest logged checkpoint, the
+    gate's baseline) and of each other policy with its relative change, so that a gate
+    decision can be read against what is true."""
+    from pipeline.reward import HIGHER_IS_BETTER
+
+    base = parts[baseline]
+    components = [c for c in base if c != "shown"]
+    w(
+        f"reward components (exact expected discounted sum per session, change vs {baseline}, "
+        "the latest logged checkpoint; ↑ more is better, ↓ less):\n"
+    )
+    heads = [
+        c.removesuffix("_followup") + (" ↑" if HIGHER_IS_BETTER[c] else " ↓") for c in components
+    ]
+    w(f"  {'':<23}" + "".join(f"{h:>18}" for h in heads) + "\n")
+    for name, row in parts.items():
+        cells = []
+        for c in components:
+            change = row[c] / base[c] - 1.0 if base[c] else 0.0
+            cells.append(f"{row[c]:.4f}" + ("" if name == baseline else f" {change:+.0%}"))
+        w(f"  {one_line(name):<23}" + "".join(f"{cell:>18}" for cell in cells) + "\n")
 
 
 def print_ope_summary(

@@ -568,6 +568,42 @@ class CodingAssistantWorld:
         start = (v0[:, :, 0, :] * self.context_probs(tasks)[None]).sum(axis=2)  # [P, Z]
         return [float(x) for x in start @ weights]
 
+    def true_component_values(
+        self, policies: Sequence[DiscretePolicy], gamma: float | None = None
+    ) -> list[dict[str, float]]:
+        """Exact J_k(π) = E_π[Σ_t γ^t c_k,t] of every reward component k (shown, accepted,
+        persisted, reverted, dissatisfied follow-ups, tool errors, latency), per policy: the
+        backward induction of :meth:`true_values` with each component's expectation within the
+        persistence window (:meth:`expected_components`) as the reward, all components at once.
+        The guardrails' truth, beside the value's."""
+        g = self.config.gamma if gamma is None else gamma
+        users_all, tasks_all, weights = self.session_types()
+        p = self.params
+        nz, nf, nm = len(users_all), p.fatigue_levels, self.n_contexts
+        grid_z = np.repeat(np.arange(nz), nf * nm)
+        grid_f = np.tile(np.repeat(np.arange(nf), nm), nz)
+        grid_c = np.tile(np.arange(nm), nz * nf)
+        u, k = users_all[grid_z], tasks_all[grid_z]
+        comps = self.expected_components(u, k, grid_f, grid_c)
+        names = list(comps)
+        r = np.stack([comps[n] for n in names], axis=2)  # [S, K, R]
+        cont = self.fatigue_transition(u, k, grid_f, grid_c)
+        cont = cont * (1.0 - self.leave_prob(np.arange(nf)))[None, None, :]  # [S, K, F]
+        pc = self.context_probs(tasks_all)  # [Z, M]
+        v_next = np.zeros((len(policies), nz, nf, nm, len(names)))
+        for t in range(self.horizon - 1, -1, -1):
+            obs = self.observe(u, k, np.full(len(u), t), grid_f, grid_c)
+            for i, policy in enumerate(policies):
+                q = r
+                if t < self.horizon - 1:
+                    ev = np.einsum("zfmr,zm->zfr", v_next[i], pc)
+                    q = r + g * np.einsum("skf,sfr->skr", cont, ev[grid_z])
+                probs = np.asarray(policy.action_probs(obs), dtype=np.float64)
+                v_next[i] = np.einsum("sk,skr->sr", probs, q).reshape(nz, nf, nm, len(names))
+        start = np.einsum("pzmr,zm->pzr", v_next[:, :, 0], pc)  # f = 0 at the first step
+        values = np.einsum("pzr,z->pr", start, weights)
+        return [dict(zip(names, (float(x) for x in row), strict=True)) for row in values]
+
     def true_value(self, policy: DiscretePolicy, gamma: float | None = None) -> float:
         """Exact expected discounted return J(π) of an observation-based policy."""
         return self.true_values([policy], gamma)[0]
