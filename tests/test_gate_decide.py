@@ -309,6 +309,18 @@ def test_drift_hidden_in_one_slice_fails_the_drift_check_with_slices():
     assert "[language=rust] drifted" in decision.reasons[0]
 
 
+def one_outlier(gain: float):
+    """A guardrail (margin 0.1) and 400 paired sessions: the candidate better by ``gain`` (sd
+    0.05 around it), plus one session 60 better still. Returns (check, table, base, cand)."""
+    rng = np.random.default_rng(7)
+    base = rng.normal(1.0, 0.2, N)
+    cand = base + rng.normal(gain, 0.05, N)
+    cand[0] += 60.0
+    check = GateCheck(name="g", metric="m", role="guardrail", margin=0.1)
+    table = {("c", "m"): measurement("m", cand), ("b", "m"): measurement("m", base)}
+    return check, table, base, cand
+
+
 def test_a_pass_resting_on_one_unit_is_inconclusive_and_a_fail_stays_a_fail():
     """400 sessions where the candidate is a little better (+0.05), plus one session whose
     difference is +60: without the guard Δ's lower bound clears the −0.1 margin, but that
@@ -316,12 +328,8 @@ def test_a_pass_resting_on_one_unit_is_inconclusive_and_a_fail_stays_a_fail():
     variance (about 3²/400 per unit) and not on the central limit theorem, does not clear it:
     inconclusive, and the sentence says which bounds decided. With the veto instead
     (heavy_tail_bound = "none") it is held back too. A clear regression with an outlier blocks."""
-    rng = np.random.default_rng(7)
-    base = rng.normal(1.0, 0.2, N)
-    cand = base + rng.normal(0.05, 0.05, N)
-    cand[0] += 60.0
-    check = GateCheck(name="g", metric="m", role="guardrail", margin=0.1)
-    table = {("c", "m"): measurement("m", cand), ("b", "m"): measurement("m", base)}
+    check, table, base, _ = one_outlier(0.05)
+    rng = np.random.default_rng(8)
     loose = policy(check, max_tail_ratio=1e9)
     assert decide(loose, lookup_from(table), "c", "b").verdict == "ship"
     decision = decide(policy(check), lookup_from(table), "c", "b")
@@ -344,12 +352,7 @@ def test_a_clear_improvement_with_one_extreme_unit_ships_on_the_robust_bound():
     """The same outlier on a candidate that is better by 0.6: Catoni's lower bound, about
     θ̂ − √(2·s²·ln 20/(n − 2 ln 20)) ≈ 0.6 − 0.37, clears the −0.1 margin, so the check passes
     where the old veto held every heavy-tailed pass back."""
-    rng = np.random.default_rng(7)
-    base = rng.normal(1.0, 0.2, N)
-    cand = base + rng.normal(0.6, 0.05, N)
-    cand[0] += 60.0
-    check = GateCheck(name="g", metric="m", role="guardrail", margin=0.1)
-    table = {("c", "m"): measurement("m", cand), ("b", "m"): measurement("m", base)}
+    check, table, base, cand = one_outlier(0.6)
     decision = decide(policy(check), lookup_from(table), "c", "b")
     comparison = decision.checks[0].comparison
     assert decision.verdict == "ship" and comparison.heavy_tailed and comparison.robust_bound

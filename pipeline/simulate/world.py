@@ -488,12 +488,19 @@ class CodingAssistantWorld:
             )
         return v0, greedy
 
+    def state_grid(self, n_types: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Session type z, fatigue f and context c of every latent state s = (z·F + f)·M + c
+        of ``n_types`` session types, in that order: three [n_types·F·M] index arrays."""
+        nf, nm = self.params.fatigue_levels, self.n_contexts
+        grid_z = np.repeat(np.arange(n_types), nf * nm)
+        grid_f = np.tile(np.repeat(np.arange(nf), nm), n_types)
+        grid_c = np.tile(np.arange(nm), n_types * nf)
+        return grid_z, grid_f, grid_c
+
     def _backward_chunk(self, users, tasks, policies, gamma) -> tuple[np.ndarray, np.ndarray]:
         p = self.params
         nz, nf, nm = len(users), p.fatigue_levels, self.n_contexts
-        grid_z = np.repeat(np.arange(nz), nf * nm)
-        grid_f = np.tile(np.repeat(np.arange(nf), nm), nz)
-        grid_c = np.tile(np.arange(nm), nz * nf)
+        grid_z, grid_f, grid_c = self.state_grid(nz)
         u, k = users[grid_z], tasks[grid_z]
         r = self.expected_reward(u, k, grid_f, grid_c)  # [S, K]
         pf = self.fatigue_transition(u, k, grid_f, grid_c)  # [S, K, F]
@@ -578,11 +585,8 @@ class CodingAssistantWorld:
         The guardrails' truth, beside the value's."""
         g = self.config.gamma if gamma is None else gamma
         users_all, tasks_all, weights = self.session_types()
-        p = self.params
-        nz, nf, nm = len(users_all), p.fatigue_levels, self.n_contexts
-        grid_z = np.repeat(np.arange(nz), nf * nm)
-        grid_f = np.tile(np.repeat(np.arange(nf), nm), nz)
-        grid_c = np.tile(np.arange(nm), nz * nf)
+        nz, nf, nm = len(users_all), self.params.fatigue_levels, self.n_contexts
+        grid_z, grid_f, grid_c = self.state_grid(nz)
         u, k = users_all[grid_z], tasks_all[grid_z]
         comps = self.expected_components(u, k, grid_f, grid_c)
         names = list(comps)
