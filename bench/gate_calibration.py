@@ -408,9 +408,7 @@ def exact_q_tables(
     p = world.params
     users, tasks, _ = world.session_types()
     nz, nf, nm, horizon = len(users), p.fatigue_levels, world.n_contexts, world.horizon
-    grid_z = np.repeat(np.arange(nz), nf * nm)
-    grid_f = np.tile(np.repeat(np.arange(nf), nm), nz)
-    grid_c = np.tile(np.arange(nm), nz * nf)
+    grid_z, grid_f, grid_c = world.state_grid(nz)
     u, k = users[grid_z], tasks[grid_z]
     reward = world.expected_reward(u, k, grid_f, grid_c)  # [S, K]
     stays = world.fatigue_transition(u, k, grid_f, grid_c) * (1.0 - world.leave_prob(np.arange(nf)))
@@ -436,9 +434,7 @@ def state_occupancy(world: CodingAssistantWorld, policies: Sequence[Any]) -> np.
     is drawn afresh each step given the task, so it needs no tracking)."""
     users, tasks, weights = world.session_types()
     nz, nf, nm = len(users), world.params.fatigue_levels, world.n_contexts
-    grid_z = np.repeat(np.arange(nz), nf * nm)
-    grid_f = np.tile(np.repeat(np.arange(nf), nm), nz)
-    grid_c = np.tile(np.arange(nm), nz * nf)
+    grid_z, grid_f, grid_c = world.state_grid(nz)
     u, k = users[grid_z], tasks[grid_z]
     stays = world.fatigue_transition(u, k, grid_f, grid_c) * (1.0 - world.leave_prob(np.arange(nf)))
     context = world.context_probs(tasks)  # [Z, M]

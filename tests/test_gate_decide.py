@@ -346,6 +346,7 @@ def test_a_pass_resting_on_one_unit_is_inconclusive_and_a_fail_stays_a_fail():
     table[("c", "m")] = measurement("m", worse)
     bad = decide(policy(check), lookup_from(table), "c", "b")
     assert bad.verdict == "block" and bad.checks[0].comparison.heavy_tailed
+    assert "Catoni" not in bad.checks[0].sentence  # a fail is the bootstrap-t upper bound's
 
 
 def test_a_clear_improvement_with_one_extreme_unit_ships_on_the_robust_bound():

@@ -342,7 +342,7 @@ def comparison_sentence(check: GateCheck, c: Comparison, where: str = "") -> str
     if c.outcome == "pass":
         return f"{body}{tail}: {limit[0]}."
     if c.outcome == "fail":
-        return f"{body}{tail}: {limit[1]}."
+        return f"{body}: {limit[1]}."
     if c.heavy_tailed and not c.robust_bound:
         return (
             f"{body}: one unit carries {c.largest_unit_share:.0%} of Δ's variance (tail "
