@@ -3,14 +3,15 @@
 Such a string is hostile input: it may hold ``/``, ``..``, ``$``, markup, newlines or control
 characters, or be hundreds of characters long. It becomes a file name only through
 :func:`file_slug`, a line of terminal or Markdown text only through :func:`one_line` and
-:func:`markdown_text`; plots, HTML and XML have their own escaping (``evals.report.plots``,
-``evals.report.scorecard``, the gate's JUnit writer). Here, below ``pipeline``, so both
-``pipeline`` and ``evals`` can use it.
+:func:`markdown_text`, a piece of HTML only through :func:`html_text`; plots and XML have
+their own escaping (``evals.report.plots``, the gate's JUnit writer). Here, below
+``pipeline``, so both ``pipeline`` and ``evals`` can use it.
 """
 
 from __future__ import annotations
 
 import hashlib
+import html
 import re
 import unicodedata
 
@@ -51,6 +52,11 @@ def one_line(text: str) -> str:
     escape (``\\\\``, ``\\n``, ``\\x1b``), so a name prints on one line, cannot steer a
     terminal, and two names never print alike."""
     return "".join(ch if ch.isprintable() and ch != "\\" else ascii(ch)[1:-1] for ch in text)
+
+
+def html_text(value: object) -> str:
+    """``str(value)`` as HTML text, quotes escaped too, so it is safe in an attribute."""
+    return html.escape(str(value), quote=True)
 
 
 def markdown_text(text: str) -> str:

@@ -197,6 +197,36 @@ class SimulateConfig(StrictConfig):
         "instances of the task families, none of them a logged prompt, and filler); 0: none.",
     )
     faults: FaultsConfig = Field(default_factory=FaultsConfig)
+    round: int = Field(
+        0,
+        ge=0,
+        le=100_000,
+        description="Round of the production loop (rlpipe loop): seeds the sessions, not the "
+        "world, so every round meets the same users under fresh draws, and moves the log "
+        "window on by [simulate].days per round; round 0 is the history of every logging "
+        "checkpoint, later rounds are served by the deployed one alone (deployed, else the "
+        "latest built-in checkpoint).",
+    )
+    deployed: str | None = Field(
+        None,
+        description="Offline-RL policy checkpoint directory that serves every session (rlpipe "
+        "loop sets it to the checkpoint its gate last shipped); unset: the built-in logging "
+        "checkpoints of [simulate].checkpoints.",
+    )
+    deployed_name: str = Field(
+        "deployed",
+        min_length=1,
+        max_length=200,
+        description="Checkpoint name the deployed policy's steps are logged under.",
+    )
+    exploration: float = Field(
+        0.1,
+        ge=0.0,
+        le=1.0,
+        description="Share of uniformly random actions mixed into the deployed policy, "
+        "π_logged = (1 − ε)·π + ε/|A|, so every action keeps a logged propensity ≥ ε/|A| "
+        "(only with deployed).",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> SimulateConfig:
@@ -454,6 +484,20 @@ class RunConfig(StrictConfig):
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
 
 
+class ProductionLoopConfig(StrictConfig):
+    """``rlpipe loop``: rounds of serve → collect → train → gate → redeploy on the simulator
+    (each round logs [simulate].sessions sessions from the checkpoint the last SHIP deployed,
+    with [simulate].exploration)."""
+
+    rounds: int = Field(5, ge=1, le=1000, description="Rounds to run.")
+    tolerance: float = Field(
+        0.05,
+        ge=0.0,
+        description="Drop of the exact true value (served, per session) that the loop's truth "
+        "table counts as a regression: a SHIP that lowers it by more is a false ship.",
+    )
+
+
 class PipelineConfig(StrictConfig):
     """The whole pipeline configuration: one section per stage."""
 
@@ -465,6 +509,7 @@ class PipelineConfig(StrictConfig):
     ope: OPEConfig = Field(default_factory=OPEConfig)
     align: AlignConfig = Field(default_factory=AlignConfig)
     gate: GateConfig = Field(default_factory=GateConfig)
+    loop: ProductionLoopConfig = Field(default_factory=ProductionLoopConfig)
 
 
 def _model_at(model: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseModel] | None:

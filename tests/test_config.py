@@ -117,8 +117,9 @@ def test_default_toml_documents_every_key_and_round_trips():
     text = default_config_toml()
     assert PipelineConfig.model_validate(tomllib.loads(text)) == PipelineConfig()
     for name, field in SimulateConfig.model_fields.items():
-        if name != "faults":
-            assert f"\n{name} = " in text and field.description in text
+        if name != "faults":  # an unset default is a commented line (TOML has no null)
+            shown = f"\n{name} = " in text or f"\n# {name} = " in text
+            assert shown and field.description in text
 
 
 def test_reward_spec_hash_changes_with_spec():

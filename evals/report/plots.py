@@ -166,3 +166,40 @@ def overoptimisation_plot(
                        fontsize=7, xytext=(3, 3), textcoords="offset points")  # fmt: skip
     fig.suptitle(title, fontsize=10)
     _save(fig, path)
+
+
+VERDICT_COLOURS = {"ship": "#1a7f37", "block": "#cf222e", "inconclusive": "#8c959f"}
+
+
+def loop_plot(rounds: list[dict], path: Path) -> None:
+    """The production loop's exact true value per round: the deployed checkpoint's (as served,
+    a line), each candidate's if it were served (a marker coloured by the gate's verdict) and
+    the optimum, so a false ship shows as a drop of the line after a green marker."""
+    fig, ax = plt.subplots(figsize=(7.5, 3.6))
+    ks = [r["round"] for r in rounds]
+    ax.plot(ks, [r["deployed"]["true_value_served"] for r in rounds], "-o", color="C0",
+            label="deployed (served)")  # fmt: skip
+    names = sorted(
+        {
+            n
+            for r in rounds
+            for n, c in r["candidates"].items()
+            if c["true_value_served"] is not None
+        }
+    )
+    markers = "sD^v<>ph*"
+    for i, name in enumerate(names):
+        for r in rounds:
+            c = r["candidates"].get(name)
+            if c is None or c["true_value_served"] is None:
+                continue
+            ax.scatter(r["round"] + 0.08 * (i + 1), c["true_value_served"], marker=markers[i % 9],
+                       color=VERDICT_COLOURS.get(c["verdict"], "k"), zorder=3)  # fmt: skip
+        ax.scatter([], [], marker=markers[i % 9], color="k", label=plot_label(name))
+    ax.axhline(rounds[0]["optimal"], ls="--", color="k", lw=1, label="optimum")
+    ax.set_xticks(ks)
+    ax.set_xlabel("round (marker colour: green ship, red block, grey inconclusive)")
+    ax.set_ylabel("exact true value per session")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    _save(fig, path)

@@ -9,11 +9,11 @@ page, so it can be mailed or attached to a ticket as it is.
 from __future__ import annotations
 
 import base64
-import html
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from evals.names import html_text
 from evals.records import MetricRecord
 from evals.report.scorecard import STYLE
 
@@ -36,8 +36,7 @@ class StageView:
     notes: Mapping[str, Any] = field(default_factory=dict)
 
 
-def _e(value: Any) -> str:
-    return html.escape(str(value), quote=True)
+_e = html_text
 
 
 def _number(value: Any) -> str:

@@ -10,7 +10,6 @@ SVG text and attributes included, so a hostile prompt in the logs stays text.
 
 from __future__ import annotations
 
-import html
 import math
 from collections.abc import Callable, Mapping, Sequence
 from numbers import Real
@@ -18,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from evals.gates.policy import AREAS
+from evals.names import html_text
 
 DASH = "—"
 CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'"
@@ -64,7 +64,7 @@ code.wrap{white-space:normal;overflow-wrap:anywhere}
 # ---- text and numbers -------------------------------------------------------------------------
 def _esc(value: Any) -> str:
     """The logged value as HTML text, quotes escaped too (safe in attributes); None → "—"."""
-    return DASH if value is None else html.escape(str(value), quote=True)
+    return DASH if value is None else html_text(value)
 
 
 def _fmt(value: Any, spec: str = "+.4g") -> str:

@@ -13,13 +13,13 @@ import traceback
 from collections.abc import Sequence
 from typing import NoReturn
 
-from pipeline.cli import align, data, gate, ope, run, train
+from pipeline.cli import align, data, gate, loop, ope, run, train
 from pipeline.cli.common import EXIT_CONFIG, EXIT_FAILED, EXIT_INTERRUPTED
 from pipeline.errors import ExpectedError, UsageError
 
 __all__ = ["EXIT_CONFIG", "EXIT_FAILED", "EXIT_INTERRUPTED", "build_parser", "main"]
 
-COMMAND_GROUPS = (data, run, train, align, ope, gate)
+COMMAND_GROUPS = (data, run, loop, train, align, ope, gate)
 
 
 class Parser(argparse.ArgumentParser):

@@ -73,7 +73,11 @@ def add_model_options(
 ) -> None:
     """One option per field of ``model`` (nested sections get ``--<section>-<field>``)."""
     for name, field in model.model_fields.items():
-        ann = field.annotation
+        ann = (
+            typing.get_args(field.annotation)[0]
+            if _optional(field.annotation)
+            else field.annotation
+        )
         if isinstance(ann, type) and issubclass(ann, BaseModel):
             add_model_options(parser, ann, f"{dest_prefix}{name}.", f"{opt_prefix}{name}_")
             continue
@@ -91,6 +95,12 @@ def add_model_options(
             parser.add_argument(
                 flag, dest=dest, type=ann, default=None, metavar=name.upper(), help=help_
             )
+
+
+def _optional(annotation: Any) -> bool:
+    """Whether ``annotation`` is ``X | None`` (its option then takes an X)."""
+    args = typing.get_args(annotation)
+    return len(args) == 2 and args[1] is type(None)
 
 
 def overrides_with(args: argparse.Namespace, prefix: str) -> dict[str, Any]:

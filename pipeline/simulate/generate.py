@@ -53,6 +53,13 @@ def ground_truth(world: CodingAssistantWorld, sessions_per_checkpoint: dict[str,
     }
 
 
+def session_rng(config: SimulateConfig, stream: int) -> np.random.Generator:
+    """The generator of one random stream of the logs (sessions, ids, faults): round 0 keeps
+    the seeds it always had; each later loop round draws afresh from the same world."""
+    key = [config.seed, stream] + ([config.round] if config.round else [])
+    return np.random.default_rng(key)
+
+
 def _text_messages(config: SimulateConfig, n_parts: int, bounds: list[tuple[int, int]], rng):
     """task.prompt and preference.pair messages per part, timestamped inside the part's span."""
     text = generate_text_world(config.seed, config.prompts, config.pairs, config.annotators)
@@ -124,12 +131,10 @@ def simulate_logs(
     out.mkdir(parents=True, exist_ok=True)
     say = progress or (lambda _msg: None)
     world = CodingAssistantWorld(config, reward)
-    rng = np.random.default_rng([config.seed, 2])
-    say(f"rolling out {config.sessions} sessions under {config.checkpoints} checkpoint(s)")
+    rng = session_rng(config, 2)
+    say(f"rolling out {config.sessions} sessions under {len(world.checkpoints)} checkpoint(s)")
     log, part_of_session, bounds = _session_parts(world, rng)
-    text_parts = _text_messages(
-        config, config.files, bounds, np.random.default_rng([config.seed, 3])
-    )
+    text_parts = _text_messages(config, config.files, bounds, session_rng(config, 3))
     stats = _Stats()
     terminated = int(log.terminal.sum())
     sessions_logged = int(len(np.unique(log.session)))
@@ -137,7 +142,7 @@ def simulate_logs(
     def parts() -> Iterator[tuple[int, list[LogMessage]]]:
         current: list[LogMessage] = []
         part = 0
-        records = step_records(world, log, np.random.default_rng([config.seed, 4]))
+        records = step_records(world, log, session_rng(config, 4))
         bar = tqdm(
             records, total=len(log), unit="step", desc="writing logs", disable=progress is None
         )
@@ -166,7 +171,7 @@ def simulate_logs(
     if record_faults:
         all_parts = [msgs for _, msgs in parts()]
         all_parts, fault_entries = inject_record_faults(
-            all_parts, faults, np.random.default_rng([config.seed, 5]), config.format
+            all_parts, faults, session_rng(config, 5), config.format
         )
         for i, msgs in enumerate(all_parts):
             files.extend(write(i, msgs))
@@ -175,7 +180,7 @@ def simulate_logs(
             files.extend(write(i, msgs))
     if faults.truncated_files or faults.bad_crc_files:
         file_entries, files = apply_file_faults(
-            out, files, faults, np.random.default_rng([config.seed, 6]), config.format
+            out, files, faults, session_rng(config, 6), config.format
         )
         fault_entries.extend(file_entries)
     say("computing ground-truth values")

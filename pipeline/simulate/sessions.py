@@ -46,7 +46,9 @@ class StepLog:
 
 
 def window_start_ns(config: SimulateConfig) -> int:
-    return int(datetime.fromisoformat(config.start.replace("Z", "+00:00")).timestamp()) * NS
+    """Start of the log window: ``start``, moved on by ``days`` for each loop round."""
+    start = int(datetime.fromisoformat(config.start.replace("Z", "+00:00")).timestamp()) * NS
+    return start + int(config.round * config.days * 86400 * NS)
 
 
 def roll_out_sessions(world: CodingAssistantWorld, rng: np.random.Generator) -> StepLog:
@@ -56,11 +58,10 @@ def roll_out_sessions(world: CodingAssistantWorld, rng: np.random.Generator) -> 
     n = cfg.sessions
     window_ns = int(cfg.days * 86400 * NS)
     start_ns = np.sort(rng.integers(0, window_ns, n)) + window_start_ns(cfg)
-    checkpoint = np.minimum(
-        ((start_ns - window_start_ns(cfg)) * cfg.checkpoints) // window_ns, cfg.checkpoints - 1
-    )
-    users, tasks = world.sample_initial(n, rng)
     policies = world.checkpoints
+    count = len(policies)
+    checkpoint = np.minimum(((start_ns - window_start_ns(cfg)) * count) // window_ns, count - 1)
+    users, tasks = world.sample_initial(n, rng)
 
     def behaviour(idx: np.ndarray, obs: np.ndarray) -> np.ndarray:
         probs = np.empty((len(idx), len(ACTIONS)))

@@ -241,6 +241,13 @@ class CodingAssistantWorld:
             LoggingPolicy.for_checkpoint(i, self.config.checkpoints, self)
             for i in range(self.config.checkpoints)
         ]
+        if self.config.deployed is not None:
+            from pipeline.simulate.deployment import load_deployed
+
+            c = self.config
+            self.checkpoints = [load_deployed(c.deployed, c.deployed_name, c.exploration)]
+        elif self.config.round > 0:
+            self.checkpoints = self.checkpoints[-1:]  # after round 0 only the latest serves
 
     # ---- structure -------------------------------------------------------------------
     @property

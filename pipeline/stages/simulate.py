@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+from pipeline.artifacts import file_sha256
+from pipeline.config import ConfigError
 from pipeline.runner import Stage, StageContext
 from pipeline.simulate.corpus import write_corpus
 from pipeline.simulate.generate import simulate_logs
@@ -25,12 +29,25 @@ def run(ctx: StageContext) -> None:
     )
 
 
+def deployed_digests(section: dict) -> dict[str, str]:
+    """Checksums of the deployed policy's files (rlpipe loop's round > 0): a new deployment is
+    new logs, whatever its directory is called."""
+    deployed = section["simulate"].deployed
+    if deployed is None:
+        return {}
+    path = Path(deployed)
+    if not (path / "config.json").is_file():
+        raise ConfigError(f"[simulate].deployed: {path} is not a policy checkpoint directory")
+    return {f"deployed/{f.name}": file_sha256(f) for f in sorted(path.iterdir()) if f.is_file()}
+
+
 STAGE = Stage(
     name="simulate",
     section=("simulate", "reward"),
     inputs=(),
     fn=run,
     description="Simulated coding-assistant logs (MCAP/JSONL/Parquet) with hidden ground truth.",
+    external_inputs=deployed_digests,
 )
 
 
