@@ -7,7 +7,7 @@ DEMO_ARGS ?=
 export HF_HUB_OFFLINE := 1
 export HF_DATASETS_OFFLINE := 1
 
-.PHONY: demo test lint clean browser base
+.PHONY: demo test loop lint clean browser base
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
 $(BIN)/python:
@@ -24,6 +24,9 @@ $(VENV)/.installed-dev: pyproject.toml $(VENV)/.installed
 
 demo: $(VENV)/.installed
 	$(BIN)/rlpipe demo $(DEMO_ARGS)
+
+loop: $(VENV)/.installed
+	$(BIN)/rlpipe loop --root loop-out $(LOOP_ARGS)
 
 test: $(VENV)/.installed-dev browser
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
@@ -52,4 +55,4 @@ lint: $(VENV)/.installed-dev
 	$(BIN)/ruff format --check pipeline models evals tests bench
 
 clean:
-	rm -rf $(VENV) demo-out base-out .pytest_cache
+	rm -rf $(VENV) demo-out loop-out base-out .pytest_cache

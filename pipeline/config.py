@@ -490,6 +490,15 @@ class ProductionLoopConfig(StrictConfig):
     with [simulate].exploration)."""
 
     rounds: int = Field(5, ge=1, le=1000, description="Rounds to run.")
+    window: int = Field(
+        3,
+        ge=1,
+        le=100,
+        description="Rounds of logs each round ingests, trains and estimates on: its own and "
+        "the window − 1 before it (propensities make every logged step usable off-policy), so "
+        "a check that a round's sessions cannot decide is decided by the rounds that follow "
+        "while the deployment stays; 1: each round's own logs only.",
+    )
     tolerance: float = Field(
         0.05,
         ge=0.0,

@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -97,9 +97,18 @@ def round_truth(
     return truth
 
 
-def staleness(sim: Mapping[str, Any], deployed: str) -> float:
-    """Share of the round's logged steps that a checkpoint other than the deployed one took."""
-    steps = {k: v["steps"] for k, v in sim["counts"]["by_checkpoint"].items()}
+def steps_by_checkpoint(counts: Sequence[Mapping[str, Any]]) -> dict[str, int]:
+    """Logged steps per checkpoint over the simulation counts of several rounds."""
+    steps: dict[str, int] = {}
+    for c in counts:
+        for name, v in c["by_checkpoint"].items():
+            steps[name] = steps.get(name, 0) + v["steps"]
+    return dict(sorted(steps.items()))
+
+
+def staleness(steps: Mapping[str, int], deployed: str) -> float:
+    """Share of the logged steps a round learns from that a checkpoint other than the deployed
+    one took (earlier deployments, round 0's history)."""
     total = sum(steps.values())
     return 1.0 - steps.get(deployed, 0) / total if total else 0.0
 
@@ -120,21 +129,34 @@ def run_round(
     k: int,
     deployed: Deployment,
     root: str,
+    earlier_logs: Sequence[str] = (),
     debug: bool = False,
 ) -> dict[str, Any]:
-    """Run round ``k`` (skipping what is published) and return its record."""
+    """Run round ``k`` (skipping what is published) and return its record. Its logs are
+    ingested together with ``earlier_logs`` (the log directories of the rounds before it in
+    the window), so a deployment that stays gathers evidence round after round."""
     from pipeline.cli.common import runner_for
     from pipeline.stages.offline import stage_name
 
     cfg = round_config(config, k, deployed)
-    runner = runner_for(cfg, root, debug)
     started = time.perf_counter()
-    record = runner.run(round_stages(cfg))
+    runner = runner_for(cfg, root, debug)
+    served = runner.run(["simulate"])
+    if not served.ok:
+        raise StageFailed(served)
+    log_dir = runner.store.materialise("simulate", served.stages[0].fingerprint) / "logs"
+    logs = [*earlier_logs, str(log_dir)]
+    stages = round_stages(cfg)
+    if earlier_logs:
+        cfg = cfg.model_copy(update={"ingest": cfg.ingest.model_copy(update={"sources": logs})})
+        runner, stages = runner_for(cfg, root, debug), stages[1:]
+    record = runner.run(stages)
     if not record.ok:
         raise StageFailed(record)
-    ran = record.stages
+    ran = [*served.stages, *(s for s in record.stages if s.name != "simulate")]
     paths = {s.name: runner.store.materialise(s.name, s.fingerprint) for s in ran}
-    sim = json.loads((paths["simulate"] / "logs" / "simulation.json").read_text())
+    sim = json.loads((log_dir / "simulation.json").read_text())
+    window = [json.loads((Path(d) / "simulation.json").read_text())["counts"] for d in logs]
     gate_dir = paths["gate"]
     summary = json.loads((gate_dir / "decision.json").read_text())
     baseline = summary["baseline"]
@@ -162,7 +184,7 @@ def run_round(
             "scorecard": str(gate_dir / entry["scorecard"]) if entry.get("scorecard") else None,
         }
     shipped = choose_deployment({n: decisions[n] for n in policies})
-    counts = sim["counts"]
+    steps = steps_by_checkpoint(window)
     return {
         "round": k,
         "deployed": {
@@ -173,19 +195,19 @@ def run_round(
             "true_components": truth[current]["components"],
         },
         "logs": {
-            "sessions": counts["episodes"]["sessions"],
-            "steps": counts["episodes"]["steps"],
-            "steps_by_checkpoint": {c: v["steps"] for c, v in counts["by_checkpoint"].items()},
-            "staleness": staleness(sim, current),
+            "rounds": list(range(k + 1 - len(logs), k + 1)),
+            "sessions": sum(c["episodes"]["sessions"] for c in window),
+            "steps": sum(steps.values()),
+            "steps_by_checkpoint": steps,
+            "staleness": staleness(steps, current),
             "exploration": cfg.simulate.exploration if deployed.path else None,
+            "log_dir": str(log_dir),
         },
         "optimal": sim["truth"]["optimal"],
         "candidates": candidates,
         "shipped": shipped,
         "shipped_path": str(policies[shipped]) if shipped else None,
-        "stages": {
-            s.name: {"fingerprint": s.fingerprint, "status": s.status} for s in record.stages
-        },
+        "stages": {s.name: {"fingerprint": s.fingerprint, "status": s.status} for s in ran},
         "runtime_s": time.perf_counter() - started,
     }
 
@@ -222,8 +244,13 @@ def run_loop(
         deployed = Deployment(sim.deployed_name, sim.deployed, 0)
     lock = directory / ".lock"
     with exclusive_lock(lock, f"loop {directory} is running", "wait for it to finish"):
+        history: list[str] = []
         for k in range(rounds):
-            record = run_round(config, k, deployed, root, debug)
+            earlier = (
+                history[len(history) + 1 - config.loop.window :] if config.loop.window > 1 else []
+            )
+            record = run_round(config, k, deployed, root, earlier, debug)
+            history.append(record["logs"]["log_dir"])
             records.append(record)
             _publish(directory, config, records)
             if on_round is not None:

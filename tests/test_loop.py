@@ -130,8 +130,12 @@ def test_a_ship_serves_the_next_round_with_exploration(loops):
     assert r0["candidates"]["iql"]["verdict"] == "ship" and r0["shipped"] == "iql"
     assert r1["deployed"]["name"] == "iql-round0"
     assert r1["deployed"]["path"] == r0["shipped_path"]
-    assert r1["logs"]["steps_by_checkpoint"].keys() == {"iql-round0"}
-    assert r1["logs"]["staleness"] == 0.0
+    # it learns from the window: round 0's history and its own logs
+    steps = r1["logs"]["steps_by_checkpoint"]
+    assert r1["logs"]["rounds"] == [0, 1]
+    assert steps.keys() == {"assist-v1", "assist-v2", "assist-v3", "iql-round0"}
+    assert steps == {**r0["logs"]["steps_by_checkpoint"], "iql-round0": steps["iql-round0"]}
+    assert r1["logs"]["staleness"] == pytest.approx(1 - steps["iql-round0"] / sum(steps.values()))
     assert r0["stages"]["simulate"]["fingerprint"] != r1["stages"]["simulate"]["fingerprint"]
     # what served round 1 has the exact value the loop predicted for it when it shipped
     served = r0["candidates"]["iql"]["true_value_served"]
@@ -139,7 +143,9 @@ def test_a_ship_serves_the_next_round_with_exploration(loops):
     ingest = root / "store" / "ingest" / r1["stages"]["ingest"]["fingerprint"]
     space = json.loads((ingest / "manifest.json").read_text())["action_space"]
     data = load_transitions(ingest / "transitions", ["train", "validation", "test"], space)
-    assert data.propensity.min() >= 0.3 / N_ACTIONS - 1e-9  # every action keeps ε/|A|
+    served_rows = data.info["checkpoint"] == "iql-round0"
+    assert served_rows.sum() == steps["iql-round0"]  # both rounds' logs were ingested
+    assert data.propensity[served_rows].min() >= 0.3 / N_ACTIONS - 1e-9  # all keep ε/|A|
 
 
 def test_a_loop_run_again_resumes_on_its_artifacts(loops):

@@ -14,6 +14,10 @@ from pipeline.runner import StageFailed
 LOOP_STEPS = 2000  # the demo's offline steps: a round costs what the demo's offline half does
 
 
+def _rounds(rounds: list[int]) -> str:
+    return f"round {rounds[0]}" if len(rounds) == 1 else f"rounds {rounds[0]}–{rounds[-1]}"
+
+
 def print_round(record: dict[str, Any], file=None) -> None:
     """One round: what served, the logs, each candidate's verdict beside its exact truth, and
     what serves next."""
@@ -23,7 +27,8 @@ def print_round(record: dict[str, Any], file=None) -> None:
     w(
         f"round {record['round']}: deployed {one_line(d['name'])} (since round "
         f"{d['since_round']}; exact true value {d['true_value_served']:+.4f} as served{explore}); "
-        f"{logs['sessions']} sessions, {logs['staleness']:.0%} of steps by other checkpoints\n"
+        f"learns from {_rounds(logs['rounds'])}: {logs['sessions']} sessions, "
+        f"{logs['staleness']:.0%} of steps by other checkpoints\n"
     )
     for name, c in record["candidates"].items():
         true = c["true_value_served"]
