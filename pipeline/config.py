@@ -205,7 +205,8 @@ class SimulateConfig(StrictConfig):
         "world, so every round meets the same users under fresh draws, and moves the log "
         "window on by [simulate].days per round; round 0 is the history of every logging "
         "checkpoint, later rounds are served by the deployed one alone (deployed, else the "
-        "latest built-in checkpoint).",
+        "latest built-in checkpoint) and write no task.prompt or preference.pair records "
+        "(round 0 wrote them).",
     )
     deployed: str | None = Field(
         None,

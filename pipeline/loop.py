@@ -24,7 +24,7 @@ from typing import Any
 
 from evals.gates.deploy import choose_deployment
 from pipeline.artifacts import canonical_json, exclusive_lock
-from pipeline.config import PipelineConfig
+from pipeline.config import ConfigError, PipelineConfig
 from pipeline.runner import StageFailed
 
 LOOP_DIR = "loop"
@@ -91,8 +91,9 @@ def round_truth(
     for i, name in enumerate(raw):
         truth[name] = {
             "value": value[1 + i],
+            "components": parts[1 + i],
             "value_served": value[1 + n + i],
-            "components": parts[1 + n + i],
+            "components_served": parts[1 + n + i],
         }
     return truth
 
@@ -176,9 +177,11 @@ def run_round(
             "verdict": entry["verdict"],
             "reasons": entry["reasons"],
             "true_value": t.get("value"),
+            "true_gain": t["value"] - base_value if t else None,
             "true_value_served": t.get("value_served"),
             "true_gain_served": gain,
-            "true_components_served": t.get("components"),
+            "true_components": t.get("components"),
+            "true_components_served": t.get("components_served"),
             "truth": None if gain is None else agreement(entry["verdict"], gain, tol),
             "decision": str(gate_dir / entry["decision"]),
             "scorecard": str(gate_dir / entry["scorecard"]) if entry.get("scorecard") else None,
@@ -233,6 +236,11 @@ def run_loop(
     after every round). One loop of a config runs at a time on a root: a second waits."""
     from pipeline.simulate.world import CodingAssistantWorld
 
+    if config.ingest.sources:
+        raise ConfigError(
+            "rlpipe loop serves sessions in the simulator; [ingest].sources must be empty "
+            f"(it names {len(config.ingest.sources)} source(s))"
+        )
     directory = Path(root) / LOOP_DIR / loop_id(config)
     directory.mkdir(parents=True, exist_ok=True)
     records: list[dict[str, Any]] = []

@@ -137,6 +137,9 @@ def test_a_ship_serves_the_next_round_with_exploration(loops):
     assert steps == {**r0["logs"]["steps_by_checkpoint"], "iql-round0": steps["iql-round0"]}
     assert r1["logs"]["staleness"] == pytest.approx(1 - steps["iql-round0"] / sum(steps.values()))
     assert r0["stages"]["simulate"]["fingerprint"] != r1["stages"]["simulate"]["fingerprint"]
+    written = json.loads((Path(r1["logs"]["log_dir"]) / "simulation.json").read_text())
+    text = {k: written["counts"]["by_topic_written"][k] for k in ("task.prompt", "preference.pair")}
+    assert text == {"task.prompt": 0, "preference.pair": 0}  # round 0's, never a second copy
     # what served round 1 has the exact value the loop predicted for it when it shipped
     served = r0["candidates"]["iql"]["true_value_served"]
     assert r1["deployed"]["true_value_served"] == pytest.approx(served, rel=1e-9)
@@ -178,5 +181,9 @@ def test_the_loop_report_escapes_names_from_data():
     assert "&lt;script&gt;alert(1)&lt;/script&gt;$x$" in page
 
 
-def test_rounds_below_one_is_a_usage_error():
-    assert main(["loop", "--rounds", "0", "--root", "/nonexistent/x"]) == EXIT_CONFIG
+def test_rounds_below_one_or_real_sources_are_usage_errors(tmp_path, capsys):
+    assert main(["loop", "--rounds", "0", "--root", str(tmp_path)]) == EXIT_CONFIG
+    config = tmp_path / "real.toml"
+    config.write_text(f'[ingest]\nsources = ["{tmp_path}"]\n')
+    assert main(["loop", "--config", str(config), "--root", str(tmp_path)]) == EXIT_CONFIG
+    assert "[ingest].sources must be empty" in capsys.readouterr().err

@@ -61,9 +61,14 @@ def session_rng(config: SimulateConfig, stream: int) -> np.random.Generator:
 
 
 def _text_messages(config: SimulateConfig, n_parts: int, bounds: list[tuple[int, int]], rng):
-    """task.prompt and preference.pair messages per part, timestamped inside the part's span."""
-    text = generate_text_world(config.seed, config.prompts, config.pairs, config.annotators)
+    """task.prompt and preference.pair messages per part, timestamped inside the part's span;
+    none after round 0 of a loop (they are one dataset, not traffic, and a second copy of a
+    record with another timestamp would conflict with the first where rounds are ingested
+    together)."""
     per_part: list[list[LogMessage]] = [[] for _ in range(n_parts)]
+    if config.round > 0:
+        return per_part
+    text = generate_text_world(config.seed, config.prompts, config.pairs, config.annotators)
     for topic, records in (("task.prompt", text.prompts), ("preference.pair", text.pairs)):
         for i, rec in enumerate(records):
             part = i % n_parts
