@@ -101,6 +101,17 @@ def test_select_by_fqe_picks_the_better_policy_and_records_every_candidate(two_a
     assert selection.curve == pytest.approx({100: 0.5, 200: 1.0, 300: 0.0}, abs=0.06)
 
 
+def test_selection_shows_its_progress_over_the_snapshots(two_armed, capsys):
+    """Scoring is one FQE fit per snapshot; a person watching sees how many are done."""
+    candidates = {s: FixedPolicy(np.array([[1.0, 0.0], [0.0, 1.0]])) for s in (1, 2)}
+    quiet = select_by_fqe(candidates, two_armed, two_armed, FQE)
+    assert "scoring snapshots" not in capsys.readouterr().err
+    shown = select_by_fqe(candidates, two_armed, two_armed, FQE, progress=True)
+    err = capsys.readouterr().err
+    assert "scoring snapshots (FQE)" in err and "2/2" in err
+    assert shown == quiet  # the bar changes nothing of the result
+
+
 # ---- training keeps snapshots ------------------------------------------------------------------
 def chain(n: int = 256, seed: int = 0) -> Transitions:
     """Random two-step episodes over a 3-dimensional observation."""

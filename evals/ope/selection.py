@@ -17,6 +17,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+from tqdm import tqdm
 
 from evals.ope.config import FQEConfig
 from evals.ope.evaluate import model_values
@@ -53,19 +54,25 @@ def best_step(curve: Mapping[int, float]) -> int:
 
 
 def select_by_fqe(
-    candidates: Mapping[int, object], fit_on: Transitions, held_out: Transitions, config: FQEConfig
+    candidates: Mapping[int, object],
+    fit_on: Transitions,
+    held_out: Transitions,
+    config: FQEConfig,
+    progress: bool = False,
 ) -> Selection:
     """Score each candidate policy (by training step) with FQE fitted on ``fit_on`` and the
     direct method on the initial states of ``held_out``'s episodes; keep the best.
 
     Every fit uses the same seed, so the candidates' estimates differ by the policies and not by
-    the fits' sampling noise.
+    the fits' sampling noise. ``progress`` shows a bar over the snapshots (one FQE fit each).
     """
     if len(held_out) == 0:
         raise ValueError("no held-out episodes to score the candidates on")
     initial = held_out.subset(initial_rows(held_out))
     curve = {}
-    for step, policy in sorted(candidates.items()):
+    bar = tqdm(sorted(candidates.items()), desc="scoring snapshots (FQE)", unit="snapshot",
+               disable=not progress)  # fmt: skip
+    for step, policy in bar:
         fqe = fit_fqe(policy, fit_on, None, config)
         curve[step] = direct_method_value(
             fqe, policy, initial, config.next_action_samples, config.seed

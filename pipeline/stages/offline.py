@@ -124,7 +124,7 @@ def train_offline(
     selection = None
     if algo != "bc" and loop.selection == "ope" and len(validation):
         fit_on = load_transitions(dataset_dir, ["train", "validation"], data.action_space)
-        selection = select_snapshot(result, fit_on, validation, config, loop)
+        selection = select_snapshot(result, fit_on, validation, config, loop, progress)
     policy = result.policy if selection is None else result.policy_at(selection.selected)
     if algo == "bc" and data.action_space.discrete and len(validation):
         logits = policy.logits(validation.obs).numpy()
@@ -173,11 +173,13 @@ def select_snapshot(
     validation: Transitions,
     config: CommonConfig,
     loop: LoopConfig,
+    progress: bool = False,
 ) -> Selection:
     """FQE-score every snapshot of ``result`` (fitted on ``fit_on``, valued on the initial
-    states of ``validation``) and pick the best."""
+    states of ``validation``) and pick the best; ``progress`` shows a bar over the snapshots."""
     candidates = {step: result.policy_at(step) for step in result.snapshots}
-    return select_by_fqe(candidates, fit_on, validation, selection_fqe_config(config, loop))
+    fqe = selection_fqe_config(config, loop)
+    return select_by_fqe(candidates, fit_on, validation, fqe, progress)
 
 
 def selection_records(algo: str, selection: Selection) -> list[MetricRecord]:
