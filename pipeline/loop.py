@@ -132,10 +132,13 @@ def run_round(
     root: str,
     earlier_logs: Sequence[str] = (),
     debug: bool = False,
+    known: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Run round ``k`` (skipping what is published) and return its record. Its logs are
     ingested together with ``earlier_logs`` (the log directories of the rounds before it in
-    the window), so a deployment that stays gathers evidence round after round."""
+    the window), so a deployment that stays gathers evidence round after round. ``known`` is
+    this round's record from an earlier run: when every stage's fingerprint is the same, its
+    truth and decisions are taken from it rather than computed again."""
     from pipeline.cli.common import runner_for
     from pipeline.stages.offline import stage_name
 
@@ -155,6 +158,9 @@ def run_round(
     if not record.ok:
         raise StageFailed(record)
     ran = [*served.stages, *(s for s in record.stages if s.name != "simulate")]
+    stages_now = {s.name: {"fingerprint": s.fingerprint, "status": s.status} for s in ran}
+    if known is not None and _fingerprints(known.get("stages", {})) == _fingerprints(stages_now):
+        return {**known, "stages": stages_now, "runtime_s": time.perf_counter() - started}
     paths = {s.name: runner.store.materialise(s.name, s.fingerprint) for s in ran}
     sim = json.loads((log_dir / "simulation.json").read_text())
     window = [json.loads((Path(d) / "simulation.json").read_text())["counts"] for d in logs]
@@ -210,9 +216,13 @@ def run_round(
         "candidates": candidates,
         "shipped": shipped,
         "shipped_path": str(policies[shipped]) if shipped else None,
-        "stages": {s.name: {"fingerprint": s.fingerprint, "status": s.status} for s in ran},
+        "stages": stages_now,
         "runtime_s": time.perf_counter() - started,
     }
+
+
+def _fingerprints(stages: Mapping[str, Any]) -> dict[str, str]:
+    return {name: entry["fingerprint"] for name, entry in stages.items()}
 
 
 def next_deployment(record: Mapping[str, Any], deployed: Deployment) -> Deployment:
@@ -252,12 +262,13 @@ def run_loop(
         deployed = Deployment(sim.deployed_name, sim.deployed, 0)
     lock = directory / ".lock"
     with exclusive_lock(lock, f"loop {directory} is running", "wait for it to finish"):
+        known = _recorded_rounds(directory)
         history: list[str] = []
         for k in range(rounds):
             earlier = (
                 history[len(history) + 1 - config.loop.window :] if config.loop.window > 1 else []
             )
-            record = run_round(config, k, deployed, root, earlier, debug)
+            record = run_round(config, k, deployed, root, earlier, debug, known.get(k))
             history.append(record["logs"]["log_dir"])
             records.append(record)
             _publish(directory, config, records)
@@ -265,6 +276,15 @@ def run_loop(
                 on_round(record)
             deployed = next_deployment(record, deployed)
     return records, directory
+
+
+def _recorded_rounds(directory: Path) -> dict[int, dict[str, Any]]:
+    """The round records an earlier run of this loop wrote (none when unreadable)."""
+    try:
+        body = json.loads((directory / ROUNDS_FILE).read_text(encoding="utf-8"))
+        return {int(r["round"]): r for r in body["rounds"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
 
 
 def _publish(directory: Path, config: PipelineConfig, records: list[dict[str, Any]]) -> None:
