@@ -82,7 +82,7 @@ def round_truth(
     world = world_from_manifest(sim)
     epsilon = world.config.exploration
     served = next(c for c in world.checkpoints if c.name == deployed)
-    raw = {name: OfflinePolicy.from_pretrained(path) for name, path in candidates.items()}
+    raw = {n: _LastCall(OfflinePolicy.from_pretrained(p)) for n, p in candidates.items()}
     policies = [served, *raw.values(), *(ExploringPolicy(n, p, epsilon) for n, p in raw.items())]
     parts = world.true_component_values(policies)
     value = [float(reward_from_components(world.reward_spec, p)) for p in parts]
@@ -105,6 +105,19 @@ def steps_by_checkpoint(counts: Sequence[Mapping[str, Any]]) -> dict[str, int]:
         for name, v in c["by_checkpoint"].items():
             steps[name] = steps.get(name, 0) + v["steps"]
     return dict(sorted(steps.items()))
+
+
+class _LastCall:
+    """A policy that answers a repeated call on the same observation array from memory: the
+    backward induction asks each candidate twice per step (as judged and as served)."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy, self._obs, self._probs = policy, None, None
+
+    def action_probs(self, obs: Any) -> Any:
+        if obs is not self._obs:
+            self._obs, self._probs = obs, self.policy.action_probs(obs)
+        return self._probs
 
 
 def staleness(steps: Mapping[str, int], deployed: str) -> float:
