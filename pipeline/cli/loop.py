@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from typing import Any
 
 from evals.names import one_line
 from pipeline.cli.common import EXIT_FAILED, add_command, config_opt, load
+from pipeline.cli.run import use_demo_key_if_unset
 from pipeline.runner import StageFailed
 
 LOOP_STEPS = 2000  # the demo's offline steps: a round costs what the demo's offline half does
@@ -59,12 +59,7 @@ def cmd_loop(args: argparse.Namespace) -> int:
     if args.rounds is not None:
         overrides["loop.rounds"] = args.rounds
     cfg = load(args, overrides)
-    env = cfg.ingest.anonymise_key_env
-    if cfg.ingest.anonymise and not os.environ.get(env):
-        from pipeline.cli.run import DEMO_KEY
-
-        os.environ[env] = DEMO_KEY
-        print(f"[loop] {env} is not set: using a fixed demo anonymisation key", file=sys.stderr)
+    use_demo_key_if_unset(cfg, "loop")
     try:
         records, directory = run_loop(
             cfg, cfg.run.root, cfg.loop.rounds, debug=args.debug, on_round=print_round

@@ -56,6 +56,17 @@ DEMO_PPO_STEPS = 30
 DEMO_CONTROL_ACTION = 2
 
 
+def use_demo_key_if_unset(cfg, command: str) -> None:
+    """Simulated logs need no secret: without the anonymisation key's variable set, a
+    simulator command uses the fixed demo key, and says so."""
+    env = cfg.ingest.anonymise_key_env
+    if cfg.ingest.anonymise and not os.environ.get(env):
+        os.environ[env] = DEMO_KEY
+        print(
+            f"[{command}] {env} is not set: using a fixed demo anonymisation key", file=sys.stderr
+        )
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipeline.stages.offline import stage_name
 
@@ -70,10 +81,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         overrides["align.ppo.loop.steps"] = DEMO_PPO_STEPS
         overrides["ope.constant_actions"] = [DEMO_CONTROL_ACTION]
     cfg = load(args, overrides)
-    env = cfg.ingest.anonymise_key_env
-    if cfg.ingest.anonymise and not os.environ.get(env):
-        os.environ[env] = DEMO_KEY
-        print(f"[demo] {env} is not set: using a fixed demo anonymisation key", file=sys.stderr)
+    use_demo_key_if_unset(cfg, "demo")
     runner = runner_for(cfg, None, args.debug)
     train = [stage_name(algo) for algo in cfg.offline.algos]
     lm = [
