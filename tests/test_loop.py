@@ -3,6 +3,7 @@ a loop that resumes on its own artifacts."""
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
@@ -12,6 +13,7 @@ import pytest
 from evals.gates.deploy import choose_deployment, surest_gain
 from evals.report.loop import render_loop_report
 from pipeline.cli import EXIT_CONFIG, main
+from pipeline.cli.loop import print_round
 from pipeline.config import SimulateConfig
 from pipeline.loop import LOOP_DIR, ROUNDS_FILE, Deployment, agreement, next_deployment
 from pipeline.simulate.deployment import ExploringPolicy
@@ -141,6 +143,10 @@ def test_a_ship_serves_the_next_round_with_exploration(loops):
     text = {k: written["counts"]["by_topic_written"][k] for k in ("task.prompt", "preference.pair")}
     assert text == {"task.prompt": 0, "preference.pair": 0}  # round 0's, never a second copy
     # what served round 1 has the exact value the loop predicted for it when it shipped
+    judged = r0["candidates"]["iql"]
+    assert judged["true_gain"] == pytest.approx(
+        judged["true_value"] - r0["deployed"]["true_value_served"]
+    )
     served = r0["candidates"]["iql"]["true_value_served"]
     assert r1["deployed"]["true_value_served"] == pytest.approx(served, rel=1e-9)
     ingest = root / "store" / "ingest" / r1["stages"]["ingest"]["fingerprint"]
@@ -162,6 +168,26 @@ def test_a_loop_run_again_resumes_on_its_artifacts(loops):
     assert after["candidates"] == before["candidates"]
     page = (directory / "report.html").read_text()
     assert "data:image/png;base64," in page and "iql-round0" in page
+
+
+def test_a_round_prints_both_truths_of_each_candidate():
+    """The gate judges the policy as trained; the next round serves it with exploration."""
+    candidate = {
+        "verdict": "inconclusive", "reasons": ["tool errors: undecided"], "true_value": 0.93,
+        "true_value_served": 0.76, "true_gain": 0.34, "true_gain_served": 0.17,
+        "truth": "undecided",
+    }  # fmt: skip
+    record = {
+        "round": 2, "shipped": None, "candidates": {"cql": candidate}, "runtime_s": 150.0,
+        "deployed": {"name": "assist-v3", "since_round": 0, "true_value_served": 0.59},
+        "logs": {"rounds": [0, 1, 2], "sessions": 6000, "staleness": 0.22, "exploration": None},
+    }  # fmt: skip
+    out = io.StringIO()
+    print_round(record, out)
+    text = out.getvalue()
+    assert "learns from rounds 0–2: 6000 sessions, 22% of steps by other checkpoints" in text
+    assert "true Δ +0.3400 as judged, +0.1700 as served (value +0.7600): undecided" in text
+    assert "tool errors: undecided" in text and "keep assist-v3" in text
 
 
 def test_the_loop_report_escapes_names_from_data():

@@ -44,7 +44,8 @@ def _round_rows(r: Mapping[str, Any]) -> str:
             f"<tr><td>{html_text(name)}{mark}</td>"
             f"<td class={html_text(c['verdict'])}>{html_text(c['verdict'].upper())}</td>"
             f"<td class=num>{_num(c['true_value_served'])}</td>"
-            f"<td class=num>{_num(c['true_gain_served'])}</td>"
+            f"<td class=num>{_num(c['true_gain_served'])} "
+            f"<span class=muted>({_num(c.get('true_gain'))} as judged)</span></td>"
             f"<td>{html_text(c['truth'] or '–')}<ul>{reasons}</ul></td></tr>"
         )
     return "".join(rows)

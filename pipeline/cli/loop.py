@@ -33,7 +33,8 @@ def print_round(record: dict[str, Any], file=None) -> None:
     for name, c in record["candidates"].items():
         true = c["true_value_served"]
         truth = (
-            f"true {true:+.4f} served (Δ {c['true_gain_served']:+.4f}): {c['truth']}"
+            f"true Δ {c['true_gain']:+.4f} as judged, {c['true_gain_served']:+.4f} as served "
+            f"(value {true:+.4f}): {c['truth']}"
             if true is not None
             else "no exact truth"
         )
