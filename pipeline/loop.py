@@ -191,12 +191,13 @@ def run_round(
     candidates, tol = {}, config.loop.tolerance
     for name, entry in summary["candidates"].items():
         t = truth.get(name, {})
+        judged = t["value"] - base_value if t else None
         gain = t["value_served"] - base_value if t else None
         candidates[name] = {
             "verdict": entry["verdict"],
             "reasons": entry["reasons"],
             "true_value": t.get("value"),
-            "true_gain": t["value"] - base_value if t else None,
+            "true_gain": judged,
             "true_value_served": t.get("value_served"),
             "true_gain_served": gain,
             "true_components": t.get("components"),
@@ -278,9 +279,7 @@ def run_loop(
         known = _recorded_rounds(directory)
         history: list[str] = []
         for k in range(rounds):
-            earlier = (
-                history[len(history) + 1 - config.loop.window :] if config.loop.window > 1 else []
-            )
+            earlier = history[1 - config.loop.window :] if config.loop.window > 1 else []
             record = run_round(config, k, deployed, root, earlier, debug, known.get(k))
             history.append(record["logs"]["log_dir"])
             records.append(record)
