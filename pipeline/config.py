@@ -535,7 +535,7 @@ def _model_at(model: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseModel] |
         field = current.model_fields.get(str(part))
         if field is None:
             return None
-        current = _strip_optional(field.annotation)[0]
+        current = strip_optional(field.annotation)[0]
     return current if isinstance(current, type) and issubclass(current, BaseModel) else None
 
 
@@ -583,7 +583,7 @@ def _allowed(model: type[BaseModel], loc: tuple[Any, ...]) -> str:
     field = parent.model_fields.get(str(field_loc[-1]))
     if field is None:
         return ""
-    annotation, optional = _strip_optional(field.annotation)
+    annotation, optional = strip_optional(field.annotation)
     metadata = list(field.metadata)
     if index:
         annotation, metadata = _unannotated(_list_item(annotation))
@@ -597,7 +597,7 @@ def _allowed(model: type[BaseModel], loc: tuple[Any, ...]) -> str:
     return f"expected {_describe(annotation, metadata)}{suffix}"
 
 
-def _strip_optional(annotation: Any) -> tuple[Any, bool]:
+def strip_optional(annotation: Any) -> tuple[Any, bool]:
     """(X, True) for ``X | None``; (annotation, False) otherwise."""
     args = typing.get_args(annotation)
     if type(None) in args and len(args) == 2:

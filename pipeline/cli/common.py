@@ -29,7 +29,7 @@ from pipeline.artifacts import (
     fingerprint,
     open_store,
 )
-from pipeline.config import ConfigError, PipelineConfig, load_config
+from pipeline.config import ConfigError, PipelineConfig, load_config, strip_optional
 from pipeline.runner import RUNTIME_KEY, Runner
 from pipeline.version import code_version
 
@@ -73,11 +73,7 @@ def add_model_options(
 ) -> None:
     """One option per field of ``model`` (nested sections get ``--<section>-<field>``)."""
     for name, field in model.model_fields.items():
-        ann = (
-            typing.get_args(field.annotation)[0]
-            if _optional(field.annotation)
-            else field.annotation
-        )
+        ann = strip_optional(field.annotation)[0]  # X | None takes an X
         if isinstance(ann, type) and issubclass(ann, BaseModel):
             add_model_options(parser, ann, f"{dest_prefix}{name}.", f"{opt_prefix}{name}_")
             continue
@@ -95,12 +91,6 @@ def add_model_options(
             parser.add_argument(
                 flag, dest=dest, type=ann, default=None, metavar=name.upper(), help=help_
             )
-
-
-def _optional(annotation: Any) -> bool:
-    """Whether ``annotation`` is ``X | None`` (its option then takes an X)."""
-    args = typing.get_args(annotation)
-    return len(args) == 2 and args[1] is type(None)
 
 
 def overrides_with(args: argparse.Namespace, prefix: str) -> dict[str, Any]:
