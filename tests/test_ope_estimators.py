@@ -17,7 +17,9 @@ from evals.ope.estimators import (
     is_estimate,
     marginal_dr_estimate,
     pdis_estimate,
+    switch_dr_estimate,
     tuned_dr_estimate,
+    tuned_switch_dr_estimate,
     wdr_estimate,
     wis_estimate,
     wpdis_estimate,
@@ -400,3 +402,89 @@ def test_double_robustness_either_model_may_be_wrong():
     )
     assert abs(is_estimate(skewed, gamma).value - truth) > 0.3
     assert abs(dr_estimate(skewed, gamma).value - truth) < 0.08
+
+
+def bandit_arrays(n: int, actions: int, seed: int):
+    """Logged bandit feedback as Open Bandit Pipeline takes it: contexts' target distributions
+    [n, A], the logged action and its propensity, the reward, and a reward model q̂ [n, A]."""
+    rng = np.random.default_rng(seed)
+    pi = rng.dirichlet(np.full(actions, 0.3), size=n)
+    mu = rng.dirichlet(np.full(actions, 2.0), size=n)
+    action = np.array([rng.choice(actions, p=m) for m in mu])
+    q_true = rng.uniform(0, 1, size=(n, actions))
+    reward = rng.binomial(1, q_true[np.arange(n), action]).astype(float)
+    q_hat = np.clip(q_true + rng.normal(0, 0.2, size=q_true.shape), 0, 1)
+    return pi, action, mu[np.arange(n), action], reward, q_hat, q_true
+
+
+def obp_switch_dr(pi, action, pscore, reward, q_hat, lambda_):
+    """Open Bandit Pipeline's SwitchDoublyRobust round rewards, on its arrays (position 0)."""
+    n = len(action)
+    iw = pi[np.arange(n), action] / pscore
+    switch = np.array(iw <= lambda_, dtype=int)
+    rewards = np.average(q_hat, weights=pi, axis=1)
+    rewards += switch * iw * (reward - q_hat[np.arange(n), action])
+    return rewards.mean()
+
+
+def bandit_episodes(pi, action, pscore, reward, q_hat) -> Episodes:
+    n = len(action)
+    return Episodes(
+        reward[:, None],
+        (pi[np.arange(n), action] / pscore)[:, None],
+        np.ones((n, 1), bool),
+        q_hat[np.arange(n), action][:, None],
+        (pi * q_hat).sum(1)[:, None],
+    )
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.5, 1.0, 2.0, 5.0, np.inf])
+def test_switch_dr_matches_open_bandit_pipelines_definition(tau):
+    arrays = bandit_arrays(500, 4, seed=11)
+    ep = bandit_episodes(*arrays[:5])
+    assert switch_dr_estimate(ep, tau).value == pytest.approx(obp_switch_dr(*arrays[:5], tau))
+
+
+def test_switch_dr_is_dr_at_infinity_and_dm_below_every_weight():
+    ep = bandit_episodes(*bandit_arrays(300, 3, seed=12)[:5])
+    gamma = 0.9  # one step: the discount never applies
+    assert switch_dr_estimate(ep, np.inf).value == pytest.approx(dr_estimate(ep, gamma).value)
+    below = float(ep.ratio.min()) / 2
+    assert switch_dr_estimate(ep, below).value == pytest.approx(dm_estimate(ep).value)
+    assert np.allclose(switch_dr_estimate(ep, below).per_episode(), ep.v_hat[:, 0])
+
+
+def test_switch_dr_refuses_multi_step_episodes():
+    ep = chained_copies(2)
+    ep = dataclasses.replace(ep, q_hat=np.zeros((4, 2)), v_hat=np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="single-step"):
+        switch_dr_estimate(ep, 1.0)
+
+
+@pytest.mark.parametrize("model_bias", [0.0, 0.15])
+def test_tuned_switch_dr_beats_or_holds_dr_with_good_or_biased_models(model_bias):
+    """A target that favours actions the behaviour rarely takes, a noisy reward model, unbiased
+    or off by +0.15: over many logs the switch chosen by estimated MSE has a lower RMSE than DR
+    with the good model (DM would be better still) and stays within 15% of DR's with the
+    biased one (DM's is more than twice DR's)."""
+    dr_err, switch_err, dm_err = [], [], []
+    for seed in range(150):
+        pi, action, pscore, reward, q_hat, q_true = bandit_arrays(200, 5, seed=100 + seed)
+        truth = float((pi * q_true).sum(1).mean())
+        ep = bandit_episodes(pi, action, pscore, reward, q_hat + model_bias)
+        dr_err.append(dr_estimate(ep, 1.0).value - truth)
+        dm_err.append(dm_estimate(ep).value - truth)
+        switch_err.append(tuned_switch_dr_estimate(ep)[0].value - truth)
+    rmse = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
+    if model_bias == 0.0:
+        assert rmse(switch_err) < 0.85 * rmse(dr_err)
+    else:
+        assert rmse(dm_err) > 2 * rmse(dr_err)
+        assert rmse(switch_err) < 1.15 * rmse(dr_err)
+
+
+def test_tuned_switch_dr_is_dr_when_target_is_behaviour():
+    pi, action, _, reward, q_hat, _ = bandit_arrays(200, 5, seed=1)
+    same = bandit_episodes(pi, action, pi[np.arange(len(action)), action], reward, q_hat)
+    est, tau = tuned_switch_dr_estimate(same)
+    assert est.value == pytest.approx(dr_estimate(same, 1.0).value)

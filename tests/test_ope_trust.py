@@ -127,6 +127,24 @@ def test_horizon_as_the_task_gives_the_exact_h_step_value(monkeypatch):
     assert limit.diagnostics["cut_off_fraction"] == 1.0
 
 
+def test_single_step_logs_get_a_switch_dr_record_and_multi_step_logs_none(monkeypatch):
+    """Bandit logs (one step per session) are also valued by Switch-DR, with its interval,
+    reliability and chosen threshold; sessions of several steps are not."""
+    monkeypatch.setattr(evaluate_module, "fit_state_ratio", unit_state_ratio)
+    fit, _ = exact_fqe(1)
+    monkeypatch.setattr(evaluate_module, "fit_fqe", fit)
+    task = CONFIG.model_copy(update={"time_limit_is_terminal": True})
+    data = chain(60, 1, noise=0.5)
+    result = evaluate_target(Policy([0.6, 0.3, 0.1]), data, np.ones(len(data), bool), task)
+    record = result.estimates["switch_dr"]
+    assert record["ci_low"] <= record["value"] <= record["ci_high"]
+    assert record["n"] == 60 and "reliable" in record
+    assert "switch_dr_tau" in result.diagnostics
+    assert len(result.per_episode["switch_dr"]) == 60
+    several = evaluate_target(Policy([1 / 3] * 3), chain(20, 3), np.ones(60, bool), task)
+    assert "switch_dr" not in several.estimates
+
+
 def test_only_an_episodes_final_cut_becomes_terminal():
     data = chain(2, 3)
     gap = data.truncated.copy()

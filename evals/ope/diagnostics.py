@@ -11,9 +11,9 @@ from evals.ope.episodes import Episodes
 
 SUPPORT_EPS = 1e-6
 IMPORTANCE_ESTIMATORS = frozenset({"is", "wis", "pdis", "wpdis"})
-PATH_WEIGHT_ESTIMATORS = IMPORTANCE_ESTIMATORS | {"dr", "wdr", "dr_tuned"}
+PATH_WEIGHT_ESTIMATORS = IMPORTANCE_ESTIMATORS | {"dr", "wdr", "dr_tuned", "switch_dr"}
 RATIO_ESTIMATORS = PATH_WEIGHT_ESTIMATORS | {"mdr"}
-MODEL_ESTIMATORS = frozenset({"dm", "dr", "wdr", "dr_tuned", "mdr"})
+MODEL_ESTIMATORS = frozenset({"dm", "dr", "wdr", "dr_tuned", "mdr", "switch_dr"})
 DM_INTERVAL_REASON = (
     "DM's interval bootstraps episodes around one fitted FQE model and ignores that model's "
     "error: it is far too narrow to be a confidence interval"
@@ -109,17 +109,17 @@ def reliability(
     """Whether ``estimator``'s interval can be trusted given the diagnostics of its target, and
     if not, why (the problems joined by '; ').
 
-    Each estimator answers for the diagnostics it depends on: path weights (ESS, one
-    episode's weight share) for IS/WIS/PDIS/WPDIS/DR/WDR/DR_TUNED; support of the importance
+    Each estimator answers for the diagnostics it depends on: path weights (ESS, one episode's
+    weight share) for IS/WIS/PDIS/WPDIS/DR/WDR/DR_TUNED/SWITCH_DR; support of the importance
     ratios for those and MDR; cut-off episodes for the IS family, which cannot complete them;
-    FQE's fit for DM/DR/WDR/DR_TUNED/MDR. The estimators of :data:`NO_INTERVAL` are never
-    reliable, by the end-to-end calibration of ``bench/ope_accuracy.py --refit`` (every model
-    refitted on each of 50 fresh simulator logs, 200 records per estimator): DM, whose
-    bootstrap holds the fitted FQE model fixed (74% of its 95% intervals covered the truth; 0
-    of 9 targets on a finite MDP, issue 16), trajectory IS (50%), and WIS, PDIS and WPDIS
-    (84%, 88%, 83% of the 82 records with ESS ≥ 10%; 72–83% on the 18 draws that tested a 20%
-    rule chosen on the first 32). The estimators with a value model, DR, WDR, tuned DR and
-    MDR, covered 94%, 90%, 98% and 92% of their reliable records.
+    FQE's fit for DM/DR/WDR/DR_TUNED/MDR/SWITCH_DR. The estimators of :data:`NO_INTERVAL` are
+    never reliable, by the end-to-end calibration of ``bench/ope_accuracy.py --refit`` (every
+    model refitted on each of 50 fresh simulator logs, 200 records per estimator): DM, whose
+    bootstrap holds the fitted FQE model fixed (74% of its 95% intervals covered the truth; 0 of
+    9 targets on a finite MDP, issue 16), trajectory IS (50%), and WIS, PDIS and WPDIS (84%,
+    88%, 83% of the 82 records with ESS ≥ 10%; 72–83% on the 18 draws that tested a 20% rule
+    chosen on the first 32). The estimators with a value model, DR, WDR, tuned DR and MDR,
+    covered 94%, 90%, 98% and 92% of their reliable records.
     """
     trust = trust or TrustConfig()
     problems = [NO_INTERVAL.get(estimator)]

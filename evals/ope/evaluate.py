@@ -37,6 +37,7 @@ from evals.ope.estimators import (
     pdis_estimate,
     returns,
     tuned_dr_estimate,
+    tuned_switch_dr_estimate,
     wdr_estimate,
     wis_estimate,
     wpdis_estimate,
@@ -61,6 +62,7 @@ LOWER_BOUND_METHOD = "is+truncated_empirical_bernstein"
 
 
 ESTIMATORS = ("dm", "is", "wis", "pdis", "wpdis", "dr", "wdr", "dr_tuned", "mdr")
+BANDIT_ESTIMATORS = ("switch_dr",)  # also computed when every episode has a single step
 
 
 @dataclass
@@ -155,6 +157,8 @@ def all_estimates(ep: Episodes, gamma: float) -> dict[str, Estimate]:
     }
     if ep.state_ratio is not None:
         estimates["mdr"] = marginal_dr_estimate(ep, gamma)
+    if ep.horizon == 1:
+        estimates["switch_dr"] = tuned_switch_dr_estimate(ep)[0]
     return estimates
 
 
@@ -314,6 +318,9 @@ def evaluate_target(
         ep = clip_ratios(ep, config.max_weight)
     tuned_clip = tuned_dr_estimate(ep, config.fqe.gamma)[1]
     diagnostics["dr_tuned_clip"] = None if np.isinf(tuned_clip) else tuned_clip
+    if ep.horizon == 1:
+        switch_tau = tuned_switch_dr_estimate(ep)[1]
+        diagnostics["switch_dr_tau"] = None if np.isinf(switch_tau) else switch_tau
     computed = all_estimates(ep, config.fqe.gamma)
     # clipping caps path weights; MDR has none, and its per-step ratios must stay unclipped
     computed["mdr"] = marginal_dr_estimate(unclipped, config.fqe.gamma)
@@ -400,7 +407,7 @@ def estimate_summaries(
             "percentile": percentile_interval(boot, config.level),
             "bca": bca_interval(est, boot, config.level),
         }
-        if name == "dr_tuned":  # its bootstrap cannot see the clipping's bias
+        if name in ("dr_tuned", "switch_dr"):  # their bootstrap cannot see the bias bought
             dr_value = computed["dr"].value
             intervals = {k: tuned_dr_interval(est.value, v, dr_value) for k, v in intervals.items()}
         chosen = intervals[config.interval]

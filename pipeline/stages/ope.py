@@ -38,6 +38,7 @@ from evals.names import file_slug, markdown_text
 from evals.ope.config import OPEConfig
 from evals.ope.estimators import Estimate
 from evals.ope.evaluate import (
+    BANDIT_ESTIMATORS,
     ESTIMATORS,
     PolicyEvaluation,
     estimate_summaries,
@@ -328,6 +329,7 @@ def write_report(
     first = next(iter(results.values()))
     folds = first["diagnostics"]["folds"]
     interval = first["estimates"]["dr"]["interval"].removeprefix("bootstrap_")
+    methods = [m for m in ESTIMATORS + BANDIT_ESTIMATORS if m in first["estimates"]]
     lines = [
         "# Off-policy evaluation",
         "",
@@ -339,14 +341,14 @@ def write_report(
         "regressed state-distribution ratio d^π_t(s)/d^μ_t(s), cross-fitted the same way; it "
         "is not hostage to a few heavy path weights, but trusts the observations to be Markov.",
         "",
-        "| target | " + " | ".join(m.upper() for m in ESTIMATORS) + " | ESS | warnings |",
-        "|---|" + "---|" * (len(ESTIMATORS) + 2),
+        "| target | " + " | ".join(m.upper() for m in methods) + " | ESS | warnings |",
+        "|---|" + "---|" * (len(methods) + 2),
     ]
     for target, r in results.items():
         cells = [
             f"{e['value']:+.3f} [{e['ci_low']:+.3f}, {e['ci_high']:+.3f}]"
             + ("" if e["reliable"] else " *")
-            for e in (r["estimates"][m] for m in ESTIMATORS)
+            for e in (r["estimates"][m] for m in methods)
         ]
         diag = r["diagnostics"]
         lines.append(
