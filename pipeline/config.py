@@ -17,7 +17,15 @@ from pydantic import BaseModel, Field, ValidationError, model_validator
 
 from evals.ope.config import OPEConfig
 from models.alignment.config import AlignConfig
-from models.offline.config import Algorithm, BCConfig, CQLConfig, IQLConfig, LoopConfig
+from models.offline.config import (
+    Algorithm,
+    BCConfig,
+    BCQConfig,
+    CQLConfig,
+    IQLConfig,
+    LoopConfig,
+    TD3BCConfig,
+)
 from models.strict import StrictConfig
 from pipeline.errors import UsageError
 
@@ -403,12 +411,15 @@ class OfflineConfig(StrictConfig):
 
     algos: list[Algorithm] = Field(
         ["bc", "cql", "iql"],
-        description="Algorithms the pipeline trains, one stage each (train_bc, train_cql, ...).",
+        description="Algorithms the pipeline trains, one stage each (train_bc, train_cql, ...): "
+        "bc, cql, iql, td3bc (continuous actions only), bcq.",
     )
     loop: LoopConfig = Field(default_factory=LoopConfig)
     bc: BCConfig = Field(default_factory=lambda: BCConfig(gamma=PIPELINE_GAMMA))
     cql: CQLConfig = Field(default_factory=lambda: CQLConfig(gamma=PIPELINE_GAMMA))
     iql: IQLConfig = Field(default_factory=lambda: IQLConfig(gamma=PIPELINE_GAMMA))
+    td3bc: TD3BCConfig = Field(default_factory=lambda: TD3BCConfig(gamma=PIPELINE_GAMMA))
+    bcq: BCQConfig = Field(default_factory=lambda: BCQConfig(gamma=PIPELINE_GAMMA))
 
 
 class GateConfig(StrictConfig):

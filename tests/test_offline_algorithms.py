@@ -1,5 +1,6 @@
-"""BC, CQL and IQL against known answers: the monograph's extrapolation example, Q* of a tabular
-MDP by value iteration, a known behaviour policy, and exact save/load and resume."""
+"""BC, CQL, IQL, TD3+BC and BCQ against known answers: the monograph's extrapolation example,
+Q* of a tabular MDP by value iteration, a known behaviour policy, TD3+BC's fixed point on a
+one-state bandit, and exact save/load and resume."""
 
 from __future__ import annotations
 
@@ -16,7 +17,14 @@ import torch
 
 from evals.calibration import expected_calibration_error, mean_nll
 from models.errors import DivergenceError
-from models.offline.config import BCConfig, CQLConfig, IQLConfig, LoopConfig
+from models.offline.config import (
+    BCConfig,
+    BCQConfig,
+    CQLConfig,
+    IQLConfig,
+    LoopConfig,
+    TD3BCConfig,
+)
 from models.offline.data import ActionSpace, Transitions
 from models.offline.policy import OfflinePolicy
 from models.offline.replay import ObsNormaliser, ReplayTensors
@@ -210,11 +218,23 @@ def small_chain(kind: str, n: int = 2000, seed: int = 0) -> Transitions:
     )
 
 
-@pytest.mark.parametrize("kind", ["discrete", "continuous"])
-@pytest.mark.parametrize("algo", ["bc", "cql", "iql"])
+CONFIGS = {
+    "bc": BCConfig,
+    "cql": CQLConfig,
+    "iql": IQLConfig,
+    "td3bc": TD3BCConfig,
+    "bcq": BCQConfig,
+}
+
+
+@pytest.mark.parametrize(
+    "algo, kind",
+    [(a, k) for a in ("bc", "cql", "iql", "bcq") for k in ("discrete", "continuous")]
+    + [("td3bc", "continuous")],
+)
 def test_save_and_load_give_identical_actions_and_probabilities(tmp_path, algo, kind):
     data = small_chain(kind)
-    cfg = {"bc": BCConfig, "cql": CQLConfig, "iql": IQLConfig}[algo](hidden_sizes=[32, 32])
+    cfg = CONFIGS[algo](hidden_sizes=[32, 32])
     policy = fit(algo, data, cfg, LoopConfig(steps=30, log_every=10, checkpoint_every=10)).policy
     policy.save_pretrained(tmp_path / "p")
     loaded = OfflinePolicy.from_pretrained(tmp_path / "p")
@@ -347,3 +367,100 @@ def test_discrete_cql_exports_its_own_polyak_average_of_the_q_network():
     target = fit("cql", data, cfg.model_copy(update={"export_tau": None}), loop)
     for k, v in target.policy.network.state_dict().items():
         assert torch.allclose(v, algorithm.q_target.state_dict()[k], atol=1e-6), k
+
+
+# ---- TD3+BC and BCQ ---------------------------------------------------------------------------
+def one_state_bandit(n: int = 2000, seed: int = 0) -> Transitions:
+    """One state, actions uniform on [−1, 1], reward 1 − (a − 0.5)²."""
+    rng = np.random.default_rng(seed)
+    action = rng.uniform(-1, 1, (n, 1)).astype(np.float32)
+    space = ActionSpace("continuous", dim=1, low=(-1.0,), high=(1.0,))
+    return one_step_data(np.ones((n, 1)), action, 1 - (action[:, 0] - 0.5) ** 2, space)
+
+
+def td3bc_fixed_point(alpha: float, data_mean: float) -> float:
+    """argmin_π −λ·Q(π) + E(π − a)² with Q(π) = 1 − (π − 0.5)² and λ = α/|Q(π)|: setting the
+    derivative to zero, π = (λ/2 + ā)/(λ + 1), solved by iteration."""
+    pi = data_mean
+    for _ in range(200):
+        lam = alpha / (1 - (pi - 0.5) ** 2)
+        pi = (0.5 * lam + data_mean) / (lam + 1)
+    return pi
+
+
+def test_td3bc_settles_where_its_loss_balances_q_against_the_data():
+    """α = 1 on the one-state bandit: π = 0.257 by hand (the optimum is 0.5, the data's mean
+    0); α → 0 is behaviour cloning, the data's mean."""
+    data = one_state_bandit()
+    loop = LoopConfig(steps=1500, log_every=500, checkpoint_every=500)
+    mean = float(data.action.mean())
+    obs = np.ones((1, 1), np.float32)
+    for alpha, expected, tol in ((1.0, td3bc_fixed_point(1.0, mean), 0.03), (1e-3, mean, 0.03)):
+        cfg = TD3BCConfig(alpha=alpha, hidden_sizes=[32, 32], normalise_obs=False)
+        action = fit("td3bc", data, cfg, loop).policy.act(obs)[0, 0]
+        assert action == pytest.approx(expected, abs=tol), alpha
+    assert td3bc_fixed_point(1.0, 0.0) == pytest.approx(0.2566, abs=1e-3)
+
+
+def test_td3bc_refuses_discrete_actions():
+    with pytest.raises(ValueError, match="td3bc is for continuous actions"):
+        fit("td3bc", small_chain("discrete", n=100), TD3BCConfig(), LoopConfig(steps=1))
+
+
+def test_discrete_bcq_never_takes_the_action_the_data_never_shows():
+    """The monograph's extrapolation example: Q(a3) starts optimistic (0.9) and a3 is never
+    logged. BCQ's filter removes it (its score is −inf), so the policy takes a1, whose Q
+    approaches its mean reward 0.5 — where Q-learning without pessimism would take a3."""
+    action = np.repeat([0, 1], 100)
+    data = one_step_data(
+        np.ones((200, 1)), action, np.where(action == 0, 0.5, 0.3), ActionSpace("discrete", n=3)
+    )
+    cfg = BCQConfig(hidden_sizes=[], normalise_obs=False, critic_lr=0.01, generator_lr=0.01)
+    algorithm = make_algorithm("bcq", 1, data.action_space, cfg, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        layer = algorithm.net.q.net.members[0][0]
+        layer.weight.zero_()
+        layer.bias.copy_(torch.tensor([0.0, 0.0, 0.9]))
+        algorithm.net_target.load_state_dict(algorithm.net.state_dict())
+    train(algorithm, ReplayTensors(data, ObsNormaliser.fit(data.obs, False)), 1500, 64)
+    with torch.no_grad():
+        scores = algorithm.net(torch.ones(1, 1))[0, 0]
+    assert torch.isinf(scores[2]) and scores[2] < 0
+    assert scores[:2].tolist() == pytest.approx([0.5, 0.3], abs=0.02)
+    assert algorithm.net.q(torch.ones(1, 1))[0, 0, 2].item() == pytest.approx(0.9)  # never chosen
+
+
+def test_continuous_bcq_stays_on_the_better_logged_action():
+    """Logged actions cluster at −0.6 (reward 1) and +0.6 (reward 0), nothing between: the
+    policy picks a proposal near −0.6 (within Φ = 0.05 and the VAE's spread)."""
+    rng = np.random.default_rng(0)
+    action = (np.where(rng.random(2000) < 0.5, -0.6, 0.6) + rng.normal(0, 0.02, 2000))[:, None]
+    space = ActionSpace("continuous", dim=1, low=(-1.0,), high=(1.0,))
+    data = one_step_data(np.ones((2000, 1)), action.astype(np.float32), action[:, 0] < 0, space)
+    cfg = BCQConfig(hidden_sizes=[32, 32], normalise_obs=False)
+    policy = fit(
+        "bcq", data, cfg, LoopConfig(steps=800, log_every=400, checkpoint_every=400)
+    ).policy
+    assert policy.act(np.ones((1, 1), np.float32))[0, 0] == pytest.approx(-0.6, abs=0.1)
+
+
+def test_td3bc_resumes_mid_actor_phase_to_the_uninterrupted_weights(tmp_path):
+    """An actor update every 3rd step and a checkpoint at step 20 (not a multiple of 3): a run
+    that crashes at step 30 and resumes from 20 ends with the unbroken run's weights."""
+    data = small_chain("continuous", n=400)
+    cfg = TD3BCConfig(hidden_sizes=[16], batch_size=32, policy_freq=3)
+    loop = LoopConfig(steps=40, log_every=10, checkpoint_every=20, eval_every=10)
+    clean = fit("td3bc", data, cfg, loop)
+
+    def crash(step, _metrics):
+        if step == 30:
+            raise RuntimeError("killed")
+
+    with pytest.raises(RuntimeError, match="killed"):
+        fit("td3bc", data, cfg, loop, resume_dir=tmp_path / "r", on_log=crash)
+    resumed = fit("td3bc", data, cfg, loop, resume_dir=tmp_path / "r")
+    assert resumed.resumed_from == 20
+    for name, module in clean.algorithm.modules.items():
+        other = resumed.algorithm.modules[name].state_dict()
+        assert all(torch.equal(v, other[k]) for k, v in module.state_dict().items()), name
+    assert resumed.last_metrics == clean.last_metrics

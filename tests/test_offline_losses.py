@@ -16,12 +16,19 @@ from evals.calibration import (
 )
 from models.offline.losses import (
     awr_weights,
+    bcq_allowed,
+    bcq_discrete_target,
+    bcq_generator_loss,
     continuous_cql_penalty,
     discrete_cql_penalty,
     double_dqn_target,
     dqn_target,
     expectile_loss,
     huber_td_loss,
+    smoothed_target_action,
+    soft_clipped_double_q,
+    td3bc_actor_loss,
+    vae_loss,
     value_target,
     vanilla_q_target,
 )
@@ -162,3 +169,62 @@ def test_reliability_bins_count_every_action_of_every_row():
     assert bins["predicted"][8] == pytest.approx(0.8) and bins["observed"][8] == 0.75
     assert bins["predicted"][2] == pytest.approx(0.2) and bins["observed"][2] == 0.25
     assert classwise_calibration_error(bins) == pytest.approx(0.05)
+
+
+# ---- TD3+BC and BCQ -----------------------------------------------------------------------------
+def test_td3bc_actor_loss_normalises_the_q_scale_away():
+    """q = (1, −3): mean|Q| = 2, λ = 2.5/2 = 1.25, −λ·mean Q = 1.25; BC term mean (π − a)² =
+    ((0.5−0)² + (−0.5−0.5)²)/2 = 0.625. Multiplying Q by 10 leaves the loss as it was."""
+    q = torch.tensor([1.0, -3.0])
+    pi, a = torch.tensor([[0.5], [-0.5]]), torch.tensor([[0.0], [0.5]])
+    assert td3bc_actor_loss(q, pi, a, alpha=2.5).item() == pytest.approx(1.25 + 0.625)
+    assert td3bc_actor_loss(10 * q, pi, a, 2.5).item() == pytest.approx(1.875)
+    # λ is a constant: the gradient through Q is −λ/B per row, not the derivative of 1/mean|Q|
+    q_var = q.clone().requires_grad_(True)
+    td3bc_actor_loss(q_var, pi, a, 2.5).backward()
+    assert q_var.grad.tolist() == pytest.approx([-0.625, -0.625])
+
+
+def test_target_smoothing_clips_the_noise_and_the_action():
+    action = torch.tensor([[0.9, 0.0, -0.2]])
+    noise = torch.tensor([[0.3, -0.8, 0.1]])
+    out = smoothed_target_action(action, noise, noise_clip=0.5)
+    assert out[0].tolist() == pytest.approx([1.0, -0.5, -0.1])
+
+
+def test_bcq_filter_on_a_hand_built_distribution():
+    """G = (0.5, 0.2, 0.1, 0.2): ratios to the largest (1, 0.4, 0.2, 0.4). At 0.3 the third
+    action is out; at 0 all are in; at 1 only the most likely is."""
+    log_g = torch.log(torch.tensor([[0.5, 0.2, 0.1, 0.2]]))
+    assert bcq_allowed(log_g, 0.3).tolist() == [[True, True, False, True]]
+    assert bcq_allowed(log_g, 0.0).all()
+    assert bcq_allowed(log_g, 1.0).tolist() == [[True, False, False, False]]
+    assert bcq_allowed(log_g, 0.41).tolist() == [[True, False, False, False]]
+
+
+def test_bcq_target_takes_the_argmax_over_allowed_actions_only():
+    """The worked transition: with action 1 (the online argmax, 2.1) excluded, the best allowed
+    online action is 2 (1.9), valued by the target net at 2.0: y = 0.5 + 0.99·2.0 = 2.48.
+    With every action allowed it is Double DQN's 2.084."""
+    excluded = torch.tensor([[True, False, True]])
+    y = bcq_discrete_target(R, GAMMA, CONTINUES, Q_ONLINE, Q_TARGET, excluded)
+    assert y.item() == pytest.approx(2.48, abs=1e-6)
+    every = torch.ones(1, 3, dtype=torch.bool)
+    y_all = bcq_discrete_target(R, GAMMA, CONTINUES, Q_ONLINE, Q_TARGET, every)
+    assert y_all.item() == pytest.approx(double_dqn_target(R, GAMMA, CONTINUES, Q_ONLINE, Q_TARGET))
+
+
+def test_bcq_generator_loss_is_cross_entropy_plus_a_small_logit_penalty():
+    logits = torch.tensor([[2.0, 0.0]])
+    nll = math.log(1 + math.exp(-2.0))
+    assert bcq_generator_loss(logits, torch.tensor([0])).item() == pytest.approx(nll + 0.02)
+
+
+def test_soft_clipped_double_q_and_vae_loss_by_hand():
+    members = torch.tensor([[1.0, 4.0], [3.0, 2.0]])  # [2 critics, 2 rows]
+    assert soft_clipped_double_q(members, 0.75).tolist() == pytest.approx([1.5, 2.5])
+    recon, action = torch.tensor([[0.5, 0.0]]), torch.tensor([[0.0, 0.0]])
+    zero, ones = torch.zeros(1, 2), torch.ones(1, 2)
+    assert vae_loss(recon, action, zero, zero).item() == pytest.approx(0.125)  # KL = 0
+    # μ = 1, σ = 1: KL per dimension −½(1 + 0 − 1 − 1) = ½, so the loss gains ½·½
+    assert vae_loss(recon, action, ones, zero).item() == pytest.approx(0.125 + 0.25)

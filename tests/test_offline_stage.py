@@ -16,7 +16,7 @@ from pipeline.transitions import load_transitions
 SMALL = (
     "[simulate]\nsessions = 120\nprompts = 3\npairs = 6\n"
     "[offline.loop]\nsteps = 40\nlog_every = 10\ncheckpoint_every = 20\n"
-    + "".join(f"[offline.{a}]\nhidden_sizes = [16]\n" for a in ("bc", "cql", "iql"))
+    + "".join(f"[offline.{a}]\nhidden_sizes = [16]\n" for a in ("bc", "cql", "iql", "bcq"))
 )
 
 
@@ -92,3 +92,27 @@ def test_train_offline_rejects_a_directory_that_is_not_an_ingest_artifact(tmp_pa
     argv = ["train", "offline", "--algo", "iql", "--data", str(tmp_path), "--out", "x"]
     assert main(argv) == EXIT_CONFIG
     assert "not an ingest artifact" in capsys.readouterr().err
+
+
+def test_bcq_stage_publishes_a_greedy_batch_constrained_policy(store, capsys):
+    config = store / "pipeline.toml"
+    assert main(["train", "offline", "--algo", "bcq", "--config", str(config)]) == 0
+    assert "bcq policy:" in capsys.readouterr().out
+    artifact = next((store / "store" / "train_bcq").iterdir())
+    policy = OfflinePolicy.from_pretrained(artifact)
+    assert policy.mode == "greedy" and policy.network_kind == "bcq"
+    last = json.loads((artifact / "metrics.jsonl").read_text().splitlines()[-1])
+    assert {"losses/td", "losses/behaviour", "bcq/allowed_actions"} <= set(last)
+    n_actions = policy.action_space.n
+    assert 1 <= last["bcq/allowed_actions"] <= n_actions
+    obs = load_transitions(ingest_artifact(store) / "transitions", "test", policy.action_space).obs
+    probs = policy.action_probs(obs)
+    assert probs.sum(1) == pytest.approx(1.0) and set(np.unique(probs)) <= {0.0, 1.0}
+
+
+def test_td3bc_on_discrete_logs_fails_with_one_clear_line(store, capsys):
+    config = store / "pipeline.toml"
+    code = main(["train", "offline", "--algo", "td3bc", "--config", str(config)])
+    err = capsys.readouterr().err
+    assert code != 0 and "Traceback" not in err
+    assert "td3bc is for continuous actions" in err

@@ -2,7 +2,10 @@
 
 Defaults are the published ones: IQL expectile 0.7, β 3.0, weight cap 100 (Kostrikov et al.
 2022); CQL α 1.0 for discrete actions (Kumar et al. 2020, Atari) and 5.0 for continuous ones
-(their MuJoCo runs), 10 sampled actions, critic lr 3e-4 and actor lr 1e-4; Polyak τ 0.005.
+(their MuJoCo runs), 10 sampled actions, critic lr 3e-4 and actor lr 1e-4; Polyak τ 0.005;
+TD3+BC α 2.5, policy noise 0.2 clipped at 0.5, actor every 2nd step (Fujimoto & Gu 2021);
+discrete BCQ threshold 0.3 (Fujimoto et al. 2019, "Benchmarking batch deep RL"); continuous BCQ
+Φ 0.05, λ 0.75, 10 sampled actions, latent 2·action dim (Fujimoto, Meger & Precup 2019).
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from pydantic import Field, model_validator
 
 from models.strict import StrictConfig
 
-Algorithm = Literal["bc", "cql", "iql"]
+Algorithm = Literal["bc", "cql", "iql", "td3bc", "bcq"]
 PolicyMode = Literal["greedy", "stochastic"]
 Selection = Literal["ope", "last"]
 
@@ -43,7 +46,8 @@ class CommonConfig(StrictConfig):
     policy_mode: PolicyMode | None = Field(
         None,
         description="How the exported policy acts: greedy/mean or stochastic "
-        "(default: stochastic for bc, greedy for cql and iql).",
+        "(default: stochastic for bc, greedy for the others). A TD3+BC policy acts "
+        "stochastically with Gaussian noise of exploration_std before the tanh.",
     )
 
 
@@ -103,6 +107,66 @@ class IQLConfig(CommonConfig):
     tau: float = Field(0.005, gt=0.0, le=1.0, description="Polyak rate of the target network.")
 
 
+class TD3BCConfig(CommonConfig):
+    """TD3+BC (continuous actions): TD3 with the actor loss −λ·Q(s, π(s)) + (π(s) − a)²,
+    λ = α / mean|Q(s, π(s))|."""
+
+    alpha: float = Field(2.5, gt=0.0, description="α of λ = α / mean|Q|: weight of the Q term.")
+    critic_lr: float = Field(3e-4, gt=0.0, description="Twin critics' Adam learning rate.")
+    actor_lr: float = Field(3e-4, gt=0.0, description="Actor Adam learning rate.")
+    policy_noise: float = Field(
+        0.2, ge=0.0, description="Std of the target policy smoothing noise (in the [-1, 1] box)."
+    )
+    noise_clip: float = Field(0.5, ge=0.0, description="Clip of the target smoothing noise.")
+    policy_freq: int = Field(
+        2, ge=1, le=1000, description="Critic steps per actor and target update."
+    )
+    tau: float = Field(0.005, gt=0.0, le=1.0, description="Polyak rate of the target networks.")
+    exploration_std: float = Field(
+        0.1,
+        gt=0.0,
+        le=10.0,
+        description="Std of the Gaussian (before the tanh) the exported policy samples with in "
+        "stochastic mode, the density OPE's importance weights use.",
+    )
+
+
+class BCQConfig(CommonConfig):
+    """Batch-constrained Q-learning: Q-learning restricted to actions the behaviour model finds
+    likely. Discrete: a generative classifier G(a|s) and the filter G(a|s)/max G ≥ threshold.
+    Continuous: a conditional VAE of the logged actions, a perturbation model within ±Φ, twin
+    critics with the soft clipped double-Q target."""
+
+    threshold: float = Field(
+        0.3,
+        ge=0.0,
+        le=1.0,
+        description="Discrete: an action is allowed where G(a|s)/max_a' G(a'|s) ≥ threshold "
+        "(0: Q-learning over every action; 1: only the most likely action).",
+    )
+    critic_lr: float = Field(1e-3, gt=0.0, description="Q network Adam learning rate.")
+    generator_lr: float = Field(1e-3, gt=0.0, description="Behaviour model's Adam learning rate.")
+    actor_lr: float = Field(
+        1e-3, gt=0.0, description="Perturbation model's Adam learning rate (continuous)."
+    )
+    perturbation: float = Field(
+        0.05, ge=0.0, le=2.0, description="Continuous: Φ, the largest perturbation per dimension."
+    )
+    clipped_double_q: float = Field(
+        0.75,
+        ge=0.0,
+        le=1.0,
+        description="Continuous: λ of the target λ·min(Q1, Q2) + (1 − λ)·max(Q1, Q2).",
+    )
+    n_action_samples: int = Field(
+        10, ge=1, le=256, description="Continuous: VAE actions scored per state."
+    )
+    latent_dim: int | None = Field(
+        None, ge=1, le=MAX_WIDTH, description="Continuous VAE latent size (default 2·action dim)."
+    )
+    tau: float = Field(0.005, gt=0.0, le=1.0, description="Polyak rate of the target networks.")
+
+
 class LoopConfig(StrictConfig):
     """The training loop around any algorithm."""
 
@@ -120,9 +184,9 @@ class LoopConfig(StrictConfig):
     )
     selection: Selection = Field(
         "ope",
-        description="Which snapshot the cql and iql stages publish: 'ope' (the highest cheap "
-        "FQE estimate of the value on the validation split) or 'last' (the final step). BC, "
-        "the behaviour estimate, always publishes its last step.",
+        description="Which snapshot the cql, iql, td3bc and bcq stages publish: 'ope' (the "
+        "highest cheap FQE estimate of the value on the validation split) or 'last' (the final "
+        "step). BC, the behaviour estimate, always publishes its last step.",
     )
     selection_fqe_steps: int = Field(
         3000,
@@ -173,6 +237,8 @@ ALGORITHM_CONFIGS: dict[str, type[CommonConfig]] = {
     "bc": BCConfig,
     "cql": CQLConfig,
     "iql": IQLConfig,
+    "td3bc": TD3BCConfig,
+    "bcq": BCQConfig,
 }
 
 

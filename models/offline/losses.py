@@ -124,3 +124,68 @@ def lagrange_loss(
 ) -> torch.Tensor:
     """−α·(penalty − τ_gap): raises α while the CQL gap exceeds its target (CQL-Lagrange)."""
     return -(log_alpha.exp() * (penalty.detach() - target_gap)).mean()
+
+
+# ---- TD3+BC ------------------------------------------------------------------------------------
+def smoothed_target_action(
+    action: torch.Tensor, noise: torch.Tensor, noise_clip: float
+) -> torch.Tensor:
+    """clip(π⁻(s′) + clip(ε, −c, c), −1, 1): TD3's target policy smoothing (Fujimoto et al.
+    2018), in the normalised action box. [B, A]"""
+    return (action + noise.clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0)
+
+
+def td3bc_actor_loss(
+    q_pi: torch.Tensor, pi_action: torch.Tensor, data_action: torch.Tensor, alpha: float
+) -> torch.Tensor:
+    """−λ·mean Q(s, π(s)) + mean (π(s) − a)², λ = α / mean|Q(s, π(s))| held constant
+    (Fujimoto & Gu 2021, eq. 3): the Q term's scale is normalised away, so α alone sets the
+    balance between improving on and staying near the data. q_pi [B], actions [B, A]"""
+    lam = alpha / q_pi.abs().mean().detach().clamp(min=1e-8)
+    return -lam * q_pi.mean() + (pi_action - data_action).pow(2).mean()
+
+
+# ---- BCQ ---------------------------------------------------------------------------------------
+def bcq_allowed(log_probs: torch.Tensor, threshold: float) -> torch.Tensor:
+    """G(a|s)/max_a′ G(a′|s) ≥ threshold: the actions discrete BCQ may take (Fujimoto et al.
+    2019b). The most likely action is always allowed. log_probs [..., A] → bool [..., A]"""
+    ratio = (log_probs - log_probs.max(-1, keepdim=True).values).exp()
+    return ratio >= threshold
+
+
+def bcq_discrete_target(
+    reward: torch.Tensor,
+    gamma: float,
+    bootstrap: torch.Tensor,
+    q_next_online: torch.Tensor,
+    q_next_target: torch.Tensor,
+    allowed_next: torch.Tensor,
+) -> torch.Tensor:
+    """y = r + γ·(1−d)·Q_θ⁻(s′, argmax_{a′ allowed} Q_θ(s′, a′)): Double DQN over the allowed
+    actions only. [B]"""
+    masked = q_next_online.masked_fill(~allowed_next, float("-inf"))
+    best = masked.argmax(-1, keepdim=True)
+    return reward + gamma * bootstrap * q_next_target.gather(-1, best).squeeze(-1)
+
+
+def bcq_generator_loss(logits: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """−mean log G(a_data|s) + 0.01·mean logits²: discrete BCQ's behaviour classifier, with the
+    original's small penalty on the logits' size. logits [B, A]"""
+    nll = F.cross_entropy(logits, action)
+    return nll + 1e-2 * logits.pow(2).mean()
+
+
+def soft_clipped_double_q(q_members: torch.Tensor, lam: float) -> torch.Tensor:
+    """λ·min_i Q_i + (1 − λ)·max_i Q_i over the twin critics (continuous BCQ's target, eq. 13).
+    q_members [2, ...] → [...]"""
+    return lam * q_members.min(0).values + (1.0 - lam) * q_members.max(0).values
+
+
+def vae_loss(
+    reconstruction: torch.Tensor, action: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor
+) -> torch.Tensor:
+    """mean (â − a)² + ½·KL(N(μ, σ²) ‖ N(0, I)), KL = −½·mean(1 + log σ² − μ² − σ²): the
+    conditional VAE of continuous BCQ's logged actions."""
+    recon = (reconstruction - action).pow(2).mean()
+    kl = -0.5 * (1.0 + 2.0 * log_std - mean.pow(2) - (2.0 * log_std).exp()).mean()
+    return recon + 0.5 * kl

@@ -1,5 +1,6 @@
 """Networks for offline RL: MLP ensembles (twin critics), value heads and
-policies for discrete (categorical) and continuous (tanh-squashed Gaussian) actions.
+policies for discrete (categorical) and continuous (tanh-squashed Gaussian, deterministic)
+actions, and BCQ's batch-constrained Q network.
 
 Continuous actions are handled in the normalised box [-1, 1]^A; the policy wrapper in
 ``models.offline.policy`` maps them to the environment's bounds.
@@ -12,6 +13,8 @@ import math
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+from models.offline.losses import bcq_allowed
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 ATANH_EPS = 1e-6
@@ -134,3 +137,119 @@ def _squashed_log_prob(u: torch.Tensor, z: torch.Tensor, log_std: torch.Tensor) 
     gaussian = -0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
     log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))  # log(1 - tanh(u)^2), stable
     return (gaussian - log_det).sum(-1)
+
+
+class DeterministicPolicy(SquashedGaussianPolicy):
+    """a = tanh(f(s)), TD3's actor. Its stochastic form adds N(0, σ²) to f(s) before the tanh
+    with σ fixed (a buffer, saved with the weights), so it has the density that importance
+    weights need; ``mode`` is the deterministic action."""
+
+    def __init__(
+        self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], exploration_std: float = 0.1
+    ) -> None:
+        nn.Module.__init__(self)
+        self.net = mlp(obs_dim, hidden, act_dim)
+        self.register_buffer("log_std", torch.full((act_dim,), math.log(exploration_std)))
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean = self.net(obs)
+        return mean, self.log_std.expand_as(mean)
+
+
+class BatchConstrainedQ(nn.Module):
+    """Discrete BCQ's Q(s, ·) with the actions its behaviour model G finds unlikely removed:
+    obs [B, D] → [1, B, A], −inf where G(a|s)/max_a′ G(a′|s) < threshold (a buffer)."""
+
+    def __init__(
+        self, obs_dim: int, n_actions: int, hidden: tuple[int, ...], threshold: float = 0.3
+    ) -> None:
+        super().__init__()
+        self.q = DiscreteQ(obs_dim, n_actions, hidden)
+        self.behaviour = CategoricalPolicy(obs_dim, n_actions, hidden)
+        self.register_buffer("threshold", torch.tensor(float(threshold)))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        allowed = bcq_allowed(self.behaviour.log_probs(obs), float(self.threshold))
+        return self.q(obs).masked_fill(~allowed, float("-inf"))
+
+
+LATENT_CLIP = 0.5  # BCQ samples its VAE's latents from N(0, I) clipped to ±0.5
+VAE_LOG_STD_MIN, VAE_LOG_STD_MAX = -4.0, 15.0
+
+
+class ConditionalVAE(nn.Module):
+    """Generative model of the logged actions given the state: the encoder maps (s, a) to
+    N(μ, σ²) over z, the decoder maps (s, z) to tanh(·) in the action box."""
+
+    def __init__(self, obs_dim: int, act_dim: int, latent_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.latent_dim = latent_dim
+        self.encoder = mlp(obs_dim + act_dim, hidden, 2 * latent_dim)
+        self.decoder = mlp(obs_dim + latent_dim, hidden, act_dim)
+
+    def forward(
+        self, obs: torch.Tensor, action: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Reconstruction [B, A], μ and log σ [B, latent] of (s, a)."""
+        mean, log_std = self.encoder(torch.cat([obs, action], -1)).chunk(2, -1)
+        log_std = log_std.clamp(VAE_LOG_STD_MIN, VAE_LOG_STD_MAX)
+        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        return self.decode(obs, mean + log_std.exp() * noise), mean, log_std
+
+    def decode(self, obs: torch.Tensor, latent: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.decoder(torch.cat([obs, latent], -1)))
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Actions decoded from clipped N(0, I) latents, one per row of ``obs``."""
+        shape = (obs.shape[0], self.latent_dim)
+        z = torch.randn(shape, generator=generator).clamp(-LATENT_CLIP, LATENT_CLIP)
+        return self.decode(obs, z)
+
+
+class Perturbation(nn.Module):
+    """ξ(s, a) = Φ·tanh(f(s, a)); returns clip(a + ξ(s, a), −1, 1), Φ a buffer."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], phi: float = 0.05):
+        super().__init__()
+        self.net = mlp(obs_dim + act_dim, hidden, act_dim)
+        self.register_buffer("phi", torch.tensor(float(phi)))
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        xi = self.phi * torch.tanh(self.net(torch.cat([obs, action], -1)))
+        return (action + xi).clamp(-1.0, 1.0)
+
+
+class BatchConstrainedActor(SquashedGaussianPolicy):
+    """Continuous BCQ's policy: decode K fixed latents (drawn once, clipped, a buffer) into
+    proposals, perturb them, take the one Q₁ values most. Deterministic, so OPE can weigh it
+    only in its stochastic form: N(atanh(a), σ²) before the tanh, σ fixed like TD3+BC's."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: tuple[int, ...],
+        latent_dim: int,
+        samples: int,
+        exploration_std: float = 0.1,
+    ) -> None:
+        nn.Module.__init__(self)
+        self.vae = ConditionalVAE(obs_dim, act_dim, latent_dim, hidden)
+        self.perturbation = Perturbation(obs_dim, act_dim, hidden)
+        self.q = ContinuousQ(obs_dim, act_dim, hidden, members=2)
+        self.register_buffer("latents", torch.zeros(samples, latent_dim))
+        self.register_buffer("log_std", torch.full((act_dim,), math.log(exploration_std)))
+
+    def best_action(self, obs: torch.Tensor) -> torch.Tensor:
+        """argmax_k Q₁(s, ã_k) over the perturbed proposals ã_k, [B, A]."""
+        b, k = obs.shape[0], self.latents.shape[0]
+        rows = obs.repeat_interleave(k, 0)
+        proposals = self.perturbation(rows, self.vae.decode(rows, self.latents.repeat(b, 1)))
+        q = self.q(rows, proposals)[0].view(b, k)
+        best = q.argmax(-1)
+        return proposals.view(b, k, -1)[torch.arange(b), best]
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        action = self.best_action(obs).clamp(-1 + ATANH_EPS, 1 - ATANH_EPS)
+        mean = torch.atanh(action)
+        return mean, self.log_std.expand_as(mean)

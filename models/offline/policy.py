@@ -22,9 +22,16 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from models.offline.config import ALGORITHM_CONFIGS, PolicyMode
+from models.offline.config import ALGORITHM_CONFIGS, CommonConfig, PolicyMode
 from models.offline.data import ActionSpace
-from models.offline.networks import CategoricalPolicy, DiscreteQ, SquashedGaussianPolicy
+from models.offline.networks import (
+    BatchConstrainedActor,
+    BatchConstrainedQ,
+    CategoricalPolicy,
+    DeterministicPolicy,
+    DiscreteQ,
+    SquashedGaussianPolicy,
+)
 from models.offline.replay import ObsNormaliser, from_unit_box, log_unit_box_jacobian, to_unit_box
 
 CONFIG_NAME = "config.json"
@@ -32,10 +39,25 @@ WEIGHTS_NAME = "model.safetensors"
 FORMAT = "rlpipe-offline-policy/1"
 
 
-def policy_network(kind: str, obs_dim: int, space: ActionSpace, hidden: tuple[int, ...]):
-    """The exported module: 'q' (discrete Q, greedy) or 'actor' (categorical or tanh-Gaussian)."""
+Q_KINDS = frozenset({"q", "bcq"})  # networks that score actions and act greedily on the scores
+
+
+def policy_network(kind: str, obs_dim: int, space: ActionSpace, config: CommonConfig):
+    """The exported module: 'q' (discrete Q, greedy), 'bcq' (discrete BCQ's constrained Q,
+    greedy), 'bcq_actor' (continuous BCQ's proposals, perturbation and critic), 'deterministic'
+    (TD3+BC's actor) or 'actor' (categorical or tanh-Gaussian), shaped by the algorithm's
+    ``config``. Their fixed settings (BCQ's threshold and latents, the exploration noise) are
+    buffers, loaded with the weights."""
+    hidden = tuple(config.hidden_sizes)
     if kind == "q":
         return DiscreteQ(obs_dim, space.n, hidden)
+    if kind == "bcq":
+        return BatchConstrainedQ(obs_dim, space.n, hidden)
+    if kind == "bcq_actor":
+        latent = config.latent_dim if config.latent_dim is not None else 2 * space.dim
+        return BatchConstrainedActor(obs_dim, space.dim, hidden, latent, config.n_action_samples)
+    if kind == "deterministic":
+        return DeterministicPolicy(obs_dim, space.dim, hidden)
     if space.discrete:
         return CategoricalPolicy(obs_dim, space.n, hidden)
     return SquashedGaussianPolicy(obs_dim, space.dim, hidden)
@@ -52,8 +74,8 @@ class OfflinePolicy:
         config: dict[str, Any],
         temperature: float = 1.0,
     ) -> None:
-        if network_kind == "q" and mode != "greedy":
-            raise ValueError("a Q-network policy (discrete CQL) can only act greedily")
+        if network_kind in Q_KINDS and mode != "greedy":
+            raise ValueError("a Q-network policy (discrete CQL, BCQ) can only act greedily")
         self.network = network.eval()
         self.network_kind = network_kind
         self.action_space = space
@@ -109,9 +131,7 @@ class OfflinePolicy:
         algo_config = ALGORITHM_CONFIGS[config["algorithm"]].model_validate(
             config["hyperparameters"]
         )
-        network = policy_network(
-            config["network"], config["obs_dim"], space, tuple(algo_config.hidden_sizes)
-        )
+        network = policy_network(config["network"], config["obs_dim"], space, algo_config)
         network.load_state_dict(load_file(str(path / WEIGHTS_NAME)))
         norm = config["obs_normaliser"]
         normaliser = ObsNormaliser(
@@ -133,9 +153,10 @@ class OfflinePolicy:
 
     @torch.no_grad()
     def logits(self, obs: np.ndarray) -> torch.Tensor:
-        """Action scores [N, A] before temperature: Q values (discrete CQL) or policy logits."""
+        """Action scores [N, A] before temperature: Q values (discrete CQL, BCQ: −inf on the
+        actions it excludes) or policy logits."""
         x = self._obs(obs)
-        return self.network(x)[0] if self.network_kind == "q" else self.network(x)
+        return self.network(x)[0] if self.network_kind in Q_KINDS else self.network(x)
 
     def action_probs(self, obs: np.ndarray) -> np.ndarray:
         """π(·|s) [N, A] for a discrete policy (one-hot when greedy)."""

@@ -36,6 +36,7 @@ from models.distributed import average, world
 from models.errors import DivergenceError
 from models.offline.base import OfflineAlgorithm
 from models.offline.bc import BC
+from models.offline.bcq import ContinuousBCQ, DiscreteBCQ
 from models.offline.config import (
     ALGORITHM_CONFIGS,
     CommonConfig,
@@ -48,6 +49,7 @@ from models.offline.iql import IQL
 from models.offline.policy import OfflinePolicy, policy_network
 from models.offline.replay import ObsNormaliser, ReplayTensors, shard
 from models.offline.runtime import keep_large_allocations, torch_threads
+from models.offline.td3bc import TD3BC
 from models.state import (
     SNAPSHOTS_FILE,
     MetricLog,
@@ -68,7 +70,8 @@ Weights = dict[str, torch.Tensor]
 def make_algorithm(
     algo: str, obs_dim: int, space: ActionSpace, config: CommonConfig, generator: torch.Generator
 ) -> OfflineAlgorithm:
-    """The algorithm object for ``algo`` ('bc', 'cql', 'iql') and this action space."""
+    """The algorithm object for ``algo`` ('bc', 'cql', 'iql', 'td3bc', 'bcq') and this action
+    space."""
     if algo == "bc":
         return BC(obs_dim, space, config, generator)
     if algo == "cql":
@@ -76,6 +79,12 @@ def make_algorithm(
         return cls(obs_dim, space, config, generator)
     if algo == "iql":
         return IQL(obs_dim, space, config, generator)
+    if algo == "td3bc":
+        return TD3BC(obs_dim, space, config, generator)
+    if algo == "bcq":
+        if space.discrete:
+            return DiscreteBCQ(obs_dim, space, config, generator)
+        return ContinuousBCQ(obs_dim, space, config, generator)
     raise ValueError(
         f"unknown offline algorithm {algo!r}; choose one of {sorted(ALGORITHM_CONFIGS)}"
     )
@@ -197,7 +206,7 @@ def export_policy(
 ) -> OfflinePolicy:
     """The deployable policy: a copy of the policy module with its normaliser and config."""
     kind = algorithm.policy_module
-    network = policy_network(kind, algorithm.obs_dim, algorithm.space, tuple(config.hidden_sizes))
+    network = policy_network(kind, algorithm.obs_dim, algorithm.space, config)
     network.load_state_dict(algorithm.exported_module().state_dict())
     record = {
         "algorithm": algo,

@@ -54,7 +54,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             raise ConfigError(f"train {args.kind}: --algo is only for 'train offline'")
         return cmd_train_lm(args)
     if args.algo is None:
-        raise ConfigError("train offline: --algo bc|cql|iql is required")
+        raise ConfigError("train offline: --algo bc|cql|iql|td3bc|bcq is required")
 
     overrides: dict[str, Any] = {}
     for name in ("steps", "seed"):
@@ -62,6 +62,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             overrides[f"offline.loop.{name}"] = getattr(args, name)
     cfg = load(args, overrides)
     algo = args.algo
+    if algo not in cfg.offline.algos:  # its stage exists only for algorithms the DAG trains
+        cfg = load(args, {**overrides, "offline.algos": [*cfg.offline.algos, algo]})
     if args.data is None:
         path = run_one_stage(cfg, args, stage_name(algo))
         if path is None:
@@ -101,10 +103,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = add_command(
         sub,
         "train",
-        "train an offline-RL policy (bc, cql, iql) or a language model (pretrain … grpo)",
-        "offline: train BC, CQL or IQL on the train split of an ingest `transitions` dataset "
-        "and write a policy checkpoint (config.json + model.safetensors, metrics.jsonl, "
-        "metrics.json); hyperparameters from [offline.<algo>] and [offline.loop]. "
+        "train an offline-RL policy (bc, cql, iql, td3bc, bcq) or a language model (pretrain …)",
+        "offline: train BC, CQL, IQL, TD3+BC (continuous actions) or BCQ on the train split of "
+        "an ingest `transitions` dataset and write a policy checkpoint (config.json + "
+        "model.safetensors, metrics.jsonl, metrics.json); hyperparameters from "
+        "[offline.<algo>] and [offline.loop]. "
         "pretrain: causal-LM training of the model in --model on the text corpus of "
         "[align.pretrain].corpus or --corpus (txt/md paragraphs, JSONL, Parquet, saved "
         "datasets; with --data and no corpus, the ingest train split's text), with the held-out "
@@ -128,7 +131,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         choices=["offline", "pretrain", "sft", "reward", "dpo", "ppo", "grpo"],
         help="what to train",
     )
-    p.add_argument("--algo", choices=["bc", "cql", "iql"], help="offline algorithm")
+    p.add_argument("--algo", choices=["bc", "cql", "iql", "td3bc", "bcq"], help="offline algorithm")
     config_opt(p)
     p.add_argument("--data", metavar="ARTIFACT", help="an ingest artifact directory")
     p.add_argument("--model", metavar="DIR", help="starting checkpoint (pretrain … grpo)")

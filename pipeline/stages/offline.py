@@ -1,11 +1,12 @@
-"""Stages ``train_bc``, ``train_cql``, ``train_iql``: an ingest ``transitions`` dataset → a policy.
+"""Stages ``train_bc``, ``train_cql``, ``train_iql``, ``train_td3bc``, ``train_bcq``: an ingest
+``transitions`` dataset → a policy.
 
 The artifact directory is itself the policy checkpoint (``config.json`` + ``model.safetensors``,
 loadable with ``OfflinePolicy.from_pretrained``), with the training log ``metrics.jsonl`` and
 ``metrics.json``: metric records on the test split (NLL/ECE of the behaviour estimate for BC,
 whose softmax temperature is fitted on the validation split; action agreement for all).
 
-With ``[offline.loop].selection = "ope"`` the CQL and IQL stages publish the snapshot (one every
+With ``[offline.loop].selection = "ope"`` every stage but BC publishes the snapshot (one every
 ``eval_every`` steps) with the highest FQE estimate of its value on the validation split
 (``evals.ope.selection``); ``selection.json`` holds the curve as metric records, one per
 snapshot, and ``metrics.json`` the selected one's. BC is the behaviour estimate, judged by its
@@ -40,7 +41,7 @@ from pipeline.config import ConfigError, PipelineConfig
 from pipeline.runner import Stage, StageContext
 from pipeline.transitions import load_transitions
 
-ALGORITHMS = ("bc", "cql", "iql")
+ALGORITHMS = ("bc", "cql", "iql", "td3bc", "bcq")
 METRIC_RECORDS = "metrics.json"
 SELECTION_FILE = "selection.json"
 SELECTION_METHOD = "fqe_dm"
@@ -117,6 +118,11 @@ def train_offline(
     data = load_transitions(dataset_dir, "train", action_space)
     if len(data) == 0:
         raise ValueError(f"{dataset_dir}: the train split is empty; nothing to learn from")
+    if algo == "td3bc" and data.action_space.discrete:
+        raise ConfigError(
+            f"{dataset_dir}: td3bc is for continuous actions and these logs have "
+            f"{data.action_space.n} discrete ones; train cql, iql or bcq on them"
+        )
     result = train(
         algo, data, config, loop, out / METRICS_FILE, resume, progress, engine, scratch, ray_address
     )
