@@ -1,13 +1,14 @@
-"""Policy quality of BC, CQL and IQL on datasets with ground truth, at fixed budgets.
+"""Policy quality of BC, CQL, IQL, TD3+BC and BCQ on datasets with ground truth, at fixed
+budgets.
 
 Datasets (all generated locally):
 
 - ``sim``: logs of the coding-assistant simulator (the mixture of its logged checkpoints),
-  simulated and ingested through the real pipeline stages; CQL and IQL publish the snapshot
-  selected by OPE on the validation split, as the train stages do (``[offline.loop].selection
-  = "ope"``), and both that one and the last step are valued exactly by the simulator's
-  backward induction, next to the best logged checkpoint, the behaviour mixture and the
-  optimum.
+  simulated and ingested through the real pipeline stages; every algorithm but BC publishes the
+  snapshot selected by OPE on the validation split, as the train stages do
+  (``[offline.loop].selection = "ope"``), and both that one and the last step are valued
+  exactly by the simulator's backward induction, next to the best logged checkpoint, the
+  behaviour mixture and the optimum. TD3+BC is for continuous actions and runs on Pendulum.
 - ``CartPole-v1`` (discrete) and ``Pendulum-v1`` (continuous) at behaviour levels random /
   medium / expert / mixed (``models.offline.control_datasets``); each policy is rolled out in
   the real environment and scored D4RL-style, 100·(R − R_random)/(R_expert − R_random).
@@ -40,7 +41,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-ALGOS = ("bc", "cql", "iql")
+ALGOS = ("bc", "cql", "iql", "td3bc", "bcq")
+CONTINUOUS_ONLY = frozenset({"td3bc"})
 GYM_LEVELS = ("random", "medium", "expert", "mixed")
 
 # Hyperparameters that differ from the published defaults, per dataset family. The simulator's
@@ -176,8 +178,10 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def jobs_for(datasets: list[str], seeds: int, budget: Budget, cache: Path):
-    """One job per (dataset, algorithm, seed)."""
+def jobs_for(
+    datasets: list[str], seeds: int, budget: Budget, cache: Path, algos: tuple[str, ...] = ALGOS
+):
+    """One job per (dataset, algorithm, seed); TD3+BC only on continuous actions."""
     for name in datasets:
         family, _, level = name.partition(":")
         levels = [level] if level else ([""] if family == "sim" else list(GYM_LEVELS))
@@ -186,7 +190,9 @@ def jobs_for(datasets: list[str], seeds: int, budget: Budget, cache: Path):
                 data, sim, selection_data = simulator_dataset(cache, budget.sim_sessions)
             else:
                 data, sim, selection_data = gym_dataset(family, lv, budget.gym_rows), None, None
-            for algo in ALGOS:
+            for algo in algos:
+                if algo in CONTINUOUS_ONLY and data.action_space.discrete:
+                    continue
                 steps = budget.sim_steps if family == "sim" else budget.steps
                 if algo == "cql" and not data.action_space.discrete:
                     steps = int(steps * CONTINUOUS_CQL_STEPS)
@@ -249,10 +255,11 @@ def print_report(summary: dict[tuple[str, str], dict[str, Stats]], sim: dict | N
     missed: list[str] = []
     print("\nnormalised score (Gymnasium) / exact true value (sim), mean ± std over seeds")
     print("(sim: CQL and IQL as published, the snapshot selected by OPE)")
-    print(f"{'dataset':<24}" + "".join(f"{a:>22}" for a in ALGOS))
+    algos = [a for a in ALGOS if any(a in per_algo for per_algo in summary.values())]
+    print(f"{'dataset':<24}" + "".join(f"{a:>22}" for a in algos))
     for (family, level), per_algo in sorted(summary.items()):
         cells = []
-        for algo in ALGOS:
+        for algo in algos:
             if algo in per_algo:
                 st = per_algo[algo]
                 cells.append(f"{st.mean:>9.3f} ± {st.std:6.3f} ({st.seconds:3.0f}s)")
@@ -331,6 +338,9 @@ def main() -> None:
         help="sim, an env id (all levels) or env:level",
     )
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument(
+        "--algos", nargs="+", choices=ALGOS, default=list(ALGOS), help="algorithms to run"
+    )
     parser.add_argument("--quick", action="store_true", help="1 seed and small budgets")
     parser.add_argument("--steps", type=int, default=None, help="gradient steps per run")
     parser.add_argument("--workers", type=int, default=2, help="parallel training processes")
@@ -345,7 +355,7 @@ def main() -> None:
             args.steps, args.steps, budget.gym_rows, budget.sim_sessions, budget.eval_episodes
         )
     seeds = 1 if args.quick else args.seeds
-    jobs = list(jobs_for(args.datasets, seeds, budget, Path(args.cache)))
+    jobs = list(jobs_for(args.datasets, seeds, budget, Path(args.cache), tuple(args.algos)))
     sim = next((j["sim"] for j in jobs if j["family"] == "sim"), None)
     print(
         f"{len(jobs)} runs: {budget.sim_steps} steps on sim (CQL "

@@ -1,9 +1,12 @@
-"""Gradient steps/s of our CQL and IQL against d3rlpy 2.8.1 at equal network sizes.
+"""Gradient steps/s of our CQL, IQL, TD3+BC and BCQ against d3rlpy 2.8.1 at equal network sizes.
 
-Four cases: discrete CQL (Double DQN + CQL(H)), continuous CQL (SAC + CQL(H), twin critics,
-10 sampled actions per source), discrete IQL and continuous IQL; every MLP 256×256, batch 256.
-d3rlpy's counterparts are ``DiscreteCQL`` (n_critics=1), ``CQL`` (n_critics=2,
-n_action_samples=10, fixed α like ours) and ``IQL`` (n_critics=2); it has no discrete IQL.
+Seven cases: discrete CQL (Double DQN + CQL(H)), continuous CQL (SAC + CQL(H), twin critics,
+10 sampled actions per source), discrete IQL, continuous IQL, TD3+BC, discrete BCQ and
+continuous BCQ (10 VAE proposals per state); every MLP 256×256, batch 256. d3rlpy's
+counterparts are ``DiscreteCQL`` (n_critics=1), ``CQL`` (n_critics=2, n_action_samples=10,
+fixed α like ours), ``IQL`` (n_critics=2), ``TD3PlusBC``, ``DiscreteBCQ`` (separate Q and
+imitator networks like ours, share_encoder=False) and ``BCQ`` (n_action_samples=10 like ours;
+its default is 100); it has no discrete IQL.
 
 Both sides train on the same synthetic data (fixed seed; 100 episodes of 1000 steps, obs dim
 17, 6-dim actions in [-1, 1] or 4 discrete actions) and each runs in its own long-lived child
@@ -15,7 +18,7 @@ update; dataset construction and a warm-up are excluded. The parent alternates t
 (ours, d3rlpy, ours, ...) for ``--repeats`` rounds of ``--steps`` steps and reports medians,
 because a shared 2-core machine is noisy.
 
-Target: ours ≥ 1.2× d3rlpy's steps/s in every case that has a baseline.
+Target: ours ≥ 2× d3rlpy's steps/s in every case that has a baseline (issues 31 and 33).
 
     .venv/bin/python bench/offline_speed.py [--steps 200] [--repeats 3] [--threads 1]
                                             [--quick] [--d3rlpy-venv DIR]
@@ -48,7 +51,7 @@ say = sayer("offline_speed")
 D3RLPY_REQUIREMENTS = ("torch==2.13.0", "d3rlpy==2.8.1")  # torch first, then pinned
 D3RLPY_VERSION = "2.8.1"
 DEFAULT_VENV = Path.home() / ".cache" / "rlpipe-bench" / "d3rlpy-venv"
-MIN_RATIO = 1.2
+MIN_RATIO = 2.0  # issues 31 and 33: ≥ 2× d3rlpy in every case
 
 HIDDEN = [256, 256]
 BATCH_SIZE = 256
@@ -58,7 +61,15 @@ ACTION_DIM = 6
 N_ACTIONS = 4
 EPISODES = 100
 EPISODE_STEPS = 1000
-CASES = (("cql", "discrete"), ("cql", "continuous"), ("iql", "discrete"), ("iql", "continuous"))
+CASES = (
+    ("cql", "discrete"),
+    ("cql", "continuous"),
+    ("iql", "discrete"),
+    ("iql", "continuous"),
+    ("td3bc", "continuous"),
+    ("bcq", "discrete"),
+    ("bcq", "continuous"),
+)
 HAS_BASELINE = {case: case != ("iql", "discrete") for case in CASES}
 
 
@@ -108,7 +119,7 @@ def _ours(algo: str, kind: str, arrays: Any, seed: int) -> tuple[Callable, Calla
     import numpy as np
     import torch
 
-    from models.offline.config import CQLConfig, IQLConfig
+    from models.offline.config import BCQConfig, CQLConfig, IQLConfig, TD3BCConfig
     from models.offline.data import ActionSpace, Transitions
     from models.offline.replay import ObsNormaliser, ReplayTensors
     from models.offline.runtime import keep_large_allocations
@@ -140,6 +151,10 @@ def _ours(algo: str, kind: str, arrays: Any, seed: int) -> tuple[Callable, Calla
     common = {"hidden_sizes": HIDDEN, "batch_size": BATCH_SIZE}
     if algo == "cql":
         config = CQLConfig(**common, n_action_samples=N_ACTION_SAMPLES)
+    elif algo == "td3bc":
+        config = TD3BCConfig(**common)
+    elif algo == "bcq":
+        config = BCQConfig(**common, n_action_samples=N_ACTION_SAMPLES)
     else:
         config = IQLConfig(**common)
     torch.manual_seed(seed)
@@ -180,6 +195,33 @@ def _d3rlpy(algo: str, kind: str, arrays: Any, seed: int) -> tuple[Callable, Cal
             n_action_samples=N_ACTION_SAMPLES,
             conservative_weight=5.0,
             alpha_learning_rate=0.0,
+        )
+    elif algo == "td3bc":
+        config = d3rlpy.algos.TD3PlusBCConfig(
+            batch_size=BATCH_SIZE,
+            actor_encoder_factory=encoder,
+            critic_encoder_factory=encoder,
+            n_critics=2,
+            alpha=2.5,
+            update_actor_interval=2,
+        )
+    elif algo == "bcq" and discrete:
+        config = d3rlpy.algos.DiscreteBCQConfig(
+            batch_size=BATCH_SIZE,
+            encoder_factory=encoder,
+            n_critics=1,
+            action_flexibility=0.3,
+            share_encoder=False,
+        )
+    elif algo == "bcq":
+        config = d3rlpy.algos.BCQConfig(
+            batch_size=BATCH_SIZE,
+            actor_encoder_factory=encoder,
+            critic_encoder_factory=encoder,
+            imitator_encoder_factory=encoder,
+            n_critics=2,
+            n_action_samples=N_ACTION_SAMPLES,
+            action_flexibility=0.05,
         )
     else:
         config = d3rlpy.algos.IQLConfig(
@@ -345,7 +387,8 @@ def report(results: list[CaseResult]) -> list[str]:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
-        description="Gradient steps/s of our CQL/IQL vs d3rlpy 2.8.1 (256x256 MLPs, batch 256).",
+        description="Gradient steps/s of our CQL/IQL/TD3+BC/BCQ vs d3rlpy 2.8.1 (256x256 MLPs, "
+        "batch 256).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--steps", type=int, default=200, help="timed steps per repeat")

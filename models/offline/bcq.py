@@ -129,7 +129,7 @@ class ContinuousBCQ(OfflineAlgorithm):
         with torch.no_grad():
             sampled = actor.vae.sample(batch.obs, self.generator)
         perturbed = actor.perturbation(batch.obs, sampled)
-        actor_loss = -actor.q(batch.obs, perturbed)[0].mean()
+        actor_loss = -actor.q.first(batch.obs, perturbed).mean()
         optimise(self.optimizers["perturbation"], actor_loss)
         polyak_update(self.q_target, actor.q, cfg.tau)
         polyak_update(self.perturbation_target, actor.perturbation, cfg.tau)

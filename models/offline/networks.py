@@ -66,6 +66,10 @@ class ContinuousQ(nn.Module):
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([obs, action], dim=-1)).squeeze(-1)
 
+    def first(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Q₁(s, a) alone [B], the member an actor loss reads (half the work of ``forward``)."""
+        return self.net.members[0](torch.cat([obs, action], dim=-1)).squeeze(-1)
+
 
 class ValueNet(nn.Module):
     """V(s): obs [B, D] → [B]."""
@@ -245,7 +249,7 @@ class BatchConstrainedActor(SquashedGaussianPolicy):
         b, k = obs.shape[0], self.latents.shape[0]
         rows = obs.repeat_interleave(k, 0)
         proposals = self.perturbation(rows, self.vae.decode(rows, self.latents.repeat(b, 1)))
-        q = self.q(rows, proposals)[0].view(b, k)
+        q = self.q.first(rows, proposals).view(b, k)
         best = q.argmax(-1)
         return proposals.view(b, k, -1)[torch.arange(b), best]
 

@@ -65,7 +65,7 @@ class TD3BC(OfflineAlgorithm):
         self.state.updates += 1
         if int(self.state.updates) % cfg.policy_freq == 0:
             pi_action = self.actor.mode(batch.obs)
-            q_pi = self.q(batch.obs, pi_action)[0]
+            q_pi = self.q.first(batch.obs, pi_action)
             actor = td3bc_actor_loss(q_pi, pi_action, batch.action, cfg.alpha)
             optimise(self.optimizers["actor"], actor)
             polyak_update(self.q_target, self.q, cfg.tau)
