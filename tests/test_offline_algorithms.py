@@ -464,3 +464,68 @@ def test_td3bc_resumes_mid_actor_phase_to_the_uninterrupted_weights(tmp_path):
         other = resumed.algorithm.modules[name].state_dict()
         assert all(torch.equal(v, other[k]) for k, v in module.state_dict().items()), name
     assert resumed.last_metrics == clean.last_metrics
+
+
+# ---- constrained CQL ----------------------------------------------------------------------------
+def two_state_cmdp(seed: int = 0, n: int = 4000) -> Transitions:
+    """Two states (one-hot), two actions logged uniformly. a0 earns 1 and costs 1 in both
+    states; a1 is free and earns 0.9 in state A, −0.5 in state B. With expected cost ≤ 0.5 per
+    session (half the sessions start in each state) the best deterministic policy takes a1 in
+    A and a0 in B (value 0.95): the Lagrangian picks it for raw prices μ in (0.1, 1.5)."""
+    rng = np.random.default_rng(seed)
+    state, action = rng.integers(0, 2, n), rng.integers(0, 2, n)
+    reward = np.where(action == 0, 1.0, np.where(state == 0, 0.9, -0.5)).astype(np.float32)
+    obs = np.eye(2, dtype=np.float32)[state]
+    return Transitions(
+        obs=obs,
+        action=action,
+        reward=reward,
+        next_obs=obs,
+        terminated=np.ones(n, bool),
+        truncated=np.zeros(n, bool),
+        has_next_obs=np.zeros(n, bool),
+        episode=np.arange(n),
+        action_space=ActionSpace("discrete", n=2),
+        info={"component.cost": (action == 0).astype(np.float64)},
+    )
+
+
+def test_constrained_cql_converges_to_the_known_constrained_optimum(tmp_path):
+    data = two_state_cmdp()
+    loop = LoopConfig(steps=1500, log_every=500, checkpoint_every=500)
+    states = np.eye(2, dtype=np.float32)
+
+    def trained(constraints):
+        cfg = CQLConfig(
+            hidden_sizes=[], normalise_obs=False, critic_lr=0.01, constraints=constraints
+        )
+        return fit("cql", data, cfg, loop, metrics_path=tmp_path / f"{len(constraints)}.jsonl")
+
+    assert trained({}).policy.act(states).tolist() == [0, 0]  # unconstrained: a0 everywhere
+    result = trained({"cost": 0.5})
+    assert result.policy.act(states).tolist() == [1, 0]
+    price = result.last_metrics["constraint/cost/multiplier"] / 0.5  # per raw unit of cost
+    assert 0.1 < price < 1.5
+    assert result.last_metrics["constraint/cost/estimate"] == pytest.approx(0.5, abs=0.05)
+    assert result.last_metrics["constraint/cost/limit"] == pytest.approx(0.5)
+    log = [json.loads(line) for line in (tmp_path / "1.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [500, 1000, 1500]
+    assert all("constraint/cost/multiplier" in r for r in log)
+    result.policy.save_pretrained(tmp_path / "p")
+    loaded = OfflinePolicy.from_pretrained(tmp_path / "p")
+    assert loaded.network_kind == "lagrangian_q"
+    assert loaded.act(states).tolist() == [1, 0]
+    assert torch.equal(loaded.network.multipliers, result.policy.network.multipliers)
+
+
+def test_a_limit_of_logged_is_the_logs_own_mean_and_an_unknown_component_is_named():
+    from models.offline.train import constraint_inputs
+
+    data = two_state_cmdp(n=1000)
+    inputs = constraint_inputs(data, CQLConfig(gamma=0.9, constraints={"cost": "logged"}))
+    mean = float(data.info["component.cost"].mean())
+    assert inputs.scale.tolist() == pytest.approx([mean])
+    assert inputs.limits.tolist() == pytest.approx([1.0])  # = the logged mean, in its units
+    assert inputs.costs[:, 0] == pytest.approx(data.info["component.cost"] / mean)
+    with pytest.raises(KeyError, match=r"no reward component 'errors'.*\['cost'\]"):
+        constraint_inputs(data, CQLConfig(constraints={"errors": 0.1}))

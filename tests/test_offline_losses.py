@@ -23,8 +23,11 @@ from models.offline.losses import (
     discrete_cql_penalty,
     double_dqn_target,
     dqn_target,
+    evaluation_target,
     expectile_loss,
     huber_td_loss,
+    lagrangian_scores,
+    multiplier_step,
     smoothed_target_action,
     soft_clipped_double_q,
     td3bc_actor_loss,
@@ -228,3 +231,19 @@ def test_soft_clipped_double_q_and_vae_loss_by_hand():
     assert vae_loss(recon, action, zero, zero).item() == pytest.approx(0.125)  # KL = 0
     # μ = 1, σ = 1: KL per dimension −½(1 + 0 − 1 − 1) = ½, so the loss gains ½·½
     assert vae_loss(recon, action, ones, zero).item() == pytest.approx(0.125 + 0.25)
+
+
+# ---- constrained training ----------------------------------------------------------------------
+def test_lagrangian_scores_evaluation_target_and_dual_step_by_hand():
+    """Q_r = (1, 0.9), two costs Q_c = ((1, 0), (0.5, 0.5)), μ = (0.2, 1): scores
+    (1 − 0.2 − 0.5, 0.9 − 0 − 0.5) = (0.3, 0.4). The dual step raises the violated price and
+    clips the slack one at 0."""
+    q_r, q_c = torch.tensor([[1.0, 0.9]]), torch.tensor([[[1.0, 0.0], [0.5, 0.5]]])
+    mu = torch.tensor([0.2, 1.0])
+    assert lagrangian_scores(q_r, q_c, mu)[0].tolist() == pytest.approx([0.3, 0.4])
+    y = evaluation_target(torch.tensor([[0.0, 1.0]]), 0.9, torch.tensor([1.0]), q_c[:, :, 1])
+    assert y[0].tolist() == pytest.approx([0.0, 1.45])
+    stepped = multiplier_step(mu, torch.tensor([0.7, 0.1]), torch.tensor([0.5, 0.5]), lr=1.0)
+    assert stepped.tolist() == pytest.approx([0.4, 0.6])
+    slack = multiplier_step(mu, torch.tensor([0.0, 0.0]), torch.tensor([0.5, 2.0]), 1.0)
+    assert slack.tolist() == [0.0, 0.0]

@@ -116,3 +116,31 @@ def test_td3bc_on_discrete_logs_fails_with_one_clear_line(store, capsys):
     err = capsys.readouterr().err
     assert code != 0 and "Traceback" not in err
     assert "td3bc is for continuous actions" in err
+
+
+def test_constrained_cql_on_the_simulator_records_its_constraint_over_training(
+    store, tmp_path, capsys
+):
+    """A tool-error limit of 'logged': the cost critic and multiplier appear in every metric
+    record, in the component's own units (the limit = the logs' mean per session), and the
+    published policy is the last step's, its network the Lagrangian one."""
+    config = tmp_path / "c.toml"
+    config.write_text(SMALL + '[offline.cql.constraints]\ntool_error = "logged"\n')
+    out = tmp_path / "constrained"
+    argv = ["train", "offline", "--algo", "cql", "--config", str(config)]
+    assert main([*argv, "--data", str(ingest_artifact(store)), "--out", str(out)]) == 0
+    log = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [10, 20, 30, 40]
+    limits = {r["constraint/tool_error/limit"] for r in log}
+    assert len(limits) == 1 and limits.pop() > 0
+    assert all(r["constraint/tool_error/multiplier"] >= 0 for r in log)
+    assert OfflinePolicy.from_pretrained(out).network_kind == "lagrangian_q"
+    assert json.loads((out / "manifest.json").read_text())["selected_step"] == 40
+    assert not (out / "selection.json").exists()
+    config.write_text(SMALL + "[offline.cql.constraints]\nno_such_thing = 0.1\n")
+    capsys.readouterr()
+    argv += ["--data", str(ingest_artifact(store)), "--out", str(tmp_path / "bad")]
+    assert main(argv) == EXIT_CONFIG
+    err = capsys.readouterr().err
+    assert "no reward component 'no_such_thing'" in err and "tool_error" in err
+    assert "Traceback" not in err

@@ -92,6 +92,22 @@ class CQLConfig(CommonConfig):
         "several 1/export_tau steps.",
     )
 
+    constraints: dict[Annotated[str, Field(min_length=1)], float | Literal["logged"]] = Field(
+        {},
+        description="Discrete CQL as a constrained MDP: reward components (as logged, e.g. "
+        "tool_errors) whose expected discounted sum per session the policy must keep at or "
+        "below a limit — a number, or 'logged' for the logs' own mean. Each gets a cost Q "
+        "network and a Lagrange multiplier updated by dual ascent on its estimate at the "
+        "sessions' first states. The published policy is the last step's (snapshot selection "
+        "values the reward only).",
+    )
+    multiplier_lr: float = Field(
+        0.01,
+        gt=0.0,
+        description="Dual ascent rate of the multipliers, per step, on each constraint's "
+        "violation measured in units of the logs' mean (costs are divided by it).",
+    )
+
     def resolved_alpha(self, discrete: bool) -> float:
         return self.alpha if self.alpha is not None else (1.0 if discrete else 5.0)
 

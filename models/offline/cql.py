@@ -1,9 +1,10 @@
 """Conservative Q-learning (Kumar et al. 2020).
 
 Discrete: Double-DQN Huber TD loss + α·E_s[logsumexp_a Q(s,a) − Q(s,a_data)]; the policy is
-greedy in Q. Continuous: CQL(H) on a SAC backbone with twin critics, the logsumexp estimated by
-importance sampling over uniform, π(·|s) and π(·|s′) actions, α fixed or tuned by a Lagrangian
-towards a target gap.
+greedy in Q. With constraints (a CMDP), greedy in the Lagrangian Q_r − Σ μ_k Q_ck instead, the
+multipliers set by dual ascent. Continuous: CQL(H) on a SAC backbone with twin critics, the
+logsumexp estimated by importance sampling over uniform, π(·|s) and π(·|s′) actions, α fixed
+or tuned by a Lagrangian towards a target gap.
 """
 
 from __future__ import annotations
@@ -19,14 +20,17 @@ from models.offline.losses import (
     continuous_cql_penalty,
     discrete_cql_penalty,
     double_dqn_target,
+    evaluation_target,
     huber_td_loss,
     lagrange_loss,
+    lagrangian_scores,
     mse_td_loss,
+    multiplier_step,
     sac_actor_loss,
     temperature_loss,
     value_target,
 )
-from models.offline.networks import ContinuousQ, DiscreteQ, SquashedGaussianPolicy
+from models.offline.networks import ContinuousQ, DiscreteQ, LagrangianQ, SquashedGaussianPolicy
 from models.offline.replay import Batch
 
 LOG_ALPHA_MAX = math.log(1e6)
@@ -162,3 +166,88 @@ class ContinuousCQL(OfflineAlgorithm):
             "cql/alpha": alpha,
             "entropy": -log_prob.detach().mean(),
         }
+
+
+class ConstrainedDiscreteCQL(OfflineAlgorithm):
+    """Discrete CQL in a constrained MDP (the seed's ch. 18.2): maximise J_r(π) subject to
+    J_ck(π) ≤ d_k for chosen reward components, through the Lagrangian max_π min_μ≥0
+    J_r − Σ μ_k (J_ck − d_k).
+
+    Q_r and each Q_ck are trained on the greedy policy of the Lagrangian scores Q_r − Σ μ_k Q_ck
+    (its action at s′ chosen by the online networks, valued by the targets, as in Double DQN),
+    with CQL's penalty pushing Q_r down and every Q_ck up away from the logged actions:
+    unlogged actions look neither better nor cheaper than the data shows. After each step the
+    multipliers take a projected dual-ascent step on Ĵ_ck − d_k, Ĵ_ck = the cost critic's
+    value of the policy at the batch's first steps of sessions, an off-policy estimate on the
+    training data. Costs arrive divided by the logs' own mean per session (``cost_scale``), so
+    one ``multiplier_lr`` suits components of any size; the recorded estimates are in the
+    components' own units."""
+
+    name = "cql"
+    policy_module = "lagrangian_q"
+    policy_source = "q_target"
+
+    def __init__(
+        self,
+        obs_dim: int,
+        space: ActionSpace,
+        config: CQLConfig,
+        generator: torch.Generator,
+        limits: torch.Tensor,
+        cost_scale: torch.Tensor,
+    ) -> None:
+        super().__init__(obs_dim, space, generator)
+        self.cfg = config
+        self.alpha = config.resolved_alpha(discrete=True)
+        self.names = list(config.constraints)
+        self.limits, self.cost_scale = limits, cost_scale  # normalised limits; logs' means
+        hidden = tuple(config.hidden_sizes)
+        self.q = self.add_module("q", LagrangianQ(obs_dim, space.n, hidden, len(self.names)))
+        self.q_target = self.add_target("q_target", self.q)
+        self.add_optimizer("q", self.q.parameters(), config.critic_lr)
+
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        cfg, mu = self.cfg, self.q.multipliers
+        with torch.no_grad():
+            best = lagrangian_scores(*self.q.values(batch.next_obs), mu).argmax(-1)
+            r_next, c_next = self.q_target.values(batch.next_obs)
+            y_r = evaluation_target(
+                batch.reward, cfg.gamma, batch.bootstrap, r_next.gather(-1, best[:, None])[:, 0]
+            )
+            c_at_best = c_next.gather(-1, best[:, None, None].expand(-1, c_next.shape[1], 1))
+            y_c = evaluation_target(batch.cost, cfg.gamma, batch.bootstrap, c_at_best[..., 0])
+        q_r, q_c = self.q.values(batch.obs)
+        action = batch.action[:, None]
+        td_r = huber_td_loss(q_r.gather(-1, action)[:, 0], y_r, batch.mask)
+        q_c_taken = q_c.gather(-1, action[:, None].expand(-1, q_c.shape[1], 1))[..., 0]
+        td_c = huber_td_loss(q_c_taken, y_c, batch.mask[:, None])
+        penalty = discrete_cql_penalty(q_r, batch.action)
+        cost_penalty = discrete_cql_penalty(-q_c.transpose(0, 1), batch.action.expand(len(mu), -1))
+        optimise(self.optimizers["q"], td_r + td_c + self.alpha * (penalty + cost_penalty))
+
+        with torch.no_grad():
+            first = batch.first > 0
+            estimate = self._cost_estimate(q_r[first], q_c[first])
+            self.q.multipliers.copy_(multiplier_step(mu, estimate, self.limits, cfg.multiplier_lr))
+        polyak_update(self.q_target, self.q, cfg.tau)
+        self.q_target.multipliers.copy_(self.q.multipliers)
+        metrics = {
+            "losses/td": td_r.detach(),
+            "losses/cost_td": td_c.detach(),
+            "losses/cql_penalty": penalty.detach(),
+            "q/mean": q_r.detach().gather(-1, action)[:, 0].mean(),
+        }
+        for k, name in enumerate(self.names):
+            metrics[f"constraint/{name}/estimate"] = estimate[k] * self.cost_scale[k]
+            metrics[f"constraint/{name}/limit"] = self.limits[k] * self.cost_scale[k]
+            metrics[f"constraint/{name}/multiplier"] = self.q.multipliers[k].clone()
+        return metrics
+
+    def _cost_estimate(self, q_r: torch.Tensor, q_c: torch.Tensor) -> torch.Tensor:
+        """Ĵ_ck: mean over first steps of Q_ck(s, π(s)), π greedy in the Lagrangian [K]
+        (the current multipliers; the limits themselves when the batch has no first step)."""
+        if q_r.shape[0] == 0:
+            return self.limits.clone()
+        best = lagrangian_scores(q_r, q_c, self.q.multipliers).argmax(-1)
+        at_best = q_c.gather(-1, best[:, None, None].expand(-1, q_c.shape[1], 1))[..., 0]
+        return at_best.mean(0)

@@ -146,18 +146,20 @@ class Transitions:
         }
         return replace(self, **take, **extra, info=info)
 
-    def episode_returns(self, gamma: float = 1.0) -> np.ndarray:
-        """Discounted return of each episode (in order of first appearance)."""
+    def episode_returns(self, gamma: float = 1.0, values: np.ndarray | None = None) -> np.ndarray:
+        """Discounted return of each episode (in order of first appearance); of ``values`` per
+        row (e.g. a reward component) instead of the reward when given."""
         _, first, inverse = np.unique(self.episode, return_index=True, return_inverse=True)
         order = np.argsort(first)
         rank = np.empty_like(order)
         rank[order] = np.arange(order.size)
         ep = rank[inverse]
-        t = _steps_within_episode(ep)
-        return np.bincount(ep, weights=self.reward * gamma**t, minlength=order.size)
+        t = steps_within_episode(ep)
+        rewards = self.reward if values is None else np.asarray(values, np.float64)
+        return np.bincount(ep, weights=rewards * gamma**t, minlength=order.size)
 
 
-def _steps_within_episode(episode: np.ndarray) -> np.ndarray:
+def steps_within_episode(episode: np.ndarray) -> np.ndarray:
     """0, 1, 2, ... restarting at each new value of a contiguous episode index."""
     n = episode.size
     if n == 0:
@@ -206,3 +208,22 @@ def _matrix(values: Any, dtype: type) -> np.ndarray:
     if arr.dtype == object:
         arr = np.stack([np.asarray(v, dtype=dtype) for v in arr])
     return np.ascontiguousarray(arr, dtype=dtype)
+
+
+COMPONENT_PREFIX = "component."
+
+
+def component_names(data: Transitions) -> list[str]:
+    """The reward components the rows carry (``info["component.<name>"]``)."""
+    return sorted(k[len(COMPONENT_PREFIX) :] for k in data.info if k.startswith(COMPONENT_PREFIX))
+
+
+def component_values(data: Transitions, name: str) -> np.ndarray:
+    """Per-row values of reward component ``name`` [N]; a KeyError names those there are."""
+    key = COMPONENT_PREFIX + name
+    if key not in data.info:
+        raise KeyError(
+            f"no reward component {name!r} in the transitions; they have "
+            f"{component_names(data) or 'none'}"
+        )
+    return np.asarray(data.info[key], np.float64)

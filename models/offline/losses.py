@@ -189,3 +189,29 @@ def vae_loss(
     recon = (reconstruction - action).pow(2).mean()
     kl = -0.5 * (1.0 + 2.0 * log_std - mean.pow(2) - (2.0 * log_std).exp()).mean()
     return recon + 0.5 * kl
+
+
+# ---- constrained (Lagrangian) training ---------------------------------------------------------
+def lagrangian_scores(
+    q_reward: torch.Tensor, q_cost: torch.Tensor, multipliers: torch.Tensor
+) -> torch.Tensor:
+    """Q_r(s, a) − Σ_k μ_k·Q_ck(s, a): the action scores of the CMDP's Lagrangian (seed ch. 18.2).
+    q_reward [..., A], q_cost [..., K, A], multipliers [K] → [..., A]"""
+    return q_reward - (multipliers[:, None] * q_cost).sum(-2)
+
+
+def evaluation_target(
+    reward: torch.Tensor, gamma: float, bootstrap: torch.Tensor, q_next_at_policy: torch.Tensor
+) -> torch.Tensor:
+    """y = r + γ·(1−d)·Q⁻(s′, π(s′)) for a reward or a cost vector: the value of the policy
+    being trained, not of the best action. reward and q_next_at_policy [B] or [B, K]."""
+    keep = bootstrap if reward.dim() == 1 else bootstrap[:, None]
+    return reward + gamma * keep * q_next_at_policy
+
+
+def multiplier_step(
+    multipliers: torch.Tensor, estimate: torch.Tensor, limit: torch.Tensor, lr: float
+) -> torch.Tensor:
+    """μ ← max(0, μ + η·(Ĵ_c − d)): projected dual ascent. A constraint estimated above its
+    limit raises its price; one below it lowers the price towards 0. [K]"""
+    return (multipliers + lr * (estimate - limit)).clamp(min=0.0)

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from models.offline.losses import bcq_allowed
+from models.offline.losses import bcq_allowed, lagrangian_scores
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 ATANH_EPS = 1e-6
@@ -257,3 +257,26 @@ class BatchConstrainedActor(SquashedGaussianPolicy):
         action = self.best_action(obs).clamp(-1 + ATANH_EPS, 1 - ATANH_EPS)
         mean = torch.atanh(action)
         return mean, self.log_std.expand_as(mean)
+
+
+class LagrangianQ(nn.Module):
+    """Constrained discrete CQL's networks: Q_r(s, ·) of the reward, Q_c(s, ·) of each of K
+    costs, and their multipliers μ (a buffer). ``forward`` gives the Lagrangian scores
+    Q_r − Σ μ_k Q_ck as [1, B, A], the shape of ``DiscreteQ``'s, so the greedy policy acts on
+    them like any Q network's."""
+
+    def __init__(self, obs_dim: int, n_actions: int, hidden: tuple[int, ...], costs: int) -> None:
+        super().__init__()
+        self.n_actions, self.costs = n_actions, costs
+        self.reward = DiscreteQ(obs_dim, n_actions, hidden)
+        self.cost = DiscreteQ(obs_dim, n_actions * costs, hidden)
+        self.register_buffer("multipliers", torch.zeros(costs))
+
+    def values(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q_r [B, A] and Q_c [B, K, A]."""
+        cost = self.cost(obs)[0].view(obs.shape[0], self.costs, self.n_actions)
+        return self.reward(obs)[0], cost
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        q_reward, q_cost = self.values(obs)
+        return lagrangian_scores(q_reward, q_cost, self.multipliers).unsqueeze(0)

@@ -30,6 +30,7 @@ from models.offline.networks import (
     CategoricalPolicy,
     DeterministicPolicy,
     DiscreteQ,
+    LagrangianQ,
     SquashedGaussianPolicy,
 )
 from models.offline.replay import ObsNormaliser, from_unit_box, log_unit_box_jacobian, to_unit_box
@@ -39,11 +40,13 @@ WEIGHTS_NAME = "model.safetensors"
 FORMAT = "rlpipe-offline-policy/1"
 
 
-Q_KINDS = frozenset({"q", "bcq"})  # networks that score actions and act greedily on the scores
+# networks that score actions and act greedily on the scores
+Q_KINDS = frozenset({"q", "bcq", "lagrangian_q"})
 
 
 def policy_network(kind: str, obs_dim: int, space: ActionSpace, config: CommonConfig):
     """The exported module: 'q' (discrete Q, greedy), 'bcq' (discrete BCQ's constrained Q,
+    greedy), 'lagrangian_q' (constrained CQL's reward and cost critics with their multipliers,
     greedy), 'bcq_actor' (continuous BCQ's proposals, perturbation and critic), 'deterministic'
     (TD3+BC's actor) or 'actor' (categorical or tanh-Gaussian), shaped by the algorithm's
     ``config``. Their fixed settings (BCQ's threshold and latents, the exploration noise) are
@@ -53,6 +56,8 @@ def policy_network(kind: str, obs_dim: int, space: ActionSpace, config: CommonCo
         return DiscreteQ(obs_dim, space.n, hidden)
     if kind == "bcq":
         return BatchConstrainedQ(obs_dim, space.n, hidden)
+    if kind == "lagrangian_q":
+        return LagrangianQ(obs_dim, space.n, hidden, len(config.constraints))
     if kind == "bcq_actor":
         latent = config.latent_dim if config.latent_dim is not None else 2 * space.dim
         return BatchConstrainedActor(obs_dim, space.dim, hidden, latent, config.n_action_samples)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from models.offline.data import ActionSpace, Transitions
+from models.offline.data import ActionSpace, Transitions, steps_within_episode
 
 STD_FLOOR = 1e-3
 
@@ -61,6 +61,8 @@ class Batch:
     next_obs: torch.Tensor
     bootstrap: torch.Tensor
     mask: torch.Tensor
+    cost: torch.Tensor | None = None  # [B, K] constrained components, when training with them
+    first: torch.Tensor | None = None  # [B] 1 on an episode's first step (with costs)
 
 
 def shard(batch: Batch, rank: int, size: int) -> Batch:
@@ -72,18 +74,24 @@ def shard(batch: Batch, rank: int, size: int) -> Batch:
     if n % size:
         raise ValueError(f"batch_size {n} is not divisible by the {size} data-parallel workers")
     part = slice(rank * n // size, (rank + 1) * n // size)
-    return Batch(*(getattr(batch, f)[part] for f in Batch.__dataclass_fields__))
+    fields = (getattr(batch, f) for f in Batch.__dataclass_fields__)
+    return Batch(*(None if v is None else v[part] for v in fields))
 
 
 class ReplayTensors:
     """All training rows packed into one float32 matrix, so a batch is a single index_select.
 
-    Columns: obs (D) | action (1 or A) | reward | next_obs (D) | bootstrap | mask. Rows without
+    Columns: obs (D) | action (1 or A) | reward | next_obs (D) | bootstrap | mask, and with
+    ``costs`` [N, K] also the K costs | first (1 on an episode's first step). Rows without
     a next observation keep it (= obs) but get mask 0; terminated rows get mask 1, bootstrap 0.
     """
 
     def __init__(
-        self, data: Transitions, normaliser: ObsNormaliser, reward_scale: float = 1.0
+        self,
+        data: Transitions,
+        normaliser: ObsNormaliser,
+        reward_scale: float = 1.0,
+        costs: np.ndarray | None = None,
     ) -> None:
         space = data.action_space
         action = (
@@ -93,21 +101,23 @@ class ReplayTensors:
         )
         bootstrap = (~data.terminated).astype(np.float32)
         mask = (data.has_next_obs | data.terminated).astype(np.float32)
-        packed = np.concatenate(
-            [
-                normaliser(data.obs),
-                action,
-                (data.reward * reward_scale).astype(np.float32)[:, None],
-                normaliser(data.next_obs),
-                bootstrap[:, None],
-                mask[:, None],
-            ],
-            axis=1,
-        )
+        columns = [
+            normaliser(data.obs),
+            action,
+            (data.reward * reward_scale).astype(np.float32)[:, None],
+            normaliser(data.next_obs),
+            bootstrap[:, None],
+            mask[:, None],
+        ]
+        d, a = data.obs_dim, action.shape[1]
+        self._split: tuple[int, ...] = (d, a, 1, d, 1, 1)
+        if costs is not None:
+            first = (steps_within_episode(data.episode) == 0).astype(np.float32)
+            columns += [np.asarray(costs, np.float32).reshape(len(data), -1), first[:, None]]
+            self._split += (columns[-2].shape[1], 1)
+        packed = np.concatenate(columns, axis=1)
         self.table = torch.from_numpy(np.ascontiguousarray(packed))
         self.discrete = space.discrete
-        d, a = data.obs_dim, action.shape[1]
-        self._split = (d, a, 1, d, 1, 1)
 
     def __len__(self) -> int:
         return self.table.shape[0]
@@ -117,7 +127,9 @@ class ReplayTensors:
         return self.rows(rows)
 
     def rows(self, rows: torch.Tensor) -> Batch:
-        obs, action, reward, next_obs, bootstrap, mask = self.table[rows].split(self._split, 1)
+        obs, action, reward, next_obs, bootstrap, mask, *extra = self.table[rows].split(
+            self._split, 1
+        )
         return Batch(
             obs=obs,
             action=action.squeeze(1).long() if self.discrete else action,
@@ -125,4 +137,6 @@ class ReplayTensors:
             next_obs=next_obs,
             bootstrap=bootstrap.squeeze(1),
             mask=mask.squeeze(1),
+            cost=extra[0] if extra else None,
+            first=extra[1].squeeze(1) if extra else None,
         )

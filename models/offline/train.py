@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -43,8 +44,8 @@ from models.offline.config import (
     LoopConfig,
     default_policy_mode,
 )
-from models.offline.cql import ContinuousCQL, DiscreteCQL
-from models.offline.data import ActionSpace, Transitions
+from models.offline.cql import ConstrainedDiscreteCQL, ContinuousCQL, DiscreteCQL
+from models.offline.data import ActionSpace, Transitions, component_values
 from models.offline.iql import IQL
 from models.offline.policy import OfflinePolicy, policy_network
 from models.offline.replay import ObsNormaliser, ReplayTensors, shard
@@ -67,13 +68,58 @@ METRICS_FILE = "metrics.jsonl"
 Weights = dict[str, torch.Tensor]
 
 
+@dataclass(frozen=True)
+class Constraints:
+    """Constrained training's inputs: costs [N, K] and limits [K] divided by ``scale`` [K], the
+    logs' mean discounted sum of each component per session (1 where that is 0)."""
+
+    names: list[str]
+    costs: np.ndarray
+    limits: np.ndarray
+    scale: np.ndarray
+
+
+def constraint_inputs(data: Transitions, config: CommonConfig) -> Constraints | None:
+    """The constrained components of ``config.constraints`` read from ``data`` (None without
+    constraints); a limit 'logged' is the logs' own mean per session."""
+    wanted = getattr(config, "constraints", None) or {}
+    if not wanted:
+        return None
+    names = list(wanted)
+    raw = np.stack([component_values(data, name) for name in names], axis=1)
+    logged = np.array(
+        [data.episode_returns(config.gamma, raw[:, k]).mean() for k in range(len(names))]
+    )
+    scale = np.where(logged > 0, logged, 1.0)
+    limits = np.array(
+        [logged[k] if wanted[n] == "logged" else float(wanted[n]) for k, n in enumerate(names)]
+    )
+    return Constraints(names, raw / scale, limits / scale, scale)
+
+
 def make_algorithm(
-    algo: str, obs_dim: int, space: ActionSpace, config: CommonConfig, generator: torch.Generator
+    algo: str,
+    obs_dim: int,
+    space: ActionSpace,
+    config: CommonConfig,
+    generator: torch.Generator,
+    constraints: Constraints | None = None,
 ) -> OfflineAlgorithm:
     """The algorithm object for ``algo`` ('bc', 'cql', 'iql', 'td3bc', 'bcq') and this action
     space."""
     if algo == "bc":
         return BC(obs_dim, space, config, generator)
+    if constraints is not None:
+        if algo != "cql" or not space.discrete:
+            raise ValueError("constraints are supported by discrete CQL only")
+        return ConstrainedDiscreteCQL(
+            obs_dim,
+            space,
+            config,
+            generator,
+            torch.as_tensor(constraints.limits, dtype=torch.float32),
+            torch.as_tensor(constraints.scale, dtype=torch.float32),
+        )
     if algo == "cql":
         cls = DiscreteCQL if space.discrete else ContinuousCQL
         return cls(obs_dim, space, config, generator)
@@ -161,8 +207,12 @@ def _fit(
     torch.manual_seed(loop.seed)
     generator = torch.Generator().manual_seed(loop.seed)
     normaliser = ObsNormaliser.fit(data.obs, config.normalise_obs)
-    replay = ReplayTensors(data, normaliser, config.reward_scale)
-    algorithm = make_algorithm(algo, data.obs_dim, data.action_space, config, generator)
+    constraints = constraint_inputs(data, config)
+    costs = None if constraints is None else constraints.costs
+    replay = ReplayTensors(data, normaliser, config.reward_scale, costs)
+    algorithm = make_algorithm(
+        algo, data.obs_dim, data.action_space, config, generator, constraints
+    )
 
     ranks = world()
     start, snapshots = _load_state(resume_dir, algorithm) if resume_dir else (0, {})

@@ -9,7 +9,8 @@ whose softmax temperature is fitted on the validation split; action agreement fo
 With ``[offline.loop].selection = "ope"`` every stage but BC publishes the snapshot (one every
 ``eval_every`` steps) with the highest FQE estimate of its value on the validation split
 (``evals.ope.selection``); ``selection.json`` holds the curve as metric records, one per
-snapshot, and ``metrics.json`` the selected one's. BC is the behaviour estimate, judged by its
+snapshot, and ``metrics.json`` the selected one's. Constrained CQL publishes its last step: the
+snapshots' FQE values see the reward only. BC is the behaviour estimate, judged by its
 likelihood rather than its value, and always publishes its last step.
 
 Resumable training state lives beside the staging area under a name fixed by the fingerprint,
@@ -33,7 +34,7 @@ from evals.ope.config import FQEConfig
 from evals.ope.selection import Selection, select_by_fqe
 from evals.records import MetricRecord, write_records
 from models.offline.config import CommonConfig, LoopConfig
-from models.offline.data import Transitions
+from models.offline.data import Transitions, component_names
 from models.offline.policy import OfflinePolicy
 from models.offline.train import METRICS_FILE, TrainResult, fit
 from models.state import discard_resume
@@ -118,6 +119,7 @@ def train_offline(
     data = load_transitions(dataset_dir, "train", action_space)
     if len(data) == 0:
         raise ValueError(f"{dataset_dir}: the train split is empty; nothing to learn from")
+    check_constraints(algo, config, data, dataset_dir)
     if algo == "td3bc" and data.action_space.discrete:
         raise ConfigError(
             f"{dataset_dir}: td3bc is for continuous actions and these logs have "
@@ -128,7 +130,8 @@ def train_offline(
     )
     validation = load_transitions(dataset_dir, "validation", data.action_space)
     selection = None
-    if algo != "bc" and loop.selection == "ope" and len(validation):
+    constrained = bool(getattr(config, "constraints", None))
+    if algo != "bc" and loop.selection == "ope" and len(validation) and not constrained:
         fit_on = load_transitions(dataset_dir, ["train", "validation"], data.action_space)
         selection = select_snapshot(result, fit_on, validation, config, loop, progress)
     policy = result.policy if selection is None else result.policy_at(selection.selected)
@@ -158,6 +161,24 @@ def train_offline(
         "selection": "last" if selection is None else loop.selection,
         "selected_step": result.steps if selection is None else selection.selected,
     }
+
+
+def check_constraints(algo: str, config: Any, data: Transitions, dataset_dir: Path) -> None:
+    """``[offline.<algo>].constraints`` name components the logs carry, on discrete CQL."""
+    wanted = getattr(config, "constraints", None) or {}
+    if not wanted:
+        return
+    if algo != "cql" or not data.action_space.discrete:
+        raise ConfigError(
+            f"[offline.{algo}].constraints: constrained training is built for discrete CQL "
+            f"only, not {algo} on {data.action_space.kind} actions"
+        )
+    missing = sorted(set(wanted) - set(component_names(data)))
+    if missing:
+        raise ConfigError(
+            f"[offline.{algo}].constraints: {dataset_dir} has no reward component "
+            f"{', '.join(map(repr, missing))}; it has {component_names(data) or 'none'}"
+        )
 
 
 def selection_fqe_config(config: CommonConfig, loop: LoopConfig) -> FQEConfig:
