@@ -175,8 +175,11 @@ class ConstrainedDiscreteCQL(OfflineAlgorithm):
 
     Q_r and each Q_ck are trained on the greedy policy of the Lagrangian scores Q_r − Σ μ_k Q_ck
     (its action at s′ chosen by the online networks, valued by the targets, as in Double DQN),
-    with CQL's penalty pushing Q_r down and every Q_ck up away from the logged actions:
-    unlogged actions look neither better nor cheaper than the data shows. After each step the
+    with CQL's penalty on Q_r only. The cost critics are plain policy evaluation on a squared
+    loss: their value at the first steps is the constraint's estimate, which must be a mean. On
+    the simulator's tool errors (rare: 0.04 per session) a CQL penalty on them read −0.037 per
+    session and a Huber loss 0.002 (its minimiser is nearer the median, 0), against the
+    policy's true 0.0575, so the constraint never engaged. After each step the
     multipliers take a projected dual-ascent step on Ĵ_ck − d_k, Ĵ_ck = the cost critic's
     value of the policy at the batch's first steps of sessions, an off-policy estimate on the
     training data. Costs arrive divided by the logs' own mean per session (``cost_scale``), so
@@ -220,10 +223,9 @@ class ConstrainedDiscreteCQL(OfflineAlgorithm):
         action = batch.action[:, None]
         td_r = huber_td_loss(q_r.gather(-1, action)[:, 0], y_r, batch.mask)
         q_c_taken = q_c.gather(-1, action[:, None].expand(-1, q_c.shape[1], 1))[..., 0]
-        td_c = huber_td_loss(q_c_taken, y_c, batch.mask[:, None])
+        td_c = mse_td_loss(q_c_taken.T, y_c.T, batch.mask)  # summed over the costs
         penalty = discrete_cql_penalty(q_r, batch.action)
-        cost_penalty = discrete_cql_penalty(-q_c.transpose(0, 1), batch.action.expand(len(mu), -1))
-        optimise(self.optimizers["q"], td_r + td_c + self.alpha * (penalty + cost_penalty))
+        optimise(self.optimizers["q"], td_r + td_c + self.alpha * penalty)
 
         with torch.no_grad():
             first = batch.first > 0
