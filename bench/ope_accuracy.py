@@ -281,7 +281,8 @@ def end_to_end_calibration(
     from pipeline.stages.ope import evaluate_targets
 
     targets = {name: (policies[name], name) for name in REFIT_TARGETS}
-    rows: dict[str, dict[str, list]] = {n: {m: [] for m in ESTIMATORS} for n in targets}
+    methods = ESTIMATORS + (("model_based",) if config.model_based.enabled else ())
+    rows: dict[str, dict[str, list]] = {n: {m: [] for m in methods} for n in targets}
     began = time.perf_counter()
     missed: list[str] = []
     for done, draw in enumerate(range(start, start + draws), start=1):
@@ -289,7 +290,7 @@ def end_to_end_calibration(
         for name, result in zip(
             targets, evaluate_targets(targets, data, evaluated, config), strict=True
         ):
-            for m in ESTIMATORS:
+            for m in methods:
                 e = result.estimates[m]
                 rows[name][m].append((e["value"], e["ci_low"], e["ci_high"], e["reliable"]))
             if log is not None:
@@ -486,6 +487,11 @@ def main() -> None:
         "--refit-start", type=int, default=0, help="index of the first end-to-end draw"
     )
     parser.add_argument(
+        "--model-based",
+        action="store_true",
+        help="with --refit: also model-based OPE ([ope.model_based] enabled, its defaults)",
+    )
+    parser.add_argument(
         "--refit-summary",
         default=None,
         metavar="LOG",
@@ -504,7 +510,7 @@ def main() -> None:
 
     import torch
 
-    from evals.ope.config import FQEConfig, OPEConfig
+    from evals.ope.config import FQEConfig, ModelBasedConfig, OPEConfig
     from evals.ope.intervals import (
         bca_interval,
         best_truncation,
@@ -543,7 +549,7 @@ def main() -> None:
             world,
             args.refit,
             args.refit_sessions,
-            OPEConfig(),
+            OPEConfig(model_based=ModelBasedConfig(enabled=args.model_based)),
             log,
             args.refit_start,
         )

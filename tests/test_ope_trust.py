@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 import evals.ope.evaluate as evaluate_module
-from evals.ope.config import FQEConfig, OPEConfig, StateRatioConfig, TrustConfig
+from evals.ope.config import (
+    FQEConfig,
+    ModelBasedConfig,
+    OPEConfig,
+    StateRatioConfig,
+    TrustConfig,
+)
 from evals.ope.diagnostics import (
     DM_INTERVAL_REASON,
     IS_INTERVAL_REASON,
@@ -143,6 +149,33 @@ def test_single_step_logs_get_a_switch_dr_record_and_multi_step_logs_none(monkey
     assert len(result.per_episode["switch_dr"]) == 60
     several = evaluate_target(Policy([1 / 3] * 3), chain(20, 3), np.ones(60, bool), task)
     assert "switch_dr" not in several.estimates
+
+
+def test_model_based_record_sits_beside_the_others_when_enabled(monkeypatch):
+    """``[ope.model_based].enabled``: a 'model_based' record with its ensemble interval, its
+    disagreement as the reliability diagnostic and one value per evaluation episode; on the
+    chain (reward 1 at each of 3 steps) it finds the 3-step value 1 + γ + γ²."""
+    monkeypatch.setattr(evaluate_module, "fit_state_ratio", unit_state_ratio)
+    fit, _ = exact_fqe(3)
+    monkeypatch.setattr(evaluate_module, "fit_fqe", fit)
+    mb = {"enabled": True, "members": 2, "hidden_sizes": [32], "steps": 1500, "rollouts": 2}
+    task = CONFIG.model_copy(
+        update={"time_limit_is_terminal": True, "model_based": ModelBasedConfig(**mb)}
+    )
+    data = chain(40, 3)
+    result = evaluate_target(Policy([1 / 3] * 3), data, np.ones(len(data), bool), task)
+    record = result.estimates["model_based"]
+    assert record["value"] == pytest.approx(1 + GAMMA + GAMMA**2, abs=0.15)
+    assert record["ci_low"] <= record["value"] <= record["ci_high"]
+    assert record["model_horizon"] == 3 and record["n"] == 40
+    assert record["reliable"] == (record["model_disagreement"] <= 0.5)
+    assert len(result.per_episode["model_based"]) == 40
+    assert (
+        "model_based"
+        not in evaluate_target(
+            Policy([1 / 3] * 3), data, np.ones(len(data), bool), CONFIG
+        ).estimates
+    )
 
 
 def test_only_an_episodes_final_cut_becomes_terminal():

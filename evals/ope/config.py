@@ -116,6 +116,37 @@ class TrustConfig(StrictConfig):
     )
 
 
+class ModelBasedConfig(StrictConfig):
+    """Model-based OPE (``evals.ope.model_based``): an ensemble of learned dynamics and reward
+    models, each fitted on a bootstrap resample of the transitions, rolled out from the
+    evaluation episodes' real first states."""
+
+    enabled: bool = Field(
+        False, description="Add the 'model_based' estimate to every target's records."
+    )
+    members: int = Field(5, ge=2, le=64, description="Ensemble members.")
+    hidden_sizes: HiddenSizes = Field([128, 128], description="Each member's MLP widths.")
+    learning_rate: float = Field(1e-3, gt=0.0, description="Adam learning rate.")
+    batch_size: int = Field(256, ge=1, le=MAX_BATCH, description="Transitions per step.")
+    steps: int = Field(3000, ge=1, le=MAX_STEPS, description="Gradient steps per member.")
+    rollouts: int = Field(8, ge=1, le=1024, description="Rollouts per first state and member.")
+    horizon: int | None = Field(
+        None,
+        ge=1,
+        le=100_000,
+        description="Steps per rollout (default: the longest logged episode, so a rollout "
+        "covers what the logs do and no more).",
+    )
+    max_disagreement: float = Field(
+        0.5,
+        gt=0.0,
+        description="The estimate is reliable while the members' mean disagreement on the "
+        "next state along the rollouts (their std, in units of the data's own std per "
+        "feature) stays at or below this. Not calibrated end to end yet.",
+    )
+    seed: int = Field(0, ge=0, description="Seed of the fits, resamples and rollouts.")
+
+
 class OPEConfig(StrictConfig):
     level: float = Field(0.95, gt=0.0, lt=1.0, description="Two-sided interval level.")
     interval: Literal["normal", "percentile", "bca"] = Field(
@@ -174,4 +205,5 @@ class OPEConfig(StrictConfig):
     )
     fqe: FQEConfig = Field(default_factory=FQEConfig)
     state_ratio: StateRatioConfig = Field(default_factory=StateRatioConfig)
+    model_based: ModelBasedConfig = Field(default_factory=ModelBasedConfig)
     trust: TrustConfig = Field(default_factory=TrustConfig)

@@ -52,6 +52,7 @@ from evals.ope.intervals import (
     tuned_dr_interval,
 )
 from evals.ope.marginal import StateRatioModel, fit_state_ratio, step_positions
+from evals.ope.model_based import fit_dynamics, model_based_estimate
 from models.offline.data import Transitions
 from models.offline.replay import to_unit_box
 
@@ -63,6 +64,7 @@ LOWER_BOUND_METHOD = "is+truncated_empirical_bernstein"
 
 ESTIMATORS = ("dm", "is", "wis", "pdis", "wpdis", "dr", "wdr", "dr_tuned", "mdr")
 BANDIT_ESTIMATORS = ("switch_dr",)  # also computed when every episode has a single step
+OPTIONAL_ESTIMATORS = ("model_based",)  # with [ope.model_based].enabled
 
 
 @dataclass
@@ -325,6 +327,10 @@ def evaluate_target(
     # clipping caps path weights; MDR has none, and its per-step ratios must stay unclipped
     computed["mdr"] = marginal_dr_estimate(unclipped, config.fqe.gamma)
     estimates, per_episode = estimate_summaries(computed, diagnostics, config)
+    if config.model_based.enabled:
+        estimates["model_based"], per_episode["model_based"] = model_based_summary(
+            target, data, evaluate, config
+        )
     if config.return_lower_bound is not None:
         first = np.flatnonzero(np.r_[True, test.episode[1:] != test.episode[:-1]])
         estimates["is"].update(is_lower_bound(ep, episode_keys(test)[first], config))
@@ -373,6 +379,49 @@ def evaluate_target(
         components,
         component_per_episode,
     )
+
+
+def model_based_summary(
+    target, data: Transitions, evaluate: np.ndarray, config: OPEConfig
+) -> tuple[dict[str, Any], np.ndarray]:
+    """The model-based record of ``target`` and its per-episode values: the dynamics ensemble
+    fitted on the rows outside the evaluation episodes (all rows when there are none), rolled
+    out from the evaluation episodes' first states (``evals.ope.model_based``)."""
+    mb = config.model_based
+    train = data.subset(~evaluate) if (~evaluate).any() else data
+    test = data.subset(evaluate)
+    first = np.flatnonzero(np.r_[True, test.episode[1:] != test.episode[:-1]])
+    horizon = mb.horizon or int(np.diff(np.r_[first, len(test)]).max())
+    ensemble = fit_dynamics(train, mb)
+    found = model_based_estimate(
+        ensemble,
+        target,
+        test.obs[first],
+        data.action_space,
+        config.fqe.gamma,
+        horizon,
+        mb.rollouts,
+        mb.seed,
+        ensemble.normaliser.std,
+    )
+    low, high = found.interval(config.level, config.resamples, mb.seed)
+    reliable = found.disagreement <= mb.max_disagreement
+    record = {
+        "value": found.value,
+        "ci_low": low,
+        "ci_high": high,
+        "interval": "ensemble_bootstrap_percentile",
+        "n": int(len(first)),
+        "reliable": reliable,
+        "reason": None
+        if reliable
+        else f"the dynamics ensemble disagrees by {found.disagreement:.3g} data std on the "
+        f"next state along the rollouts (more than {mb.max_disagreement:g}): the model is "
+        "extrapolating",
+        "model_disagreement": found.disagreement,
+        "model_horizon": horizon,
+    }
+    return record, found.values.mean(0)
 
 
 def is_lower_bound(ep: Episodes, keys: np.ndarray, config: OPEConfig) -> dict[str, Any]:
