@@ -50,7 +50,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +60,7 @@ from peers import (  # noqa: E402
     Worker,
     ensure_trl_venv,
     fmt,
+    gemm_peak,
     median,
     note,
     print_targets,
@@ -183,23 +183,6 @@ def prepare(scratch: Path, args: argparse.Namespace) -> dict[str, Any]:
         },
         "mean_length": statistics.fmean(n for pair in lengths for n in pair),
     }
-
-
-def gemm_peak(threads: int, size: int = 1024, repeats: int = 10) -> float:
-    """Best FLOP/s of a ``size``² fp32 ``torch.mm`` with ``threads`` threads."""
-    import torch
-
-    torch.set_num_threads(threads)
-    a, b = torch.randn(size, size), torch.randn(size, size)
-    out = torch.empty(size, size)
-    torch.mm(a, b, out=out)
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(4):
-            torch.mm(a, b, out=out)
-        best = min(best, (time.perf_counter() - start) / 4)
-    return 2 * size**3 / best
 
 
 def bench_task(task: str, trl_python: Path | None, args, scratch: Path) -> dict[str, Any]:

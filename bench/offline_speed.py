@@ -44,7 +44,15 @@ from typing import Any
 # worker, and it has neither the project nor its dependencies.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from peers import Worker, ensure_venv, fmt, median, print_targets, sayer  # noqa: E402
+from peers import (  # noqa: E402
+    Worker,
+    ensure_venv,
+    fmt,
+    gemm_peak,
+    median,
+    print_targets,
+    sayer,
+)
 
 say = sayer("offline_speed")
 
@@ -439,6 +447,12 @@ def main(argv: list[str] | None = None) -> int:
         f"steps/s, {args.steps} steps x {args.repeats} repeats, {args.threads} thread(s), "
         f"batch {BATCH_SIZE}, MLPs {'x'.join(map(str, HIDDEN))}, "
         f"{EPISODES * EPISODE_STEPS:,} transitions, obs dim {OBS_DIM}"
+    )
+    print(
+        f"GEMM peak of this machine now, fp32 torch.mm, {args.threads} thread(s): "
+        f"{gemm_peak(args.threads, size=256) / 1e9:.1f} GFLOP/s at 256² (the networks' width "
+        f"and batch), {gemm_peak(args.threads) / 1e9:.1f} GFLOP/s at 1024²",
+        flush=True,
     )
     results = []
     with tempfile.TemporaryDirectory(prefix="rlpipe-bench-offline-") as scratch:

@@ -199,6 +199,23 @@ def ensure_trl_venv(venv: Path, say: Callable[[str], None] = _stderr) -> tuple[P
     return ensure_venv(venv, rest, "trl", TRL_VERSION, torch, say=say, expect="a minute or two")
 
 
+def gemm_peak(threads: int, size: int = 1024, repeats: int = 10) -> float:
+    """Best FLOP/s of a ``size``² fp32 ``torch.mm`` with ``threads`` threads."""
+    import torch
+
+    torch.set_num_threads(threads)
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    out = torch.empty(size, size)
+    torch.mm(a, b, out=out)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(4):
+            torch.mm(a, b, out=out)
+        best = min(best, (time.perf_counter() - start) / 4)
+    return 2 * size**3 / best
+
+
 def print_targets(missed: Sequence[str]) -> None:
     """One ``TARGET MISSED: ...`` line per missed target, or ``all targets met``."""
     for line in missed:
