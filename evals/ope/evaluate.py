@@ -44,6 +44,7 @@ from evals.ope.estimators import (
 )
 from evals.ope.fqe import FQEResult, fit_fqe
 from evals.ope.intervals import (
+    Interval,
     bca_interval,
     bootstrap_values,
     normal_interval,
@@ -406,21 +407,23 @@ def model_based_summary(
     )
     low, high = found.interval(config.level, config.resamples, mb.seed)
     reliable = found.disagreement <= mb.max_disagreement
-    record = {
-        "value": found.value,
-        "ci_low": low,
-        "ci_high": high,
-        "interval": "ensemble_bootstrap_percentile",
-        "n": int(len(first)),
-        "reliable": reliable,
-        "reason": None
+    reason = (
+        None
         if reliable
         else f"the dynamics ensemble disagrees by {found.disagreement:.3g} data std on the "
         f"next state along the rollouts (more than {mb.max_disagreement:g}): the model is "
-        "extrapolating",
-        "model_disagreement": found.disagreement,
-        "model_horizon": horizon,
-    }
+        "extrapolating"
+    )
+    interval = Interval(low, high, config.level, "ensemble_bootstrap_percentile")
+    record = estimate_entry(
+        found.value,
+        interval,
+        int(len(first)),
+        reliable,
+        reason,
+        model_disagreement=found.disagreement,
+        model_horizon=horizon,
+    )
     return record, found.values.mean(0)
 
 
@@ -461,20 +464,35 @@ def estimate_summaries(
             intervals = {k: tuned_dr_interval(est.value, v, dr_value) for k, v in intervals.items()}
         chosen = intervals[config.interval]
         reliable, reason = reliability(name, diagnostics, config.trust)
-        estimates[name] = {
-            "value": est.value,
-            "ci_low": chosen.low,
-            "ci_high": chosen.high,
-            "interval": chosen.method,
+        estimates[name] = estimate_entry(
+            est.value,
+            chosen,
+            est.n,
+            reliable,
+            reason,
             **{f"{k}_low": v.low for k, v in intervals.items()},
             **{f"{k}_high": v.high for k, v in intervals.items()},
-            "bootstrap_se": float(boot.std(ddof=1)),
-            "n": est.n,
-            "reliable": reliable,
-            "reason": reason,
-        }
+            bootstrap_se=float(boot.std(ddof=1)),
+        )
         per_episode[name] = est.per_episode()
     return estimates, per_episode
+
+
+def estimate_entry(
+    value: float, interval: Interval, n: int, reliable: bool, reason: str | None, **extra: Any
+) -> dict[str, Any]:
+    """One estimator's entry of ``PolicyEvaluation.estimates`` (what ``value_records`` turns
+    into a metric record): the point, the chosen interval, n, reliability and its reason."""
+    return {
+        "value": value,
+        "ci_low": interval.low,
+        "ci_high": interval.high,
+        "interval": interval.method,
+        **extra,
+        "n": n,
+        "reliable": reliable,
+        "reason": reason,
+    }
 
 
 def _with_step_values(ep: Episodes, episode: np.ndarray, fields: dict[str, np.ndarray]) -> Episodes:
