@@ -66,6 +66,7 @@ LOWER_BOUND_METHOD = "is+truncated_empirical_bernstein"
 ESTIMATORS = ("dm", "is", "wis", "pdis", "wpdis", "dr", "wdr", "dr_tuned", "mdr")
 BANDIT_ESTIMATORS = ("switch_dr",)  # also computed when every episode has a single step
 OPTIONAL_ESTIMATORS = ("model_based",)  # with [ope.model_based].enabled
+ALL_ESTIMATORS = ESTIMATORS + BANDIT_ESTIMATORS + OPTIONAL_ESTIMATORS  # report column order
 
 
 @dataclass

@@ -38,9 +38,7 @@ from evals.names import file_slug, markdown_text
 from evals.ope.config import OPEConfig
 from evals.ope.estimators import Estimate
 from evals.ope.evaluate import (
-    BANDIT_ESTIMATORS,
-    ESTIMATORS,
-    OPTIONAL_ESTIMATORS,
+    ALL_ESTIMATORS,
     PolicyEvaluation,
     estimate_summaries,
     evaluate_target,
@@ -330,9 +328,7 @@ def write_report(
     first = next(iter(results.values()))
     folds = first["diagnostics"]["folds"]
     interval = first["estimates"]["dr"]["interval"].removeprefix("bootstrap_")
-    methods = [
-        m for m in ESTIMATORS + BANDIT_ESTIMATORS + OPTIONAL_ESTIMATORS if m in first["estimates"]
-    ]
+    methods = [m for m in ALL_ESTIMATORS if m in first["estimates"]]
     lines = [
         "# Off-policy evaluation",
         "",
